@@ -1,0 +1,131 @@
+"""Pydantic models of the service's config sections: policy, events, api and recording.
+
+Units: forces in N (or a dimensionless residual-to-threshold ratio when `unit` is "ratio"),
+times in s, rates in Hz. Nothing here is instantiated at import; the config loader builds these
+from the YAML file and each validator refuses an unsafe or inconsistent value with a message that
+says the fix.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, model_validator
+
+Reaction = Literal["stop", "compliance"]
+MIN_TOKEN_LENGTH = 16
+
+
+class Thresholds(BaseModel):
+    """Contact thresholds of one segment on the estimated force level (Franka-style pair)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    low: float = Field(gt=0.0, description="CONTACT above this level (N or ratio)")
+    high: float = Field(gt=0.0, description="STOP/COMPLIANCE above this level (N or ratio)")
+
+    @model_validator(mode="after")
+    def _low_below_high(self) -> Thresholds:
+        if not self.low < self.high:
+            raise ValueError(
+                f"low threshold ({self.low}) must be below the high threshold ({self.high})"
+            )
+        return self
+
+
+class PolicySettings(BaseModel):
+    """Event policy: thresholds, debounce, hysteresis, reaction and fault limits."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    unit: Literal["N", "ratio"] = "N"
+    default_thresholds: Thresholds = Thresholds(low=5.0, high=15.0)
+    thresholds: dict[str, Thresholds] = Field(
+        default_factory=dict, description="per-segment overrides of default_thresholds"
+    )
+    reaction: Reaction = "stop"
+    debounce_cycles: int = Field(3, ge=1, description="consecutive cycles over a threshold")
+    release_cycles: int = Field(20, ge=1, description="consecutive cycles below the release level")
+    hysteresis_factor: float = Field(
+        0.8, gt=0.0, le=1.0, description="release below low · hysteresis_factor"
+    )
+    stale_limit_s: float = Field(0.005, gt=0.0, description="sensor age that counts as stale")
+    overrun_streak: int = Field(5, ge=1, description="consecutive overruns that fault")
+
+    def thresholds_for(self, segment: str) -> Thresholds:
+        return self.thresholds.get(segment, self.default_thresholds)
+
+
+class EventLogSettings(BaseModel):
+    """Where the durable event log lives."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    path: Path = Path("crguard-events.sqlite3")
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class ApiSettings(BaseModel):
+    """REST/WebSocket server: bind address, bearer token source, stream rate."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8080, ge=0, le=65535, description="0 picks a free port")
+    allow_non_loopback: bool = False
+    token: SecretStr | None = None
+    token_file: Path | None = None
+    dev: bool = False
+    stream_rate_hz: float = Field(50.0, gt=0.0, le=200.0)
+    graceful_shutdown_s: float = Field(2.0, gt=0.0)
+
+    @model_validator(mode="after")
+    def _safe(self) -> ApiSettings:
+        if not self.allow_non_loopback and not _is_loopback(self.host):
+            raise ValueError(
+                f"api.host {self.host!r} is not a loopback address; the supervisor's API binds "
+                "to loopback unless you set api.allow_non_loopback: true (and put it behind a "
+                "firewall)"
+            )
+        if self.token is not None and not self.dev:
+            value = self.token.get_secret_value().strip()
+            if not value:
+                raise ValueError("api.token is empty; set a token or use dev mode (--dev)")
+            if len(value) < MIN_TOKEN_LENGTH:
+                raise ValueError(
+                    f"api.token is shorter than {MIN_TOKEN_LENGTH} characters; use a random "
+                    "token, e.g. `python -c 'import secrets; print(secrets.token_urlsafe())'`"
+                )
+        return self
+
+
+class RecordingSettings(BaseModel):
+    """rerun recording: sinks (file by default, spawn/connect optional) and decimation."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = True
+    path: Path | None = Field(None, description="the .rrd file; None: a timestamped file in dir")
+    directory: Path = Path("recordings")
+    save: bool = True
+    spawn: bool = False
+    connect: str | None = Field(None, description="gRPC URL of a running viewer")
+    application_id: str = "crguard"
+    decimation: int = Field(10, ge=1, description="log every n-th loop cycle")
+    block_samples: int = Field(50, ge=1, description="decimated samples per batched send")
+
+    @model_validator(mode="after")
+    def _some_sink(self) -> RecordingSettings:
+        if self.enabled and not (self.save or self.spawn or self.connect):
+            raise ValueError("recording is enabled with no sink: set save, spawn or connect")
+        return self
