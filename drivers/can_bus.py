@@ -1,0 +1,120 @@
+"""CAN bus configuration (python-can on any interface) and the receive-driver base for CAN.
+
+`interface`/`channel`/`bus_kwargs` go straight to `can.Bus`: `virtual` in one process,
+`udp_multicast` across processes on one host (needs msgpack: `pip install python-can[multicast]`),
+`socketcan` on the robot (e.g. channel `can0`; set `bitrate_bps` where the interface takes it).
+Times in seconds; bus timestamps become integer microseconds on samples.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import abstractmethod
+from pathlib import Path
+from typing import Any, Generic
+
+import can
+from pydantic import BaseModel, ConfigDict, Field
+
+from .base import Clock, Driver, DriverError, Malformation, MalformedInput, SampleT
+from .protocol_can import DEFAULT_DBC_PATH, CanProtocol
+
+VIRTUAL_RX_QUEUE_SIZE = 65536
+"""Bound on a `virtual` bus receive queue (python-can's default is unbounded)."""
+
+
+class CanBusConfig(BaseModel):
+    """Which CAN bus to open. Extra python-can arguments go in `bus_kwargs`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    interface: str = "virtual"
+    channel: str = "crguard"
+    bitrate_bps: int | None = Field(default=None, gt=0)
+    bus_kwargs: dict[str, Any] = Field(default_factory=dict)
+    send_timeout_s: float = Field(default=0.0, ge=0.0)
+    dbc_path: Path = DEFAULT_DBC_PATH
+
+    def open_bus(self) -> can.BusABC:
+        """Open the python-can bus; raises `DriverError` naming the interface on failure."""
+        kwargs = dict(self.bus_kwargs)
+        if self.bitrate_bps is not None:
+            kwargs.setdefault("bitrate", self.bitrate_bps)
+        if self.interface == "virtual":
+            kwargs.setdefault("rx_queue_size", VIRTUAL_RX_QUEUE_SIZE)
+        try:
+            return can.Bus(interface=self.interface, channel=self.channel, **kwargs)
+        except (can.CanError, OSError, ImportError, ValueError) as exc:
+            raise DriverError(
+                f"could not open CAN interface={self.interface!r} channel={self.channel!r}: "
+                f"{exc} (for udp_multicast install msgpack; for socketcan bring the link up "
+                f"with `ip link set {self.channel} up type can bitrate ...`)"
+            ) from exc
+
+
+class CanDriver(Driver[SampleT], Generic[SampleT]):
+    """A receive driver on its own python-can bus: drains frames, keeps only its own.
+
+    Frames whose identifier belongs to another crguard message are skipped uncounted (each
+    driver sees the whole bus, as separate SocketCAN sockets do). Identifiers the DBC does not
+    know, extended identifiers, remote and error frames are counted as malformed.
+    """
+
+    def __init__(
+        self,
+        bus_config: CanBusConfig,
+        n_channels: int,
+        max_packets_per_poll: int,
+        clock: Clock = time.monotonic,
+    ) -> None:
+        super().__init__(n_channels, max_packets_per_poll, clock)
+        self.bus_config = bus_config
+        self.protocol = CanProtocol(bus_config.dbc_path)
+        self._bus: can.BusABC | None = None
+
+    def _open_transport(self) -> None:
+        self._bus = self.bus_config.open_bus()
+
+    def _close_transport(self) -> None:
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            bus.shutdown()
+
+    def _drain(self, now: float, budget: int) -> None:
+        bus = self._bus
+        if bus is None:
+            return
+        protocol = self.protocol
+        counters = self._counters
+        for _ in range(budget):
+            try:
+                msg = bus.recv(0.0)
+            except can.CanError:
+                counters.io_errors += 1
+                return
+            if msg is None:
+                return
+            frame_id = msg.arbitration_id
+            if msg.is_error_frame or msg.is_remote_frame:
+                counters.received += 1
+                self._count_malformed(Malformation.NOT_DATA_FRAME)
+                continue
+            if msg.is_extended_id or not protocol.is_known(frame_id):
+                counters.received += 1
+                self._count_malformed(Malformation.UNKNOWN_ID)
+                continue
+            if not self._owns(frame_id):
+                continue
+            counters.received += 1
+            try:
+                self._on_frame(frame_id, msg.data, int(msg.timestamp * 1e6), now)
+            except MalformedInput as exc:
+                self._count_malformed(exc.reason)
+
+    @abstractmethod
+    def _owns(self, frame_id: int) -> bool:
+        """Whether this driver decodes `frame_id`."""
+
+    @abstractmethod
+    def _on_frame(self, frame_id: int, data: bytearray, bus_time_us: int, now: float) -> None:
+        """Decode one owned frame (raise `MalformedInput` to reject it) and store its state."""

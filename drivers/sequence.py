@@ -1,0 +1,55 @@
+"""Wrapping sequence-number bookkeeping: gaps, late (reordered/duplicate) packets, restarts.
+
+Counters on the wire wrap modulo `modulus` (2**32 for the UDP u32 sequence, 256 for the CAN
+8-bit rolling counter). A step `d = (seq - last) mod modulus` is read as:
+
+- `0 < d < modulus / 2`: newer; `d - 1` numbers were lost (a gap);
+- `d == 0`, or backwards by at most `reorder_window`: late (reordered or duplicate), dropped;
+- backwards by more than `reorder_window`: the sender restarted; re-adopt `seq`.
+"""
+
+from __future__ import annotations
+
+LATE = -1
+"""`SequenceTracker.update` result for a packet that is not newer than the last accepted."""
+
+
+class SequenceTracker:
+    """Tracks one sender's wrapping sequence number."""
+
+    __slots__ = ("_modulus", "_half", "_window", "_last", "resyncs")
+
+    def __init__(self, modulus: int, reorder_window: int) -> None:
+        if modulus < 4 or modulus & (modulus - 1):
+            raise ValueError("sequence modulus must be a power of two >= 4")
+        if not 0 <= reorder_window < modulus // 2:
+            raise ValueError("reorder_window must be in [0, modulus/2)")
+        self._modulus = modulus
+        self._half = modulus // 2
+        self._window = reorder_window
+        self._last: int | None = None
+        self.resyncs = 0
+
+    @property
+    def last(self) -> int | None:
+        return self._last
+
+    def reset(self) -> None:
+        self._last = None
+
+    def update(self, seq: int) -> int:
+        """Classify `seq`: the number of lost packets before it (>= 0), or `LATE`."""
+        last = self._last
+        if last is None:
+            self._last = seq
+            return 0
+        d = (seq - last) % self._modulus
+        if 0 < d < self._half:
+            self._last = seq
+            return d - 1
+        back = (last - seq) % self._modulus
+        if back <= self._window:
+            return LATE
+        self._last = seq
+        self.resyncs += 1
+        return 0
