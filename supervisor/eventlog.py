@@ -193,44 +193,45 @@ class EventLog:
                 raise
         return ids
 
-    def ack(self, event_id: int, by: str, *, t: float = 0.0, message: str = "",
-            data: dict[str, Any] | None = None) -> LoggedEvent:
+    def ack(
+        self, event_id: int, by: str, *, t: float = 0.0, message: str = "",
+        data: dict[str, Any] | None = None, also: Sequence[Event] = (),
+    ) -> LoggedEvent:
         """Append the acknowledgement of `event_id` by `by`; return the committed ack row.
 
-        Raises UnknownEvent, NotAcknowledgeable (an ack row) or AlreadyAcknowledged.
+        `also`: events committed in the same transaction after the ack (e.g. RELEASED).
+        Raises UnknownEvent, NotAcknowledgeable (an acknowledgement row) or AlreadyAcknowledged.
         """
-        with self._write_lock:
-            self._check_open()
-            target = self._get(self._w, event_id)
-            if target is None:
-                raise UnknownEvent(event_id)
-            if target.kind in (EventKind.ACK, EventKind.ACK_REFUSED):
-                raise NotAcknowledgeable(f"event {event_id} is itself an acknowledgement")
-            if target.ack_id is not None:
-                existing = self._get(self._w, target.ack_id)
-                if existing is None:
-                    raise EventLogError(f"ack {target.ack_id} of event {event_id} vanished")
-                raise AlreadyAcknowledged(event_id, existing)
-            event = Event(
-                kind=EventKind.ACK, t=t, segment=target.segment, state=None,
-                latch_id=target.latch_id, message=message or f"ack of event {event_id} by {by}",
-                data=data or {}, ack_of=event_id, by=by,
-            )
-        # Released before append (which takes the lock again); the unique index still refuses
-        # a second ack racing in between.
+        target = self.check_ackable(event_id)
+        event = Event(
+            kind=EventKind.ACK, t=t, segment=target.segment, state=None,
+            latch_id=target.latch_id, message=message or f"ack of event {event_id} by {by}",
+            data=data or {}, ack_of=event_id, by=by,
+        )
         try:
-            ack_id = self.append(event)
+            ack_id = self.append_many((event, *also))[0]
         except sqlite3.IntegrityError:
-            target = self.get(event_id)
-            if target is not None and target.ack_id is not None:
-                existing = self.get(target.ack_id)
-                if existing is not None:
-                    raise AlreadyAcknowledged(event_id, existing) from None
+            # Another ack committed since check_ackable; the unique index refused this one.
+            self.check_ackable(event_id)
             raise
         row = self.get(ack_id)
         if row is None:
             raise EventLogError(f"ack {ack_id} not readable after commit")
         return row
+
+    def check_ackable(self, event_id: int) -> LoggedEvent:
+        """The event `event_id` if it can be acknowledged; else raise (see `ack`)."""
+        target = self.get(event_id)
+        if target is None:
+            raise UnknownEvent(event_id)
+        if target.kind in (EventKind.ACK, EventKind.ACK_REFUSED):
+            raise NotAcknowledgeable(f"event {event_id} is itself an acknowledgement")
+        if target.ack_id is not None:
+            existing = self.get(target.ack_id)
+            if existing is None:
+                raise EventLogError(f"ack {target.ack_id} of event {event_id} vanished")
+            raise AlreadyAcknowledged(event_id, existing)
+        return target
 
     # -- reading -----------------------------------------------------------------------------
 
@@ -355,6 +356,14 @@ class EventWriter:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    def publish(self, logged: list[LoggedEvent]) -> None:
+        """Hand rows committed elsewhere (acks, operator changes) to the listeners."""
+        for listener in self._listeners:
+            try:
+                listener(logged)
+            except Exception:  # a listener must never stop the log
+                log.exception("event listener %r failed", listener)
+
     def _run(self) -> None:
         stopping = False
         while not stopping:
@@ -399,9 +408,4 @@ class EventWriter:
         self.last_committed_id = ids[-1]
         if not self._listeners:
             return
-        logged = [e for e in (self.event_log.get(i) for i in ids) if e is not None]
-        for listener in self._listeners:
-            try:
-                listener(logged)
-            except Exception:  # a listener must never stop the log
-                log.exception("event listener %r failed", listener)
+        self.publish([e for e in (self.event_log.get(i) for i in ids) if e is not None])

@@ -399,6 +399,14 @@ class Policy:
                 )
             return result, f"{segment}: not latched"
 
+    def relatch(self, segment: str, latch_id: int) -> None:
+        """Put a just-released latch back into STOP (its acknowledgement failed to commit)."""
+        seg = self.segments[self._segment_index(segment)]
+        with self._lock:
+            if seg.state < _STOP:
+                seg.state = _STOP
+                seg.latch_id = latch_id
+
     def latched(self) -> dict[str, int]:
         """Active latch id per latched segment."""
         with self._lock:

@@ -23,8 +23,8 @@ class Thresholds(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    low: float = Field(gt=0.0, description="CONTACT above this level (N or ratio)")
-    high: float = Field(gt=0.0, description="STOP/COMPLIANCE above this level (N or ratio)")
+    low: float = Field(gt=0.0, allow_inf_nan=False, description="CONTACT above this (N or ratio)")
+    high: float = Field(gt=0.0, allow_inf_nan=False, description="STOP/COMPLIANCE above this")
 
     @model_validator(mode="after")
     def _low_below_high(self) -> Thresholds:
@@ -123,6 +123,10 @@ class RecordingSettings(BaseModel):
     application_id: str = "crguard"
     decimation: int = Field(10, ge=1, description="log every n-th loop cycle")
     block_samples: int = Field(50, ge=1, description="decimated samples per batched send")
+    drop_when_behind: bool = Field(
+        True, description="drop a block when the sender is behind (live loop); False waits "
+        "for it (replay, tests)"
+    )
 
     @model_validator(mode="after")
     def _some_sink(self) -> RecordingSettings:

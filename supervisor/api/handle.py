@@ -1,0 +1,310 @@
+"""The API's view of the running service: the `ServiceHandle` ABC and `LocalService`.
+
+`LocalService` is the real in-process implementation, built from the event log, its writer, the
+policy and the snapshot buffer; the real-time loop drives the same objects (`step_policy`,
+`snapshot_buffer.begin/publish`) while REST threads call the handle. Times in s.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from crguard.supervisor.eventlog import EventLog, EventLogError, EventWriter
+from crguard.supervisor.events import Event, EventKind, LoggedEvent, SegmentState
+from crguard.supervisor.policy import AckResult, Policy
+from crguard.supervisor.settings import Reaction, Thresholds
+from crguard.supervisor.snapshot import Frame, Snapshot, SnapshotBuffer
+
+log = logging.getLogger(__name__)
+
+Motion = Literal["run", "hold"]
+
+
+@dataclass(frozen=True, slots=True)
+class Mode:
+    """Operator mode: `motion` hold commands every segment to hold position; `reaction` is
+    what a force over the high threshold triggers."""
+
+    motion: Motion
+    reaction: Reaction
+
+
+@dataclass(frozen=True, slots=True)
+class AckOutcome:
+    """What an acknowledgement did: the ack row, the policy's answer, released segments."""
+
+    event: LoggedEvent
+    ack: LoggedEvent
+    result: AckResult | None  # None: the event was not a latching one
+    released: tuple[str, ...]
+    message: str
+
+
+class AckRefused(Exception):
+    """The latch's condition persists; the refusal is logged as `refusal` and nothing changed."""
+
+    def __init__(self, message: str, refusal: LoggedEvent) -> None:
+        super().__init__(message)
+        self.refusal = refusal
+
+
+@dataclass(frozen=True, slots=True)
+class ServiceHealth:
+    """Liveness: `alive` when the loop published a snapshot within `stale_after_s`."""
+
+    status: Literal["ok", "starting", "stalled", "degraded"]
+    alive: bool
+    uptime_s: float
+    snapshot_age_s: float | None
+    events_committed: int
+    last_event_id: int
+    event_log_failures: int
+    event_log_error: str | None
+    details: dict[str, Any] = field(default_factory=dict)
+
+
+class ServiceHandle(ABC):
+    """What the REST/WebSocket layer needs from the running service (thread-safe)."""
+
+    @property
+    @abstractmethod
+    def segment_names(self) -> tuple[str, ...]: ...
+
+    @property
+    @abstractmethod
+    def event_log(self) -> EventLog: ...
+
+    @abstractmethod
+    def snapshot(self) -> Snapshot | None:
+        """A consistent copy of the newest loop state; None before the first cycle."""
+
+    @abstractmethod
+    def health(self) -> ServiceHealth: ...
+
+    @abstractmethod
+    def ack(self, event_id: int, by: str) -> AckOutcome:
+        """Acknowledge an event; releases its latch if the condition is gone.
+
+        Raises UnknownEvent, NotAcknowledgeable, AlreadyAcknowledged or AckRefused.
+        """
+
+    @abstractmethod
+    def mode(self) -> Mode: ...
+
+    @abstractmethod
+    def set_mode(self, *, motion: Motion | None, reaction: Reaction | None, by: str) -> Mode: ...
+
+    @abstractmethod
+    def thresholds(self) -> dict[str, Thresholds]: ...
+
+    @abstractmethod
+    def set_thresholds(self, update: Mapping[str, Thresholds], by: str) -> dict[str, Thresholds]:
+        """Replace thresholds of the named segments; KeyError for an unknown name."""
+
+
+class LocalService(ServiceHandle):
+    """The in-process handle over the real event log, writer, policy and snapshot buffer."""
+
+    def __init__(
+        self,
+        policy: Policy,
+        event_log: EventLog,
+        writer: EventWriter,
+        snapshot_buffer: SnapshotBuffer,
+        *,
+        stale_after_s: float = 0.1,
+        clock: Any = time.monotonic,
+    ) -> None:
+        if tuple(snapshot_buffer.layout.names) != policy.names:
+            raise ValueError(
+                f"snapshot segments {snapshot_buffer.layout.names} differ from the policy's "
+                f"{policy.names}"
+            )
+        self.policy = policy
+        self._log = event_log
+        self.writer = writer
+        self.snapshot_buffer = snapshot_buffer
+        self.stale_after_s = stale_after_s
+        self._clock = clock
+        self._started = clock()
+        self.hold = False  # read by the loop every cycle: True commands a hold
+        self._mode_lock = threading.Lock()
+
+    # -- loop side ---------------------------------------------------------------------------
+
+    def step_policy(
+        self,
+        frame: Frame,
+        t: float,
+        levels: Sequence[float],
+        faults: Sequence[int] | None = None,
+        sensor_age_s: float = 0.0,
+        overrun: bool = False,
+        context: Sequence[Mapping[str, Any]] | None = None,
+    ) -> int:
+        """Run the policy for one cycle, queue its events, write its outputs into `frame`.
+
+        Writes state, level, thresholds, faults and latch id per segment; the loop writes the
+        estimator's outputs (detected, disk, s_c, wrench, residual) itself.
+        """
+        policy = self.policy
+        changed = policy.step(levels, faults, sensor_age_s, overrun)
+        if changed:
+            for event in policy.events(t, context):
+                self.writer.submit(event)
+        for seg, out in zip(policy.segments, frame.segments, strict=True):
+            out.state = seg.state
+            out.level = seg.level
+            out.low = seg.low
+            out.high = seg.high
+            out.faults = seg.latched_faults | seg.active_faults
+            out.latch_id = seg.latch_id if seg.state >= SegmentState.STOP else 0
+        return changed
+
+    # -- ServiceHandle -----------------------------------------------------------------------
+
+    @property
+    def segment_names(self) -> tuple[str, ...]:
+        return self.policy.names
+
+    @property
+    def event_log(self) -> EventLog:
+        return self._log
+
+    def snapshot(self) -> Snapshot | None:
+        return self.snapshot_buffer.read()
+
+    def health(self) -> ServiceHealth:
+        snap = self.snapshot_buffer.read()
+        age = None if snap is None else max(0.0, time.time() - snap.wall_time)
+        writer_ok = self.writer.running and self.writer.failures == 0
+        if snap is None:
+            status: Literal["ok", "starting", "stalled", "degraded"] = "starting"
+        elif age is not None and age > self.stale_after_s:
+            status = "stalled"
+        elif not writer_ok:
+            status = "degraded"
+        else:
+            status = "ok"
+        return ServiceHealth(
+            status=status,
+            alive=status == "ok",
+            uptime_s=self._clock() - self._started,
+            snapshot_age_s=age,
+            events_committed=self.writer.committed,
+            last_event_id=self._log.last_id(),
+            event_log_failures=self.writer.failures,
+            event_log_error=self.writer.last_error,
+            details={"writer_running": self.writer.running},
+        )
+
+    def ack(self, event_id: int, by: str) -> AckOutcome:
+        target = self._log.check_ackable(event_id)
+        t = self._now()
+        if not (target.latching and target.segment in self.policy.index):
+            ack = self._log.ack(event_id, by, t=t)
+            self.writer.publish([ack])
+            return AckOutcome(target, ack, None, (), f"event {event_id} acknowledged")
+        segment = target.segment
+        result, message = self.policy.acknowledge(segment, target.latch_id)
+        if result is AckResult.CONDITION_ACTIVE:
+            refusal = self._append(
+                Event(
+                    kind=EventKind.ACK_REFUSED, t=t, segment=segment,
+                    state=SegmentState(self.policy.segments[self.policy.index[segment]].state),
+                    latch_id=target.latch_id, message=message, ack_of=event_id, by=by,
+                )
+            )
+            raise AckRefused(message, refusal)
+        also: tuple[Event, ...] = ()
+        if result is AckResult.RELEASED:
+            also = (
+                Event(kind=EventKind.RELEASED, t=t, segment=segment, state=SegmentState.RUN,
+                      latch_id=target.latch_id, message=message, by=by),
+            )
+        try:
+            ack = self._log.ack(event_id, by, t=t, message=message, also=also)
+        except BaseException:
+            if result is AckResult.RELEASED:
+                # No release without a durable record: put the latch back.
+                self.policy.relatch(segment, target.latch_id)
+            raise
+        rows = [ack]
+        if also:
+            rows += self._log.since(ack.id, limit=len(also))
+        self.writer.publish(rows)
+        released = (segment,) if result is AckResult.RELEASED else ()
+        return AckOutcome(target, ack, result, released, message)
+
+    def mode(self) -> Mode:
+        return Mode(motion="hold" if self.hold else "run", reaction=self.policy.reaction)
+
+    def set_mode(self, *, motion: Motion | None, reaction: Reaction | None, by: str) -> Mode:
+        with self._mode_lock:
+            old = self.mode()
+            new = Mode(motion=motion or old.motion, reaction=reaction or old.reaction)
+            if new == old:
+                return old
+            event = Event(
+                kind=EventKind.MODE, t=self._now(), by=by,
+                message=f"mode {old.motion}/{old.reaction} -> {new.motion}/{new.reaction} by {by}",
+                data={"old": {"motion": old.motion, "reaction": old.reaction},
+                      "new": {"motion": new.motion, "reaction": new.reaction}},
+            )
+            if new.motion == "hold":
+                self.hold = True  # the safe direction takes effect before the record
+            self._append(event)  # a failed commit leaves run/reaction unchanged
+            self.policy.set_reaction(new.reaction)
+            self.hold = new.motion == "hold"
+            return new
+
+    def thresholds(self) -> dict[str, Thresholds]:
+        return self.policy.thresholds()
+
+    def set_thresholds(self, update: Mapping[str, Thresholds], by: str) -> dict[str, Thresholds]:
+        unknown = [n for n in update if n not in self.policy.index]
+        if unknown:
+            raise KeyError(f"unknown segments {unknown}; segments are {list(self.policy.names)}")
+        old = self.policy.thresholds()
+        self._append(
+            Event(
+                kind=EventKind.THRESHOLDS, t=self._now(), by=by,
+                message=f"thresholds of {sorted(update)} changed by {by}",
+                data={n: {"old": old[n].model_dump(), "new": th.model_dump()}
+                      for n, th in update.items()},
+            )
+        )
+        return self.policy.set_thresholds(update)
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def note(self, message: str, **data: Any) -> int:
+        """Append a service event (start, stop) durably; return its id."""
+        return self._append(
+            Event(kind=EventKind.SERVICE, t=self._now(), message=message, data=data)
+        ).id
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Commit queued events and stop the writer (the caller closes the log)."""
+        self.writer.close(timeout)
+
+    def _append(self, event: Event) -> LoggedEvent:
+        event_id = self._log.append(event)
+        row = self._log.get(event_id)
+        if row is None:
+            raise EventLogError(f"event {event_id} not readable after commit")
+        self.writer.publish([row])
+        return row
+
+    def _now(self) -> float:
+        t = self.snapshot_buffer.latest_t
+        if t is not None and math.isfinite(t):
+            return t
+        return self._clock() - self._started

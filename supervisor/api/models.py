@@ -1,0 +1,281 @@
+"""Public (response) and update (request) models of the REST API.
+
+Units: forces N, moments N·m, `s_c` m from the segment base, positions m in the robot base
+frame, times s, cycle times µs. Non-finite numbers are sent as null (JSON has no NaN).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from crguard.supervisor.api.handle import AckOutcome, Mode, ServiceHealth
+from crguard.supervisor.events import LoggedEvent, fault_names
+from crguard.supervisor.settings import Reaction, Thresholds
+from crguard.supervisor.snapshot import LoopStatsSnapshot, SegmentSnapshot, Snapshot
+
+
+def _f(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _fl(a: np.ndarray) -> list[float | None]:
+    return [_f(v) for v in a.ravel().tolist()]
+
+
+def _pts(a: np.ndarray) -> list[list[float | None]]:
+    return [[_f(v) for v in row] for row in a.tolist()]
+
+
+class _Public(BaseModel):
+    model_config = ConfigDict(frozen=True)
+
+
+# -- health -----------------------------------------------------------------------------------
+
+
+class LoopStatsPublic(_Public):
+    cycles: int
+    overruns: int
+    cycle_p50_us: float | None
+    cycle_p99_us: float | None
+    cycle_max_us: float | None
+    cycle_last_us: float | None
+    window: int = Field(description="cycles in the percentile window")
+
+    @classmethod
+    def of(cls, s: LoopStatsSnapshot) -> LoopStatsPublic:
+        return cls(
+            cycles=s.cycles, overruns=s.overruns, cycle_p50_us=_f(s.cycle_p50_us),
+            cycle_p99_us=_f(s.cycle_p99_us), cycle_max_us=_f(s.cycle_max_us),
+            cycle_last_us=_f(s.cycle_last_us), window=s.window,
+        )
+
+
+class ModePublic(_Public):
+    motion: Literal["run", "hold"]
+    reaction: Reaction
+
+    @classmethod
+    def of(cls, m: Mode) -> ModePublic:
+        return cls(motion=m.motion, reaction=m.reaction)
+
+
+class HealthPublic(_Public):
+    status: Literal["ok", "starting", "stalled", "degraded"]
+    alive: bool
+    uptime_s: float
+    snapshot_age_s: float | None
+    t: float | None = Field(description="loop time of the newest snapshot, s")
+    loop: LoopStatsPublic | None
+    driver_counters: dict[str, int]
+    events_committed: int
+    last_event_id: int
+    event_log_failures: int
+    event_log_error: str | None
+    mode: ModePublic
+
+    @classmethod
+    def of(cls, h: ServiceHealth, snap: Snapshot | None, mode: Mode) -> HealthPublic:
+        return cls(
+            status=h.status, alive=h.alive, uptime_s=h.uptime_s,
+            snapshot_age_s=h.snapshot_age_s, t=snap.t if snap else None,
+            loop=LoopStatsPublic.of(snap.loop) if snap else None,
+            driver_counters=snap.driver_counters if snap else {},
+            events_committed=h.events_committed, last_event_id=h.last_event_id,
+            event_log_failures=h.event_log_failures, event_log_error=h.event_log_error,
+            mode=ModePublic.of(mode),
+        )
+
+
+# -- contact ----------------------------------------------------------------------------------
+
+
+class WrenchPublic(_Public):
+    force: list[float | None] = Field(description="N, robot base frame")
+    moment: list[float | None] = Field(description="N·m, robot base frame")
+
+
+class ThresholdsPublic(_Public):
+    low: float
+    high: float
+
+
+class ContactPublic(_Public):
+    segment: str
+    state: Literal["RUN", "CONTACT", "STOP", "COMPLIANCE"]
+    detected: bool
+    disk: int | None = Field(description="contact disk, 1..n base to tip")
+    s_c: float | None = Field(description="contact arc length from the segment base, m")
+    wrench: WrenchPublic
+    contact_point: list[float | None] | None
+    level: float | None = Field(description="force level the policy saw (unit)")
+    unit: str
+    thresholds: ThresholdsPublic
+    margin: float | None = Field(description="high − level")
+    residual: list[float | None]
+    residual_threshold: list[float | None]
+    estimator: str
+    faults: list[str]
+    latch_id: int | None
+
+    @classmethod
+    def of(cls, s: SegmentSnapshot, unit: str) -> ContactPublic:
+        return cls(
+            segment=s.name, state=s.state.name,  # type: ignore[arg-type]
+            detected=s.detected, disk=s.disk, s_c=s.s_c,
+            wrench=WrenchPublic(force=_fl(s.wrench[:3]), moment=_fl(s.wrench[3:])),
+            contact_point=_fl(s.contact_point) if s.detected else None,
+            level=_f(s.level), unit=unit,
+            thresholds=ThresholdsPublic(low=s.low, high=s.high), margin=_f(s.margin),
+            residual=_fl(s.residual), residual_threshold=_fl(s.residual_threshold),
+            estimator=s.estimator, faults=fault_names(s.faults), latch_id=s.latch_id or None,
+        )
+
+
+class ContactListPublic(_Public):
+    t: float
+    cycle: int
+    seq: int
+    segments: list[ContactPublic]
+
+    @classmethod
+    def of(cls, snap: Snapshot) -> ContactListPublic:
+        return cls(
+            t=snap.t, cycle=snap.cycle, seq=snap.seq,
+            segments=[ContactPublic.of(s, snap.unit) for s in snap.segments],
+        )
+
+
+# -- segments ---------------------------------------------------------------------------------
+
+
+class SegmentPublic(_Public):
+    name: str
+    estimator: str
+    state: Literal["RUN", "CONTACT", "STOP", "COMPLIANCE"] | None
+    n_coords: int
+    n_disks: int
+
+
+class SegmentStatePublic(_Public):
+    name: str
+    t: float
+    q: list[float | None] = Field(description="modal coordinates")
+    qdot: list[float | None] = Field(description="filtered modal velocities")
+    backbone: list[list[float | None]] = Field(description="backbone points, m, base to tip")
+    disks: list[list[float | None]] = Field(description="disk centres, m, disk 1..n")
+
+    @classmethod
+    def of(cls, s: SegmentSnapshot, t: float) -> SegmentStatePublic:
+        return cls(name=s.name, t=t, q=_fl(s.q), qdot=_fl(s.qdot), backbone=_pts(s.backbone),
+                   disks=_pts(s.disks))
+
+
+# -- events -----------------------------------------------------------------------------------
+
+
+class EventPublic(_Public):
+    id: int
+    wall_time: float = Field(description="UTC seconds since the epoch at commit")
+    t: float = Field(description="loop time, s")
+    kind: str
+    segment: str | None
+    state: str | None
+    faults: list[str]
+    latch_id: int | None
+    message: str
+    data: dict[str, Any]
+    ack_of: int | None
+    by: str | None
+    acked: bool
+    acked_by: str | None
+    ack_id: int | None
+
+    @classmethod
+    def of(cls, e: LoggedEvent) -> EventPublic:
+        return cls(
+            id=e.id, wall_time=e.wall_time, t=e.t, kind=e.kind.value, segment=e.segment,
+            state=e.state.name if e.state is not None else None, faults=fault_names(e.faults),
+            latch_id=e.latch_id or None, message=e.message, data=e.data, ack_of=e.ack_of,
+            by=e.by, acked=e.ack_id is not None, acked_by=e.acked_by, ack_id=e.ack_id,
+        )
+
+
+class EventListPublic(_Public):
+    events: list[EventPublic]
+    next_since: int = Field(description="pass as ?since= to get the events after these")
+    last_id: int
+
+    @classmethod
+    def of(cls, events: Iterable[LoggedEvent], since: int, last_id: int) -> EventListPublic:
+        items = [EventPublic.of(e) for e in events]
+        return cls(events=items, next_since=items[-1].id if items else since, last_id=last_id)
+
+
+class AckUpdate(BaseModel):
+    """Optional body of POST /v1/events/{id}/ack."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    by: str = Field("operator", min_length=1, max_length=100)
+
+
+class AckPublic(_Public):
+    event_id: int
+    ack_id: int
+    result: str = Field(description="released | not_latched | superseded | recorded")
+    released: list[str]
+    message: str
+
+    @classmethod
+    def of(cls, o: AckOutcome) -> AckPublic:
+        return cls(
+            event_id=o.event.id, ack_id=o.ack.id,
+            result=o.result.value if o.result is not None else "recorded",
+            released=list(o.released), message=o.message,
+        )
+
+
+# -- mode and thresholds ----------------------------------------------------------------------
+
+
+class ModeUpdate(BaseModel):
+    """PUT /v1/mode: change motion (run/hold) and/or the reaction (stop/compliance)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    motion: Literal["run", "hold"] | None = None
+    reaction: Reaction | None = None
+    by: str = Field("operator", min_length=1, max_length=100)
+
+    @model_validator(mode="after")
+    def _something(self) -> ModeUpdate:
+        if self.motion is None and self.reaction is None:
+            raise ValueError("give motion ('run' or 'hold') and/or reaction ('stop' or "
+                             "'compliance')")
+        return self
+
+
+class ThresholdsListPublic(_Public):
+    unit: str
+    segments: dict[str, ThresholdsPublic]
+
+    @classmethod
+    def of(cls, th: dict[str, Thresholds], unit: str) -> ThresholdsListPublic:
+        return cls(unit=unit, segments={
+            n: ThresholdsPublic(low=t.low, high=t.high) for n, t in th.items()
+        })
+
+
+class ThresholdsUpdate(BaseModel):
+    """PUT /v1/thresholds: new low/high per named segment (others unchanged)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    segments: dict[str, Thresholds] = Field(min_length=1)
+    by: str = Field("operator", min_length=1, max_length=100)

@@ -1,0 +1,1 @@
+"""One router per REST resource, each with its own prefix and tag."""
