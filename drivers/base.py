@@ -186,6 +186,17 @@ class Endpoint(ABC):
         self._counters.late += 1
         self._counters.dropped += 1
 
+    def _track_sequence(self, tracker: SequenceTracker, seq: int) -> bool:
+        """Update `tracker` with `seq`, count gaps/late/resyncs; False means drop it (late)."""
+        resyncs = tracker.resyncs
+        gap = tracker.update(seq)
+        if gap == LATE:
+            self._count_late()
+            return False
+        self._counters.sequence_gaps += gap
+        self._counters.resyncs += tracker.resyncs - resyncs
+        return True
+
 
 SampleT = TypeVar("SampleT")
 
@@ -260,17 +271,6 @@ class Driver(Endpoint, Generic[SampleT]):
         self._channel_receive_s[channel] = now
         self._counters.accepted += 1
         self._dirty = True
-
-    def _track_sequence(self, tracker: SequenceTracker, seq: int) -> bool:
-        """Update `tracker` with `seq`, count gaps/late/resyncs; False means drop it (late)."""
-        resyncs = tracker.resyncs
-        gap = tracker.update(seq)
-        if gap == LATE:
-            self._count_late()
-            return False
-        self._counters.sequence_gaps += gap
-        self._counters.resyncs += tracker.resyncs - resyncs
-        return True
 
     @abstractmethod
     def _drain(self, now: float, budget: int) -> None:
