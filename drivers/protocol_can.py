@@ -97,7 +97,10 @@ def load_database(path: str | Path = DEFAULT_DBC_PATH) -> Database:
             f"DBC file not found at {p}; pass dbc_path=... in the driver config "
             f"(the repository ships configs/can/crguard.dbc)"
         )
-    db = cantools.database.load_file(str(p), database_format="dbc")
+    try:
+        db = cantools.database.load_file(str(p), database_format="dbc")
+    except (cantools.database.UnsupportedDatabaseFormatError, OSError) as exc:
+        raise DriverConfigError(f"{p} is not a valid DBC file: {exc}") from exc
     if not isinstance(db, Database):
         raise DriverConfigError(f"{p} is not a CAN database")
     return db

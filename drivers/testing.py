@@ -1,0 +1,124 @@
+"""Test support: `leak_check`, an autouse pytest fixture failing tests that leak resources.
+
+A test leaks when, at its end, a socket it created is still open, a python-can bus it created
+was not shut down, or a thread it started is still alive after a short grace period. The
+failure names each leaked object and where it was created; the fixture then closes what it
+can, so one leak does not cascade into later tests. Reuse it from any conftest.py::
+
+    from crguard.drivers.testing import leak_check  # noqa: F401  (autouse in that folder)
+
+`LeakTracker` is the machinery, usable without pytest (e.g. around a supervisor run);
+`wait_for` is a bounded wait for tests that must not sleep longer than needed.
+Test-only module: it imports pytest.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+import traceback
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import can
+import pytest
+
+THREAD_GRACE_S = 1.0
+"""How long threads started by a test may take to finish after it returns."""
+
+
+class LeakTracker:
+    """Records sockets, python-can buses and threads created between `start()` and `stop()`."""
+
+    def __init__(self, thread_grace_s: float = THREAD_GRACE_S) -> None:
+        self.thread_grace_s = thread_grace_s
+        self._sockets: list[tuple[socket.socket, str]] = []
+        self._buses: list[tuple[can.BusABC, str]] = []
+        self._threads_before: set[threading.Thread] = set()
+        self._socket_init: Callable[..., None] | None = None
+        self._bus_init: Callable[..., None] | None = None
+
+    def start(self) -> None:
+        if self._socket_init is not None:
+            raise RuntimeError("LeakTracker already started")
+        self._threads_before = set(threading.enumerate())
+        sockets, buses = self._sockets, self._buses
+        socket_init = socket.socket.__init__
+        bus_init = can.BusABC.__init__
+
+        def tracked_socket_init(sock: socket.socket, *args: Any, **kwargs: Any) -> None:
+            socket_init(sock, *args, **kwargs)
+            sockets.append((sock, _where()))
+
+        def tracked_bus_init(bus: can.BusABC, *args: Any, **kwargs: Any) -> None:
+            bus_init(bus, *args, **kwargs)
+            buses.append((bus, _where()))
+
+        self._socket_init, self._bus_init = socket_init, bus_init
+        socket.socket.__init__ = tracked_socket_init  # type: ignore[method-assign]
+        can.BusABC.__init__ = tracked_bus_init  # type: ignore[method-assign]
+
+    def stop(self) -> list[str]:
+        """Restore the patches, release leaked resources, and describe each leak."""
+        if self._socket_init is None or self._bus_init is None:
+            raise RuntimeError("LeakTracker was not started")
+        socket.socket.__init__ = self._socket_init  # type: ignore[method-assign]
+        can.BusABC.__init__ = self._bus_init  # type: ignore[method-assign]
+        self._socket_init = self._bus_init = None
+        leaks: list[str] = []
+        for bus, where in self._buses:
+            if not getattr(bus, "_is_shutdown", True):
+                leaks.append(f"python-can bus {bus.channel_info!r} not shut down; created at\n"
+                             f"{where}")
+                bus.shutdown()
+        for sock, where in self._sockets:
+            if sock.fileno() != -1:
+                leaks.append(f"socket {_describe_socket(sock)} not closed; created at\n{where}")
+                sock.close()
+        self._sockets.clear()
+        self._buses.clear()
+        deadline = time.monotonic() + self.thread_grace_s
+        for thread in set(threading.enumerate()) - self._threads_before:
+            thread.join(max(0.0, deadline - time.monotonic()))
+            if thread.is_alive():
+                leaks.append(f"thread {thread.name!r} still running (daemon={thread.daemon}); "
+                             f"stop and join it before the test ends")
+        return leaks
+
+
+def wait_for(condition: Callable[[], bool], timeout_s: float = 2.0,
+             interval_s: float = 0.0005) -> bool:
+    """Poll `condition` until it is true or `timeout_s` passes; returns its last value."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if condition():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(interval_s)
+
+
+def _where() -> str:
+    frames = traceback.format_stack(limit=10)[:-2]
+    return "".join(frames[-6:])
+
+
+def _describe_socket(sock: socket.socket) -> str:
+    try:
+        return f"{sock.family.name}/{sock.type.name} bound to {sock.getsockname()!r}"
+    except OSError:
+        return f"fd {sock.fileno()}"
+
+
+@pytest.fixture(autouse=True)
+def leak_check() -> Iterator[LeakTracker]:
+    """Fail the test if it leaks a socket, a python-can bus or a thread."""
+    tracker = LeakTracker()
+    tracker.start()
+    try:
+        yield tracker
+    finally:
+        leaks = tracker.stop()
+    if leaks:
+        pytest.fail("resource leak:\n" + "\n".join(leaks), pytrace=False)
