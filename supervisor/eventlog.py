@@ -319,7 +319,7 @@ class EventWriter:
         self.last_error: str | None = None
 
     def add_listener(self, listener: Callable[[list[LoggedEvent]], None]) -> None:
-        """Register a callback for committed batches (call before `start`)."""
+        """Register a callback for committed batches (from then on)."""
         self._listeners.append(listener)
 
     def start(self) -> EventWriter:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 from typing import Annotated
 
@@ -15,6 +16,19 @@ from crguard.supervisor.settings import ApiSettings
 router = APIRouter(prefix="/v1/stream", tags=["stream"])
 
 
+async def _until_closed(websocket: WebSocket, closed: asyncio.Event) -> None:
+    """Drain client messages; set `closed` when the client goes away."""
+    try:
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+    except (WebSocketDisconnect, RuntimeError):
+        return
+    finally:
+        closed.set()
+
+
 @router.websocket("")
 async def stream_contact(
     websocket: WebSocket,
@@ -22,27 +36,35 @@ async def stream_contact(
     = None,
 ) -> None:
     """Send the contact state (same schema as GET /v1/contact) at min(rate_hz, the configured
-    rate); a message is skipped when the loop published nothing new."""
+    rate); a tick is skipped when the loop published nothing new since the last message."""
     service: ServiceHandle = websocket.app.state.service
     settings: ApiSettings = websocket.app.state.settings
     shutdown: asyncio.Event = websocket.app.state.shutdown
-    rate = min(rate_hz or settings.stream_rate_hz, settings.stream_rate_hz)
-    period = 1.0 / rate
+    period = 1.0 / min(rate_hz or settings.stream_rate_hz, settings.stream_rate_hz)
     await websocket.accept()
+    closed = asyncio.Event()
+    watcher = asyncio.create_task(_until_closed(websocket, closed))
     last_seq = -1
     next_t = time.monotonic()
     try:
-        while not shutdown.is_set():
+        while not (closed.is_set() or shutdown.is_set()):
             snap = service.snapshot()
             if snap is not None and snap.seq != last_seq:
                 last_seq = snap.seq
                 await websocket.send_text(ContactListPublic.of(snap).model_dump_json())
             next_t += period
             delay = next_t - time.monotonic()
-            if delay < 0.0:  # fell behind (slow client): skip, do not burst
+            if delay < 0.0:  # fell behind (slow client): skip ticks, do not burst
                 next_t = time.monotonic()
                 delay = 0.0
-            await asyncio.sleep(delay)
-    except WebSocketDisconnect:
-        return
-    await websocket.close(code=1001)
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(closed.wait(), delay)
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        watcher.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await watcher
+    if not closed.is_set():
+        with contextlib.suppress(Exception):
+            await websocket.close(code=1001)
