@@ -58,8 +58,9 @@ def load_token(settings: ApiSettings, env: Mapping[str, str] | None = None) -> s
     elif env.get(TOKEN_ENV) is not None:
         token, source = env[TOKEN_ENV].strip(), TOKEN_ENV
     else:
-        file = settings.token_file or (Path(env[TOKEN_FILE_ENV]) if env.get(TOKEN_FILE_ENV)
-                                       else None)
+        file = settings.token_file or (
+            Path(env[TOKEN_FILE_ENV]) if env.get(TOKEN_FILE_ENV) else None
+        )
         if file is not None:
             token, source = read_token_file(file), str(file)
     if not token:

@@ -51,11 +51,12 @@ CREATE TRIGGER IF NOT EXISTS events_no_delete BEFORE DELETE ON events
 BEGIN SELECT RAISE(ABORT, 'the event log is append-only'); END;
 """
 
-_COLUMNS = "e.id, e.wall_time, e.kind, e.t, e.segment, e.state, e.faults, e.latch_id, " \
+_COLUMNS = (
+    "e.id, e.wall_time, e.kind, e.t, e.segment, e.state, e.faults, e.latch_id, "
     "e.message, e.data, e.ack_of, e.by, a.id, a.by"
+)
 _SELECT = (
-    f"SELECT {_COLUMNS} FROM events e "
-    "LEFT JOIN events a ON a.ack_of = e.id AND a.kind = 'ack' "
+    f"SELECT {_COLUMNS} FROM events e LEFT JOIN events a ON a.ack_of = e.id AND a.kind = 'ack' "
 )
 
 
@@ -87,8 +88,9 @@ def _json_default(value: Any) -> Any:
 
 def _dump(data: dict[str, Any]) -> str:
     """JSON of event data; non-finite floats become null (JSON has no NaN)."""
-    return json.dumps(_sanitize(data), default=_json_default, allow_nan=False,
-                      separators=(",", ":"))
+    return json.dumps(
+        _sanitize(data), default=_json_default, allow_nan=False, separators=(",", ":")
+    )
 
 
 def _sanitize(value: Any) -> Any:
@@ -134,7 +136,9 @@ class EventLog:
             if str(self.path) != ":memory:":
                 self.path.parent.mkdir(parents=True, exist_ok=True)
             self._w = sqlite3.connect(
-                str(self.path), isolation_level=None, check_same_thread=False,
+                str(self.path),
+                isolation_level=None,
+                check_same_thread=False,
                 timeout=busy_timeout_s,
             )
             mode = self._w.execute("PRAGMA journal_mode=WAL").fetchone()[0]
@@ -145,7 +149,9 @@ class EventLog:
             self._w.executescript(_SCHEMA)
             self._w.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
             self._r = sqlite3.connect(
-                str(self.path), isolation_level=None, check_same_thread=False,
+                str(self.path),
+                isolation_level=None,
+                check_same_thread=False,
                 timeout=busy_timeout_s,
             )
             self._r.execute("PRAGMA query_only=ON")
@@ -164,9 +170,17 @@ class EventLog:
         now = time.time()
         rows = [
             (
-                now, e.kind.value, float(e.t), e.segment,
-                e.state.name if e.state is not None else None, int(e.faults), int(e.latch_id),
-                e.message, _dump(e.data), e.ack_of, e.by,
+                now,
+                e.kind.value,
+                float(e.t),
+                e.segment,
+                e.state.name if e.state is not None else None,
+                int(e.faults),
+                int(e.latch_id),
+                e.message,
+                _dump(e.data),
+                e.ack_of,
+                e.by,
             )
             for e in events
         ]
@@ -194,8 +208,14 @@ class EventLog:
         return ids
 
     def ack(
-        self, event_id: int, by: str, *, t: float = 0.0, message: str = "",
-        data: dict[str, Any] | None = None, also: Sequence[Event] = (),
+        self,
+        event_id: int,
+        by: str,
+        *,
+        t: float = 0.0,
+        message: str = "",
+        data: dict[str, Any] | None = None,
+        also: Sequence[Event] = (),
     ) -> LoggedEvent:
         """Append the acknowledgement of `event_id` by `by`; return the committed ack row.
 
@@ -204,9 +224,15 @@ class EventLog:
         """
         target = self.check_ackable(event_id)
         event = Event(
-            kind=EventKind.ACK, t=t, segment=target.segment, state=None,
-            latch_id=target.latch_id, message=message or f"ack of event {event_id} by {by}",
-            data=data or {}, ack_of=event_id, by=by,
+            kind=EventKind.ACK,
+            t=t,
+            segment=target.segment,
+            state=None,
+            latch_id=target.latch_id,
+            message=message or f"ack of event {event_id} by {by}",
+            data=data or {},
+            ack_of=event_id,
+            by=by,
         )
         try:
             ack_id = self.append_many((event, *also))[0]
@@ -246,8 +272,9 @@ class EventLog:
             raise ValueError(f"limit must be at least 1, got {limit}")
         with self._read_lock:
             self._check_open()
-            cur = self._r.execute(_SELECT + "WHERE e.id > ? ORDER BY e.id LIMIT ?",
-                                  (int(after_id), int(limit)))
+            cur = self._r.execute(
+                _SELECT + "WHERE e.id > ? ORDER BY e.id LIMIT ?", (int(after_id), int(limit))
+            )
             return [_row(r) for r in cur.fetchall()]
 
     def last_id(self) -> int:
@@ -348,8 +375,11 @@ class EventWriter:
         self._queue.put(_STOP)
         self._thread.join(timeout)
         if self._thread.is_alive():
-            log.error("event writer did not stop within %.1f s; %d events may be unwritten",
-                      timeout, self._queue.qsize())
+            log.error(
+                "event writer did not stop within %.1f s; %d events may be unwritten",
+                timeout,
+                self._queue.qsize(),
+            )
         self._thread = None
 
     @property

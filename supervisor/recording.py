@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
-
 from crguard.supervisor.events import EventKind, LoggedEvent
 from crguard.supervisor.settings import RecordingSettings
 from crguard.supervisor.snapshot import FloatArray, Frame, SnapshotLayout
@@ -176,31 +175,51 @@ class Recorder:
             colour = _SEGMENT_COLOURS[k % len(_SEGMENT_COLOURS)]
             name = seg.name
             for i in range(seg.n_residual):
-                rec.log(RESIDUAL.format(segment=name, i=i),
-                        rr.SeriesLines(colors=[colour], names=[f"r{i}"], widths=[1.5]),
-                        static=True)
-                rec.log(THRESHOLD.format(segment=name, i=i),
-                        rr.SeriesLines(colors=[(150, 150, 150)], names=[f"threshold{i}"],
-                                       widths=[1.0]),
-                        static=True)
-            rec.log(FORCE_LEVEL.format(segment=name),
-                    rr.SeriesLines(colors=[colour], names=[f"{name} level"]), static=True)
-            rec.log(FORCE_LOW.format(segment=name),
-                    rr.SeriesLines(colors=[(240, 200, 0)], names=[f"{name} low"]), static=True)
-            rec.log(FORCE_HIGH.format(segment=name),
-                    rr.SeriesLines(colors=[_CONTACT_COLOUR], names=[f"{name} high"]),
-                    static=True)
+                rec.log(
+                    RESIDUAL.format(segment=name, i=i),
+                    rr.SeriesLines(colors=[colour], names=[f"r{i}"], widths=[1.5]),
+                    static=True,
+                )
+                rec.log(
+                    THRESHOLD.format(segment=name, i=i),
+                    rr.SeriesLines(colors=[(150, 150, 150)], names=[f"threshold{i}"], widths=[1.0]),
+                    static=True,
+                )
+            rec.log(
+                FORCE_LEVEL.format(segment=name),
+                rr.SeriesLines(colors=[colour], names=[f"{name} level"]),
+                static=True,
+            )
+            rec.log(
+                FORCE_LOW.format(segment=name),
+                rr.SeriesLines(colors=[(240, 200, 0)], names=[f"{name} low"]),
+                static=True,
+            )
+            rec.log(
+                FORCE_HIGH.format(segment=name),
+                rr.SeriesLines(colors=[_CONTACT_COLOUR], names=[f"{name} high"]),
+                static=True,
+            )
             # Colours and radii are static; the geometry itself is sent per sample.
-            rec.log(BACKBONE.format(segment=name),
-                    rr.LineStrips3D.from_fields(colors=[colour], radii=[0.004]), static=True)
-            rec.log(DISKS.format(segment=name),
-                    rr.Points3D.from_fields(colors=[colour], radii=[0.012]), static=True)
-            rec.log(CONTACT_FORCE.format(segment=name),
-                    rr.Arrows3D.from_fields(colors=[_CONTACT_COLOUR], radii=[0.003]),
-                    static=True)
+            rec.log(
+                BACKBONE.format(segment=name),
+                rr.LineStrips3D.from_fields(colors=[colour], radii=[0.004]),
+                static=True,
+            )
+            rec.log(
+                DISKS.format(segment=name),
+                rr.Points3D.from_fields(colors=[colour], radii=[0.012]),
+                static=True,
+            )
+            rec.log(
+                CONTACT_FORCE.format(segment=name),
+                rr.Arrows3D.from_fields(colors=[_CONTACT_COLOUR], radii=[0.003]),
+                static=True,
+            )
         rec.log(CYCLE_US, rr.SeriesLines(names=["cycle compute (µs)"]), static=True)
-        rec.log(EVENTS, rr.TextLog(f"recording {self.recording_id} started", level="INFO"),
-                static=True)
+        rec.log(
+            EVENTS, rr.TextLog(f"recording {self.recording_id} started", level="INFO"), static=True
+        )
 
     # -- run ---------------------------------------------------------------------------------
 
@@ -261,8 +280,10 @@ class Recorder:
         for e in events:
             self.rec.set_time(TIMELINE, duration=e.t)
             where = f"[{e.segment}] " if e.segment else ""
-            self.rec.log(EVENTS, rr.TextLog(f"#{e.id} {where}{e.message}",
-                                            level=_EVENT_LEVEL.get(e.kind, "INFO")))
+            self.rec.log(
+                EVENTS,
+                rr.TextLog(f"#{e.id} {where}{e.message}", level=_EVENT_LEVEL.get(e.kind, "INFO")),
+            )
 
     def _run(self) -> None:
         while True:
@@ -285,38 +306,52 @@ class Recorder:
             return
         rec = self.rec
         times = [rr.TimeColumn(TIMELINE, duration=b.t[:n].copy())]
-        rec.send_columns(CYCLE_US, indexes=times,
-                         columns=rr.Scalars.columns(scalars=b.cycle_us[:n]))
+        rec.send_columns(
+            CYCLE_US, indexes=times, columns=rr.Scalars.columns(scalars=b.cycle_us[:n])
+        )
         for k, seg in enumerate(self.layout.segments):
             name = seg.name
             rec.send_columns(
-                BACKBONE.format(segment=name), indexes=times,
-                columns=rr.LineStrips3D.columns(
-                    strips=b.backbone[k][:n].reshape(n, 1, seg.n_points, 3)
-                ).partition(np.ones(n, dtype=np.int64)),
+                BACKBONE.format(segment=name),
+                indexes=times,
+                columns=rr.LineStrips3D.columns(strips=list(b.backbone[k][:n])).partition(
+                    np.ones(n, dtype=np.int64)
+                ),
             )
             rec.send_columns(
-                DISKS.format(segment=name), indexes=times,
+                DISKS.format(segment=name),
+                indexes=times,
                 columns=rr.Points3D.columns(
                     positions=b.disks[k][:n].reshape(n * seg.n_disks, 3)
                 ).partition(np.full(n, seg.n_disks, dtype=np.int64)),
             )
             mask = b.detected[k][:n].astype(bool)
             rec.send_columns(
-                CONTACT_FORCE.format(segment=name), indexes=times,
+                CONTACT_FORCE.format(segment=name),
+                indexes=times,
                 columns=rr.Arrows3D.columns(
-                    origins=b.origin[k][:n][mask], vectors=b.vector[k][:n][mask],
+                    origins=b.origin[k][:n][mask],
+                    vectors=b.vector[k][:n][mask],
                 ).partition(b.detected[k][:n]),
             )
             for i in range(seg.n_residual):
-                rec.send_columns(RESIDUAL.format(segment=name, i=i), indexes=times,
-                                 columns=rr.Scalars.columns(scalars=b.residual[k][:n, i]))
-                rec.send_columns(THRESHOLD.format(segment=name, i=i), indexes=times,
-                                 columns=rr.Scalars.columns(scalars=b.threshold[k][:n, i]))
+                rec.send_columns(
+                    RESIDUAL.format(segment=name, i=i),
+                    indexes=times,
+                    columns=rr.Scalars.columns(scalars=b.residual[k][:n, i]),
+                )
+                rec.send_columns(
+                    THRESHOLD.format(segment=name, i=i),
+                    indexes=times,
+                    columns=rr.Scalars.columns(scalars=b.threshold[k][:n, i]),
+                )
             lv = b.level[k][:n]
             for path, col in ((FORCE_LEVEL, 0), (FORCE_LOW, 1), (FORCE_HIGH, 2)):
-                rec.send_columns(path.format(segment=name), indexes=times,
-                                 columns=rr.Scalars.columns(scalars=lv[:, col]))
+                rec.send_columns(
+                    path.format(segment=name),
+                    indexes=times,
+                    columns=rr.Scalars.columns(scalars=lv[:, col]),
+                )
 
     # -- lifecycle ---------------------------------------------------------------------------
 

@@ -46,13 +46,17 @@ class PolicySettings(BaseModel):
         default_factory=dict, description="per-segment overrides of default_thresholds"
     )
     reaction: Reaction = "stop"
-    debounce_cycles: int = Field(3, ge=1, description="consecutive cycles over a threshold")
-    release_cycles: int = Field(20, ge=1, description="consecutive cycles below the release level")
-    hysteresis_factor: float = Field(
-        0.8, gt=0.0, le=1.0, description="release below low · hysteresis_factor"
+    debounce_cycles: int = Field(default=3, ge=1, description="consecutive cycles over a threshold")
+    release_cycles: int = Field(
+        default=20, ge=1, description="consecutive cycles below the release level"
     )
-    stale_limit_s: float = Field(0.005, gt=0.0, description="sensor age that counts as stale")
-    overrun_streak: int = Field(5, ge=1, description="consecutive overruns that fault")
+    hysteresis_factor: float = Field(
+        default=0.8, gt=0.0, le=1.0, description="release below low · hysteresis_factor"
+    )
+    stale_limit_s: float = Field(
+        default=0.005, gt=0.0, description="sensor age that counts as stale"
+    )
+    overrun_streak: int = Field(default=5, ge=1, description="consecutive overruns that fault")
 
     def thresholds_for(self, segment: str) -> Thresholds:
         return self.thresholds.get(segment, self.default_thresholds)
@@ -81,13 +85,13 @@ class ApiSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     host: str = "127.0.0.1"
-    port: int = Field(8080, ge=0, le=65535, description="0 picks a free port")
+    port: int = Field(default=8080, ge=0, le=65535, description="0 picks a free port")
     allow_non_loopback: bool = False
     token: SecretStr | None = None
     token_file: Path | None = None
     dev: bool = False
-    stream_rate_hz: float = Field(50.0, gt=0.0, le=200.0)
-    graceful_shutdown_s: float = Field(2.0, gt=0.0)
+    stream_rate_hz: float = Field(default=50.0, gt=0.0, le=200.0)
+    graceful_shutdown_s: float = Field(default=2.0, gt=0.0)
 
     @model_validator(mode="after")
     def _safe(self) -> ApiSettings:
@@ -115,17 +119,20 @@ class RecordingSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     enabled: bool = True
-    path: Path | None = Field(None, description="the .rrd file; None: a timestamped file in dir")
+    path: Path | None = Field(
+        default=None, description="the .rrd file; None: a timestamped file in dir"
+    )
     directory: Path = Path("recordings")
     save: bool = True
     spawn: bool = False
-    connect: str | None = Field(None, description="gRPC URL of a running viewer")
+    connect: str | None = Field(default=None, description="gRPC URL of a running viewer")
     application_id: str = "crguard"
-    decimation: int = Field(10, ge=1, description="log every n-th loop cycle")
-    block_samples: int = Field(50, ge=1, description="decimated samples per batched send")
+    decimation: int = Field(default=10, ge=1, description="log every n-th loop cycle")
+    block_samples: int = Field(default=50, ge=1, description="decimated samples per batched send")
     drop_when_behind: bool = Field(
-        True, description="drop a block when the sender is behind (live loop); False waits "
-        "for it (replay, tests)"
+        default=True,
+        description="drop a block when the sender is behind (live loop); False waits "
+        "for it (replay, tests)",
     )
 
     @model_validator(mode="after")

@@ -21,7 +21,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
 from crguard.supervisor.events import SegmentState
 
 FloatArray = npt.NDArray[np.float64]
@@ -76,8 +75,22 @@ class SegmentFrame:
     """
 
     __slots__ = (
-        "state", "detected", "disk", "s_c", "level", "low", "high", "faults", "latch_id",
-        "wrench", "contact_point", "residual", "residual_threshold", "q", "qdot", "backbone",
+        "state",
+        "detected",
+        "disk",
+        "s_c",
+        "level",
+        "low",
+        "high",
+        "faults",
+        "latch_id",
+        "wrench",
+        "contact_point",
+        "residual",
+        "residual_threshold",
+        "q",
+        "qdot",
+        "backbone",
         "disks",
     )
 
@@ -101,8 +114,16 @@ class SegmentFrame:
         self.disks: FloatArray = np.zeros((layout.n_disks, 3))
 
     def set_contact(
-        self, state: int, detected: bool, disk: int, s_c: float, level: float, low: float,
-        high: float, faults: int = 0, latch_id: int = 0,
+        self,
+        state: int,
+        detected: bool,
+        disk: int,
+        s_c: float,
+        level: float,
+        low: float,
+        high: float,
+        faults: int = 0,
+        latch_id: int = 0,
     ) -> None:
         """Write the scalar contact fields in one call (no allocation)."""
         self.state = state
@@ -172,9 +193,13 @@ class LoopStats:
         else:
             p50 = p99 = math.nan
         return LoopStatsSnapshot(
-            cycles=self.cycles, overruns=self.overruns, cycle_p50_us=float(p50),
-            cycle_p99_us=float(p99), cycle_max_us=self.max_us if n else math.nan,
-            cycle_last_us=self.last_us if n else math.nan, window=n,
+            cycles=self.cycles,
+            overruns=self.overruns,
+            cycle_p50_us=float(p50),
+            cycle_p99_us=float(p99),
+            cycle_max_us=self.max_us if n else math.nan,
+            cycle_last_us=self.last_us if n else math.nan,
+            window=n,
         )
 
     def reset(self) -> None:
@@ -304,32 +329,54 @@ class SnapshotBuffer:
             high = float(s.high)
             segs.append(
                 SegmentSnapshot(
-                    name=lay.name, estimator=lay.estimator, state=SegmentState(s.state),
-                    detected=detected, disk=int(s.disk) if detected and s.disk else None,
+                    name=lay.name,
+                    estimator=lay.estimator,
+                    state=SegmentState(s.state),
+                    detected=detected,
+                    disk=int(s.disk) if detected and s.disk else None,
                     s_c=float(s.s_c) if detected and math.isfinite(s.s_c) else None,
-                    level=level, low=float(s.low), high=high, margin=high - level,
-                    faults=int(s.faults), latch_id=int(s.latch_id), wrench=s.wrench.copy(),
-                    contact_point=s.contact_point.copy(), residual=s.residual.copy(),
-                    residual_threshold=s.residual_threshold.copy(), q=s.q.copy(),
-                    qdot=s.qdot.copy(), backbone=s.backbone.copy(), disks=s.disks.copy(),
+                    level=level,
+                    low=float(s.low),
+                    high=high,
+                    margin=high - level,
+                    faults=int(s.faults),
+                    latch_id=int(s.latch_id),
+                    wrench=s.wrench.copy(),
+                    contact_point=s.contact_point.copy(),
+                    residual=s.residual.copy(),
+                    residual_threshold=s.residual_threshold.copy(),
+                    q=s.q.copy(),
+                    qdot=s.qdot.copy(),
+                    backbone=s.backbone.copy(),
+                    disks=s.disks.copy(),
                 )
             )
         counters = {
             name: int(v)
-            for name, v in zip(self.layout.driver_counters, f.driver_counters.tolist(),
-                               strict=True)
+            for name, v in zip(self.layout.driver_counters, f.driver_counters.tolist(), strict=True)
         }
         return Snapshot(
-            seq=seq, t=float(f.t), cycle=int(f.cycle), wall_time=float(f.wall_time),
-            segments=tuple(segs), loop=self.stats.summary(), driver_counters=counters,
+            seq=seq,
+            t=float(f.t),
+            cycle=int(f.cycle),
+            wall_time=float(f.wall_time),
+            segments=tuple(segs),
+            loop=self.stats.summary(),
+            driver_counters=counters,
             unit=self.layout.unit,
         )
 
 
 def layout_for(
-    names: Sequence[str], estimators: Sequence[str], *, n_coords: int = 6,
-    n_residual: int = 6, n_points: int = 33, n_disks: int = 6,
-    driver_counters: Sequence[str] = (), unit: str = "N",
+    names: Sequence[str],
+    estimators: Sequence[str],
+    *,
+    n_coords: int = 6,
+    n_residual: int = 6,
+    n_points: int = 33,
+    n_disks: int = 6,
+    driver_counters: Sequence[str] = (),
+    unit: str = "N",
 ) -> SnapshotLayout:
     """A layout with the same sizes for every segment (the reference robot's case)."""
     return SnapshotLayout(

@@ -217,17 +217,29 @@ class LocalService(ServiceHandle):
         if result is AckResult.CONDITION_ACTIVE:
             refusal = self._append(
                 Event(
-                    kind=EventKind.ACK_REFUSED, t=t, segment=segment,
+                    kind=EventKind.ACK_REFUSED,
+                    t=t,
+                    segment=segment,
                     state=SegmentState(self.policy.segments[self.policy.index[segment]].state),
-                    latch_id=target.latch_id, message=message, ack_of=event_id, by=by,
+                    latch_id=target.latch_id,
+                    message=message,
+                    ack_of=event_id,
+                    by=by,
                 )
             )
             raise AckRefused(message, refusal)
         also: tuple[Event, ...] = ()
         if result is AckResult.RELEASED:
             also = (
-                Event(kind=EventKind.RELEASED, t=t, segment=segment, state=SegmentState.RUN,
-                      latch_id=target.latch_id, message=message, by=by),
+                Event(
+                    kind=EventKind.RELEASED,
+                    t=t,
+                    segment=segment,
+                    state=SegmentState.RUN,
+                    latch_id=target.latch_id,
+                    message=message,
+                    by=by,
+                ),
             )
         try:
             ack = self._log.ack(event_id, by, t=t, message=message, also=also)
@@ -253,10 +265,14 @@ class LocalService(ServiceHandle):
             if new == old:
                 return old
             event = Event(
-                kind=EventKind.MODE, t=self._now(), by=by,
+                kind=EventKind.MODE,
+                t=self._now(),
+                by=by,
                 message=f"mode {old.motion}/{old.reaction} -> {new.motion}/{new.reaction} by {by}",
-                data={"old": {"motion": old.motion, "reaction": old.reaction},
-                      "new": {"motion": new.motion, "reaction": new.reaction}},
+                data={
+                    "old": {"motion": old.motion, "reaction": old.reaction},
+                    "new": {"motion": new.motion, "reaction": new.reaction},
+                },
             )
             if new.motion == "hold":
                 self.hold = True  # the safe direction takes effect before the record
@@ -275,10 +291,14 @@ class LocalService(ServiceHandle):
         old = self.policy.thresholds()
         self._append(
             Event(
-                kind=EventKind.THRESHOLDS, t=self._now(), by=by,
+                kind=EventKind.THRESHOLDS,
+                t=self._now(),
+                by=by,
                 message=f"thresholds of {sorted(update)} changed by {by}",
-                data={n: {"old": old[n].model_dump(), "new": th.model_dump()}
-                      for n, th in update.items()},
+                data={
+                    n: {"old": old[n].model_dump(), "new": th.model_dump()}
+                    for n, th in update.items()
+                },
             )
         )
         return self.policy.set_thresholds(update)

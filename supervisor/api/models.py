@@ -11,12 +11,24 @@ from collections.abc import Iterable
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
-
 from crguard.supervisor.api.handle import AckOutcome, Mode, ServiceHealth
-from crguard.supervisor.events import LoggedEvent, fault_names
+from crguard.supervisor.events import LoggedEvent, SegmentState, fault_names
 from crguard.supervisor.settings import Reaction, Thresholds
 from crguard.supervisor.snapshot import LoopStatsSnapshot, SegmentSnapshot, Snapshot
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+StateName = Literal["RUN", "CONTACT", "STOP", "COMPLIANCE"]
+_STATE_NAMES: dict[SegmentState, StateName] = {
+    SegmentState.RUN: "RUN",
+    SegmentState.CONTACT: "CONTACT",
+    SegmentState.STOP: "STOP",
+    SegmentState.COMPLIANCE: "COMPLIANCE",
+}
+
+
+def state_name(state: SegmentState) -> StateName:
+    """The API's name of a policy state."""
+    return _STATE_NAMES[state]
 
 
 def _f(x: float) -> float | None:
@@ -50,9 +62,13 @@ class LoopStatsPublic(_Public):
     @classmethod
     def of(cls, s: LoopStatsSnapshot) -> LoopStatsPublic:
         return cls(
-            cycles=s.cycles, overruns=s.overruns, cycle_p50_us=_f(s.cycle_p50_us),
-            cycle_p99_us=_f(s.cycle_p99_us), cycle_max_us=_f(s.cycle_max_us),
-            cycle_last_us=_f(s.cycle_last_us), window=s.window,
+            cycles=s.cycles,
+            overruns=s.overruns,
+            cycle_p50_us=_f(s.cycle_p50_us),
+            cycle_p99_us=_f(s.cycle_p99_us),
+            cycle_max_us=_f(s.cycle_max_us),
+            cycle_last_us=_f(s.cycle_last_us),
+            window=s.window,
         )
 
 
@@ -82,12 +98,17 @@ class HealthPublic(_Public):
     @classmethod
     def of(cls, h: ServiceHealth, snap: Snapshot | None, mode: Mode) -> HealthPublic:
         return cls(
-            status=h.status, alive=h.alive, uptime_s=h.uptime_s,
-            snapshot_age_s=h.snapshot_age_s, t=snap.t if snap else None,
+            status=h.status,
+            alive=h.alive,
+            uptime_s=h.uptime_s,
+            snapshot_age_s=h.snapshot_age_s,
+            t=snap.t if snap else None,
             loop=LoopStatsPublic.of(snap.loop) if snap else None,
             driver_counters=snap.driver_counters if snap else {},
-            events_committed=h.events_committed, last_event_id=h.last_event_id,
-            event_log_failures=h.event_log_failures, event_log_error=h.event_log_error,
+            events_committed=h.events_committed,
+            last_event_id=h.last_event_id,
+            event_log_failures=h.event_log_failures,
+            event_log_error=h.event_log_error,
             mode=ModePublic.of(mode),
         )
 
@@ -107,7 +128,7 @@ class ThresholdsPublic(_Public):
 
 class ContactPublic(_Public):
     segment: str
-    state: Literal["RUN", "CONTACT", "STOP", "COMPLIANCE"]
+    state: StateName
     detected: bool
     disk: int | None = Field(description="contact disk, 1..n base to tip")
     s_c: float | None = Field(description="contact arc length from the segment base, m")
@@ -126,14 +147,22 @@ class ContactPublic(_Public):
     @classmethod
     def of(cls, s: SegmentSnapshot, unit: str) -> ContactPublic:
         return cls(
-            segment=s.name, state=s.state.name,  # type: ignore[arg-type]
-            detected=s.detected, disk=s.disk, s_c=s.s_c,
+            segment=s.name,
+            state=state_name(s.state),
+            detected=s.detected,
+            disk=s.disk,
+            s_c=s.s_c,
             wrench=WrenchPublic(force=_fl(s.wrench[:3]), moment=_fl(s.wrench[3:])),
             contact_point=_fl(s.contact_point) if s.detected else None,
-            level=_f(s.level), unit=unit,
-            thresholds=ThresholdsPublic(low=s.low, high=s.high), margin=_f(s.margin),
-            residual=_fl(s.residual), residual_threshold=_fl(s.residual_threshold),
-            estimator=s.estimator, faults=fault_names(s.faults), latch_id=s.latch_id or None,
+            level=_f(s.level),
+            unit=unit,
+            thresholds=ThresholdsPublic(low=s.low, high=s.high),
+            margin=_f(s.margin),
+            residual=_fl(s.residual),
+            residual_threshold=_fl(s.residual_threshold),
+            estimator=s.estimator,
+            faults=fault_names(s.faults),
+            latch_id=s.latch_id or None,
         )
 
 
@@ -146,7 +175,9 @@ class ContactListPublic(_Public):
     @classmethod
     def of(cls, snap: Snapshot) -> ContactListPublic:
         return cls(
-            t=snap.t, cycle=snap.cycle, seq=snap.seq,
+            t=snap.t,
+            cycle=snap.cycle,
+            seq=snap.seq,
             segments=[ContactPublic.of(s, snap.unit) for s in snap.segments],
         )
 
@@ -157,7 +188,7 @@ class ContactListPublic(_Public):
 class SegmentPublic(_Public):
     name: str
     estimator: str
-    state: Literal["RUN", "CONTACT", "STOP", "COMPLIANCE"] | None
+    state: StateName | None
     n_coords: int
     n_disks: int
 
@@ -172,8 +203,14 @@ class SegmentStatePublic(_Public):
 
     @classmethod
     def of(cls, s: SegmentSnapshot, t: float) -> SegmentStatePublic:
-        return cls(name=s.name, t=t, q=_fl(s.q), qdot=_fl(s.qdot), backbone=_pts(s.backbone),
-                   disks=_pts(s.disks))
+        return cls(
+            name=s.name,
+            t=t,
+            q=_fl(s.q),
+            qdot=_fl(s.qdot),
+            backbone=_pts(s.backbone),
+            disks=_pts(s.disks),
+        )
 
 
 # -- events -----------------------------------------------------------------------------------
@@ -199,10 +236,21 @@ class EventPublic(_Public):
     @classmethod
     def of(cls, e: LoggedEvent) -> EventPublic:
         return cls(
-            id=e.id, wall_time=e.wall_time, t=e.t, kind=e.kind.value, segment=e.segment,
-            state=e.state.name if e.state is not None else None, faults=fault_names(e.faults),
-            latch_id=e.latch_id or None, message=e.message, data=e.data, ack_of=e.ack_of,
-            by=e.by, acked=e.ack_id is not None, acked_by=e.acked_by, ack_id=e.ack_id,
+            id=e.id,
+            wall_time=e.wall_time,
+            t=e.t,
+            kind=e.kind.value,
+            segment=e.segment,
+            state=e.state.name if e.state is not None else None,
+            faults=fault_names(e.faults),
+            latch_id=e.latch_id or None,
+            message=e.message,
+            data=e.data,
+            ack_of=e.ack_of,
+            by=e.by,
+            acked=e.ack_id is not None,
+            acked_by=e.acked_by,
+            ack_id=e.ack_id,
         )
 
 
@@ -222,7 +270,7 @@ class AckUpdate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    by: str = Field("operator", min_length=1, max_length=100)
+    by: str = Field(default="operator", min_length=1, max_length=100)
 
 
 class AckPublic(_Public):
@@ -235,9 +283,11 @@ class AckPublic(_Public):
     @classmethod
     def of(cls, o: AckOutcome) -> AckPublic:
         return cls(
-            event_id=o.event.id, ack_id=o.ack.id,
+            event_id=o.event.id,
+            ack_id=o.ack.id,
             result=o.result.value if o.result is not None else "recorded",
-            released=list(o.released), message=o.message,
+            released=list(o.released),
+            message=o.message,
         )
 
 
@@ -251,13 +301,14 @@ class ModeUpdate(BaseModel):
 
     motion: Literal["run", "hold"] | None = None
     reaction: Reaction | None = None
-    by: str = Field("operator", min_length=1, max_length=100)
+    by: str = Field(default="operator", min_length=1, max_length=100)
 
     @model_validator(mode="after")
     def _something(self) -> ModeUpdate:
         if self.motion is None and self.reaction is None:
-            raise ValueError("give motion ('run' or 'hold') and/or reaction ('stop' or "
-                             "'compliance')")
+            raise ValueError(
+                "give motion ('run' or 'hold') and/or reaction ('stop' or 'compliance')"
+            )
         return self
 
 
@@ -267,9 +318,9 @@ class ThresholdsListPublic(_Public):
 
     @classmethod
     def of(cls, th: dict[str, Thresholds], unit: str) -> ThresholdsListPublic:
-        return cls(unit=unit, segments={
-            n: ThresholdsPublic(low=t.low, high=t.high) for n, t in th.items()
-        })
+        return cls(
+            unit=unit, segments={n: ThresholdsPublic(low=t.low, high=t.high) for n, t in th.items()}
+        )
 
 
 class ThresholdsUpdate(BaseModel):
@@ -278,4 +329,4 @@ class ThresholdsUpdate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     segments: dict[str, Thresholds] = Field(min_length=1)
-    by: str = Field("operator", min_length=1, max_length=100)
+    by: str = Field(default="operator", min_length=1, max_length=100)

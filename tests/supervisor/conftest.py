@@ -16,7 +16,6 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-
 from crguard.supervisor.api import ApiServer, LocalService, create_app
 from crguard.supervisor.auth import generate_token
 from crguard.supervisor.eventlog import EventLog, EventWriter
@@ -63,8 +62,7 @@ class Rig:
                 frame = self.buffer.begin()
                 frame.t = self.t
                 frame.cycle = self.cycles
-                self.service.step_policy(frame, self.t, self.levels, self.faults,
-                                         self.sensor_age_s)
+                self.service.step_policy(frame, self.t, self.levels, self.faults, self.sensor_age_s)
                 for k, seg in enumerate(frame.segments):
                     contact = self.policy.segments[k].contact
                     seg.detected = contact
@@ -143,8 +141,11 @@ def no_leaked_threads() -> Iterator[None]:
     yield
     deadline = time.monotonic() + 2.0
     while True:
-        leaked = [t.name for t in threading.enumerate()
-                  if t.ident not in before and t.name.startswith("crguard")]
+        leaked = [
+            t.name
+            for t in threading.enumerate()
+            if t.ident not in before and t.name.startswith("crguard")
+        ]
         if not leaked or time.monotonic() > deadline:
             break
         time.sleep(0.01)

@@ -4,24 +4,24 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 
 import pytest
-from websockets.sync.client import connect
-
 from crguard.supervisor.api import ApiServer, create_app
 from crguard.supervisor.auth import AuthConfigError
 from crguard.supervisor.settings import ApiSettings
+from websockets.sync.client import connect
 
 from .conftest import SEGMENTS, Api, Rig
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
 
-def wait_for(predicate, timeout: float = 5.0) -> None:  # type: ignore[no-untyped-def]
+def wait_for(predicate: Callable[[], bool], timeout: float = 5.0) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():
         if time.monotonic() > deadline:
-            raise AssertionError("condition not met within %.1f s" % timeout)
+            raise AssertionError(f"condition not met within {timeout:.1f} s")
         time.sleep(0.005)
 
 
@@ -195,8 +195,16 @@ def test_openapi_operation_ids_are_stable(api: Api) -> None:
     spec = api.client.get("/openapi.json").json()
     ids = {op["operationId"] for path in spec["paths"].values() for op in path.values()}
     assert ids == {
-        "get_health", "get_contact", "list_segments", "get_segment_state", "list_events",
-        "ack_event", "get_mode", "set_mode", "get_thresholds", "set_thresholds",
+        "get_health",
+        "get_contact",
+        "list_segments",
+        "get_segment_state",
+        "list_events",
+        "ack_event",
+        "get_mode",
+        "set_mode",
+        "get_thresholds",
+        "set_thresholds",
     }
 
 

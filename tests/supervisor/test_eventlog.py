@@ -10,7 +10,6 @@ import threading
 from pathlib import Path
 
 import pytest
-
 from crguard.supervisor.eventlog import (
     AlreadyAcknowledged,
     EventLog,
@@ -23,8 +22,15 @@ from crguard.supervisor.events import Event, EventKind, LoggedEvent, SegmentStat
 
 
 def stop(t: float = 1.0, seg: str = "distal") -> Event:
-    return Event(EventKind.STOP, t, seg, SegmentState.STOP, latch_id=7, message="stop",
-                 data={"level": 20.0, "nan": float("nan")})
+    return Event(
+        EventKind.STOP,
+        t,
+        seg,
+        SegmentState.STOP,
+        latch_id=7,
+        message="stop",
+        data={"level": 20.0, "nan": float("nan")},
+    )
 
 
 def test_pragmas_wal_and_full_sync(tmp_path: Path) -> None:
@@ -70,8 +76,9 @@ def test_event_is_on_disk_when_append_returns(tmp_path: Path) -> None:
         print(i, flush=True)
         os._exit(0)
     """)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=30, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=30, check=True
+    )
     event_id = int(out.stdout.strip())
     with EventLog(path) as log:
         e = log.get(event_id)

@@ -4,22 +4,28 @@ from __future__ import annotations
 
 import math
 import tracemalloc
+from typing import Any, cast
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
 from crguard.supervisor.events import EventKind, Fault, SegmentState
 from crguard.supervisor.policy import AckResult, Policy, PolicyError, SegmentPolicy, Transition
-from crguard.supervisor.settings import PolicySettings, Thresholds
+from crguard.supervisor.settings import PolicySettings, Reaction, Thresholds
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 LOW, HIGH = 5.0, 15.0
 K, M, HYST = 3, 5, 0.8
 
 
-def seg(reaction: str = "stop") -> SegmentPolicy:
-    return SegmentPolicy("distal", Thresholds(low=LOW, high=HIGH), reaction=reaction,  # type: ignore[arg-type]
-                         debounce_cycles=K, release_cycles=M, hysteresis_factor=HYST)
+def seg(reaction: Reaction = "stop") -> SegmentPolicy:
+    return SegmentPolicy(
+        "distal",
+        Thresholds(low=LOW, high=HIGH),
+        reaction=reaction,
+        debounce_cycles=K,
+        release_cycles=M,
+        hysteresis_factor=HYST,
+    )
 
 
 def run(p: SegmentPolicy, level: float, n: int, faults: int = 0, age: float = 0.0) -> list[int]:
@@ -144,8 +150,10 @@ def test_policy_overrun_streak_faults_every_segment() -> None:
 
 
 def test_policy_events_carry_context_and_latch_ids() -> None:
-    pol = Policy(PolicySettings(default_thresholds=Thresholds(low=LOW, high=HIGH),
-                                debounce_cycles=1), ("proximal", "distal"))
+    pol = Policy(
+        PolicySettings(default_thresholds=Thresholds(low=LOW, high=HIGH), debounce_cycles=1),
+        ("proximal", "distal"),
+    )
     assert pol.step([0.0, 20.0]) == 1
     (ev,) = pol.events(1.0, [{}, {"disk": 4}])
     assert ev.kind is EventKind.STOP and ev.segment == "distal" and ev.t == 1.0
@@ -168,7 +176,7 @@ def test_policy_validation() -> None:
     with pytest.raises(KeyError, match="unknown segment"):
         pol.acknowledge("b", 1)
     with pytest.raises(PolicyError):
-        pol.set_reaction("explode")  # type: ignore[arg-type]
+        pol.set_reaction(cast(Any, "explode"))
 
 
 def test_set_thresholds_and_reaction() -> None:
@@ -194,8 +202,11 @@ def test_step_allocates_nothing_that_stays() -> None:
         snap1 = tracemalloc.take_snapshot()
     finally:
         tracemalloc.stop()
-    grown = sum(s.size_diff for s in snap1.compare_to(snap0, "filename") if s.size_diff > 0
-                and "policy.py" in str(s.traceback))
+    grown = sum(
+        s.size_diff
+        for s in snap1.compare_to(snap0, "filename")
+        if s.size_diff > 0 and "policy.py" in str(s.traceback)
+    )
     assert grown < 1024, f"policy step retained {grown} bytes over 20000 cycles"
 
 
@@ -205,16 +216,18 @@ levels = st.one_of(
     st.floats(min_value=0.0, max_value=30.0),
     st.sampled_from([math.nan, math.inf, 0.0, LOW, HIGH, LOW * HYST]),
 )
-fault_bits = st.sampled_from([0, 0, 0, 0, int(Fault.SENSOR_STALE), int(Fault.TENDON_SLACK),
-                              int(Fault.ESTIMATOR_EXCEPTION)])
-actions = st.lists(st.tuples(levels, fault_bits, st.booleans(), st.booleans()),
-                   min_size=1, max_size=200)
+fault_bits = st.sampled_from(
+    [0, 0, 0, 0, int(Fault.SENSOR_STALE), int(Fault.TENDON_SLACK), int(Fault.ESTIMATOR_EXCEPTION)]
+)
+actions = st.lists(
+    st.tuples(levels, fault_bits, st.booleans(), st.booleans()), min_size=1, max_size=200
+)
 
 
 @settings(max_examples=300, deadline=None)
 @given(actions, st.sampled_from(["stop", "compliance"]))
 def test_latched_states_leave_only_by_ack_and_faults_always_stop(
-    steps: list[tuple[float, int, bool, bool]], reaction: str
+    steps: list[tuple[float, int, bool, bool]], reaction: Reaction
 ) -> None:
     p = seg(reaction)
     for level, faults, try_ack, stale in steps:
@@ -239,8 +252,7 @@ def test_latched_states_leave_only_by_ack_and_faults_always_stop(
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.lists(st.floats(min_value=0.0, max_value=LOW * HYST * 0.999), min_size=1,
-                max_size=100))
+@given(st.lists(st.floats(min_value=0.0, max_value=LOW * HYST * 0.999), min_size=1, max_size=100))
 def test_levels_below_release_never_detect(values: list[float]) -> None:
     p = seg()
     for v in values:

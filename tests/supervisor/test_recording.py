@@ -7,11 +7,10 @@ from typing import Any
 
 import numpy as np
 import pytest
-from rerun.chunk import RrdReader
-
 from crguard.supervisor import recording as rec_mod
 from crguard.supervisor.recording import Recorder, RecordingError, blueprint, default_path
 from crguard.supervisor.settings import RecordingSettings
+from rerun.chunk import RrdReader
 
 from .conftest import SEGMENTS, Rig
 
@@ -35,8 +34,7 @@ def column(batches: list[Any], name: str) -> list[Any]:
 
 def test_rrd_round_trip_has_entities_and_a_contact_arrow(rig: Rig, tmp_path: Path) -> None:
     path = tmp_path / "run.rrd"
-    settings = RecordingSettings(path=path, decimation=10, block_samples=8,
-                                 drop_when_behind=False)
+    settings = RecordingSettings(path=path, decimation=10, block_samples=8, drop_when_behind=False)
     recorder = Recorder(settings, rig.layout, force_scale=0.01)
     rig.service.writer.add_listener(recorder.log_events)
     try:
@@ -66,8 +64,7 @@ def test_rrd_round_trip_has_entities_and_a_contact_arrow(rig: Rig, tmp_path: Pat
     assert np.allclose(drawn[-1][0], [0.2, 0.0, 0.0])
     origins = [o for o in column(chunks["/robot/distal/contact/force"], "Arrows3D:origins") if o]
     assert np.allclose(origins[-1][0], [-0.2, 0.0, 0.2])
-    assert not [a for a in column(chunks["/robot/proximal/contact/force"],
-                                  "Arrows3D:vectors") if a]
+    assert not [a for a in column(chunks["/robot/proximal/contact/force"], "Arrows3D:vectors") if a]
     strips = column(chunks["/robot/distal/backbone"], "LineStrips3D:strips")
     assert len([s for s in strips if s]) == 20
     texts = column(chunks["/events"], "TextLog:text")
@@ -87,8 +84,9 @@ def test_default_path_and_blueprint(rig: Rig, tmp_path: Path) -> None:
 def test_log_cycle_is_cheap(rig: Rig, tmp_path: Path) -> None:
     import time
 
-    recorder = Recorder(RecordingSettings(path=tmp_path / "c.rrd", decimation=1,
-                                          block_samples=10_000), rig.layout)
+    recorder = Recorder(
+        RecordingSettings(path=tmp_path / "c.rrd", decimation=1, block_samples=10_000), rig.layout
+    )
     try:
         rig.cycle()
         frame = rig.buffer._frames[0]

@@ -6,8 +6,6 @@ import os
 from pathlib import Path
 
 import pytest
-from pydantic import ValidationError
-
 from crguard.supervisor.auth import (
     TOKEN_ENV,
     TOKEN_FILE_ENV,
@@ -17,6 +15,7 @@ from crguard.supervisor.auth import (
     load_token,
 )
 from crguard.supervisor.settings import ApiSettings, PolicySettings, RecordingSettings, Thresholds
+from pydantic import SecretStr, ValidationError
 
 TOKEN = "t" * 32
 
@@ -33,11 +32,11 @@ def test_non_loopback_needs_explicit_allow() -> None:
 
 def test_empty_or_short_token_refused_unless_dev() -> None:
     with pytest.raises(ValidationError, match="empty"):
-        ApiSettings(token="  ")
+        ApiSettings(token=SecretStr("  "))
     with pytest.raises(ValidationError, match="shorter"):
-        ApiSettings(token="abc")
-    assert ApiSettings(token="", dev=True).dev
-    ApiSettings(token=TOKEN)
+        ApiSettings(token=SecretStr("abc"))
+    assert ApiSettings(token=SecretStr(""), dev=True).dev
+    ApiSettings(token=SecretStr(TOKEN))
 
 
 def test_thresholds_validation() -> None:
@@ -58,7 +57,7 @@ def test_token_sources_in_order(tmp_path: Path) -> None:
     file = tmp_path / "token"
     file.write_text("f" * 20 + "\n")
     os.chmod(file, 0o600)
-    assert load_token(ApiSettings(token=TOKEN), {TOKEN_ENV: "e" * 20}) == TOKEN
+    assert load_token(ApiSettings(token=SecretStr(TOKEN)), {TOKEN_ENV: "e" * 20}) == TOKEN
     assert load_token(ApiSettings(), {TOKEN_ENV: "e" * 20}) == "e" * 20
     assert load_token(ApiSettings(token_file=file), {}) == "f" * 20
     assert load_token(ApiSettings(), {TOKEN_FILE_ENV: str(file)}) == "f" * 20

@@ -7,7 +7,6 @@ import threading
 
 import numpy as np
 import pytest
-
 from crguard.supervisor.events import SegmentState
 from crguard.supervisor.snapshot import (
     LoopStats,
@@ -88,8 +87,13 @@ def test_readers_never_see_torn_frames() -> None:
             reads[0] += 1
             c = snap.cycle
             for s in snap.segments:
-                if not (s.level == c and (s.q == c).all() and (s.backbone == c).all()
-                        and (s.residual == c).all() and snap.t == c):
+                if not (
+                    s.level == c
+                    and (s.q == c).all()
+                    and (s.backbone == c).all()
+                    and (s.residual == c).all()
+                    and snap.t == c
+                ):
                     errors.append(f"torn frame at cycle {c}")
 
     threads = [threading.Thread(target=writer, name="crguard-test-w")] + [

@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response, status
-
 from crguard.supervisor.api.deps import ServiceDep
 from crguard.supervisor.api.models import HealthPublic
+from fastapi import APIRouter, Response, status
 
 router = APIRouter(prefix="/v1/health", tags=["health"])
 
 
 @router.get(
-    "", operation_id="get_health", response_model=HealthPublic,
+    "",
+    operation_id="get_health",
+    response_model=HealthPublic,
     responses={503: {"model": HealthPublic, "description": "the loop has stalled"}},
 )
 def get_health(service: ServiceDep, response: Response) -> HealthPublic:

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
-
 from crguard.supervisor.api.deps import Authorized, ServiceDep
 from crguard.supervisor.api.models import ModePublic, ModeUpdate
+from fastapi import APIRouter
 
 router = APIRouter(prefix="/v1/mode", tags=["mode"])
 
@@ -16,7 +15,10 @@ def get_mode(service: ServiceDep) -> ModePublic:
 
 
 @router.put(
-    "", operation_id="set_mode", response_model=ModePublic, dependencies=[Authorized],
+    "",
+    operation_id="set_mode",
+    response_model=ModePublic,
+    dependencies=[Authorized],
     responses={401: {"description": "missing or wrong bearer token"}},
 )
 def set_mode(update: ModeUpdate, service: ServiceDep) -> ModePublic:

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, status
-
 from crguard.supervisor.api.deps import ServiceDep
-from crguard.supervisor.api.models import SegmentPublic, SegmentStatePublic
+from crguard.supervisor.api.models import SegmentPublic, SegmentStatePublic, state_name
+from fastapi import APIRouter, HTTPException, status
 
 router = APIRouter(prefix="/v1/segments", tags=["segments"])
 
@@ -20,7 +19,7 @@ def list_segments(service: ServiceDep) -> list[SegmentPublic]:
             SegmentPublic(
                 name=name,
                 estimator=seg.estimator if seg is not None else "",
-                state=seg.state.name if seg is not None else None,  # type: ignore[arg-type]
+                state=state_name(seg.state) if seg is not None else None,
                 n_coords=seg.q.shape[0] if seg is not None else 0,
                 n_disks=seg.disks.shape[0] if seg is not None else 0,
             )
@@ -29,7 +28,9 @@ def list_segments(service: ServiceDep) -> list[SegmentPublic]:
 
 
 @router.get(
-    "/{name}/state", operation_id="get_segment_state", response_model=SegmentStatePublic,
+    "/{name}/state",
+    operation_id="get_segment_state",
+    response_model=SegmentStatePublic,
     responses={404: {"description": "no segment of that name"}},
 )
 def get_segment_state(name: str, service: ServiceDep) -> SegmentStatePublic:

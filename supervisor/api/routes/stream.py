@@ -7,11 +7,10 @@ import contextlib
 import time
 from typing import Annotated
 
-from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
-
 from crguard.supervisor.api.handle import ServiceHandle
 from crguard.supervisor.api.models import ContactListPublic
 from crguard.supervisor.settings import ApiSettings
+from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 
 router = APIRouter(prefix="/v1/stream", tags=["stream"])
 
@@ -32,8 +31,9 @@ async def _until_closed(websocket: WebSocket, closed: asyncio.Event) -> None:
 @router.websocket("")
 async def stream_contact(
     websocket: WebSocket,
-    rate_hz: Annotated[float | None, Query(gt=0.0, description="at most api.stream_rate_hz")]
-    = None,
+    rate_hz: Annotated[
+        float | None, Query(gt=0.0, description="at most api.stream_rate_hz")
+    ] = None,
 ) -> None:
     """Send the contact state (same schema as GET /v1/contact) at min(rate_hz, the configured
     rate); a tick is skipped when the loop published nothing new since the last message."""

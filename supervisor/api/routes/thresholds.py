@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, status
-
 from crguard.supervisor.api.deps import Authorized, ServiceDep
 from crguard.supervisor.api.models import ThresholdsListPublic, ThresholdsUpdate
+from fastapi import APIRouter, HTTPException
 
 router = APIRouter(prefix="/v1/thresholds", tags=["thresholds"])
 
@@ -21,10 +20,14 @@ def get_thresholds(service: ServiceDep) -> ThresholdsListPublic:
 
 
 @router.put(
-    "", operation_id="set_thresholds", response_model=ThresholdsListPublic,
+    "",
+    operation_id="set_thresholds",
+    response_model=ThresholdsListPublic,
     dependencies=[Authorized],
-    responses={401: {"description": "missing or wrong bearer token"},
-               422: {"description": "not positive, low ≥ high, or unknown segment"}},
+    responses={
+        401: {"description": "missing or wrong bearer token"},
+        422: {"description": "not positive, low ≥ high, or unknown segment"},
+    },
 )
 def set_thresholds(update: ThresholdsUpdate, service: ServiceDep) -> ThresholdsListPublic:
     unknown = sorted(set(update.segments) - set(service.segment_names))
@@ -33,5 +36,6 @@ def set_thresholds(update: ThresholdsUpdate, service: ServiceDep) -> ThresholdsL
             422,  # Unprocessable Content
             f"unknown segments {unknown}; segments are {list(service.segment_names)}",
         )
-    return ThresholdsListPublic.of(service.set_thresholds(update.segments, update.by),
-                                   _unit(service))
+    return ThresholdsListPublic.of(
+        service.set_thresholds(update.segments, update.by), _unit(service)
+    )
