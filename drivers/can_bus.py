@@ -23,6 +23,13 @@ VIRTUAL_RX_QUEUE_SIZE = 65536
 """Bound on a `virtual` bus receive queue (python-can's default is unbounded)."""
 
 
+_OPEN_HINTS = {
+    "udp_multicast": "it needs msgpack: pip install 'python-can[multicast]'",
+    "socketcan": "bring the link up: ip link set {channel} up type can bitrate ...",
+    "virtual": "the virtual interface needs no setup; check bus_kwargs",
+}
+
+
 class CanBusConfig(BaseModel):
     """Which CAN bus to open. Extra python-can arguments go in `bus_kwargs`."""
 
@@ -45,10 +52,10 @@ class CanBusConfig(BaseModel):
         try:
             return can.Bus(interface=self.interface, channel=self.channel, **kwargs)
         except (can.CanError, OSError, ImportError, ValueError) as exc:
+            hint = _OPEN_HINTS.get(self.interface, "check the interface name and channel")
             raise DriverError(
                 f"could not open CAN interface={self.interface!r} channel={self.channel!r}: "
-                f"{exc} (for udp_multicast install msgpack; for socketcan bring the link up "
-                f"with `ip link set {self.channel} up type can bitrate ...`)"
+                f"{exc} ({hint.format(channel=self.channel)})"
             ) from exc
 
 

@@ -417,7 +417,10 @@ def run_demo(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_term)
     period = 1.0 / args.rate_hz
     with SimTransport(config) as port:
-        _print({"event": "ready"})
+        ready: dict[str, object] = {"event": "ready"}
+        if port.udp_commands is not None:
+            ready["command_port"] = port.udp_commands.bound_address[1]
+        _print(ready)
         t0 = time.monotonic()
         cycle = 0
         seq = 0
@@ -466,7 +469,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--strings-port", type=int, default=0,
                         help="UDP port of the string-encoder driver (0: no string packets)")
     parser.add_argument("--command-port", type=int, default=None,
-                        help="UDP port to receive command packets on")
+                        help="UDP port to receive command packets on (0: any free port, "
+                        "printed in the ready event)")
     parser.add_argument("--can-interface", default="", help="python-can interface (empty: no CAN)")
     parser.add_argument("--can-channel", default="crguard")
     parser.add_argument("--can-bus-kwargs", default="{}", help="JSON object for can.Bus(...)")

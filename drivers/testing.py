@@ -56,8 +56,8 @@ class LeakTracker:
             buses.append((bus, _where()))
 
         self._socket_init, self._bus_init = socket_init, bus_init
-        socket.socket.__init__ = tracked_socket_init  # type: ignore[method-assign]
-        can.BusABC.__init__ = tracked_bus_init  # type: ignore[method-assign]
+        socket.socket.__init__ = tracked_socket_init  # type: ignore[method-assign,assignment]
+        can.BusABC.__init__ = tracked_bus_init  # type: ignore[method-assign,assignment]
 
     def stop(self) -> list[str]:
         """Restore the patches, release leaked resources, and describe each leak."""

@@ -6,9 +6,6 @@ import math
 from pathlib import Path
 
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
-
 from crguard.drivers.base import DriverConfigError, Malformation, MalformedInput
 from crguard.drivers.command_types import ComplianceMode, Heartbeat, QuickStop
 from crguard.drivers.protocol_can import (
@@ -22,6 +19,8 @@ from crguard.drivers.protocol_can import (
     MotorStatus,
     load_database,
 )
+from hypothesis import given
+from hypothesis import strategies as st
 
 
 @pytest.fixture(scope="module")

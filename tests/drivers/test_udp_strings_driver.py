@@ -7,10 +7,9 @@ import socket
 from collections.abc import Iterator
 
 import pytest
-
 from crguard.drivers.base import DriverClosedError, DriverError
-from crguard.drivers.protocol_udp import encode_command_packet, encode_string_packet
 from crguard.drivers.command_types import Heartbeat
+from crguard.drivers.protocol_udp import encode_command_packet, encode_string_packet
 from crguard.drivers.testing import wait_for
 from crguard.drivers.udp_strings import (
     AM4096_5MM_DRUM_M_PER_COUNT,

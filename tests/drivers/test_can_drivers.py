@@ -1,0 +1,170 @@
+"""Motor and skin drivers on the python-can `virtual` bus: conversions, counters, staleness."""
+
+from __future__ import annotations
+
+import math
+import uuid
+from collections.abc import Iterator
+
+import can
+import pytest
+from crguard.drivers.can_bus import CanBusConfig
+from crguard.drivers.can_motor import CanMotorConfig, CanMotorDriver
+from crguard.drivers.can_skin import CanSkinConfig, CanSkinDriver
+from crguard.drivers.protocol_can import CanProtocol, MotorStatus
+from crguard.drivers.sim_transport import CanSimPort
+from crguard.drivers.testing import wait_for
+
+
+@pytest.fixture
+def bus_config() -> CanBusConfig:
+    return CanBusConfig(interface="virtual", channel=f"test-{uuid.uuid4().hex}")
+
+
+@pytest.fixture
+def sim(bus_config: CanBusConfig) -> Iterator[CanSimPort]:
+    with CanSimPort(bus_config) as port:
+        yield port
+
+
+@pytest.fixture
+def raw_bus(bus_config: CanBusConfig) -> Iterator[can.BusABC]:
+    bus = bus_config.open_bus()
+    yield bus
+    bus.shutdown()
+
+
+def _poll_until(driver: CanMotorDriver | CanSkinDriver, received: int) -> None:
+    assert wait_for(lambda: (driver.poll(), driver.counters.received)[1] >= received)
+
+
+def test_motor_counts_and_current_use_the_reference_drive_train(
+    bus_config: CanBusConfig, sim: CanSimPort
+) -> None:
+    config = CanMotorConfig(bus=bus_config, axes=(0, 1), direction_signs=(1, -1),
+                            zero_offset_counts=(0, 4096))
+    with CanMotorDriver(config) as driver:
+        one_capstan_turn = 4096 * 62 * 2
+        sim.emit_motor(0, one_capstan_turn, 1.0)
+        sim.emit_motor(1, 4096 + one_capstan_turn // 4, -0.5,
+                       MotorStatus.ENABLED | MotorStatus.CURRENT_LIMITED)
+        _poll_until(driver, 2)
+        sample = driver.latest()
+        assert sample is not None
+        assert sample.angle_rad == pytest.approx((2 * math.pi, -math.pi / 2))
+        nm_per_a = 0.0192 * 0.75 * 62 * 2
+        assert sample.torque_nm == pytest.approx((nm_per_a, 0.5 * nm_per_a), abs=1e-9)
+        assert sample.current_a == pytest.approx((1.0, -0.5))
+        assert sample.status[1] == MotorStatus.ENABLED | MotorStatus.CURRENT_LIMITED
+        assert config.nm_per_a == pytest.approx(1.7856)
+        axis1 = sample.axes[1]
+        assert axis1 is not None and axis1.counts == 4096 + one_capstan_turn // 4
+        assert sample.sensor_time_us > 0
+
+
+def test_motor_axis_not_heard_from_is_nan_and_stale(bus_config: CanBusConfig,
+                                                    sim: CanSimPort) -> None:
+    with CanMotorDriver(CanMotorConfig(bus=bus_config, axes=(0, 1, 2))) as driver:
+        sim.emit_motor(0, 1, 0.0)
+        sim.emit_motor(2, 1, 0.0)
+        _poll_until(driver, 2)
+        sample = driver.latest()
+        assert sample is not None and math.isnan(sample.angle_rad[1]) and sample.axes[1] is None
+        assert driver.is_stale(limit_s=10.0)
+        assert driver.channel_age_s(0) < 10.0
+        sim.emit_motor(1, 1, 0.0)
+        _poll_until(driver, 3)
+        assert not driver.is_stale(limit_s=10.0)
+
+
+def test_motor_gaps_and_duplicates_per_axis(bus_config: CanBusConfig, sim: CanSimPort,
+                                            raw_bus: can.BusABC) -> None:
+    with CanMotorDriver(CanMotorConfig(bus=bus_config, axes=(0, 1))) as driver:
+        sim.emit_motor(0, 0, 0.0)
+        sim.skip_motor(0)
+        sim.skip_motor(0)
+        sim.emit_motor(0, 0, 0.0)  # two lost
+        sim.emit_motor(1, 0, 0.0)
+        frame_id, data = CanProtocol().encode_motor_state(1, 0, 0.0, counter=0)
+        raw_bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        _poll_until(driver, 4)
+        c = driver.counters
+        assert (c.accepted, c.sequence_gaps, c.late) == (3, 2, 1)
+
+
+def test_counters_wrap_at_256_without_gaps(bus_config: CanBusConfig, sim: CanSimPort) -> None:
+    with CanMotorDriver(CanMotorConfig(bus=bus_config, axes=(0,))) as driver:
+        for i in range(300):
+            sim.emit_motor(0, i, 0.0)
+        _poll_until(driver, 300)
+        assert driver.counters.sequence_gaps == 0 and driver.counters.accepted == 300
+        assert driver.latest().axes[0].counts == 299  # type: ignore[union-attr]
+
+
+def test_bad_frames_are_counted_and_dropped(bus_config: CanBusConfig,
+                                            raw_bus: can.BusABC) -> None:
+    bad = [
+        can.Message(arbitration_id=0x100, data=bytes(7), is_extended_id=False),  # wrong DLC
+        can.Message(arbitration_id=0x100, data=bytes(6), is_extended_id=False),
+        can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False),  # unknown id
+        can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=True),  # extended
+        can.Message(arbitration_id=0x100, is_remote_frame=True, dlc=8, is_extended_id=False),
+        can.Message(arbitration_id=0x0, is_error_frame=True, is_extended_id=False),
+    ]
+    with CanMotorDriver(CanMotorConfig(bus=bus_config, axes=(0,))) as driver:
+        for msg in bad:
+            raw_bus.send(msg)
+        _poll_until(driver, len(bad))
+        assert driver.malformed_by_reason() == {
+            "wrong_dlc": 2, "unknown_id": 2, "not_data_frame": 2}
+        assert driver.latest() is None
+        assert driver.counters.dropped == len(bad)
+
+
+def test_frames_of_other_drivers_are_skipped_uncounted(bus_config: CanBusConfig,
+                                                       sim: CanSimPort) -> None:
+    with CanMotorDriver(CanMotorConfig(bus=bus_config, axes=(0,))) as motor, \
+            CanSkinDriver(CanSkinConfig(bus=bus_config, disks=(0,))) as skin:
+        sim.emit_skin(0, True, 0.01, 2.5)
+        sim.emit_motor(3, 0, 0.0)  # axis not configured here
+        sim.emit_motor(0, 0, 0.0)
+        _poll_until(motor, 1)
+        _poll_until(skin, 1)
+        assert motor.counters.received == 1 and motor.counters.malformed == 0
+        assert skin.counters.received == 1
+
+
+def test_skin_contact_proximity_force(bus_config: CanBusConfig, sim: CanSimPort) -> None:
+    with CanSkinDriver(CanSkinConfig(bus=bus_config, disks=(3, 5))) as driver:
+        sim.emit_skin(3, True, 0.0123, 4.56)
+        sim.emit_skin(5, False, math.inf, 0.0, sensor_fault=True)
+        _poll_until(driver, 2)
+        sample = driver.latest()
+        assert sample is not None
+        assert sample.contact == (True, False)
+        assert sample.proximity_m[0] == pytest.approx(0.0123, abs=1e-5)
+        assert math.isinf(sample.proximity_m[1])
+        assert sample.force_n == pytest.approx((4.56, 0.0), abs=0.005)
+        disk5 = sample.disks[1]
+        assert disk5 is not None and disk5.sensor_fault and disk5.disk == 5
+        assert not driver.is_stale(limit_s=5.0)
+
+
+def test_config_validation_names_the_problem(bus_config: CanBusConfig) -> None:
+    with pytest.raises(ValueError, match="distinct"):
+        CanMotorConfig(bus=bus_config, axes=(0, 0))
+    with pytest.raises(ValueError, match="direction_signs"):
+        CanMotorConfig(bus=bus_config, axes=(0, 1), direction_signs=(1,))
+    with pytest.raises(ValueError):
+        CanMotorConfig(bus=bus_config, efficiency=1.5)
+    with pytest.raises(ValueError, match="distinct"):
+        CanSkinConfig(bus=bus_config, disks=(16,))
+
+
+def test_unknown_interface_is_a_driver_error() -> None:
+    from crguard.drivers.base import DriverError
+
+    driver = CanMotorDriver(CanMotorConfig(bus=CanBusConfig(interface="no_such_interface")))
+    with pytest.raises(DriverError, match="no_such_interface"):
+        driver.open()
+    assert not driver.is_open

@@ -1,0 +1,204 @@
+"""The demo emitter as a subprocess, drivers here: loopback UDP and CAN `udp_multicast`.
+
+Checks sequence gaps (the emitter loses every 10th cycle), commands reaching the other
+process, and staleness once the test kills the sender.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import can
+import pytest
+from crguard.drivers.can_bus import CanBusConfig
+from crguard.drivers.can_motor import CanMotorConfig, CanMotorDriver
+from crguard.drivers.can_skin import CanSkinConfig, CanSkinDriver
+from crguard.drivers.command_types import StopReason
+from crguard.drivers.commands import (
+    CanCommandConfig,
+    CanCommandOutput,
+    UdpCommandConfig,
+    UdpCommandOutput,
+)
+from crguard.drivers.protocol_can import MotorStatus
+from crguard.drivers.testing import wait_for
+from crguard.drivers.udp_io import UdpTarget
+from crguard.drivers.udp_strings import UdpStringEncoderConfig, UdpStringEncoderDriver
+
+MULTICAST_GROUP = "239.74.163.2"
+STALE_LIMIT_S = 0.05
+
+
+class Emitter:
+    """The demo subprocess with a non-blocking reader of its JSON-lines stdout."""
+
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "crguard.drivers.sim_transport", "--demo", *args],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        )
+        assert self.proc.stdout is not None
+        self._fd = self.proc.stdout.fileno()
+        os.set_blocking(self._fd, False)
+        self._partial = b""
+        self.events: list[dict[str, Any]] = []
+
+    def read_events(self) -> list[dict[str, Any]]:
+        while select.select([self._fd], [], [], 0)[0]:
+            chunk = os.read(self._fd, 65536)
+            if not chunk:
+                break
+            self._partial += chunk
+        *lines, self._partial = self._partial.split(b"\n")
+        self.events += [json.loads(line) for line in lines if line.strip()]
+        return self.events
+
+    def wait_event(self, predicate: Any, timeout_s: float = 10.0) -> dict[str, Any]:
+        found: list[dict[str, Any]] = []
+
+        def check() -> bool:
+            found[:] = [e for e in self.read_events() if predicate(e)]
+            if not found and self.proc.poll() is not None:
+                raise AssertionError(f"emitter exited: {self.proc.stderr.read().decode()}")  # type: ignore[union-attr]
+            return bool(found)
+
+        assert wait_for(check, timeout_s, interval_s=0.002), f"no such event in {self.events}"
+        return found[0]
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(timeout=5)
+        for stream in (self.proc.stdout, self.proc.stderr):
+            if stream is not None:
+                stream.close()
+
+
+@pytest.fixture
+def emitter_factory() -> Iterator[Any]:
+    started: list[Emitter] = []
+
+    def start(*args: str) -> Emitter:
+        e = Emitter(*args)
+        started.append(e)
+        return e
+
+    yield start
+    for e in started:
+        e.kill()
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _multicast_bus_config() -> CanBusConfig:
+    """A udp_multicast bus on a fresh port, or skip (printing why) if it cannot work here."""
+    config = CanBusConfig(interface="udp_multicast", channel=MULTICAST_GROUP,
+                          bus_kwargs={"port": _free_udp_port()})
+    a = b = None
+    reason = ""
+    try:
+        a, b = config.open_bus(), config.open_bus()
+        a.send(can.Message(arbitration_id=0x7FF, data=b"probe", is_extended_id=False))
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            msg = b.recv(0.05)
+            if msg is not None and msg.arbitration_id == 0x7FF:
+                break
+        else:
+            reason = "a probe frame sent on udp_multicast never arrived on loopback"
+    except Exception as exc:  # any failure to open means: unavailable here
+        reason = f"CAN udp_multicast unavailable here: {exc}"
+    finally:
+        for bus in (a, b):
+            if bus is not None:
+                bus.shutdown()
+    if reason:
+        print(f"SKIP cross-process CAN test: {reason}")
+        pytest.skip(reason)
+    return config
+
+
+def _wait_stale(driver: UdpStringEncoderDriver | CanMotorDriver | CanSkinDriver) -> float:
+    """Poll until stale; returns how long it took after the kill."""
+    t0 = time.monotonic()
+    assert wait_for(lambda: (driver.poll(), driver.is_stale(limit_s=STALE_LIMIT_S))[1], 2.0)
+    return time.monotonic() - t0
+
+
+def test_udp_strings_and_commands_across_processes(emitter_factory: Any) -> None:
+    with UdpStringEncoderDriver(UdpStringEncoderConfig(bind_port=0)) as strings:
+        port = strings.bound_address[1]
+        emitter = emitter_factory("--strings-port", str(port), "--command-port", "0",
+                                  "--drop-every", "10", "--rate-hz", "1000")
+        ready = emitter.wait_event(lambda e: e["event"] == "ready")
+        assert wait_for(lambda: (strings.poll(), strings.counters.accepted)[1] >= 100, 5.0)
+        assert not strings.is_stale(limit_s=STALE_LIMIT_S)
+        assert strings.counters.sequence_gaps >= 5  # every 10th packet is lost
+        assert strings.counters.malformed == 0
+        sample = strings.latest()
+        assert sample is not None and sample.sensor_time_us > 0
+
+        target = UdpTarget(host="127.0.0.1", port=ready["command_port"])
+        with UdpCommandOutput(UdpCommandConfig(target=target)) as out:
+            assert out.send_quick_stop(StopReason.OPERATOR)
+            event = emitter.wait_event(lambda e: e["event"] == "command")
+        assert (event["kind"], event["reason"], event["transport"]) == ("QuickStop", 4, "udp")
+
+        emitter.kill()
+        took = _wait_stale(strings)
+        received = strings.counters.received
+        strings.poll()
+        assert strings.counters.received == received  # nothing after the kill
+        assert took < 1.0
+
+
+def test_can_multicast_across_processes(emitter_factory: Any) -> None:
+    bus = _multicast_bus_config()
+    bus_kwargs = json.dumps(bus.bus_kwargs)
+    with CanMotorDriver(CanMotorConfig(bus=bus, axes=(0, 1, 2, 3))) as motor, \
+            CanSkinDriver(CanSkinConfig(bus=bus, disks=(0, 1, 2))) as skin, \
+            CanCommandOutput(CanCommandConfig(bus=bus)) as out:
+        emitter = emitter_factory("--can-interface", "udp_multicast", "--can-channel",
+                                  MULTICAST_GROUP, "--can-bus-kwargs", bus_kwargs,
+                                  "--axes", "4", "--disks", "3", "--drop-every", "10")
+        emitter.wait_event(lambda e: e["event"] == "ready")
+
+        def flowing() -> bool:
+            motor.poll()
+            skin.poll()
+            out.poll()
+            return motor.counters.accepted >= 200 and skin.counters.accepted >= 60
+        assert wait_for(flowing, 5.0)
+        assert not motor.is_stale(limit_s=STALE_LIMIT_S)
+        assert motor.counters.sequence_gaps >= 2  # axis 0 loses every 10th frame
+        assert motor.counters.malformed == 0 and skin.counters.malformed == 0
+        skin_sample = skin.latest()
+        assert skin_sample is not None and skin_sample.contact == (False, False, False)
+
+        assert out.send_quick_stop(StopReason.CONTACT_DETECTED)
+        event = emitter.wait_event(lambda e: e["event"] == "command")
+        assert (event["kind"], event["reason"], event["transport"]) == ("QuickStop", 1, "can")
+
+        def latched() -> bool:  # closed loop: the emitter reports QUICK_STOP_ACTIVE
+            motor.poll()
+            out.poll()
+            sample = motor.latest()
+            return sample is not None and all(
+                MotorStatus.QUICK_STOP_ACTIVE in s for s in sample.status)
+        assert wait_for(latched, 2.0)
+
+        emitter.kill()
+        assert _wait_stale(motor) < 1.0
+        assert _wait_stale(skin) < 1.0
