@@ -30,6 +30,8 @@ import threading
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
 from crguard.supervisor.events import Event, EventKind, Fault, SegmentState, fault_names
 from crguard.supervisor.settings import PolicySettings, Reaction, Thresholds
 
@@ -277,6 +279,32 @@ class SegmentPolicy:
             active = fault_names(self.active_faults) or ["cleared too recently"]
             reasons.append("fault " + ", ".join(active))
         return "; ".join(reasons) or "condition clear"
+
+
+class RatioLevel:
+    """Per-coordinate residual-to-threshold ratio as a policy level: max_i |r_i| / th_i.
+
+    Use with thresholds in unit "ratio" (e.g. low 1.0, high 2.0). Preallocated scratch, so a
+    call allocates no arrays. A non-positive or non-finite threshold yields NaN (a fault).
+    """
+
+    __slots__ = ("_scratch",)
+
+    def __init__(self, n: int) -> None:
+        if n < 1:
+            raise PolicyError("a ratio level needs at least one coordinate")
+        self._scratch = np.zeros(n)
+
+    def __call__(
+        self, residual: npt.NDArray[np.float64], threshold: npt.NDArray[np.float64]
+    ) -> float:
+        if not (float(threshold.min()) > 0.0 and math.isfinite(float(threshold.max()))):
+            return math.nan  # also catches NaN thresholds
+        s = self._scratch
+        np.abs(residual, out=s)
+        np.divide(s, threshold, out=s)
+        value = float(s.max())
+        return value if math.isfinite(value) else math.nan
 
 
 class Policy:

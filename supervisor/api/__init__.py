@@ -2,6 +2,6 @@
 
 from crguard.supervisor.api.app import create_app
 from crguard.supervisor.api.handle import LocalService, ServiceHandle
-from crguard.supervisor.api.server import ApiServer
+from crguard.supervisor.api.server import ApiServer, start_api
 
-__all__ = ["ApiServer", "LocalService", "ServiceHandle", "create_app"]
+__all__ = ["ApiServer", "LocalService", "ServiceHandle", "create_app", "start_api"]

@@ -57,7 +57,8 @@ class AckRefused(Exception):
 
 @dataclass(frozen=True, slots=True)
 class ServiceHealth:
-    """Liveness: `alive` when the loop published a snapshot within `stale_after_s`."""
+    """Liveness: `alive` when the loop published a snapshot within `stale_after_s`
+    ("degraded": alive, but the event log is failing to commit)."""
 
     status: Literal["ok", "starting", "stalled", "degraded"]
     alive: bool
@@ -136,6 +137,9 @@ class LocalService(ServiceHandle):
         self._started = clock()
         self.hold = False  # read by the loop every cycle: True commands a hold
         self._mode_lock = threading.Lock()
+        # Acks are serialised: a release and its record must not interleave with another ack
+        # of the same event (else a lost race could re-latch an already-acknowledged event).
+        self._ack_lock = threading.Lock()
 
     # -- loop side ---------------------------------------------------------------------------
 
@@ -195,7 +199,7 @@ class LocalService(ServiceHandle):
             status = "ok"
         return ServiceHealth(
             status=status,
-            alive=status == "ok",
+            alive=status in ("ok", "degraded"),
             uptime_s=self._clock() - self._started,
             snapshot_age_s=age,
             events_committed=self.writer.committed,
@@ -206,6 +210,10 @@ class LocalService(ServiceHandle):
         )
 
     def ack(self, event_id: int, by: str) -> AckOutcome:
+        with self._ack_lock:
+            return self._ack(event_id, by)
+
+    def _ack(self, event_id: int, by: str) -> AckOutcome:
         target = self._log.check_ackable(event_id)
         t = self._now()
         if not (target.latching and target.segment in self.policy.index):

@@ -14,6 +14,9 @@ import time
 from types import TracebackType
 
 import uvicorn
+from crguard.supervisor.api.app import create_app
+from crguard.supervisor.api.handle import ServiceHandle
+from crguard.supervisor.settings import ApiSettings
 from fastapi import FastAPI
 
 log = logging.getLogger(__name__)
@@ -127,6 +130,17 @@ class ApiServer:
         self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.stop()
+
+
+def start_api(
+    service: ServiceHandle, settings: ApiSettings, token: str | None, *, timeout: float = 10.0
+) -> ApiServer:
+    """Build the app for `service` and serve it at settings.host:settings.port (0: any free
+    port; read `.port`/`.url`). The caller stops it with `.stop()`."""
+    app = create_app(service, settings, token)
+    return ApiServer(
+        app, settings.host, settings.port, graceful_shutdown_s=settings.graceful_shutdown_s
+    ).start(timeout)
 
 
 def _has_sansio() -> bool:

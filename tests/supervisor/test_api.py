@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import json
+import math
+import threading
 import time
 from collections.abc import Callable
 
+import httpx
 import pytest
-from crguard.supervisor.api import ApiServer, create_app
-from crguard.supervisor.auth import AuthConfigError
+from crguard.supervisor.api import ApiServer, create_app, start_api
+from crguard.supervisor.auth import AuthConfigError, generate_token
 from crguard.supervisor.settings import ApiSettings
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from .conftest import SEGMENTS, Api, Rig
@@ -213,7 +217,56 @@ def test_create_app_refuses_no_token_outside_dev(rig: Rig) -> None:
         create_app(rig.service, ApiSettings(), None)
     app = create_app(rig.service, ApiSettings(dev=True), None)
     with ApiServer(app) as server:
-        import httpx
-
         r = httpx.put(server.url + "/v1/mode", json={"motion": "hold"}, timeout=5)
         assert r.status_code == 200  # dev mode without a token: open
+
+
+def test_nan_sample_stops_and_serialises_as_null(rig: Rig, api: Api) -> None:
+    rig.cycle()
+    rig.levels[0] = math.nan
+    rig.cycle()
+    assert rig.writer.flush(5.0)
+    seg = api.client.get("/v1/contact").json()["segments"][0]
+    assert seg["state"] == "STOP" and seg["level"] is None and seg["margin"] is None
+    assert seg["faults"] == ["NON_FINITE_STATE"]
+    (stop,) = [e for e in api.client.get("/v1/events").json()["events"] if e["kind"] == "stop"]
+    assert stop["faults"] == ["NON_FINITE_STATE"] and stop["data"]["level"] is None
+
+
+def test_concurrent_acks_release_once(rig: Rig, api: Api) -> None:
+    drive_to_stop(rig)
+    rig.levels[1] = 0.0
+    rig.cycle(10)
+    assert rig.writer.flush(5.0)
+    (stop,) = [e for e in rig.log.since(0) if e.kind.value == "stop"]
+    codes: list[int] = []
+
+    def ack() -> None:
+        with httpx.Client(base_url=api.server.url, timeout=5.0) as c:
+            codes.append(c.post(f"/v1/events/{stop.id}/ack", headers=api.auth).status_code)
+
+    threads = [threading.Thread(target=ack, name=f"crguard-test-ack{i}") for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert sorted(codes) == [200, 409, 409, 409]
+    assert rig.policy.segments[1].state == 0  # RUN, not re-latched by a lost race
+    assert [e.kind.value for e in rig.log.since(stop.id)].count("ack") == 1
+
+
+def test_stream_ends_when_the_server_stops(rig: Rig) -> None:
+    rig.cycle()
+    server = start_api(rig.service, ApiSettings(port=0), generate_token())
+    url = server.url.replace("http://", "ws://") + "/v1/stream"
+    try:
+        with connect(url, open_timeout=5, close_timeout=2) as ws:
+            assert json.loads(ws.recv(timeout=2.0))["segments"]
+            start = time.monotonic()
+            server.stop()
+            assert time.monotonic() - start < 1.5
+            with pytest.raises(ConnectionClosed):
+                while True:
+                    ws.recv(timeout=2.0)
+    finally:
+        server.stop()

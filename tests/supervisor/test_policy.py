@@ -8,7 +8,14 @@ from typing import Any, cast
 
 import pytest
 from crguard.supervisor.events import EventKind, Fault, SegmentState
-from crguard.supervisor.policy import AckResult, Policy, PolicyError, SegmentPolicy, Transition
+from crguard.supervisor.policy import (
+    AckResult,
+    Policy,
+    PolicyError,
+    RatioLevel,
+    SegmentPolicy,
+    Transition,
+)
 from crguard.supervisor.settings import PolicySettings, Reaction, Thresholds
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -258,3 +265,16 @@ def test_levels_below_release_never_detect(values: list[float]) -> None:
     for v in values:
         assert p.step(v) == Transition.NONE
     assert p.state == SegmentState.RUN
+
+
+def test_ratio_level() -> None:
+    import numpy as np
+
+    ratio = RatioLevel(3)
+    th = np.array([1.0, 2.0, 4.0])
+    assert ratio(np.array([1.0, -4.0, 2.0]), th) == 2.0
+    assert math.isnan(ratio(np.array([1.0, math.nan, 2.0]), th))
+    assert math.isnan(ratio(np.zeros(3), np.array([0.0, 1.0, 1.0])))
+    assert math.isnan(ratio(np.zeros(3), np.array([math.inf, 1.0, 1.0])))
+    with pytest.raises(PolicyError):
+        RatioLevel(0)
