@@ -1,0 +1,203 @@
+"""Driver benchmarks: decode throughput per protocol (msgs/s), emission-to-sample latency (µs).
+
+Throughput: the protocol decoder alone on valid messages, and the whole driver drain (socket
+or bus read + decode + counters) on a backlog. Latency: an emitter sends one message, the
+driver is polled in a busy loop until its `latest()` shows it; loopback UDP and the python-can
+`virtual` bus (plus `udp_multicast` where it opens). Each figure is the median of `--repeats`
+runs. The last line printed is one JSON object.
+
+    python benchmarks/bench_drivers.py [--repeats 5] [--latency-samples 2000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+import uuid
+from collections.abc import Callable
+from typing import Any
+
+from crguard.drivers.can_bus import CanBusConfig
+from crguard.drivers.can_motor import CanMotorConfig, CanMotorDriver
+from crguard.drivers.can_skin import CanSkinConfig, CanSkinDriver
+from crguard.drivers.command_types import ComplianceMode, Heartbeat
+from crguard.drivers.protocol_can import CanCommandAssembler, CanProtocol
+from crguard.drivers.protocol_udp import (
+    decode_command_packet,
+    decode_string_packet,
+    encode_command_packet,
+    encode_string_packet,
+)
+from crguard.drivers.sim_transport import CanSimPort, UdpStringEmitter
+from crguard.drivers.udp_io import UdpTarget
+from crguard.drivers.udp_strings import UdpStringEncoderConfig, UdpStringEncoderDriver
+
+
+def _rate(fn: Callable[[], None], n: int) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return n / (time.perf_counter() - t0)
+
+
+def decode_throughput(n: int) -> dict[str, float]:
+    """Messages per second through each decoder (valid input)."""
+    string = encode_string_packet(1, 2, (3, 4, 5, 6))
+    command = encode_command_packet(1, 2, ComplianceMode(True, 1.0, 40.0, 0.0, (0.0, 0.0, 1.0)))
+    protocol = CanProtocol()
+    motor_id, motor = protocol.encode_motor_state(2, 123456, 0.75)
+    skin_id, skin = protocol.encode_skin_disk(3, True, 0.02, 3.5)
+    hb_id, hb = protocol.encode_command(Heartbeat(1), 0)[0]
+    assembler = CanCommandAssembler(protocol)
+    motor_data, skin_data = bytearray(motor), bytearray(skin)
+
+    def run(decode: Callable[[], object]) -> Callable[[], None]:
+        def loop() -> None:
+            for _ in range(n):
+                decode()
+        return loop
+
+    return {
+        "udp_strings": _rate(run(lambda: decode_string_packet(string)), n),
+        "udp_commands": _rate(run(lambda: decode_command_packet(command)), n),
+        "can_motor": _rate(run(lambda: protocol.decode_motor_state(motor_id, motor_data)), n),
+        "can_skin": _rate(run(lambda: protocol.decode_skin_disk(skin_id, skin_data)), n),
+        "can_commands": _rate(run(lambda: assembler.feed(hb_id, hb)), n),
+    }
+
+
+def driver_throughput(n: int) -> dict[str, float]:
+    """Messages per second through a driver's poll() on a backlog (read + decode + count)."""
+    out: dict[str, float] = {}
+    config = UdpStringEncoderConfig(bind_port=0, max_packets_per_poll=n,
+                                    receive_buffer_bytes=1 << 24)
+    with UdpStringEncoderDriver(config) as driver:
+        with UdpStringEmitter(UdpTarget(port=driver.bound_address[1])) as emitter:
+            for seq in range(n):
+                emitter.emit(seq, seq, (seq, 0, 0, 0))
+        time.sleep(0.05)
+        t0 = time.perf_counter()
+        got = driver.poll()
+        out["udp_strings"] = got / (time.perf_counter() - t0)
+    bus = CanBusConfig(channel=f"bench-{uuid.uuid4().hex}")
+    with CanMotorDriver(CanMotorConfig(bus=bus, axes=(0,), max_packets_per_poll=n)) as motor, \
+            CanSkinDriver(CanSkinConfig(bus=bus, disks=(0,), max_packets_per_poll=n)) as skin, \
+            CanSimPort(bus) as sim:
+        for i in range(n):
+            sim.emit_motor(0, i, 0.1)
+        t0 = time.perf_counter()
+        got = motor.poll()
+        out["can_motor_virtual"] = got / (time.perf_counter() - t0)
+        skin.poll()  # discard the motor backlog
+        for _ in range(n):
+            sim.emit_skin(0, False, 0.1, 0.0)
+        t0 = time.perf_counter()
+        got = skin.poll()
+        out["can_skin_virtual"] = got / (time.perf_counter() - t0)
+        motor.poll()
+        sim.poll_commands(time.monotonic(), n, [])
+    return out
+
+
+def _percentiles(samples_us: list[float]) -> dict[str, float]:
+    q = statistics.quantiles(samples_us, n=100, method="inclusive")
+    return {"p50_us": statistics.median(samples_us), "p99_us": q[98]}
+
+
+def latency_udp(samples: int) -> dict[str, float]:
+    lat: list[float] = []
+    with UdpStringEncoderDriver(UdpStringEncoderConfig(bind_port=0)) as driver:
+        with UdpStringEmitter(UdpTarget(port=driver.bound_address[1])) as emitter:
+            for seq in range(samples):
+                t0 = time.perf_counter()
+                emitter.emit(seq, seq, (seq, 0, 0, 0))
+                while True:
+                    driver.poll()
+                    sample = driver.latest()
+                    if sample is not None and sample.seq == seq:
+                        break
+                lat.append((time.perf_counter() - t0) * 1e6)
+    return _percentiles(lat)
+
+
+def latency_can(samples: int, bus: CanBusConfig) -> dict[str, float]:
+    lat: list[float] = []
+    with CanMotorDriver(CanMotorConfig(bus=bus, axes=(0,))) as driver, CanSimPort(bus) as sim:
+        for i in range(samples):
+            t0 = time.perf_counter()
+            sim.emit_motor(0, i, 0.0)
+            deadline = t0 + 1.0
+            while True:
+                driver.poll()
+                sample = driver.latest()
+                if sample is not None and sample.axes[0] is not None \
+                        and sample.axes[0].counts == i:
+                    break
+                if time.perf_counter() > deadline:
+                    raise TimeoutError("frame never arrived")
+            lat.append((time.perf_counter() - t0) * 1e6)
+            sim.poll_commands(time.monotonic(), 64, [])  # keep the sim's own queue empty
+    return _percentiles(lat)
+
+
+def _multicast_config() -> CanBusConfig | None:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    config = CanBusConfig(interface="udp_multicast", channel="239.74.163.2",
+                          bus_kwargs={"port": port})
+    try:
+        config.open_bus().shutdown()
+    except Exception:
+        return None
+    return config
+
+
+def _median_dicts(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in runs[0].items():
+        if isinstance(value, dict):
+            out[key] = _median_dicts([r[key] for r in runs])
+        else:
+            out[key] = round(statistics.median(r[key] for r in runs), 1)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--decode-messages", type=int, default=20000)
+    parser.add_argument("--drain-messages", type=int, default=5000)
+    parser.add_argument("--latency-samples", type=int, default=2000)
+    args = parser.parse_args()
+    multicast = _multicast_config()
+    runs: list[dict[str, Any]] = []
+    for _ in range(args.repeats):
+        run: dict[str, Any] = {
+            "decode_msgs_per_s": decode_throughput(args.decode_messages),
+            "driver_drain_msgs_per_s": driver_throughput(args.drain_messages),
+            "latency_udp_loopback": latency_udp(args.latency_samples),
+            "latency_can_virtual": latency_can(
+                args.latency_samples, CanBusConfig(channel=f"bench-{uuid.uuid4().hex}")),
+        }
+        if multicast is not None:
+            run["latency_can_udp_multicast"] = latency_can(args.latency_samples, multicast)
+        runs.append(run)
+    result = _median_dicts(runs)
+    result["repeats"] = args.repeats
+    result["latency_samples_per_repeat"] = args.latency_samples
+    result["python"] = platform.python_version()
+    result["machine"] = platform.machine()
+    if multicast is None:
+        result["latency_can_udp_multicast"] = "unavailable (msgpack missing or no multicast)"
+    for key, value in result.items():
+        print(f"{key}: {value}")
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
