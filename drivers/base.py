@@ -186,10 +186,10 @@ class Endpoint(ABC):
         self._counters.late += 1
         self._counters.dropped += 1
 
-    def _track_sequence(self, tracker: SequenceTracker, seq: int) -> bool:
+    def _track_sequence(self, tracker: SequenceTracker, seq: int, resync: bool = False) -> bool:
         """Update `tracker` with `seq`, count gaps/late/resyncs; False means drop it (late)."""
         resyncs = tracker.resyncs
-        gap = tracker.update(seq)
+        gap = tracker.update(seq, resync)
         if gap == LATE:
             self._count_late()
             return False
@@ -210,9 +210,16 @@ class Driver(Endpoint, Generic[SampleT]):
     """
 
     def __init__(
-        self, n_channels: int, max_packets_per_poll: int, clock: Clock = time.monotonic
+        self,
+        n_channels: int,
+        max_packets_per_poll: int,
+        clock: Clock = time.monotonic,
+        resync_after_s: float = 0.05,
     ) -> None:
         super().__init__(clock)
+        if not resync_after_s > 0.0:
+            raise DriverConfigError("resync_after_s must be > 0")
+        self._resync_after_s = resync_after_s
         if n_channels < 1:
             raise DriverConfigError("a driver needs at least one input channel")
         if max_packets_per_poll < 1:
@@ -265,6 +272,14 @@ class Driver(Endpoint, Generic[SampleT]):
     def is_stale(self, now: float | None = None, limit_s: float = 0.01) -> bool:
         """True when any channel is older than `limit_s` (or never received)."""
         return self.age_s(now) > limit_s
+
+    def _accept_sequence(
+        self, tracker: SequenceTracker, seq: int, channel: int, now: float
+    ) -> bool:
+        """Sequence check of one packet of `channel`; after `resync_after_s` of silence a
+        backwards number is a sender restart, not a late packet."""
+        silent = now - self._channel_receive_s[channel] > self._resync_after_s
+        return self._track_sequence(tracker, seq, resync=silent)
 
     def _mark_received(self, channel: int, now: float) -> None:
         """A concrete driver calls this for every accepted packet of `channel`."""

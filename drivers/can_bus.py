@@ -73,8 +73,9 @@ class CanDriver(Driver[SampleT], Generic[SampleT]):
         n_channels: int,
         max_packets_per_poll: int,
         clock: Clock = time.monotonic,
+        resync_after_s: float = 0.05,
     ) -> None:
-        super().__init__(n_channels, max_packets_per_poll, clock)
+        super().__init__(n_channels, max_packets_per_poll, clock, resync_after_s)
         self.bus_config = bus_config
         self.protocol = CanProtocol(bus_config.dbc_path)
         self._bus: can.BusABC | None = None

@@ -43,6 +43,8 @@ class CanMotorConfig(BaseModel):
     """Encoder counts at θ = 0, per axis (default all 0)."""
     max_packets_per_poll: int = Field(default=512, ge=1)
     reorder_window: int = Field(default=16, ge=0, lt=COUNTER_MODULUS // 2)
+    resync_after_s: float = Field(default=0.05, gt=0.0)
+    """Silence after which a backwards counter means a sender restart (not a late frame)."""
 
     @model_validator(mode="after")
     def _check_axes(self) -> Self:
@@ -111,7 +113,8 @@ class CanMotorDriver(CanDriver[MotorSample]):
     def __init__(self, config: CanMotorConfig | None = None, clock: Clock = time.monotonic):
         self.config = config if config is not None else CanMotorConfig()
         n = len(self.config.axes)
-        super().__init__(self.config.bus, n, self.config.max_packets_per_poll, clock)
+        super().__init__(self.config.bus, n, self.config.max_packets_per_poll, clock,
+                         self.config.resync_after_s)
         self._slot_of_frame = {MOTOR_STATE_BASE_ID + a: i for i, a in enumerate(self.config.axes)}
         self._signs = self.config.direction_signs or (1,) * n
         self._zeros = self.config.zero_offset_counts or (0,) * n
@@ -130,7 +133,7 @@ class CanMotorDriver(CanDriver[MotorSample]):
     def _on_frame(self, frame_id: int, data: bytearray, bus_time_us: int, now: float) -> None:
         frame = self.protocol.decode_motor_state(frame_id, data)
         slot = self._slot_of_frame[frame_id]
-        if not self._track_sequence(self._trackers[slot], frame.counter):
+        if not self._accept_sequence(self._trackers[slot], frame.counter, slot, now):
             return
         self._frames[slot] = (frame, bus_time_us, now)
         self._mark_received(slot, now)

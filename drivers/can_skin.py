@@ -29,6 +29,8 @@ class CanSkinConfig(BaseModel):
     """Wire disk ids (frame 0x200 + id), in the order of the sample's tuples."""
     max_packets_per_poll: int = Field(default=512, ge=1)
     reorder_window: int = Field(default=16, ge=0, lt=COUNTER_MODULUS // 2)
+    resync_after_s: float = Field(default=0.05, gt=0.0)
+    """Silence after which a backwards counter means a sender restart (not a late frame)."""
 
     @field_validator("disks")
     @classmethod
@@ -77,7 +79,8 @@ class CanSkinDriver(CanDriver[SkinSample]):
     def __init__(self, config: CanSkinConfig | None = None, clock: Clock = time.monotonic):
         self.config = config if config is not None else CanSkinConfig()
         n = len(self.config.disks)
-        super().__init__(self.config.bus, n, self.config.max_packets_per_poll, clock)
+        super().__init__(self.config.bus, n, self.config.max_packets_per_poll, clock,
+                         self.config.resync_after_s)
         self._slot_of_frame = {SKIN_DISK_BASE_ID + d: i for i, d in enumerate(self.config.disks)}
         self._trackers = [
             SequenceTracker(COUNTER_MODULUS, self.config.reorder_window) for _ in range(n)
@@ -90,7 +93,7 @@ class CanSkinDriver(CanDriver[SkinSample]):
     def _on_frame(self, frame_id: int, data: bytearray, bus_time_us: int, now: float) -> None:
         frame = self.protocol.decode_skin_disk(frame_id, data)
         slot = self._slot_of_frame[frame_id]
-        if not self._track_sequence(self._trackers[slot], frame.counter):
+        if not self._accept_sequence(self._trackers[slot], frame.counter, slot, now):
             return
         self._frames[slot] = (frame, bus_time_us, now)
         self._mark_received(slot, now)

@@ -6,6 +6,9 @@ Counters on the wire wrap modulo `modulus` (2**32 for the UDP u32 sequence, 256 
 - `0 < d < modulus / 2`: newer; `d - 1` numbers were lost (a gap);
 - `d == 0`, or backwards by at most `reorder_window`: late (reordered or duplicate), dropped;
 - backwards by more than `reorder_window`: the sender restarted; re-adopt `seq`.
+
+An 8-bit counter cannot tell a long outage from reordering, so after the sender was silent
+the caller passes `resync=True` and a would-be-late number is re-adopted instead of dropped.
 """
 
 from __future__ import annotations
@@ -37,8 +40,11 @@ class SequenceTracker:
     def reset(self) -> None:
         self._last = None
 
-    def update(self, seq: int) -> int:
-        """Classify `seq`: the number of lost packets before it (>= 0), or `LATE`."""
+    def update(self, seq: int, resync: bool = False) -> int:
+        """Classify `seq`: the number of lost packets before it (>= 0), or `LATE`.
+
+        With `resync` (the sender was silent), a number that would be late is re-adopted.
+        """
         last = self._last
         if last is None:
             self._last = seq
@@ -48,7 +54,7 @@ class SequenceTracker:
             self._last = seq
             return d - 1
         back = (last - seq) % self._modulus
-        if back <= self._window:
+        if back <= self._window and not resync:
             return LATE
         self._last = seq
         self.resyncs += 1

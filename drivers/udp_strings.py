@@ -37,6 +37,8 @@ class UdpStringEncoderConfig(BaseModel):
     receive_buffer_bytes: int = Field(default=DEFAULT_RECEIVE_BUFFER_BYTES, ge=4096)
     max_packets_per_poll: int = Field(default=256, ge=1)
     reorder_window: int = Field(default=64, ge=0, lt=2**31)
+    resync_after_s: float = Field(default=0.05, gt=0.0)
+    """Silence after which a backwards counter means a sender restart (not a late frame)."""
 
     @field_validator("direction_signs")
     @classmethod
@@ -71,7 +73,7 @@ class UdpStringEncoderDriver(Driver[StringEncoderSample]):
         self, config: UdpStringEncoderConfig | None = None, clock: Clock = time.monotonic
     ) -> None:
         self.config = config if config is not None else UdpStringEncoderConfig()
-        super().__init__(1, self.config.max_packets_per_poll, clock)
+        super().__init__(1, self.config.max_packets_per_poll, clock, self.config.resync_after_s)
         self._buffer = bytearray(RECEIVE_BUFFER_SIZE)
         self._view = memoryview(self._buffer)
         self._sock: socket.socket | None = None
@@ -117,7 +119,7 @@ class UdpStringEncoderDriver(Driver[StringEncoderSample]):
             except MalformedInput as exc:
                 self._count_malformed(exc.reason)
                 continue
-            if not self._track_sequence(self._tracker, packet.seq):
+            if not self._accept_sequence(self._tracker, packet.seq, 0, now):
                 continue
             self._newest = (packet.seq, packet.t_us, packet.counts, packet.fault_flags, now)
             self._mark_received(0, now)

@@ -168,3 +168,27 @@ def test_unknown_interface_is_a_driver_error() -> None:
     with pytest.raises(DriverError, match="no_such_interface"):
         driver.open()
     assert not driver.is_open
+
+
+def test_backwards_counter_after_silence_is_a_restart_not_late(bus_config: CanBusConfig,
+                                                               raw_bus: can.BusABC) -> None:
+    clock = [0.0]
+    protocol = CanProtocol()
+
+    def send(counter: int) -> None:
+        frame_id, data = protocol.encode_motor_state(0, counter, 0.0, counter=counter)
+        raw_bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+
+    config = CanMotorConfig(bus=bus_config, axes=(0,), resync_after_s=0.05)
+    with CanMotorDriver(config, clock=lambda: clock[0]) as driver:
+        send(10)
+        _poll_until(driver, 1)
+        clock[0] = 0.001
+        send(250)  # 16 back: inside the reorder window, and the sender was not silent
+        _poll_until(driver, 2)
+        assert driver.counters.late == 1
+        clock[0] = 0.5
+        send(251)  # after 0.5 s of silence: the sender restarted (or lost 240 frames)
+        _poll_until(driver, 3)
+        assert (driver.counters.late, driver.counters.resyncs) == (1, 1)
+        assert driver.latest().axes[0].counter == 251  # type: ignore[union-attr]
