@@ -19,8 +19,11 @@ from crguard.drivers.protocol_can import (
     MotorStatus,
     load_database,
 )
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
+
+# Deterministic examples (same on every run and machine); no deadline on slow CI machines.
+DETERMINISTIC = settings(derandomize=True, database=None, deadline=None)
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +40,7 @@ def test_dbc_ids_are_standard_and_documented() -> None:
     assert all(m.comment for m in db.messages)
 
 
+@DETERMINISTIC
 @given(st.integers(0, 15), st.integers(-(2**31), 2**31 - 1),
        st.floats(-32.767, 32.767), st.integers(0, 15), st.integers(0, 255))
 def test_motor_state_round_trips(axis: int, counts: int, current: float, status: int,
@@ -50,6 +54,7 @@ def test_motor_state_round_trips(axis: int, counts: int, current: float, status:
     assert abs(frame.current_a - current) <= 0.0005 + 1e-9
 
 
+@DETERMINISTIC
 @given(st.integers(0, 15), st.booleans(), st.booleans(),
        st.one_of(st.floats(0.0, 0.65534), st.just(math.inf)), st.floats(0.0, 655.34),
        st.integers(0, 255))
@@ -85,6 +90,7 @@ commands = st.one_of(
 )
 
 
+@DETERMINISTIC
 @given(commands, st.integers(0, 255))
 def test_commands_round_trip(command: object, counter: int) -> None:
     protocol = CanProtocol()

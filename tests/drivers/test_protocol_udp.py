@@ -17,14 +17,18 @@ from crguard.drivers.protocol_udp import (
     encode_command_packet,
     encode_string_packet,
 )
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 u32 = st.integers(0, 2**32 - 1)
 u64 = st.integers(0, 2**64 - 1)
 i32 = st.integers(-(2**31), 2**31 - 1)
 
+# Deterministic examples (same on every run and machine); no deadline on slow CI machines.
+DETERMINISTIC = settings(derandomize=True, database=None, deadline=None)
 
+
+@DETERMINISTIC
 @given(u32, u64, st.tuples(i32, i32, i32, i32), st.integers(0, 15))
 def test_string_packet_round_trips(seq: int, t_us: int, counts: tuple[int, int, int, int],
                                    flags: int) -> None:
@@ -59,6 +63,7 @@ def _f32(x: float) -> float:
     return float(struct.unpack("<f", struct.pack("<f", x))[0])
 
 
+@DETERMINISTIC
 @given(u32, u64, commands)
 def test_command_packet_round_trips(seq: int, t_us: int, command: object) -> None:
     data = encode_command_packet(seq, t_us, command)  # type: ignore[arg-type]
@@ -141,6 +146,7 @@ def test_malformed_command_packet_is_rejected_with_its_reason(case: str) -> None
     assert info.value.reason is reason
 
 
+@DETERMINISTIC
 @given(st.binary(max_size=80))
 def test_random_bytes_never_raise_anything_but_malformed(data: bytes) -> None:
     for decode in (decode_string_packet, decode_command_packet):
@@ -168,3 +174,16 @@ def test_command_values_are_validated_at_construction() -> None:
         ComplianceMode(False, 1.0, -1.0)
     with pytest.raises(ValueError):
         QuickStop(256)
+
+
+@DETERMINISTIC
+@given(st.integers(0, STRING_PACKET_SIZE - 1), st.integers(1, 255))
+def test_any_single_byte_corruption_is_rejected(offset: int, flip: int) -> None:
+    data = bytearray(GOOD_STRING)
+    data[offset] ^= flip
+    with pytest.raises(MalformedInput):
+        decode_string_packet(data)
+    command = bytearray(GOOD_COMMAND)
+    command[offset] ^= flip
+    with pytest.raises(MalformedInput):
+        decode_command_packet(command)

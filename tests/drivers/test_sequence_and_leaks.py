@@ -10,8 +10,11 @@ import can
 import pytest
 from crguard.drivers.sequence import LATE, SequenceTracker
 from crguard.drivers.testing import LeakTracker
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
+
+# Deterministic examples (same on every run and machine); no deadline on slow CI machines.
+DETERMINISTIC = settings(derandomize=True, database=None, deadline=None)
 
 
 def test_tracker_wraps_and_classifies() -> None:
@@ -25,6 +28,7 @@ def test_tracker_wraps_and_classifies() -> None:
     assert t.update(5) == 0 and t.resyncs == 1  # restart far backwards
 
 
+@DETERMINISTIC
 @given(st.integers(0, 255), st.lists(st.integers(1, 100), max_size=50))
 def test_8bit_counter_gaps_add_up(start: int, steps: list[int]) -> None:
     t = SequenceTracker(256, 16)
