@@ -10,7 +10,12 @@ GIL hand-over jitter against the loop's own work and no cross-thread locking. Th
 is the queue. `poll()` decodes every waiting packet (so sequence gaps and malformed input are
 all counted) but builds the typed sample only once per poll, from the newest state, and
 publishes it by a single reference assignment: `latest()` is atomic from any thread (a REST
-reader, a recorder) without locks.
+reader, a recorder) without locks. Call `poll()` from one thread only (the loop's).
+
+Steady-state allocation: receive buffers are preallocated (`recv_into`), per-packet work is
+a struct unpack (UDP) or a cantools decode (CAN) into a small record, and the typed sample is
+built once per poll that brought news (a poll with nothing waiting builds nothing). No
+per-packet lists, buffers or copies; CPython still boxes the ints and floats it touches.
 
 The base owns the invariants; a concrete driver implements `_open_transport`,
 `_close_transport`, `_drain` (read and decode up to a budget of packets) and `_build_sample`.
@@ -245,7 +250,9 @@ class Driver(Endpoint, Generic[SampleT]):
             self._drain(now, self._max_packets_per_poll)
         except OSError:
             self._counters.io_errors += 1
-            logger.warning("%s: transport error while polling", type(self).__name__, exc_info=True)
+            if self._counters.io_errors % 1000 == 1:  # first, then every 1000th: no log flood
+                logger.warning("%s: transport error while polling (%d so far)",
+                               type(self).__name__, self._counters.io_errors, exc_info=True)
         accepted = self._counters.accepted - before
         if self._dirty:
             self._dirty = False

@@ -44,7 +44,14 @@ from types import FrameType
 import can
 from pydantic import BaseModel, ConfigDict, Field
 
-from .base import Clock, DriverCounters, Endpoint, Malformation, MalformedInput
+from .base import (
+    Clock,
+    DriverConfigError,
+    DriverCounters,
+    Endpoint,
+    Malformation,
+    MalformedInput,
+)
 from .can_bus import CanBusConfig
 from .command_types import ComplianceMode, Heartbeat, QuickStop, ReceivedCommand
 from .protocol_can import (
@@ -322,12 +329,12 @@ class SimTransport(Endpoint):
         self, seq: int, t_us: int, counts: Sequence[int], fault_flags: int = 0
     ) -> bool:
         if self.strings is None:
-            raise RuntimeError("SimTransportConfig.strings is not set")
+            raise DriverConfigError("SimTransportConfig.strings is not set: no string target")
         return self.strings.emit(seq, t_us, counts, fault_flags)
 
     def _can(self) -> CanSimPort:
         if self.can is None:
-            raise RuntimeError("SimTransportConfig.can is not set")
+            raise DriverConfigError("SimTransportConfig.can is not set: no CAN bus")
         return self.can
 
     def emit_motor(

@@ -130,3 +130,14 @@ def test_can_output_discards_inbound_traffic() -> None:
             robot.emit_motor(0, i, 0.0)
         assert out.poll() == 50
         assert out.poll() == 0
+
+
+def test_sim_transport_without_a_wire_says_which() -> None:
+    from crguard.drivers.base import DriverConfigError
+
+    with SimTransport(SimTransportConfig()) as robot:
+        assert robot.poll_commands() == ()
+        with pytest.raises(DriverConfigError, match="strings"):
+            robot.emit_strings(0, 0, (0, 0, 0, 0))
+        with pytest.raises(DriverConfigError, match="CAN"):
+            robot.emit_motor(0, 0, 0.0)
