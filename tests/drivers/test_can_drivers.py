@@ -98,7 +98,7 @@ def test_counters_wrap_at_256_without_gaps(bus_config: CanBusConfig, sim: CanSim
             sim.emit_motor(0, i, 0.0)
         _poll_until(driver, 300)
         assert driver.counters.sequence_gaps == 0 and driver.counters.accepted == 300
-        assert driver.latest().axes[0].counts == 299  # type: ignore[union-attr]
+        assert driver.latest().axes[0].counts == 299
 
 
 def test_bad_frames_are_counted_and_dropped(bus_config: CanBusConfig,
@@ -191,4 +191,4 @@ def test_backwards_counter_after_silence_is_a_restart_not_late(bus_config: CanBu
         send(251)  # after 0.5 s of silence: the sender restarted (or lost 240 frames)
         _poll_until(driver, 3)
         assert (driver.counters.late, driver.counters.resyncs) == (1, 1)
-        assert driver.latest().axes[0].counter == 251  # type: ignore[union-attr]
+        assert driver.latest().axes[0].counter == 251

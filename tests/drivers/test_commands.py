@@ -33,13 +33,18 @@ COMPLIANCE = ComplianceMode(True, 0.5, 40.0, 0.0, (0.0, 0.6, 0.8), segment=2, di
 
 def _collect(port: SimTransport, n: int) -> list[ReceivedCommand]:
     got: list[ReceivedCommand] = []
-    assert wait_for(lambda: (got.extend(port.poll_commands()), len(got))[1] >= n)
+
+    def enough() -> bool:
+        got.extend(port.poll_commands())
+        return len(got) >= n
+
+    assert wait_for(enough)
     return got
 
 
 def test_udp_commands_reach_the_robot_in_order() -> None:
     with SimTransport(SimTransportConfig(command_bind_port=0)) as robot:
-        host, port = robot.udp_commands.bound_address  # type: ignore[union-attr]
+        host, port = robot.udp_commands.bound_address
         config = UdpCommandConfig(target=UdpTarget(host=host, port=port))
         with UdpCommandOutput(config) as out:
             assert out.send_heartbeat(SupervisorState.MONITORING)
@@ -49,24 +54,24 @@ def test_udp_commands_reach_the_robot_in_order() -> None:
             assert out.counters.sent == 3
         assert [r.command for r in got] == [
             Heartbeat(SupervisorState.MONITORING),
-            ComplianceMode(True, 0.5, 40.0, 0.0, got[1].command.direction,  # type: ignore
+            ComplianceMode(True, 0.5, 40.0, 0.0, got[1].command.direction,
                            segment=2, disk=4),
             QuickStop(StopReason.CONTACT_DETECTED),
         ]
-        assert got[1].command.direction == pytest.approx((0.0, 0.6, 0.8))  # type: ignore
+        assert got[1].command.direction == pytest.approx((0.0, 0.6, 0.8))
         assert [r.seq for r in got] == [0, 1, 2] and {r.transport for r in got} == {"udp"}
         assert robot.command_age_s() < 5.0
 
 
 def test_udp_command_receiver_drops_bad_and_replayed_packets() -> None:
     with SimTransport(SimTransportConfig(command_bind_port=0)) as robot:
-        address = robot.udp_commands.bound_address  # type: ignore[union-attr]
+        address = robot.udp_commands.bound_address
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             good = encode_command_packet(5, 0, QuickStop(9))
             for data in (good, good, good[:-1], b"junk", encode_command_packet(4, 0, QuickStop())):
                 sock.sendto(data, address)
-            counters = robot.udp_commands.counters  # type: ignore[union-attr]
+            counters = robot.udp_commands.counters
             assert wait_for(lambda: (robot.poll_commands(), counters.received)[1] >= 5)
         finally:
             sock.close()
@@ -104,7 +109,7 @@ def test_can_commands_reach_the_robot_and_pair_compliance() -> None:
         assert commands[2] == ComplianceMode(False)
         assert commands[3] == QuickStop(200)
         assert [r.seq for r in got] == [0, 1, 2, 3]
-        assert robot.can.counters.sequence_gaps == 0  # type: ignore[union-attr]
+        assert robot.can.counters.sequence_gaps == 0
         assert out.poll() >= 0
 
 
@@ -115,11 +120,11 @@ def test_can_compliance_mode_without_wrench_is_incomplete() -> None:
         try:
             _, mode = CanProtocol().encode_command(COMPLIANCE, 7)
             raw.send(can.Message(arbitration_id=mode[0], data=mode[1], is_extended_id=False))
-            counters = robot.can.counters  # type: ignore[union-attr]
+            counters = robot.can.counters
             assert wait_for(lambda: (robot.poll_commands(), counters.received)[1] >= 1)
         finally:
             raw.shutdown()
-        assert robot.can.malformed_by_reason() == {"incomplete": 1}  # type: ignore[union-attr]
+        assert robot.can.malformed_by_reason() == {"incomplete": 1}
 
 
 def test_can_output_discards_inbound_traffic() -> None:

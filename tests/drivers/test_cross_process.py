@@ -67,7 +67,8 @@ class Emitter:
         def check() -> bool:
             found[:] = [e for e in self.read_events() if predicate(e)]
             if not found and self.proc.poll() is not None:
-                raise AssertionError(f"emitter exited: {self.proc.stderr.read().decode()}")  # type: ignore[union-attr]
+                stderr = self.proc.stderr.read().decode() if self.proc.stderr else ""
+                raise AssertionError(f"emitter exited: {stderr}")
             return bool(found)
 
         assert wait_for(check, timeout_s, interval_s=0.002), f"no such event in {self.events}"

@@ -95,7 +95,7 @@ commands = st.one_of(
 def test_commands_round_trip(command: object, counter: int) -> None:
     protocol = CanProtocol()
     assembler = CanCommandAssembler(protocol)
-    frames = protocol.encode_command(command, counter)  # type: ignore[arg-type]
+    frames = protocol.encode_command(command, counter)
     results = [assembler.feed(fid, data) for fid, data in frames]
     assert results[:-1] == [None] * (len(frames) - 1)
     done = results[-1]

@@ -66,14 +66,14 @@ def _f32(x: float) -> float:
 @DETERMINISTIC
 @given(u32, u64, commands)
 def test_command_packet_round_trips(seq: int, t_us: int, command: object) -> None:
-    data = encode_command_packet(seq, t_us, command)  # type: ignore[arg-type]
+    data = encode_command_packet(seq, t_us, command)
     assert len(data) == COMMAND_PACKET_SIZE == 52
     packet = decode_command_packet(data)
     assert (packet.seq, packet.t_us) == (seq, t_us)
     if isinstance(command, ComplianceMode):
         expected = ComplianceMode(command.enable, _f32(command.virtual_mass_kg),
                                   _f32(command.damping_ns_per_m), _f32(command.stiffness_n_per_m),
-                                  tuple(_f32(c) for c in command.direction),  # type: ignore[arg-type]
+                                  tuple(_f32(c) for c in command.direction),
                                   command.segment, command.disk)
         assert packet.command == expected
     else:

@@ -52,13 +52,14 @@ def test_broken_targets_raise_typed_errors(monkeypatch: pytest.MonkeyPatch, targ
 
 def _test_config(name: str) -> dict[str, Any]:
     bus = {"interface": "virtual", "channel": f"contract-{uuid.uuid4().hex}"}
-    return {
+    configs: dict[str, dict[str, Any]] = {
         "can_motor": {"bus": bus, "axes": [0, 1]},
         "can_skin": {"bus": bus},
         "udp_strings": {"bind_port": 0},
         "udp_commands": {"target": {"host": "127.0.0.1", "port": 9}},
         "can_commands": {"bus": bus},
-    }[name]
+    }
+    return configs[name]
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -63,7 +63,7 @@ def test_gaps_late_and_restart_are_counted(sender: socket.socket) -> None:
         c = driver.counters
         assert (c.received, c.accepted, c.sequence_gaps, c.late, c.dropped) == (8, 5, 2, 3, 3)
         assert c.resyncs == 1  # 1005 → 3 is further back than the reorder window; 1 is late
-        assert driver.latest() is not None and driver.latest().seq == 3  # type: ignore[union-attr]
+        assert driver.latest() is not None and driver.latest().seq == 3
         assert c.received == c.accepted + c.dropped
 
 
@@ -92,7 +92,7 @@ def test_staleness_follows_the_clock() -> None:
             assert driver.is_stale(limit_s=1.0) and math.isinf(driver.age_s())
             sender.sendto(encode_string_packet(1, 1, (0, 0, 0, 0)), driver.bound_address)
             assert wait_for(lambda: driver.poll() == 1)
-            assert driver.latest().receive_time_s == 100.0  # type: ignore[union-attr]
+            assert driver.latest().receive_time_s == 100.0
             clock.t = 100.004
             assert driver.age_s() == pytest.approx(0.004)
             assert not driver.is_stale(limit_s=0.005)
@@ -107,9 +107,9 @@ def test_poll_reads_at_most_its_budget(sender: socket.socket) -> None:
         for s in range(10):
             sender.sendto(encode_string_packet(s, s, (0, 0, 0, 0)), driver.bound_address)
         assert wait_for(lambda: driver.poll() == 4, timeout_s=1.0)
-        assert driver.latest().seq == 3  # type: ignore[union-attr]
+        assert driver.latest().seq == 3
         assert wait_for(lambda: (driver.poll(), driver.counters.accepted)[1] == 10)
-        assert driver.latest().seq == 9 and driver.counters.sequence_gaps == 0  # type: ignore
+        assert driver.latest().seq == 9 and driver.counters.sequence_gaps == 0
 
 
 def test_one_sample_per_poll_with_news() -> None:
