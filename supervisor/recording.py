@@ -156,7 +156,7 @@ class Recorder:
             sinks.append(rr.FileSink(str(self.path)))
         url = self.settings.connect
         if self.settings.spawn:
-            port = 9876
+            port = self.settings.spawn_port
             self.rec.spawn(port=port, connect=False)
             url = url or f"rerun+http://127.0.0.1:{port}/proxy"
         if url:
@@ -217,9 +217,9 @@ class Recorder:
                 static=True,
             )
         rec.log(CYCLE_US, rr.SeriesLines(names=["cycle compute (µs)"]), static=True)
-        rec.log(
-            EVENTS, rr.TextLog(f"recording {self.recording_id} started", level="INFO"), static=True
-        )
+        # Not static: a static text would shadow every later event on the same entity.
+        rec.set_time(TIMELINE, duration=0.0)
+        rec.log(EVENTS, rr.TextLog(f"recording {self.recording_id} started", level="INFO"))
 
     # -- run ---------------------------------------------------------------------------------
 

@@ -125,6 +125,7 @@ class RecordingSettings(BaseModel):
     directory: Path = Path("recordings")
     save: bool = True
     spawn: bool = False
+    spawn_port: int = Field(default=9876, ge=1, le=65535, description="port of a spawned viewer")
     connect: str | None = Field(default=None, description="gRPC URL of a running viewer")
     application_id: str = "crguard"
     decimation: int = Field(default=10, ge=1, description="log every n-th loop cycle")

@@ -67,6 +67,9 @@ def test_rrd_round_trip_has_entities_and_a_contact_arrow(rig: Rig, tmp_path: Pat
     assert not [a for a in column(chunks["/robot/proximal/contact/force"], "Arrows3D:vectors") if a]
     strips = column(chunks["/robot/distal/backbone"], "LineStrips3D:strips")
     assert len([s for s in strips if s]) == 20
+    assert not [b for b in chunks["/events"] if "loop_time" not in b.schema.names], (
+        "static event text would shadow the event log"
+    )
     texts = column(chunks["/events"], "TextLog:text")
     assert any("distal: stop" in t for row in texts if row for t in row)
     thresholds = column(chunks["/residuals/distal/threshold0"], "Scalars:scalars")
