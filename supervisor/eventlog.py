@@ -291,6 +291,10 @@ class EventLog:
 
     # -- lifecycle ---------------------------------------------------------------------------
 
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
     def _check_open(self) -> None:
         if self._closed:
             raise EventLogError(f"the event log at {self.path} is closed")
@@ -421,17 +425,19 @@ class EventWriter:
 
     def _commit(self, batch: list[Event], *, give_up: bool) -> None:
         delay = 0.01
+        attempts = 0
         while True:
             try:
                 ids = self.event_log.append_many(batch)
                 break
             except (sqlite3.Error, EventLogError) as exc:
+                attempts += 1
                 self.failures += 1
                 self.last_error = str(exc)
-                log.error("event log commit failed (%s); retrying in %.2f s", exc, delay)
-                if give_up and self.failures > 3:
-                    log.error("giving up on %d events at shutdown", len(batch))
+                if self.event_log.closed or (give_up and attempts > 3):
+                    log.error("event log commit failed (%s); %d events lost", exc, len(batch))
                     return
+                log.error("event log commit failed (%s); retrying in %.2f s", exc, delay)
                 time.sleep(delay)
                 delay = min(delay * 2, 1.0)
         self.committed += len(ids)

@@ -207,3 +207,17 @@ def test_writer_survives_a_failing_listener(tmp_path: Path) -> None:
             assert writer.committed == 2
         finally:
             writer.close()
+
+
+def test_writer_reports_failures_and_does_not_hang_on_a_closed_log(tmp_path: Path) -> None:
+    log = EventLog(tmp_path / "e.db")
+    writer = EventWriter(log).start()
+    try:
+        log.close()
+        writer.submit(stop())
+        assert writer.flush(5.0)
+        assert writer.failures == 1 and writer.last_error and "closed" in writer.last_error
+        assert writer.committed == 0
+    finally:
+        writer.close(5.0)
+    assert not writer.running
