@@ -346,7 +346,8 @@ class EventWriter:
         self._thread: threading.Thread | None = None
         self.committed = 0
         self.last_committed_id = 0
-        self.failures = 0
+        self.failures = 0  # failed commit attempts since start
+        self.failing = False  # the latest commit attempt failed
         self.last_error: str | None = None
 
     def add_listener(self, listener: Callable[[list[LoggedEvent]], None]) -> None:
@@ -433,6 +434,7 @@ class EventWriter:
             except (sqlite3.Error, EventLogError) as exc:
                 attempts += 1
                 self.failures += 1
+                self.failing = True
                 self.last_error = str(exc)
                 if self.event_log.closed or (give_up and attempts > 3):
                     log.error("event log commit failed (%s); %d events lost", exc, len(batch))
@@ -440,6 +442,7 @@ class EventWriter:
                 log.error("event log commit failed (%s); retrying in %.2f s", exc, delay)
                 time.sleep(delay)
                 delay = min(delay * 2, 1.0)
+        self.failing = False
         self.committed += len(ids)
         self.last_committed_id = ids[-1]
         if not self._listeners:

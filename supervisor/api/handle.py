@@ -188,7 +188,7 @@ class LocalService(ServiceHandle):
     def health(self) -> ServiceHealth:
         snap = self.snapshot_buffer.read()
         age = None if snap is None else max(0.0, time.time() - snap.wall_time)
-        writer_ok = self.writer.running and self.writer.failures == 0
+        writer_ok = self.writer.running and not self.writer.failing
         if snap is None:
             status: Literal["ok", "starting", "stalled", "degraded"] = "starting"
         elif age is not None and age > self.stale_after_s:
