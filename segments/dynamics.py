@@ -1,0 +1,178 @@
+"""Energies, mass matrix, gravity, Coriolis terms and forward dynamics (MODEL.md §§4, 5, 7).
+
+Pure functions of ``(params, state)`` with a leading batch dimension. Generalized forces are in
+N·m per unit curvature (work conjugate to ``q`` in 1/m), i.e. N·m².
+
+    M(q) q̈ + C(q, q̇) q̇ + G(q) + K q + D q̇ + Q_f = J_θᵀ τ + Σ_c J(s_c)ᵀ w_c
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch.func import grad, jvp
+
+from .friction import FrictionResult, tendon_friction
+from .kinematics import Kinematics, node_kinematics, points_kinematics
+from .params import SegmentParams
+
+
+def kinematics(p: SegmentParams, q: torch.Tensor) -> Kinematics:
+    return node_kinematics(q, p.psi_mid, p.arc_len, p.gauss)
+
+
+def mass_from_kinematics(p: SegmentParams, kin: Kinematics) -> torch.Tensor:
+    """``M = Σ_nodes Jᵀ 𝕄 J + M_A`` (B, n, n)."""
+    jac = kin.jacobian
+    b, k, _, n = jac.shape
+    weighted = p.node_inertia @ jac  # (B, K, 6, n)
+    m = jac.reshape(b, k * 6, n).transpose(1, 2) @ weighted.reshape(b, k * 6, n)
+    return m + p.actuator_mass
+
+
+def gravity_from_kinematics(p: SegmentParams, kin: Kinematics,
+                            gravity_base: torch.Tensor | None = None) -> torch.Tensor:
+    """``G = ∂V_g/∂q = −Σ Jᵀ [m Rᵀg; m c × Rᵀg]`` (B, n)."""
+    g = p.gravity_base if gravity_base is None else gravity_base
+    g_local = (kin.rotation.transpose(-1, -2) @ g.unsqueeze(-2).unsqueeze(-1)).squeeze(-1)
+    force = p.node_mass.unsqueeze(-1) * g_local
+    moment = torch.linalg.cross(p.node_mass_com.expand_as(g_local), g_local, dim=-1)
+    wrench = torch.cat([force, moment], dim=-1)  # (B, K, 6)
+    jac = kin.jacobian
+    b, k, _, n = jac.shape
+    return -(wrench.reshape(b, 1, k * 6) @ jac.reshape(b, k * 6, n)).squeeze(1)
+
+
+def gravity_potential(p: SegmentParams, kin: Kinematics,
+                      gravity_base: torch.Tensor | None = None) -> torch.Tensor:
+    """``V_g = −Σ gᵀ (m p + R m c)`` (B,), J."""
+    g = p.gravity_base if gravity_base is None else gravity_base
+    com = kin.position * p.node_mass.unsqueeze(-1) + (
+        kin.rotation @ p.node_mass_com.unsqueeze(-1)).squeeze(-1)
+    return -(com.sum(1) * g).sum(-1)
+
+
+def mass_matrix(p: SegmentParams, q: torch.Tensor) -> torch.Tensor:
+    return mass_from_kinematics(p, kinematics(p, q))
+
+
+def stiffness_force(p: SegmentParams, q: torch.Tensor) -> torch.Tensor:
+    return (p.stiffness @ q.unsqueeze(-1)).squeeze(-1)
+
+
+def kinetic_energy(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+    m = mass_matrix(p, q)
+    return 0.5 * (qd.unsqueeze(-2) @ m @ qd.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+
+
+def total_energy(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor,
+                 gravity_base: torch.Tensor | None = None) -> torch.Tensor:
+    kin = kinematics(p, q)
+    m = mass_from_kinematics(p, kin)
+    t = 0.5 * (qd.unsqueeze(-2) @ m @ qd.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+    v_b = 0.5 * (q * stiffness_force(p, q)).sum(-1)
+    return t + v_b + gravity_potential(p, kin, gravity_base)
+
+
+def coriolis_t_qdot(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+    """``Cᵀ q̇ = ∂T/∂q`` (B, n), one reverse-mode gradient of the kinetic energy (§5)."""
+    return grad(lambda qq: kinetic_energy(p, qq, qd).sum())(q)
+
+
+def mass_matrix_rate(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(M, Ṁ)`` with ``Ṁ = dM/dq · q̇`` by one forward-mode product."""
+    return jvp(lambda qq: mass_matrix(p, qq), (q,), (qd,))
+
+
+def coriolis_qdot(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+    """``C q̇ = Ṁ q̇ − Cᵀ q̇`` (§5)."""
+    _, m_dot = mass_matrix_rate(p, q, qd)
+    return (m_dot @ qd.unsqueeze(-1)).squeeze(-1) - coriolis_t_qdot(p, q, qd)
+
+
+def christoffel_coriolis(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+    """Explicit ``C`` (B, n, n) from Christoffel symbols of ``∂M/∂q`` (tests only; slow)."""
+    dm = torch.func.vmap(torch.func.jacfwd(lambda qq: mass_matrix(p, qq.unsqueeze(0))[0]))(q)
+    # dm[b, i, j, k] = ∂M_ij/∂q_k ; c_ijk = ½(∂M_ij/∂q_k + ∂M_ik/∂q_j − ∂M_jk/∂q_i)
+    c = 0.5 * (dm + dm.permute(0, 1, 3, 2) - dm.permute(0, 3, 1, 2))
+    return (c * qd[:, None, None, :]).sum(-1)
+
+
+def contact_generalized_force(p: SegmentParams, q: torch.Tensor, s_c: torch.Tensor,
+                              wrench: torch.Tensor, kin: Kinematics | None = None
+                              ) -> torch.Tensor:
+    """``κ = Σ_c J(s_c)ᵀ w_c``; ``s_c`` (B, C) m, ``wrench`` (B, C, 6) in the local disk frame."""
+    kin = kinematics(p, q) if kin is None else kin
+    _, _, jac = points_kinematics(kin, p.nodes, p.psi_mid, p.gauss, s_c)
+    return (jac.transpose(-1, -2) @ wrench.unsqueeze(-1)).squeeze(-1).sum(1)
+
+
+class Contacts(NamedTuple):
+    """Contact wrenches: arc lengths (B, C) m and local-frame wrenches (B, C, 6) [N; N·m]."""
+
+    s: torch.Tensor
+    wrench: torch.Tensor
+
+
+def forward_dynamics(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                     contacts: Contacts | None = None, gravity_base: torch.Tensor | None = None,
+                     with_friction: bool = True) -> torch.Tensor:
+    """``q̈`` (B, n) for capstan torques ``tau`` (B, 2) N·m and optional contact wrenches."""
+    kin = kinematics(p, q)
+    (m, m_dot) = mass_matrix_rate(p, q, qd)
+    ctqd = coriolis_t_qdot(p, q, qd)
+    cqd = (m_dot @ qd.unsqueeze(-1)).squeeze(-1) - ctqd
+    rhs = (p.capstan_jac.transpose(-1, -2) @ tau.unsqueeze(-1)).squeeze(-1)
+    rhs = rhs - cqd - gravity_from_kinematics(p, kin, gravity_base) - stiffness_force(p, q)
+    rhs = rhs - p.damping.unsqueeze(-1) * qd
+    if with_friction:
+        rhs = rhs - tendon_friction(p, kin, qd, tau).generalized
+    if contacts is not None:
+        rhs = rhs + contact_generalized_force(p, q, contacts.s, contacts.wrench, kin)
+    return torch.linalg.solve(m, rhs)
+
+
+class CycleTerms(NamedTuple):
+    """One state's model terms for the observers (all (B, …))."""
+
+    mass: torch.Tensor  # M (B, n, n)
+    coriolis_t_qdot: torch.Tensor  # Cᵀq̇ (B, n)
+    gravity: torch.Tensor  # G (B, n)
+    stiffness: torch.Tensor  # K q (B, n)
+    damping: torch.Tensor  # D q̇ (B, n)
+    friction: FrictionResult
+    actuation: torch.Tensor  # J_θᵀ τ (B, n)
+
+
+def cycle_terms(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                gravity_base: torch.Tensor | None = None, with_friction: bool = True
+                ) -> CycleTerms:
+    """Everything the momentum observer needs at one state, in one pass.
+
+    ``Cᵀq̇`` is the gradient of ``½ q̇ᵀ M(q) q̇``; the same forward pass yields ``M`` and the
+    kinematics for gravity and friction (``torch.func.grad`` with auxiliary outputs).
+    """
+
+    def energy(qq: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, Kinematics]]:
+        kin = kinematics(p, qq)
+        m = mass_from_kinematics(p, kin)
+        t = 0.5 * (qd.unsqueeze(-2) @ m @ qd.unsqueeze(-1)).sum()
+        return t, (m, kin)
+
+    ctqd, (m, kin) = grad(energy, has_aux=True)(q)
+    kin = Kinematics(*(x.detach() for x in kin))
+    g = gravity_from_kinematics(p, kin, gravity_base)
+    fr = tendon_friction(p, kin, qd, tau) if with_friction else None
+    if fr is None:
+        fr = FrictionResult.zeros_like(q, tau)
+    return CycleTerms(
+        mass=m.detach(),
+        coriolis_t_qdot=ctqd,
+        gravity=g,
+        stiffness=stiffness_force(p, q),
+        damping=p.damping.unsqueeze(-1) * qd,
+        friction=fr,
+        actuation=(p.capstan_jac.transpose(-1, -2) @ tau.unsqueeze(-1)).squeeze(-1),
+    )
