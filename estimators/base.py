@@ -1,0 +1,206 @@
+"""Abstract estimator: the invariants every contact estimator shares (MODEL.md §§8–9).
+
+An estimator turns sensed modal coefficients ``q`` (P, n) in 1/m and capstan torques ``tau``
+(P, 2) in N·m, sampled every ``dt_s`` seconds, into an estimate of the generalized contact force
+``κ̂`` (P, n) in N·m² for P segments at once (one batched model call per cycle).
+
+The base class owns what a plugin must not get wrong:
+
+- **build, then run**: the constructor validates the config and preallocates every buffer;
+  :meth:`step` writes into them (the returned tensors are views — copy what you keep);
+- **sample timing**: a sample spaced more than ``timing_tolerance·dt_s`` off ``dt_s`` is a
+  timing fault; every segment is flagged and the estimator restarts at that sample;
+- **fail-safe**: a segment whose inputs (or outputs) are not finite is flagged ``fault``, its
+  state restarts, and :meth:`step` never raises into the control loop for bad numbers;
+- **reset** of all or some segments.
+
+Plugins implement :meth:`_restart` and :meth:`_update` only.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+from crguard.segments import SegmentParams
+
+from .config import EstimatorConfig
+
+
+class EstimatorError(Exception):
+    """Base of the estimators' errors."""
+
+
+class EstimatorConfigError(EstimatorError, ValueError):
+    """An estimator was configured or wired wrongly; the message says how to fix it."""
+
+
+#: fault reasons, as bit flags in :attr:`EstimatorResult.fault_code`
+FAULT_INPUT = 1  # non-finite q, q̇ or τ
+FAULT_TIMING = 2  # sample spacing off dt_s
+FAULT_OUTPUT = 4  # the model produced a non-finite estimate (e.g. singular mass matrix)
+
+
+@dataclass
+class EstimatorResult:
+    """One cycle's estimate for P segments (views into the estimator's buffers).
+
+    ``force`` is the generalized contact force estimate κ̂ (P, n), N·m², at time ``t_estimate``
+    (s; one sample behind ``t`` for time-aligned central differences). ``valid`` is False until
+    the estimator has warmed up (enough samples) and for faulted segments; ``fault`` marks
+    segments whose input or output was unusable this cycle (``fault_code`` says why, bit flags
+    ``FAULT_INPUT | FAULT_TIMING | FAULT_OUTPUT``).
+    """
+
+    t: float
+    t_estimate: float
+    force: torch.Tensor
+    valid: torch.Tensor
+    fault: torch.Tensor
+    fault_code: torch.Tensor
+
+    @property
+    def any_fault(self) -> bool:
+        return bool(self.fault.any())
+
+
+class Estimator(ABC):
+    """Base class of the contact estimators; see the module docstring for the contract."""
+
+    #: registry name
+    name: ClassVar[str] = ""
+    #: pydantic model validating this estimator's settings
+    config_model: ClassVar[type[EstimatorConfig]] = EstimatorConfig
+
+    def __init__(self, params: SegmentParams,
+                 config: EstimatorConfig | Mapping[str, Any] | None = None,
+                 segment_names: Sequence[str] | None = None) -> None:
+        self.config = self.validate_config(config)
+        self.params = params
+        self.dt = float(self.config.dt_s)
+        self.n_segments = int(params.stiffness.shape[0])
+        self.n_coords = params.n_coords
+        if segment_names is not None and len(segment_names) != self.n_segments:
+            raise EstimatorConfigError(
+                f"{len(segment_names)} segment names for {self.n_segments} stacked segments")
+        self.segment_names = (list(segment_names) if segment_names is not None
+                              else [f"segment{i}" for i in range(self.n_segments)])
+        self.dtype = params.stiffness.dtype
+        self.device = params.stiffness.device
+        p, n = self.n_segments, self.n_coords
+        self._force = torch.zeros(p, n, dtype=self.dtype, device=self.device)
+        self._valid = torch.zeros(p, dtype=torch.bool, device=self.device)
+        self._fault = torch.zeros(p, dtype=torch.bool, device=self.device)
+        self._code = torch.zeros(p, dtype=torch.int32, device=self.device)
+        self._all = torch.ones(p, dtype=torch.bool, device=self.device)
+        self._t_prev: float | None = None
+        self._t_estimate = math.nan
+        self._build()
+        self.reset()
+
+    # --- construction ---------------------------------------------------------------------
+    @classmethod
+    def validate_config(cls, config: EstimatorConfig | Mapping[str, Any] | None
+                        ) -> Any:
+        """Return ``config`` as this estimator's config model (raises EstimatorConfigError)."""
+        if config is None:
+            return cls.config_model()
+        if isinstance(config, cls.config_model):
+            return config
+        if isinstance(config, EstimatorConfig):
+            config = config.model_dump()
+        try:
+            return cls.config_model.model_validate(dict(config))
+        except Exception as exc:  # pydantic.ValidationError, with every field named
+            raise EstimatorConfigError(f"{cls.__name__} config: {exc}") from exc
+
+    @classmethod
+    def for_robot(cls, robot: Any, segments: Sequence[str] | None = None,
+                  config: EstimatorConfig | Mapping[str, Any] | None = None) -> Estimator:
+        """Build one instance over several segments of a :class:`crguard.segments.Robot`."""
+        names = list(robot.segments) if segments is None else list(segments)
+        return cls(robot.stacked_params(names), config, segment_names=names)
+
+    def _build(self) -> None:  # noqa: B027 - optional hook
+        """Preallocate plugin buffers (called once by the constructor, before reset)."""
+
+    # --- the cycle ------------------------------------------------------------------------
+    def reset(self, segments: torch.Tensor | None = None) -> None:
+        """Restart all segments, or those where the bool mask ``segments`` (P,) is True."""
+        mask = self._all if segments is None else segments.to(torch.bool)
+        if segments is None:
+            self._t_prev = None
+        self._force[mask] = 0.0
+        self._valid[mask] = False
+        self._restart(mask)
+
+    def step(self, t: float, q: torch.Tensor, tau: torch.Tensor,
+             qd: torch.Tensor | None = None) -> EstimatorResult:
+        """Process one sample: time ``t`` s, ``q`` (P, n) 1/m, ``tau`` (P, 2) N·m.
+
+        ``qd`` (P, n), 1/(m·s), is an externally estimated velocity (used by estimators
+        configured with ``velocity.source = given``; others ignore it).
+        """
+        q = self._as_input(q, self.n_coords, "q")
+        tau = self._as_input(tau, 2, "tau")
+        qd_t = None if qd is None else self._as_input(qd, self.n_coords, "qd")
+        self._code.zero_()
+        if self._t_prev is not None and not math.isfinite(t):
+            self._code.fill_(FAULT_TIMING)
+        elif self._t_prev is not None:
+            gap = t - self._t_prev
+            if abs(gap - self.dt) > self.config.timing_tolerance * self.dt:
+                self._code.fill_(FAULT_TIMING)
+        if self._code.any():
+            self.reset()
+        bad = ~(torch.isfinite(q).all(-1) & torch.isfinite(tau).all(-1))
+        if qd_t is not None:
+            bad |= ~torch.isfinite(qd_t).all(-1)
+        if bad.any():
+            self._code[bad] |= FAULT_INPUT
+            self.reset(bad)
+            good = ~bad
+            # keep the batched model call finite: faulted rows see a neutral state
+            q = torch.where(good.unsqueeze(-1), q, torch.zeros_like(q))
+            tau = torch.where(good.unsqueeze(-1), tau, torch.zeros_like(tau))
+            if qd_t is not None:
+                qd_t = torch.where(good.unsqueeze(-1), qd_t, torch.zeros_like(qd_t))
+        ok = self._code == 0
+        with torch.no_grad():
+            self._t_estimate = self._update(float(t), q, tau, qd_t, ok)
+        out_bad = ~torch.isfinite(self._force).all(-1)
+        if out_bad.any():
+            self._code[out_bad] |= FAULT_OUTPUT
+            self.reset(out_bad)
+        torch.ne(self._code, 0, out=self._fault)
+        self._valid &= ~self._fault
+        self._t_prev = float(t) if math.isfinite(t) else None
+        return EstimatorResult(float(t), self._t_estimate, self._force, self._valid,
+                               self._fault, self._code)
+
+    def _as_input(self, x: torch.Tensor, width: int, what: str) -> torch.Tensor:
+        x = torch.as_tensor(x, dtype=self.dtype, device=self.device)
+        if x.dim() == 1 and self.n_segments == 1:
+            x = x.unsqueeze(0)
+        if x.shape != (self.n_segments, width):
+            raise EstimatorConfigError(
+                f"{type(self).__name__}.step: {what} has shape {tuple(x.shape)}, expected "
+                f"({self.n_segments}, {width}) — one row per stacked segment "
+                f"({', '.join(self.segment_names)})"
+            )
+        return x
+
+    # --- plugin hooks ---------------------------------------------------------------------
+    @abstractmethod
+    def _restart(self, mask: torch.Tensor) -> None:
+        """Forget the history of the segments in the bool mask (P,)."""
+
+    @abstractmethod
+    def _update(self, t: float, q: torch.Tensor, tau: torch.Tensor, qd: torch.Tensor | None,
+                ok: torch.Tensor) -> float:
+        """Advance one sample, write ``self._force`` and ``self._valid``; return the estimate
+        time. Rows where ``ok`` is False were just restarted and hold neutral inputs."""

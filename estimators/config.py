@@ -1,0 +1,203 @@
+"""Pydantic configuration models of the estimators; they refuse unsafe values at load.
+
+Units are in the field names: ``_s`` seconds, ``_per_s`` 1/s, ``_n`` newtons, ``_m`` metres,
+``_counts`` motor-encoder counts, ``_samples`` sample counts. Every model is frozen and forbids
+unknown keys, so a misspelt option fails loudly instead of silently keeping a default.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class EstimatorConfig(_Strict):
+    """Settings every estimator has: its sample period and the timing tolerance."""
+
+    #: sample period, s (1 kHz default, the service's target rate)
+    dt_s: PositiveFloat = 1.0e-3
+    #: a sample whose spacing differs from ``dt_s`` by more than this fraction is a timing
+    #: fault: the estimator flags it and restarts (its discrete filters assume ``dt_s``)
+    timing_tolerance: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.25
+    #: include tendon friction ``Q_f`` and damping ``D q̇`` in the model terms (MODEL.md §§6–8)
+    include_friction: bool = True
+    include_damping: bool = True
+
+
+class WindowConfig(_Strict):
+    """GMO integration window (MODEL.md §8): none, reset every ``n_w`` or sliding over ``n_w``."""
+
+    kind: Literal["none", "reset", "sliding"] = "none"
+    #: window length in cycles (ROBOT.md starting point: 500 at 1 kHz)
+    n_w: Annotated[int, Field(ge=2)] = 500
+
+
+class SensorNoiseConfig(_Strict):
+    """Measurement noise at the sensors (not on ``q``) for the state estimator."""
+
+    #: string-encoder noise, standard deviation in m (AM4096-based: mean error 0.1 mm, paper)
+    string_std_m: PositiveFloat = 1.0e-4
+    #: motor-encoder quantization in counts (1 count → uniform, std 1/√12 counts)
+    motor_counts: PositiveFloat = 1.0
+    #: counts per motor revolution and gear ratio motor → capstan (ROBOT.md: 4096, 62·2)
+    counts_per_motor_rev: PositiveFloat = 4096.0
+    motor_to_capstan_ratio: PositiveFloat = 124.0
+    #: optional extra noise injected on the modal coefficients themselves, std in 1/m (for
+    #: synthetic studies that add noise to ``q``; mapped through the sensing matrix)
+    modal_std_per_m: NonNegFloat = 0.0
+
+
+class StateEstimatorConfig(EstimatorConfig):
+    """Model-based state estimator: extended Kalman filter on ``[q; p; d]`` (MODEL.md §8).
+
+    ``p = M q̇`` is the generalized momentum and ``d`` the unknown generalized force (contact,
+    model error), a random walk; the process model is ``ṗ = β(q, q̇, τ) + d``, ``q̇ = M⁻¹ p``.
+    """
+
+    noise: SensorNoiseConfig = SensorNoiseConfig()
+    #: random-walk intensity of the unknown generalized force d, N·m²/√s
+    force_walk: PositiveFloat = 1.0
+    #: white generalized-force noise on ṗ (unmodelled dynamics), N·m²·√s
+    force_noise: PositiveFloat = 1.0e-3
+    #: cycles after a (re)start before the estimate is reported ready (filter convergence)
+    settle_cycles: Annotated[int, Field(ge=0)] = 40
+    #: initial standard deviations: q (1/m), p (N·m²·s), d (N·m²)
+    initial_std: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (1e-2, 1e-2, 1.0)
+
+
+class VelocityConfig(_Strict):
+    """Where the GMO's ``q̇`` comes from.
+
+    ``given``: the caller passes ``qd`` (e.g. from :class:`~crguard.estimators.state_estimation.
+    KalmanStateEstimator`); ``backward``: backward difference of the sensed ``q`` (plain, the
+    comparison baseline); ``kalman``: an internal model-based state estimator fed with the
+    sensed ``q`` (its noise then specified by ``state_estimator``).
+    """
+
+    source: Literal["given", "backward", "kalman"] = "backward"
+    #: settings of the internal state estimator for ``source = kalman``
+    kalman: StateEstimatorConfig | None = None
+
+
+class GmoConfig(EstimatorConfig):
+    """Generalized momentum observer (MODEL.md §8)."""
+
+    #: diagonal observer gain K_o, 1/s: one value for every coordinate or one per coordinate
+    gain_per_s: PositiveFloat | tuple[PositiveFloat, ...] = 20.0
+    window: WindowConfig = WindowConfig()
+    velocity: VelocityConfig = VelocityConfig()
+
+    @model_validator(mode="after")
+    def _gain_against_period(self) -> GmoConfig:
+        gains = self.gain_per_s if isinstance(self.gain_per_s, tuple) else (self.gain_per_s,)
+        worst = max(gains)
+        if worst * self.dt_s >= 1.0:
+            raise ValueError(
+                f"GMO gain {worst} 1/s with dt_s = {self.dt_s} s gives K_o·dt = "
+                f"{worst * self.dt_s:.3g} ≥ 1: the discrete observer would overshoot or diverge "
+                f"(MODEL.md §8). Lower gain_per_s below {1.0 / self.dt_s:.4g} or sample faster"
+            )
+        if self.window.kind != "none" and self.window.n_w * self.dt_s * worst < 1.0:
+            raise ValueError(
+                f"window n_w = {self.window.n_w} cycles is shorter than the observer time "
+                f"constant 1/K_o = {1.0 / worst:.3g} s: the residual could never converge. "
+                "Use n_w·dt_s·K_o ≥ 1 (better ≥ 5)"
+            )
+        return self
+
+
+class FilterConfig(_Strict):
+    """Causal Gaussian FIR over the last ``length_samples`` samples (MODEL.md §9).
+
+    Weight of lag ``j`` (0 = newest) is ``exp(−½((j − centre)/width)²)``, normalized. The
+    default centres the Gaussian in the window (100 samples of delay at length 200), which was
+    ~70× quieter than a half-Gaussian peaked at lag 0 in the same test (MODEL.md §9).
+    """
+
+    enabled: bool = True
+    length_samples: Annotated[int, Field(ge=1, le=100_000)] = 200
+    #: standard deviation in samples; default length/6
+    width_samples: PositiveFloat | None = None
+    #: lag of the peak in samples (0 = newest); default (length − 1)/2, the centred Gaussian
+    centre_samples: NonNegFloat | None = None
+
+    @model_validator(mode="after")
+    def _centre_inside(self) -> FilterConfig:
+        if self.centre_samples is not None and self.centre_samples > self.length_samples - 1:
+            raise ValueError(
+                f"filter centre {self.centre_samples} lies outside the kernel of "
+                f"{self.length_samples} samples; use 0 … {self.length_samples - 1}"
+            )
+        return self
+
+    @property
+    def width(self) -> float:
+        return self.width_samples if self.width_samples is not None else self.length_samples / 6.0
+
+    @property
+    def centre(self) -> float:
+        return (self.centre_samples if self.centre_samples is not None
+                else (self.length_samples - 1) / 2.0)
+
+
+class JfdConfig(EstimatorConfig):
+    """Joint force/torque deviation (MODEL.md §9)."""
+
+    #: ``central``: q̇, q̈ by central differences, output time-aligned to sample k−1 (one sample
+    #: of delay, exact to O(dt²)); ``backward``: newest sample, O(dt) error
+    differences: Literal["central", "backward"] = "central"
+    filter: FilterConfig = FilterConfig()
+
+
+class ThresholdConfig(_Strict):
+    """Dynamic per-coordinate thresholds and detection logic (MODEL.md §11)."""
+
+    #: characterized constant state error as a fraction of |x| for [q, q̇, q̈]
+    state_error_fraction: tuple[NonNegFloat, NonNegFloat, NonNegFloat] = (0.05, 0.05, 0.05)
+    #: absolute state-error floor for [q, q̇, q̈] (sensor noise), 1/m, 1/(m·s), 1/(m·s²)
+    state_error_floor: tuple[NonNegFloat, NonNegFloat, NonNegFloat] = (1e-3, 1e-2, 1.0)
+    #: residual noise floor per coordinate, N·m² (one value or one per coordinate)
+    residual_noise: NonNegFloat | tuple[NonNegFloat, ...] = 0.05
+    #: contact declared after this many consecutive cycles over threshold (ROBOT.md: 3)
+    consecutive: Annotated[int, Field(ge=1)] = 3
+    #: contact released after this many consecutive cycles under threshold; ≥ the GMO
+    #: re-convergence time when a reset window is used, so its dips do not end a contact
+    release: Annotated[int, Field(ge=1)] = 3
+
+
+class WrenchConfig(_Strict):
+    """Wrench QP of MODEL.md §10 and the localization over candidate disks."""
+
+    contact: Literal["point", "wrench", "normal"] = "point"
+    #: known contact normal in the local disk frame for ``contact = normal`` (unit vector)
+    normal: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (1.0, 0.0, 0.0)
+    #: bound on every force component, N (and on moments, N·m, for the full wrench)
+    force_bound_n: PositiveFloat = 200.0
+    moment_bound_nm: PositiveFloat = 50.0
+    #: Tikhonov weight ε of ½ε‖λ‖² (makes the QP strictly convex where J(s)ᵀS is weak)
+    regularization: NonNegFloat = 1e-9
+    #: residual weights W, one per generalized coordinate (default identity)
+    weights: tuple[PositiveFloat, ...] | None = None
+    #: disks (1-based) allowed as candidates; default all
+    candidate_disks: tuple[Annotated[int, Field(ge=1)], ...] | None = None
+    #: switch to another disk only when its fit residual is below the current one's by this
+    #: fraction (hysteresis)
+    hysteresis: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.1
+    eps_abs: PositiveFloat = 1e-12
+    max_iter: Annotated[int, Field(ge=1)] = 200
+
+    @model_validator(mode="after")
+    def _unit_normal(self) -> WrenchConfig:
+        nn = sum(v * v for v in self.normal) ** 0.5
+        if self.contact == "normal" and abs(nn - 1.0) > 1e-6:
+            raise ValueError(f"contact normal {self.normal} must be a unit vector (|n| = {nn})")
+        return self

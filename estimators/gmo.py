@@ -1,0 +1,118 @@
+"""Generalized momentum observer in modal space (MODEL.md §8, paper §6); forces in N·m².
+
+Per cycle ``k`` (period ``dt``), with ``p = M(q) q̇`` and
+``β = J_θᵀτ + Cᵀq̇ − G − Kq − Dq̇ − Q_f`` integrated by the trapezoidal rule:
+
+    ΔS_k = (p_k − p_{k−1}) − (½(β_k + β_{k−1}) + r_{k−1}) dt
+    none:     r_k = r_{k−1} + K_o ΔS_k          (ṙ = K_o(κ − r): first-order lag 1/K_o)
+    reset:    the same, with r set to 0 every n_w cycles (dips, re-converges with 1/K_o)
+    sliding:  r_k = K_o Σ_{j=k−n_w+1}^{k} ΔS_j  (DC gain K_o T_w/(1 + K_o T_w), T_w = n_w dt)
+
+The residual starts at zero on the first sample after a (re)start, i.e. assumes no contact
+then. One batched ``cycle_terms`` call per cycle evaluates all P segments.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from crguard.segments import SegmentParams
+
+from .base import Estimator
+from .config import GmoConfig
+from .model_terms import observer_terms
+from .velocity import BackwardDifference, GivenVelocity, VelocitySource
+
+
+class MomentumObserver(Estimator):
+    """Discrete GMO with diagonal gain, configurable window and velocity source."""
+
+    name = "gmo"
+    config_model = GmoConfig
+    config: GmoConfig
+
+    def __init__(self, params: SegmentParams, config: GmoConfig | Mapping[str, Any] | None = None,
+                 segment_names: Sequence[str] | None = None,
+                 velocity: VelocitySource | None = None) -> None:
+        self._velocity_override = velocity
+        super().__init__(params, config, segment_names)
+
+    def _build(self) -> None:
+        p, n = self.n_segments, self.n_coords
+        cfg = self.config
+        gains = cfg.gain_per_s if isinstance(cfg.gain_per_s, tuple) else (cfg.gain_per_s,) * n
+        if len(gains) != n:
+            from .base import EstimatorConfigError
+
+            raise EstimatorConfigError(
+                f"gain_per_s has {len(gains)} values for {n} generalized coordinates")
+        self.gain = torch.tensor(gains, dtype=self.dtype, device=self.device)
+        z = torch.zeros(p, n, dtype=self.dtype, device=self.device)
+        self._r = self._force  # the residual is the estimate
+        self._p_prev = z.clone()
+        self._beta_prev = z.clone()
+        self._ds = z.clone()
+        self._count = torch.zeros(p, dtype=torch.long, device=self.device)
+        kind = cfg.window.kind
+        self._n_w = cfg.window.n_w
+        self._ring = (torch.zeros(self._n_w, p, n, dtype=self.dtype, device=self.device)
+                      if kind == "sliding" else None)
+        self._pos = 0
+        self.velocity = self._velocity_override or self._make_velocity()
+
+    def _make_velocity(self) -> VelocitySource:
+        src = self.config.velocity.source
+        if src == "given":
+            return GivenVelocity(self.n_segments, self.device)
+        if src == "backward":
+            return BackwardDifference(self.n_segments, self.n_coords, self.dt, self.dtype,
+                                      self.device)
+        from .state_estimation import KalmanStateEstimator
+
+        kcfg = self.config.velocity.kalman
+        kdict = {} if kcfg is None else kcfg.model_dump()
+        kdict["dt_s"] = self.dt
+        return KalmanStateEstimator(self.params, kdict).as_velocity_source()
+
+    def _restart(self, mask: torch.Tensor) -> None:
+        self._count[mask] = 0
+        self._r[mask] = 0.0
+        if self._ring is not None:
+            self._ring[:, mask] = 0.0
+        self.velocity.restart(mask)
+
+    def _update(self, t: float, q: torch.Tensor, tau: torch.Tensor, qd: torch.Tensor | None,
+                ok: torch.Tensor) -> float:
+        cfg = self.config
+        q_used, qd_used, ready = self.velocity.estimate(q, tau, qd)
+        ready = ready & ok
+        terms = observer_terms(self.params, q_used, qd_used, tau, cfg.include_friction,
+                               cfg.include_damping)
+        self.velocity.observe_terms(terms.mass, terms.beta)
+        started = (self._count > 0) & ready
+        # ΔS_k = (p_k − p_{k−1}) − (½(β_k + β_{k−1}) + r_{k−1}) dt
+        torch.sub(terms.momentum, self._p_prev, out=self._ds)
+        self._ds.sub_(self.dt * (0.5 * (terms.beta + self._beta_prev) + self._r))
+        self._ds.masked_fill_(~started.unsqueeze(-1), 0.0)
+        kind = cfg.window.kind
+        if self._ring is not None:
+            self._ring[self._pos].copy_(self._ds)
+            self._pos = (self._pos + 1) % self._n_w
+            torch.sum(self._ring, dim=0, out=self._r)
+            self._r.mul_(self.gain)
+        else:
+            self._r.addcmul_(self.gain.expand_as(self._ds), self._ds)
+            if kind == "reset":
+                hit = started & (self._count % self._n_w == 0)
+                self._r.masked_fill_(hit.unsqueeze(-1), 0.0)
+        self._r.masked_fill_(~started.unsqueeze(-1), 0.0)
+        self._p_prev.copy_(terms.momentum)
+        self._beta_prev.copy_(terms.beta)
+        self._count.add_(ready.long())
+        self._count.masked_fill_(~ready, 0)
+        if not bool(ok.all()):
+            self.velocity.restart(~ok)
+        self._valid.copy_(started)
+        return t
