@@ -1,0 +1,117 @@
+"""Momentum observer physics on the simulated reference distal segment (MODEL.md §8)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from crguard.estimators.base import EstimatorConfigError
+from crguard.estimators.config import GmoConfig
+from crguard.estimators.gmo import MomentumObserver
+from crguard.estimators.scenarios import ContactRun, uniform_noise
+
+DT = 1e-3
+
+
+def run_gmo(est: MomentumObserver, run: ContactRun, q: torch.Tensor | None = None,
+            given_qd: bool = True) -> torch.Tensor:
+    """Residuals (T, P, n) over the run; P copies of the run's single batch row."""
+    p = est.n_segments
+    q = run.q.expand(-1, p, -1) if q is None else q
+    out = torch.empty(len(run.t), p, run.q.shape[-1], dtype=torch.float64)
+    for k, t in enumerate(run.t):
+        qd = run.qd[k].expand(p, -1) if given_qd else None
+        out[k] = est.step(float(t), q[k], run.tau[k].expand(p, -1), qd=qd).force
+    return out
+
+
+def at(run: ContactRun, t: float) -> int:
+    return int(round((t - run.t[0]) / DT))
+
+
+@pytest.fixture(scope="module")
+def exact_none(distal, issue_run):  # type: ignore[no-untyped-def]
+    est = MomentumObserver(distal.params, {"gain_per_s": 20.0, "velocity": {"source": "given"}})
+    return run_gmo(est, issue_run)[:, 0]
+
+
+def test_first_order_step_response(exact_none, issue_run) -> None:  # type: ignore[no-untyped-def]
+    """63 % of the true κ at 1/K_o (±5 %), within 1 % after 5/K_o, ~0 before contact."""
+    kappa = issue_run.kappa[:, 0]
+    k1 = at(issue_run, 0.5 + 1 / 20.0)
+    ratio = exact_none[k1] / kappa[k1]
+    target = 1 - math.exp(-1)
+    assert torch.all((ratio - target).abs() < 0.05 * target), ratio
+    k5 = at(issue_run, 0.5 + 5 / 20.0)
+    assert (exact_none[k5] - kappa[k5]).norm() / kappa[k5].norm() < 0.01
+    before = exact_none[: at(issue_run, 0.499)]
+    assert before.norm(dim=-1).max() < 0.01 * kappa[k5].norm()
+
+
+def test_reset_window_dips_and_reconverges(distal, issue_run) -> None:  # type: ignore[no-untyped-def]
+    """reset(n_w): r drops to 0 every n_w cycles and re-converges as 1 − (1 − K_o dt)^m."""
+    k_o, n_w = 20.0, 100
+    est = MomentumObserver(distal.params, {"gain_per_s": k_o, "window": {"kind": "reset",
+                           "n_w": n_w}, "velocity": {"source": "given"}})
+    r = run_gmo(est, issue_run)[:, 0]
+    kappa = issue_run.kappa[:, 0]
+    # the observer starts at sample 0 (count 1), so resets hit at samples n_w, 2 n_w, …
+    for reset_k in (100, 200):
+        assert r[reset_k].norm() < 1e-9
+        m = 60
+        expected = 1 - (1 - k_o * DT) ** m
+        got = (r[reset_k + m] @ kappa[reset_k + m]) / kappa[reset_k + m].norm() ** 2
+        assert abs(got - expected) < 0.03 * expected, (got, expected)
+
+
+def test_sliding_window_dc_gain(distal, issue_run) -> None:  # type: ignore[no-untyped-def]
+    """sliding(n_w): a constant contact is seen with gain K_o T_w / (1 + K_o T_w)."""
+    k_o, n_w = 50.0, 50
+    est = MomentumObserver(distal.params, {"gain_per_s": k_o, "window": {"kind": "sliding",
+                           "n_w": n_w}, "velocity": {"source": "given"}})
+    r = run_gmo(est, issue_run)[:, 0]
+    kappa = issue_run.kappa[:, 0]
+    t_w = n_w * DT
+    gain = k_o * t_w / (1 + k_o * t_w)
+    tail = slice(at(issue_run, 0.70), at(issue_run, 0.76))
+    got = (r[tail] * kappa[tail]).sum(-1) / (kappa[tail] ** 2).sum(-1)
+    assert abs(float(got.mean()) - gain) < 0.02 * gain, (float(got.mean()), gain)
+
+
+def test_noise_needs_model_based_velocity(robot, issue_run) -> None:  # type: ignore[no-untyped-def]
+    """Issue 3: 1 kHz, 0.001 (1/m) p-p uniform noise on q, force 0.25 s after onset.
+
+    The GMO on the Kalman state estimator is within 10 %; on a plain backward difference it is
+    far off (the figure is printed for the docs)."""
+    seeds = 2
+    gen = torch.Generator().manual_seed(1234)
+    shape = (len(issue_run.t), seeds, 6)
+    q_noisy = issue_run.q.expand(shape) + uniform_noise(shape, 1e-3, gen)
+    k = at(issue_run, 0.75)
+    kappa = issue_run.kappa[k, 0]
+    errors = {}
+    for source in ("kalman", "backward"):
+        cfg = {"gain_per_s": 20.0, "velocity": {"source": source, "kalman": {
+            "noise": {"modal_std_per_m": 1e-3 / math.sqrt(12.0)}}}}
+        n_rows = seeds if source == "kalman" else 1
+        est = MomentumObserver(robot.stacked_params(["distal"] * n_rows), cfg)
+        r = run_gmo(est, issue_run, q=q_noisy[:, :n_rows], given_qd=False)
+        errors[source] = ((r[k] - kappa).norm(dim=-1) / kappa.norm()).tolist()
+    print(f"GMO force error 0.25 s after onset, per seed: {errors}")
+    assert max(errors["kalman"]) < 0.10
+    assert min(errors["backward"]) > 3 * max(errors["kalman"])
+
+
+def test_gain_validated_against_period() -> None:
+    with pytest.raises(ValueError, match="K_o·dt"):
+        GmoConfig(gain_per_s=1000.0, dt_s=1e-3)
+    with pytest.raises(ValueError, match="shorter than the observer time constant"):
+        GmoConfig(gain_per_s=20.0, window={"kind": "reset", "n_w": 10})
+    with pytest.raises(EstimatorConfigError, match="3 values for 6"):
+        from crguard.segments import load_robot
+
+        from .conftest import ROBOT_FILE
+
+        MomentumObserver(load_robot(ROBOT_FILE).segments["distal"].params,
+                         {"gain_per_s": (10.0, 10.0, 10.0)})
