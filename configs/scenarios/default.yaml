@@ -1,0 +1,47 @@
+# Default scenario of the simulated robot (drivers/simrobot.py; schema: drivers/sim_scenario.py).
+#
+# The paper's multi-segment experiment (ROBOT.md): both segments horizontal under gravity (the
+# reference robot's default mounting), capstans holding 0°, and a contact on the distal 4th
+# spacer disk from t = 1 s on, [20, −15] N in the local disk frame, constant afterwards.
+# Units: SI, angles in degrees where a key says `_deg`; times are simulation (physics) time.
+scenario:
+  name: default
+  description: distal 4th-disk contact at 1 s, [20, -15] N, robot horizontal and holding
+  duration_s: 3.0
+  seed: 1
+  physics:
+    dt_s: 0.001                    # 1 kHz; semi-implicit Euler is stable (fastest mode ~49 Hz)
+    integrator: semi_implicit_euler
+    with_friction: true
+    gravity: true
+    start: equilibrium             # at rest, sagging under gravity
+    max_realtime_factor: 1.0
+  sensors:
+    rate_hz: 1000.0
+    noise:
+      string_encoder_m: 1.0e-4     # ROBOT.md: mean string-encoder error 0.1 mm (paper)
+      motor_encoder_counts: 0.0
+      motor_current_a: 0.002
+  controller:
+    kp_nm_per_rad: 20.0
+    kd_nm_s_per_rad: 1.0
+    compliance_max_displacement_m: 0.05
+  capstans:
+    proximal:
+      - {angle_deg: {kind: constant, value: 0.0}}
+      - {angle_deg: {kind: constant, value: 0.0}}
+    distal:
+      - {angle_deg: {kind: constant, value: 0.0}}
+      - {angle_deg: {kind: constant, value: 0.0}}
+  contacts:
+    - {segment: distal, disk: 4, force_n: [20.0, -15.0], kind: step, start_s: 1.0}
+  skin:
+    enabled: true
+    rate_hz: 500.0                 # all disks every 2nd sensor cycle
+    contact_threshold_n: 0.5
+    force_noise_n: 0.1
+    proximity_noise_m: 0.001
+    latency_s: 0.0
+    approach_s: 0.5
+    approach_distance_m: 0.3
+  heartbeat_timeout_s: null        # watchdog off in the simulation

@@ -1,0 +1,245 @@
+"""Plant steppers of the simulated robot: one fixed time step of the segment dynamics.
+
+A *plant stepper* is any callable ``(q, qd, tau, contacts, dt) -> (q, qd)``:
+
+- ``q``, ``qd``: (B, n) modal coefficients (1/m) and their rates (1/(m·s)), one row per
+  segment, float64 torch tensors;
+- ``tau``: (B, 2) capstan torques, N·m, held constant over the step;
+- ``contacts``: :class:`crguard.segments.Contacts` (arc lengths (B, C) m, local-frame wrenches
+  (B, C, 6) ``[f; m]`` N / N·m) held over the step, or None;
+- ``dt``: step, s.
+
+:class:`ModelPlant` integrates the full nonlinear model (MODEL.md §7) with semi-implicit
+Euler (``q̇ ← q̇ + dt q̈(q, q̇); q ← q + dt q̇``, symplectic, one model evaluation per step) or
+classical RK4 (four). Its model evaluation is injectable (``forward=``, any callable with the
+signature of ``crguard.segments.dynamics.forward_dynamics``), so a faster evaluator drops in
+without touching the simulated robot. All segments go through one batched call.
+
+:class:`LinearizedPlant` is the same model linearized about a rest state (constant mass
+matrix, gravity linearized, contact Jacobians frozen, friction left out): a small-deflection
+approximation that steps in microseconds, for runs that must keep real time on a small machine
+(wire, timing and command tests). It says so in its name; use :class:`ModelPlant` for physics.
+
+:func:`static_equilibrium` finds the rest state where actuation, contacts, gravity and
+stiffness balance (Newton on the generalized-force residual, finite-difference Jacobian).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal, Protocol
+
+import numpy as np
+import torch
+from crguard.segments import Contacts, SegmentParams
+from crguard.segments import dynamics as dyn
+from crguard.segments.kinematics import points_kinematics
+
+
+class PlantStepper(Protocol):
+    """One fixed step of the batched segment dynamics (see the module docstring)."""
+
+    def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                 contacts: Contacts | None, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+        ...
+
+
+ForwardDynamics = Callable[..., torch.Tensor]
+"""``(params, q, qd, tau, contacts, gravity_base, with_friction) -> q̈`` (B, n)."""
+
+
+class EquilibriumError(RuntimeError):
+    """The static equilibrium search did not converge (the message says how far it got)."""
+
+
+class ModelPlant:
+    """Full nonlinear segment dynamics, all segments in one batched model evaluation."""
+
+    def __init__(
+        self,
+        params: SegmentParams,
+        integrator: Literal["semi_implicit_euler", "rk4"] = "semi_implicit_euler",
+        with_friction: bool = True,
+        gravity_base: torch.Tensor | None = None,
+        forward: ForwardDynamics | None = None,
+    ) -> None:
+        if integrator not in ("semi_implicit_euler", "rk4"):
+            raise ValueError(f"integrator must be semi_implicit_euler or rk4, got {integrator!r}")
+        self.params = params
+        self.integrator = integrator
+        self.with_friction = with_friction
+        self.gravity_base = gravity_base
+        self.forward: ForwardDynamics = forward if forward is not None else dyn.forward_dynamics
+
+    def acceleration(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                     contacts: Contacts | None) -> torch.Tensor:
+        """q̈ (B, n) of the model at one state."""
+        return self.forward(self.params, q, qd, tau, contacts, self.gravity_base,
+                            self.with_friction)
+
+    def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                 contacts: Contacts | None, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            if self.integrator == "semi_implicit_euler":
+                qd_new = qd + dt * self.acceleration(q, qd, tau, contacts)
+                return q + dt * qd_new, qd_new
+            f = self.acceleration
+            a1 = f(q, qd, tau, contacts)
+            v2 = qd + 0.5 * dt * a1
+            a2 = f(q + 0.5 * dt * qd, v2, tau, contacts)
+            v3 = qd + 0.5 * dt * a2
+            a3 = f(q + 0.5 * dt * v2, v3, tau, contacts)
+            v4 = qd + dt * a3
+            a4 = f(q + dt * v3, v4, tau, contacts)
+            q_new = q + dt / 6.0 * (qd + 2.0 * v2 + 2.0 * v3 + v4)
+            qd_new = qd + dt / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            return q_new, qd_new
+
+
+def _gravity(p: SegmentParams, q: torch.Tensor, gravity_base: torch.Tensor | None
+             ) -> torch.Tensor:
+    return dyn.gravity_from_kinematics(p, dyn.kinematics(p, q), gravity_base)
+
+
+def _replicate(p: SegmentParams, times: int) -> SegmentParams:
+    """Each parameter row repeated ``times`` times (row-major), for finite differences."""
+    index = torch.arange(p.stiffness.shape[0], device=p.stiffness.device)
+    return p.select(index.repeat_interleave(times))
+
+
+class LinearizedPlant:
+    """The model linearized about a rest state ``q_lin`` (small-deflection approximation).
+
+    ``M(q_lin) q̈ + D q̇ + K q + G(q_lin) + ∂G/∂q (q − q_lin) = J_θᵀ τ + Σ J_c(q_lin)ᵀ w_c``;
+    tendon friction and Coriolis terms are left out. Contacts must sit at one of the disks
+    (``disk_s_m``, (B, D) arc lengths): their Jacobians are built once.
+    """
+
+    def __init__(self, params: SegmentParams, q_lin: torch.Tensor, disk_s_m: torch.Tensor,
+                 gravity_base: torch.Tensor | None = None, fd_step: float = 1e-6) -> None:
+        with torch.no_grad():
+            b, n = q_lin.shape
+            self.q_lin = q_lin.clone()
+            self.disk_s_m = disk_s_m.clone()
+            mass = dyn.mass_matrix(params, q_lin)
+            self.mass_inv = torch.linalg.inv(mass)
+            self.stiffness = params.stiffness.expand(b, n, n).clone()
+            self.damping = params.damping.expand(b).clone()
+            self.capstan_jac_t = params.capstan_jac.expand(b, 2, n).transpose(-1, -2).clone()
+            self.gravity0 = _gravity(params, q_lin, gravity_base)
+            # ∂G/∂q by central differences, all segments and coordinates in one call
+            rep = _replicate(params, 2 * n)
+            eye = torch.eye(n, dtype=q_lin.dtype, device=q_lin.device)
+            offsets = torch.cat([eye, -eye], 0) * fd_step  # (2n, n)
+            qs = (q_lin.unsqueeze(1) + offsets.unsqueeze(0)).reshape(b * 2 * n, n)
+            g_rep = (rep.gravity_base if gravity_base is None
+                     else gravity_base.repeat_interleave(2 * n, 0))
+            g = _gravity(rep, qs, g_rep).reshape(b, 2 * n, n)
+            self.gravity_jac = ((g[:, :n] - g[:, n:]) / (2 * fd_step)).transpose(1, 2)
+            kin = dyn.kinematics(params, q_lin)
+            _, _, jac = points_kinematics(kin, params.nodes, params.psi_mid, params.gauss,
+                                          disk_s_m)
+            self.contact_jac_t = jac.transpose(-1, -2)  # (B, D, n, 6)
+
+    def _contact_force(self, contacts: Contacts | None) -> torch.Tensor | None:
+        if contacts is None:
+            return None
+        # match each contact to its disk: (B, C, D) distance → index
+        dist = (contacts.s.unsqueeze(-1) - self.disk_s_m.unsqueeze(1)).abs()
+        best, idx = dist.min(-1)
+        if bool((best > 1e-9).any()):
+            raise ValueError("LinearizedPlant: contacts must sit exactly at a disk arc length")
+        b, c = idx.shape
+        n = self.stiffness.shape[-1]
+        jt = torch.gather(self.contact_jac_t, 1, idx.view(b, c, 1, 1).expand(b, c, n, 6))
+        return (jt @ contacts.wrench.unsqueeze(-1)).squeeze(-1).sum(1)
+
+    def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                 contacts: Contacts | None, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            rhs = (self.capstan_jac_t @ tau.unsqueeze(-1)).squeeze(-1)
+            rhs = rhs - (self.stiffness @ q.unsqueeze(-1)).squeeze(-1) - self.gravity0
+            rhs = rhs - (self.gravity_jac @ (q - self.q_lin).unsqueeze(-1)).squeeze(-1)
+            rhs = rhs - self.damping.unsqueeze(-1) * qd
+            kappa = self._contact_force(contacts)
+            if kappa is not None:
+                rhs = rhs + kappa
+            qdd = (self.mass_inv @ rhs.unsqueeze(-1)).squeeze(-1)
+            qd_new = qd + dt * qdd
+            return q + dt * qd_new, qd_new
+
+
+TorqueAtRest = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""``(θ (R, 2) rad, segment row (R,) int) → τ (R, 2) N·m``: the controller at rest."""
+
+
+def static_equilibrium(
+    params: SegmentParams,
+    torque_at_rest: TorqueAtRest,
+    contacts: Contacts | None = None,
+    gravity_base: torch.Tensor | None = None,
+    q_init: torch.Tensor | None = None,
+    tolerance: float = 1e-9,
+    max_iterations: int = 30,
+    fd_step: float = 1e-6,
+) -> torch.Tensor:
+    """Rest state (B, n) where ``J_θᵀ τ(J_θ q) + Σ J_cᵀ w − G(q) − K q = 0``.
+
+    Newton's method on the generalized-force residual (N·m²), with a central-difference
+    Jacobian evaluated for all segments and coordinates in one batched model call, and a
+    backtracking step so a saturating controller cannot make it diverge.
+    """
+    b = params.stiffness.shape[0]
+    n = params.n_coords
+    dtype, device = params.stiffness.dtype, params.stiffness.device
+    jt = params.capstan_jac.expand(b, 2, n)
+    rep = _replicate(params, 2 * n + 1)
+    g_rep = None if gravity_base is None else gravity_base.repeat_interleave(2 * n + 1, 0)
+    c_rep = None
+    if contacts is not None:
+        c_rep = Contacts(contacts.s.repeat_interleave(2 * n + 1, 0),
+                         contacts.wrench.repeat_interleave(2 * n + 1, 0))
+    eye = torch.eye(n, dtype=dtype, device=device)
+    offsets = torch.cat([torch.zeros(1, n, dtype=dtype, device=device), eye, -eye], 0) * fd_step
+
+    rows = np.arange(b)
+    rows_rep = np.repeat(rows, 2 * n + 1)
+
+    def residuals(q: torch.Tensor, p: SegmentParams, jtr: torch.Tensor,
+                  g: torch.Tensor | None, c: Contacts | None) -> torch.Tensor:
+        theta = (jtr @ q.unsqueeze(-1)).squeeze(-1)
+        seg_rows = rows if q.shape[0] == b else rows_rep
+        tau = torch.as_tensor(torque_at_rest(theta.cpu().numpy(), seg_rows), dtype=dtype,
+                              device=device)
+        kin = dyn.kinematics(p, q)
+        r = (jtr.transpose(-1, -2) @ tau.unsqueeze(-1)).squeeze(-1)
+        r = r - dyn.gravity_from_kinematics(p, kin, g) - dyn.stiffness_force(p, q)
+        if c is not None:
+            r = r + dyn.contact_generalized_force(p, q, c.s, c.wrench, kin)
+        return r
+
+    jt_rep = params.capstan_jac.expand(b, 2, n).repeat_interleave(2 * n + 1, 0)
+    q = (torch.zeros(b, n, dtype=dtype, device=device) if q_init is None
+         else q_init.clone().to(dtype))
+    with torch.no_grad():
+        norm = float("inf")
+        for _ in range(max_iterations):
+            qs = (q.unsqueeze(1) + offsets.unsqueeze(0)).reshape(b * (2 * n + 1), n)
+            r_all = residuals(qs, rep, jt_rep, g_rep, c_rep).reshape(b, 2 * n + 1, n)
+            r = r_all[:, 0]
+            norm = float(r.abs().max())
+            if norm < tolerance:
+                return q
+            jac = ((r_all[:, 1:n + 1] - r_all[:, n + 1:]) / (2 * fd_step)).transpose(1, 2)
+            step = torch.linalg.solve(jac, -r.unsqueeze(-1)).squeeze(-1)
+            alpha = 1.0
+            for _ in range(8):
+                trial = q + alpha * step
+                if float(residuals(trial, params, jt, gravity_base, contacts).abs().max()) < norm:
+                    break
+                alpha *= 0.5
+            q = q + alpha * step
+    raise EquilibriumError(
+        f"static equilibrium did not converge in {max_iterations} Newton steps (residual "
+        f"{norm:.3g} N·m²); the commanded start pose may need more than the torque limit"
+    )

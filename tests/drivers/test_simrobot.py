@@ -1,0 +1,438 @@
+"""The simulated robot: scenarios, its packets through the real drivers, commands, faults.
+
+The full nonlinear model steps slowly on a small CPU (tens of milliseconds per step), so the
+test that checks decoded shape against the truth uses it and compares with the state each
+packet was stamped with; command and stream tests use the linearized plant, which keeps real
+time, because they check timing and closed-loop behaviour rather than the model.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import select
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from crguard.drivers.can_bus import CanBusConfig
+from crguard.drivers.can_motor import CanMotorConfig, CanMotorDriver
+from crguard.drivers.can_skin import CanSkinConfig, CanSkinDriver
+from crguard.drivers.command_types import ComplianceMode, StopReason
+from crguard.drivers.commands import (
+    CanCommandConfig,
+    CanCommandOutput,
+    UdpCommandConfig,
+    UdpCommandOutput,
+)
+from crguard.drivers.protocol_can import MotorStatus
+from crguard.drivers.sim_plant import ModelPlant
+from crguard.drivers.sim_scenario import (
+    ChirpProfile,
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    parse_scenario,
+)
+from crguard.drivers.simrobot import SimRobot, SimWiring
+from crguard.drivers.testing import wait_for
+from crguard.drivers.udp_io import UdpTarget
+from crguard.drivers.udp_strings import UdpStringEncoderConfig, UdpStringEncoderDriver
+from crguard.segments import Robot, load_robot
+
+ROOT = Path(__file__).resolve().parents[2]
+ROBOT_FILE = ROOT / "configs" / "robots" / "reference.yaml"
+SCENARIOS = ROOT / "configs" / "scenarios"
+SWITCH_INTERVAL_S = 2e-4
+
+
+@pytest.fixture(scope="module")
+def robot() -> Robot:
+    return load_robot(ROBOT_FILE)
+
+
+def _scenario(base: str | None = None, **changes: Any) -> Scenario:
+    """A shipped scenario (or the defaults) with top-level sections replaced."""
+    data: dict[str, Any] = {}
+    if base is not None:
+        data = load_scenario(SCENARIOS / f"{base}.yaml").model_dump(mode="json")
+    data.update(changes)
+    return parse_scenario(data, "test")
+
+
+class Rig:
+    """A SimRobot on loopback UDP + a private virtual CAN bus, with the production drivers."""
+
+    def __init__(self, robot: Robot, scenario: Scenario, plant: str = "linearized") -> None:
+        self.robot = robot
+        self.bus = CanBusConfig(interface="virtual", channel=f"simrobot-{uuid.uuid4().hex}")
+        self.strings = {
+            name: UdpStringEncoderDriver(UdpStringEncoderConfig(bind_port=0))
+            for name in robot.segments
+        }
+        self.motor = CanMotorDriver(CanMotorConfig(bus=self.bus))
+        self.skin = CanSkinDriver(CanSkinConfig(bus=self.bus))
+        self.scenario = scenario
+        self.plant = plant
+        self.sim: SimRobot | None = None
+
+    def __enter__(self) -> Rig:
+        opened: list[Any] = []
+        try:
+            for d in [*self.strings.values(), self.motor, self.skin]:
+                d.open()
+                opened.append(d)
+            wiring = SimWiring.default_for(self.robot, None, self.bus, command_bind_port=0)
+            wiring = wiring.model_copy(update={"strings": {
+                n: UdpTarget(port=d.bound_address[1]) for n, d in self.strings.items()}})
+            self.sim = SimRobot(self.robot, self.scenario, wiring, plant=self.plant,
+                                gil_switch_interval_s=SWITCH_INTERVAL_S)
+            self.sim.start()
+        except BaseException:
+            for d in opened:
+                d.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.sim is not None:
+            self.sim.stop()
+        for d in [*self.strings.values(), self.motor, self.skin]:
+            d.close()
+
+    def poll(self) -> None:
+        for d in [*self.strings.values(), self.motor, self.skin]:
+            d.poll()
+
+    def poll_until(self, condition: Any, timeout_s: float) -> bool:
+        def check() -> bool:
+            self.poll()
+            return bool(condition())
+
+        return wait_for(check, timeout_s, interval_s=0.002)
+
+    @property
+    def robot_sim(self) -> SimRobot:
+        assert self.sim is not None
+        return self.sim
+
+
+# -- scenarios -------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["default", "chirp", "dropout", "skin_disagree"])
+def test_shipped_scenarios_validate_and_fit_the_reference_robot(robot: Robot, name: str) -> None:
+    scenario = load_scenario(SCENARIOS / f"{name}.yaml")
+    scenario.check_against(robot)
+    assert scenario.name == name
+
+
+@pytest.mark.parametrize(
+    ("data", "field"),
+    [
+        ({"physics": {"dt_sec": 0.001}}, "physics.dt_sec"),
+        ({"physics": {"dt_s": 0.5}}, "physics.dt_s"),
+        ({"contacts": [{"segment": "distal", "disk": 0, "force_n": [1, 2]}]}, "contacts.0.disk"),
+        ({"contacts": [{"segment": "distal", "disk": 4, "force_n": [1, 2], "kind": "constant",
+                        "start_s": 1.0}]}, "contacts.0"),
+        ({"capstans": {"distal": [{"angle_deg": {"kind": "constant", "value": 0},
+                                   "torque_nm": {"kind": "constant", "value": 0}},
+                                  {"angle_deg": {"kind": "constant"}}]}}, "capstans.distal.0"),
+        ({"capstans": {"distal": [{"angle_deg": {"kind": "square"}},
+                                  {"angle_deg": {"kind": "constant"}}]}}, "capstans.distal.0"),
+        ({"streams": {"strings": {"loss_probability": 1.5}}},
+         "streams.strings.loss_probability"),
+        ({"skin": {"rate_hz": 2000.0}}, "skin.rate_hz"),
+    ],
+)
+def test_scenario_validation_errors_name_the_field(data: dict[str, Any], field: str) -> None:
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario({"scenario": data}, "inline.yaml")
+    assert field in str(err.value)
+    assert "inline.yaml" in str(err.value)
+
+
+def test_scenario_names_must_fit_the_robot(robot: Robot) -> None:
+    scenario = parse_scenario({"contacts": [{"segment": "elbow", "disk": 1, "force_n": [1, 0]},
+                                            {"segment": "distal", "disk": 9, "force_n": [1, 0]}]})
+    with pytest.raises(ScenarioError) as err:
+        scenario.check_against(robot)
+    assert "contacts.0.segment" in str(err.value) and "contacts.1.disk" in str(err.value)
+
+
+def test_missing_scenario_file_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match="does not exist"):
+        load_scenario(tmp_path / "nope.yaml")
+
+
+def test_chirp_is_model_13_and_its_rate_is_the_derivative() -> None:
+    chirp = ChirpProfile(kind="chirp")
+    for t in (0.0, 0.7, 2.5, 5.9):
+        phase = 2 * math.pi * (0.01 * t + (0.25 - 0.01) * t * t / (2 * 6.0)) + math.pi / 2
+        assert chirp.value_at(t) == pytest.approx(360.0 * math.sin(phase), abs=1e-9)
+        lo, hi = max(0.0, t - 1e-6), t + 1e-6
+        numeric = (chirp.value_at(hi) - chirp.value_at(lo)) / (hi - lo)
+        assert chirp.rate_at(t) == pytest.approx(numeric, rel=1e-4, abs=1e-3)
+    assert chirp.value_at(7.0) == chirp.value_at(6.0)  # held after the sweep
+    assert chirp.value_at(0.0) == pytest.approx(360.0)  # φ₀ = 90°: starts at the peak
+
+
+def test_start_pose_is_a_static_equilibrium(robot: Robot) -> None:
+    scenario = _scenario("default", contacts=[
+        {"segment": "distal", "disk": 4, "force_n": [20.0, -15.0], "kind": "constant"}])
+    sim = SimRobot(robot, scenario, SimWiring())
+    assert isinstance(sim.plant, ModelPlant)
+    q = sim.q0
+    theta = np.einsum("pij,pj->pi", sim._capstan_jac, q.numpy())
+    tau = torch.as_tensor(sim._torque_at_rest(theta, np.arange(2)))
+    assert sim._contact_tensors is not None
+    acc = sim.plant.acceleration(q, torch.zeros_like(q), tau, sim._contact_tensors)
+    assert float(acc.abs().max()) < 1e-6
+    assert float(q[1].abs().max()) > 0.01  # the distal segment does bend under the contact
+
+
+# -- the wire, decoded by the production drivers ---------------------------------------------
+def _reading_bounds(robot: Robot, name: str, sigma_m: float) -> np.ndarray:
+    """Worst-case |error| per reading: half a count of quantization plus 5 σ of noise."""
+    seg = robot.segments[name]
+    mpc = np.array([e.metres_per_count for e in seg.config.string_encoders])
+    a = seg.config.actuation
+    rad_per_count = 2 * math.pi / (a.encoder_counts_per_motor_rev * a.gearhead_ratio
+                                   * a.pinion_gear_ratio)
+    return np.concatenate([0.5 * mpc + 5 * sigma_m, [0.5 * rad_per_count] * 2])
+
+
+def test_drivers_decode_the_true_shape_within_sensor_noise(robot: Robot) -> None:
+    """Full model, starting straight so it sags under gravity: every matched packet set
+    solves (seg.sensor.solve) to the q the packets were stamped with, within noise."""
+    sigma = 2e-5
+    scenario = _scenario(
+        "default", duration_s=0.0,
+        physics={"start": "straight"},
+        sensors={"noise": {"string_encoder_m": sigma, "motor_encoder_counts": 0.0,
+                           "motor_current_a": 0.0}},
+        contacts=[{"segment": "distal", "disk": 4, "force_n": [20.0, -15.0],
+                   "kind": "constant"}],
+        skin={"force_noise_n": 0.0, "proximity_noise_m": 0.0},
+    )
+    axes = {"proximal": (0, 1), "distal": (2, 3)}
+    matched: list[float] = []
+    with Rig(robot, scenario, plant="model") as rig:
+        sim = rig.robot_sim
+
+        def check() -> bool:
+            rig.poll()
+            m = rig.motor.latest()
+            samples = {n: d.latest() for n, d in rig.strings.items()}
+            if m is None or any(s is None for s in samples.values()):
+                return False
+            for name, sample in samples.items():
+                assert sample is not None
+                past = sim.truth_at(sample.sensor_time_us * 1e-6)
+                if past is None:
+                    continue
+                seg = robot.segments[name]
+                ideal = seg.sensor.readings(torch.as_tensor(past.q[name])).numpy()
+                angles = np.array([m.angle_rad[a] for a in axes[name]])
+                bounds = _reading_bounds(robot, name, sigma)
+                if np.any(np.abs(angles - ideal[4:]) > bounds[4:]):
+                    continue  # motor frames from a newer physics step than this string packet
+                decoded = np.concatenate([sample.lengths_m, angles])
+                assert np.all(np.abs(decoded - ideal) <= bounds), (name, decoded - ideal)
+                q_hat = seg.sensor.solve(torch.as_tensor(decoded)).numpy()
+                pinv = np.linalg.pinv(seg.sensor.matrix)
+                q_bound = np.abs(pinv) @ bounds
+                assert np.all(np.abs(q_hat - past.q[name]) <= q_bound), (name, q_hat - past.q[name])
+                if name == "distal" and past.t_s not in matched:
+                    matched.append(past.t_s)
+            return len(matched) >= 4 and max(matched) >= 0.008
+
+        assert rig.poll_until(check, 12.0), f"matched only {matched}; {sim.status()}"
+        truth = sim.truth()
+        # the robot really moved between the matched states (sagging from straight)
+        first, last = sim.truth_at(0.0), sim.truth_at(max(matched))
+        assert first is not None and last is not None
+        sag = np.abs(last.q["distal"] - first.q["distal"]).max()
+        assert sag > 3 * np.abs(np.linalg.pinv(robot.segments["distal"].sensor.matrix)
+                                  @ _reading_bounds(robot, "distal", sigma)).max()
+        skin = rig.skin.latest()
+        assert skin is not None
+        assert skin.contact == (False, False, False, True, False, False)  # distal disk 4 → id 3
+        assert skin.force_n[3] == pytest.approx(25.0, abs=0.06)  # |[20, −15]|, 0.05 N steps
+        assert skin.proximity_m[3] == 0.0 and math.isinf(skin.proximity_m[0])
+        motor = rig.motor.latest()
+        assert motor is not None and all(s & MotorStatus.ENABLED for s in motor.status)
+        status = sim.status()
+        assert status["realtime_factor"] < 1.0 and status["physics_lag_s"] > 0.0
+        assert status["emitted"]["strings"] > 2 * truth.step  # packets keep coming, held state
+
+
+# -- commands --------------------------------------------------------------------------------
+def _moving(**extra: Any) -> Scenario:
+    """Both distal capstans swinging (linearized plant, real time)."""
+    sine = {"kind": "sine", "amplitude": 40.0, "frequency_hz": 1.0}
+    return _scenario(None, duration_s=0.0, capstans={"distal": [
+        {"angle_deg": sine}, {"angle_deg": {**sine, "phase_deg": 90.0}}]}, **extra)
+
+
+def test_quick_stop_holds_and_capstan_rates_go_to_zero(robot: Robot) -> None:
+    with Rig(robot, _moving()) as rig:
+        sim = rig.robot_sim
+        assert wait_for(lambda: sim.truth().t_s > 0.2, 3.0)
+        rates = sim.truth().capstan_rate_rad_per_s["distal"]
+        assert float(np.abs(rates).max()) > 0.3  # it is moving
+        port = sim.command_port
+        assert port is not None
+        with UdpCommandOutput(UdpCommandConfig(target=UdpTarget(port=port))) as out:
+            assert out.send_quick_stop(StopReason.CONTACT_DETECTED)
+            assert wait_for(lambda: sim.truth().stopped, 1.0)
+        t_stop = sim.truth().t_s
+        assert sim.truth().stop_cause == "quick_stop:1"
+        assert rig.poll_until(lambda: rig.motor.latest() is not None and all(
+            s & MotorStatus.QUICK_STOP_ACTIVE for s in rig.motor.latest().status), 1.0)
+
+        def still() -> bool:
+            tr = sim.truth()
+            return all(float(np.abs(r).max()) < 0.02 for r in tr.capstan_rate_rad_per_s.values())
+
+        assert wait_for(still, 3.0), sim.truth().capstan_rate_rad_per_s
+        settle_s = sim.truth().t_s - t_stop
+        assert settle_s < 1.0, f"capstans took {settle_s:.3f} s of physics to stop"
+        held = sim.truth().capstan_angle_rad["distal"].copy()
+        time.sleep(0.2)
+        assert np.allclose(sim.truth().capstan_angle_rad["distal"], held, atol=0.01)
+
+
+def test_compliance_yields_along_the_contact_force(robot: Robot) -> None:
+    contact = {"segment": "distal", "disk": 4, "force_n": [20.0, -15.0], "kind": "constant"}
+    scenario = _scenario(None, duration_s=0.0, contacts=[contact])
+    with Rig(robot, scenario) as rig:
+        sim = rig.robot_sim
+        seg = robot.segments["distal"]
+        s4 = seg.config.disks[3].s_m
+        q_before = torch.as_tensor(sim.truth().q["distal"])
+        frames = seg.frames_at(q_before, s4)
+        force_base = frames.rotation[0, 0].numpy() @ np.array([20.0, -15.0, 0.0])
+        direction = force_base / np.linalg.norm(force_base)
+        p_before = frames.position[0, 0].numpy()
+        command = ComplianceMode(True, virtual_mass_kg=0.5, damping_ns_per_m=200.0,
+                                 stiffness_n_per_m=0.0, direction=tuple(direction),
+                                 segment=2, disk=4)
+        with CanCommandOutput(CanCommandConfig(bus=rig.bus)) as out:
+            assert out.send_compliance(command)
+            assert wait_for(lambda: sim.truth().compliant, 1.0)
+        t0 = sim.truth().t_s
+        assert wait_for(lambda: sim.truth().t_s > t0 + 0.4, 3.0)
+        q_after = torch.as_tensor(sim.truth().q["distal"])
+        p_after = seg.frames_at(q_after, s4).position[0, 0].numpy()
+        moved = p_after - p_before
+        along = float(moved @ direction)
+        assert along > 0.005, f"yielded only {along * 1e3:.2f} mm along the force"
+        assert sim.status()["commands"]["ComplianceMode"] == 1
+
+
+def test_heartbeat_watchdog_stops_when_heartbeats_stop(robot: Robot) -> None:
+    with Rig(robot, _moving(heartbeat_timeout_s=0.15)) as rig:
+        sim = rig.robot_sim
+        port = sim.command_port
+        assert port is not None
+        with UdpCommandOutput(UdpCommandConfig(target=UdpTarget(port=port))) as out:
+            t_end = time.monotonic() + 0.4
+            while time.monotonic() < t_end:
+                out.send_heartbeat(1)
+                time.sleep(0.02)
+            assert not sim.truth().stopped
+        t_last = time.monotonic()
+        assert wait_for(lambda: sim.truth().stopped, 1.0)
+        assert time.monotonic() - t_last < 0.5
+        assert sim.truth().stop_cause == "heartbeat_timeout"
+
+
+# -- stream faults ---------------------------------------------------------------------------
+def test_dropout_scenario_makes_the_string_driver_stale(robot: Robot) -> None:
+    with Rig(robot, load_scenario(SCENARIOS / "dropout.yaml")) as rig:
+        sim = rig.robot_sim
+        assert rig.poll_until(lambda: all(d.latest() is not None for d in rig.strings.values())
+                              and not rig.strings["distal"].is_stale(limit_s=0.05), 2.0)
+        assert rig.poll_until(lambda: sim.truth().t_s > 1.1, 3.0)
+        rig.poll()
+        for name, driver in rig.strings.items():
+            assert driver.is_stale(limit_s=0.05), name
+            sample = driver.latest()
+            assert sample is not None and sample.sensor_time_us < 1_000_000
+        assert not rig.motor.is_stale(limit_s=0.05)  # the other streams keep coming
+        assert not rig.skin.is_stale(limit_s=0.05)
+
+
+def test_packet_loss_shows_as_sequence_gaps(robot: Robot) -> None:
+    lossy = {"loss_probability": 0.2}
+    scenario = _scenario(None, duration_s=0.0, seed=7,
+                         streams={"strings": lossy, "motor": lossy, "skin": lossy})
+    with Rig(robot, scenario) as rig:
+        sim = rig.robot_sim
+        assert rig.poll_until(lambda: sim.status()["emitted"]["strings"] > 300, 3.0)
+        time.sleep(0.01)
+        rig.poll()
+        emitted = sim.status()["emitted"]
+        gaps = sum(d.counters.sequence_gaps for d in rig.strings.values())
+        # every loss but those after the newest received packet shows as a gap
+        assert 0.9 * emitted["strings_lost"] - 4 <= gaps <= emitted["strings_lost"]
+        assert emitted["strings_lost"] > 0.1 * emitted["strings"]
+        assert rig.motor.counters.sequence_gaps > 0
+        assert rig.skin.counters.sequence_gaps > 0
+        assert all(d.counters.malformed == 0 for d in rig.strings.values())
+
+
+# -- as its own process ----------------------------------------------------------------------
+@pytest.fixture
+def subprocess_reader() -> Iterator[list[subprocess.Popen[bytes]]]:
+    procs: list[subprocess.Popen[bytes]] = []
+    yield procs
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+        p.wait(5)
+        for stream in (p.stdout, p.stderr):
+            if stream is not None:
+                stream.close()
+
+
+def test_runs_as_its_own_process(subprocess_reader: list[subprocess.Popen[bytes]]) -> None:
+    with UdpStringEncoderDriver(UdpStringEncoderConfig(bind_port=0)) as first:
+        port = first.bound_address[1]
+        # the second segment's packets go to port + 1; whether it is free does not matter here
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "crguard.drivers.simrobot",
+             "--scenario", str(SCENARIOS / "dropout.yaml"), "--robot", str(ROBOT_FILE),
+             "--plant", "linearized", "--duration-s", "1.5", "--strings-port", str(port),
+             "--command-port", "0", "--status-interval-s", "0.5"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        )
+        subprocess_reader.append(proc)
+        assert proc.stdout is not None
+        fd = proc.stdout.fileno()
+        os.set_blocking(fd, False)
+        buffer = b""
+        deadline = time.monotonic() + 15.0
+        while proc.poll() is None and time.monotonic() < deadline:
+            first.poll()
+            if select.select([fd], [], [], 0.005)[0]:
+                buffer += os.read(fd, 65536)
+        assert proc.poll() == 0, proc.stderr.read().decode() if proc.stderr else ""
+        rest = proc.stdout.read()
+        buffer += rest or b""
+        first.poll()
+    events = [json.loads(line) for line in buffer.decode().splitlines() if line.strip()]
+    kinds = [e["event"] for e in events]
+    assert kinds[0] == "ready" and kinds[-1] == "done" and "status" in kinds
+    assert events[0]["command_port"] > 0
+    assert events[-1]["t_physics_s"] == pytest.approx(1.5)
+    assert first.counters.accepted > 100
+    sample = first.latest()
+    assert sample is not None and sample.sensor_time_us < 1_000_000  # dropout from 1 s on
