@@ -180,6 +180,8 @@ class WrenchConfig(_Strict):
     contact: Literal["point", "wrench", "normal"] = "point"
     #: known contact normal in the local disk frame for ``contact = normal`` (unit vector)
     normal: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (1.0, 0.0, 0.0)
+    #: Coulomb friction coefficient of the cone |f_t| ≤ μ f_n for ``contact = normal``
+    friction_coefficient: NonNegFloat = 0.5
     #: bound on every force component, N (and on moments, N·m, for the full wrench)
     force_bound_n: PositiveFloat = 200.0
     moment_bound_nm: PositiveFloat = 50.0

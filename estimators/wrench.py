@@ -1,0 +1,256 @@
+"""Contact wrench from a generalized force, and contact localization (MODEL.md §10, paper §7).
+
+Given ``r ≈ J(s_c)ᵀ w`` (n equations, N·m²) solve the small QP
+
+    min_λ  ½ ‖J(s_c)ᵀ S λ − r‖²_W + ½ ε ‖λ‖²   s.t.  lb ≤ λ ≤ ub,  C λ ≤ 0,   w = S λ
+
+with proxsuite's dense solver: one QP object per (segment, candidate disk), built once at
+construction and warm-started from its previous solution every cycle. Contact types:
+
+- ``point`` (default): λ = [f_x, f_y] in the local disk frame, no moment, f_z = 0 (the
+  inextensible segment cannot resist along its tangent, MODEL.md §10);
+- ``wrench``: λ = [f; m], the full local wrench (f_z, m_z are unobservable and stay ≈ 0 by ε);
+- ``normal``: a point contact with a known normal n (local frame, the direction of the force
+  on the robot): λ = [f_n, f_t] along n and t = e_z × n, with f_n ≥ 0 and the friction cone
+  |f_t| ≤ μ f_n as the inequality rows C.
+
+**Localization** solves at every candidate disk in one batched set-up (all (segment, disk)
+Jacobians from one kinematics call), scores each by the fit residual ‖J(s_i)ᵀSλ_i − r‖_W,
+keeps the current disk unless another fits better by the ``hysteresis`` fraction, and reports
+the runner-up margin and each disk's detectability, the smallest singular value of
+``J(s_i)ᵀ S`` (near zero: a force there barely moves the generalized coordinates; paper: disks
+1–2). Forces N, moments N·m, arc lengths m, disks numbered 1…D from base to tip.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import proxsuite
+import torch
+from crguard.segments import SegmentParams
+from crguard.segments import dynamics as dyn
+from crguard.segments.kinematics import points_kinematics
+
+from .base import EstimatorConfigError
+from .config import WrenchConfig
+
+
+@dataclass
+class WrenchEstimate:
+    """Solution at one location per segment (NumPy arrays, P rows)."""
+
+    disk: np.ndarray  # (P,) 1-based disk number (0 = an arbitrary arc length)
+    s_c: np.ndarray  # (P,) m
+    wrench: np.ndarray  # (P, 6) local frame [f (N); m (N·m)]
+    residual: np.ndarray  # (P,) fit residual ‖J(s)ᵀSλ − r‖_W, N·m²
+    converged: np.ndarray  # (P,) bool
+
+
+@dataclass
+class Localization(WrenchEstimate):
+    """Best disk per segment plus the evidence for it."""
+
+    runner_up: np.ndarray  # (P,) 1-based disk with the second-best fit
+    margin: np.ndarray  # (P,) (residual of runner-up − best) / ‖r‖_W, 0 … 1
+    residuals: np.ndarray  # (P, D) fit residual at every candidate, N·m²
+    detectability: np.ndarray  # (P, D) σ_min(J(s_i)ᵀ S), m
+    wrenches: np.ndarray  # (P, D, 6) solution at every candidate
+
+
+def contact_basis(cfg: WrenchConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``S`` (6, m), bounds ``lb, ub`` (m,) and inequality rows ``C`` (k, m) for the type."""
+    fb, mb = cfg.force_bound_n, cfg.moment_bound_nm
+    if cfg.contact == "point":
+        s = np.zeros((6, 2))
+        s[0, 0] = s[1, 1] = 1.0
+        return s, -fb * np.ones(2), fb * np.ones(2), np.zeros((0, 2))
+    if cfg.contact == "wrench":
+        b = np.array([fb, fb, fb, mb, mb, mb])
+        return np.eye(6), -b, b, np.zeros((0, 6))
+    n = np.asarray(cfg.normal, dtype=float)
+    t = np.cross([0.0, 0.0, 1.0], n)
+    if np.linalg.norm(t) < 1e-6:
+        raise EstimatorConfigError(
+            "contact normal along the backbone tangent (local z) is unobservable; give a "
+            "normal with an x or y component")
+    t /= np.linalg.norm(t)
+    s = np.zeros((6, 2))
+    s[:3, 0], s[:3, 1] = n, t
+    mu = cfg.friction_coefficient
+    c = np.array([[-mu, 1.0], [-mu, -1.0]])
+    return s, np.array([0.0, -fb]), np.array([fb, fb]), c
+
+
+class WrenchSolver:
+    """Prebuilt QPs for P segments × D candidate disks; see the module docstring."""
+
+    def __init__(self, params: SegmentParams, disk_positions: Sequence[float] | np.ndarray,
+                 config: WrenchConfig | dict[str, Any] | None = None) -> None:
+        if config is None:
+            config = WrenchConfig()
+        elif not isinstance(config, WrenchConfig):
+            try:
+                config = WrenchConfig.model_validate(dict(config))
+            except Exception as exc:
+                raise EstimatorConfigError(f"wrench solver config: {exc}") from exc
+        self.config = config
+        self.params = params
+        self.n_segments = int(params.stiffness.shape[0])
+        self.n_coords = params.n_coords
+        disks = np.asarray(disk_positions, dtype=float)
+        cand = (np.arange(1, len(disks) + 1) if config.candidate_disks is None
+                else np.asarray(config.candidate_disks))
+        if cand.max() > len(disks):
+            raise EstimatorConfigError(
+                f"candidate disk {int(cand.max())} does not exist: the segment has "
+                f"{len(disks)} disks (numbered 1…{len(disks)} from the base)")
+        self.disk_numbers = cand.astype(int)
+        self.disk_positions = disks[cand - 1]
+        self.n_candidates = len(cand)
+        s, lb, ub, c = contact_basis(config)
+        self.basis, self.lb, self.ub, self.cone = s, lb, ub, c
+        self.n_vars = s.shape[1]
+        n = self.n_coords
+        w = np.ones(n) if config.weights is None else np.asarray(config.weights, float)
+        if len(w) != n:
+            raise EstimatorConfigError(f"{len(w)} residual weights for {n} coordinates")
+        self.weights = w
+        dtype, device = params.stiffness.dtype, params.stiffness.device
+        self._s_t = torch.as_tensor(s, dtype=dtype, device=device)
+        self._s_pts = torch.as_tensor(self.disk_positions, dtype=dtype, device=device).expand(
+            self.n_segments, -1).contiguous()
+        self._qps = [[self._new_qp() for _ in range(self.n_candidates)]
+                     for _ in range(self.n_segments)]
+        self._arbitrary = [self._new_qp() for _ in range(self.n_segments)]
+        self._current = np.zeros(self.n_segments, dtype=int)  # index into candidates, −1 none
+        self._current[:] = -1
+
+    def _new_qp(self) -> Any:
+        m, k = self.n_vars, self.cone.shape[0]
+        qp = proxsuite.proxqp.dense.QP(m, 0, k, True)
+        st = qp.settings
+        st.eps_abs = self.config.eps_abs
+        st.eps_rel = 0.0
+        st.max_iter = self.config.max_iter
+        st.verbose = False
+        h = np.eye(m)
+        cone = self.cone if k else None
+        lo = -1e20 * np.ones(k) if k else None
+        up = np.zeros(k) if k else None
+        qp.init(h, np.zeros(m), None, None, cone, lo, up, self.lb, self.ub)
+        st.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        return qp
+
+    def reset(self) -> None:
+        """Forget the localization hysteresis (current disk) of every segment."""
+        self._current[:] = -1
+
+    # --- Jacobians ------------------------------------------------------------------------
+    def jacobians(self, q: torch.Tensor) -> torch.Tensor:
+        """Body Jacobians at every candidate disk, (P, D, 6, n), from one kinematics call."""
+        kin = dyn.kinematics(self.params, q)
+        _, _, jac = points_kinematics(kin, self.params.nodes, self.params.psi_mid,
+                                      self.params.gauss, self._s_pts)
+        return jac
+
+    def design(self, jac: torch.Tensor | np.ndarray) -> np.ndarray:
+        """``A = J(s)ᵀ S`` (…, n, m) for Jacobians (…, 6, n)."""
+        j = jac.detach().cpu().numpy() if isinstance(jac, torch.Tensor) else np.asarray(jac)
+        return np.swapaxes(j, -1, -2) @ self.basis
+
+    def detectability(self, jac: torch.Tensor | np.ndarray) -> np.ndarray:
+        """σ_min(J(s)ᵀ S) per Jacobian (…), m (force-to-generalized-force gain)."""
+        a = self.design(jac) * np.sqrt(self.weights)[:, None]
+        return np.linalg.svd(a, compute_uv=False)[..., -1]
+
+    # --- solves ---------------------------------------------------------------------------
+    def _solve_batch(self, qps: list[Any], a: np.ndarray, r: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Solve QPs ``qps`` (k) for designs ``a`` (k, n, m) and targets ``r`` (k, n)."""
+        w = self.weights
+        aw = a * w[:, None]
+        at = np.swapaxes(a, -1, -2)
+        h = at @ aw + self.config.regularization * np.eye(self.n_vars)
+        g = -(np.swapaxes(aw, -1, -2) @ r[..., None])[..., 0]
+        lam = np.empty((len(qps), self.n_vars))
+        ok = np.empty(len(qps), dtype=bool)
+        solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        for i, qp in enumerate(qps):
+            qp.update(H=h[i], g=g[i], update_preconditioner=True)
+            qp.solve()
+            lam[i] = qp.results.x
+            ok[i] = qp.results.info.status == solved
+        res = (a @ lam[..., None])[..., 0] - r
+        return lam, np.sqrt((res * res * w).sum(-1)), ok
+
+    def solve_at(self, r: torch.Tensor | np.ndarray, jac: torch.Tensor | np.ndarray,
+                 s_c: np.ndarray | None = None) -> WrenchEstimate:
+        """Known location: ``r`` (P, n), ``jac`` (P, 6, n) the Jacobians at the contact."""
+        rr = _np(r)
+        a = self.design(jac)
+        p = rr.shape[0]
+        lam, res, ok = self._solve_batch(self._arbitrary, a, rr)
+        s = np.full(p, np.nan) if s_c is None else np.asarray(s_c, float)
+        return WrenchEstimate(np.zeros(p, dtype=int), s, lam @ self.basis.T, res, ok)
+
+    def solve_at_disk(self, r: torch.Tensor | np.ndarray, jac_all: torch.Tensor | np.ndarray,
+                      disk: Sequence[int] | np.ndarray) -> WrenchEstimate:
+        """Known disk (1-based, e.g. from the sensory skin), with ``jac_all`` (P, D, 6, n)."""
+        rr = _np(r)
+        a_all = self.design(jac_all)
+        p = rr.shape[0]
+        idx = np.array([self._candidate_index(int(d)) for d in disk])
+        qps = [self._qps[i][idx[i]] for i in range(p)]
+        lam, res, ok = self._solve_batch(qps, a_all[np.arange(p), idx], rr)
+        return WrenchEstimate(self.disk_numbers[idx], self.disk_positions[idx],
+                              lam @ self.basis.T, res, ok)
+
+    def localize(self, r: torch.Tensor | np.ndarray, jac_all: torch.Tensor | np.ndarray,
+                 detect: np.ndarray | None = None) -> Localization:
+        """Solve at every candidate, pick the best fit with hysteresis (P rows).
+
+        ``detect`` (P,) bool: segments currently in contact; the others keep no current disk
+        (their hysteresis restarts), though their fits are still reported.
+        """
+        rr = _np(r)
+        a_all = self.design(jac_all)
+        p, d = rr.shape[0], self.n_candidates
+        flat = [qp for row in self._qps for qp in row]
+        r_rep = np.repeat(rr, d, axis=0)
+        lam_f, res_f, ok_f = self._solve_batch(flat, a_all.reshape(p * d, *a_all.shape[2:]), r_rep)
+        lam, res, ok = lam_f.reshape(p, d, -1), res_f.reshape(p, d), ok_f.reshape(p, d)
+        order = np.argsort(res, axis=1)
+        best, second = order[:, 0], order[:, 1] if d > 1 else order[:, 0]
+        chosen = best.copy()
+        for i in range(p):
+            cur = self._current[i]
+            if cur >= 0 and res[i, best[i]] >= (1.0 - self.config.hysteresis) * res[i, cur]:
+                chosen[i] = cur
+        runner = np.where(chosen == best, second, best)
+        rows = np.arange(p)
+        norm_r = np.sqrt((rr * rr * self.weights).sum(-1))
+        margin = (res[rows, runner] - res[rows, chosen]) / np.maximum(norm_r, 1e-300)
+        if detect is None:
+            self._current = chosen.copy()
+        else:
+            self._current = np.where(np.asarray(detect, bool), chosen, -1)
+        sing = np.linalg.svd(a_all * np.sqrt(self.weights)[:, None], compute_uv=False)[..., -1]
+        wr = lam @ self.basis.T
+        return Localization(self.disk_numbers[chosen], self.disk_positions[chosen],
+                            wr[rows, chosen], res[rows, chosen], ok[rows, chosen],
+                            self.disk_numbers[runner], np.clip(margin, 0.0, 1.0), res, sing, wr)
+
+    def _candidate_index(self, disk: int) -> int:
+        hits = np.nonzero(self.disk_numbers == disk)[0]
+        if len(hits) == 0:
+            raise EstimatorConfigError(
+                f"disk {disk} is not a candidate (candidates: {self.disk_numbers.tolist()})")
+        return int(hits[0])
+
+
+def _np(x: torch.Tensor | np.ndarray) -> np.ndarray:
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, float)

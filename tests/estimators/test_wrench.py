@@ -1,0 +1,146 @@
+"""Wrench QP and localization (MODEL.md §10) against closed forms, SLSQP and simulated truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from crguard.estimators.base import EstimatorConfigError
+from crguard.estimators.wrench import WrenchSolver
+from crguard.segments import dynamics as dyn
+from scipy.optimize import minimize
+
+N_POSES = 6
+
+
+@pytest.fixture(scope="module")
+def poses(robot):  # type: ignore[no-untyped-def]
+    """P bent poses of the distal segment (P copies of its parameters), their Jacobians."""
+    seg = robot.segments["distal"]
+    params = robot.stacked_params(["distal"] * N_POSES)
+    gen = torch.Generator().manual_seed(7)
+    q = (torch.rand(N_POSES, 6, generator=gen, dtype=torch.float64) - 0.5) * 4.0
+    q[0] = 0.0  # the straight pose too
+    return seg, params, q
+
+
+def truth(params, q, s, force):  # type: ignore[no-untyped-def]
+    w = torch.zeros(q.shape[0], 1, 6, dtype=torch.float64)
+    w[:, 0, :3] = torch.as_tensor(force, dtype=torch.float64)
+    s_t = torch.as_tensor(s, dtype=torch.float64).view(-1, 1)
+    return dyn.contact_generalized_force(params, q, s_t, w)
+
+
+def closed_form(a: np.ndarray, r: np.ndarray, eps: float) -> np.ndarray:
+    return np.linalg.solve(a.T @ a + eps * np.eye(a.shape[1]), a.T @ r)
+
+
+@pytest.mark.parametrize("contact", ["point", "wrench", "normal"])
+def test_equals_closed_form_least_squares(poses, contact) -> None:  # type: ignore[no-untyped-def]
+    seg, params, q = poses
+    # the full wrench is nearly rank deficient (f_z, m_z barely observable): it needs a real ε
+    eps = 1e-4 if contact == "wrench" else 1e-9
+    cfg = {"contact": contact, "normal": (0.6, 0.8, 0.0), "regularization": eps}
+    ws = WrenchSolver(params, seg.disk_positions, cfg)
+    jac = ws.jacobians(q)
+    force = np.array([[12.0, 16.0, 0.0]] * N_POSES)  # along the normal: inside the cone
+    kappa = truth(params, q, np.full(N_POSES, seg.disk_positions[3]), force).numpy()
+    est = ws.solve_at_disk(kappa, jac, [4] * N_POSES)
+    a = ws.design(jac)[:, 3]
+    for i in range(N_POSES):
+        lam = closed_form(a[i], kappa[i], ws.config.regularization)
+        ref = ws.basis @ lam
+        assert np.abs(est.wrench[i] - ref).max() <= 1e-8 * np.linalg.norm(ref)  # 1e-8 relative
+        if contact != "wrench":  # and the true force, up to the ε-regularization bias
+            np.testing.assert_allclose(est.wrench[i, :3], force[i], rtol=1e-5, atol=1e-6)
+    assert est.converged.all()
+
+
+@pytest.mark.parametrize("contact", ["point", "normal"])
+def test_matches_slsqp_with_active_constraints(poses, contact) -> None:  # type: ignore[no-untyped-def]
+    seg, params, q = poses
+    cfg = {"contact": contact, "normal": (1.0, 0.0, 0.0), "force_bound_n": 15.0,
+           "friction_coefficient": 0.3, "regularization": 1e-6}
+    ws = WrenchSolver(params, seg.disk_positions, cfg)
+    jac = ws.jacobians(q)
+    force = np.array([[20.0, -15.0, 0.0]] * N_POSES)  # beyond the bound and outside the cone
+    kappa = truth(params, q, np.full(N_POSES, seg.disk_positions[4]), force).numpy()
+    est = ws.solve_at_disk(kappa, jac, [5] * N_POSES)
+    a = ws.design(jac)[:, 4]
+    eps = ws.config.regularization
+    scale = 1e4  # SLSQP's tolerances are absolute; scale the objective to make them tight
+    for i in range(N_POSES):
+        def f(x, i=i):  # type: ignore[no-untyped-def]
+            e = a[i] @ x - kappa[i]
+            return scale * (0.5 * e @ e + 0.5 * eps * x @ x)
+
+        def df(x, i=i):  # type: ignore[no-untyped-def]
+            return scale * (a[i].T @ (a[i] @ x - kappa[i]) + eps * x)
+
+        cons = [{"type": "ineq", "fun": lambda x, row=row: -(row @ x), "jac": lambda x, row=row:
+                 -row} for row in ws.cone]
+        sol = minimize(f, np.zeros(ws.n_vars), jac=df, method="SLSQP",
+                       bounds=list(zip(ws.lb, ws.ub, strict=True)), constraints=cons,
+                       options={"ftol": 1e-16, "maxiter": 500})
+        np.testing.assert_allclose(est.wrench[i], ws.basis @ sol.x, atol=1e-6)
+    lam_bounded = est.wrench[:, :3] @ ws.basis[:3]
+    if contact == "point":
+        assert np.allclose(np.abs(lam_bounded[:, 0]), 15.0, atol=1e-6)  # the bound is active
+    else:
+        assert np.allclose(np.abs(lam_bounded[:, 1]), 0.3 * lam_bounded[:, 0], atol=1e-6)
+
+
+def test_localization_noise_free(poses) -> None:  # type: ignore[no-untyped-def]
+    """|f| ≥ 10 N at disks 3–6, several directions and poses: ≥ 95 % correct (reported)."""
+    seg, params, q = poses
+    ws = WrenchSolver(params, seg.disk_positions)
+    jac = ws.jacobians(q)
+    correct = total = 0
+    for disk in (3, 4, 5, 6):
+        for mag in (10.0, 30.0):
+            for ang in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+                force = np.array([[mag * np.cos(ang), mag * np.sin(ang), 0.0]] * N_POSES)
+                kappa = truth(params, q, np.full(N_POSES, seg.disk_positions[disk - 1]), force)
+                ws.reset()
+                loc = ws.localize(kappa, jac)
+                correct += int((loc.disk == disk).sum())
+                total += N_POSES
+                hit = loc.disk == disk
+                np.testing.assert_allclose(loc.wrench[hit, :3], force[hit], rtol=1e-4, atol=1e-6)
+                assert (loc.margin[hit] > 0).all()
+    rate = correct / total
+    print(f"localization noise-free, disks 3–6, |f| 10/30 N: {rate:.1%} of {total}")
+    assert rate >= 0.95
+
+
+def test_detectability_grows_toward_tip(poses) -> None:  # type: ignore[no-untyped-def]
+    seg, params, q = poses
+    ws = WrenchSolver(params, seg.disk_positions)
+    d = ws.detectability(ws.jacobians(q))
+    assert d.shape == (N_POSES, 6)
+    assert (np.diff(d[0]) > 0).all()  # straight pose: weakest at the base (paper: disks 1–2)
+    a = ws.design(ws.jacobians(q))
+    np.testing.assert_allclose(d, np.linalg.svd(a, compute_uv=False)[..., -1])
+
+
+def test_hysteresis_keeps_current_disk(poses) -> None:  # type: ignore[no-untyped-def]
+    seg, params, q = poses
+    ws = WrenchSolver(params, seg.disk_positions, {"hysteresis": 0.5})
+    jac = ws.jacobians(q)
+    f = np.array([[20.0, -15.0, 0.0]] * N_POSES)
+    k4 = truth(params, q, np.full(N_POSES, seg.disk_positions[3]), f)
+    k5 = truth(params, q, np.full(N_POSES, seg.disk_positions[4]), f)
+    assert (ws.localize(k4, jac).disk == 4).all()
+    mixed = ws.localize(0.55 * k4 + 0.45 * k5, jac)  # disk 5 may fit a little better now
+    assert (mixed.disk == 4).all()
+    assert (ws.localize(k5, jac).disk == 5).all()  # a clear change switches
+
+
+def test_config_errors(poses) -> None:  # type: ignore[no-untyped-def]
+    seg, params, _ = poses
+    with pytest.raises(EstimatorConfigError, match="disk 9 does not exist"):
+        WrenchSolver(params, seg.disk_positions, {"candidate_disks": (3, 9)})
+    with pytest.raises(EstimatorConfigError, match="unobservable"):
+        WrenchSolver(params, seg.disk_positions, {"contact": "normal", "normal": (0, 0, 1.0)})
+    with pytest.raises(EstimatorConfigError, match="unit vector"):
+        WrenchSolver(params, seg.disk_positions, {"contact": "normal", "normal": (2, 0, 0)})
