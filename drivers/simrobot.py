@@ -613,7 +613,7 @@ class SimRobot:
                 out.append(ContactTruth(c.segment, c.disk, float(self._disk_s[k][c.disk - 1]), f))
         return tuple(out)
 
-    def _apply_inbox(self, state: _State, ref: np.ndarray) -> None:
+    def _apply_inbox(self, state: _State, ref: np.ndarray, is_pos: np.ndarray) -> None:
         """Commands the sensor thread received, applied at the start of a physics step."""
         while self._inbox:
             kind, payload = self._inbox.popleft()
@@ -624,19 +624,19 @@ class SimRobot:
                 self._stopped = False
                 self._stop_cause = ""
             elif kind == "compliance":
-                self._set_compliance(payload, state, ref)
+                self._set_compliance(payload, state, np.where(is_pos, ref, state.theta))
 
-    def _set_compliance(self, cmd: ComplianceMode, state: _State, ref: np.ndarray) -> None:
+    def _set_compliance(self, cmd: ComplianceMode, state: _State, hold: np.ndarray) -> None:
+        """``hold``: where to hold if not yet holding (scripted reference of position capstans,
+        measured angle of torque-driven ones)."""
         comp = self._compliance
-        if not cmd.enable:
-            if comp is not None and self._hold is not None:
-                self._hold[comp.segment] += comp.gain_rad_per_m * comp.x_m
-            self._compliance = None
-            return
-        if comp is not None and self._hold is not None:  # re-enable: bake the current yield in
+        if comp is not None and self._hold is not None:  # keep the yield reached so far
             self._hold[comp.segment] += comp.gain_rad_per_m * comp.x_m
+        self._compliance = None
+        if not cmd.enable:
+            return
         if self._hold is None:
-            self._hold = ref.copy()
+            self._hold = hold.copy()
         k = self._n_seg - 1 if cmd.segment == 0 else cmd.segment - 1
         if k >= self._n_seg:
             logger.warning("compliance command for segment %d ignored: the robot has %d",
@@ -705,7 +705,7 @@ class SimRobot:
             if ahead > 0.0 and stop.wait(ahead):
                 return
             ref, rate, tau_direct, is_pos = self._reference(t)
-            self._apply_inbox(state, ref)
+            self._apply_inbox(state, ref, is_pos)
             comp = self._compliance
             if self._hold is not None:
                 ref, rate = self._hold.copy(), np.zeros_like(rate)

@@ -12,6 +12,7 @@ import json
 import math
 import os
 import select
+import socket
 import subprocess
 import sys
 import time
@@ -20,6 +21,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 import pytest
 import torch
@@ -52,6 +54,7 @@ ROOT = Path(__file__).resolve().parents[2]
 ROBOT_FILE = ROOT / "configs" / "robots" / "reference.yaml"
 SCENARIOS = ROOT / "configs" / "scenarios"
 SWITCH_INTERVAL_S = 2e-4
+MULTICAST_GROUP = "239.74.163.3"
 
 
 @pytest.fixture(scope="module")
@@ -127,10 +130,14 @@ class Rig:
 
 # -- scenarios -------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ["default", "chirp", "dropout", "skin_disagree"])
-def test_shipped_scenarios_validate_and_fit_the_reference_robot(robot: Robot, name: str) -> None:
+def test_shipped_scenarios_validate_and_build(robot: Robot, name: str) -> None:
     scenario = load_scenario(SCENARIOS / f"{name}.yaml")
     scenario.check_against(robot)
     assert scenario.name == name
+    sim = SimRobot(robot, scenario, SimWiring())  # build phase: start pose found
+    theta = np.einsum("pij,pj->pi", sim._capstan_jac, sim.q0.numpy())
+    if name == "chirp":  # starts at the chirp's peak: distal capstan 1 near +360°
+        assert theta[1, 0] == pytest.approx(2 * math.pi, abs=0.15)
 
 
 @pytest.mark.parametrize(
@@ -243,6 +250,8 @@ def test_drivers_decode_the_true_shape_within_sensor_noise(robot: Robot) -> None
                 bounds = _reading_bounds(robot, name, sigma)
                 if np.any(np.abs(angles - ideal[4:]) > bounds[4:]):
                     continue  # motor frames from a newer physics step than this string packet
+                torques = np.array([m.torque_nm[a] for a in axes[name]])
+                assert np.allclose(torques, past.tau_nm[name], atol=0.001 * 1.8)  # 1 mA steps
                 decoded = np.concatenate([sample.lengths_m, angles])
                 assert np.all(np.abs(decoded - ideal) <= bounds), (name, decoded - ideal)
                 q_hat = seg.sensor.solve(torch.as_tensor(decoded)).numpy()
@@ -389,50 +398,177 @@ def test_packet_loss_shows_as_sequence_gaps(robot: Robot) -> None:
         assert all(d.counters.malformed == 0 for d in rig.strings.values())
 
 
+def test_skin_faults_disagree_with_the_contact(robot: Robot) -> None:
+    scenario = _scenario(
+        "skin_disagree", duration_s=0.0,
+        contacts=[{"segment": "distal", "disk": 4, "force_n": [20.0, -15.0], "kind": "constant"},
+                  {"segment": "distal", "disk": 6, "force_n": [0.0, 8.0], "kind": "step",
+                   "start_s": 0.3}],
+        skin={"force_noise_n": 0.0, "proximity_noise_m": 0.0, "faults": [
+            {"segment": "distal", "disk": 4, "mode": "stuck_off"},
+            {"segment": "distal", "disk": 2, "mode": "stuck_on", "stuck_force_n": 12.0},
+            {"segment": "proximal", "disk": 1, "mode": "sensor_fault"}]})
+    with Rig(robot, scenario) as rig:
+        sim = rig.robot_sim
+        assert rig.poll_until(lambda: rig.skin.latest() is not None
+                              and sim.truth().t_s > 0.05, 2.0)
+        skin = rig.skin.latest()
+        assert skin is not None
+        assert skin.contact == (False, True, False, False, False, False)
+        assert skin.force_n[1] == pytest.approx(12.0, abs=0.05) and skin.force_n[3] == 0.0
+        # the end disk's obstacle is approaching: proximity falls before the contact at 0.3 s
+        assert 0.0 < skin.proximity_m[5] < 0.3
+        assert [c.disk for c in sim.truth().contacts] == [4]  # truth knows the real contact
+        # proximal disk 1 is wire id 6 on the reference wiring; the skin driver here reads
+        # ids 0..5 only, so read its fault bit with a driver configured for it
+        with CanSkinDriver(CanSkinConfig(bus=rig.bus, disks=(6,))) as proximal:
+            assert wait_for(lambda: (proximal.poll(), proximal.latest())[1] is not None, 1.0)
+            state = proximal.latest()
+            assert state is not None and state.disks[0] is not None
+            assert state.disks[0].sensor_fault
+        assert rig.poll_until(lambda: sim.truth().t_s > 0.35, 2.0)
+
+        def end_disk_touched() -> bool:
+            latest = rig.skin.latest()
+            return latest is not None and latest.contact[5]
+
+        assert rig.poll_until(end_disk_touched, 0.5)
+
+
 # -- as its own process ----------------------------------------------------------------------
-@pytest.fixture
-def subprocess_reader() -> Iterator[list[subprocess.Popen[bytes]]]:
-    procs: list[subprocess.Popen[bytes]] = []
-    yield procs
-    for p in procs:
-        if p.poll() is None:
-            p.kill()
-        p.wait(5)
-        for stream in (p.stdout, p.stderr):
+class SimProcess:
+    """``python -m crguard.drivers.simrobot`` with a non-blocking reader of its JSON lines."""
+
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "crguard.drivers.simrobot", "--robot", str(ROBOT_FILE),
+             "--plant", "linearized", "--status-interval-s", "0.25", *args],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        )
+        assert self.proc.stdout is not None
+        self._fd = self.proc.stdout.fileno()
+        os.set_blocking(self._fd, False)
+        self._partial = b""
+        self.events: list[dict[str, Any]] = []
+
+    def read_events(self) -> list[dict[str, Any]]:
+        while select.select([self._fd], [], [], 0)[0]:
+            chunk = os.read(self._fd, 65536)
+            if not chunk:
+                break
+            self._partial += chunk
+        *lines, self._partial = self._partial.split(b"\n")
+        self.events += [json.loads(line) for line in lines if line.strip()]
+        return self.events
+
+    def wait_event(self, predicate: Any, timeout_s: float, poll: Any = None) -> dict[str, Any]:
+        found: list[dict[str, Any]] = []
+
+        def check() -> bool:
+            if poll is not None:
+                poll()
+            found[:] = [e for e in self.read_events() if predicate(e)]
+            if not found and self.proc.poll() is not None:
+                self.read_events()
+                stderr = self.proc.stderr.read().decode() if self.proc.stderr else ""
+                raise AssertionError(f"simrobot exited ({self.proc.returncode}): {stderr}")
+            return bool(found)
+
+        assert wait_for(check, timeout_s, interval_s=0.002), f"no such event in {self.events}"
+        return found[0]
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(timeout=5)
+        for stream in (self.proc.stdout, self.proc.stderr):
             if stream is not None:
                 stream.close()
 
 
-def test_runs_as_its_own_process(subprocess_reader: list[subprocess.Popen[bytes]]) -> None:
+@pytest.fixture
+def sim_process() -> Iterator[Any]:
+    started: list[SimProcess] = []
+
+    def start(*args: str) -> SimProcess:
+        p = SimProcess(*args)
+        started.append(p)
+        return p
+
+    yield start
+    for p in started:
+        p.close()
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_runs_as_its_own_process(sim_process: Any) -> None:
+    """Strings over loopback UDP from a subprocess that runs the dropout scenario to its end."""
     with UdpStringEncoderDriver(UdpStringEncoderConfig(bind_port=0)) as first:
         port = first.bound_address[1]
-        # the second segment's packets go to port + 1; whether it is free does not matter here
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "crguard.drivers.simrobot",
-             "--scenario", str(SCENARIOS / "dropout.yaml"), "--robot", str(ROBOT_FILE),
-             "--plant", "linearized", "--duration-s", "1.5", "--strings-port", str(port),
-             "--command-port", "0", "--status-interval-s", "0.5"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        )
-        subprocess_reader.append(proc)
-        assert proc.stdout is not None
-        fd = proc.stdout.fileno()
-        os.set_blocking(fd, False)
-        buffer = b""
-        deadline = time.monotonic() + 15.0
-        while proc.poll() is None and time.monotonic() < deadline:
-            first.poll()
-            if select.select([fd], [], [], 0.005)[0]:
-                buffer += os.read(fd, 65536)
-        assert proc.poll() == 0, proc.stderr.read().decode() if proc.stderr else ""
-        rest = proc.stdout.read()
-        buffer += rest or b""
+        # the second segment's packets go to port + 1; nobody needs to listen there
+        proc = sim_process("--scenario", str(SCENARIOS / "dropout.yaml"), "--duration-s", "1.2",
+                           "--strings-port", str(port), "--command-port", "0")
+        ready = proc.wait_event(lambda e: e["event"] == "ready", 20.0, first.poll)
+        assert ready["command_port"] > 0 and ready["strings"]["proximal"] == port
+        done = proc.wait_event(lambda e: e["event"] == "done", 20.0, first.poll)
+        assert proc.proc.wait(5) == 0
         first.poll()
-    events = [json.loads(line) for line in buffer.decode().splitlines() if line.strip()]
-    kinds = [e["event"] for e in events]
-    assert kinds[0] == "ready" and kinds[-1] == "done" and "status" in kinds
-    assert events[0]["command_port"] > 0
-    assert events[-1]["t_physics_s"] == pytest.approx(1.5)
+    assert any(e["event"] == "status" for e in proc.events)
+    assert done["t_physics_s"] == pytest.approx(1.2) and done["error"] is None
     assert first.counters.accepted > 100
     sample = first.latest()
     assert sample is not None and sample.sensor_time_us < 1_000_000  # dropout from 1 s on
+
+
+def _multicast_bus_config() -> CanBusConfig:
+    """A udp_multicast bus on a fresh port, or skip (saying why) if it cannot work here."""
+    config = CanBusConfig(interface="udp_multicast", channel=MULTICAST_GROUP,
+                          bus_kwargs={"port": _free_udp_port()})
+    a = b = None
+    reason = ""
+    try:
+        a, b = config.open_bus(), config.open_bus()
+        a.send(can.Message(arbitration_id=0x7FF, data=b"probe", is_extended_id=False))
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            msg = b.recv(0.05)
+            if msg is not None and msg.arbitration_id == 0x7FF:
+                break
+        else:
+            reason = "a probe frame sent on udp_multicast never arrived on loopback"
+    except Exception as exc:  # any failure to open means: unavailable here
+        reason = f"CAN udp_multicast unavailable here: {exc}"
+    finally:
+        for bus in (a, b):
+            if bus is not None:
+                bus.shutdown()
+    if reason:
+        print(f"SKIP cross-process simrobot CAN test: {reason}")
+        pytest.skip(reason)
+    return config
+
+
+def test_process_obeys_a_can_quick_stop_and_goes_stale_when_killed(sim_process: Any) -> None:
+    bus = _multicast_bus_config()
+    proc = sim_process("--scenario", str(SCENARIOS / "default.yaml"), "--duration-s", "0",
+                       "--strings-port", "0", "--command-port", "-1",
+                       "--can-interface", "udp_multicast", "--can-channel", bus.channel,
+                       "--can-bus-kwargs", json.dumps(bus.bus_kwargs))
+    with CanMotorDriver(CanMotorConfig(bus=bus)) as motor, \
+            CanCommandOutput(CanCommandConfig(bus=bus)) as out:
+        proc.wait_event(lambda e: e["event"] == "ready", 20.0, motor.poll)
+        assert wait_for(lambda: (motor.poll(), not motor.is_stale(limit_s=0.05))[1], 5.0)
+        assert out.send_quick_stop(StopReason.OPERATOR)
+        assert wait_for(lambda: (motor.poll(), motor.latest() is not None and all(
+            s & MotorStatus.QUICK_STOP_ACTIVE for s in motor.latest().status))[1], 2.0)
+        proc.wait_event(lambda e: e["event"] == "status" and e["stopped"], 3.0, motor.poll)
+        proc.proc.kill()
+        proc.proc.wait(5)
+        assert wait_for(lambda: (motor.poll(), motor.is_stale(limit_s=0.05))[1], 2.0)
+    stopped = [e for e in proc.events if e["event"] == "status" and e["stopped"]]
+    assert stopped[0]["stop_cause"] == "quick_stop:4"
