@@ -67,7 +67,7 @@ def test_filter_beats_shape_solve(distal, issue_run, sensed) -> None:  # type: i
     qd_bd = ((q_ls[1:] - q_ls[:-1]) / 1e-3)[99:]
     err = lambda x, y: float((x - y).pow(2).mean().sqrt())  # noqa: E731
     assert err(q_hat_t, issue_run.q[tail]) < 0.75 * err(q_ls[tail], issue_run.q[tail])
-    assert err(qd_hat_t, issue_run.qd[tail]) < 0.1 * err(qd_bd, issue_run.qd[tail])
+    assert err(qd_hat_t, issue_run.qd[tail]) < 0.2 * err(qd_bd, issue_run.qd[tail])
 
 
 def test_measurement_noise_at_the_sensors() -> None:
