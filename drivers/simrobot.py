@@ -8,7 +8,7 @@ watched. Build, then run::
 
     robot = load_robot("configs/robots/reference.yaml")
     scenario = load_scenario("configs/scenarios/default.yaml")
-    wiring = SimWiring.default_for(robot, strings_base_port=47801, command_bind_port=47802)
+    wiring = SimWiring.default_for(robot, strings_port=47801, command_bind_port=47802)
     with SimRobot(robot, scenario, wiring) as sim:      # start(): opens wires, starts threads
         sim.truth()                                     # ground truth, thread-safe
         sim.status()                                    # JSON-ready status
@@ -28,11 +28,12 @@ when physics is slower than real time consecutive packets repeat a state and its
 (zero-order hold), so a receiver differentiating must use the timestamps. The scenario
 unfolds in physics time (contacts, trajectories, dropouts, skin faults).
 
-**Wiring** (``SimWiring``): segment ``k`` of the robot config sends its four string counts to
-its own UDP target; capstan ``j`` of a segment is a CAN motor axis; disk ``i`` of a segment is
-a CAN skin disk id. Defaults for the reference robot: proximal capstans on axes 0, 1 and
-distal on 2, 3 (the motor driver's default axes 0–3); distal disks 1–6 on skin ids 0–5 (the
-skin driver's default), proximal disks on 6–11.
+**Wiring** (``SimWiring``): each segment sends its four string counts to its own UDP target;
+capstan ``j`` of a segment is a CAN motor axis; disk ``i`` of a segment is a CAN skin disk id.
+``SimWiring.default_for`` matches the drivers' defaults on the reference robot: distal strings
+to port 47801 (proximal 47811), commands in on 47802, proximal capstans on axes 0, 1 and distal
+on 2, 3 (the motor driver's default axes 0–3), distal disks 1–6 on skin ids 0–5 (the skin
+driver's default), proximal disks on 6–11.
 
 **Sensor model.** String counts ``round((Δℓ + noise) / metres_per_count)`` with the robot
 config's per-encoder ``metres_per_count`` (the string driver's default); motor counts
@@ -77,7 +78,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType, TracebackType
@@ -147,17 +148,29 @@ class SimWiring(BaseModel):
     def default_for(
         cls,
         robot: Robot,
-        strings_base_port: int | None = None,
+        strings_port: int | Mapping[str, int] | None = None,
         can: CanBusConfig | None = None,
         command_bind_port: int | None = None,
         host: str = "127.0.0.1",
     ) -> SimWiring:
-        """Reference wiring: segment k (config order) strings → ``strings_base_port + k``;
-        capstans on axes 2k, 2k+1; disks of the last segment on skin ids 0…, then the others.
-        No CAN when ``can`` is None; no strings when ``strings_base_port`` is None."""
+        """Reference wiring.
+
+        Strings: ``strings_port`` maps segment names to ports, or is one port ``N``: the last
+        segment (the tip, whose stream the string driver's default port 47801 expects) sends
+        to ``N``, the others, in config order, to ``N + 10``, ``N + 20``, … (clear of the
+        default command port 47802); None or 0: no string packets. CAN (none when ``can`` is
+        None): capstans of segment k on axes 2k, 2k+1; disks of the last segment on skin ids
+        0…, then the other segments' disks.
+        """
         names = list(robot.segments)
-        strings = ({n: UdpTarget(host=host, port=strings_base_port + k)
-                    for k, n in enumerate(names)} if strings_base_port else {})
+        if isinstance(strings_port, Mapping):
+            ports = dict(strings_port)
+        elif strings_port:
+            ports = {names[-1]: strings_port}
+            ports.update({n: strings_port + 10 * (k + 1) for k, n in enumerate(names[:-1])})
+        else:
+            ports = {}
+        strings = {n: UdpTarget(host=host, port=port) for n, port in ports.items()}
         axes: dict[str, tuple[int, int]] = {}
         disks: dict[str, tuple[int, ...]] = {}
         if can is not None:
@@ -897,6 +910,25 @@ def _print(obj: dict[str, Any]) -> None:
     sys.stdout.flush()
 
 
+def _strings_ports(text: str) -> int | dict[str, int]:
+    """``N`` or ``name=port,name=port`` (argparse type of ``--strings-port``)."""
+    text = text.strip()
+    try:
+        if "=" not in text:
+            port = int(text)
+            if not 0 <= port <= 65535:
+                raise ValueError
+            return port
+        out: dict[str, int] = {}
+        for item in text.split(","):
+            name, port_text = item.split("=", 1)
+            out[name.strip()] = int(port_text)
+        return out
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a port or name=port,name=port, got {text!r}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m crguard.drivers.simrobot",
@@ -906,12 +938,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scenario", required=True, help="scenario YAML (configs/scenarios/)")
     parser.add_argument("--robot", default=str(DEFAULT_ROBOT), help="robot YAML")
     parser.add_argument("--host", default="127.0.0.1", help="address of the supervisor side")
-    parser.add_argument("--strings-port", type=int, default=47801,
-                        help="UDP port of the first segment's string packets; segment k (robot "
-                             "config order) sends to port + k (0: no string packets)")
-    parser.add_argument("--command-port", type=int, default=47900,
+    parser.add_argument("--strings-port", default="47801", type=_strings_ports,
+                        help="UDP port(s) of the string packets: N (the last segment sends to "
+                             "N, the others to N+10, N+20, ...), or name=port,name=port; "
+                             "0: none (default 47801)")
+    parser.add_argument("--command-port", type=int, default=47802,
                         help="UDP port to receive commands on (0: any free port, printed in "
-                             "the ready line; -1: no UDP commands)")
+                             "the ready line; -1: no UDP commands; default 47802)")
     parser.add_argument("--can-interface", default="",
                         help="python-can interface, e.g. udp_multicast or socketcan (empty: "
                              "no CAN)")
@@ -950,13 +983,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             can_config = CanBusConfig(interface=args.can_interface, channel=args.can_channel,
                                       bus_kwargs=json.loads(args.can_bus_kwargs))
         command_port = None if args.command_port < 0 else args.command_port
-        n = len(robot.segments)
-        if args.strings_port and command_port and (
-                args.strings_port <= command_port < args.strings_port + n):
-            parser.error(f"--command-port {command_port} collides with the string ports "
-                         f"{args.strings_port}…{args.strings_port + n - 1}")
-        wiring = SimWiring.default_for(robot, args.strings_port or None, can_config,
-                                       command_port, args.host)
+        wiring = SimWiring.default_for(robot, args.strings_port, can_config, command_port,
+                                       args.host)
+        unknown = set(wiring.strings) - set(robot.segments)
+        if unknown:
+            parser.error(f"--strings-port names no segment {sorted(unknown)}; the robot has "
+                         f"{list(robot.segments)}")
+        if command_port and command_port in {t.port for t in wiring.strings.values()}:
+            parser.error(f"--command-port {command_port} is also a string-packet port")
         torch.set_num_threads(max(1, args.torch_threads))
         sys.setswitchinterval(5e-4)  # own process: let the 1 kHz sensor thread in promptly
         sim = SimRobot(robot, scenario, wiring, plant=args.plant)

@@ -44,7 +44,7 @@ from crguard.drivers.sim_scenario import (
     load_scenario,
     parse_scenario,
 )
-from crguard.drivers.simrobot import SimRobot, SimWiring
+from crguard.drivers.simrobot import SimRobot, SimWiring, main
 from crguard.drivers.testing import wait_for
 from crguard.drivers.udp_io import UdpTarget
 from crguard.drivers.udp_strings import UdpStringEncoderConfig, UdpStringEncoderDriver
@@ -510,11 +510,10 @@ def test_runs_as_its_own_process(sim_process: Any) -> None:
     """Strings over loopback UDP from a subprocess that runs the dropout scenario to its end."""
     with UdpStringEncoderDriver(UdpStringEncoderConfig(bind_port=0)) as first:
         port = first.bound_address[1]
-        # the second segment's packets go to port + 1; nobody needs to listen there
         proc = sim_process("--scenario", str(SCENARIOS / "dropout.yaml"), "--duration-s", "1.2",
-                           "--strings-port", str(port), "--command-port", "0")
+                           "--strings-port", f"distal={port}", "--command-port", "0")
         ready = proc.wait_event(lambda e: e["event"] == "ready", 20.0, first.poll)
-        assert ready["command_port"] > 0 and ready["strings"]["proximal"] == port
+        assert ready["command_port"] > 0 and ready["strings"] == {"distal": port}
         done = proc.wait_event(lambda e: e["event"] == "done", 20.0, first.poll)
         assert proc.proc.wait(5) == 0
         first.poll()
@@ -572,3 +571,23 @@ def test_process_obeys_a_can_quick_stop_and_goes_stale_when_killed(sim_process: 
         assert wait_for(lambda: (motor.poll(), motor.is_stale(limit_s=0.05))[1], 2.0)
     stopped = [e for e in proc.events if e["event"] == "status" and e["stopped"]]
     assert stopped[0]["stop_cause"] == "quick_stop:4"
+
+
+def test_default_wiring_matches_the_drivers_defaults(robot: Robot) -> None:
+    wiring = SimWiring.default_for(robot, 47801, CanBusConfig(), command_bind_port=47802)
+    assert wiring.strings["distal"].port == UdpStringEncoderConfig().bind_port
+    assert wiring.strings["proximal"].port == 47811
+    assert wiring.command_bind_port == UdpCommandConfig().target.port
+    assert wiring.motor_axes == {"proximal": (0, 1), "distal": (2, 3)}
+    assert CanMotorConfig().axes == (0, 1, 2, 3)
+    assert wiring.skin_disks["distal"] == CanSkinConfig().disks
+    assert wiring.skin_disks["proximal"] == tuple(range(6, 12))
+
+
+def test_cli_refuses_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--scenario", str(SCENARIOS / "default.yaml"), "--strings-port", "x=y"])
+    assert exit_info.value.code == 2
+    assert "--strings-port" in capsys.readouterr().err
+    assert main(["--scenario", str(SCENARIOS / "nope.yaml")]) == 2
+    assert "does not exist" in capsys.readouterr().err
