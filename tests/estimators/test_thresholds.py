@@ -1,0 +1,89 @@
+"""Thresholds from state uncertainty (MODEL.md §11) and the detection logic."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from crguard.estimators.gmo import MomentumObserver
+from crguard.estimators.thresholds import (
+    ThresholdDetector,
+    residual_sensitivity,
+    steady_residual,
+)
+
+
+@pytest.fixture(scope="module")
+def states():  # type: ignore[no-untyped-def]
+    gen = torch.Generator().manual_seed(0)
+    r = lambda *s: torch.rand(*s, generator=gen, dtype=torch.float64) - 0.5  # noqa: E731
+    return 2 * r(2, 6), 4 * r(2, 6), 40 * r(2, 6), 2 * r(2, 2)
+
+
+def test_sensitivity_matches_finite_differences(distal, states) -> None:  # type: ignore[no-untyped-def]
+    q, qd, qdd, tau = states
+    p = distal.params
+    sens = residual_sensitivity(p, q, qd, qdd, tau)
+    x = torch.cat([q, qd, qdd], -1)
+    eye = torch.eye(18, dtype=torch.float64)
+    h = 1e-6
+
+    def f(xx):  # type: ignore[no-untyped-def]
+        return steady_residual(p, xx[:, :6], xx[:, 6:12], xx[:, 12:], tau)
+
+    fd = torch.stack([(f(x + h * eye[j]) - f(x - h * eye[j])) / (2 * h) for j in range(18)], -1)
+    assert float((sens - fd).abs().max() / sens.abs().max()) < 1e-6
+    # the mass matrix block: ∂r/∂q̈ = M
+    torch.testing.assert_close(sens[..., 12:], distal.mass_matrix(q), rtol=1e-10, atol=1e-12)
+
+
+def test_threshold_bounds_a_state_error(distal, states) -> None:  # type: ignore[no-untyped-def]
+    """A 2 % state error moves the residual by no more than the threshold's model part."""
+    q, qd, qdd, tau = states
+    det = ThresholdDetector(distal.params, {"state_error_fraction": (0.02, 0.02, 0.02),
+                                            "state_error_floor": (0.0, 0.0, 0.0),
+                                            "residual_noise": 0.0})
+    thr = det.thresholds(q, qd, qdd, tau)
+    p = distal.params
+    base = steady_residual(p, q, qd, qdd, tau)
+    worst = torch.zeros_like(base)
+    gen = torch.Generator().manual_seed(5)
+    for _ in range(8):  # random sign patterns of the 2 % error
+        s = torch.randint(0, 2, (3, 2, 6), generator=gen).to(torch.float64) * 2 - 1
+        moved = steady_residual(p, q * (1 + 0.02 * s[0]), qd * (1 + 0.02 * s[1]),
+                                qdd * (1 + 0.02 * s[2]), tau)
+        worst = torch.maximum(worst, (moved - base).abs())
+    assert (worst <= 1.05 * thr).all()
+    assert (worst >= 0.05 * thr).any()  # and the bound is not vacuous
+
+
+def test_consecutive_and_release(distal) -> None:  # type: ignore[no-untyped-def]
+    det = ThresholdDetector(distal.params, {"consecutive": 3, "release": 2})
+    thr = torch.ones(1, 6, dtype=torch.float64)
+    seq = [0, 2, 2, 2, 2, 0, 2, 0, 0, 0]
+    got = []
+    for v in seq:
+        r = torch.zeros(1, 6, dtype=torch.float64)
+        r[0, 3] = v
+        d = det.update(r, thr)
+        got.append(bool(d.detected[0]))
+    assert got == [False, False, False, True, True, True, True, True, False, False]
+    assert float(d.margin[0]) == pytest.approx(-1.0)
+
+
+def test_detection_copes_with_reset_dips(distal, issue_run) -> None:  # type: ignore[no-untyped-def]
+    """reset(n_w) drops the residual to zero every n_w cycles; a release time longer than the
+    re-convergence to the threshold keeps the contact declared, release = 1 does not."""
+    est = MomentumObserver(distal.params, {"gain_per_s": 20.0, "window": {"kind": "reset",
+                           "n_w": 100}, "velocity": {"source": "given"}})
+    thr = 0.2 * issue_run.kappa[-1].abs() + 1e-3
+    holding = ThresholdDetector(distal.params, {"release": 25})
+    naive = ThresholdDetector(distal.params, {"release": 1})
+    hold_seq, naive_seq = [], []
+    for k, t in enumerate(issue_run.t):
+        r = est.step(float(t), issue_run.q[k], issue_run.tau[k], qd=issue_run.qd[k]).force
+        hold_seq.append(bool(holding.update(r, thr).detected[0]))
+        naive_seq.append(bool(naive.update(r, thr).detected[0]))
+    onset = 50
+    assert not any(hold_seq[:onset])
+    assert all(hold_seq[onset + 30:])  # detected within 30 ms and held through resets
+    assert not all(naive_seq[onset + 30:])  # the dips would have ended the contact
