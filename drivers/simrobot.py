@@ -196,6 +196,11 @@ class ContactTruth:
     s_m: float
     force_local_n: tuple[float, float]
 
+    @property
+    def wrench_local(self) -> tuple[float, float, float, float, float, float]:
+        """``[f; m]`` in the local disk frame, N and N·m (what the dynamics applied)."""
+        return (self.force_local_n[0], self.force_local_n[1], 0.0, 0.0, 0.0, 0.0)
+
 
 @dataclass(frozen=True)
 class SimTruth:
@@ -957,6 +962,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--torch-threads", type=int, default=1,
                         help="torch intra-op threads for the physics (1 leaves a core for "
                              "the sensor thread)")
+    parser.add_argument("--gil-switch-interval-s", type=float, default=5e-4,
+                        help="sys.setswitchinterval for this process: short, so the 1 kHz "
+                             "sensor thread gets the GIL back promptly from the physics thread")
     parser.add_argument("--status-interval-s", type=float, default=1.0)
     return parser
 
@@ -992,7 +1000,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if command_port and command_port in {t.port for t in wiring.strings.values()}:
             parser.error(f"--command-port {command_port} is also a string-packet port")
         torch.set_num_threads(max(1, args.torch_threads))
-        sys.setswitchinterval(5e-4)  # own process: let the 1 kHz sensor thread in promptly
+        if not args.gil_switch_interval_s > 0:
+            parser.error("--gil-switch-interval-s must be positive")
+        sys.setswitchinterval(args.gil_switch_interval_s)
         sim = SimRobot(robot, scenario, wiring, plant=args.plant)
     except (ValueError, DriverError, OSError) as exc:
         sys.stderr.write(f"simrobot: {exc}\n")
