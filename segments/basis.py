@@ -27,14 +27,6 @@ def psi_integral(s_a: float, s_b: float, length: float, n_modes: int) -> np.ndar
     return out
 
 
-def psi_gram(length: float, n_modes: int) -> np.ndarray:
-    """``∫_0^L ψ ψᵀ ds`` by Gauss–Legendre quadrature, exact for these polynomials."""
-    x, w = np.polynomial.legendre.leggauss(n_modes + 2)
-    s = 0.5 * length * (x + 1.0)
-    p = psi(s, length, n_modes)
-    return (p * (0.5 * length * w)[:, None]).T @ p
-
-
 def cable_row(angle: float, radius: float, s_a: float, s_b: float, length: float,
               n_modes: int) -> np.ndarray:
     """Row ``a`` with ``Δℓ = aᵀ q`` for a cable at (angle rad, radius m) from s_a to s_b (§3)."""

@@ -16,6 +16,7 @@ from torch.func import grad, jvp
 from .friction import FrictionResult, tendon_friction
 from .kinematics import Kinematics, node_kinematics, points_kinematics
 from .params import SegmentParams
+from .tensorops import cross, mm, mv, tmv
 
 
 def kinematics(p: SegmentParams, q: torch.Tensor) -> Kinematics:
@@ -26,8 +27,8 @@ def mass_from_kinematics(p: SegmentParams, kin: Kinematics) -> torch.Tensor:
     """``M = Σ_nodes Jᵀ 𝕄 J + M_A`` (B, n, n)."""
     jac = kin.jacobian
     b, k, _, n = jac.shape
-    weighted = p.node_inertia @ jac  # (B, K, 6, n)
-    m = jac.reshape(b, k * 6, n).transpose(1, 2) @ weighted.reshape(b, k * 6, n)
+    weighted = mm(p.node_inertia, jac)  # (B, K, 6, n)
+    m = (jac.reshape(b, k * 6, n, 1) * weighted.reshape(b, k * 6, 1, n)).sum(1)
     return m + p.actuator_mass
 
 
@@ -35,21 +36,20 @@ def gravity_from_kinematics(p: SegmentParams, kin: Kinematics,
                             gravity_base: torch.Tensor | None = None) -> torch.Tensor:
     """``G = ∂V_g/∂q = −Σ Jᵀ [m Rᵀg; m c × Rᵀg]`` (B, n)."""
     g = p.gravity_base if gravity_base is None else gravity_base
-    g_local = (kin.rotation.transpose(-1, -2) @ g.unsqueeze(-2).unsqueeze(-1)).squeeze(-1)
+    g_local = tmv(kin.rotation, g.unsqueeze(-2))
     force = p.node_mass.unsqueeze(-1) * g_local
-    moment = torch.linalg.cross(p.node_mass_com.expand_as(g_local), g_local, dim=-1)
+    moment = cross(p.node_mass_com, g_local)
     wrench = torch.cat([force, moment], dim=-1)  # (B, K, 6)
     jac = kin.jacobian
     b, k, _, n = jac.shape
-    return -(wrench.reshape(b, 1, k * 6) @ jac.reshape(b, k * 6, n)).squeeze(1)
+    return -tmv(jac.reshape(b, k * 6, n), wrench.reshape(b, k * 6))
 
 
 def gravity_potential(p: SegmentParams, kin: Kinematics,
                       gravity_base: torch.Tensor | None = None) -> torch.Tensor:
     """``V_g = −Σ gᵀ (m p + R m c)`` (B,), J."""
     g = p.gravity_base if gravity_base is None else gravity_base
-    com = kin.position * p.node_mass.unsqueeze(-1) + (
-        kin.rotation @ p.node_mass_com.unsqueeze(-1)).squeeze(-1)
+    com = kin.position * p.node_mass.unsqueeze(-1) + mv(kin.rotation, p.node_mass_com)
     return -(com.sum(1) * g).sum(-1)
 
 
@@ -58,19 +58,19 @@ def mass_matrix(p: SegmentParams, q: torch.Tensor) -> torch.Tensor:
 
 
 def stiffness_force(p: SegmentParams, q: torch.Tensor) -> torch.Tensor:
-    return (p.stiffness @ q.unsqueeze(-1)).squeeze(-1)
+    return mv(p.stiffness, q)
 
 
 def kinetic_energy(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
     m = mass_matrix(p, q)
-    return 0.5 * (qd.unsqueeze(-2) @ m @ qd.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+    return 0.5 * (qd * mv(m, qd)).sum(-1)
 
 
 def total_energy(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor,
                  gravity_base: torch.Tensor | None = None) -> torch.Tensor:
     kin = kinematics(p, q)
     m = mass_from_kinematics(p, kin)
-    t = 0.5 * (qd.unsqueeze(-2) @ m @ qd.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+    t = 0.5 * (qd * mv(m, qd)).sum(-1)
     v_b = 0.5 * (q * stiffness_force(p, q)).sum(-1)
     return t + v_b + gravity_potential(p, kin, gravity_base)
 
@@ -86,10 +86,39 @@ def mass_matrix_rate(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor
     return jvp(lambda qq: mass_matrix(p, qq), (q,), (qd,))
 
 
+#: complex-step size: derivatives come out exact to rounding (no subtractive cancellation)
+_COMPLEX_STEP = 1e-30
+
+
+def mass_matrix_derivatives(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor
+                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(M, Ṁ, Cᵀq̇)`` from one batched complex-step evaluation of ``M``.
+
+    Every operation in ``M(q)`` is complex-analytic, so ``Im M(q + i h v) / h = (∂M/∂q)·v``
+    to rounding for tiny ``h``. One call evaluates ``M`` at ``q + i h q̇`` (giving ``Ṁ``) and at
+    ``q + i h e_k`` for every coordinate (giving ``∂M/∂q_k`` and ``Cᵀq̇ = ½ q̇ᵀ ∂M/∂q_k q̇``).
+    On CPU this is several times faster than reverse plus forward mode for small batches,
+    where operator-call overhead dominates.
+    """
+    b, n = q.shape
+    eye = torch.eye(n, dtype=q.dtype, device=q.device)
+    dirs = torch.cat([qd.unsqueeze(1), eye.expand(b, n, n)], 1)  # (B, n+1, n)
+    qc = torch.complex(q.unsqueeze(1).expand(b, n + 1, n), _COMPLEX_STEP * dirs)
+    pc = p
+    if p.nodes.shape[0] > 1:
+        rows = torch.arange(p.nodes.shape[0], device=q.device).repeat_interleave(n + 1)
+        pc = p.select(rows)
+    mc = mass_from_kinematics(pc, kinematics(pc, qc.reshape(b * (n + 1), n))).view(b, n + 1, n, n)
+    m = mc[:, 0].real
+    dm = mc.imag / _COMPLEX_STEP
+    ctqd = 0.5 * (qd[:, None, :, None] * dm[:, 1:] * qd[:, None, None, :]).sum((-1, -2))
+    return m, dm[:, 0], ctqd
+
+
 def coriolis_qdot(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
     """``C q̇ = Ṁ q̇ − Cᵀ q̇`` (§5)."""
-    _, m_dot = mass_matrix_rate(p, q, qd)
-    return (m_dot @ qd.unsqueeze(-1)).squeeze(-1) - coriolis_t_qdot(p, q, qd)
+    _, m_dot, ctqd = mass_matrix_derivatives(p, q, qd)
+    return mv(m_dot, qd) - ctqd
 
 
 def christoffel_coriolis(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
@@ -106,7 +135,7 @@ def contact_generalized_force(p: SegmentParams, q: torch.Tensor, s_c: torch.Tens
     """``κ = Σ_c J(s_c)ᵀ w_c``; ``s_c`` (B, C) m, ``wrench`` (B, C, 6) in the local disk frame."""
     kin = kinematics(p, q) if kin is None else kin
     _, _, jac = points_kinematics(kin, p.nodes, p.psi_mid, p.gauss, s_c)
-    return (jac.transpose(-1, -2) @ wrench.unsqueeze(-1)).squeeze(-1).sum(1)
+    return tmv(jac, wrench).sum(1)
 
 
 class Contacts(NamedTuple):
@@ -121,10 +150,9 @@ def forward_dynamics(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: t
                      with_friction: bool = True) -> torch.Tensor:
     """``q̈`` (B, n) for capstan torques ``tau`` (B, 2) N·m and optional contact wrenches."""
     kin = kinematics(p, q)
-    (m, m_dot) = mass_matrix_rate(p, q, qd)
-    ctqd = coriolis_t_qdot(p, q, qd)
-    cqd = (m_dot @ qd.unsqueeze(-1)).squeeze(-1) - ctqd
-    rhs = (p.capstan_jac.transpose(-1, -2) @ tau.unsqueeze(-1)).squeeze(-1)
+    m, m_dot, ctqd = mass_matrix_derivatives(p, q, qd)
+    cqd = mv(m_dot, qd) - ctqd
+    rhs = tmv(p.capstan_jac, tau)
     rhs = rhs - cqd - gravity_from_kinematics(p, kin, gravity_base) - stiffness_force(p, q)
     rhs = rhs - p.damping.unsqueeze(-1) * qd
     if with_friction:
@@ -158,7 +186,7 @@ def cycle_terms(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: torch.
     def energy(qq: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, Kinematics]]:
         kin = kinematics(p, qq)
         m = mass_from_kinematics(p, kin)
-        t = 0.5 * (qd.unsqueeze(-2) @ m @ qd.unsqueeze(-1)).sum()
+        t = 0.5 * (qd * mv(m, qd)).sum()
         return t, (m, kin)
 
     ctqd, (m, kin) = grad(energy, has_aux=True)(q)
@@ -174,5 +202,5 @@ def cycle_terms(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: torch.
         stiffness=stiffness_force(p, q),
         damping=p.damping.unsqueeze(-1) * qd,
         friction=fr,
-        actuation=(p.capstan_jac.transpose(-1, -2) @ tau.unsqueeze(-1)).squeeze(-1),
+        actuation=tmv(p.capstan_jac, tau),
     )

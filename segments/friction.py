@@ -21,6 +21,7 @@ import torch
 
 from .kinematics import Kinematics
 from .params import SegmentParams
+from .tensorops import mv, tmv
 
 #: keeps ``sqrt`` differentiable at the straight pose (where the argument is exactly 0)
 _SQRT_EPS = 1e-24
@@ -63,7 +64,7 @@ def leg_turn_cosines(p: SegmentParams, kin: Kinematics) -> tuple[torch.Tensor, t
                        p.loop_angles[:, 1], p.loop_angles[:, 1] + torch.pi], dim=-1)  # (P, 4)
     r = p.pitch_radius.unsqueeze(-1)
     offs = torch.stack([r * torch.cos(ang), r * torch.sin(ang), torch.zeros_like(ang)], -1)
-    holes = pos.unsqueeze(1) + (rot.unsqueeze(1) @ offs.view(-1, 4, 1, 3, 1)).squeeze(-1)
+    holes = pos.unsqueeze(1) + mv(rot.unsqueeze(1), offs.view(-1, 4, 1, 3))
     seg = holes[:, :, 1:] - holes[:, :, :-1]  # (B, 4, D, 3)
     t = seg / seg.norm(dim=-1, keepdim=True)
     e3 = torch.zeros_like(t[:, :, :1])
@@ -85,7 +86,7 @@ def tendon_friction(p: SegmentParams, kin: Kinematics, qd: torch.Tensor, tau: to
     cos_path = torch.cat([c for c, _ in legs], -1)
     omc_path = torch.cat([o for _, o in legs], -1)
 
-    theta_dot = (p.capstan_jac @ qd.unsqueeze(-1)).squeeze(-1)  # (B, 2)
+    theta_dot = mv(p.capstan_jac, qd)  # (B, 2)
     r_c = p.capstan_radius.unsqueeze(-1)
     sigma = torch.tanh(r_c * theta_dot / p.friction_v_eps.unsqueeze(-1))
     c_cap = p.friction_mu * sigma  # (B, 2): side A slides toward its capstan when θ̇ > 0
@@ -100,5 +101,5 @@ def tendon_friction(p: SegmentParams, kin: Kinematics, qd: torch.Tensor, tau: to
     slack = (t0 <= 0.0).any(-1)
     loss = t0.clamp(min=0.0) * (1.0 - through)
     tau_f = r_c * torch.stack([loss[:, 0] - loss[:, 1], loss[:, 2] - loss[:, 3]], -1)
-    q_f = (p.capstan_jac.transpose(-1, -2) @ tau_f.unsqueeze(-1)).squeeze(-1)
+    q_f = tmv(p.capstan_jac, tau_f)
     return FrictionResult(q_f, tau_f, t0.view(-1, 2, 2), slack)

@@ -21,6 +21,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from .tensorops import cross, mm, mv
+
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(3)
 #: Gauss nodes on [0, 1] and weights summing to 1
 GAUSS_FRACTIONS = 0.5 * (_GAUSS_X + 1.0)
@@ -44,7 +46,7 @@ class Kinematics(NamedTuple):
 
 def _series_safe(theta_sq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``sinθ/θ``, ``(1−cosθ)/θ²``, ``(θ−sinθ)/θ³`` as smooth functions of θ² (autograd-safe)."""
-    small = theta_sq < 1e-6
+    small = theta_sq.real < 1e-6  # .real: also valid for complex-step evaluation
     x = torch.where(small, torch.ones_like(theta_sq), theta_sq)
     th = torch.sqrt(x)
     s, c = torch.sin(th), torch.cos(th)
@@ -84,8 +86,8 @@ def compose_scan(rot: torch.Tensor, trans: torch.Tensor) -> tuple[torch.Tensor, 
     shift = 1
     while shift < n:
         r_prev, p_prev = rot[:, :-shift], trans[:, :-shift]
-        r_tail = r_prev @ rot[:, shift:]
-        p_tail = p_prev + (r_prev @ trans[:, shift:].unsqueeze(-1)).squeeze(-1)
+        r_tail = mm(r_prev, rot[:, shift:])
+        p_tail = p_prev + mv(r_prev, trans[:, shift:])
         rot = torch.cat([rot[:, :shift], r_tail], dim=1)
         trans = torch.cat([trans[:, :shift], p_tail], dim=1)
         shift *= 2
@@ -104,9 +106,9 @@ def _arc_integral(rot0: torch.Tensor, pos0: torch.Tensor, curvature: torch.Tenso
     sig = length.unsqueeze(-1) * frac  # (..., 3)
     e_rot, e_pos = arc_transform(curvature.unsqueeze(-2), sig)  # (..., 3, 3, 3), (..., 3, 3)
     r0 = rot0.unsqueeze(-3)
-    rg = r0 @ e_rot[..., :, :2]  # first two columns of R(σ): (..., 3, 3, 2)
-    pg = pos0.unsqueeze(-2) + (r0 @ e_pos.unsqueeze(-1)).squeeze(-1)  # (..., 3, 3)
-    lin = torch.linalg.cross(pg.unsqueeze(-1).expand_as(rg), rg, dim=-2)
+    rg = mm(r0, e_rot[..., :, :2])  # first two columns of R(σ): (..., 3, 3, 2)
+    pg = pos0.unsqueeze(-2) + mv(r0, e_pos)  # (..., 3, 3)
+    lin = cross(pg.unsqueeze(-1), rg, dim=-2)
     y = torch.cat([lin, rg], dim=-2)  # (..., 3 gauss, 6, 2)
     return (y * (wts * length.unsqueeze(-1)).unsqueeze(-1).unsqueeze(-1)).sum(-3)
 
@@ -121,8 +123,8 @@ def _to_body(rot: torch.Tensor, pos: torch.Tensor, s: torch.Tensor) -> torch.Ten
     """Apply ``Ad_T⁻¹`` to base-frame columns ``s`` (..., 6, n)."""
     sv, sw = s[..., :3, :], s[..., 3:, :]
     rt = rot.transpose(-1, -2)
-    lin = sv - torch.linalg.cross(pos.unsqueeze(-1).expand_as(sw), sw, dim=-2)
-    return torch.cat([rt @ lin, rt @ sw], dim=-2)
+    lin = sv - cross(pos.unsqueeze(-1), sw, dim=-2)
+    return torch.cat([mm(rt, lin), mm(rt, sw)], dim=-2)
 
 
 def midpoint_curvature(q: torch.Tensor, psi_mid: torch.Tensor) -> torch.Tensor:
@@ -172,8 +174,8 @@ def points_kinematics(kin: Kinematics, nodes: torch.Tensor, psi_mid: torch.Tenso
     psi = torch.gather(psi_mid.expand(b, -1, -1), 1,
                        idx.unsqueeze(-1).expand(b, c, psi_mid.shape[-1]))
     e_rot, e_pos = arc_transform(u, delta)
-    rot = r0 @ e_rot
-    pos = p0 + (r0 @ e_pos.unsqueeze(-1)).squeeze(-1)
+    rot = mm(r0, e_rot)
+    pos = p0 + mv(r0, e_pos)
     partial = _spread_modes(_arc_integral(r0, p0, u, delta, rule), psi)
     jac = _to_body(rot, pos, s0 + partial)
     return rot, pos, jac

@@ -14,7 +14,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 import torch
 
-from .basis import psi, psi_gram
+from .basis import psi
 from .config import SegmentConfig
 from .kinematics import gauss_rule
 from .sensing import capstan_jacobian
@@ -140,7 +140,10 @@ def build_params(cfg: SegmentConfig, gravity_world: tuple[float, float, float],
         mass_com[k] += m * c
     disk_nodes = [int(np.argmin(np.abs(nodes - d.s_m))) for d in cfg.disks]
 
-    gram = psi_gram(cfg.length_m, cfg.n_modes)
+    # Bending energy of the discrete model: each arc bends with its midpoint curvature, so
+    # V_B = ½ Σ_arcs h EI |u_mid|² — the same quadrature as the kinematics. (The exact Gram
+    # ∫ψψᵀ differs by O(h²) and would make a pure end moment bend the arcs non-uniformly.)
+    gram = (psi_mid * arc[:, None]).T @ psi_mid
     ei_x, ei_y = bb.bending_stiffness_nm2
     m_ = cfg.n_modes
     stiff = np.zeros((2 * m_, 2 * m_))

@@ -1,0 +1,110 @@
+"""Batched dynamics evaluator: the model terms of several segments in one (compiled) call.
+
+Build phase: stack the segments' parameters, fix the batch size, optionally ``torch.compile``
+the cycle function (inductor with its C++ wrapper, whole graph, static shapes) and warm it up.
+Run phase: :meth:`Evaluator.cycle` and :meth:`Evaluator.forward_dynamics` take tensors of the
+built batch size and allocate nothing on the Python side beyond the call itself.
+
+On CPU torch spends microseconds per operator call, and the model has a few hundred small
+operators per state, so eager evaluation is bound by call overhead (about 6 ms per two-segment
+cycle); the compiled graph runs the same arithmetic in a handful of fused loops (about 0.25 ms).
+``compile=False`` keeps the eager path (tests, one-off scripts, devices without a compiler).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+from . import dynamics as dyn
+from .dynamics import CycleTerms
+from .friction import FrictionResult
+from .params import SegmentParams
+from .tensorops import mv, tmv
+
+_COMPILE_OPTIONS = {"cpp_wrapper": True}
+
+
+def _cycle_tuple(p: SegmentParams, with_friction: bool) -> Callable[..., tuple[torch.Tensor, ...]]:
+    def fn(q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, g: torch.Tensor
+           ) -> tuple[torch.Tensor, ...]:
+        c = dyn.cycle_terms(p, q, qd, tau, g, with_friction)
+        f = c.friction
+        return (c.mass, c.coriolis_t_qdot, c.gravity, c.stiffness, c.damping, c.actuation,
+                f.generalized, f.capstan_torque, f.side_tension, f.slack)
+
+    return fn
+
+
+def _fd_tuple(p: SegmentParams, with_friction: bool) -> Callable[..., torch.Tensor]:
+    def fn(q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, g: torch.Tensor,
+           kappa: torch.Tensor) -> torch.Tensor:
+        kin = dyn.kinematics(p, q)
+        m, m_dot = dyn.mass_matrix_rate(p, q, qd)
+        ctqd = dyn.coriolis_t_qdot(p, q, qd)
+        rhs = (tmv(p.capstan_jac, tau) + kappa - (mv(m_dot, qd) - ctqd)
+               - dyn.gravity_from_kinematics(p, kin, g) - dyn.stiffness_force(p, q)
+               - p.damping.unsqueeze(-1) * qd)
+        if with_friction:
+            rhs = rhs - dyn.tendon_friction(p, kin, qd, tau).generalized
+        return torch.linalg.solve(m, rhs)
+
+    return fn
+
+
+class Evaluator:
+    """Model terms for ``batch`` states of the stacked segments ``params`` (P = 1 or batch)."""
+
+    def __init__(self, params: SegmentParams, batch: int, compile: bool = False,
+                 with_friction: bool = True, forward: bool = False) -> None:
+        if params.nodes.shape[0] not in (1, batch):
+            raise ValueError(
+                f"parameter dimension {params.nodes.shape[0]} does not broadcast to batch {batch}"
+            )
+        self.params = params
+        self.batch = batch
+        self.compiled = compile
+        self.with_friction = with_friction
+        dtype, device = params.stiffness.dtype, params.stiffness.device
+        self._gravity = params.gravity_base.expand(batch, 3).clone()
+        self._kappa0 = torch.zeros(batch, params.n_coords, dtype=dtype, device=device)
+        cyc: Callable[..., Any] = _cycle_tuple(params, with_friction)
+        fd: Callable[..., Any] | None = _fd_tuple(params, with_friction) if forward else None
+        if compile:
+            cyc = torch.compile(cyc, fullgraph=True, dynamic=False, options=_COMPILE_OPTIONS)
+            if fd is not None:
+                fd = torch.compile(fd, fullgraph=True, dynamic=False, options=_COMPILE_OPTIONS)
+        self._cycle = cyc
+        self._fd = fd
+        self.warmup_s = 0.0
+
+    def warm_up(self) -> float:
+        """Run each function once (compiles when compiled); returns the seconds it took."""
+        t0 = time.perf_counter()
+        p = self.params
+        z = torch.zeros(self.batch, p.n_coords, dtype=p.stiffness.dtype, device=p.stiffness.device)
+        tau = torch.zeros(self.batch, 2, dtype=z.dtype, device=z.device)
+        self.cycle(z, z, tau)
+        if self._fd is not None:
+            self.forward_dynamics(z, z, tau)
+        self.warmup_s = time.perf_counter() - t0
+        return self.warmup_s
+
+    def cycle(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+              gravity_base: torch.Tensor | None = None) -> CycleTerms:
+        g = self._gravity if gravity_base is None else gravity_base
+        m, ctqd, grav, kq, dqd, act, qf, tf, st, slack = self._cycle(q, qd, tau, g)
+        return CycleTerms(m, ctqd, grav, kq, dqd, FrictionResult(qf, tf, st, slack), act)
+
+    def forward_dynamics(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                         kappa: torch.Tensor | None = None,
+                         gravity_base: torch.Tensor | None = None) -> torch.Tensor:
+        """``q̈`` with an external generalized force ``kappa`` (B, n) (contacts, reactions)."""
+        if self._fd is None:
+            raise RuntimeError("build the Evaluator with forward=True to use forward_dynamics")
+        g = self._gravity if gravity_base is None else gravity_base
+        k = self._kappa0 if kappa is None else kappa
+        return self._fd(q, qd, tau, g, k)
