@@ -1,0 +1,75 @@
+# Example service configuration for the robot computer (`crguard run --config ...`).
+# Sensors: the string-encoder microcontroller streams UDP to this host, one stream per segment;
+# motor state and the sensory skin are on SocketCAN `can0` (see docs/deploy.md for the link).
+# Commands (quick stop, compliance, heartbeat) go to the real-time motor computer over UDP and
+# on CAN. Units in the key names (SI). Validate: `crguard config check configs/service/robot.yaml`.
+robot_file: ../robots/reference.yaml
+
+loop:
+  rate_hz: 1000.0                          # the estimators' rate; lower it if `crguard run`
+                                           # reports overruns (GET /v1/health → loop)
+  startup_timeout_s: 10.0
+  torch_threads: 1
+
+segments:
+  proximal:
+    estimator: gmo
+    strings: {bind_host: 0.0.0.0, bind_port: 47801}
+    capstan_axes: [0, 1]
+    skin_disks: [0, 1, 2, 3, 4, 5]
+  distal:
+    estimator: gmo
+    strings: {bind_host: 0.0.0.0, bind_port: 47811}
+    capstan_axes: [2, 3]
+    skin_disks: [8, 9, 10, 11, 12, 13]
+
+sensors:
+  motors:
+    bus: {interface: socketcan, channel: can0}
+    axes: [0, 1, 2, 3]
+    counts_per_motor_rev: 4096             # calibrate (reference value)
+    gearhead_ratio: 62.0                   # GPX22HP (paper)
+    pinion_gear_ratio: 2.0
+    torque_constant_nm_per_a: 0.0192       # DCX22L (reference value)
+    efficiency: 0.75
+  skin:
+    bus: {interface: socketcan, channel: can0}
+    disks: [0, 1, 2, 3, 4, 5, 8, 9, 10, 11, 12, 13]
+
+commands:
+  udp: {target: {host: 192.168.10.2, port: 47802}}   # the real-time motor computer
+  can: {bus: {interface: socketcan, channel: can0}}
+  stop_repeat_s: 0.01
+  heartbeat_period_s: 0.02
+  compliance: {virtual_mass_kg: 2.0, damping_ns_per_m: 40.0, stiffness_n_per_m: 0.0}
+
+estimators:
+  gmo:
+    gain_per_s: 20.0
+    window: {kind: none}
+    velocity: {source: kalman}
+  state_estimator:
+    noise: {string_std_m: 1.0e-4, motor_counts: 1.0}
+
+policy:
+  unit: N
+  default_thresholds: {low: 5.0, high: 15.0}
+  reaction: stop
+  debounce_cycles: 3
+  release_cycles: 200
+  stale_limit_s: 0.005
+  overrun_streak: 5
+
+api:
+  host: 127.0.0.1                          # loopback only; put a reverse proxy in front
+  port: 8080
+  token_file: /etc/crguard/token           # chmod 600, owned by the service user
+
+recording:
+  enabled: true
+  directory: /var/lib/crguard/recordings
+  decimation: 10
+  block_samples: 50
+
+eventlog:
+  path: /var/lib/crguard/events.sqlite3

@@ -1,0 +1,70 @@
+# `crguard sim`: the simulated robot (drivers/simrobot.py) in-process beside the full service,
+# on loopback UDP and an in-process `virtual` CAN bus. Units in the key names (SI).
+# Check with `crguard config check configs/service/sim.yaml`; the schema is
+# `crguard config schema --kind service`.
+robot_file: ../robots/reference.yaml      # relative to this file
+
+loop:
+  # The estimators run at this rate (dt = 1/rate_hz). 1 kHz is the target; until the fast
+  # batched evaluator lands, one eager model evaluation of both segments costs ~5-6 ms on this
+  # class of CPU, so the simulation runs the loop at a rate the eager path sustains.
+  rate_hz: 50.0
+  startup_timeout_s: 5.0
+
+segments:                                  # evaluation order; names as in the robot file
+  proximal:
+    estimator: gmo
+    strings: {bind_host: 127.0.0.1, bind_port: 0}   # 0: `crguard sim` picks free ports
+    capstan_axes: [0, 1]                   # CAN motor axes of capstan 1, 2
+  distal:
+    estimator: gmo
+    strings: {bind_host: 127.0.0.1, bind_port: 0}
+    capstan_axes: [2, 3]
+
+sensors:
+  motors:
+    bus: {interface: virtual, channel: crguard-sim}
+    axes: [0, 1, 2, 3]
+
+commands:
+  udp: {target: {host: 127.0.0.1, port: 47802}}   # `crguard sim` points it at the sim robot
+  can: null
+  stop_repeat_s: 0.02
+  heartbeat_period_s: 0.05
+
+estimators:
+  gmo:
+    gain_per_s: 20.0                       # K_o, 1/s (ROBOT.md starting point)
+    window: {kind: none}
+    velocity: {source: kalman}             # q̇ from the Kalman filter on the sensors
+  state_estimator:
+    noise: {string_std_m: 1.0e-4}          # AM4096-based string encoders (paper)
+  thresholds:
+    residual_noise: 0.1                    # N·m² per coordinate: ~5σ of the residual at rest
+                                           # in this simulation (measured σ ≈ 0.02)
+
+policy:
+  unit: N                                  # thresholds on the estimated contact force
+  default_thresholds: {low: 5.0, high: 12.0}
+  reaction: stop
+  debounce_cycles: 2                       # at 50 Hz: 40 ms over a threshold
+  release_cycles: 20
+  stale_limit_s: 0.02                      # the robot's default is 5 ms (robot.yaml); here the
+                                           # simulated robot shares the CPUs with the loop
+  overrun_streak: 10                       # 10 consecutive late cycles (0.2 s) fail safe
+
+api:
+  host: 127.0.0.1
+  port: 8080
+
+recording:
+  enabled: true
+  directory: recordings
+  decimation: 1                            # at 50 Hz: every cycle
+  block_samples: 25
+
+eventlog:
+  path: crguard-sim-events.sqlite3
+
+sim:
+  scenario: ../scenarios/default.yaml      # contact at the distal 4th disk at t = 1 s

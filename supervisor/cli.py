@@ -1,0 +1,348 @@
+"""The `crguard` command line: run the service, simulate, inspect models and configs.
+
+    crguard run --config FILE [--set k=v]... [--dev]        the service on the robot's buses
+    crguard sim [--config FILE] [--scenario FILE] [--port N] [--recording PATH] [--duration S]
+                                                            simulated robot + the full service
+    crguard simrobot --scenario FILE ...                    the simulated robot on its own
+    crguard replay ... / crguard study ...                  the estimators' offline tools
+    crguard model --config FILE [--json]                    natural frequencies, static pose
+    crguard config check FILE / crguard config schema       validate / JSON schema
+
+Every command that takes `--config` takes repeated `--set dotted.key=value` overrides, validated
+like the file (for a service config, `--set robot.<key>=v` overrides its robot file). Exit
+codes: 0 success, 1 runtime failure, 2 bad usage or configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_SIM_CONFIG = REPO_ROOT / "configs" / "service" / "sim.yaml"
+
+log = logging.getLogger("crguard")
+
+
+class CliError(Exception):
+    """A usage or configuration problem: printed without a traceback, exit code 2."""
+
+
+def _add_set(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value (dotted key, YAML value); repeatable",
+    )
+
+
+def _add_service_options(p: argparse.ArgumentParser) -> None:
+    _add_set(p)
+    p.add_argument("--port", type=int, default=None, help="REST port (0: any free port)")
+    p.add_argument("--recording", type=Path, default=None, help="the .rrd file to write")
+    p.add_argument("--no-recording", action="store_true", help="write no rerun recording")
+    p.add_argument("--spawn", action="store_true", help="also spawn a rerun viewer")
+    p.add_argument("--connect", default=None, metavar="URL", help="also stream to a viewer")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ",
+                   help="loop rate (overrides loop.rate_hz)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="crguard",
+        description="Contact-safety supervisor for continuum robots (modal momentum observer).",
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("run", help="run the supervisor on the robot (hardware drivers)")
+    p.add_argument("--config", type=Path, required=True, help="service config YAML")
+    p.add_argument("--dev", action="store_true",
+                   help="development mode: start without an API token (mutating calls open)")
+    p.add_argument("--token-file", type=Path, default=None,
+                   help="file holding the API token (else CRGUARD_TOKEN / api.token_file)")
+    _add_service_options(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("sim", help="simulated robot in-process + the full service + REST")
+    p.add_argument("--config", type=Path, default=DEFAULT_SIM_CONFIG,
+                   help=f"service config YAML (default {DEFAULT_SIM_CONFIG.name})")
+    p.add_argument("--scenario", type=Path, default=None,
+                   help="simulated-robot scenario YAML (default: the config's sim.scenario)")
+    _add_service_options(p)
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("simrobot", add_help=False,
+                       help="the simulated robot as its own process (see crguard simrobot -h)")
+    p.add_argument("args", nargs=argparse.REMAINDER)
+    p.set_defaults(func=_delegate("crguard.drivers.simrobot", "main"))
+
+    p = sub.add_parser("replay", add_help=False,
+                       help="run estimators over a logged CSV (see crguard replay -h)")
+    p.add_argument("args", nargs=argparse.REMAINDER)
+    p.set_defaults(func=_delegate("crguard.estimators.replay", "main"))
+
+    p = sub.add_parser("study", add_help=False,
+                       help="the paper's studies: uncertainty, noise, localization")
+    p.add_argument("args", nargs=argparse.REMAINDER)
+    p.set_defaults(func=_delegate("crguard.estimators.studies", "main"))
+
+    p = sub.add_parser("model", help="model summary: natural frequencies, static pose, ...")
+    p.add_argument("--config", type=Path, required=True, help="robot or service config YAML")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    _add_set(p)
+    p.set_defaults(func=cmd_model)
+
+    p = sub.add_parser("config", help="validate a config or print its JSON schema")
+    csub = p.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    c = csub.add_parser("check", help="validate a robot or service config file")
+    c.add_argument("file", type=Path)
+    _add_set(c)
+    c.set_defaults(func=cmd_config_check)
+    c = csub.add_parser("schema", help="print the JSON schema of a config kind")
+    c.add_argument("--kind", choices=("robot", "service"), default="robot")
+    c.set_defaults(func=cmd_config_schema)
+    return parser
+
+
+# -- helpers ----------------------------------------------------------------------------------
+
+
+def _delegate(module: str, function: str) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        try:
+            mod = importlib.import_module(module)
+        except ImportError as exc:
+            raise CliError(
+                f"{module} is not available ({exc}); is crguard fully installed?"
+            ) from exc
+        fn = getattr(mod, function, None)
+        if fn is None:
+            raise CliError(f"{module} has no {function}()")
+        rest = list(args.args)
+        if rest and rest[0] == "--":
+            rest = rest[1:]
+        return int(fn(rest) or 0)
+
+    return run
+
+
+def _service_overrides(args: argparse.Namespace) -> list[str]:
+    """--set plus the dedicated flags, as dotted overrides (flags win, they come last)."""
+    out = list(args.overrides)
+    if args.port is not None:
+        out.append(f"api.port={args.port}")
+    if args.rate is not None:
+        out.append(f"loop.rate_hz={args.rate}")
+    if args.no_recording:
+        out.append("recording.enabled=false")
+    if args.recording is not None:
+        out += ["recording.enabled=true", "recording.save=true", f"recording.path={args.recording}"]
+    if args.spawn:
+        out.append("recording.spawn=true")
+    if args.connect:
+        out.append(f"recording.connect={args.connect}")
+    return out
+
+
+def _load(path: Path, overrides: Sequence[str]) -> Any:
+    from crguard.supervisor.config import load_service_config
+
+    return load_service_config(path, overrides)
+
+
+class _Signals:
+    """SIGINT/SIGTERM → `on_stop()`; the previous handlers come back on exit."""
+
+    def __init__(self, on_stop: Callable[[], None]) -> None:
+        self._on_stop = on_stop
+        self._old: dict[int, Any] = {}
+        self.received: int | None = None
+
+    def __enter__(self) -> _Signals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        self.received = signum
+        self._on_stop()
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def _wait(service: Any, duration: float | None, extra_alive: Callable[[], bool] | None = None
+          ) -> None:
+    deadline = None if duration is None else time.monotonic() + duration
+    while service.running:
+        if deadline is not None and time.monotonic() >= deadline:
+            break
+        if extra_alive is not None and not extra_alive():
+            log.error("the simulated robot stopped; ending the run")
+            break
+        service.wait(0.1)
+
+
+def _print(line: str) -> None:
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
+def _summary(service: Any) -> dict[str, Any]:
+    snap = service.handle.snapshot()
+    c = service.counters
+    loop = snap.loop if snap is not None else None
+    return {
+        "cycles": c.cycles,
+        "rate_hz": service.config.loop.rate_hz,
+        "overruns": c.overruns,
+        "missed_deadlines": c.missed_deadlines,
+        "cycle_p50_us": loop.cycle_p50_us if loop else None,
+        "cycle_p99_us": loop.cycle_p99_us if loop else None,
+        "cycle_max_us": loop.cycle_max_us if loop else None,
+        "events": service.event_log.last_id(),
+        "recording": str(service.recording_path) if service.recording_path else None,
+    }
+
+
+# -- commands ---------------------------------------------------------------------------------
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from crguard.supervisor.auth import AuthConfigError, load_token
+    from crguard.supervisor.service import Service
+
+    overrides = _service_overrides(args)
+    if args.dev:
+        overrides.append("api.dev=true")
+    if args.token_file is not None:
+        overrides.append(f"api.token_file={args.token_file}")
+    loaded = _load(args.config, overrides)
+    try:
+        token = load_token(loaded.service.api)
+    except AuthConfigError as exc:
+        raise CliError(f"refusing to start: {exc}") from None
+    service = Service(loaded, token=token)
+    with _Signals(service.request_stop):
+        service.start()
+        _print(f"crguard run: API {service.url}")
+        if service.recording_path:
+            _print(f"crguard run: recording {service.recording_path}")
+        try:
+            _wait(service, args.duration)
+        finally:
+            service.stop()
+    _print("crguard run: " + json.dumps(_summary(service)))
+    return 1 if service.error is not None else 0
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from crguard.supervisor.auth import TOKEN_ENV, generate_token
+    from crguard.supervisor.simulation import SimulatedRun
+
+    loaded = _load(args.config, _service_overrides(args))
+    token = os.environ.get(TOKEN_ENV, "").strip() or generate_token()
+    run = SimulatedRun(loaded, token=token, scenario=args.scenario)
+    duration = args.duration if args.duration is not None else loaded.service.sim.duration_s
+    with _Signals(run.request_stop):
+        run.start()
+        _print(f"crguard sim: API {run.service.url}")
+        _print(f"crguard sim: token {token}")
+        _print(f"crguard sim:   export CRGUARD_TOKEN={token}")
+        _print(f"crguard sim:   curl {run.service.url}/v1/contact")
+        _print(f"crguard sim: scenario {run.scenario_path}")
+        if run.service.recording_path:
+            _print(f"crguard sim: recording {run.service.recording_path}")
+        _print(f"crguard sim: event log {loaded.service.eventlog.path}")
+        _print("crguard sim: running" + (f" for {duration:g} s" if duration else " (^C stops)"))
+        try:
+            _wait(run.service, duration, run.robot_alive)
+        finally:
+            run.stop()
+    _print("crguard sim: " + json.dumps(_summary(run.service)))
+    return 1 if run.service.error is not None else 0
+
+
+def cmd_model(args: argparse.Namespace) -> int:
+    from crguard.segments.config import load_robot_config
+    from crguard.segments.robot import Robot
+    from crguard.segments.summary import format_summary, model_summary
+    from crguard.supervisor.config import config_kind
+
+    if config_kind(args.config) == "service":
+        robot_cfg = _load(args.config, args.overrides).robot
+    else:
+        robot_cfg = load_robot_config(args.config, args.overrides)
+    summary = model_summary(Robot(robot_cfg))
+    _print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    return 0
+
+
+def cmd_config_check(args: argparse.Namespace) -> int:
+    from crguard.segments.config import load_robot_config
+    from crguard.supervisor.config import config_kind
+
+    if config_kind(args.file) == "service":
+        loaded = _load(args.file, args.overrides)
+        cfg = loaded.service
+        _print(
+            f"{args.file}: valid service configuration (robot {loaded.robot.name!r} from "
+            f"{cfg.robot_file}; segments {', '.join(cfg.segments)}; loop {cfg.loop.rate_hz:g} Hz)"
+        )
+    else:
+        robot = load_robot_config(args.file, args.overrides)
+        _print(
+            f"{args.file}: valid robot configuration {robot.name!r} "
+            f"(segments {', '.join(robot.segments)})"
+        )
+    return 0
+
+
+def cmd_config_schema(args: argparse.Namespace) -> int:
+    if args.kind == "robot":
+        from crguard.segments.config import RobotConfig
+
+        schema = RobotConfig.model_json_schema()
+    else:
+        from crguard.supervisor.config import ServiceConfig
+
+        schema = ServiceConfig.model_json_schema()
+    _print(json.dumps(schema, indent=2))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from crguard.segments.config import ConfigError
+
+    try:
+        return int(args.func(args))
+    except (CliError, ConfigError) as exc:
+        sys.stderr.write(f"crguard {args.command}: {exc}\n")
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

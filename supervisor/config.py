@@ -1,0 +1,464 @@
+"""The service's top-level configuration: robot file, loop, wiring, drivers, estimators, policy.
+
+One YAML file (`configs/service/*.yaml`) describes a deployment. Units are in the field names
+(`_hz`, `_s`, `_m`, `_n`) or stated in the description. Sections reuse the models of the rooms
+that own them: the drivers' pydantic configs (`UdpStringEncoderConfig`, `CanMotorConfig`, ...),
+the estimators' (`GmoConfig`, `ThresholdConfig`, ...) and the supervisor's settings
+(`PolicySettings`, `ApiSettings`, `RecordingSettings`, `EventLogSettings`).
+
+`load_service_config(path, overrides)` reads the file, applies `--set dotted.key=value`
+overrides (values parsed as YAML; keys starting with `robot.` override the robot file instead),
+validates the result, loads and validates the robot file it names and checks the two against
+each other. Every refusal is a `ConfigError` whose message names the field and the fix.
+
+The estimators' sample period is not configured separately: it is `1 / loop.rate_hz`, and the
+estimator configs are re-validated at that period (a GMO gain too high for the rate is refused
+at load, not at run time).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from crguard.drivers.can_motor import CanMotorConfig
+from crguard.drivers.can_skin import CanSkinConfig
+from crguard.drivers.commands import CanCommandConfig, UdpCommandConfig
+from crguard.drivers.udp_strings import UdpStringEncoderConfig
+from crguard.estimators.config import (
+    EstimatorConfig,
+    GmoConfig,
+    JfdConfig,
+    StateEstimatorConfig,
+    ThresholdConfig,
+    WrenchConfig,
+)
+from crguard.segments.config import (
+    ConfigError,
+    RobotConfig,
+    apply_overrides,
+    load_robot_config,
+)
+from crguard.supervisor.settings import (
+    ApiSettings,
+    EventLogSettings,
+    PolicySettings,
+    RecordingSettings,
+)
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+__all__ = [
+    "CommandSettings",
+    "ComplianceSettings",
+    "ConfigError",
+    "EstimatorSettings",
+    "LoadedConfig",
+    "LoopSettings",
+    "SegmentWiring",
+    "SensorSettings",
+    "ServiceConfig",
+    "SimSettings",
+    "config_kind",
+    "load_service_config",
+    "parse_service_config",
+]
+
+PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+ROBOT_OVERRIDE_PREFIX = "robot."
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class LoopSettings(_Strict):
+    """The fixed-rate loop. Deadlines are absolute (`t0 + k / rate_hz`): a late cycle never
+    shifts the later ones; a cycle that finishes after the next deadline is an overrun and the
+    missed deadlines are skipped (counted), never caught up in a burst."""
+
+    rate_hz: float = Field(
+        default=1000.0, gt=0.0, le=10_000.0, description="loop rate, Hz (the estimators' rate)"
+    )
+    stats_window: int = Field(default=10_000, ge=10, description="cycles in the p50/p99 window")
+    geometry_every: int | None = Field(
+        default=None,
+        ge=1,
+        description="compute backbone points every n-th cycle (default: recording.decimation)",
+    )
+    switch_interval_s: float = Field(
+        default=0.0005,
+        gt=0.0,
+        le=0.005,
+        description="sys.setswitchinterval while the loop runs: how long another thread may "
+        "hold the GIL before the loop gets it back (CPython's default is 5 ms)",
+    )
+    torch_threads: int = Field(default=1, ge=1, description="torch intra-op threads")
+    startup_timeout_s: float = Field(
+        default=5.0,
+        gt=0.0,
+        description="wait this long at start for every sensor's first sample (heartbeat "
+        "STARTING meanwhile); then a missing sensor is a SENSOR_MISSING fault → STOP",
+    )
+    spin_s: float = Field(
+        default=0.0002,
+        ge=0.0,
+        le=0.002,
+        description="the last stretch before a deadline is waited in short yields, not one sleep",
+    )
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+class SegmentWiring(_Strict):
+    """Where one segment's sensors come from and which estimator watches it."""
+
+    estimator: str = Field(default="gmo", description="estimator registry name")
+    strings: UdpStringEncoderConfig = Field(description="this segment's string-encoder stream")
+    capstan_axes: tuple[int, int] = Field(
+        description="wire axis ids (in sensors.motors.axes) of capstan 1 and capstan 2"
+    )
+    skin_disks: tuple[int, ...] | None = Field(
+        default=None,
+        description="wire disk ids (in sensors.skin.disks) of this segment's disks 1..n, "
+        "base to tip; None: no skin on this segment",
+    )
+
+
+class SensorSettings(_Strict):
+    """Shared sensor buses."""
+
+    motors: CanMotorConfig = Field(default_factory=CanMotorConfig)
+    skin: CanSkinConfig | None = None
+
+
+class ComplianceSettings(_Strict):
+    """Admittance commanded when the reaction is compliance (`M a + D v + K x = f`)."""
+
+    virtual_mass_kg: NonNegFloat = 2.0
+    damping_ns_per_m: NonNegFloat = 40.0
+    stiffness_n_per_m: NonNegFloat = 0.0
+
+
+class CommandSettings(_Strict):
+    """Command outputs to the robot controller (at least one)."""
+
+    udp: UdpCommandConfig | None = Field(default_factory=UdpCommandConfig)
+    can: CanCommandConfig | None = None
+    stop_repeat_s: PositiveFloat = Field(
+        default=0.01, description="quick stop re-sent this often while a segment is in STOP"
+    )
+    heartbeat_period_s: PositiveFloat = Field(
+        default=0.02, description="heartbeat with the supervisor state this often"
+    )
+    compliance: ComplianceSettings = Field(default_factory=ComplianceSettings)
+
+    @model_validator(mode="after")
+    def _some_output(self) -> CommandSettings:
+        if self.udp is None and self.can is None:
+            raise ValueError(
+                "commands: no output configured; set commands.udp and/or commands.can — a "
+                "supervisor that cannot stop the robot is not a supervisor"
+            )
+        return self
+
+
+class EstimatorSettings(_Strict):
+    """Settings of the estimators. `dt_s` in each is replaced by 1 / loop.rate_hz."""
+
+    gmo: GmoConfig = Field(
+        default_factory=lambda: GmoConfig(velocity={"source": "kalman"}),
+        description="velocity.source kalman (default): the service's state estimator on the "
+        "string and motor encoders, sharing the observer's model call",
+    )
+    jfd: JfdConfig = Field(default_factory=JfdConfig)
+    state_estimator: StateEstimatorConfig | None = Field(
+        default_factory=StateEstimatorConfig,
+        description="Kalman filter on the string and motor encoders (q, q̇ for the observer "
+        "and for readers); null: backward differences",
+    )
+    thresholds: ThresholdConfig = Field(default_factory=ThresholdConfig)
+    wrench: WrenchConfig = Field(default_factory=WrenchConfig)
+    plugins: dict[str, dict[str, Any]] = Field(
+        default_factory=dict,
+        description="configs of estimators registered by other packages, by registry name "
+        "(validated by their own config model at start-up)",
+    )
+
+    def config_for(self, name: str) -> EstimatorConfig | Mapping[str, Any] | None:
+        """The config handed to estimator `name` (a plugin gets its mapping, or None)."""
+        if name == "gmo":
+            return self.gmo
+        if name == "jfd":
+            return self.jfd
+        return self.plugins.get(name)
+
+
+class SimSettings(_Strict):
+    """`crguard sim`: the simulated robot run in-process beside the service."""
+
+    scenario: Path | None = Field(
+        default=None, description="scenario YAML (relative to this file); None: the default"
+    )
+    duration_s: PositiveFloat | None = Field(default=None, description="stop after; None: ^C")
+    robot_process: bool = Field(
+        default=True,
+        description="run the simulated robot as a child process (`crguard simrobot`, CAN over "
+        "udp_multicast on loopback), so its 1 kHz threads do not share the service's GIL; "
+        "false: in-process threads (slows the loop's model evaluation several-fold)",
+    )
+    can_multicast_group: str = Field(
+        default="239.74.163.5", description="udp_multicast group of the child-process CAN bus"
+    )
+    plant: Literal["linearized", "model"] = Field(
+        default="linearized",
+        description="the simulated robot's physics: linearized about the start pose (keeps "
+        "real time beside the service on a small machine) or the full nonlinear model (may "
+        "run slower than real time while the eager model evaluation is slow)",
+    )
+
+
+class ServiceConfig(_Strict):
+    """The whole service. `robot_file` is resolved relative to the service file."""
+
+    robot_file: Path = Field(description="robot description YAML (configs/robots/...)")
+    loop: LoopSettings = Field(default_factory=LoopSettings)
+    segments: dict[str, SegmentWiring] = Field(
+        min_length=1, description="one entry per robot segment, in evaluation order"
+    )
+    sensors: SensorSettings = Field(default_factory=SensorSettings)
+    commands: CommandSettings = Field(default_factory=CommandSettings)
+    estimators: EstimatorSettings = Field(default_factory=EstimatorSettings)
+    policy: PolicySettings = Field(default_factory=PolicySettings)
+    api: ApiSettings = Field(default_factory=ApiSettings)
+    recording: RecordingSettings = Field(default_factory=RecordingSettings)
+    eventlog: EventLogSettings = Field(default_factory=EventLogSettings)
+    sim: SimSettings = Field(default_factory=SimSettings)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ServiceConfig:
+        axes = self.sensors.motors.axes
+        used: dict[int, str] = {}
+        ports: dict[tuple[str, int], str] = {}
+        for name, seg in self.segments.items():
+            for a in seg.capstan_axes:
+                if a not in axes:
+                    raise ValueError(
+                        f"segments.{name}.capstan_axes: axis {a} is not in sensors.motors.axes "
+                        f"{list(axes)}; add it there or pick one of those"
+                    )
+                if a in used:
+                    raise ValueError(
+                        f"segments.{name}.capstan_axes: axis {a} is already wired to segment "
+                        f"{used[a]!r}; each capstan has its own motor axis"
+                    )
+                used[a] = name
+            key = (seg.strings.bind_host, seg.strings.bind_port)
+            if seg.strings.bind_port != 0 and key in ports:
+                raise ValueError(
+                    f"segments.{name}.strings.bind_port {key[1]} is also segment "
+                    f"{ports[key]!r}'s; give each segment's string stream its own port"
+                )
+            ports[key] = name
+            if seg.skin_disks is not None:
+                if self.sensors.skin is None:
+                    raise ValueError(
+                        f"segments.{name}.skin_disks is set but sensors.skin is not configured"
+                    )
+                missing = set(seg.skin_disks) - set(self.sensors.skin.disks)
+                if missing:
+                    raise ValueError(
+                        f"segments.{name}.skin_disks {sorted(missing)} are not in "
+                        f"sensors.skin.disks {list(self.sensors.skin.disks)}"
+                    )
+        unknown = set(self.policy.thresholds) - set(self.segments)
+        if unknown:
+            raise ValueError(
+                f"policy.thresholds names unknown segments {sorted(unknown)}; segments are "
+                f"{list(self.segments)}"
+            )
+        est = self.estimators
+        source = est.gmo.velocity.source
+        if source in ("kalman", "given") and est.state_estimator is None:
+            raise ValueError(
+                f"estimators.gmo.velocity.source is {source!r}, which needs the service's "
+                "state estimator on the sensors; configure estimators.state_estimator or use "
+                "source 'backward' (plain differences, noisy)"
+            )
+        # The estimators run at the loop's rate: re-validate their configs at that period.
+        dt = self.loop.period_s
+        updates: dict[str, Any] = {}
+        for field in ("gmo", "jfd", "state_estimator"):
+            cfg = getattr(est, field)
+            if cfg is None:
+                continue
+            try:
+                updates[field] = type(cfg).model_validate({**cfg.model_dump(), "dt_s": dt})
+            except ValidationError as exc:
+                msgs = "; ".join(e["msg"] for e in exc.errors())
+                raise ValueError(
+                    f"estimators.{field} at loop.rate_hz = {self.loop.rate_hz:g} "
+                    f"(dt_s = {dt:g} s): {msgs}"
+                ) from None
+        self.estimators = est.model_copy(update=updates)
+        return self
+
+    @property
+    def segment_names(self) -> tuple[str, ...]:
+        return tuple(self.segments)
+
+    @property
+    def geometry_every(self) -> int:
+        if self.loop.geometry_every is not None:
+            return self.loop.geometry_every
+        return self.recording.decimation if self.recording.enabled else 10
+
+
+class LoadedConfig(BaseModel):
+    """A validated service config together with its validated robot and where they came from."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True, frozen=True)
+
+    service: ServiceConfig
+    robot: RobotConfig
+    source: Path | None
+    robot_overrides: tuple[str, ...] = ()
+
+
+def _format(err: ValidationError, source: str) -> str:
+    lines = [f"invalid service configuration {source}:"]
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "<root>"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = (
+                "unknown key; remove it or check its spelling against "
+                "`crguard config schema --kind service`"
+            )
+        elif e["type"] == "missing":
+            msg = "required; add it (see configs/service/robot.yaml for an example)"
+        elif e["type"] == "value_error":
+            msg = msg.removeprefix("Value error, ")
+        if "input" in e and e["type"] not in ("missing", "extra_forbidden", "value_error"):
+            shown = repr(e["input"])
+            msg = f"{msg} (got {shown if len(shown) < 80 else shown[:77] + '...'})"
+        msg = msg.replace("Value error, ", "")
+        lines.append(f"  {loc}: {msg}" if e["loc"] else f"  {msg}")
+    return "\n".join(lines)
+
+
+def split_overrides(overrides: Sequence[str] | None) -> tuple[list[str], list[str]]:
+    """(service overrides, robot overrides): `robot.x.y=v` applies `x.y=v` to the robot file."""
+    service: list[str] = []
+    robot: list[str] = []
+    for item in overrides or ():
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected dotted.key=value")
+        if item.startswith(ROBOT_OVERRIDE_PREFIX):
+            robot.append(item[len(ROBOT_OVERRIDE_PREFIX) :])
+        else:
+            service.append(item)
+    return service, robot
+
+
+def parse_service_config(
+    data: Mapping[str, Any],
+    *,
+    base_dir: Path | None = None,
+    source: str = "",
+    robot_overrides: Sequence[str] = (),
+) -> LoadedConfig:
+    """Validate a service config mapping and the robot file it names."""
+    try:
+        cfg = ServiceConfig.model_validate(dict(data))
+    except ValidationError as err:
+        raise ConfigError(_format(err, source)) from None
+    base = base_dir if base_dir is not None else Path.cwd()
+    robot_path = cfg.robot_file if cfg.robot_file.is_absolute() else base / cfg.robot_file
+    robot_path = robot_path.resolve()
+    updates: dict[str, Any] = {"robot_file": robot_path}
+    if cfg.sim.scenario is not None and not cfg.sim.scenario.is_absolute():
+        updates["sim"] = cfg.sim.model_copy(
+            update={"scenario": (base / cfg.sim.scenario).resolve()}
+        )
+    cfg = cfg.model_copy(update=updates)
+    if not robot_path.exists():
+        raise ConfigError(
+            f"invalid service configuration {source}:\n  robot_file: {robot_path} does not "
+            "exist; give the robot description's path (relative to the service file)"
+        )
+    robot = load_robot_config(robot_path, list(robot_overrides))
+    missing = [n for n in robot.segments if n not in cfg.segments]
+    extra = [n for n in cfg.segments if n not in robot.segments]
+    if missing or extra:
+        raise ConfigError(
+            f"invalid service configuration {source}:\n  segments: the robot {robot.name!r} has "
+            f"segments {list(robot.segments)}; wire exactly those"
+            + (f" (missing {missing})" if missing else "")
+            + (f" (unknown {extra})" if extra else "")
+        )
+    for name, seg in robot.segments.items():
+        n_strings = len(seg.string_encoders)
+        if n_strings != 4:
+            raise ConfigError(
+                f"invalid service configuration {source}:\n  segments.{name}.strings: the UDP "
+                f"string packet carries 4 encoders but the robot segment has {n_strings}"
+            )
+        wiring = cfg.segments[name]
+        if wiring.skin_disks is not None and len(wiring.skin_disks) != len(seg.disks):
+            raise ConfigError(
+                f"invalid service configuration {source}:\n  segments.{name}.skin_disks: "
+                f"{len(wiring.skin_disks)} ids for {len(seg.disks)} disks; give one per disk"
+            )
+    return LoadedConfig(
+        service=cfg,
+        robot=robot,
+        source=None if not source else Path(source),
+        robot_overrides=tuple(robot_overrides),
+    )
+
+
+def _read_yaml(path: Path, what: str) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{what} {path} does not exist") from None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{what} {path} is not valid YAML: {err}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{what} {path}: expected a mapping at the top level")
+    return data
+
+
+def config_kind(path: str | Path) -> Literal["service", "robot"]:
+    """Whether `path` is a service config (has `robot_file`) or a robot description."""
+    data = _read_yaml(Path(path), "configuration")
+    if "robot_file" in data:
+        return "service"
+    if "segments" in data or isinstance(data.get("robot"), dict):
+        return "robot"
+    raise ConfigError(
+        f"{path}: neither a service configuration (no `robot_file` key) nor a robot "
+        "description (no `robot:` or `segments:` key)"
+    )
+
+
+def load_service_config(path: str | Path, overrides: Sequence[str] | None = None) -> LoadedConfig:
+    """Load, override and validate a service config file and its robot file."""
+    path = Path(path)
+    data = _read_yaml(path, "service configuration")
+    service_overrides, robot_overrides = split_overrides(overrides)
+    try:
+        apply_overrides(data, service_overrides)
+    except (ValueError, IndexError, TypeError, AttributeError) as exc:
+        raise ConfigError(f"--set: cannot apply {service_overrides}: {exc}") from None
+    return parse_service_config(
+        data,
+        base_dir=path.resolve().parent,
+        source=str(path),
+        robot_overrides=robot_overrides,
+    )

@@ -1,0 +1,906 @@
+"""The supervisor service: build everything once, then run the fixed-rate safety loop.
+
+Build (`Service(loaded_config, token=...)`): load the robot model, open every driver (one
+string-encoder stream per segment, the CAN motor bus, optionally the skin) and command output,
+build the state estimator, the contact estimators (one instance per estimator name, batched over
+the segments that use it), the wrench/localization workspace and the thresholds, the event log
+and its writer, the policy, the snapshot buffer, the rerun recorder and the REST server. The
+loop then reuses preallocated numpy/torch buffers; what still allocates per cycle is CPython's
+float boxing, the drivers' sample records and torch's small intermediate tensors inside the
+model evaluation.
+
+Loop, per cycle `k` (deadline `t0 + k·dt`, absolute, so a late cycle never shifts later ones):
+
+  poll drivers → newest samples → staleness → shape sensing `q` → state estimator `q̇` →
+  estimators (batched over segments) → wrench + contact disk → thresholds → policy →
+  commands out (quick stop / compliance / heartbeat) → snapshot publish → recorder
+
+Fail-safe: a stale or missing sensor, non-finite state, an estimator exception, an overrun
+streak and a slack tendon all reach the policy as fault bits and latch STOP there. A cycle
+that ends after the next deadline is an overrun; missed deadlines are skipped and counted, never
+caught up in a burst. Units: SI; loop time `t` in s since the loop started; cycle times in µs.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from crguard.drivers.base import CommandOutput, Driver
+from crguard.drivers.can_motor import CanMotorDriver
+from crguard.drivers.can_skin import CanSkinDriver
+from crguard.drivers.command_types import (
+    ComplianceMode,
+    Heartbeat,
+    QuickStop,
+    StopReason,
+    SupervisorState,
+)
+from crguard.drivers.commands import CanCommandOutput, UdpCommandOutput
+from crguard.drivers.protocol_can import MotorStatus
+from crguard.drivers.udp_strings import UdpStringEncoderDriver
+from crguard.estimators.base import Estimator
+from crguard.estimators.registry import resolve_estimator
+from crguard.estimators.state_estimation import KalmanStateEstimator
+from crguard.estimators.velocity import VelocitySource
+from crguard.segments import dynamics as dyn
+from crguard.segments.robot import Robot
+from crguard.supervisor.api.handle import LocalService
+from crguard.supervisor.api.server import ApiServer, start_api
+from crguard.supervisor.config import LoadedConfig
+from crguard.supervisor.contact import ContactStage
+from crguard.supervisor.eventlog import EventLog, EventWriter
+from crguard.supervisor.events import Fault, SegmentState
+from crguard.supervisor.policy import Policy, Transition
+from crguard.supervisor.recording import Recorder
+from crguard.supervisor.snapshot import SegmentLayout, SnapshotBuffer, SnapshotLayout
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+_STOP = int(SegmentState.STOP)
+_COMPLIANCE = int(SegmentState.COMPLIANCE)
+_T_STOP = int(Transition.STOP)
+_T_FAULT = int(Transition.FAULT)
+_T_COMPLIANCE = int(Transition.COMPLIANCE)
+_F_STALE = int(Fault.SENSOR_STALE)
+_F_MISSING = int(Fault.SENSOR_MISSING)
+_F_NON_FINITE = int(Fault.NON_FINITE_STATE)
+_F_ESTIMATOR = int(Fault.ESTIMATOR_EXCEPTION)
+_F_SLACK = int(Fault.TENDON_SLACK)
+_F_OVERRUN = int(Fault.OVERRUN_STREAK)
+_QUICK_STOP_ACTIVE = int(MotorStatus.QUICK_STOP_ACTIVE)
+
+STAGES = ("poll", "sensing", "estimators", "contact", "publish")
+DRIVER_COUNTERS = ("received", "accepted", "malformed", "dropped", "sequence_gaps", "io_errors")
+
+
+class ServiceError(RuntimeError):
+    """The service could not be built or started (the message says what to fix)."""
+
+
+@dataclass
+class LoopCounters:
+    """Loop timing totals beyond the compute-time window in the snapshot (all since start)."""
+
+    cycles: int = 0
+    overruns: int = 0  # cycles that ended after the next deadline
+    missed_deadlines: int = 0  # deadlines skipped because a cycle ran past them
+    max_wake_late_us: float = 0.0  # how late the loop woke after a deadline, worst case
+    estimator_exceptions: int = 0
+    commands_sent: int = 0
+    command_errors: int = 0
+    started_at_t: float = math.nan  # loop time when every sensor had delivered (s)
+
+
+class _SegmentIO:
+    """Preallocated per-segment inputs and the channel wiring of one segment."""
+
+    def __init__(self, name: str, strings: UdpStringEncoderDriver, motor_slots: tuple[int, int],
+                 skin_slots: tuple[int, ...] | None, n_readings: int) -> None:
+        self.name = name
+        self.strings = strings
+        self.motor_slots = motor_slots
+        self.skin_slots = skin_slots
+        self.readings: FloatArray = np.zeros(n_readings)
+
+
+class _SensorVelocity(VelocitySource):
+    """The momentum observer's q̇: the Kalman filter fed with the raw sensor readings
+    (string lengths, capstan angles), reusing the observer's model terms for its prediction."""
+
+    def __init__(self, kf: KalmanStateEstimator, z: torch.Tensor, rows: list[int],
+                 n_segments: int) -> None:
+        self.kf = kf
+        self._z = z
+        self._rows = rows
+        self._idx = None if len(rows) == n_segments else torch.tensor(rows)
+        self._terms = torch.zeros(len(rows), dtype=torch.bool)
+        self.last_qd: torch.Tensor | None = None
+
+    def restart(self, mask: torch.Tensor) -> None:
+        self.kf.restart(mask)
+        self._terms[mask] = False
+
+    def estimate(self, q: torch.Tensor, tau: torch.Tensor, qd_given: torch.Tensor | None
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        z = self._z if self._idx is None else self._z[self._idx]
+        est = self.kf.update(z, tau)
+        self.last_qd = est.qd
+        return est.q, est.qd, self._terms & ~est.fault
+
+    def observe_terms(self, mass: torch.Tensor, beta: torch.Tensor) -> None:
+        self.kf.observe_terms(mass, beta)
+        self._terms[:] = True
+
+
+class _Group:
+    """One estimator instance and the segment rows it watches."""
+
+    def __init__(self, name: str, estimator: Estimator, rows: list[int], n_segments: int,
+                 velocity: _SensorVelocity | None,
+                 standalone: KalmanStateEstimator | None) -> None:
+        self.name = name
+        self.estimator = estimator
+        self.rows = rows
+        self._idx = None if len(rows) == n_segments else torch.tensor(rows)
+        self.velocity = velocity
+        self.standalone = standalone
+
+    def take(self, x: torch.Tensor) -> torch.Tensor:
+        return x if self._idx is None else x[self._idx]
+
+
+class _Context(Sequence[Mapping[str, Any]]):
+    """Event context per segment, built only when the policy asks (on a transition)."""
+
+    def __init__(self, service: Service) -> None:
+        self._s = service
+
+    def __len__(self) -> int:
+        return len(self._s.names)
+
+    def __getitem__(self, i: int) -> Mapping[str, Any]:  # type: ignore[override]
+        return self._s.event_context(i)
+
+    def __iter__(self) -> Iterator[Mapping[str, Any]]:
+        return (self[i] for i in range(len(self)))
+
+
+class Service:
+    """The built service. `start()` runs the loop on its own thread and serves the API;
+    `stop()` shuts everything down in reverse order. Use as a context manager."""
+
+    def __init__(
+        self,
+        loaded: LoadedConfig,
+        *,
+        token: str | None,
+        estimator_classes: Mapping[str, type[Estimator]] | None = None,
+        serve_api: bool = True,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.loaded = loaded
+        cfg = loaded.service
+        self.config = cfg
+        self.token = token
+        self._clock = clock
+        self.names: tuple[str, ...] = cfg.segment_names
+        self.period = cfg.loop.period_s
+        self.counters = LoopCounters()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._opened: list[Any] = []
+        self.api: ApiServer | None = None
+        self.recorder: Recorder | None = None
+        self._serve_api = serve_api
+        self.error: BaseException | None = None
+        try:
+            self._build(estimator_classes or {})
+        except BaseException:
+            self._close_all()
+            raise
+
+    # -- build -------------------------------------------------------------------------------
+
+    def _build(self, estimator_classes: Mapping[str, type[Estimator]]) -> None:
+        cfg = self.config
+        torch.set_num_threads(cfg.loop.torch_threads)
+        robot = Robot(self.loaded.robot)
+        self.robot = robot
+        names = list(self.names)
+        n = robot.segments[names[0]].n_coords
+        if any(robot.segments[s].n_coords != n for s in names):
+            raise ServiceError("every segment needs the same number of modal coordinates")
+        self.n_coords = n
+        p = len(names)
+        self.params = robot.stacked_params(names)
+        dtype = self.params.stiffness.dtype
+
+        # Drivers: opened now, so a port in use fails the build, not the first cycle.
+        self.motors = CanMotorDriver(cfg.sensors.motors, clock=self._clock)
+        self.skin = (
+            CanSkinDriver(cfg.sensors.skin, clock=self._clock) if cfg.sensors.skin else None
+        )
+        axes = cfg.sensors.motors.axes
+        skin_ids = cfg.sensors.skin.disks if cfg.sensors.skin else ()
+        self.segment_io: list[_SegmentIO] = []
+        self._pinv: list[FloatArray] = []
+        for name in names:
+            wiring = cfg.segments[name]
+            seg = robot.segments[name]
+            strings = UdpStringEncoderDriver(wiring.strings, clock=self._clock)
+            motor_slots = (axes.index(wiring.capstan_axes[0]), axes.index(wiring.capstan_axes[1]))
+            skin_slots = (
+                tuple(skin_ids.index(d) for d in wiring.skin_disks)
+                if wiring.skin_disks is not None
+                else None
+            )
+            n_readings = seg.sensor.matrix.shape[0]
+            # The shape sensor's least-squares map as a matrix: solve(I) = pinvᵀ.
+            eye = torch.eye(n_readings, dtype=seg.params.stiffness.dtype)
+            self._pinv.append(np.ascontiguousarray(seg.sensor.solve(eye).numpy().T))
+            self.segment_io.append(_SegmentIO(name, strings, motor_slots, skin_slots, n_readings))
+        self.drivers: list[Driver[Any]] = [io.strings for io in self.segment_io]
+        self.drivers.append(self.motors)
+        if self.skin is not None:
+            self.drivers.append(self.skin)
+        for d in self.drivers:
+            self._open(d)
+        self.outputs: list[CommandOutput] = []
+        if cfg.commands.udp is not None:
+            self.outputs.append(UdpCommandOutput(cfg.commands.udp, clock=self._clock))
+        if cfg.commands.can is not None:
+            self.outputs.append(CanCommandOutput(cfg.commands.can, clock=self._clock))
+        for o in self.outputs:
+            self._open(o)
+
+        # State buffers (numpy, with torch views on the same memory for the estimators).
+        self.q: FloatArray = np.zeros((p, n))
+        self.qd: FloatArray = np.zeros((p, n))
+        self.tau: FloatArray = np.zeros((p, 2))
+        self._q_prev: FloatArray = np.zeros((p, n))
+        self.q_t = torch.from_numpy(self.q)
+        self.qd_t = torch.from_numpy(self.qd)
+        self.tau_t = torch.from_numpy(self.tau)
+        if dtype != torch.float64:
+            raise ServiceError("the service runs the model in float64 (robot dtype float64)")
+        self._pretension = np.array([robot.segments[s].config.tendons.pretension_n for s in names])
+        self._capstan_radius = np.array(
+            [robot.segments[s].config.tendons.capstan_radius_m for s in names]
+        )
+
+        # Estimators: one instance per estimator name, batched over its segments; a GMO with
+        # velocity.source kalman gets the state estimator on the raw sensor readings.
+        est = cfg.estimators
+        self.z: FloatArray = np.zeros((p, self.segment_io[0].readings.shape[0]))
+        for i, io in enumerate(self.segment_io):
+            if io.readings.shape != self.z[i].shape:
+                raise ServiceError("every segment needs the same sensor layout")
+            io.readings = self.z[i]  # a view: the drivers' readings land in z directly
+        self.z_t = torch.from_numpy(self.z)
+        groups: dict[str, list[int]] = {}
+        for i, name in enumerate(names):
+            groups.setdefault(cfg.segments[name].estimator, []).append(i)
+        self.groups: list[_Group] = []
+        for est_name, rows in groups.items():
+            cls = estimator_classes.get(est_name) or resolve_estimator(est_name)
+            seg_names = [names[i] for i in rows]
+            params = robot.stacked_params(seg_names)
+            config = est.config_for(est_name)
+            sensing = torch.from_numpy(
+                np.stack([robot.segments[s].sensor.matrix for s in seg_names])
+            )
+            velocity: _SensorVelocity | None = None
+            standalone: KalmanStateEstimator | None = None
+            source = getattr(getattr(config, "velocity", None), "source", None)
+            if est.state_estimator is not None and source == "kalman":
+                kf = KalmanStateEstimator(params, est.state_estimator, sensing_matrix=sensing)
+                velocity = _SensorVelocity(kf, self.z_t, rows, len(names))
+                instance = cls(params, config, segment_names=seg_names,  # type: ignore[call-arg]
+                               velocity=velocity)
+            else:
+                if est.state_estimator is not None and source == "given":
+                    standalone = KalmanStateEstimator(params, est.state_estimator,
+                                                      sensing_matrix=sensing)
+                instance = cls(params, config, segment_names=seg_names)
+            self.groups.append(_Group(est_name, instance, rows, len(names), velocity, standalone))
+        self.residual: FloatArray = np.zeros((p, n))
+        self.residual_valid = np.zeros(p, dtype=bool)
+        self.estimator_error: list[str | None] = [None] * p
+
+        # Contact stage: thresholds, wrench QP and localization, built once.
+        self.contact = ContactStage(robot, names, est, cfg.policy.unit, self.period)
+
+        # Geometry for readers and the recording: backbone nodes in the robot base frame.
+        self._geometry_every = cfg.geometry_every
+        k_nodes = int(self.params.nodes.shape[-1])
+        self.disk_nodes = self.params.disk_nodes.numpy()
+        self.n_disks = int(self.disk_nodes.shape[-1])
+        self.backbone: FloatArray = np.zeros((p, k_nodes, 3))
+        self.node_rotation: FloatArray = np.zeros((p, k_nodes, 3, 3))
+        self._mount_r = np.stack([robot.segments[s].config.mounting.rotation_matrix()
+                                  for s in names])
+        self._mount_p = np.array([robot.segments[s].config.mounting.position_m for s in names])
+        coupling = robot.config.coupling
+        self._parent: list[int | None] = [None] * p
+        if coupling is not None and coupling.parent in names and coupling.child in names:
+            # The child is drawn from the parent's end disk (elbow locked at zero).
+            self._parent[names.index(coupling.child)] = names.index(coupling.parent)
+        self._update_geometry()
+        self._warm_up()
+
+        # Events, policy, snapshot, API handle, recorder.
+        self.event_log = EventLog(cfg.eventlog.path)
+        self._opened.append(self.event_log)
+        self.writer = EventWriter(self.event_log)
+        self.policy = Policy(cfg.policy, names)
+        counters = [f"{d}.{c}" for d in self._driver_names() for c in DRIVER_COUNTERS]
+        counters += ["motors.quick_stop_active", "loop.missed_deadlines", "loop.overruns",
+                     "commands.sent", "commands.errors", "estimators.exceptions"]
+        layout = SnapshotLayout(
+            segments=tuple(
+                SegmentLayout(name, cfg.segments[name].estimator, n, n, k_nodes, self.n_disks)
+                for name in names
+            ),
+            driver_counters=tuple(counters),
+            unit=cfg.policy.unit,
+        )
+        self.layout = layout
+        self.buffer = SnapshotBuffer(layout, stats_window=cfg.loop.stats_window)
+        self.handle = LocalService(
+            self.policy, self.event_log, self.writer, self.buffer,
+            stale_after_s=max(0.1, 20 * self.period), clock=self._clock,
+        )
+        if cfg.recording.enabled:
+            self.recorder = Recorder(cfg.recording, layout)
+            self._opened.append(self.recorder)
+            self.writer.add_listener(self.recorder.log_events)
+        self._levels = [0.0] * p
+        self._faults = [0] * p
+        self._context = _Context(self)
+        self._last_stop_sent = -math.inf
+        self._last_heartbeat = -math.inf
+        self._compliance_sent: list[bool] = [False] * p
+        self._overrun = False
+        self._sensors_ready = False
+        self.t = 0.0
+        self.cycle = 0
+        self.stage_s: FloatArray = np.zeros(len(STAGES))
+
+    def _warm_up(self, cycles: int = 3) -> None:
+        """Run the model path a few times at the straight pose so first-call costs (lazy
+        initialisation inside torch) fall in the build, then reset every estimator."""
+        with torch.no_grad():
+            for k in range(cycles):
+                for g in self.groups:
+                    q, tau, z = g.take(self.q_t), g.take(self.tau_t), g.take(self.z_t)
+                    qd = None
+                    if g.standalone is not None:
+                        qd = g.standalone.step(z, tau).qd
+                    g.estimator.step(k * self.period, q, tau, qd)
+                self.contact.update(self.residual, self.residual_valid)
+        for g in self.groups:
+            g.estimator.reset()
+            if g.standalone is not None:
+                g.standalone.restart()
+        self.contact.reset()
+
+    def _open(self, endpoint: Any) -> None:
+        endpoint.open()
+        self._opened.append(endpoint)
+
+    def _driver_names(self) -> list[str]:
+        out = [f"strings.{io.name}" for io in self.segment_io] + ["motors"]
+        if self.skin is not None:
+            out.append("skin")
+        return out
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def start(self) -> Service:
+        """Start the event writer, the API server and the loop thread."""
+        if self._thread is not None:
+            raise ServiceError("the service is already started")
+        self.writer.start()
+        self.handle.note(
+            "service started",
+            robot=self.robot.config.name,
+            rate_hz=self.config.loop.rate_hz,
+            segments=list(self.names),
+            recording=str(self.recorder.path) if self.recorder and self.recorder.path else None,
+        )
+        if self._serve_api:
+            self.api = start_api(self.handle, self.config.api, self.token)
+        self._thread = threading.Thread(target=self._run, name="crguard-loop", daemon=True)
+        self._thread.start()
+        return self
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def url(self) -> str | None:
+        return self.api.url if self.api is not None else None
+
+    @property
+    def recording_path(self) -> Path | None:
+        return self.recorder.path if self.recorder is not None else None
+
+    def request_stop(self) -> None:
+        """Ask the loop to end after its current cycle (safe from a signal handler)."""
+        self._stop.set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the loop ends (True) or `timeout` passes (False)."""
+        thread = self._thread
+        if thread is None:
+            return True
+        thread.join(timeout)
+        return not thread.is_alive()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Stop the loop, the API, the writer (committing queued events), the recorder and
+        close every driver. Idempotent."""
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout)
+            if thread.is_alive():
+                log.error("the loop thread did not stop within %.1f s", timeout)
+        if self.api is not None:
+            try:
+                self.api.stop()
+            finally:
+                self.api = None
+        if self.writer.running:
+            try:
+                self.handle.note("service stopped", cycles=self.counters.cycles,
+                                 missed_deadlines=self.counters.missed_deadlines)
+            except Exception:  # the log may be the thing that failed
+                log.exception("could not log the service stop")
+            self.handle.close(timeout)
+        self._close_all()
+
+    def _close_all(self) -> None:
+        while self._opened:
+            item = self._opened.pop()
+            try:
+                item.close()
+            except Exception:
+                log.exception("closing %r failed", item)
+
+    def __enter__(self) -> Service:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        old_switch = sys.getswitchinterval()
+        sys.setswitchinterval(self.config.loop.switch_interval_s)
+        try:
+            self._loop()
+        except BaseException as exc:  # the loop itself broke: tell the robot, then end
+            self.error = exc
+            log.exception("the supervisor loop failed; sending quick stop")
+            self._send_all(QuickStop(StopReason.FAULT))
+        finally:
+            sys.setswitchinterval(old_switch)
+            self._send_all(Heartbeat(SupervisorState.STOPPED))
+
+    def _loop(self) -> None:
+        clock = self._clock
+        period = self.period
+        spin = self.config.loop.spin_s
+        stats = self.buffer.stats
+        counters = self.counters
+        startup_deadline = self.config.loop.startup_timeout_s
+        t0 = clock()
+        k = 0
+        while not self._stop.is_set():
+            deadline = t0 + k * period
+            now = clock()
+            remaining = deadline - now
+            if remaining > spin:
+                self._stop.wait(remaining - spin)
+            while clock() < deadline:
+                time.sleep(0)
+            start = clock()
+            late_us = (start - deadline) * 1e6
+            if late_us > counters.max_wake_late_us:
+                counters.max_wake_late_us = late_us
+            t = k * period
+            if not self._sensors_ready:
+                self._sensors_ready = self._poll_startup(start) or t >= startup_deadline
+                if self._sensors_ready:
+                    counters.started_at_t = t
+                    self.handle.note("sensors ready" if self._all_sensors_seen() else
+                                     "sensors missing at start-up; failing safe", t=t)
+            if self._sensors_ready:
+                self.step(t, start)
+            end = clock()
+            cycle_us = (end - start) * 1e6
+            next_deadline = t0 + (k + 1) * period
+            overrun = end > next_deadline
+            k += 1
+            if overrun:
+                missed = int((end - t0) / period) - k + 1
+                counters.overruns += 1
+                counters.missed_deadlines += missed
+                k += missed
+            self._overrun = overrun
+            if self._sensors_ready:
+                stats.record(cycle_us, overrun)
+                counters.cycles += 1
+
+    def _all_sensors_seen(self) -> bool:
+        return all(d.latest() is not None for d in self.drivers)
+
+    def _poll_startup(self, now: float) -> bool:
+        for d in self.drivers:
+            d.poll(now)
+        for o in self.outputs:
+            o.poll(now)
+        if now - self._last_heartbeat >= self.config.commands.heartbeat_period_s:
+            self._last_heartbeat = now
+            self._send_all(Heartbeat(SupervisorState.STARTING))
+        return self._all_sensors_seen()
+
+    def step(self, t: float, now: float) -> None:
+        """One loop cycle at loop time `t` (s), monotonic time `now` (s)."""
+        self.t = t
+        faults = self._faults
+        for i in range(len(faults)):
+            faults[i] = 0
+        clock = self._clock
+        stage = self.stage_s
+        # 1. poll drivers; 2. newest samples; 3. staleness.
+        for d in self.drivers:
+            d.poll(now)
+        for o in self.outputs:
+            o.poll(now)
+        t1 = clock()
+        stage[0] += t1 - now
+        age = 0.0
+        for d in self.drivers:
+            a = d.age_s(now)
+            if not a <= age:  # NaN/inf propagate as missing
+                age = a
+        self._read_samples()
+        # 4. shape sensing: q per segment.
+        q = self.q
+        for i, io in enumerate(self.segment_io):
+            np.matmul(self._pinv[i], io.readings, out=q[i])
+        slack = self._slack()
+        # 5. filtered q̇; 6. estimators, batched.
+        finite_q = np.isfinite(q).all(axis=1)
+        t2 = clock()
+        # The estimators' discrete filters assume samples dt apart: they get the executed
+        # cycle's index × dt. A skipped deadline then costs one sample of model error instead
+        # of a filter restart (which would forget a contact); overruns fault by policy.
+        self._estimate(self.cycle * self.period)
+        t3 = clock()
+        # 7. wrench, disk, thresholds → policy levels.
+        levels = self._levels
+        self.contact.update(self.residual, self.residual_valid)
+        t4 = clock()
+        stage[1] += t2 - t1
+        stage[2] += t3 - t2
+        stage[3] += t4 - t3
+        for i in range(len(levels)):
+            levels[i] = float(self.contact.level[i])
+            f = 0
+            if not finite_q[i] or not math.isfinite(float(self.qd[i].sum())):
+                f |= _F_NON_FINITE
+            if self.estimator_error[i] is not None:
+                f |= _F_ESTIMATOR
+            if slack[i]:
+                f |= _F_SLACK
+            faults[i] = f
+        # 8. policy (events queued for the writer thread).
+        frame = self.buffer.begin()
+        handle = self.handle
+        changed = handle.step_policy(frame, t, levels, faults, age, self._overrun,
+                                     self._context)
+        # 9. commands out.
+        self._commands(now, changed)
+        # 10. snapshot.
+        if self.cycle % self._geometry_every == 0:
+            self._update_geometry()
+        self._fill_frame(frame, t)
+        self.buffer.publish()
+        # 11. recording.
+        if self.recorder is not None:
+            self.recorder.log_cycle(t, frame)
+        stage[4] += clock() - t4
+        self.cycle += 1
+
+    def stage_means_us(self) -> dict[str, float]:
+        """Mean time per cycle stage, µs, since start (poll, sensing, estimators, contact,
+        policy + commands + snapshot + recording)."""
+        n = max(1, self.cycle)
+        return {name: float(v) / n * 1e6 for name, v in zip(STAGES, self.stage_s, strict=True)}
+
+    # -- cycle stages ------------------------------------------------------------------------
+
+    def _read_samples(self) -> None:
+        """Newest samples → per-segment readings [strings (m) …, capstan angles (rad)] and τ."""
+        motor = self.motors.latest()
+        nan = math.nan
+        tau = self.tau
+        for i, io in enumerate(self.segment_io):
+            r = io.readings
+            s = io.strings.latest()
+            if s is None or s.fault_flags:
+                r[:4] = nan  # an encoder flagged invalid is not a reading
+            else:
+                lengths = s.lengths_m
+                r[0] = lengths[0]
+                r[1] = lengths[1]
+                r[2] = lengths[2]
+                r[3] = lengths[3]
+            a, b = io.motor_slots
+            if motor is None:
+                r[4] = r[5] = nan
+                tau[i, 0] = tau[i, 1] = nan
+            else:
+                r[4] = motor.angle_rad[a]
+                r[5] = motor.angle_rad[b]
+                tau[i, 0] = motor.torque_nm[a]
+                tau[i, 1] = motor.torque_nm[b]
+
+    def _slack(self) -> npt.NDArray[np.bool_]:
+        """A released tendon goes slack when its side's tension at the capstan,
+        pretension ∓ τ/(2 r_c), reaches zero (the test of segments/friction.py)."""
+        half = np.abs(self.tau) / (2.0 * self._capstan_radius[:, None])
+        with np.errstate(invalid="ignore"):
+            return (half >= self._pretension[:, None]).any(axis=1)
+
+    def _estimate(self, t: float) -> None:
+        """q̇ (state estimator or backward difference) and every estimator once, on the rows
+        (segments) it watches. An exception is a fault of those segments, never of the loop."""
+        np.subtract(self.q, self._q_prev, out=self.qd)
+        self.qd /= self.period  # replaced below where a state estimator provides q̇
+        self._q_prev[:] = self.q
+        errors = self.estimator_error
+        for i in range(len(errors)):
+            errors[i] = None
+        for g in self.groups:
+            try:
+                q, tau, z = g.take(self.q_t), g.take(self.tau_t), g.take(self.z_t)
+                qd_given = None
+                if g.standalone is not None:
+                    qd_given = g.standalone.step(z, tau).qd
+                result = g.estimator.step(t, q, tau, qd_given)
+                if g.velocity is not None and g.velocity.last_qd is not None:
+                    qd_given = g.velocity.last_qd
+                force = result.force.numpy()
+                valid = result.valid.numpy()
+                qd = qd_given.numpy() if qd_given is not None else None
+                for j, i in enumerate(g.rows):
+                    self.residual[i] = force[j]
+                    self.residual_valid[i] = bool(valid[j])
+                    if qd is not None:
+                        self.qd[i] = qd[j]
+            except Exception as exc:
+                self.counters.estimator_exceptions += 1
+                message = f"{g.name}: {type(exc).__name__}: {exc}"
+                if self.counters.estimator_exceptions % 1000 == 1:
+                    log.exception("estimator %s raised (%d so far)", g.name,
+                                  self.counters.estimator_exceptions)
+                for i in g.rows:
+                    errors[i] = message
+                    self.residual[i] = math.nan
+                    self.residual_valid[i] = False
+
+    def _commands(self, now: float, changed: int) -> None:
+        """Quick stop on a STOP transition and repeated while stopped; compliance on a
+        COMPLIANCE transition; heartbeat with the supervisor state."""
+        cfg = self.config.commands
+        policy = self.policy
+        stop_reason = -1
+        any_stop = False
+        any_compliance = False
+        any_fault = False
+        for i, seg in enumerate(policy.segments):
+            state = seg.state
+            code = policy.transitions[i] if changed else 0
+            if state == _STOP:
+                any_stop = True
+                if code == _T_STOP or code == _T_FAULT:
+                    stop_reason = self._stop_reason(seg.latched_faults)
+            elif state == _COMPLIANCE:
+                any_compliance = True
+                if code == _T_COMPLIANCE or not self._compliance_sent[i]:
+                    self._send_compliance(i)
+            if state != _COMPLIANCE and self._compliance_sent[i]:
+                self._compliance_sent[i] = False
+                self._send_all(ComplianceMode(enable=False, segment=min(i + 1, 15)))
+            if seg.active_faults or seg.latched_faults:
+                any_fault = True
+        if self.handle.hold:
+            any_stop = True
+            if stop_reason < 0 and now - self._last_stop_sent >= cfg.stop_repeat_s:
+                stop_reason = int(StopReason.OPERATOR)
+        if stop_reason >= 0 or (any_stop and now - self._last_stop_sent >= cfg.stop_repeat_s):
+            if stop_reason < 0:
+                stop_reason = self._stop_reason(
+                    max((s.latched_faults for s in policy.segments), default=0)
+                )
+            self._last_stop_sent = now
+            self._send_all(QuickStop(stop_reason))
+        if now - self._last_heartbeat >= cfg.heartbeat_period_s:
+            self._last_heartbeat = now
+            if any_stop:
+                state_code = SupervisorState.FAULT if any_fault else SupervisorState.STOPPED
+            elif any_compliance:
+                state_code = SupervisorState.COMPLIANT
+            else:
+                state_code = SupervisorState.MONITORING
+            self._send_all(Heartbeat(state_code))
+
+    @staticmethod
+    def _stop_reason(faults: int) -> int:
+        if faults & (_F_STALE | _F_MISSING):
+            return int(StopReason.SENSOR_STALE)
+        if faults:
+            return int(StopReason.FAULT)
+        return int(StopReason.FORCE_LIMIT)
+
+    def _send_compliance(self, i: int) -> None:
+        """Admittance along the estimated force (robot base frame) at the contact disk."""
+        c = self.config.commands.compliance
+        force = self.contact_force_base(i)
+        norm = float(np.linalg.norm(force))
+        if not (math.isfinite(norm) and norm > 1e-9):
+            # No usable direction: stopping is the safe reading of "comply".
+            self._send_all(QuickStop(StopReason.FORCE_LIMIT))
+            return
+        direction = (float(force[0] / norm), float(force[1] / norm), float(force[2] / norm))
+        disk = int(self.contact.disk[i])
+        self._compliance_sent[i] = True
+        self._send_all(
+            ComplianceMode(
+                enable=True,
+                virtual_mass_kg=c.virtual_mass_kg,
+                damping_ns_per_m=c.damping_ns_per_m,
+                stiffness_n_per_m=c.stiffness_n_per_m,
+                direction=direction,
+                segment=min(i + 1, 15),
+                disk=min(max(disk, 0), 15),
+            )
+        )
+
+    def _send_all(self, command: Any) -> None:
+        for o in self.outputs:
+            if not o.is_open:
+                continue
+            if o.send(command):
+                self.counters.commands_sent += 1
+            else:
+                self.counters.command_errors += 1
+
+    # -- geometry and the snapshot -----------------------------------------------------------
+
+    def _update_geometry(self) -> None:
+        """Backbone node positions and frames of every segment, in the robot base frame."""
+        q = self.q_t
+        if not bool(torch.isfinite(q).all()):
+            return  # keep the last finite shape for readers
+        with torch.no_grad():
+            kin = dyn.kinematics(self.params, q)
+        rot = kin.rotation.numpy()
+        pos = kin.position.numpy()
+        self.contact.set_jacobians(kin.jacobian.numpy(), self.disk_nodes)
+        for i in range(len(self.names)):
+            parent = self._parent[i]
+            if parent is None:
+                r_base = self._mount_r[i]
+                p_base = self._mount_p[i]
+            else:
+                r_base = self.node_rotation[parent, -1]
+                p_base = self.backbone[parent, -1]
+            np.matmul(r_base, rot[i], out=self.node_rotation[i])
+            np.matmul(pos[i], r_base.T, out=self.backbone[i])
+            self.backbone[i] += p_base
+
+    def contact_point_base(self, i: int) -> FloatArray:
+        """Centre of segment i's contact disk in the robot base frame (NaN when none)."""
+        disk = int(self.contact.disk[i])
+        if disk < 1:
+            return np.full(3, math.nan)
+        return self.backbone[i, int(self.disk_nodes[i,
+                                                    disk - 1])]
+
+    def contact_force_base(self, i: int) -> FloatArray:
+        """Estimated contact force on segment i in the robot base frame, N."""
+        disk = int(self.contact.disk[i])
+        if disk < 1:
+            return np.zeros(3)
+        node = int(self.disk_nodes[i, disk - 1])
+        return self.node_rotation[i, node] @ self.contact.force_local[i]
+
+    def _fill_frame(self, frame: Any, t: float) -> None:
+        frame.t = t
+        frame.cycle = self.cycle
+        frame.cycle_us = self.buffer.stats.last_us
+        contact = self.contact
+        for i, out in enumerate(frame.segments):
+            detected = bool(contact.detected[i])
+            disk = int(contact.disk[i])
+            out.detected = detected and disk > 0
+            out.disk = disk
+            out.s_c = float(contact.s_c[i]) if detected else math.nan
+            if out.detected:
+                node = int(self.disk_nodes[i, disk - 1])
+                rot = self.node_rotation[i, node]
+                np.matmul(rot, contact.force_local[i], out=out.wrench[:3])
+                out.wrench[3:] = 0.0
+                out.contact_point[:] = self.backbone[i, node]
+            else:
+                out.wrench[:] = 0.0
+                out.contact_point[:] = math.nan
+            out.residual[:] = self.residual[i]
+            out.residual_threshold[:] = contact.threshold[i]
+            out.q[:] = self.q[i]
+            out.qdot[:] = self.qd[i]
+            out.backbone[:] = self.backbone[i]
+            out.disks[:] = self.backbone[i, self.disk_nodes[i]]
+        dc = frame.driver_counters
+        j = 0
+        for d in self.drivers:
+            c = d.counters
+            dc[j] = c.received
+            dc[j + 1] = c.accepted
+            dc[j + 2] = c.malformed
+            dc[j + 3] = c.dropped
+            dc[j + 4] = c.sequence_gaps
+            dc[j + 5] = c.io_errors
+            j += 6
+        motor = self.motors.latest()
+        stopped_axes = 0
+        if motor is not None:
+            for status in motor.status:
+                if status & _QUICK_STOP_ACTIVE:
+                    stopped_axes += 1
+        dc[j] = stopped_axes  # axes whose controller reports its quick stop active
+        counters = self.counters
+        dc[j + 1] = counters.missed_deadlines
+        dc[j + 2] = counters.overruns
+        dc[j + 3] = counters.commands_sent
+        dc[j + 4] = counters.command_errors
+        dc[j + 5] = counters.estimator_exceptions
+
+    def event_context(self, i: int) -> dict[str, Any]:
+        """Extra data of segment i's events: contact estimate, sensor ages, faults' causes."""
+        contact = self.contact
+        data: dict[str, Any] = {
+            "estimator": self.config.segments[self.names[i]].estimator,
+            "detected": bool(contact.detected[i]),
+            "disk": int(contact.disk[i]) or None,
+            "s_c": float(contact.s_c[i]) if contact.detected[i] else None,
+            "force_local_n": [float(v) for v in contact.force_local[i]],
+            "margin": float(contact.margin[i]),
+            "sensor_age_s": {
+                name: float(d.age_s(self._clock()))
+                for name, d in zip(self._driver_names(), self.drivers, strict=True)
+            },
+        }
+        if self.estimator_error[i] is not None:
+            data["estimator_error"] = self.estimator_error[i]
+        return data
