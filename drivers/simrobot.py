@@ -94,6 +94,7 @@ from .base import Clock, DriverConfigError, DriverError
 from .can_bus import CanBusConfig
 from .command_types import ComplianceMode, Heartbeat, QuickStop, ReceivedCommand
 from .protocol_can import CURRENT_LIMIT_A, MAX_AXES, MAX_DISKS, MotorStatus
+from .protocol_udp import STRING_ENCODERS
 from .sim_plant import (
     ForwardDynamics,
     LinearizedPlant,
@@ -315,6 +316,12 @@ class SimRobot:
                 if name not in robot.segments:
                     raise DriverConfigError(f"wiring.{section}: no segment {name!r}; the robot "
                                             f"has {self.names}")
+        for name in wiring.strings:
+            n_strings = robot.segments[name].sensor.n_strings
+            if n_strings > STRING_ENCODERS:
+                raise DriverConfigError(
+                    f"wiring.strings.{name}: the segment has {n_strings} string encoders but a "
+                    f"string packet carries {STRING_ENCODERS}; leave it out of wiring.strings")
         for name, ids in wiring.skin_disks.items():
             n_disks = len(robot.segments[name].config.disks)
             if len(ids) != n_disks:
@@ -330,6 +337,9 @@ class SimRobot:
         self._capstan_jac = self.params.capstan_jac.cpu().numpy().copy()  # (P, 2, n)
         self._sensing = [s.sensor.matrix for s in segs]  # (n_strings + 2, n) each
         self._n_strings = [s.sensor.n_strings for s in segs]
+        # fault bits of the packet slots a segment with fewer than four strings leaves empty
+        self._missing_strings = [((1 << STRING_ENCODERS) - 1) & ~((1 << n) - 1)
+                                 for n in self._n_strings]
         self._metres_per_count = [np.array([e.metres_per_count for e in s.config.string_encoders])
                                   for s in segs]
         act = [s.config.actuation for s in segs]
@@ -358,8 +368,10 @@ class SimRobot:
                 s[k, :] = self._disk_s[k][-1]
                 for j, ci in enumerate(slots):
                     s[k, j] = self._disk_s[k][scenario.contacts[ci].disk - 1]
-            self._contact_tensors = Contacts(torch.as_tensor(s, dtype=dtype),
-                                             torch.from_numpy(self._wrench_np))
+            device = self.params.stiffness.device
+            self._contact_tensors = Contacts(
+                torch.as_tensor(s, dtype=dtype, device=device),
+                torch.zeros(self._wrench_np.shape, dtype=dtype, device=device))
 
         # start pose
         q0 = torch.zeros(self._n_seg, self.params.n_coords, dtype=dtype)
@@ -376,7 +388,8 @@ class SimRobot:
                 plant = ModelPlant(self.params, scenario.physics.integrator,
                                    scenario.physics.with_friction, self._gravity, forward)
             elif plant == "linearized":
-                disk_s = torch.as_tensor(np.stack(self._disk_s), dtype=dtype)
+                disk_s = torch.as_tensor(np.stack(self._disk_s), dtype=dtype,
+                                         device=self.params.stiffness.device)
                 plant = LinearizedPlant(self.params, q0, disk_s, self._gravity)
             else:
                 raise DriverConfigError(f"plant must be 'model', 'linearized' or a callable, "
@@ -615,12 +628,16 @@ class SimRobot:
         return np.clip(out, -lim, lim)
 
     def _update_contacts(self, t_s: float) -> None:
+        """Scripted contact wrenches at ``t_s`` into the plant's contact tensors."""
+        if self._contact_tensors is None:
+            return
         w = self._wrench_np
         for k, slots in enumerate(self._contact_slots):
             for j, ci in enumerate(slots):
                 fx, fy = self.scenario.contacts[ci].force_at(t_s)
                 w[k, j, 0] = fx
                 w[k, j, 1] = fy
+        self._contact_tensors.wrench.copy_(torch.from_numpy(w))
 
     def _contact_truth(self, t_s: float) -> tuple[ContactTruth, ...]:
         out = []
@@ -709,8 +726,9 @@ class SimRobot:
         rtf = sc.physics.max_realtime_factor
         dtype = self.params.stiffness.dtype
         state = self._latest
-        q = torch.as_tensor(state.q, dtype=dtype).clone()
-        qd = torch.as_tensor(state.qd, dtype=dtype).clone()
+        device = self.params.stiffness.device
+        q = torch.as_tensor(state.q, dtype=dtype, device=device).clone()
+        qd = torch.as_tensor(state.qd, dtype=dtype, device=device).clone()
         jt = self._capstan_jac
         step = 0
         stop = self._stop_event
@@ -738,7 +756,8 @@ class SimRobot:
             saturated = np.abs(tau) >= lim
             tau = np.clip(tau, -lim, lim)
             self._update_contacts(t)
-            q, qd = self.plant(q, qd, torch.from_numpy(tau).to(dtype), self._contact_tensors, dt)
+            tau_t = torch.from_numpy(tau).to(dtype=dtype, device=device)
+            q, qd = self.plant(q, qd, tau_t, self._contact_tensors, dt)
             if not (bool(torch.isfinite(q).all()) and bool(torch.isfinite(qd).all())):
                 raise SimRobotError(f"physics diverged at t = {t + dt:.4f} s (non-finite "
                                     f"state); reduce physics.dt_s or use rk4")
@@ -821,9 +840,9 @@ class SimRobot:
             if noise.string_encoder_m > 0.0:
                 lengths += rng.normal(0.0, noise.string_encoder_m, n_s)
             counts = np.rint(lengths / self._metres_per_count[k]).tolist()
-            padded = [min(max(int(x), -_I32 - 1), _I32) for x in counts[:4]]
-            padded += [0] * (4 - len(padded))
-            if emitter.emit(seq, t_us, padded):
+            padded = [min(max(int(x), -_I32 - 1), _I32) for x in counts]
+            padded += [0] * (STRING_ENCODERS - n_s)
+            if emitter.emit(seq, t_us, padded, self._missing_strings[k]):
                 c.strings_sent += 1
         transport = self._transport
         if transport is None or transport.can is None:

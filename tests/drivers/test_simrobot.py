@@ -48,7 +48,8 @@ from crguard.drivers.simrobot import SimRobot, SimWiring, main
 from crguard.drivers.testing import wait_for
 from crguard.drivers.udp_io import UdpTarget
 from crguard.drivers.udp_strings import UdpStringEncoderConfig, UdpStringEncoderDriver
-from crguard.segments import Robot, load_robot
+from crguard.segments import Contacts, Robot, load_robot
+from crguard.segments.simulate import rk4_step
 
 ROOT = Path(__file__).resolve().parents[2]
 ROBOT_FILE = ROOT / "configs" / "robots" / "reference.yaml"
@@ -591,3 +592,45 @@ def test_cli_refuses_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
     assert "--strings-port" in capsys.readouterr().err
     assert main(["--scenario", str(SCENARIOS / "nope.yaml")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+# -- plant steppers --------------------------------------------------------------------------
+def test_model_plant_rk4_matches_the_segments_rk4_step(robot: Robot) -> None:
+    params = robot.stacked_params(["proximal", "distal"])
+    plant = ModelPlant(params, "rk4")
+    gen = torch.Generator().manual_seed(3)
+    q = 0.3 * torch.randn(2, 6, generator=gen, dtype=torch.float64)
+    qd = torch.randn(2, 6, generator=gen, dtype=torch.float64)
+    tau = torch.tensor([[0.5, -0.2], [1.0, 0.3]], dtype=torch.float64)
+    contacts = Contacts(torch.tensor([[0.2133], [0.32]], dtype=torch.float64),
+                        torch.tensor([[[20.0, -15.0, 0, 0, 0, 0]], [[0, 5.0, 0, 0, 0, 0]]],
+                                     dtype=torch.float64))
+    q1, qd1 = plant(q, qd, tau, contacts, 1e-3)
+    q2, qd2, _ = rk4_step(params, q, qd, 0.0, 1e-3, lambda t: tau, lambda t: contacts)
+    assert torch.allclose(q1, q2, rtol=0, atol=1e-12)
+    assert torch.allclose(qd1, qd2, rtol=0, atol=1e-10)
+
+
+def _run_physics(robot: Robot, steps: int) -> dict[str, np.ndarray]:
+    scenario = _scenario(None, duration_s=steps * 1e-3, physics={"start": "straight"},
+                         contacts=[{"segment": "distal", "disk": 4, "force_n": [20.0, -15.0],
+                                    "kind": "constant"}])
+    with SimRobot(robot, scenario, SimWiring()) as sim:  # no wires: physics only
+        assert sim.wait_finished(30.0)
+        truth = sim.truth()
+    assert truth.step == steps and truth.finished
+    return truth.q
+
+
+def test_physics_is_deterministic(robot: Robot) -> None:
+    first, second = _run_physics(robot, 3), _run_physics(robot, 3)
+    for name in first:
+        np.testing.assert_array_equal(first[name], second[name])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+def test_physics_on_cuda_matches_cpu(robot: Robot) -> None:
+    cuda_robot = load_robot(ROBOT_FILE, device="cuda")
+    cpu, gpu = _run_physics(robot, 3), _run_physics(cuda_robot, 3)
+    for name in cpu:
+        np.testing.assert_allclose(gpu[name], cpu[name], rtol=0, atol=1e-9)
