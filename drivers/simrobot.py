@@ -44,13 +44,15 @@ config, i.e. the motor driver's defaults (ROBOT.md). ``Δℓ`` and ``θ`` are th
 
 **Commands.**
 
-- *Quick stop* (any reason code): **hold position**. The capstan reference latches at the
-  capstan angle measured when the stop reaches the physics loop (within one physics step),
-  its rate at zero, and the scripted trajectories stop; the PD's damping brings the capstan
-  rates to zero while the robot keeps carrying its weight (a zero-torque stop would let a
-  horizontal robot drop under gravity). Motor frames report ``QUICK_STOP_ACTIVE`` from the
-  first cycle after the stop arrived. The stop latches until ``reset_stop()`` (the wire has
-  no resume command).
+- *Quick stop* (any reason code): **hold position**. When the stop reaches the physics loop
+  (within one physics step) the capstan reference latches at ``θ + τ / kp`` — the measured
+  capstan angle, offset so the PD keeps applying the torque it applied, so the load does not
+  sag onto the controller — with zero reference rate, and the scripted trajectories stop; the
+  PD's damping brings the capstan rates to zero while the robot keeps carrying its weight (a
+  zero-torque stop would let a horizontal robot drop under gravity). Repeated stops change
+  nothing; a stop during compliance ends it where it has yielded to. Motor frames report
+  ``QUICK_STOP_ACTIVE`` from the first sensor cycle after the stop arrived. The stop latches
+  until ``reset_stop()`` (the wire has no resume command).
 - *Compliance mode*: an admittance ``M ẍ + D ẋ + K x = f`` along the commanded unit
   direction ``d`` (in the named segment's base frame; segment 1 = the robot config's first
   segment, 0 = the last; disk 0 = the end disk). The robot holds its reference and shifts it
@@ -653,8 +655,16 @@ class SimRobot:
         while self._inbox:
             kind, payload = self._inbox.popleft()
             if kind == "stop":
-                self._hold = state.theta.copy()
-                self._compliance = None
+                comp = self._compliance
+                if comp is not None and self._hold is not None:  # end compliance where it is
+                    self._hold[comp.segment] += comp.gain_rad_per_m * comp.x_m
+                    self._compliance = None
+                elif self._hold is None:
+                    # keep the torque it applies now: a hold at θ alone would drop the load
+                    # (gravity, contact) for an instant and sag by τ / kp before the PD recovers
+                    kp = self.scenario.controller.kp_nm_per_rad
+                    self._hold = state.theta + state.tau / kp
+                # already holding: repeated stops change nothing (no creep under load)
             elif kind == "reset_stop":
                 self._stopped = False
                 self._stop_cause = ""

@@ -319,6 +319,26 @@ def test_quick_stop_holds_and_capstan_rates_go_to_zero(robot: Robot) -> None:
         assert np.allclose(sim.truth().capstan_angle_rad["distal"], held, atol=0.01)
 
 
+def test_repeated_quick_stops_under_load_do_not_creep(robot: Robot) -> None:
+    """At rest under gravity and a contact, stopping keeps the pose: the hold keeps the torque
+    the PD applied, and stops that keep coming (a supervisor repeats them) change nothing."""
+    contact = {"segment": "distal", "disk": 4, "force_n": [20.0, -15.0], "kind": "constant"}
+    with Rig(robot, _scenario(None, duration_s=0.0, contacts=[contact])) as rig:
+        sim = rig.robot_sim
+        assert wait_for(lambda: sim.truth().t_s > 0.05, 2.0)
+        before = sim.truth().capstan_angle_rad["distal"].copy()
+        assert float(np.abs(sim.truth().tau_nm["distal"]).max()) > 0.1  # carrying a load
+        port = sim.command_port
+        assert port is not None
+        with UdpCommandOutput(UdpCommandConfig(target=UdpTarget(port=port))) as out:
+            for _ in range(15):
+                out.send_quick_stop(StopReason.FORCE_LIMIT)
+                time.sleep(0.02)
+        assert sim.truth().stopped and sim.status()["commands"]["QuickStop"] == 15
+        after = sim.truth().capstan_angle_rad["distal"]
+        np.testing.assert_allclose(after, before, atol=2e-3)
+
+
 def test_compliance_yields_along_the_contact_force(robot: Robot) -> None:
     contact = {"segment": "distal", "disk": 4, "force_n": [20.0, -15.0], "kind": "constant"}
     scenario = _scenario(None, duration_s=0.0, contacts=[contact])
