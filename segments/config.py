@@ -208,6 +208,11 @@ class Coupling(_Strict):
     child: str = "distal"
     elbow: Elbow = Elbow()
     lumped_child: LumpedBody
+    #: the distal actuation unit + elbow motor alone, on the proximal end disk (coupled chain,
+    #: where the distal segment itself is modelled); reference values make the lumped totals
+    #: of ROBOT.md (2.6 kg, centre of mass 0.16 m beyond the end disk) come out
+    actuation_unit: LumpedBody = LumpedBody(mass_kg=1.142, com_offset_m=(0.0, 0.0, 0.104),
+                                            inertia_kgm2=(2.0e-3, 2.0e-3, 2.0e-3))
     #: axes, in the proximal end-disk frame, of the reaction moments of the child's capstan
     #: motors (one per capstan) and of the elbow motor
     child_motor_axes: tuple[

@@ -13,14 +13,31 @@ from typing import NamedTuple
 import torch
 from torch.func import grad, jvp
 
+from .chain import ChainParams
 from .friction import FrictionResult, tendon_friction
 from .kinematics import Kinematics, node_kinematics, points_kinematics
 from .params import SegmentParams
 from .tensorops import cross, mm, mv, tmv
 
 
-def kinematics(p: SegmentParams, q: torch.Tensor) -> Kinematics:
+def kinematics(p: SegmentParams | ChainParams, q: torch.Tensor) -> Kinematics:
+    """Node kinematics of a segment, or of a coupled chain (both node sets, chain Jacobians)."""
+    if isinstance(p, ChainParams):
+        return p.kinematics(q)  # type: ignore[return-value]
     return node_kinematics(q, p.psi_mid, p.arc_len, p.gauss)
+
+
+def friction_terms(p: SegmentParams | ChainParams, kin: Kinematics, qd: torch.Tensor,
+                   tau: torch.Tensor) -> FrictionResult:
+    if isinstance(p, ChainParams):
+        return p.friction(kin, qd, tau)  # type: ignore[arg-type]
+    return tendon_friction(p, kin, qd, tau)
+
+
+def _detach(x):  # type: ignore[no-untyped-def]
+    if isinstance(x, torch.Tensor):
+        return x.detach()
+    return type(x)(*(_detach(v) for v in x))
 
 
 def mass_from_kinematics(p: SegmentParams, kin: Kinematics) -> torch.Tensor:
@@ -105,8 +122,10 @@ def mass_matrix_derivatives(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor
     dirs = torch.cat([qd.unsqueeze(1), eye.expand(b, n, n)], 1)  # (B, n+1, n)
     qc = torch.complex(q.unsqueeze(1).expand(b, n + 1, n), _COMPLEX_STEP * dirs)
     pc = p
-    if p.nodes.shape[0] > 1:
-        rows = torch.arange(p.nodes.shape[0], device=q.device).repeat_interleave(n + 1)
+    if p.node_mass.shape[0] > 1:
+        if isinstance(p, ChainParams):
+            raise ValueError("stacked chains are not supported; evaluate one chain per call")
+        rows = torch.arange(p.node_mass.shape[0], device=q.device).repeat_interleave(n + 1)
         pc = p.select(rows)
     mc = mass_from_kinematics(pc, kinematics(pc, qc.reshape(b * (n + 1), n))).view(b, n + 1, n, n)
     m = mc[:, 0].real
@@ -156,7 +175,7 @@ def forward_dynamics(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: t
     rhs = rhs - cqd - gravity_from_kinematics(p, kin, gravity_base) - stiffness_force(p, q)
     rhs = rhs - p.damping.unsqueeze(-1) * qd
     if with_friction:
-        rhs = rhs - tendon_friction(p, kin, qd, tau).generalized
+        rhs = rhs - friction_terms(p, kin, qd, tau).generalized
     if contacts is not None:
         rhs = rhs + contact_generalized_force(p, q, contacts.s, contacts.wrench, kin)
     return torch.linalg.solve(m, rhs)
@@ -190,9 +209,9 @@ def cycle_terms(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: torch.
         return t, (m, kin)
 
     ctqd, (m, kin) = grad(energy, has_aux=True)(q)
-    kin = Kinematics(*(x.detach() for x in kin))
+    kin = _detach(kin)
     g = gravity_from_kinematics(p, kin, gravity_base)
-    fr = tendon_friction(p, kin, qd, tau) if with_friction else None
+    fr = friction_terms(p, kin, qd, tau) if with_friction else None
     if fr is None:
         fr = FrictionResult.zeros_like(q, tau)
     return CycleTerms(

@@ -49,7 +49,7 @@ def _fd_tuple(p: SegmentParams, with_friction: bool) -> Callable[..., torch.Tens
                - dyn.gravity_from_kinematics(p, kin, g) - dyn.stiffness_force(p, q)
                - p.damping.unsqueeze(-1) * qd)
         if with_friction:
-            rhs = rhs - dyn.tendon_friction(p, kin, qd, tau).generalized
+            rhs = rhs - dyn.friction_terms(p, kin, qd, tau).generalized
         return torch.linalg.solve(m, rhs)
 
     return fn
