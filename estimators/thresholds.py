@@ -58,9 +58,9 @@ def residual_sensitivity(params: SegmentParams, q: torch.Tensor, qd: torch.Tenso
     b, n = q.shape
     nx = 3 * n
     x = torch.cat([q, qd, qdd], -1)  # (B, 3n)
-    xr = x.unsqueeze(0).expand(nx, b, nx).reshape(nx * b, nx)
+    xr = x.unsqueeze(0).expand(nx, b, nx).reshape(nx * b, nx).clone()
     tangents = torch.eye(nx, dtype=q.dtype, device=q.device).unsqueeze(1).expand(nx, b, nx)
-    tangents = tangents.reshape(nx * b, nx)
+    tangents = tangents.reshape(nx * b, nx).clone()
     tau_r = tau.unsqueeze(0).expand(nx, b, -1).reshape(nx * b, -1)
     p_r = params if params.stiffness.shape[0] == 1 else params.select(
         torch.arange(b, device=q.device).repeat(nx))
