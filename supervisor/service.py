@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import torch
+
 from crguard.drivers.base import CommandOutput, Driver
 from crguard.drivers.can_motor import CanMotorDriver
 from crguard.drivers.can_skin import CanSkinDriver
@@ -378,6 +379,9 @@ class Service:
         self.t = 0.0
         self.cycle = 0
         self.stage_s: FloatArray = np.zeros(len(STAGES))
+        self._ages: FloatArray = np.full(len(self.drivers), math.inf)
+        self._stale_limit = cfg.policy.stale_limit_s
+        self._stop_repeat = cfg.commands.stop_repeat_s
 
     def _warm_up(self, cycles: int = 3) -> None:
         """Run the model path a few times at the straight pose so first-call costs (lazy
@@ -577,10 +581,17 @@ class Service:
         t1 = clock()
         stage[0] += t1 - now
         age = 0.0
-        for d in self.drivers:
+        ages = self._ages
+        for j, d in enumerate(self.drivers):
             a = d.age_s(now)
+            ages[j] = a
             if not a <= age:  # NaN/inf propagate as missing
                 age = a
+        if not age <= self._stale_limit and now - self._last_stop_sent >= self._stop_repeat:
+            # Fast path: a stale or missing sensor stops the robot before this cycle's model
+            # evaluation; the policy latches the STOP below in the same cycle.
+            self._last_stop_sent = now
+            self._send_all(QuickStop(StopReason.SENSOR_STALE))
         self._read_samples()
         # 4. shape sensing: q per segment.
         q = self.q
@@ -896,11 +907,14 @@ class Service:
             "s_c": float(contact.s_c[i]) if contact.detected[i] else None,
             "force_local_n": [float(v) for v in contact.force_local[i]],
             "margin": float(contact.margin[i]),
+            # ages when this cycle polled (what the staleness check saw)
             "sensor_age_s": {
-                name: float(d.age_s(self._clock()))
-                for name, d in zip(self._driver_names(), self.drivers, strict=True)
+                name: float(a) for name, a in zip(self._driver_names(), self._ages, strict=True)
             },
         }
+        sample = self.segment_io[i].strings.latest()
+        # The robot's clock (physics time in the simulation) of the sample this cycle used.
+        data["sensor_time_s"] = sample.sensor_time_us * 1e-6 if sample is not None else None
         if self.estimator_error[i] is not None:
             data["estimator_error"] = self.estimator_error[i]
         return data

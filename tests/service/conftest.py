@@ -1,0 +1,204 @@
+"""Fixtures of the end-to-end service tests: a real service on real sockets and buses.
+
+`WireRobot` stands in for the robot's sensor hardware on the wire: from a test thread it sends
+string-encoder packets (one UDP stream per segment) and CAN motor frames of the robot at rest
+in its static pose under gravity, with the production encoders (`sim_transport`), and records
+the commands the supervisor sends back. Tests break it on purpose (silence a stream, flag an
+encoder invalid, pull a tendon slack); everything downstream is the real service.
+Every test here runs under the drivers' leak check (sockets, python-can buses, threads).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from crguard.drivers.can_bus import CanBusConfig
+from crguard.drivers.can_motor import CanMotorConfig
+from crguard.drivers.command_types import ReceivedCommand
+from crguard.drivers.sim_transport import SimTransport, SimTransportConfig, UdpStringEmitter
+from crguard.drivers.testing import leak_check  # noqa: F401  (autouse fixture)
+from crguard.drivers.udp_io import UdpTarget
+from crguard.segments.summary import static_pose
+from crguard.supervisor.config import LoadedConfig, load_service_config
+from crguard.supervisor.events import LoggedEvent
+from crguard.supervisor.service import Service
+
+REPO = Path(__file__).resolve().parents[2]
+SIM_CONFIG = REPO / "configs" / "service" / "sim.yaml"
+# A loop rate a loaded 2-core CI machine sustains with the eager model path (~7 ms a cycle
+# alone, several times that while other jobs share the cores), and an overrun streak that
+# only a real stall reaches; the overrun test sets its own streak.
+RIG_LOOP = ("loop.rate_hz=25", "estimators.gmo.gain_per_s=10", "policy.overrun_streak=25")
+
+
+class WireRobot:
+    """The robot's sensor side on the wire, at rest in its static pose (see module docstring)."""
+
+    def __init__(self, bus: CanBusConfig, rate_hz: float = 1000.0) -> None:
+        self.bus = bus
+        self.period = 1.0 / rate_hz
+        self.transport = SimTransport(SimTransportConfig(can=bus, command_bind_port=0))
+        self.string_emitters: list[UdpStringEmitter] = []
+        self.string_counts: list[list[int]] = []
+        self.motor_counts: list[int] = [0, 0, 0, 0]
+        self.motor_current_a: list[float] = [0.0, 0.0, 0.0, 0.0]
+        self.strings_on = threading.Event()
+        self.strings_on.set()
+        self.fault_flags = 0
+        self.last_string_send = math.nan  # monotonic time of the newest string packet
+        self.commands: list[ReceivedCommand] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def command_port(self) -> int:
+        udp = self.transport.udp_commands
+        assert udp is not None
+        return udp.bound_address[1]
+
+    def open(self) -> WireRobot:
+        self.transport.open()
+        return self
+
+    def wire_to(self, service: Service) -> None:
+        """Aim the string streams at the service's receivers; pose = static equilibrium."""
+        for io in service.segment_io:
+            emitter = UdpStringEmitter(UdpTarget(host="127.0.0.1",
+                                                 port=io.strings.bound_address[1]))
+            emitter.open()
+            self.string_emitters.append(emitter)
+            seg = service.robot.segments[io.name]
+            q = static_pose(seg)
+            readings = seg.sensor_readings(q)[0].numpy()
+            mpc = np.array([e.metres_per_count for e in seg.config.string_encoders])
+            self.string_counts.append([int(round(x)) for x in readings[:4] / mpc])
+            cfg = CanMotorConfig()
+            for j, axis in enumerate(service.config.segments[io.name].capstan_axes):
+                self.motor_counts[axis] = int(round(float(readings[4 + j]) / cfg.rad_per_count))
+
+    def start(self) -> WireRobot:
+        self._thread = threading.Thread(target=self._run, name="crguard-test-wire", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        seq = 0
+        t0 = time.monotonic()
+        k = 0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self.strings_on.is_set():
+                for emitter, counts in zip(self.string_emitters, self.string_counts,
+                                           strict=True):
+                    emitter.emit(seq, int((now - t0) * 1e6), counts, self.fault_flags)
+                self.last_string_send = now
+            seq = (seq + 1) & 0xFFFF_FFFF
+            for axis in range(4):
+                self.transport.emit_motor(axis, self.motor_counts[axis],
+                                          self.motor_current_a[axis])
+            received = self.transport.poll_commands()
+            if received:
+                with self._lock:
+                    self.commands.extend(received)
+            k += 1
+            delay = t0 + k * self.period - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+
+    def commands_of(self, kind: type) -> list[ReceivedCommand]:
+        with self._lock:
+            return [c for c in self.commands if isinstance(c.command, kind)]
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+        for e in self.string_emitters:
+            e.close()
+        self.transport.close()
+
+
+def load_sim_config(tmp_path: Path, bus: CanBusConfig, command_port: int,
+                    *overrides: str) -> LoadedConfig:
+    """configs/service/sim.yaml rewired for one test: free ports, its own bus and files."""
+    return load_service_config(SIM_CONFIG, [
+        "segments.proximal.strings.bind_port=0",
+        "segments.distal.strings.bind_port=0",
+        f"sensors.motors.bus.channel={bus.channel}",
+        f"commands.udp.target.port={command_port}",
+        "api.port=0",
+        f"eventlog.path={tmp_path / 'events.sqlite3'}",
+        "recording.enabled=false",
+        "loop.startup_timeout_s=2.0",
+        *RIG_LOOP,
+        *overrides,
+    ])
+
+
+class Rig:
+    """A built service wired to a WireRobot; `start()` runs both."""
+
+    def __init__(self, service: Service, wire: WireRobot) -> None:
+        self.service = service
+        self.wire = wire
+
+    def start(self, settle_s: float = 0.5) -> Rig:
+        self.wire.start()
+        self.service.start()
+        assert wait(lambda: self.service.counters.cycles > 0, 10.0), "the loop never ran"
+        time.sleep(settle_s)
+        return self
+
+    def events(self, kind: str | None = None, segment: str | None = None) -> list[LoggedEvent]:
+        rows = self.service.event_log.since(0, 1000)
+        return [e for e in rows if (kind is None or e.kind.value == kind)
+                and (segment is None or e.segment == segment)]
+
+
+def wait(condition: Callable[[], bool], timeout_s: float, interval_s: float = 0.005) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(interval_s)
+    return condition()
+
+
+@pytest.fixture
+def rig_factory(tmp_path: Path) -> Iterator[Callable[..., Rig]]:
+    """Build rigs: `rig_factory(*overrides, estimator_classes=...)`; all torn down after."""
+    made: list[Rig] = []
+
+    def make(*overrides: str, **service_kwargs: Any) -> Rig:
+        bus = CanBusConfig(interface="virtual", channel=f"crguard-test-{uuid.uuid4().hex[:8]}")
+        wire = WireRobot(bus).open()
+        try:
+            loaded = load_sim_config(tmp_path / f"rig{len(made)}", bus, wire.command_port,
+                                     *overrides)
+            service = Service(loaded, token="t" * 32, **service_kwargs)
+        except BaseException:
+            wire.close()
+            raise
+        wire.wire_to(service)
+        rig = Rig(service, wire)
+        made.append(rig)
+        return rig
+
+    torch.set_num_threads(1)
+    try:
+        yield make
+    finally:
+        for rig in made:
+            rig.service.stop()
+            rig.wire.close()

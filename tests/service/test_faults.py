@@ -1,0 +1,178 @@
+"""Faults fail safe to STOP, end to end: real service, real sockets and CAN bus, real policy.
+
+Each test starts the service on configs/service/sim.yaml (its loop rate, 50 Hz here while the
+eager model path costs ~7 ms per cycle) wired to a `WireRobot` at rest, breaks one thing and
+checks the STOP event (durable, with its fault names and cause), the latched state and the
+quick stop on the wire.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import torch
+
+from crguard.drivers.command_types import QuickStop, StopReason
+from crguard.estimators.gmo import MomentumObserver
+from crguard.estimators.registry import resolve_estimator
+from crguard.supervisor.api.handle import AckRefused
+from crguard.supervisor.events import EventKind, SegmentState
+
+from .conftest import Rig, wait
+
+
+def _stop_events(rig: Rig) -> list[Any]:
+    return rig.events("stop")
+
+
+def test_quiet_robot_stays_in_run(rig_factory: Any) -> None:
+    rig = rig_factory().start(settle_s=1.0)
+    assert not _stop_events(rig), [e.message for e in _stop_events(rig)]
+    snap = rig.service.handle.snapshot()
+    assert snap is not None
+    assert {s.name: s.state for s in snap.segments} == {
+        "proximal": SegmentState.RUN, "distal": SegmentState.RUN}
+    assert rig.service.counters.cycles > 20
+    assert not rig.wire.commands_of(QuickStop)
+
+
+def test_killing_the_encoder_stream_stops_within_the_staleness_limit(rig_factory: Any) -> None:
+    """STOP comes at most one loop period after the sample age passes the limit.
+
+    The policy checks ages once per cycle, so at rate R the bound is limit + 1/R: the issue's
+    target (within 5 ms of the limit) holds for R ≥ 200 Hz. The measured figure is printed.
+    """
+    rig = rig_factory("policy.stale_limit_s=0.005").start()
+    limit = 0.005
+    period = rig.service.period
+    rig.wire.strings_on.clear()
+    killed_at = rig.wire.last_string_send
+    assert wait(lambda: bool(_stop_events(rig)), 5.0), "no STOP after the stream died"
+    stops = _stop_events(rig)
+    assert {e.segment for e in stops} == {"proximal", "distal"}
+    for e in stops:
+        assert "SENSOR_STALE" in e.data["faults"]
+        age = max(e.data["sensor_age_s"][f"strings.{s}"] for s in ("proximal", "distal"))
+        over = age - limit
+        print(f"STOP {e.segment}: sample age {age * 1e3:.2f} ms when the STOP cycle polled, "
+              f"{over * 1e3:.2f} ms past the {limit * 1e3:.0f} ms limit (period "
+              f"{period * 1e3:.0f} ms)")
+        assert 0.0 < over <= max(0.005, period) + 0.002
+    assert math.isfinite(killed_at)
+    assert wait(lambda: any(c.command.reason == StopReason.SENSOR_STALE
+                            for c in rig.wire.commands_of(QuickStop)), 2.0)
+    stop_rx = min(c.receive_time_s for c in rig.wire.commands_of(QuickStop))
+    print(f"quick stop on the wire {(stop_rx - killed_at - limit) * 1e3:.1f} ms after the "
+          "last sample's age passed the limit (includes that cycle's compute)")
+
+
+def test_an_invalid_sample_is_non_finite_state_and_stops(rig_factory: Any) -> None:
+    """The string microcontroller flags an encoder invalid: its reading is NaN → STOP."""
+    rig = rig_factory().start()
+    rig.wire.fault_flags = 0b0100
+    assert wait(lambda: bool(_stop_events(rig)), 5.0)
+    e = _stop_events(rig)[0]
+    assert "NON_FINITE_STATE" in e.data["faults"]
+    assert e.state is SegmentState.STOP
+    assert wait(lambda: bool(rig.wire.commands_of(QuickStop)), 2.0)
+
+
+class RaisingObserver(MomentumObserver):
+    """The real GMO, but its model step raises after 20 samples (a plugin bug)."""
+
+    def _update(self, t: float, q: torch.Tensor, tau: torch.Tensor, qd: torch.Tensor | None,
+                ok: torch.Tensor) -> float:
+        self._steps = getattr(self, "_steps", 0) + 1
+        if self._steps > 20:
+            raise RuntimeError("singular mass matrix in plugin")
+        return super()._update(t, q, tau, qd, ok)
+
+
+def test_an_estimator_that_raises_stops_and_logs_the_fault(rig_factory: Any) -> None:
+    assert resolve_estimator("gmo") is MomentumObserver
+    rig = rig_factory(estimator_classes={"gmo": RaisingObserver}).start(settle_s=0.0)
+    assert wait(lambda: bool(_stop_events(rig)), 10.0)
+    stops = _stop_events(rig)
+    assert {e.segment for e in stops} == {"proximal", "distal"}
+    for e in stops:
+        assert "ESTIMATOR_EXCEPTION" in e.data["faults"]
+        assert "singular mass matrix in plugin" in e.data["estimator_error"]
+        assert "RuntimeError" in e.data["estimator_error"]
+    assert rig.service.running, "an estimator exception must not end the loop"
+    assert rig.service.counters.estimator_exceptions > 0
+
+
+class SlowObserver(MomentumObserver):
+    """The real GMO, made slower than the loop period after 10 samples."""
+
+    def _update(self, t: float, q: torch.Tensor, tau: torch.Tensor, qd: torch.Tensor | None,
+                ok: torch.Tensor) -> float:
+        self._steps = getattr(self, "_steps", 0) + 1
+        if self._steps > 10:
+            time.sleep(0.05)
+        return super()._update(t, q, tau, qd, ok)
+
+
+def test_an_overrun_streak_stops_and_deadlines_do_not_drift(rig_factory: Any) -> None:
+    rig = rig_factory("policy.overrun_streak=3",
+                      estimator_classes={"gmo": SlowObserver}).start(settle_s=0.0)
+    t0 = time.monotonic()
+    assert wait(lambda: bool(_stop_events(rig)), 10.0)
+    e = _stop_events(rig)[0]
+    assert "OVERRUN_STREAK" in e.data["faults"]
+    time.sleep(0.5)
+    c = rig.service.counters
+    elapsed = time.monotonic() - t0
+    # Absolute deadlines: executed + skipped cycles account for the elapsed time.
+    slots = c.cycles + c.missed_deadlines
+    assert c.overruns > 3 and c.missed_deadlines >= c.overruns
+    assert abs(slots * rig.service.period - elapsed) < 0.5, (slots, elapsed)
+
+
+def test_a_slack_tendon_stops(rig_factory: Any) -> None:
+    """2 A on a distal capstan ≈ 3.6 N·m: one side's tension 208 N − τ/(2 r_c) < 0."""
+    rig = rig_factory().start()
+    rig.wire.motor_current_a[2] = 2.0
+    assert wait(lambda: bool(rig.events("stop", "distal")), 5.0)
+    e = rig.events("stop", "distal")[0]
+    assert "TENDON_SLACK" in e.data["faults"]
+
+
+def test_missing_sensors_at_start_up_fail_safe(rig_factory: Any) -> None:
+    rig = rig_factory("loop.startup_timeout_s=0.3")
+    rig.wire.strings_on.clear()
+    rig.start(settle_s=0.0)
+    assert wait(lambda: bool(_stop_events(rig)), 5.0)
+    notes = [e.message for e in rig.events("service")]
+    assert any("missing" in m for m in notes), notes
+    assert any("SENSOR_MISSING" in e.data["faults"] for e in _stop_events(rig))
+
+
+def test_ack_is_refused_while_the_fault_persists_then_releases(rig_factory: Any) -> None:
+    rig = rig_factory("policy.release_cycles=5").start()
+    rig.wire.strings_on.clear()
+    assert wait(lambda: bool(rig.events("stop", "distal")), 5.0)
+    stop = rig.events("stop", "distal")[0]
+    handle = rig.service.handle
+    try:
+        handle.ack(stop.id, "test")
+        raise AssertionError("ack released a latch whose fault persists")
+    except AckRefused as exc:
+        assert "SENSOR_STALE" in str(exc) or "fault" in str(exc)
+    rig.wire.strings_on.set()
+    time.sleep(0.5)  # release_cycles of clean samples
+    # The refusal did not consume the event's single acknowledgement: ack it now.
+    outcome = handle.ack(stop.id, "test")
+    assert outcome.released == ("distal",)
+    assert rig.service.policy.segments[1].state == int(SegmentState.RUN)
+    kinds = [e.kind for e in rig.events(segment="distal")]
+    assert EventKind.ACK_REFUSED in kinds and EventKind.RELEASED in kinds
+
+
+def test_hold_mode_sends_quick_stop(rig_factory: Any) -> None:
+    rig = rig_factory().start()
+    rig.service.handle.set_mode(motion="hold", reaction=None, by="test")
+    assert wait(lambda: any(c.command.reason == StopReason.OPERATOR
+                            for c in rig.wire.commands_of(QuickStop)), 2.0)

@@ -1,0 +1,214 @@
+"""`crguard sim` end to end, through a real HTTP client against the running command.
+
+The command runs as a subprocess (its own simulated-robot child process, loopback UDP and CAN
+`udp_multicast`), REST on an ephemeral port, the token from CRGUARD_TOKEN. The scenario: the
+default one (robot horizontal, holding) with the distal 4th-disk contact [20, −15] N from
+t = 1.0 s to 1.8 s (physics time), so the latch can be acknowledged once the contact is gone.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import yaml
+from rerun.chunk import RrdReader
+
+from crguard.supervisor import recording as rec_mod
+
+REPO = Path(__file__).resolve().parents[2]
+ONSET_S = 1.0
+CONTACT_END_S = 1.8
+DURATION_S = 6.0
+TOKEN = "e2e-test-token-0123456789abcdef"
+
+
+class SimProcess:
+    def __init__(self, proc: subprocess.Popen[str], url: str, rrd: Path, lines: list[str]
+                 ) -> None:
+        self.proc = proc
+        self.url = url
+        self.rrd = rrd
+        self.lines = lines
+        self.auth = {"Authorization": f"Bearer {TOKEN}"}
+
+    def events(self, c: httpx.Client, since: int = 0) -> list[dict[str, Any]]:
+        r = c.get("/v1/events", params={"since": since, "limit": 1000})
+        r.raise_for_status()
+        events: list[dict[str, Any]] = r.json()["events"]
+        return events
+
+    def finish(self, timeout_s: float = 60.0) -> str:
+        out, _ = self.proc.communicate(timeout=timeout_s)
+        return out
+
+
+def _write_scenario(path: Path) -> Path:
+    data = yaml.safe_load((REPO / "configs" / "scenarios" / "default.yaml").read_text())
+    data["scenario"]["contacts"] = [{
+        "segment": "distal", "disk": 4, "force_n": [20.0, -15.0], "kind": "step",
+        "start_s": ONSET_S, "end_s": CONTACT_END_S,
+    }]
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
+    tmp = tmp_path_factory.mktemp("sim")
+    rrd = tmp / "run.rrd"
+    argv = [
+        sys.executable, "-m", "crguard.supervisor", "sim",
+        "--scenario", str(_write_scenario(tmp / "scenario.yaml")),
+        "--port", "0", "--recording", str(rrd), "--duration", str(DURATION_S),
+        "--set", f"eventlog.path={tmp / 'events.sqlite3'}",
+        # The overrun fault has its own test; here a loaded CI machine must not end the story.
+        "--set", "policy.overrun_streak=50",
+    ]
+    env = {**os.environ, "CRGUARD_TOKEN": TOKEN}
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env, cwd=tmp)
+    assert proc.stdout is not None
+    lines: list[str] = []
+    url = None
+    deadline = time.monotonic() + 120.0
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        m = re.search(r"crguard sim: API (http://\S+)", line)
+        if m:
+            url = m.group(1)
+        if "crguard sim: running" in line:
+            break
+    if url is None:
+        proc.kill()
+        pytest.fail("crguard sim did not come up:\n" + "".join(lines) + proc.stdout.read())
+    s = SimProcess(proc, url, rrd, lines)
+    try:
+        yield s
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(30)
+
+
+def _wait(predicate: Any, timeout_s: float, interval_s: float = 0.02) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval_s)
+    return predicate()
+
+
+def test_contact_detected_stopped_acknowledged(sim: SimProcess) -> None:
+    with httpx.Client(base_url=sim.url, timeout=5.0) as c:
+        _story(sim, c)
+
+
+def _story(sim: SimProcess, c: httpx.Client) -> None:
+    assert _wait(lambda: c.get("/v1/health").json()["status"] == "ok", 30.0)
+    printed = "".join(sim.lines)
+    assert TOKEN in printed and sim.url in printed  # the command prints what a user needs
+
+    def distal(kind: str) -> list[dict[str, Any]]:
+        return [e for e in sim.events(c) if e["kind"] == kind and e["segment"] == "distal"]
+
+    onset = _wait(lambda: distal("contact_onset") or distal("stop"), 15.0)
+    assert onset, f"no contact detected; events: {sim.events(c)}"
+    first = onset[0]
+    health = c.get("/v1/health").json()
+    loop = health["loop"]
+    detect_s = first["data"]["sensor_time_s"] - ONSET_S
+    print(f"detection {detect_s * 1e3:.0f} ms after onset (robot clock), disk "
+          f"{first['data']['disk']}, loop {health['mode']} p50 {loop['cycle_p50_us']:.0f} µs "
+          f"p99 {loop['cycle_p99_us']:.0f} µs overruns {loop['overruns']}/{loop['cycles']}")
+    assert first["data"]["disk"] == 4, first
+    assert detect_s > 0.0, "detected before the contact began"
+
+    stops = _wait(lambda: distal("stop"), 5.0)
+    assert stops, "contact over the high threshold did not STOP"
+    stop = stops[0]
+    assert stop["state"] == "STOP" and stop["latch_id"]
+    assert not [e for e in sim.events(c) if e["kind"] == "stop" and e["segment"] == "proximal"], (
+        "phantom STOP on the proximal segment")
+
+    # The simulated robot stopped: its motor frames report the quick stop on every axis.
+    assert _wait(lambda: c.get("/v1/health").json()["driver_counters"][
+        "motors.quick_stop_active"] == 4, 5.0)
+
+    # Mutating calls need the token.
+    assert c.post(f"/v1/events/{stop['id']}/ack").status_code == 401
+    assert c.post(f"/v1/events/{stop['id']}/ack",
+                  headers={"Authorization": "Bearer wrong-token-0123456789"}).status_code == 401
+    assert c.put("/v1/mode", json={"motion": "hold"}).status_code == 401
+
+    # Once the contact is gone (and stayed gone for release_cycles), the ack releases the latch.
+    def ack() -> httpx.Response | None:
+        r = c.post(f"/v1/events/{stop['id']}/ack", headers=sim.auth, json={"by": "e2e"})
+        return r if r.status_code == 200 else None
+
+    r = _wait(ack, 10.0, interval_s=0.25)
+    assert r is not None, "ack never accepted after the contact ended"
+    assert r.json()["released"] == ["distal"]
+    contact = c.get("/v1/contact").json()
+    state = {s["segment"]: s["state"] for s in contact["segments"]}
+    assert state["distal"] == "RUN", contact
+    kinds = [e["kind"] for e in sim.events(c) if e["segment"] == "distal"]
+    assert "ack" in kinds and "released" in kinds
+
+    # Latency target, kept honest: only meaningful when the loop held its rate.
+    if loop["overruns"] > 0.2 * max(1, loop["cycles"]):
+        pytest.skip(f"loop overloaded ({loop['overruns']} of {loop['cycles']} cycles overran): "
+                    f"detection {detect_s * 1e3:.0f} ms not judged against 100 ms")
+    assert detect_s <= 0.100, f"detected {detect_s * 1e3:.0f} ms after onset"
+
+
+def _chunks(path: Path) -> dict[str, list[Any]]:
+    store = RrdReader(path).store()
+    out: dict[str, list[Any]] = {}
+    for chunk in store.stream():
+        out.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+    return out
+
+
+def _column(batches: list[Any], name: str) -> list[Any]:
+    values: list[Any] = []
+    for b in batches:
+        if name in b.schema.names:
+            values += b.column(name).to_pylist()
+    return values
+
+
+def test_recording_holds_the_robot_and_a_contact_arrow(sim: SimProcess) -> None:
+    out = sim.finish(timeout_s=DURATION_S + 60.0)
+    assert sim.proc.returncode == 0, out
+    assert sim.rrd.exists() and sim.rrd.stat().st_size > 0
+    chunks = _chunks(sim.rrd)
+    for seg in ("proximal", "distal"):
+        for tmpl in (rec_mod.BACKBONE, rec_mod.DISKS, rec_mod.CONTACT_FORCE):
+            assert "/" + tmpl.format(segment=seg) in chunks, (tmpl, sorted(chunks))
+        assert "/" + rec_mod.RESIDUAL.format(segment=seg, i=0) in chunks
+        assert "/" + rec_mod.THRESHOLD.format(segment=seg, i=0) in chunks
+    assert "/" + rec_mod.EVENTS in chunks and "/" + rec_mod.CYCLE_US in chunks
+    arrows = [a for a in _column(chunks["/robot/distal/contact/force"], "Arrows3D:vectors") if a]
+    assert arrows, "no contact arrow in the recording"
+    strips = [s for s in _column(chunks["/robot/distal/backbone"], "LineStrips3D:strips") if s]
+    assert strips and len(strips[0][0]) > 10
+    # The distal backbone starts at the proximal tip (drawn as one robot), ~0.3 m out.
+    start = np.array(strips[0][0][0])
+    assert np.linalg.norm(start) > 0.2
+    texts = [t for row in _column(chunks["/events"], "TextLog:text") if row for t in row]
+    assert any("distal: stop" in t for t in texts), texts[:20]
