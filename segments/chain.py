@@ -191,7 +191,8 @@ def chain_params(cfg: RobotConfig, dtype: torch.dtype = torch.float64,
     n_p, n_d = prox.n_coords, dist.n_coords
     n = n_p + n_d + (1 if act else 0)
     z = lambda r, c: torch.zeros(r, c, dtype=dtype, device=device)  # noqa: E731
-    mid = [torch.full((1, 1), cp.elbow.rotor_inertia_kgm2, dtype=dtype, device=device)] if act else []
+    j_e = cp.elbow.rotor_inertia_kgm2
+    mid = [torch.full((1, 1), j_e, dtype=dtype, device=device)] if act else []
     actuator_mass = _block(prox.actuator_mass[0], *mid, dist.actuator_mass[0]).unsqueeze(0)
     stiffness = _block(prox.stiffness[0], *([z(1, 1)] if act else []), dist.stiffness[0])
     rows = [torch.cat([prox.capstan_jac[0], z(2, n - n_p)], 1),

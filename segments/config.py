@@ -43,7 +43,9 @@ class Mounting(_Strict):
 
     def rotation_matrix(self) -> np.ndarray:
         r, p, y = (math.radians(a) for a in self.rotation_rpy_deg)
-        cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+        cr, sr = math.cos(r), math.sin(r)
+        cp, sp = math.cos(p), math.sin(p)
+        cy, sy = math.cos(y), math.sin(y)
         rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
         ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
         rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
@@ -288,16 +290,17 @@ def parse_robot_config(data: dict[str, Any], source: str = "") -> RobotConfig:
         n = 2 * seg.n_modes
         if a.shape[0] < n or sv[-1] <= 1e-12 * sv[0]:
             raise ConfigError(
-                f"invalid robot configuration {source}:\n  segments.{name}.string_encoders: the "
-                f"shape-sensing matrix ({a.shape[0]} rows: strings + capstan angles) has rank < "
-                f"{n} = 2·n_modes; add string encoders from other disks or angles, or reduce n_modes"
+                f"invalid robot configuration {source}:\n  segments.{name}.string_encoders: "
+                f"the shape-sensing matrix ({a.shape[0]} rows: strings + capstan angles) has "
+                f"rank < {n} = 2·n_modes; add string encoders from other disks or angles, "
+                "or reduce n_modes"
             )
         cond = float(sv[0] / sv[-1])
         if cond > MAX_SENSING_CONDITION:
             raise ConfigError(
-                f"invalid robot configuration {source}:\n  segments.{name}.string_encoders: the "
-                f"shape-sensing matrix has condition number {cond:.3g} > {MAX_SENSING_CONDITION:g}; "
-                "spread the encoders over more distinct disks and angles"
+                f"invalid robot configuration {source}:\n  segments.{name}.string_encoders: "
+                f"the shape-sensing matrix has condition number {cond:.3g} > "
+                f"{MAX_SENSING_CONDITION:g}; spread the encoders over more distinct disks and angles"
             )
     return cfg
 

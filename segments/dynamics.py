@@ -8,7 +8,7 @@ N·m per unit curvature (work conjugate to ``q`` in 1/m), i.e. N·m².
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch.func import grad, jvp
@@ -34,7 +34,7 @@ def friction_terms(p: SegmentParams | ChainParams, kin: Kinematics, qd: torch.Te
     return tendon_friction(p, kin, qd, tau)
 
 
-def _detach(x):  # type: ignore[no-untyped-def]
+def _detach(x: Any) -> Any:
     if isinstance(x, torch.Tensor):
         return x.detach()
     return type(x)(*(_detach(v) for v in x))
@@ -100,7 +100,8 @@ def coriolis_t_qdot(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) -> torc
 def mass_matrix_rate(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor
                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(M, Ṁ)`` with ``Ṁ = dM/dq · q̇`` by one forward-mode product."""
-    return jvp(lambda qq: mass_matrix(p, qq), (q,), (qd,))
+    out = jvp(lambda qq: mass_matrix(p, qq), (q,), (qd,))
+    return out[0], out[1]
 
 
 #: complex-step size: derivatives come out exact to rounding (no subtractive cancellation)

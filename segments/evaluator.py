@@ -25,7 +25,7 @@ from .friction import FrictionResult
 from .params import SegmentParams
 from .tensorops import mv, tmv
 
-_COMPILE_OPTIONS = {"cpp_wrapper": True}
+_COMPILE_OPTIONS: dict[str, str | int | bool | Callable[..., Any]] = {"cpp_wrapper": True}
 
 
 def _cycle_tuple(p: SegmentParams, with_friction: bool) -> Callable[..., tuple[torch.Tensor, ...]]:

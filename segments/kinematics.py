@@ -50,13 +50,15 @@ def _series_safe(theta_sq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, to
     x = torch.where(small, torch.ones_like(theta_sq), theta_sq)
     th = torch.sqrt(x)
     s, c = torch.sin(th), torch.cos(th)
-    f1 = torch.where(small, 1.0 - theta_sq / 6.0 + theta_sq**2 / 120.0, s / th)
-    f2 = torch.where(small, 0.5 - theta_sq / 24.0 + theta_sq**2 / 720.0, (1.0 - c) / x)
-    f3 = torch.where(small, 1.0 / 6.0 - theta_sq / 120.0 + theta_sq**2 / 5040.0, (th - s) / (x * th))
+    t2 = theta_sq
+    f1 = torch.where(small, 1.0 - t2 / 6.0 + t2**2 / 120.0, s / th)
+    f2 = torch.where(small, 0.5 - t2 / 24.0 + t2**2 / 720.0, (1.0 - c) / x)
+    f3 = torch.where(small, 1.0 / 6.0 - t2 / 120.0 + t2**2 / 5040.0, (th - s) / (x * th))
     return f1, f2, f3
 
 
-def arc_transform(curvature: torch.Tensor, length: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def arc_transform(curvature: torch.Tensor, length: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """Transform ``exp(length·[e3; u])`` of a torsion-free arc.
 
     ``curvature`` (..., 2) = (u_x, u_y) in 1/m, ``length`` broadcastable to (...) in m.
@@ -154,7 +156,8 @@ def node_kinematics(q: torch.Tensor, psi_mid: torch.Tensor, arc_len: torch.Tenso
 
 
 def points_kinematics(kin: Kinematics, nodes: torch.Tensor, psi_mid: torch.Tensor,
-                      rule: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                      rule: torch.Tensor, s: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Frames and body Jacobians at arbitrary arc lengths ``s`` (B, C) within [0, L].
 
     Continues the discrete arcs of :func:`node_kinematics` from the node below each point, so

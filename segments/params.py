@@ -9,7 +9,9 @@ proximal and distal segments together). ``P`` broadcasts against the state batch
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import numpy as np
 import torch
@@ -52,9 +54,9 @@ class SegmentParams:
     def n_modes(self) -> int:
         return int(self.psi_mid.shape[-1])
 
-    def map_tensors(self, fn) -> SegmentParams:  # type: ignore[no-untyped-def]
+    def map_tensors(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> SegmentParams:
         """Apply ``fn`` to every tensor field (device/dtype moves, indexing)."""
-        out = {}
+        out: dict[str, Any] = {}
         for f in fields(self):
             v = getattr(self, f.name)
             out[f.name] = fn(v) if isinstance(v, torch.Tensor) else v
@@ -205,7 +207,7 @@ def stack_params(items: list[SegmentParams]) -> SegmentParams:
                 )
             if not isinstance(a, torch.Tensor) and a != b:
                 raise ValueError(f"cannot stack segments: {f.name} differs ({a} vs {b})")
-    out = {}
+    out: dict[str, Any] = {}
     for f in fields(first):
         v = getattr(first, f.name)
         out[f.name] = (torch.cat([getattr(i, f.name) for i in items], 0)
