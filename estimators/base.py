@@ -14,6 +14,9 @@ The base class owns what a plugin must not get wrong:
   state restarts, and :meth:`step` never raises into the control loop for bad numbers;
 - **reset** of all or some segments.
 
+Rows: one per stacked segment (``params`` with P rows), or ``batch`` rows sharing one
+parameter row (P = 1) — e.g. many simulated conditions of the same segment in a study.
+
 Plugins implement :meth:`_restart` and :meth:`_update` only.
 """
 
@@ -26,6 +29,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
+
 from crguard.segments import SegmentParams
 
 from .config import EstimatorConfig
@@ -78,11 +82,17 @@ class Estimator(ABC):
 
     def __init__(self, params: SegmentParams,
                  config: EstimatorConfig | Mapping[str, Any] | None = None,
-                 segment_names: Sequence[str] | None = None) -> None:
+                 segment_names: Sequence[str] | None = None, batch: int | None = None
+                 ) -> None:
         self.config = self.validate_config(config)
         self.params = params
         self.dt = float(self.config.dt_s)
-        self.n_segments = int(params.stiffness.shape[0])
+        n_params = int(params.stiffness.shape[0])
+        self.n_segments = n_params if batch is None else int(batch)
+        if n_params not in (1, self.n_segments):
+            raise EstimatorConfigError(
+                f"{n_params} stacked segments cannot serve a batch of {self.n_segments} rows; "
+                "stack one parameter row per row, or a single row for all")
         self.n_coords = params.n_coords
         if segment_names is not None and len(segment_names) != self.n_segments:
             raise EstimatorConfigError(

@@ -31,6 +31,9 @@ class EstimatorConfig(_Strict):
     #: include tendon friction ``Q_f`` and damping ``D q̇`` in the model terms (MODEL.md §§6–8)
     include_friction: bool = True
     include_damping: bool = True
+    #: compile the segment model's cycle function at build (torch.compile: tens of seconds
+    #: once, then well under a millisecond per cycle on CPU); False: eager evaluation
+    compile: bool = False
 
 
 class WindowConfig(_Strict):

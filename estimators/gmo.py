@@ -18,11 +18,12 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
+
 from crguard.segments import SegmentParams
 
 from .base import Estimator
 from .config import GmoConfig
-from .model_terms import observer_terms
+from .model_terms import TermsEvaluator
 from .velocity import BackwardDifference, GivenVelocity, VelocitySource
 
 
@@ -35,9 +36,9 @@ class MomentumObserver(Estimator):
 
     def __init__(self, params: SegmentParams, config: GmoConfig | Mapping[str, Any] | None = None,
                  segment_names: Sequence[str] | None = None,
-                 velocity: VelocitySource | None = None) -> None:
+                 velocity: VelocitySource | None = None, batch: int | None = None) -> None:
         self._velocity_override = velocity
-        super().__init__(params, config, segment_names)
+        super().__init__(params, config, segment_names, batch)
 
     def _build(self) -> None:
         p, n = self.n_segments, self.n_coords
@@ -61,6 +62,8 @@ class MomentumObserver(Estimator):
                       if kind == "sliding" else None)
         self._pos = 0
         self.velocity = self._velocity_override or self._make_velocity()
+        self._terms = TermsEvaluator(self.params, p, cfg.include_friction, cfg.include_damping,
+                                     cfg.compile)
 
     def _make_velocity(self) -> VelocitySource:
         src = self.config.velocity.source
@@ -74,7 +77,8 @@ class MomentumObserver(Estimator):
         kcfg = self.config.velocity.kalman
         kdict = {} if kcfg is None else kcfg.model_dump()
         kdict["dt_s"] = self.dt
-        return KalmanStateEstimator(self.params, kdict).as_velocity_source()
+        return KalmanStateEstimator(self.params, kdict,
+                                    batch=self.n_segments).as_velocity_source()
 
     def _restart(self, mask: torch.Tensor) -> None:
         self._count[mask] = 0
@@ -88,8 +92,7 @@ class MomentumObserver(Estimator):
         cfg = self.config
         q_used, qd_used, ready = self.velocity.estimate(q, tau, qd)
         ready = ready & ok
-        terms = observer_terms(self.params, q_used, qd_used, tau, cfg.include_friction,
-                               cfg.include_damping)
+        terms = self._terms(q_used, qd_used, tau)
         self.velocity.observe_terms(terms.mass, terms.beta)
         started = (self._count > 0) & ready
         # ΔS_k = (p_k − p_{k−1}) − (½(β_k + β_{k−1}) + r_{k−1}) dt

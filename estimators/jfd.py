@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 
 import torch
+
 from crguard.segments import dynamics as dyn
 
 from .base import Estimator

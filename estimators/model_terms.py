@@ -9,8 +9,10 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+
 from crguard.segments import SegmentParams
 from crguard.segments import dynamics as dyn
+from crguard.segments.evaluator import Evaluator
 
 
 class ObserverTerms(NamedTuple):
@@ -25,6 +27,11 @@ def observer_terms(params: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau
                    ) -> ObserverTerms:
     """``M``, ``β`` and ``p`` at one state per segment."""
     ct = dyn.cycle_terms(params, q, qd, tau, with_friction=include_friction)
+    return _combine(ct, qd, include_friction, include_damping)
+
+
+def _combine(ct: dyn.CycleTerms, qd: torch.Tensor, include_friction: bool,
+             include_damping: bool) -> ObserverTerms:
     beta = ct.actuation + ct.coriolis_t_qdot - ct.gravity - ct.stiffness
     if include_damping:
         beta = beta - ct.damping
@@ -32,3 +39,23 @@ def observer_terms(params: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau
         beta = beta - ct.friction.generalized
     momentum = (ct.mass @ qd.unsqueeze(-1)).squeeze(-1)
     return ObserverTerms(ct.mass, beta, momentum, ct)
+
+
+class TermsEvaluator:
+    """Observer terms for a fixed batch through the segment model's batched evaluator.
+
+    ``compile=True`` compiles the model's cycle function once at build (``torch.compile``;
+    tens of seconds, then a fraction of a millisecond per cycle on CPU).
+    """
+
+    def __init__(self, params: SegmentParams, batch: int, include_friction: bool = True,
+                 include_damping: bool = True, compile: bool = False) -> None:
+        self.include_friction = include_friction
+        self.include_damping = include_damping
+        self._ev = Evaluator(params, batch, compile=compile, with_friction=include_friction)
+        if compile:
+            self._ev.warm_up()
+
+    def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor) -> ObserverTerms:
+        ct = self._ev.cycle(q, qd, tau)
+        return _combine(ct, qd, self.include_friction, self.include_damping)

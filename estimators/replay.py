@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 import yaml
+
 from crguard.segments import Robot, load_robot
 
 from .base import EstimatorConfigError

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+
 from crguard.segments import Contacts, SegmentParams
 from crguard.segments import dynamics as dyn
 from crguard.segments.simulate import simulate_rk4

@@ -26,11 +26,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+
 from crguard.segments import SegmentParams
 
 from .base import EstimatorConfigError
 from .config import StateEstimatorConfig
-from .model_terms import observer_terms
+from .model_terms import TermsEvaluator
 from .velocity import VelocitySource
 
 
@@ -74,7 +75,7 @@ class KalmanStateEstimator:
     def __init__(self, params: SegmentParams,
                  config: StateEstimatorConfig | Mapping[str, Any] | None = None,
                  sensing_matrix: torch.Tensor | Any | None = None,
-                 n_strings: int | None = None) -> None:
+                 n_strings: int | None = None, batch: int | None = None) -> None:
         if config is None:
             config = StateEstimatorConfig()
         elif not isinstance(config, StateEstimatorConfig):
@@ -86,7 +87,7 @@ class KalmanStateEstimator:
         self.params = params
         self.dt = config.dt_s
         self.dtype, self.device = params.stiffness.dtype, params.stiffness.device
-        p, n = int(params.stiffness.shape[0]), params.n_coords
+        p, n = int(params.stiffness.shape[0]) if batch is None else int(batch), params.n_coords
         self.n_segments, self.n_coords = p, n
         if sensing_matrix is not None:
             a = torch.as_tensor(sensing_matrix, dtype=self.dtype, device=self.device)
@@ -130,6 +131,7 @@ class KalmanStateEstimator:
         self._stiff = params.stiffness.expand(p, n, n)
         self._h_full = torch.zeros(p, self._h.shape[1], nx, dtype=self.dtype, device=self.device)
         self._h_full[:, :, :n] = self._h
+        self._terms: TermsEvaluator | None = None  # built on the first standalone step
 
     # --- public API -----------------------------------------------------------------------
     @property
@@ -212,9 +214,12 @@ class KalmanStateEstimator:
         q = torch.where(self._fault.unsqueeze(-1), torch.zeros_like(est.q), est.q)
         qd = torch.where(self._fault.unsqueeze(-1), torch.zeros_like(est.qd), est.qd)
         tau = torch.where(self._fault.unsqueeze(-1), torch.zeros_like(tau), tau)
+        if self._terms is None:
+            self._terms = TermsEvaluator(self.params, self.n_segments,
+                                         self.config.include_friction,
+                                         self.config.include_damping, self.config.compile)
         with torch.no_grad():
-            terms = observer_terms(self.params, q, qd, tau, self.config.include_friction,
-                                   self.config.include_damping)
+            terms = self._terms(q, qd, tau)
         self.observe_terms(terms.mass, terms.beta)
         if not bool(self._has_terms.all()):  # first cycle: velocity needs M at the estimate
             self._qd.copy_((self._mass_inv @ est.momentum.unsqueeze(-1)).squeeze(-1))

@@ -24,10 +24,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+from torch.func import jvp
+
 from crguard.segments import SegmentParams
 from crguard.segments import dynamics as dyn
 from crguard.segments.friction import tendon_friction
-from torch.func import jvp
 
 from .base import EstimatorConfigError
 from .config import ThresholdConfig

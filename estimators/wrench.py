@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import proxsuite
 import torch
+
 from crguard.segments import SegmentParams
 from crguard.segments import dynamics as dyn
 from crguard.segments.kinematics import points_kinematics
