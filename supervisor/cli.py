@@ -33,6 +33,13 @@ DEFAULT_SIM_CONFIG = REPO_ROOT / "configs" / "service" / "sim.yaml"
 
 log = logging.getLogger("crguard")
 
+# Commands that hand their arguments to another room's tool: module, function(argv) -> int.
+DELEGATES = {
+    "simrobot": ("crguard.drivers.simrobot", "main"),
+    "replay": ("crguard.estimators.replay", "main"),
+    "study": ("crguard.estimators.studies", "main"),
+}
+
 
 class CliError(Exception):
     """A usage or configuration problem: printed without a traceback, exit code 2."""
@@ -90,17 +97,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simrobot", add_help=False,
                        help="the simulated robot as its own process (see crguard simrobot -h)")
     p.add_argument("args", nargs=argparse.REMAINDER)
-    p.set_defaults(func=_delegate("crguard.drivers.simrobot", "main"))
+    p.set_defaults(func=_delegate(*DELEGATES["simrobot"]))
 
     p = sub.add_parser("replay", add_help=False,
                        help="run estimators over a logged CSV (see crguard replay -h)")
     p.add_argument("args", nargs=argparse.REMAINDER)
-    p.set_defaults(func=_delegate("crguard.estimators.replay", "main"))
+    p.set_defaults(func=_delegate(*DELEGATES["replay"]))
 
     p = sub.add_parser("study", add_help=False,
                        help="the paper's studies: uncertainty, noise, localization")
     p.add_argument("args", nargs=argparse.REMAINDER)
-    p.set_defaults(func=_delegate("crguard.estimators.studies", "main"))
+    p.set_defaults(func=_delegate(*DELEGATES["study"]))
 
     p = sub.add_parser("model", help="model summary: natural frequencies, static pose, ...")
     p.add_argument("--config", type=Path, required=True, help="robot or service config YAML")
@@ -329,6 +336,15 @@ def cmd_config_schema(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in DELEGATES:
+        # Everything after the command is the tool's own (its --help included).
+        module, function = DELEGATES[argv[0]]
+        try:
+            return _delegate(module, function)(argparse.Namespace(args=argv[1:]))
+        except CliError as exc:
+            sys.stderr.write(f"crguard {argv[0]}: {exc}\n")
+            return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)

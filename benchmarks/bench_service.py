@@ -1,0 +1,146 @@
+"""Benchmark of the supervisor loop: cycle compute time and missed deadlines, alone and under
+REST load from another process.
+
+The service is the real one (configs/service/sim.yaml unless --config), fed by the simulated
+robot in its own process over loopback UDP and CAN `udp_multicast`. Two phases of --duration
+seconds each at the configured loop rate (--rate overrides): the loop alone, then with
+--rest-rate requests per second (GET /v1/contact, /v1/health, /v1/segments/distal/state in
+turn) from a separate client process. Cycle compute time is the loop's own measurement
+(poll → recorder, µs); a missed deadline is a deadline skipped because a cycle ran past it.
+
+    python benchmarks/bench_service.py                  # 30 s + 30 s at the config's rate
+    python benchmarks/bench_service.py --duration 5 --rate 100
+
+The last line printed is one JSON object; keys: cycle_p50_us, cycle_p99_us, cycle_max_us,
+missed_deadlines, overruns, cycle_p99_us_under_rest_load, (…_under_rest_load for the others),
+rest_requests, rest_errors, rate_hz, duration_s, stage_mean_us, cpu_count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_CONFIG = REPO / "configs" / "service" / "sim.yaml"
+REST_PATHS = ("/v1/contact", "/v1/health", "/v1/segments/distal/state")
+
+
+def rest_load(url: str, rate_hz: float, duration_s: float) -> int:
+    """The load process: paced GETs for duration_s; prints {"requests": n, "errors": m}."""
+    import httpx
+
+    period = 1.0 / rate_hz
+    n = errors = 0
+    t0 = time.monotonic()
+    with httpx.Client(base_url=url, timeout=2.0) as client:
+        while True:
+            now = time.monotonic()
+            if now - t0 >= duration_s:
+                break
+            try:
+                r = client.get(REST_PATHS[n % len(REST_PATHS)])
+                if r.status_code != 200:
+                    errors += 1
+            except httpx.HTTPError:
+                errors += 1
+            n += 1
+            delay = t0 + n * period - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+    print(json.dumps({"requests": n, "errors": errors}), flush=True)
+    return 0
+
+
+def _phase(service: Any, duration_s: float) -> dict[str, float]:
+    """Reset the loop statistics, run duration_s, summarize."""
+    c = service.counters
+    missed0, overruns0, cycles0 = c.missed_deadlines, c.overruns, c.cycles
+    service.buffer.stats.reset()
+    time.sleep(duration_s)
+    s = service.buffer.stats.summary()
+    return {
+        "cycle_p50_us": round(s.cycle_p50_us, 1),
+        "cycle_p99_us": round(s.cycle_p99_us, 1),
+        "cycle_max_us": round(s.cycle_max_us, 1),
+        "missed_deadlines": c.missed_deadlines - missed0,
+        "overruns": c.overruns - overruns0,
+        "cycles": c.cycles - cycles0,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    parser.add_argument("--rate", type=float, default=None, help="loop rate, Hz")
+    parser.add_argument("--duration", type=float, default=30.0, help="seconds per phase")
+    parser.add_argument("--rest-rate", type=float, default=200.0, help="REST requests/s")
+    parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--rest-load", metavar="URL", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.rest_load:
+        return rest_load(args.rest_load, args.rest_rate, args.duration)
+
+    from crguard.supervisor.auth import generate_token
+    from crguard.supervisor.config import load_service_config
+    from crguard.supervisor.simulation import SimulatedRun
+
+    with tempfile.TemporaryDirectory(prefix="crguard-bench-") as tmp:
+        overrides = [
+            f"eventlog.path={Path(tmp) / 'events.sqlite3'}",
+            "recording.enabled=true",
+            f"recording.path={Path(tmp) / 'bench.rrd'}",
+            "api.port=0",
+            *args.overrides,
+        ]
+        if args.rate is not None:
+            overrides.append(f"loop.rate_hz={args.rate}")
+        loaded = load_service_config(args.config, overrides)
+        rate = loaded.service.loop.rate_hz
+        window = int(args.duration * rate * 1.2) + 100
+        loaded = load_service_config(args.config, [*overrides, f"loop.stats_window={window}"])
+        run = SimulatedRun(loaded, token=generate_token())
+        run.start()
+        try:
+            deadline = time.monotonic() + 30.0
+            while run.service.counters.cycles < 10 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(1.0)  # settle: first contact of the scenario, caches
+            alone = _phase(run.service, args.duration)
+            load = subprocess.Popen(
+                [sys.executable, __file__, "--rest-load", str(run.service.url),
+                 "--rest-rate", str(args.rest_rate), "--duration", str(args.duration + 2.0)],
+                stdout=subprocess.PIPE, text=True,
+            )
+            time.sleep(1.0)  # the client process is up and requesting
+            loaded_phase = _phase(run.service, args.duration)
+            out, _ = load.communicate(timeout=args.duration + 60.0)
+            rest = json.loads(out.strip().splitlines()[-1])
+            stages = run.service.stage_means_us()
+        finally:
+            run.stop()
+    result: dict[str, Any] = {
+        **alone,
+        **{f"{k}_under_rest_load": v for k, v in loaded_phase.items()},
+        "rest_requests": rest["requests"],
+        "rest_errors": rest["errors"],
+        "rest_rate_hz": args.rest_rate,
+        "rate_hz": rate,
+        "period_us": round(1e6 / rate, 1),
+        "duration_s": args.duration,
+        "stage_mean_us": {k: round(v, 1) for k, v in stages.items()},
+        "cpu_count": os.cpu_count(),
+    }
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
