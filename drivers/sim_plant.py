@@ -27,10 +27,11 @@ stiffness balance (Newton on the generalized-force residual, finite-difference J
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import torch
+
 from crguard.segments import Contacts, SegmentParams
 from crguard.segments import dynamics as dyn
 from crguard.segments.kinematics import points_kinematics
@@ -94,6 +95,30 @@ class ModelPlant:
             q_new = q + dt / 6.0 * (qd + 2.0 * v2 + 2.0 * v3 + v4)
             qd_new = qd + dt / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
             return q_new, qd_new
+
+
+class EvaluatorForward:
+    """A ``crguard.segments.evaluator.Evaluator`` (built with ``forward=True``) as a
+    :data:`ForwardDynamics`, so ``ModelPlant(params, forward=EvaluatorForward(ev))`` steps with
+    the compiled model. The evaluator takes the contacts' generalized force ``κ = Σ J_cᵀ w_c``
+    rather than wrenches; it is computed here with the eager model when contacts are present.
+    """
+
+    def __init__(self, evaluator: Any) -> None:
+        if getattr(evaluator, "_fd", None) is None:
+            raise ValueError("build the Evaluator with forward=True")
+        self.evaluator = evaluator
+
+    def __call__(self, p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                 contacts: Contacts | None = None, gravity_base: torch.Tensor | None = None,
+                 with_friction: bool = True) -> torch.Tensor:
+        if with_friction != self.evaluator.with_friction:
+            raise ValueError(f"the evaluator was built with with_friction="
+                             f"{self.evaluator.with_friction}, the plant asks {with_friction}")
+        kappa = None
+        if contacts is not None:
+            kappa = dyn.contact_generalized_force(p, q, contacts.s, contacts.wrench)
+        return self.evaluator.forward_dynamics(q, qd, tau, kappa, gravity_base)
 
 
 def _gravity(p: SegmentParams, q: torch.Tensor, gravity_base: torch.Tensor | None

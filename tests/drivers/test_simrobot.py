@@ -25,6 +25,8 @@ import can
 import numpy as np
 import pytest
 import torch
+
+from crguard.drivers.base import Driver
 from crguard.drivers.can_bus import CanBusConfig
 from crguard.drivers.can_motor import CanMotorConfig, CanMotorDriver
 from crguard.drivers.can_skin import CanSkinConfig, CanSkinDriver
@@ -36,7 +38,7 @@ from crguard.drivers.commands import (
     UdpCommandOutput,
 )
 from crguard.drivers.protocol_can import MotorStatus
-from crguard.drivers.sim_plant import ModelPlant
+from crguard.drivers.sim_plant import EvaluatorForward, ModelPlant
 from crguard.drivers.sim_scenario import (
     ChirpProfile,
     Scenario,
@@ -49,6 +51,7 @@ from crguard.drivers.testing import wait_for
 from crguard.drivers.udp_io import UdpTarget
 from crguard.drivers.udp_strings import UdpStringEncoderConfig, UdpStringEncoderDriver
 from crguard.segments import Contacts, Robot, load_robot
+from crguard.segments.evaluator import Evaluator
 from crguard.segments.simulate import rk4_step
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -87,11 +90,12 @@ class Rig:
         self.scenario = scenario
         self.plant = plant
         self.sim: SimRobot | None = None
+        self.drivers: list[Driver[Any]] = [*self.strings.values(), self.motor, self.skin]
 
     def __enter__(self) -> Rig:
         opened: list[Any] = []
         try:
-            for d in [*self.strings.values(), self.motor, self.skin]:
+            for d in self.drivers:
                 d.open()
                 opened.append(d)
             wiring = SimWiring.default_for(self.robot, None, self.bus, command_bind_port=0)
@@ -109,11 +113,11 @@ class Rig:
     def __exit__(self, *exc: object) -> None:
         if self.sim is not None:
             self.sim.stop()
-        for d in [*self.strings.values(), self.motor, self.skin]:
+        for d in self.drivers:
             d.close()
 
     def poll(self) -> None:
-        for d in [*self.strings.values(), self.motor, self.skin]:
+        for d in self.drivers:
             d.poll()
 
     def poll_until(self, condition: Any, timeout_s: float) -> bool:
@@ -284,6 +288,11 @@ def test_drivers_decode_the_true_shape_within_sensor_noise(robot: Robot) -> None
 
 
 # -- commands --------------------------------------------------------------------------------
+def _all_quick_stop(motor: CanMotorDriver) -> bool:
+    sample = motor.latest()
+    return sample is not None and all(s & MotorStatus.QUICK_STOP_ACTIVE for s in sample.status)
+
+
 def _moving(**extra: Any) -> Scenario:
     """Both distal capstans swinging (linearized plant, real time)."""
     sine = {"kind": "sine", "amplitude": 40.0, "frequency_hz": 1.0}
@@ -304,8 +313,7 @@ def test_quick_stop_holds_and_capstan_rates_go_to_zero(robot: Robot) -> None:
             assert wait_for(lambda: sim.truth().stopped, 1.0)
         t_stop = sim.truth().t_s
         assert sim.truth().stop_cause == "quick_stop:1"
-        assert rig.poll_until(lambda: rig.motor.latest() is not None and all(
-            s & MotorStatus.QUICK_STOP_ACTIVE for s in rig.motor.latest().status), 1.0)
+        assert rig.poll_until(lambda: _all_quick_stop(rig.motor), 1.0)
 
         def still() -> bool:
             tr = sim.truth()
@@ -584,8 +592,7 @@ def test_process_obeys_a_can_quick_stop_and_goes_stale_when_killed(sim_process: 
         proc.wait_event(lambda e: e["event"] == "ready", 20.0, motor.poll)
         assert wait_for(lambda: (motor.poll(), not motor.is_stale(limit_s=0.05))[1], 5.0)
         assert out.send_quick_stop(StopReason.OPERATOR)
-        assert wait_for(lambda: (motor.poll(), motor.latest() is not None and all(
-            s & MotorStatus.QUICK_STOP_ACTIVE for s in motor.latest().status))[1], 2.0)
+        assert wait_for(lambda: (motor.poll(), _all_quick_stop(motor))[1], 2.0)
         proc.wait_event(lambda e: e["event"] == "status" and e["stopped"], 3.0, motor.poll)
         proc.proc.kill()
         proc.proc.wait(5)
@@ -629,6 +636,23 @@ def test_model_plant_rk4_matches_the_segments_rk4_step(robot: Robot) -> None:
     q2, qd2, _ = rk4_step(params, q, qd, 0.0, 1e-3, lambda t: tau, lambda t: contacts)
     assert torch.allclose(q1, q2, rtol=0, atol=1e-12)
     assert torch.allclose(qd1, qd2, rtol=0, atol=1e-10)
+
+
+def test_evaluator_forward_drops_into_the_model_plant(robot: Robot) -> None:
+    params = robot.stacked_params(["proximal", "distal"])
+    evaluator = Evaluator(params, 2, compile=False, forward=True)
+    fast = ModelPlant(params, forward=EvaluatorForward(evaluator))
+    reference = ModelPlant(params)
+    q = torch.full((2, 6), 0.1, dtype=torch.float64)
+    qd = torch.full((2, 6), 0.2, dtype=torch.float64)
+    tau = torch.tensor([[0.5, -0.2], [1.0, 0.3]], dtype=torch.float64)
+    contacts = Contacts(torch.tensor([[0.2133], [0.32]], dtype=torch.float64),
+                        torch.tensor([[[20.0, -15.0, 0, 0, 0, 0]], [[0, 5.0, 0, 0, 0, 0]]],
+                                     dtype=torch.float64))
+    q1, qd1 = fast(q, qd, tau, contacts, 1e-3)
+    q2, qd2 = reference(q, qd, tau, contacts, 1e-3)
+    assert torch.allclose(qd1, qd2, rtol=1e-9, atol=1e-9)
+    assert torch.allclose(q1, q2, rtol=1e-12, atol=1e-12)
 
 
 def _run_physics(robot: Robot, steps: int) -> dict[str, np.ndarray]:
