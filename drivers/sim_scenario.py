@@ -401,7 +401,7 @@ class Scenario(_Strict):
 
 
 def _format(err: ValidationError, source: str) -> str:
-    lines = [f"invalid scenario {source}:".replace("  ", " ")]
+    lines = [f"invalid scenario {source}:" if source else "invalid scenario:"]
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "<root>"
         msg = e["msg"]
