@@ -88,9 +88,10 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-from crguard.segments import Contacts, Robot, load_robot
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from typing_extensions import Self
+
+from crguard.segments import Contacts, Robot, load_robot
 
 from .base import Clock, DriverConfigError, DriverError
 from .can_bus import CanBusConfig
