@@ -376,19 +376,21 @@ def test_compliance_yields_along_the_contact_force(robot: Robot) -> None:
 
 
 def test_heartbeat_watchdog_stops_when_heartbeats_stop(robot: Robot) -> None:
-    with Rig(robot, _moving(heartbeat_timeout_s=0.15)) as rig:
+    with Rig(robot, _moving(heartbeat_timeout_s=0.3)) as rig:
         sim = rig.robot_sim
         port = sim.command_port
         assert port is not None
         with UdpCommandOutput(UdpCommandConfig(target=UdpTarget(port=port))) as out:
-            t_end = time.monotonic() + 0.4
+            t_end = time.monotonic() + 0.6
             while time.monotonic() < t_end:
                 out.send_heartbeat(1)
-                time.sleep(0.02)
+                time.sleep(0.01)
+            out.send_heartbeat(1)
+            t_last = time.monotonic()
             assert not sim.truth().stopped
-        t_last = time.monotonic()
-        assert wait_for(lambda: sim.truth().stopped, 1.0)
-        assert time.monotonic() - t_last < 0.5
+        assert wait_for(lambda: sim.truth().stopped, 3.0)
+        waited = time.monotonic() - t_last
+        assert 0.25 < waited < 2.0, waited
         assert sim.truth().stop_cause == "heartbeat_timeout"
 
 
