@@ -94,6 +94,8 @@ class Estimator(ABC):
                 f"{n_params} stacked segments cannot serve a batch of {self.n_segments} rows; "
                 "stack one parameter row per row, or a single row for all")
         self.n_coords = params.n_coords
+        #: actuator torques per row: 2 capstans per segment; a coupled chain has 4 (+ elbow)
+        self.n_actuators = int(params.capstan_jac.shape[-2])
         if segment_names is not None and len(segment_names) != self.n_segments:
             raise EstimatorConfigError(
                 f"{len(segment_names)} segment names for {self.n_segments} stacked segments")
@@ -156,7 +158,7 @@ class Estimator(ABC):
         configured with ``velocity.source = given``; others ignore it).
         """
         q = self._as_input(q, self.n_coords, "q")
-        tau = self._as_input(tau, 2, "tau")
+        tau = self._as_input(tau, self.n_actuators, "tau")
         qd_t = None if qd is None else self._as_input(qd, self.n_coords, "qd")
         self._code.zero_()
         if self._t_prev is not None and not math.isfinite(t):

@@ -123,3 +123,82 @@ def uniform_noise(shape: tuple[int, ...], peak_to_peak: float, generator: torch.
                   dtype: torch.dtype = torch.float64) -> torch.Tensor:
     """Uniform noise of the given peak-to-peak amplitude (std = pp/√12)."""
     return (torch.rand(shape, generator=generator, dtype=dtype) - 0.5) * peak_to_peak
+
+
+@dataclass
+class BatchRun:
+    """A batched simulation sampled every ``dt``: times (T,), states (T, B, n), torques
+    (T, B, 2) N·m, contact arc lengths (B,) m, local forces (T, B, 3) N and true κ (T, B, n)."""
+
+    t: np.ndarray
+    q: torch.Tensor
+    qd: torch.Tensor
+    tau: torch.Tensor
+    s_c: torch.Tensor
+    force: torch.Tensor
+    kappa: torch.Tensor
+
+
+def simulate_batch(params: SegmentParams, dt: float, steps: int,
+                   torque: Callable[[float], torch.Tensor],
+                   force: Callable[[float], torch.Tensor], s_c: torch.Tensor,
+                   compile: bool = False, progress: Callable[[int], None] | None = None
+                   ) -> BatchRun:
+    """RK4 over B runs of one segment (P = 1) with a point force per run.
+
+    ``torque(t)`` (B, 2) N·m and ``force(t)`` (B, 3) N (local frame of the disk at ``s_c``).
+    ``compile=True`` integrates with the segment model's compiled evaluator (one compile at
+    the start, then a fraction of the eager cost per step); otherwise the eager model.
+    ``progress(k)`` is called after every step (e.g. a tqdm update).
+    """
+    b = s_c.shape[0]
+    dtype, device = params.stiffness.dtype, params.stiffness.device
+    s_col = s_c.to(dtype=dtype, device=device).view(b, 1)
+    n = params.n_coords
+    if compile:
+        from crguard.segments.evaluator import Evaluator
+
+        ev = Evaluator(params, b, compile=True, forward=True)
+        ev.warm_up()
+
+    def wrench(t: float) -> torch.Tensor:
+        w = torch.zeros(b, 1, 6, dtype=dtype, device=device)
+        w[:, 0, :3] = force(t)
+        return w
+
+    def accel(t: float, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+        w = wrench(t)
+        if compile:
+            kap = dyn.contact_generalized_force(params, q, s_col, w)
+            return ev.forward_dynamics(q, qd, torque(t), kap)
+        return dyn.forward_dynamics(params, q, qd, torque(t), Contacts(s_col, w))
+
+    q = torch.zeros(b, n, dtype=dtype, device=device)
+    qd = torch.zeros_like(q)
+    qs = torch.empty(steps + 1, b, n, dtype=dtype, device=device)
+    qds = torch.empty_like(qs)
+    qs[0], qds[0] = q, qd
+    with torch.no_grad():
+        for k in range(steps):
+            t = k * dt
+            a1 = accel(t, q, qd)
+            q2, v2 = q + 0.5 * dt * qd, qd + 0.5 * dt * a1
+            a2 = accel(t + 0.5 * dt, q2, v2)
+            q3, v3 = q + 0.5 * dt * v2, qd + 0.5 * dt * a2
+            a3 = accel(t + 0.5 * dt, q3, v3)
+            q4, v4 = q + dt * v3, qd + dt * a3
+            a4 = accel(t + dt, q4, v4)
+            q = q + dt / 6.0 * (qd + 2 * v2 + 2 * v3 + v4)
+            qd = qd + dt / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
+            qs[k + 1], qds[k + 1] = q, qd
+            if progress is not None:
+                progress(k)
+        tt = dt * np.arange(steps + 1)
+        tau = torch.stack([torque(float(x)) for x in tt])
+        forces = torch.stack([force(float(x)) for x in tt])
+        w = torch.zeros(steps + 1, b, 1, 6, dtype=dtype, device=device)
+        w[:, :, 0, :3] = forces
+        kappa = dyn.contact_generalized_force(
+            params, qs.reshape(-1, n), s_col.repeat(steps + 1, 1), w.reshape(-1, 1, 6)
+        ).view(steps + 1, b, n)
+    return BatchRun(tt, qs, qds, tau, s_c, forces, kappa)

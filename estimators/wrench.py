@@ -90,7 +90,8 @@ class WrenchSolver:
     """Prebuilt QPs for P segments × D candidate disks; see the module docstring."""
 
     def __init__(self, params: SegmentParams, disk_positions: Sequence[float] | np.ndarray,
-                 config: WrenchConfig | dict[str, Any] | None = None) -> None:
+                 config: WrenchConfig | dict[str, Any] | None = None,
+                 batch: int | None = None) -> None:
         if config is None:
             config = WrenchConfig()
         elif not isinstance(config, WrenchConfig):
@@ -100,7 +101,11 @@ class WrenchSolver:
                 raise EstimatorConfigError(f"wrench solver config: {exc}") from exc
         self.config = config
         self.params = params
-        self.n_segments = int(params.stiffness.shape[0])
+        n_params = int(params.stiffness.shape[0])
+        self.n_segments = n_params if batch is None else int(batch)
+        if n_params not in (1, self.n_segments):
+            raise EstimatorConfigError(
+                f"{n_params} stacked segments cannot serve a batch of {self.n_segments} rows")
         self.n_coords = params.n_coords
         disks = np.asarray(disk_positions, dtype=float)
         cand = (np.arange(1, len(disks) + 1) if config.candidate_disks is None
@@ -124,8 +129,7 @@ class WrenchSolver:
         self._s_t = torch.as_tensor(s, dtype=dtype, device=device)
         self._s_pts = torch.as_tensor(self.disk_positions, dtype=dtype, device=device).expand(
             self.n_segments, -1).contiguous()
-        self._qps = [[self._new_qp() for _ in range(self.n_candidates)]
-                     for _ in range(self.n_segments)]
+        self._qps_built: list[list[Any]] | None = None  # per (row, disk), built on first use
         self._arbitrary = [self._new_qp() for _ in range(self.n_segments)]
         self._current = np.zeros(self.n_segments, dtype=int)  # index into candidates, −1 none
         self._current[:] = -1
@@ -145,6 +149,17 @@ class WrenchSolver:
         qp.init(h, np.zeros(m), None, None, cone, lo, up, self.lb, self.ub)
         st.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         return qp
+
+    @property
+    def _qps(self) -> list[list[Any]]:
+        if self._qps_built is None:
+            self._qps_built = [[self._new_qp() for _ in range(self.n_candidates)]
+                               for _ in range(self.n_segments)]
+        return self._qps_built
+
+    def build_localization(self) -> None:
+        """Build the (row, disk) QPs now rather than on the first localization."""
+        _ = self._qps
 
     def reset(self) -> None:
         """Forget the localization hysteresis (current disk) of every segment."""

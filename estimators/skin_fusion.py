@@ -1,0 +1,135 @@
+"""Sensory-skin fusion: contact location from the skin, magnitude fused with the residual.
+
+The sensory disks report, per disk, a contact flag and a force magnitude (N). Where the skin
+reports contact, the location is known, so the wrench QP is solved at that disk (MODEL.md §10,
+known-location mode) on the momentum-observer residual; the force magnitude is then the
+inverse-variance weighted least-squares combination of the residual's magnitude ``|λ_r|`` and
+the skin's ``f_s``:
+
+    |f| = (|λ_r|/σ_r² + f_s/σ_s²) / (1/σ_r² + 1/σ_s²),   direction from the residual fit,
+
+and the estimate is ``κ̂ = J(s_d)ᵀ S λ_fused`` (N·m²). Without skin contact the GMO residual
+passes through unchanged. Disagreement is a diagnostic per segment:
+
+- ``SKIN_WITHOUT_RESIDUAL``: the skin feels contact but the residual force is below the
+  contact level — a light touch, or a skin fault;
+- ``RESIDUAL_WITHOUT_SKIN``: the residual says contact but no disk feels it — contact on an
+  uncovered area, or model error.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from crguard.segments import SegmentParams
+from crguard.segments import dynamics as dyn
+
+from .base import Estimator
+from .config import GmoConfig, PositiveFloat, WrenchConfig
+from .gmo import MomentumObserver
+from .wrench import WrenchSolver
+
+AGREE = 0
+SKIN_WITHOUT_RESIDUAL = 1
+RESIDUAL_WITHOUT_SKIN = 2
+DIAGNOSTIC_NAMES = {AGREE: "agree", SKIN_WITHOUT_RESIDUAL: "skin_without_residual",
+                    RESIDUAL_WITHOUT_SKIN: "residual_without_skin"}
+
+
+class SkinFusionConfig(GmoConfig):
+    """GMO settings plus the fusion's noise levels and contact levels."""
+
+    #: standard deviation of the skin's force magnitude, N
+    skin_force_std_n: PositiveFloat = 2.0
+    #: standard deviation of the residual-derived force magnitude (noise + model error), N
+    residual_force_std_n: PositiveFloat = 3.0
+    #: residual force magnitude above which the residual alone says "contact", N
+    residual_contact_n: PositiveFloat = 5.0
+    wrench: WrenchConfig = WrenchConfig()
+
+
+class SkinFusion(Estimator):
+    """GMO residual + skin: known-location QP, fused magnitude, disagreement diagnostics."""
+
+    name = "skin_fusion"
+    config_model = SkinFusionConfig
+    config: SkinFusionConfig
+
+    def __init__(self, params: SegmentParams,
+                 config: SkinFusionConfig | Mapping[str, Any] | None = None,
+                 segment_names: Sequence[str] | None = None, batch: int | None = None) -> None:
+        super().__init__(params, config, segment_names, batch)
+
+    def _build(self) -> None:
+        cfg = self.config
+        gmo_fields = set(GmoConfig.model_fields)
+        gmo_cfg = GmoConfig(**{k: v for k, v in cfg.model_dump().items() if k in gmo_fields})
+        self.gmo = MomentumObserver(self.params, gmo_cfg, self.segment_names,
+                                    batch=self.n_segments)
+        disk_s = torch.gather(self.params.nodes, 1, self.params.disk_nodes)[0]
+        self.solver = WrenchSolver(self.params, disk_s.cpu().numpy(), cfg.wrench)
+        p, d = self.n_segments, len(disk_s)
+        self.n_disks = d
+        self._skin_contact = np.zeros((p, d), dtype=bool)
+        self._skin_force = np.zeros((p, d))
+        self.diagnostic = np.zeros(p, dtype=int)
+        self.disk = np.zeros(p, dtype=int)  # 1-based disk used this cycle (0: none)
+        self.force_local = np.zeros((p, 3))  # fused local-frame force, N
+        self.residual_force_n = np.zeros(p)
+        self._w_r = 1.0 / cfg.residual_force_std_n**2
+        self._w_s = 1.0 / cfg.skin_force_std_n**2
+
+    def set_skin(self, contact: np.ndarray | Sequence[Sequence[bool]],
+                 force_n: np.ndarray | Sequence[Sequence[float]]) -> None:
+        """Latest skin sample: contact flags (P, D) and force magnitudes (P, D) in N."""
+        c = np.asarray(contact, dtype=bool).reshape(self.n_segments, self.n_disks)
+        f = np.asarray(force_n, dtype=float).reshape(self.n_segments, self.n_disks)
+        np.copyto(self._skin_contact, c)
+        np.copyto(self._skin_force, np.where(np.isfinite(f), f, 0.0))
+
+    def _restart(self, mask: torch.Tensor) -> None:
+        self.gmo.reset(mask)
+
+    def _update(self, t: float, q: torch.Tensor, tau: torch.Tensor, qd: torch.Tensor | None,
+                ok: torch.Tensor) -> float:
+        res = self.gmo.step(t, q, tau, qd)
+        r = res.force
+        self._force.copy_(r)
+        kin = dyn.kinematics(self.params, q)
+        jac_all = kin.jacobian[:, self.params.disk_nodes[0]]  # (P, D, 6, n)
+        fit = self.solver.localize(r, jac_all)
+        self.residual_force_n[:] = np.linalg.norm(fit.wrench[:, :3], axis=-1)
+        skin_any = self._skin_contact.any(-1)
+        self.disk[:] = 0
+        self.force_local[:] = fit.wrench[:, :3]
+        resid_contact = self.residual_force_n > self.config.residual_contact_n
+        if skin_any.any():
+            loaded = np.where(self._skin_contact, self._skin_force, -np.inf)
+            disk = loaded.argmax(-1) + 1
+            known = self.solver.solve_at_disk(r, jac_all, disk)
+            lam = known.wrench[:, :3]
+            mag_r = np.linalg.norm(lam, axis=-1)
+            f_s = self._skin_force[np.arange(self.n_segments), disk - 1]
+            fused = (mag_r * self._w_r + f_s * self._w_s) / (self._w_r + self._w_s)
+            unit = np.where(mag_r[:, None] > 1e-9, lam / np.maximum(mag_r, 1e-300)[:, None], 0.0)
+            rows = np.nonzero(skin_any)[0]
+            for i in rows:
+                self.disk[i] = disk[i]
+                self.force_local[i] = unit[i] * fused[i]
+                resid_contact[i] = mag_r[i] > self.config.residual_contact_n
+                self.residual_force_n[i] = mag_r[i]
+            wrench = torch.zeros(self.n_segments, 6, dtype=self.dtype, device=self.device)
+            wrench[:, :3] = torch.as_tensor(self.force_local, dtype=self.dtype)
+            j = jac_all[torch.arange(self.n_segments), torch.as_tensor(disk - 1)]
+            kappa = (j * wrench.unsqueeze(-1)).sum(-2)
+            sel = torch.as_tensor(skin_any, device=self.device).unsqueeze(-1)
+            self._force.copy_(torch.where(sel, kappa, r))
+        self.diagnostic[:] = AGREE
+        self.diagnostic[skin_any & ~resid_contact] = SKIN_WITHOUT_RESIDUAL
+        self.diagnostic[resid_contact & ~skin_any] = RESIDUAL_WITHOUT_SKIN
+        self._valid.copy_(res.valid)
+        return res.t_estimate

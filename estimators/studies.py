@@ -1,0 +1,448 @@
+"""The paper's studies as batched protocols (MODEL.md §14), behind ``crguard study …``.
+
+- :func:`uncertainty_study` — Table 5: random tip forces and capstan torques ramped over a
+  1 s run; constant state errors of 0 … 20 % applied to what the estimators see; RMSE of the
+  force components, norm and direction, GMO beside JFD; polar scatter like Figure 6.
+- :func:`noise_study` — Table 6: 2 s runs with a contact in the second second and uniform
+  noise on the modal coefficients; GMO with backward differences and with the Kalman state
+  estimator, JFD with a centred and a half Gaussian; time series like Figure 7.
+- :func:`localization_study` — every disk, several directions, magnitudes and poses, noise on
+  the state used for the Jacobians; confusion matrix and accuracy per disk.
+
+Each simulates every condition in one batch (no Python loop over conditions), shows a tqdm
+progress bar, writes CSV and PNG files into ``out_dir`` and returns a :class:`StudyResult`.
+Forces in N (local disk frame), angles in degrees, times in s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from crguard.segments import Robot, load_robot
+
+from .gmo import MomentumObserver
+from .jfd import JointForceDeviation
+from .scenarios import simulate_batch
+from .wrench import WrenchSolver
+
+DEFAULT_ROBOT = Path("configs/robots/reference.yaml")
+
+
+@dataclass
+class StudyResult:
+    """A study's summary rows, the files it wrote and its wall time."""
+
+    name: str
+    rows: list[dict[str, Any]]
+    files: list[Path] = field(default_factory=list)
+    elapsed_s: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def format_table(self) -> str:
+        if not self.rows:
+            return "(no rows)"
+        keys = list(self.rows[0])
+        cells = [[_fmt(r[k]) for k in keys] for r in self.rows]
+        widths = [max(len(k), *(len(c[i]) for c in cells)) for i, k in enumerate(keys)]
+        line = "  ".join(k.rjust(w) for k, w in zip(keys, widths, strict=True))
+        body = ["  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True)) for row in cells]
+        return "\n".join([line, *body])
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return path
+
+
+def _robot(robot: Robot | str | Path | None) -> Robot:
+    if isinstance(robot, Robot):
+        return robot
+    return load_robot(DEFAULT_ROBOT if robot is None else robot)
+
+
+def _bar(total: int, desc: str, progress: bool) -> tqdm:
+    return tqdm(total=total, desc=desc, disable=not progress, leave=False)
+
+
+def _run_estimator(est: Any, q: torch.Tensor, tau: torch.Tensor, t: np.ndarray,
+                   qd: torch.Tensor | None, bar: tqdm) -> tuple[torch.Tensor, np.ndarray]:
+    """Step an estimator over (T, R, n) inputs; return estimates (T, R, n), estimate times."""
+    out = torch.empty_like(q)
+    t_est = np.empty(len(t))
+    for k in range(len(t)):
+        res = est.step(float(t[k]), q[k], tau[k], qd=None if qd is None else qd[k])
+        out[k] = res.force
+        t_est[k] = res.t_estimate
+        bar.update(1)
+    return out, t_est
+
+
+def _direction_deg(est: np.ndarray, true: np.ndarray) -> np.ndarray:
+    a = np.arctan2(est[..., 1], est[..., 0]) - np.arctan2(true[..., 1], true[..., 0])
+    return np.degrees(np.abs((a + np.pi) % (2 * np.pi) - np.pi))
+
+
+# --- Table 5 --------------------------------------------------------------------------------
+def uncertainty_study(robot: Robot | str | Path | None = None, out_dir: str | Path = ".",
+                      segment: str = "distal", n_wrenches: int = 21,
+                      error_levels: Sequence[float] | None = None, duration_s: float = 1.0,
+                      dt: float = 1e-3, seed: int = 0, gain_per_s: float = 20.0,
+                      jfd_filter: dict[str, Any] | None = None, qp_every: int = 10,
+                      compile: bool = False, progress: bool = True) -> StudyResult:
+    """Table 5 protocol: ``n_wrenches`` random tip forces f_x, f_y ∈ [−50, 50] N and capstan
+    torques ∈ [−2, 2] N·m ramped from zero over ``duration_s``; constant state errors
+    ``error_levels`` (fractions, default 0 … 0.2 in 10 steps) scale q, q̇ (and so q̈) seen by
+    the estimators. Force RMSE per run over time (QP at the known end disk every
+    ``qp_every`` samples), then mean and max over runs per estimator and level."""
+    t0 = time.perf_counter()
+    rb = _robot(robot)
+    seg = rb.segments[segment]
+    params = seg.params
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    levels = np.linspace(0.0, 0.2, 10) if error_levels is None else np.asarray(error_levels)
+    gen = torch.Generator().manual_seed(seed)
+    fxy = (torch.rand(n_wrenches, 2, generator=gen, dtype=torch.float64) - 0.5) * 100.0
+    tq = (torch.rand(n_wrenches, 2, generator=gen, dtype=torch.float64) - 0.5) * 4.0
+    f3 = torch.cat([fxy, torch.zeros(n_wrenches, 1, dtype=torch.float64)], 1)
+    steps = int(round(duration_s / dt))
+    s_c = torch.full((n_wrenches,), seg.length, dtype=torch.float64)
+    bar = _bar(steps, "uncertainty: simulate", progress)
+    run = simulate_batch(params, dt, steps, lambda t: tq * (t / duration_s),
+                         lambda t: f3 * (t / duration_s), s_c, compile=compile,
+                         progress=lambda k: bar.update(1))
+    bar.close()
+    n_l, n_w = len(levels), n_wrenches
+    rows_total = n_l * n_w
+    scale = torch.as_tensor(1.0 + levels, dtype=torch.float64).repeat_interleave(n_w)
+    q = run.q.repeat(1, n_l, 1) * scale.view(1, -1, 1)
+    qd = run.qd.repeat(1, n_l, 1) * scale.view(1, -1, 1)
+    tau = run.tau.repeat(1, n_l, 1)
+    cfg_common = {"dt_s": dt, "compile": compile}
+    gmo = MomentumObserver(params, {**cfg_common, "gain_per_s": gain_per_s,
+                                    "velocity": {"source": "given"}}, batch=rows_total)
+    jfd = JointForceDeviation(params, {**cfg_common, "filter": jfd_filter or {}},
+                              batch=rows_total)
+    bar = _bar(2 * len(run.t), "uncertainty: estimate", progress)
+    r_gmo, _ = _run_estimator(gmo, q, tau, run.t, qd, bar)
+    r_jfd, t_jfd = _run_estimator(jfd, q, tau, run.t, None, bar)
+    bar.close()
+    # JFD estimates refer to t_{k−1}: shift by one sample so both compare at the same time
+    r_jfd = torch.cat([r_jfd[1:], r_jfd[-1:]], 0)
+    solver = WrenchSolver(params, seg.disk_positions, batch=rows_total)
+    idx = list(range(0, len(run.t), qp_every))
+    end_disk = len(seg.disk_positions)
+    f_true = run.force[idx, :, :2].repeat(1, n_l, 1).numpy()
+    results: dict[str, np.ndarray] = {"GMO": np.empty((len(idx), rows_total, 2)),
+                                      "JFD": np.empty((len(idx), rows_total, 2))}
+    bar = _bar(len(idx), "uncertainty: wrench QP", progress)
+    for i, k in enumerate(idx):
+        jac = solver.jacobians(q[k])[:, end_disk - 1]  # at the erroneous state
+        results["GMO"][i] = solver.solve_at(r_gmo[k], jac).wrench[:, :2]
+        results["JFD"][i] = solver.solve_at(r_jfd[k], jac).wrench[:, :2]
+        bar.update(1)
+    bar.close()
+    mask = np.linalg.norm(f_true, axis=-1) > 2.0
+    rows: list[dict[str, Any]] = []
+    per_cond: list[dict[str, Any]] = []
+    for name, est in results.items():
+        err = est - f_true
+        rmse_xy = np.sqrt((err**2).mean(0))  # (R, 2)
+        rmse_norm = np.sqrt(((np.linalg.norm(est, axis=-1) - np.linalg.norm(f_true, axis=-1))
+                             ** 2).mean(0))
+        dirs = _direction_deg(est, f_true)
+        rmse_dir = np.sqrt((np.where(mask, dirs, 0.0) ** 2).sum(0) / np.maximum(mask.sum(0), 1))
+        for li, lev in enumerate(levels):
+            sl = slice(li * n_w, (li + 1) * n_w)
+            rows.append({"estimator": name, "error_pct": round(100 * float(lev), 2),
+                         "rmse_fx_mean": float(rmse_xy[sl, 0].mean()),
+                         "rmse_fx_max": float(rmse_xy[sl, 0].max()),
+                         "rmse_fy_mean": float(rmse_xy[sl, 1].mean()),
+                         "rmse_fy_max": float(rmse_xy[sl, 1].max()),
+                         "rmse_norm_mean": float(rmse_norm[sl].mean()),
+                         "rmse_dir_deg_mean": float(rmse_dir[sl].mean())})
+        for j in range(rows_total):
+            per_cond.append({"estimator": name, "error_pct": round(100 * float(levels[j // n_w]),
+                             2), "run": j % n_w, "fx": float(f_true[-1, j, 0]),
+                             "fy": float(f_true[-1, j, 1]), "fx_est": float(est[-1, j, 0]),
+                             "fy_est": float(est[-1, j, 1]), "rmse_fx": float(rmse_xy[j, 0]),
+                             "rmse_fy": float(rmse_xy[j, 1])})
+    summary = []
+    for name, est in results.items():
+        rmse_xy = np.sqrt(((est - f_true) ** 2).mean(0))
+        summary.append({"estimator": name, "error_pct": "all",
+                        "rmse_fx_mean": float(rmse_xy[:, 0].mean()),
+                        "rmse_fx_max": float(rmse_xy[:, 0].max()),
+                        "rmse_fy_mean": float(rmse_xy[:, 1].mean()),
+                        "rmse_fy_max": float(rmse_xy[:, 1].max()),
+                        "rmse_norm_mean": float("nan"), "rmse_dir_deg_mean": float("nan")})
+    rows = summary + rows
+    files = [_write_csv(out / "uncertainty_table.csv", rows),
+             _write_csv(out / "uncertainty_conditions.csv", per_cond)]
+    files.append(_polar_plot(out / "uncertainty_polar.png", results, f_true, levels, n_w))
+    return StudyResult("uncertainty", rows, files, time.perf_counter() - t0,
+                       {"conditions": rows_total})
+
+
+def _polar_plot(path: Path, results: dict[str, np.ndarray], f_true: np.ndarray,
+                levels: np.ndarray, n_w: int) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(results), subplot_kw={"projection": "polar"},
+                             figsize=(5 * len(results), 5))
+    for ax, (name, est) in zip(np.atleast_1d(axes), results.items(), strict=True):
+        tr = f_true[-1]
+        ax.scatter(np.arctan2(tr[:n_w, 1], tr[:n_w, 0]), np.linalg.norm(tr[:n_w], axis=-1),
+                   marker="x", c="k", label="true")
+        for li in (0, len(levels) - 1):
+            sl = slice(li * n_w, (li + 1) * n_w)
+            e = est[-1, sl]
+            ax.scatter(np.arctan2(e[:, 1], e[:, 0]), np.linalg.norm(e, axis=-1), s=12,
+                       label=f"{name} {100 * levels[li]:.0f} % state error")
+        ax.set_title(f"{name}: final force, N")
+        ax.legend(loc="lower left", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# --- Table 6 --------------------------------------------------------------------------------
+def noise_study(robot: Robot | str | Path | None = None, out_dir: str | Path = ".",
+                segment: str = "distal", noise_levels: Sequence[float] = (0.0, 1e-3, 2e-3, 5e-3),
+                seeds: int = 2, duration_s: float = 2.0, onset_s: float = 1.0,
+                disk: int = 4, force_n: tuple[float, float] = (20.0, -15.0),
+                torque_rate: tuple[float, float] = (1.2, -0.8), dt: float = 1e-3,
+                gain_per_s: float = 20.0, settle_s: float = 0.25, qp_every: int = 5,
+                compile: bool = False, progress: bool = True) -> StudyResult:
+    """Table 6 protocol: a constant point force at ``disk`` from ``onset_s``, capstan torques
+    ramping at ``torque_rate`` N·m/s, uniform noise of each peak-to-peak level on q (1/m).
+    Variants: GMO on backward differences, GMO on the Kalman state estimator, JFD with the
+    centred Gaussian (200 samples), JFD with the half Gaussian peaked at lag 0. RMSE of the
+    force over [onset + settle, end] per variant and level (mean over seeds)."""
+    t0 = time.perf_counter()
+    rb = _robot(robot)
+    seg = rb.segments[segment]
+    params = seg.params
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    steps = int(round(duration_s / dt))
+    rate = torch.tensor([torque_rate], dtype=torch.float64)
+    f3 = torch.tensor([[force_n[0], force_n[1], 0.0]], dtype=torch.float64)
+    s_c = torch.tensor([seg.disk_positions[disk - 1]], dtype=torch.float64)
+    bar = _bar(steps, "noise: simulate", progress)
+    run = simulate_batch(params, dt, steps, lambda t: rate * t,
+                         lambda t: f3 * (1.0 if t >= onset_s - 1e-9 else 0.0), s_c,
+                         compile=compile, progress=lambda k: bar.update(1))
+    bar.close()
+    levels = list(noise_levels)
+    rows_total = len(levels) * seeds
+    gen = torch.Generator().manual_seed(11)
+    pp = torch.tensor(levels, dtype=torch.float64).repeat_interleave(seeds).view(1, -1, 1)
+    t_n = len(run.t)
+    noise = (torch.rand(t_n, rows_total, 6, generator=gen, dtype=torch.float64) - 0.5) * pp
+    q = run.q.expand(t_n, rows_total, 6) + noise
+    tau = run.tau.expand(t_n, rows_total, 2).contiguous()
+    common = {"dt_s": dt, "compile": compile}
+    variants: dict[str, Any] = {}
+    for name, src in (("GMO backward", "backward"), ("GMO Kalman", "kalman")):
+        kal = {"noise": {"modal_std_per_m": max(max(levels), 1e-4) / math.sqrt(12.0)}}
+        variants[name] = MomentumObserver(params, {**common, "gain_per_s": gain_per_s,
+                                          "velocity": {"source": src, "kalman": kal}},
+                                          batch=rows_total)
+    variants["JFD centred"] = JointForceDeviation(params, common, batch=rows_total)
+    variants["JFD half"] = JointForceDeviation(params, {**common, "filter": {
+        "centre_samples": 0.0}}, batch=rows_total)
+    bar = _bar(len(variants) * t_n, "noise: estimate", progress)
+    est_r: dict[str, torch.Tensor] = {}
+    for name, est in variants.items():
+        r, _ = _run_estimator(est, q, tau, run.t, None, bar)
+        if name.startswith("JFD"):
+            r = torch.cat([r[1:], r[-1:]], 0)
+        est_r[name] = r
+    bar.close()
+    solver = WrenchSolver(params, seg.disk_positions, batch=rows_total)
+    idx = list(range(0, t_n, qp_every))
+    t_q = run.t[idx]
+    f_true = run.force[idx, 0, :2].numpy()
+    window = t_q >= onset_s + settle_s
+    rows: list[dict[str, Any]] = []
+    series: dict[str, np.ndarray] = {n: np.empty((len(idx), rows_total, 2)) for n in est_r}
+    for i, k in enumerate(idx):
+        jac = solver.jacobians(q[k])[:, disk - 1]  # at the sensed (noisy) state
+        for name, r in est_r.items():
+            series[name][i] = solver.solve_at(r[k], jac).wrench[:, :2]
+    for name, est in series.items():
+        err = est - f_true[:, None, :]
+        rmse = np.sqrt((np.linalg.norm(err, axis=-1)[window] ** 2).mean(0))  # (R,)
+        for li, lev in enumerate(levels):
+            sl = slice(li * seeds, (li + 1) * seeds)
+            rows.append({"variant": name, "noise_pp": lev,
+                         "force_rmse_n": float(rmse[sl].mean()),
+                         "rel_rmse": float(rmse[sl].mean() / np.linalg.norm(force_n))})
+    files = [_write_csv(out / "noise_table.csv", rows)]
+    files.append(_series_plot(out / "noise_series.png", t_q, f_true, series, levels, seeds))
+    return StudyResult("noise", rows, files, time.perf_counter() - t0)
+
+
+def _series_plot(path: Path, t: np.ndarray, f_true: np.ndarray, series: dict[str, np.ndarray],
+                 levels: list[float], seeds: int) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    li = 1 if len(levels) > 1 else 0
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
+    for ax, c, lab in zip(axes, (0, 1), ("f_x", "f_y"), strict=True):
+        ax.plot(t, f_true[:, c], "k", lw=2, label="true")
+        for name, est in series.items():
+            ax.plot(t, est[:, li * seeds, c], lw=0.8, label=name)
+        ax.set_ylabel(f"{lab}, N")
+        ax.grid(alpha=0.3)
+    axes[0].set_title(f"noise {levels[li]:g} (1/m) peak-to-peak on q")
+    axes[0].legend(fontsize=7, ncol=3)
+    axes[1].set_xlabel("t, s")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# --- localization ---------------------------------------------------------------------------
+def localization_study(robot: Robot | str | Path | None = None, out_dir: str | Path = ".",
+                       segment: str = "distal", n_poses: int = 8,
+                       magnitudes: Sequence[float] = (5.0, 10.0, 25.0, 50.0),
+                       n_directions: int = 8, noise_levels: Sequence[float] = (0.0, 1e-3, 2e-3),
+                       residual_std: Sequence[float] | None = None,
+                       seed: int = 0, progress: bool = True) -> StudyResult:
+    """Every disk × direction × magnitude × random pose (q uniform in ±2 1/m): the exact
+    generalized force at the true pose, Jacobians at the pose plus uniform noise of each
+    peak-to-peak level, and Gaussian noise of ``residual_std[i]`` N·m² on the generalized force
+    (default 0, 0.02, 0.04 N·m²: roughly the GMO-on-Kalman residual error at 0 / 0.001 /
+    0.002 noise); confusion matrix and accuracy per disk (and for |f| ≥ 10 N at disks 3–6)."""
+    t0 = time.perf_counter()
+    rb = _robot(robot)
+    seg = rb.segments[segment]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    from crguard.segments import dynamics as dyn
+
+    disks = seg.disk_positions
+    n_d = len(disks)
+    gen = torch.Generator().manual_seed(seed)
+    poses = (torch.rand(n_poses, 6, generator=gen, dtype=torch.float64) - 0.5) * 4.0
+    angles = np.linspace(0, 2 * np.pi, n_directions, endpoint=False)
+    grid = [(p, d, m, a) for p in range(n_poses) for d in range(n_d) for m in magnitudes
+            for a in angles]
+    rows_n = len(grid)
+    pose_idx = torch.tensor([g[0] for g in grid])
+    disk_idx = np.array([g[1] for g in grid])
+    mags = np.array([g[2] for g in grid])
+    q = poses[pose_idx]
+    w = torch.zeros(rows_n, 1, 6, dtype=torch.float64)
+    w[:, 0, 0] = torch.tensor([g[2] * math.cos(g[3]) for g in grid])
+    w[:, 0, 1] = torch.tensor([g[2] * math.sin(g[3]) for g in grid])
+    s = torch.tensor(disks[disk_idx], dtype=torch.float64).view(-1, 1)
+    kappa = dyn.contact_generalized_force(seg.params, q, s, w)
+    solver = WrenchSolver(seg.params, disks, batch=rows_n)
+    rows: list[dict[str, Any]] = []
+    confusion: dict[float, np.ndarray] = {}
+    bar = _bar(len(noise_levels), "localization", progress)
+    r_std = [0.02 * lev / 1e-3 for lev in noise_levels] if residual_std is None else residual_std
+    for lev, rs in zip(noise_levels, r_std, strict=True):
+        qn = q + (torch.rand(q.shape, generator=gen, dtype=torch.float64) - 0.5) * lev
+        rn = kappa + rs * torch.randn(kappa.shape, generator=gen, dtype=torch.float64)
+        solver.reset()
+        loc = solver.localize(rn, solver.jacobians(qn))
+        conf = np.zeros((n_d, n_d), dtype=int)
+        np.add.at(conf, (disk_idx, loc.disk - 1), 1)
+        confusion[lev] = conf
+        strong = (mags >= 10.0) & (disk_idx >= 2)
+        hit = loc.disk - 1 == disk_idx
+        rows.append({"noise_pp": lev, "residual_std": rs, "accuracy": float(hit.mean()),
+                     "accuracy_f10_disks3to6": float(hit[strong].mean()),
+                     **{f"disk{d + 1}": float(conf[d, d] / conf[d].sum()) for d in range(n_d)}})
+        bar.update(1)
+    bar.close()
+    files = [_write_csv(out / "localization_table.csv", rows)]
+    conf_rows = [{"noise_pp": lev, "true_disk": d + 1,
+                  **{f"est{e + 1}": int(c[d, e]) for e in range(n_d)}}
+                 for lev, c in confusion.items() for d in range(n_d)]
+    files.append(_write_csv(out / "localization_confusion.csv", conf_rows))
+    files.append(_confusion_plot(out / "localization_confusion.png", confusion))
+    return StudyResult("localization", rows, files, time.perf_counter() - t0,
+                       {"trials_per_level": rows_n})
+
+
+def _confusion_plot(path: Path, confusion: dict[float, np.ndarray]) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(confusion), figsize=(4 * len(confusion), 4))
+    for ax, (lev, c) in zip(np.atleast_1d(axes), confusion.items(), strict=True):
+        ax.imshow(c / np.maximum(c.sum(1, keepdims=True), 1), vmin=0, vmax=1, cmap="viridis")
+        ax.set_title(f"noise {lev:g} 1/m p-p")
+        ax.set_xlabel("estimated disk")
+        ax.set_ylabel("true disk")
+        ticks = np.arange(c.shape[0])
+        ax.set_xticks(ticks, [str(t + 1) for t in ticks])
+        ax.set_yticks(ticks, [str(t + 1) for t in ticks])
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# --- CLI ------------------------------------------------------------------------------------
+def main(argv: Sequence[str] | None = None) -> int:
+    """``crguard study {uncertainty,noise,localization} [--robot R] [--out DIR] [--compile]``."""
+    ap = argparse.ArgumentParser(prog="crguard study", description=__doc__.split("\n")[0])
+    ap.add_argument("study", choices=("uncertainty", "noise", "localization"))
+    ap.add_argument("--robot", type=Path, default=DEFAULT_ROBOT)
+    ap.add_argument("--out", type=Path, default=Path("study-out"))
+    ap.add_argument("--segment", default="distal")
+    ap.add_argument("--dt", type=float, default=1e-3, help="sample period, s")
+    ap.add_argument("--compile", action="store_true",
+                    help="compile the model (torch.compile) for the batched runs")
+    ap.add_argument("--quick", action="store_true", help="a reduced protocol (smoke test)")
+    args = ap.parse_args(argv)
+    kw: dict[str, Any] = {"robot": args.robot, "out_dir": args.out, "segment": args.segment}
+    if args.study == "uncertainty":
+        if args.quick:
+            kw.update(n_wrenches=3, error_levels=[0.0, 0.2], duration_s=0.2)
+        res = uncertainty_study(dt=args.dt, compile=args.compile, **kw)
+    elif args.study == "noise":
+        if args.quick:
+            kw.update(noise_levels=[0.0, 1e-3], seeds=1, duration_s=0.5, onset_s=0.2)
+        res = noise_study(dt=args.dt, compile=args.compile, **kw)
+    else:
+        if args.quick:
+            kw.update(n_poses=2, magnitudes=[10.0], n_directions=4)
+        res = localization_study(**kw)
+    print(res.format_table())
+    print(f"{res.name} study: {res.elapsed_s:.1f} s; wrote " + ", ".join(map(str, res.files)))
+    return 0
