@@ -5,7 +5,7 @@
 with ``q̇, q̈`` from finite differences of the sensed ``q``. ``central`` (default) evaluates at
 sample ``k−1`` with ``q̇ = (q_k − q_{k−2})/2dt``, ``q̈ = (q_k − 2q_{k−1} + q_{k−2})/dt²`` and
 ``τ_{k−1}`` (one sample of delay, O(dt²)); ``backward`` evaluates at ``k`` with backward
-differences (O(dt)). ``C q̇ = Ṁ q̇ − Cᵀ q̇`` uses one forward-mode product of ``M`` (MODEL.md
+differences (O(dt)). ``C q̇ = Ṁ q̇ − Cᵀ q̇`` comes from one complex-step evaluation of ``M`` (MODEL.md
 §5). The raw estimate then passes a causal Gaussian FIR (:class:`~.config.FilterConfig`);
 ``t_estimate`` accounts for the difference delay, not for the filter's group delay (the centre
 lag, reported as :attr:`JointForceDeviation.filter_delay_s`).
@@ -103,13 +103,16 @@ class JointForceDeviation(Estimator):
     def _inverse_dynamics(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor,
                           tau: torch.Tensor) -> torch.Tensor:
         cfg = self.config
-        ct = dyn.cycle_terms(self.params, q, qd, tau, with_friction=cfg.include_friction)
-        _, m_dot = dyn.mass_matrix_rate(self.params, q, qd)
-        c_qd = (m_dot @ qd.unsqueeze(-1)).squeeze(-1) - ct.coriolis_t_qdot
-        out = (ct.mass @ qdd.unsqueeze(-1)).squeeze(-1) + c_qd + ct.gravity + ct.stiffness
-        out = out - ct.actuation
+        p = self.params
+        # M, Ṁ and Cᵀq̇ from one complex-step evaluation of M (MODEL.md §5)
+        m, m_dot, ct_qd = dyn.mass_matrix_derivatives(p, q, qd)
+        kin = dyn.kinematics(p, q)
+        c_qd = (m_dot @ qd.unsqueeze(-1)).squeeze(-1) - ct_qd
+        out = (m @ qdd.unsqueeze(-1)).squeeze(-1) + c_qd + dyn.gravity_from_kinematics(p, kin)
+        out = out + dyn.stiffness_force(p, q)
+        out = out - (p.capstan_jac.transpose(-1, -2) @ tau.unsqueeze(-1)).squeeze(-1)
         if cfg.include_damping:
-            out = out + ct.damping
+            out = out + p.damping.unsqueeze(-1) * qd
         if cfg.include_friction:
-            out = out + ct.friction.generalized
+            out = out + dyn.friction_terms(p, kin, qd, tau).generalized
         return out
