@@ -105,9 +105,7 @@ class EvaluatorForward:
     """
 
     def __init__(self, evaluator: Any) -> None:
-        if getattr(evaluator, "_fd", None) is None:
-            raise ValueError("build the Evaluator with forward=True")
-        self.evaluator = evaluator
+        self.evaluator = evaluator  # built with forward=True, or its forward_dynamics raises
 
     def __call__(self, p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
                  contacts: Contacts | None = None, gravity_base: torch.Tensor | None = None,

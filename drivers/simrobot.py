@@ -92,6 +92,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from typing_extensions import Self
 
 from crguard.segments import Contacts, Robot, load_robot
+from crguard.segments.evaluator import Evaluator
 
 from .base import Clock, DriverConfigError, DriverError
 from .can_bus import CanBusConfig
@@ -99,6 +100,7 @@ from .command_types import ComplianceMode, Heartbeat, QuickStop, ReceivedCommand
 from .protocol_can import CURRENT_LIMIT_A, MAX_AXES, MAX_DISKS, MotorStatus
 from .protocol_udp import STRING_ENCODERS
 from .sim_plant import (
+    EvaluatorForward,
     ForwardDynamics,
     LinearizedPlant,
     ModelPlant,
@@ -284,9 +286,11 @@ class SimRobot:
     """A scenario on the segment model behind the hardware wire protocols (module docstring).
 
     robot: the built segment model; scenario: what happens; wiring: which wires; plant:
-    ``"model"`` (full nonlinear dynamics, default), ``"linearized"`` (about the start pose,
-    fast) or any ``PlantStepper``; forward: a ``forward_dynamics``-compatible evaluator for
-    the ``"model"`` plant; clock: monotonic seconds; gil_switch_interval_s: when set,
+    ``"model"`` (full nonlinear dynamics, eager torch, default), ``"compiled"`` (the same
+    through ``crguard.segments.evaluator.Evaluator`` compiled with ``torch.compile``: minutes
+    to build, then about 20× faster per step), ``"linearized"`` (about the start pose, fast)
+    or any ``PlantStepper``; forward: a ``forward_dynamics``-compatible evaluator for the
+    ``"model"`` plant; clock: monotonic seconds; gil_switch_interval_s: when set,
     ``sys.setswitchinterval`` while running (restored by ``stop()``). The physics thread is
     Python-heavy (torch dispatch): with CPython's default 5 ms switch interval the 1 kHz sensor
     thread, which gives the GIL up at every socket send, may wait up to 5 ms to get it back.
@@ -390,13 +394,20 @@ class SimRobot:
             if plant == "model":
                 plant = ModelPlant(self.params, scenario.physics.integrator,
                                    scenario.physics.with_friction, self._gravity, forward)
+            elif plant == "compiled":
+                evaluator = Evaluator(self.params, self._n_seg, compile=True, forward=True,
+                                      with_friction=scenario.physics.with_friction)
+                evaluator.warm_up()
+                plant = ModelPlant(self.params, scenario.physics.integrator,
+                                   scenario.physics.with_friction, self._gravity,
+                                   EvaluatorForward(evaluator))
             elif plant == "linearized":
                 disk_s = torch.as_tensor(np.stack(self._disk_s), dtype=dtype,
                                          device=self.params.stiffness.device)
                 plant = LinearizedPlant(self.params, q0, disk_s, self._gravity)
             else:
-                raise DriverConfigError(f"plant must be 'model', 'linearized' or a callable, "
-                                        f"got {plant!r}")
+                raise DriverConfigError(f"plant must be 'model', 'compiled', 'linearized' or a "
+                                        f"callable, got {plant!r}")
         self.plant: PlantStepper = plant
 
         self._rng_noise = np.random.default_rng(np.random.SeedSequence([scenario.seed, 1]))
@@ -767,8 +778,9 @@ class SimRobot:
             saturated = np.abs(tau) >= lim
             tau = np.clip(tau, -lim, lim)
             self._update_contacts(t)
+            contacts = self._contact_tensors if self._wrench_np.any() else None
             tau_t = torch.from_numpy(tau).to(dtype=dtype, device=device)
-            q, qd = self.plant(q, qd, tau_t, self._contact_tensors, dt)
+            q, qd = self.plant(q, qd, tau_t, contacts, dt)
             if not (bool(torch.isfinite(q).all()) and bool(torch.isfinite(qd).all())):
                 raise SimRobotError(f"physics diverged at t = {t + dt:.4f} s (non-finite "
                                     f"state); reduce physics.dt_s or use rk4")
@@ -985,8 +997,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "no CAN)")
     parser.add_argument("--can-channel", default="crguard")
     parser.add_argument("--can-bus-kwargs", default="{}", help="JSON object for can.Bus(...)")
-    parser.add_argument("--plant", choices=["model", "linearized"], default="model",
-                        help="full nonlinear model, or linearized about the start pose (fast)")
+    parser.add_argument("--plant", choices=["model", "compiled", "linearized"], default="model",
+                        help="full nonlinear model (eager torch), the same compiled with "
+                             "torch.compile (minutes to build, ~20x faster steps), or "
+                             "linearized about the start pose (fast, small deflections)")
     parser.add_argument("--duration-s", type=float, default=None,
                         help="override the scenario's duration (0: until SIGTERM/SIGINT)")
     parser.add_argument("--torch-threads", type=int, default=1,
