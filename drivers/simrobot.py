@@ -28,6 +28,15 @@ when physics is slower than real time consecutive packets repeat a state and its
 (zero-order hold), so a receiver differentiating must use the timestamps. The scenario
 unfolds in physics time (contacts, trajectories, dropouts, skin faults).
 
+**Plants.** ``"model"``: the full nonlinear dynamics, eager torch — tens of milliseconds per
+two-segment step on a small CPU, so physics runs at a few percent of real time; ``"compiled"``:
+the same model through the segments' compiled ``Evaluator`` (minutes of ``torch.compile`` at
+build, then about twenty times faster); ``"linearized"``: the model linearized about the start
+pose, tens of microseconds per step, real time (wire, timing and command work, small
+deflections only); or any ``PlantStepper``. Physics is deterministic for a scenario (fixed
+steps, scripted inputs); the sensor noise and loss generators are seeded by ``seed``, but which
+packet a loss hits depends on wall timing, so loss patterns repeat statistically, not exactly.
+
 **Wiring** (``SimWiring``): each segment sends its four string counts to its own UDP target;
 capstan ``j`` of a segment is a CAN motor axis; disk ``i`` of a segment is a CAN skin disk id.
 ``SimWiring.default_for`` matches the drivers' defaults on the reference robot: distal strings
