@@ -48,6 +48,9 @@ estimators:
     gain_per_s: 20.0
     window: {kind: none}
     velocity: {source: kalman}
+    compile: true                          # torch.compile the model at start-up (tens of s
+                                           # the first time, cached after): ~0.3 ms a cycle
+                                           # instead of ~6 ms eager; needed for 1 kHz
   state_estimator:
     noise: {string_std_m: 1.0e-4, motor_counts: 1.0}
 

@@ -5,10 +5,12 @@
 robot_file: ../robots/reference.yaml      # relative to this file
 
 loop:
-  # The estimators run at this rate (dt = 1/rate_hz). 1 kHz is the target; until the fast
-  # batched evaluator lands, one eager model evaluation of both segments costs ~5-6 ms on this
-  # class of CPU, so the simulation runs the loop at a rate the eager path sustains.
-  rate_hz: 50.0
+  # The estimators run at this rate (dt = 1/rate_hz). The GMO needs it well above the
+  # segments' modes (distal 8.5 and 49 Hz, proximal 15 and 89 Hz: `crguard model`): at 50 Hz
+  # the 49 Hz mode aliases into the residual and the contact disk wanders. 1 kHz is the
+  # robot's target (robot.yaml); 200 Hz keeps up beside the simulated robot on two cores
+  # with the compiled model path (estimators.gmo.compile below).
+  rate_hz: 200.0
   startup_timeout_s: 5.0
 
 segments:                                  # evaluation order; names as in the robot file
@@ -37,6 +39,9 @@ estimators:
     gain_per_s: 20.0                       # K_o, 1/s (ROBOT.md starting point)
     window: {kind: none}
     velocity: {source: kalman}             # q̇ from the Kalman filter on the sensors
+    compile: true                          # torch.compile the model at start-up: the first
+                                           # run takes tens of seconds (cached afterwards),
+                                           # then ~0.3 ms a cycle instead of ~6 ms eager
   state_estimator:
     noise: {string_std_m: 1.0e-4}          # AM4096-based string encoders (paper)
   thresholds:
@@ -47,11 +52,12 @@ policy:
   unit: N                                  # thresholds on the estimated contact force
   default_thresholds: {low: 5.0, high: 12.0}
   reaction: stop
-  debounce_cycles: 2                       # at 50 Hz: 40 ms over a threshold
-  release_cycles: 20
-  stale_limit_s: 0.02                      # the robot's default is 5 ms (robot.yaml); here the
-                                           # simulated robot shares the CPUs with the loop
-  overrun_streak: 10                       # 10 consecutive late cycles (0.2 s) fail safe
+  debounce_cycles: 3                       # at 200 Hz: 15 ms over a threshold
+  release_cycles: 40                       # 0.2 s below the release level
+  stale_limit_s: 0.05                      # the robot's default is 5 ms (robot.yaml); here the
+                                           # simulated robot shares the CPUs with the loop and
+                                           # other programs
+  overrun_streak: 20                       # 20 consecutive late cycles (0.1 s) fail safe
 
 api:
   host: 127.0.0.1
@@ -60,7 +66,7 @@ api:
 recording:
   enabled: true
   directory: recordings
-  decimation: 1                            # at 50 Hz: every cycle
+  decimation: 4                            # at 200 Hz: 50 Hz in the recording
   block_samples: 25
 
 eventlog:

@@ -35,10 +35,11 @@ from crguard.supervisor.service import Service
 
 REPO = Path(__file__).resolve().parents[2]
 SIM_CONFIG = REPO / "configs" / "service" / "sim.yaml"
-# A loop rate a loaded 2-core CI machine sustains with the eager model path (~7 ms a cycle
-# alone, several times that while other jobs share the cores), and an overrun streak that
-# only a real stall reaches; the overrun test sets its own streak.
-RIG_LOOP = ("loop.rate_hz=25", "estimators.gmo.gain_per_s=10", "policy.overrun_streak=25")
+# A loop rate a loaded 2-core CI machine sustains on the eager model path (no compile wait at
+# every build; ~7 ms a cycle alone, several times that while other jobs share the cores), and
+# an overrun streak only a real stall reaches; the overrun test sets its own streak.
+RIG_LOOP = ("loop.rate_hz=25", "estimators.gmo.gain_per_s=10", "policy.overrun_streak=25",
+            "estimators.gmo.compile=false", "policy.debounce_cycles=2", "policy.release_cycles=5")
 
 
 class WireRobot:
