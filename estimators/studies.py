@@ -84,15 +84,16 @@ def _bar(total: int, desc: str, progress: bool) -> tqdm:
 
 def _run_estimator(est: Any, q: torch.Tensor, tau: torch.Tensor, t: np.ndarray,
                    qd: torch.Tensor | None, bar: tqdm) -> tuple[torch.Tensor, np.ndarray]:
-    """Step an estimator over (T, R, n) inputs; return estimates (T, R, n), estimate times."""
+    """Step an estimator over (T, R, n) inputs; return estimates (T, R, n) and a (T,) mask of
+    the samples where every row's estimate is valid (warmed up, no fault)."""
     out = torch.empty_like(q)
-    t_est = np.empty(len(t))
+    valid = np.empty(len(t), dtype=bool)
     for k in range(len(t)):
         res = est.step(float(t[k]), q[k], tau[k], qd=None if qd is None else qd[k])
         out[k] = res.force
-        t_est[k] = res.t_estimate
+        valid[k] = bool(res.valid.all())
         bar.update(1)
-    return out, t_est
+    return out, valid
 
 
 def _direction_deg(est: np.ndarray, true: np.ndarray) -> np.ndarray:
@@ -142,11 +143,12 @@ def uncertainty_study(robot: Robot | str | Path | None = None, out_dir: str | Pa
     jfd = JointForceDeviation(params, {**cfg_common, "filter": jfd_filter or {}},
                               batch=rows_total)
     bar = _bar(2 * len(run.t), "uncertainty: estimate", progress)
-    r_gmo, _ = _run_estimator(gmo, q, tau, run.t, qd, bar)
-    r_jfd, t_jfd = _run_estimator(jfd, q, tau, run.t, None, bar)
+    r_gmo, v_gmo = _run_estimator(gmo, q, tau, run.t, qd, bar)
+    r_jfd, v_jfd = _run_estimator(jfd, q, tau, run.t, None, bar)
     bar.close()
     # JFD estimates refer to t_{k−1}: shift by one sample so both compare at the same time
     r_jfd = torch.cat([r_jfd[1:], r_jfd[-1:]], 0)
+    v_jfd = np.concatenate([v_jfd[1:], v_jfd[-1:]])
     solver = WrenchSolver(params, seg.disk_positions, batch=rows_total)
     idx = list(range(0, len(run.t), qp_every))
     end_disk = len(seg.disk_positions)
@@ -160,6 +162,13 @@ def uncertainty_study(robot: Robot | str | Path | None = None, out_dir: str | Pa
         results["JFD"][i] = solver.solve_at(r_jfd[k], jac).wrench[:, :2]
         bar.update(1)
     bar.close()
+    # compare where both estimators are warmed up (the JFD's filter needs its window)
+    keep = (v_gmo & v_jfd)[idx]
+    if not keep.any():
+        raise ValueError(f"the run ({duration_s} s) is shorter than the estimators' warm-up; "
+                         "lengthen duration_s or shorten the JFD filter")
+    f_true = f_true[keep]
+    results = {k: v[keep] for k, v in results.items()}
     mask = np.linalg.norm(f_true, axis=-1) > 2.0
     rows: list[dict[str, Any]] = []
     per_cond: list[dict[str, Any]] = []
@@ -277,7 +286,7 @@ def noise_study(robot: Robot | str | Path | None = None, out_dir: str | Path = "
     bar = _bar(len(variants) * t_n, "noise: estimate", progress)
     est_r: dict[str, torch.Tensor] = {}
     for name, est in variants.items():
-        r, _ = _run_estimator(est, q, tau, run.t, None, bar)
+        r, _valid = _run_estimator(est, q, tau, run.t, None, bar)
         if name.startswith("JFD"):
             r = torch.cat([r[1:], r[-1:]], 0)
         est_r[name] = r

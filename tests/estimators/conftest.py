@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 import torch
+
 from crguard.estimators.scenarios import ContactRun, ramp_torque, simulate_contact
 from crguard.segments import load_robot
 
@@ -49,6 +50,17 @@ def cached_run(cache: Any, name: str, segment: str, **kwargs: Any) -> ContactRun
                            **kwargs)
     torch.save(run.__dict__, path)
     return run
+
+
+@pytest.fixture(scope="package", autouse=True)
+def one_torch_thread():  # type: ignore[no-untyped-def]
+    """The estimators evaluate many tiny tensors: on a small shared CPU, intra-op threads only
+    contend (measured: a Kalman update 4.5 ms with 2 threads, 0.7 ms with 1). Restored after
+    this package's tests."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="session")

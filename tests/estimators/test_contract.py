@@ -11,6 +11,7 @@ import math
 
 import pytest
 import torch
+
 from crguard.estimators.base import (
     FAULT_INPUT,
     FAULT_TIMING,

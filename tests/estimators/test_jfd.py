@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+
 from crguard.estimators.jfd import JointForceDeviation, gaussian_kernel
 from crguard.estimators.scenarios import ContactRun
 

@@ -7,6 +7,7 @@ import sys
 from importlib.metadata import EntryPoint
 
 import pytest
+
 from crguard.estimators import registry
 from crguard.estimators.gmo import MomentumObserver
 from crguard.estimators.registry import (

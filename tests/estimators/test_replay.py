@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 
 import pytest
+
 from crguard.estimators.base import EstimatorConfigError
 from crguard.estimators.replay import OUTPUT_COLUMNS, main, replay
 

@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+
 from crguard.estimators.base import EstimatorConfigError
 from crguard.estimators.config import StateEstimatorConfig
 from crguard.estimators.gmo import MomentumObserver

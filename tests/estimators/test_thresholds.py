@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+
 from crguard.estimators.gmo import MomentumObserver
 from crguard.estimators.thresholds import (
     ThresholdDetector,

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from scipy.optimize import minimize
+
 from crguard.estimators.base import EstimatorConfigError
 from crguard.estimators.wrench import WrenchSolver
 from crguard.segments import dynamics as dyn
-from scipy.optimize import minimize
 
 N_POSES = 6
 

@@ -1,0 +1,37 @@
+"""The studies on reduced protocols: files written, tables shaped, physics as expected."""
+
+from __future__ import annotations
+
+import csv
+
+from crguard.estimators.studies import localization_study, main, uncertainty_study
+
+from .conftest import ROBOT_FILE
+
+
+def test_localization_study(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    res = localization_study(ROBOT_FILE, tmp_path, n_poses=2, magnitudes=(10.0, 40.0),
+                             n_directions=4, noise_levels=(0.0, 1e-3), progress=False)
+    assert res.rows[0]["noise_pp"] == 0.0
+    assert res.rows[0]["accuracy_f10_disks3to6"] == 1.0  # noise-free, |f| ≥ 10 N, disks 3–6
+    assert all(p.exists() for p in res.files)
+    conf = list(csv.DictReader(open(tmp_path / "localization_confusion.csv")))
+    assert len(conf) == 2 * 6 and int(conf[3]["est4"]) == 2 * 2 * 4  # all of disk 4 right
+
+
+def test_uncertainty_study_reduced(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """JFD (filter off) is exact without state error and degrades with it."""
+    res = uncertainty_study(ROBOT_FILE, tmp_path, n_wrenches=2, error_levels=(0.0, 0.2),
+                            duration_s=0.04, qp_every=4, jfd_filter={"enabled": False},
+                            progress=False)
+    rows = {(r["estimator"], r["error_pct"]): r for r in res.rows}
+    assert rows[("JFD", 0.0)]["rmse_fx_mean"] < 0.5  # N, of forces up to 50 N
+    assert rows[("JFD", 20.0)]["rmse_fx_mean"] > 10 * rows[("JFD", 0.0)]["rmse_fx_mean"]
+    assert (tmp_path / "uncertainty_polar.png").stat().st_size > 1000
+    assert res.extra["conditions"] == 4
+
+
+def test_cli_quick_localization(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    assert main(["localization", "--quick", "--robot", str(ROBOT_FILE), "--out",
+                 str(tmp_path)]) == 0
+    assert "accuracy" in capsys.readouterr().out
