@@ -207,6 +207,15 @@ def _wait(service: Any, duration: float | None, extra_alive: Callable[[], bool] 
         service.wait(0.1)
 
 
+def _building_note(loaded: Any, prog: str) -> str:
+    est = loaded.service.estimators
+    compiled = est.gmo.compile or (est.state_estimator is not None and est.state_estimator.compile)
+    note = f"{prog}: building the service ({loaded.robot.name}, {loaded.service.loop.rate_hz:g} Hz"
+    if compiled:
+        note += "; compiling the model: tens of seconds the first time, cached afterwards"
+    return note + ")"
+
+
 def _print(line: str) -> None:
     sys.stdout.write(line + "\n")
     sys.stdout.flush()
@@ -247,6 +256,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         token = load_token(loaded.service.api)
     except AuthConfigError as exc:
         raise CliError(f"refusing to start: {exc}") from None
+    _print(_building_note(loaded, "crguard run"))
     service = Service(loaded, token=token)
     with _Signals(service.request_stop):
         service.start()
@@ -267,6 +277,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     loaded = _load(args.config, _service_overrides(args))
     token = os.environ.get(TOKEN_ENV, "").strip() or generate_token()
+    _print(_building_note(loaded, "crguard sim"))
     run = SimulatedRun(loaded, token=token, scenario=args.scenario)
     duration = args.duration if args.duration is not None else loaded.service.sim.duration_s
     with _Signals(run.request_stop):

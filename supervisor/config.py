@@ -23,6 +23,8 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
 from crguard.drivers.can_motor import CanMotorConfig
 from crguard.drivers.can_skin import CanSkinConfig
 from crguard.drivers.commands import CanCommandConfig, UdpCommandConfig
@@ -33,6 +35,7 @@ from crguard.estimators.config import (
     JfdConfig,
     StateEstimatorConfig,
     ThresholdConfig,
+    VelocityConfig,
     WrenchConfig,
 )
 from crguard.segments.config import (
@@ -47,7 +50,6 @@ from crguard.supervisor.settings import (
     PolicySettings,
     RecordingSettings,
 )
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 __all__ = [
     "CommandSettings",
@@ -171,7 +173,7 @@ class EstimatorSettings(_Strict):
     """Settings of the estimators. `dt_s` in each is replaced by 1 / loop.rate_hz."""
 
     gmo: GmoConfig = Field(
-        default_factory=lambda: GmoConfig(velocity={"source": "kalman"}),
+        default_factory=lambda: GmoConfig(velocity=VelocityConfig(source="kalman")),
         description="velocity.source kalman (default): the service's state estimator on the "
         "string and motor encoders, sharing the observer's model call",
     )
@@ -214,11 +216,12 @@ class SimSettings(_Strict):
     can_multicast_group: str = Field(
         default="239.74.163.5", description="udp_multicast group of the child-process CAN bus"
     )
-    plant: Literal["linearized", "model"] = Field(
+    plant: Literal["linearized", "compiled", "model"] = Field(
         default="linearized",
         description="the simulated robot's physics: linearized about the start pose (keeps "
-        "real time beside the service on a small machine) or the full nonlinear model (may "
-        "run slower than real time while the eager model evaluation is slow)",
+        "real time on a small machine; no friction, frozen mass matrix), the full nonlinear "
+        "model compiled with torch.compile (minutes to build the first time, then real time), "
+        "or the full model eager (a few percent of real time)",
     )
 
 

@@ -92,7 +92,7 @@ class ContactStage:
     def update(self, residual: FloatArray, valid: npt.NDArray[np.bool_]) -> None:
         """Localize and size the contact of every segment from κ̂ (`residual`, P×n)."""
         p = residual.shape[0]
-        finite = np.isfinite(residual).all(axis=1)
+        finite: npt.NDArray[np.bool_] = np.asarray(np.isfinite(residual).all(axis=1))
         if not finite.any() or not self._have_jacobians:
             self._none(np.ones(p, dtype=bool))
             self.level[:] = np.where(finite, 0.0, math.nan)
@@ -100,7 +100,9 @@ class ContactStage:
         r = np.where(finite[:, None], residual, 0.0)
         # A contact exists only where the residual leaves the noise floor (MODEL.md §11);
         # below it a weakly detectable disk would turn noise into a large fitted force.
-        present = valid & finite & (np.abs(r) > self.threshold).any(axis=1)
+        present: npt.NDArray[np.bool_] = np.asarray(
+            valid & finite & (np.abs(r) > self.threshold).any(axis=1)
+        )
         loc = self.solver.localize(r, self._jac, detect=present)
         for i in range(p):
             if not finite[i]:

@@ -599,7 +599,7 @@ class Service:
             np.matmul(self._pinv[i], io.readings, out=q[i])
         slack = self._slack()
         # 5. filtered q̇; 6. estimators, batched.
-        finite_q = np.isfinite(q).all(axis=1)
+        finite_q: npt.NDArray[np.bool_] = np.asarray(np.isfinite(q).all(axis=1))
         t2 = clock()
         # The estimators' discrete filters assume samples dt apart: they get the executed
         # cycle's index × dt. A skipped deadline then costs one sample of model error instead
@@ -680,7 +680,7 @@ class Service:
         pretension ∓ τ/(2 r_c), reaches zero (the test of segments/friction.py)."""
         half = np.abs(self.tau) / (2.0 * self._capstan_radius[:, None])
         with np.errstate(invalid="ignore"):
-            return (half >= self._pretension[:, None]).any(axis=1)
+            return np.asarray((half >= self._pretension[:, None]).any(axis=1))
 
     def _estimate(self, t: float) -> None:
         """q̇ (state estimator or backward difference) and every estimator once, on the rows

@@ -96,7 +96,7 @@ class _RobotProcess:
         self.stderr_tail: list[str] = []
         self._reader: threading.Thread | None = None
 
-    def start(self, timeout_s: float = 60.0) -> None:
+    def start(self, timeout_s: float = 900.0) -> None:
         self.proc = subprocess.Popen(
             self.argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=os.environ.copy()
         )
