@@ -35,3 +35,20 @@ def test_cli_quick_localization(tmp_path, capsys) -> None:  # type: ignore[no-un
     assert main(["localization", "--quick", "--robot", str(ROBOT_FILE), "--out",
                  str(tmp_path)]) == 0
     assert "accuracy" in capsys.readouterr().out
+
+
+def test_default_config_files_validate() -> None:
+    """configs/estimators/*.yaml load into their config models unchanged."""
+    import yaml
+
+    from crguard.estimators import config as c
+
+    from .conftest import ROOT
+
+    models = {"gmo": c.GmoConfig, "jfd": c.JfdConfig, "state_estimator": c.StateEstimatorConfig,
+              "thresholds": c.ThresholdConfig, "wrench": c.WrenchConfig}
+    for name, model in models.items():
+        data = yaml.safe_load(open(ROOT / "configs" / "estimators" / f"{name}.yaml"))
+        cfg = model.model_validate(data)
+        if name != "gmo":  # the file documents the service default (kalman) for the GMO
+            assert cfg == model(), name
