@@ -59,6 +59,7 @@ class WireRobot:
         self.last_string_send = math.nan  # monotonic time of the newest string packet
         self.commands: list[ReceivedCommand] = []
         self._lock = threading.Lock()
+        self._service: Service | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -74,19 +75,31 @@ class WireRobot:
 
     def wire_to(self, service: Service) -> None:
         """Aim the string streams at the service's receivers; pose = static equilibrium."""
+        self._service = service
         for io in service.segment_io:
             emitter = UdpStringEmitter(UdpTarget(host="127.0.0.1",
                                                  port=io.strings.bound_address[1]))
             emitter.open()
             self.string_emitters.append(emitter)
+            self.string_counts.append([0, 0, 0, 0])
+        self.set_pose([static_pose(service.robot.segments[n]) for n in service.names])
+
+    def set_pose(self, poses: list[torch.Tensor], torques: list[np.ndarray] | None = None
+                 ) -> None:
+        """Send these modal coefficients (one (1, n) tensor per segment) and capstan torques
+        (N·m, (2,) per segment; default zero) from now on, quantized like the hardware."""
+        service = self._service
+        assert service is not None, "wire_to(service) first"
+        cfg = CanMotorConfig()
+        for k, (io, q) in enumerate(zip(service.segment_io, poses, strict=True)):
             seg = service.robot.segments[io.name]
-            q = static_pose(seg)
             readings = seg.sensor_readings(q)[0].numpy()
             mpc = np.array([e.metres_per_count for e in seg.config.string_encoders])
-            self.string_counts.append([int(round(x)) for x in readings[:4] / mpc])
-            cfg = CanMotorConfig()
+            self.string_counts[k] = [int(round(x)) for x in readings[:4] / mpc]
             for j, axis in enumerate(service.config.segments[io.name].capstan_axes):
                 self.motor_counts[axis] = int(round(float(readings[4 + j]) / cfg.rad_per_count))
+                tau = 0.0 if torques is None else float(torques[k][j])
+                self.motor_current_a[axis] = tau / cfg.nm_per_a
 
     def start(self) -> WireRobot:
         self._thread = threading.Thread(target=self._run, name="crguard-test-wire", daemon=True)

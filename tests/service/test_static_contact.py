@@ -1,0 +1,83 @@
+"""A quasi-static contact on the wire: detection, localization, STOP or COMPLIANCE commands.
+
+The `WireRobot` holds the robot in its static equilibrium under gravity (capstans held by a
+PD position controller, so the capstan torques balance the pose), then switches to the
+equilibrium with a point force [20, −15] N on the distal 4th disk. At rest the observer's
+residual is exactly the contact's generalized force `J(s₄)ᵀ w`, so the service must find
+disk 4 and the force, and react as configured.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from crguard.drivers.command_types import ComplianceMode, QuickStop
+from crguard.drivers.sim_plant import static_equilibrium
+from crguard.segments import Contacts
+from crguard.supervisor.events import SegmentState
+
+from .conftest import Rig, wait
+
+KP_NM_PER_RAD = 20.0  # the holding controller's stiffness (the simulated robot's default)
+FORCE_N = (20.0, -15.0)
+DISK = 4
+
+
+def _poses(rig: Rig, force: tuple[float, float]) -> tuple[list[torch.Tensor], list[Any]]:
+    """Static equilibria of both segments (distal force at DISK) and their holding torques."""
+    service = rig.service
+    params = service.params
+    s = torch.tensor([[service.robot.segments["distal"].config.disks[DISK - 1].s_m]] * 2,
+                     dtype=torch.float64)
+    wrench = torch.zeros(2, 1, 6, dtype=torch.float64)
+    wrench[1, 0, 0], wrench[1, 0, 1] = force
+
+    def torque_at_rest(theta: Any, rows: Any = None) -> Any:
+        return -KP_NM_PER_RAD * theta
+
+    q = static_equilibrium(params, torque_at_rest, Contacts(s, wrench))
+    theta = (params.capstan_jac @ q.unsqueeze(-1)).squeeze(-1)
+    tau = (-KP_NM_PER_RAD * theta).numpy()
+    return [q[i:i + 1] for i in range(2)], [tau[i] for i in range(2)]
+
+
+@pytest.mark.parametrize("reaction", ["stop", "compliance"])
+def test_static_contact_found_at_the_fourth_disk(rig_factory: Any, reaction: str) -> None:
+    rig = rig_factory(f"policy.reaction={reaction}")
+    poses, torques = _poses(rig, (0.0, 0.0))
+    rig.wire.set_pose(poses, torques)
+    rig.start(settle_s=1.0)
+    assert not rig.events("stop"), [e.message for e in rig.events("stop")]
+    poses, torques = _poses(rig, FORCE_N)
+    rig.wire.set_pose(poses, torques)
+    latched = "stop" if reaction == "stop" else "compliance"
+    assert wait(lambda: bool(rig.events(latched, "distal")), 10.0), [
+        e.message for e in rig.events()]
+    time.sleep(1.0)  # let the observer converge (1/K_o = 0.1 s here) before judging the fit
+    snap = rig.service.handle.snapshot()
+    assert snap is not None
+    distal = snap.segment("distal")
+    assert distal.state is (SegmentState.STOP if reaction == "stop" else SegmentState.COMPLIANCE)
+    assert distal.detected and distal.disk == DISK, (distal.disk, distal.level)
+    force_local = rig.service.contact.force_local[1, :2]
+    assert np.allclose(force_local, FORCE_N, rtol=0.1, atol=1.0), force_local
+    assert abs(distal.level - float(np.hypot(*FORCE_N))) < 2.5
+    assert snap.segment("proximal").state is SegmentState.RUN, "phantom proximal contact"
+    first = rig.events(latched, "distal")[0]
+    assert first.data["disk"] == DISK
+    if reaction == "stop":
+        assert wait(lambda: bool(rig.wire.commands_of(QuickStop)), 2.0)
+    else:
+        assert wait(lambda: bool(rig.wire.commands_of(ComplianceMode)), 2.0)
+        cmd = rig.wire.commands_of(ComplianceMode)[0].command
+        assert cmd.enable and cmd.segment == 2 and cmd.disk == DISK
+        assert abs(np.linalg.norm(cmd.direction) - 1.0) < 2e-3
+        # Along the estimated force in the robot base frame.
+        expected = distal.wrench[:3] / np.linalg.norm(distal.wrench[:3])
+        assert float(np.dot(cmd.direction, expected)) > 0.95
+        assert not rig.wire.commands_of(QuickStop)
