@@ -168,6 +168,23 @@ class ChainParams:
         return torch.cat(cols, -1)
 
 
+    def chain_points_jacobian(self, kin: ChainKinematics, s: torch.Tensor) -> torch.Tensor:
+        """Jacobians (B, C, 6, n) at *chain* arc lengths ``s`` (B, C): ``[0, L_p]`` on the
+        proximal segment, ``(L_p, L_p + L_d]`` on the distal one (``s − L_p`` there)."""
+        l_p = self.proximal.length[0]
+        on_distal = s > l_p
+        jp = self.points_jacobian(kin, "proximal", s.clamp(max=float(l_p)))
+        jd = self.points_jacobian(kin, "distal", (s - l_p).clamp(min=0.0))
+        return torch.where(on_distal[..., None, None], jd, jp)
+
+    @property
+    def disk_positions(self) -> torch.Tensor:
+        """Chain arc lengths (Dp + Dd,) of every disk, proximal disks first, m."""
+        sp = torch.gather(self.proximal.nodes, 1, self.proximal.disk_nodes)[0]
+        sd = torch.gather(self.distal.nodes, 1, self.distal.disk_nodes)[0]
+        return torch.cat([sp, sd + self.proximal.length[0]])
+
+
 def _block(*blocks: torch.Tensor) -> torch.Tensor:
     return torch.block_diag(*blocks)
 

@@ -152,9 +152,15 @@ def christoffel_coriolis(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) ->
 def contact_generalized_force(p: SegmentParams, q: torch.Tensor, s_c: torch.Tensor,
                               wrench: torch.Tensor, kin: Kinematics | None = None
                               ) -> torch.Tensor:
-    """``κ = Σ_c J(s_c)ᵀ w_c``; ``s_c`` (B, C) m, ``wrench`` (B, C, 6) in the local disk frame."""
+    """``κ = Σ_c J(s_c)ᵀ w_c``; ``s_c`` (B, C) m, ``wrench`` (B, C, 6) in the local disk frame.
+
+    For a coupled chain ``s_c`` is the arc length along the whole chain (proximal first).
+    """
     kin = kinematics(p, q) if kin is None else kin
-    _, _, jac = points_kinematics(kin, p.nodes, p.psi_mid, p.gauss, s_c)
+    if isinstance(p, ChainParams):
+        jac = p.chain_points_jacobian(kin, s_c)  # type: ignore[arg-type]
+    else:
+        _, _, jac = points_kinematics(kin, p.nodes, p.psi_mid, p.gauss, s_c)
     return tmv(jac, wrench).sum(1)
 
 
@@ -195,28 +201,37 @@ class CycleTerms(NamedTuple):
 
 
 def cycle_terms(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
-                gravity_base: torch.Tensor | None = None, with_friction: bool = True
-                ) -> CycleTerms:
+                gravity_base: torch.Tensor | None = None, with_friction: bool = True,
+                derivatives: str = "autograd") -> CycleTerms:
     """Everything the momentum observer needs at one state, in one pass.
 
-    ``Cᵀq̇`` is the gradient of ``½ q̇ᵀ M(q) q̇``; the same forward pass yields ``M`` and the
-    kinematics for gravity and friction (``torch.func.grad`` with auxiliary outputs).
+    ``derivatives="autograd"``: ``Cᵀq̇`` is the gradient of ``½ q̇ᵀ M(q) q̇`` and the same
+    forward pass yields ``M`` and the kinematics (``torch.func.grad`` with auxiliary outputs;
+    compiles to one graph). ``"complex"``: one batched complex-step evaluation of ``M``
+    (:func:`mass_matrix_derivatives`), cheaper in eager mode at small batches.
     """
+    if derivatives == "complex":
+        m, _, ctqd = mass_matrix_derivatives(p, q, qd)
+        kin = kinematics(p, q)
+    elif derivatives == "autograd":
 
-    def energy(qq: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, Kinematics]]:
-        kin = kinematics(p, qq)
-        m = mass_from_kinematics(p, kin)
-        t = 0.5 * (qd * mv(m, qd)).sum()
-        return t, (m, kin)
+        def energy(qq: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, Kinematics]]:
+            kin = kinematics(p, qq)
+            m = mass_from_kinematics(p, kin)
+            t = 0.5 * (qd * mv(m, qd)).sum()
+            return t, (m, kin)
 
-    ctqd, (m, kin) = grad(energy, has_aux=True)(q)
-    kin = _detach(kin)
+        ctqd, (m, kin) = grad(energy, has_aux=True)(q)
+        kin = _detach(kin)
+        m = m.detach()
+    else:
+        raise ValueError(f"derivatives must be 'autograd' or 'complex', not {derivatives!r}")
     g = gravity_from_kinematics(p, kin, gravity_base)
     fr = friction_terms(p, kin, qd, tau) if with_friction else None
     if fr is None:
         fr = FrictionResult.zeros_like(q, tau)
     return CycleTerms(
-        mass=m.detach(),
+        mass=m,
         coriolis_t_qdot=ctqd,
         gravity=g,
         stiffness=stiffness_force(p, q),

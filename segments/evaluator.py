@@ -20,6 +20,7 @@ from typing import Any
 import torch
 
 from . import dynamics as dyn
+from .chain import ChainParams
 from .dynamics import CycleTerms
 from .friction import FrictionResult
 from .params import SegmentParams
@@ -28,10 +29,11 @@ from .tensorops import mv, tmv
 _COMPILE_OPTIONS: dict[str, str | int | bool | Callable[..., Any]] = {"cpp_wrapper": True}
 
 
-def _cycle_tuple(p: SegmentParams, with_friction: bool) -> Callable[..., tuple[torch.Tensor, ...]]:
+def _cycle_tuple(p: SegmentParams | ChainParams, with_friction: bool, derivatives: str
+                 ) -> Callable[..., tuple[torch.Tensor, ...]]:
     def fn(q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, g: torch.Tensor
            ) -> tuple[torch.Tensor, ...]:
-        c = dyn.cycle_terms(p, q, qd, tau, g, with_friction)
+        c = dyn.cycle_terms(p, q, qd, tau, g, with_friction, derivatives)
         f = c.friction
         return (c.mass, c.coriolis_t_qdot, c.gravity, c.stiffness, c.damping, c.actuation,
                 f.generalized, f.capstan_torque, f.side_tension, f.slack)
@@ -39,12 +41,16 @@ def _cycle_tuple(p: SegmentParams, with_friction: bool) -> Callable[..., tuple[t
     return fn
 
 
-def _fd_tuple(p: SegmentParams, with_friction: bool) -> Callable[..., torch.Tensor]:
+def _fd_tuple(p: SegmentParams | ChainParams, with_friction: bool, derivatives: str
+              ) -> Callable[..., torch.Tensor]:
     def fn(q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, g: torch.Tensor,
            kappa: torch.Tensor) -> torch.Tensor:
         kin = dyn.kinematics(p, q)
-        m, m_dot = dyn.mass_matrix_rate(p, q, qd)
-        ctqd = dyn.coriolis_t_qdot(p, q, qd)
+        if derivatives == "complex":
+            m, m_dot, ctqd = dyn.mass_matrix_derivatives(p, q, qd)
+        else:
+            m, m_dot = dyn.mass_matrix_rate(p, q, qd)
+            ctqd = dyn.coriolis_t_qdot(p, q, qd)
         rhs = (tmv(p.capstan_jac, tau) + kappa - (mv(m_dot, qd) - ctqd)
                - dyn.gravity_from_kinematics(p, kin, g) - dyn.stiffness_force(p, q)
                - p.damping.unsqueeze(-1) * qd)
@@ -58,11 +64,12 @@ def _fd_tuple(p: SegmentParams, with_friction: bool) -> Callable[..., torch.Tens
 class Evaluator:
     """Model terms for ``batch`` states of the stacked segments ``params`` (P = 1 or batch)."""
 
-    def __init__(self, params: SegmentParams, batch: int, compile: bool = False,
+    def __init__(self, params: SegmentParams | ChainParams, batch: int, compile: bool = False,
                  with_friction: bool = True, forward: bool = False) -> None:
-        if params.nodes.shape[0] not in (1, batch):
+        if params.node_mass.shape[0] not in (1, batch):
             raise ValueError(
-                f"parameter dimension {params.nodes.shape[0]} does not broadcast to batch {batch}"
+                f"parameter dimension {params.node_mass.shape[0]} does not broadcast to "
+                f"batch {batch}"
             )
         self.params = params
         self.batch = batch
@@ -71,8 +78,12 @@ class Evaluator:
         dtype, device = params.stiffness.dtype, params.stiffness.device
         self._gravity = params.gravity_base.expand(batch, 3).clone()
         self._kappa0 = torch.zeros(batch, params.n_coords, dtype=dtype, device=device)
-        cyc: Callable[..., Any] = _cycle_tuple(params, with_friction)
-        fd: Callable[..., Any] | None = _fd_tuple(params, with_friction) if forward else None
+        # compiled: reverse mode compiles into one graph; eager: complex step is cheaper
+        cyc: Callable[..., Any] = _cycle_tuple(params, with_friction,
+                                               "autograd" if compile else "complex")
+        fd: Callable[..., Any] | None = (
+            _fd_tuple(params, with_friction, "autograd" if compile else "complex")
+            if forward else None)
         if compile:
             cyc = torch.compile(cyc, fullgraph=True, dynamic=False, options=_COMPILE_OPTIONS)
             if fd is not None:

@@ -73,9 +73,13 @@ class SegmentParams:
 
     def select(self, index: torch.Tensor) -> SegmentParams:
         """Rows of the parameter dimension, e.g. to give each sample of a batch its segment."""
-        gauss = self.gauss
-        out = self.map_tensors(lambda t: t.index_select(0, index.to(t.device)))
-        return replace(out, gauss=gauss)
+        idx = index.to(self.nodes.device)
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            shared = f.name == "gauss" or not isinstance(v, torch.Tensor)
+            out[f.name] = v if shared else v.index_select(0, idx)
+        return replace(self, **out)
 
     def with_gravity(self, gravity_base: torch.Tensor) -> SegmentParams:
         return replace(self, gravity_base=gravity_base)

@@ -32,8 +32,8 @@ class Trajectory(NamedTuple):
     qdd: torch.Tensor | None  # (T, B, n) when recorded
 
 
-def _zero_torque(batch: int, like: torch.Tensor) -> TorqueFn:
-    z = torch.zeros(batch, 2, dtype=like.dtype, device=like.device)
+def _zero_torque(p: SegmentParams, batch: int, like: torch.Tensor) -> TorqueFn:
+    z = torch.zeros(batch, int(p.capstan_jac.shape[-2]), dtype=like.dtype, device=like.device)
     return lambda t: z
 
 
@@ -46,7 +46,7 @@ def simulate_ivp(p: SegmentParams, q0: torch.Tensor, qd0: torch.Tensor, t_eval: 
     q0 = q0.reshape(1, -1)
     qd0 = qd0.reshape(1, -1)
     n = q0.shape[1]
-    torque = torque or _zero_torque(1, q0)
+    torque = torque or _zero_torque(p, 1, q0)
     dtype, device = q0.dtype, q0.device
 
     def rhs(t: float, x: np.ndarray) -> np.ndarray:
@@ -92,7 +92,7 @@ def simulate_rk4(p: SegmentParams, q0: torch.Tensor, qd0: torch.Tensor, dt: floa
                  gravity_base: torch.Tensor | None = None, with_friction: bool = True,
                  record_every: int = 1) -> Trajectory:
     """Fixed-step RK4 for a batch of initial states (B, n); records every ``record_every``."""
-    torque = torque or _zero_torque(q0.shape[0], q0)
+    torque = torque or _zero_torque(p, q0.shape[0], q0)
     q, qd = q0.clone(), qd0.clone()
     ts, qs, qds, qdds = [], [], [], []
     with torch.no_grad():

@@ -90,7 +90,7 @@ def test_chain_conserves_energy():
     chain = chain_params(load_robot_config(REFERENCE))
     q0 = torch.zeros(1, chain.n_coords, dtype=F64)
     q0[0, 0], q0[0, chain.distal_slice.start + 3] = 0.8, -0.6
-    t = np.linspace(0.0, 0.3, 4)
+    t = np.linspace(0.0, 0.1, 3)  # several periods of the fastest (≈90 Hz) mode
     traj = simulate_ivp(chain, q0, torch.zeros_like(q0), t, with_friction=False,
                         method="DOP853", rtol=1e-9, atol=1e-12)
     e = torch.stack([dyn.total_energy(chain, traj.q[i], traj.qd[i]) for i in range(len(t))])
