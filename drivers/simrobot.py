@@ -404,12 +404,15 @@ class SimRobot:
                 plant = ModelPlant(self.params, scenario.physics.integrator,
                                    scenario.physics.with_friction, self._gravity, forward)
             elif plant == "compiled":
-                evaluator = Evaluator(self.params, self._n_seg, compile=True, forward=True,
-                                      with_friction=scenario.physics.with_friction)
-                evaluator.warm_up()
                 plant = ModelPlant(self.params, scenario.physics.integrator,
                                    scenario.physics.with_friction, self._gravity,
-                                   EvaluatorForward(evaluator))
+                                   EvaluatorForward(Evaluator(
+                                       self.params, self._n_seg, compile=True, forward=True,
+                                       with_friction=scenario.physics.with_friction)))
+                # compile now, in the plant's own calling mode (no_grad; a grad-mode warm-up
+                # would be recompiled at the first physics step)
+                plant(q0, torch.zeros_like(q0),
+                      torch.zeros(self._n_seg, 2, dtype=dtype, device=q0.device), None, 0.0)
             elif plant == "linearized":
                 disk_s = torch.as_tensor(np.stack(self._disk_s), dtype=dtype,
                                          device=self.params.stiffness.device)
