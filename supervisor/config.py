@@ -38,6 +38,7 @@ from crguard.estimators.config import (
     VelocityConfig,
     WrenchConfig,
 )
+from crguard.estimators.registry import available_estimators
 from crguard.segments.config import (
     ConfigError,
     RobotConfig,
@@ -404,6 +405,13 @@ def parse_service_config(
             + (f" (missing {missing})" if missing else "")
             + (f" (unknown {extra})" if extra else "")
         )
+    known = available_estimators()
+    for name, wiring in cfg.segments.items():
+        if wiring.estimator not in known:
+            raise ConfigError(
+                f"invalid service configuration {source}:\n  segments.{name}.estimator: no "
+                f"estimator named {wiring.estimator!r}; registered: {', '.join(sorted(known))}"
+            )
     for name, seg in robot.segments.items():
         n_strings = len(seg.string_encoders)
         if n_strings != 4:

@@ -300,6 +300,9 @@ class Service:
             seg_names = [names[i] for i in rows]
             params = robot.stacked_params(seg_names)
             config = est.config_for(est_name)
+            if config is None or isinstance(config, Mapping):
+                # A plugin's settings: it runs at the loop's period like the built-ins.
+                config = {**(config or {}), "dt_s": self.period}
             sensing = torch.from_numpy(
                 np.stack([robot.segments[s].sensor.matrix for s in seg_names])
             )

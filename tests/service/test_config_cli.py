@@ -64,6 +64,7 @@ def test_overrides_apply_and_are_validated() -> None:
         ("robot.segments.distal.length_m=0", ["segments.distal.length_m"]),
         ("robot_file=nowhere.yaml", ["robot_file", "does not exist"]),
         ("not-a-setting", ["expected dotted.key=value"]),
+        ("segments.distal.estimator=gmoo", ["segments.distal.estimator", "gmoo", "gmo"]),
     ],
 )
 def test_bad_values_are_refused_naming_the_field(override: str, names: list[str]) -> None:

@@ -172,11 +172,16 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
     r = _wait(ack, 10.0, interval_s=0.25)
     assert r is not None, "ack never accepted after the contact ended"
     assert r.json()["released"] == ["distal"]
+    released = [e for e in sim.events(c) if e["kind"] == "released" and e["segment"] == "distal"]
+    assert released and released[0]["latch_id"] == stop["latch_id"]
+    acks = [e for e in sim.events(c) if e["kind"] == "ack" and e["ack_of"] == stop["id"]]
+    assert len(acks) == 1 and acks[0]["by"] == "e2e"
     contact = c.get("/v1/contact").json()
-    state = {s["segment"]: s["state"] for s in contact["segments"]}
-    assert state["distal"] == "RUN", contact
-    kinds = [e["kind"] for e in sim.events(c) if e["segment"] == "distal"]
-    assert "ack" in kinds and "released" in kinds
+    distal_now = next(s for s in contact["segments"] if s["segment"] == "distal")
+    # Released: RUN, or (the simulated robot still pressing its held pose on the observer) a
+    # new latch, never the acknowledged one.
+    assert distal_now["state"] in ("RUN", "CONTACT") or distal_now["latch_id"] != stop[
+        "latch_id"], distal_now
 
     # Latency target, kept honest: only meaningful when the loop held its rate.
     if loop["overruns"] > 0.2 * max(1, loop["cycles"]):
