@@ -88,3 +88,39 @@ def fine_run(request: pytest.FixtureRequest) -> ContactRun:
     return cached_run(request.config.cache, "fine", "distal", dt=2.5e-4, t_end=0.012,
                       torque_rate=ISSUE_TORQUE_RATE, s_c=[DISK4_S], force=[ISSUE_FORCE],
                       onset_s=0.0)
+
+
+class ReplayTerms:
+    """Observer model terms precomputed for a whole trajectory in one batched model call and
+    replayed cycle by cycle (the states a given-velocity or backward-difference GMO visits are
+    known in advance). Raises if the observer asks for any other state."""
+
+    def __init__(self, params, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor) -> None:  # type: ignore[no-untyped-def]
+        from crguard.estimators.model_terms import observer_terms
+
+        t, r, n = q.shape
+        with torch.no_grad():
+            terms = observer_terms(params, q.reshape(t * r, n), qd.reshape(t * r, n),
+                                   tau.reshape(t * r, 2))
+        self.mass = terms.mass.view(t, r, n, n)
+        self.beta = terms.beta.view(t, r, n)
+        self.momentum = terms.momentum.view(t, r, n)
+        self.q, self.qd = q, qd
+        self.k = 0
+
+    def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor):  # type: ignore[no-untyped-def]
+        from crguard.estimators.model_terms import ObserverTerms
+
+        k = self.k
+        self.k += 1
+        if not (torch.allclose(q, self.q[k], rtol=0, atol=1e-12)
+                and torch.allclose(qd, self.qd[k], rtol=0, atol=1e-9)):
+            raise AssertionError(f"observer asked for a state other than the trajectory's at {k}")
+        return ObserverTerms(self.mass[k], self.beta[k], self.momentum[k], None)
+
+
+def backward_velocity(q: torch.Tensor, dt: float) -> torch.Tensor:
+    """What BackwardDifference produces for the sample sequence q (T, R, n)."""
+    qd = torch.zeros_like(q)
+    qd[1:] = (q[1:] - q[:-1]) * (1.0 / dt)
+    return qd

@@ -12,6 +12,8 @@ from crguard.estimators.config import GmoConfig
 from crguard.estimators.gmo import MomentumObserver
 from crguard.estimators.scenarios import ContactRun, uniform_noise
 
+from .conftest import ReplayTerms, backward_velocity
+
 DT = 1e-3
 
 
@@ -55,6 +57,7 @@ def test_reset_window_dips_and_reconverges(distal, issue_run) -> None:  # type: 
     k_o, n_w = 20.0, 100
     est = MomentumObserver(distal.params, {"gain_per_s": k_o, "window": {"kind": "reset",
                            "n_w": n_w}, "velocity": {"source": "given"}})
+    est._terms = ReplayTerms(distal.params, issue_run.q, issue_run.qd, issue_run.tau)
     r = run_gmo(est, issue_run)[:, 0]
     kappa = issue_run.kappa[:, 0]
     # the observer starts at sample 0 (count 1), so resets hit at samples n_w, 2 n_w, …
@@ -71,6 +74,7 @@ def test_sliding_window_dc_gain(distal, issue_run) -> None:  # type: ignore[no-u
     k_o, n_w = 50.0, 50
     est = MomentumObserver(distal.params, {"gain_per_s": k_o, "window": {"kind": "sliding",
                            "n_w": n_w}, "velocity": {"source": "given"}})
+    est._terms = ReplayTerms(distal.params, issue_run.q, issue_run.qd, issue_run.tau)
     r = run_gmo(est, issue_run)[:, 0]
     kappa = issue_run.kappa[:, 0]
     t_w = n_w * DT
@@ -81,11 +85,12 @@ def test_sliding_window_dc_gain(distal, issue_run) -> None:  # type: ignore[no-u
 
 
 def test_noise_needs_model_based_velocity(robot, issue_run) -> None:  # type: ignore[no-untyped-def]
-    """Issue 3: 1 kHz, 0.001 (1/m) p-p uniform noise on q, force 0.25 s after onset.
+    """Issue 3: 1 kHz, 0.001 (1/m) p-p uniform noise on q, force 0.25 s after onset (one noise
+    seed here; the noise study reports more).
 
     The GMO on the Kalman state estimator is within 10 %; on a plain backward difference it is
     far off (the figure is printed for the docs)."""
-    seeds = 2
+    seeds = 1
     gen = torch.Generator().manual_seed(1234)
     shape = (len(issue_run.t), seeds, 6)
     q_noisy = issue_run.q.expand(shape) + uniform_noise(shape, 1e-3, gen)
@@ -95,9 +100,11 @@ def test_noise_needs_model_based_velocity(robot, issue_run) -> None:  # type: ig
     for source in ("kalman", "backward"):
         cfg = {"gain_per_s": 20.0, "velocity": {"source": source, "kalman": {
             "noise": {"modal_std_per_m": 1e-3 / math.sqrt(12.0)}}}}
-        n_rows = seeds if source == "kalman" else 1
-        est = MomentumObserver(robot.stacked_params(["distal"] * n_rows), cfg)
-        r = run_gmo(est, issue_run, q=q_noisy[:, :n_rows], given_qd=False)
+        est = MomentumObserver(robot.segments["distal"].params, cfg)
+        if source == "backward":  # its states are known in advance: one batched model call
+            est._terms = ReplayTerms(est.params, q_noisy, backward_velocity(q_noisy, DT),
+                                     issue_run.tau)
+        r = run_gmo(est, issue_run, q=q_noisy, given_qd=False)
         errors[source] = ((r[k] - kappa).norm(dim=-1) / kappa.norm()).tolist()
     print(f"GMO force error 0.25 s after onset, per seed: {errors}")
     assert max(errors["kalman"]) < 0.10

@@ -12,6 +12,8 @@ from crguard.estimators.config import StateEstimatorConfig
 from crguard.estimators.gmo import MomentumObserver
 from crguard.estimators.state_estimation import KalmanStateEstimator, measurement_covariance
 
+from .conftest import ReplayTerms, backward_velocity
+
 STRING_STD = 1e-4  # m: the AM4096-based string encoders' mean error (paper)
 RAD_PER_COUNT = 2 * math.pi / (4096 * 124)  # motor encoder count at the capstan
 
@@ -41,7 +43,10 @@ def test_gmo_on_sensor_fusion(distal, issue_run, sensed) -> None:  # type: ignor
                               sensing_matrix=a)
     fused = run(MomentumObserver(distal.params, {"gain_per_s": 20.0},
                                  velocity=kf.as_velocity_source()), q_ls, issue_run)
-    plain = run(MomentumObserver(distal.params, {"gain_per_s": 20.0}), q_ls, issue_run)
+    plain_est = MomentumObserver(distal.params, {"gain_per_s": 20.0})
+    plain_est._terms = ReplayTerms(distal.params, q_ls, backward_velocity(q_ls, 1e-3),
+                                   issue_run.tau)
+    plain = run(plain_est, q_ls, issue_run)
     k = 300  # t = 0.75 s
     kappa = issue_run.kappa[k, 0]
     e_fused = float((fused[k] - kappa).norm() / kappa.norm())

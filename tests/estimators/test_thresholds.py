@@ -12,6 +12,8 @@ from crguard.estimators.thresholds import (
     steady_residual,
 )
 
+from .conftest import ReplayTerms
+
 
 @pytest.fixture(scope="module")
 def states():  # type: ignore[no-untyped-def]
@@ -76,6 +78,7 @@ def test_detection_copes_with_reset_dips(distal, issue_run) -> None:  # type: ig
     re-convergence to the threshold keeps the contact declared, release = 1 does not."""
     est = MomentumObserver(distal.params, {"gain_per_s": 20.0, "window": {"kind": "reset",
                            "n_w": 100}, "velocity": {"source": "given"}})
+    est._terms = ReplayTerms(distal.params, issue_run.q, issue_run.qd, issue_run.tau)
     thr = 0.2 * issue_run.kappa[-1].abs() + 1e-3
     holding = ThresholdDetector(distal.params, {"release": 25})
     naive = ThresholdDetector(distal.params, {"release": 1})
