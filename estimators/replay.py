@@ -31,7 +31,7 @@ import yaml
 
 from crguard.segments import Robot, load_robot
 
-from .base import EstimatorConfigError
+from .base import Estimator, EstimatorConfigError
 from .config import StateEstimatorConfig, ThresholdConfig, WrenchConfig
 from .gmo import MomentumObserver
 from .registry import resolve_estimator
@@ -116,15 +116,17 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
     have_raw = all(c is not None for c in raw_cols)
     sensing = torch.from_numpy(np.stack([rb.segments[s].sensor.matrix for s in names]))
     if all(c is not None for c in q_cols):
-        q = torch.from_numpy(np.stack([data[:, c] for c in q_cols], 1))  # type: ignore[index]
+        q = torch.from_numpy(np.stack([data[:, c] for c in q_cols], 1))
     else:
-        z_all = np.stack([data[:, c] for c in raw_cols], 1)  # type: ignore[index]
+        z_all = np.stack([data[:, c] for c in raw_cols], 1)
         q = torch.from_numpy(np.stack([rb.segments[s].sensor.solve(
             torch.from_numpy(z_all[:, i])).numpy() for i, s in enumerate(names)], 1))
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 1e-3
     params = rb.stacked_params(names)
 
-    instances = {}
+    if not estimators:
+        raise EstimatorConfigError("no estimators to replay")
+    instances: dict[str, Estimator] = {}
     for name in estimators:
         cls = resolve_estimator(name)
         ecfg = dict(cfg.get(name, {}) or {})
@@ -136,8 +138,8 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
                 kcfg["dt_s"] = dt
                 kf = KalmanStateEstimator(params, StateEstimatorConfig.model_validate(kcfg),
                                           sensing_matrix=sensing)
-                instances[name] = cls(params, ecfg, segment_names=names,  # type: ignore[call-arg]
-                                      velocity=kf.as_velocity_source())
+                instances[name] = MomentumObserver(params, ecfg, segment_names=names,
+                                                   velocity=kf.as_velocity_source())
                 continue
         instances[name] = cls(params, ecfg, segment_names=names)
     th_cfg = ThresholdConfig.model_validate(cfg.get("thresholds", {}) or {})
@@ -155,8 +157,7 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
         thr = None
         for k in range(len(t)):
             qk, tk = q[k], tau[k]
-            jac = solvers[next(iter(solvers))].jacobians(
-                torch.nan_to_num(qk)) if instances else None
+            jac = solvers[next(iter(solvers))].jacobians(torch.nan_to_num(qk))
             if k % every == 0 or thr is None:
                 if q_prev is not None and q_prev2 is not None:
                     qd_k = (qk - q_prev) / dt

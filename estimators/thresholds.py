@@ -70,7 +70,7 @@ def residual_sensitivity(params: SegmentParams, q: torch.Tensor, qd: torch.Tenso
         return steady_residual(p_r, xx[:, :n], xx[:, n:2 * n], xx[:, 2 * n:], tau_r,
                                include_friction)
 
-    _, cols = jvp(f, (xr,), (tangents,))  # (3n·B, n): column j of every sample
+    cols = jvp(f, (xr,), (tangents,))[1]  # (3n·B, n): column j of every sample
     return cols.view(nx, b, n).permute(1, 2, 0)
 
 
