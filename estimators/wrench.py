@@ -129,7 +129,11 @@ class WrenchSolver:
         self._s_t = torch.as_tensor(s, dtype=dtype, device=device)
         self._s_pts = torch.as_tensor(self.disk_positions, dtype=dtype, device=device).expand(
             self.n_segments, -1).contiguous()
-        self._qps_built: list[list[Any]] | None = None  # per (row, disk), built on first use
+        # per (row, disk): built now for a real-time solver, on first use for a large study
+        # batch that may only need known-location solves
+        self._qps_built: list[list[Any]] | None = None
+        if self.n_segments * self.n_candidates <= 64:
+            self.build_localization()
         self._arbitrary = [self._new_qp() for _ in range(self.n_segments)]
         self._current = np.zeros(self.n_segments, dtype=int)  # index into candidates, −1 none
         self._current[:] = -1
