@@ -12,6 +12,7 @@ import math
 import time
 from typing import Any
 
+import pytest
 import torch
 
 from crguard.drivers.command_types import QuickStop, StopReason
@@ -38,18 +39,23 @@ def test_quiet_robot_stays_in_run(rig_factory: Any) -> None:
     assert not rig.wire.commands_of(QuickStop)
 
 
-def test_killing_the_encoder_stream_stops_within_the_staleness_limit(rig_factory: Any) -> None:
+@pytest.mark.parametrize("rate", ["rig", pytest.param("sim", marks=pytest.mark.slow)])
+def test_killing_the_encoder_stream_stops_within_the_staleness_limit(rig_factory: Any,
+                                                                     rate: str) -> None:
     """STOP comes at most one loop period after the sample age passes the limit.
 
     The policy checks ages once per cycle, so at rate R the bound is limit + 1/R: the issue's
-    target (within 5 ms of the limit) holds for R ≥ 200 Hz. The measured figure is printed.
+    target (within 5 ms of the limit) holds for R ≥ 200 Hz — the "sim" case runs the sim
+    config's 200 Hz on the compiled model path. The measured figure is printed.
     """
-    rig = rig_factory("policy.stale_limit_s=0.005").start()
+    extra = () if rate == "rig" else ("loop.rate_hz=200", "estimators.gmo.gain_per_s=20",
+                                      "estimators.gmo.compile=true")
+    rig = rig_factory("policy.stale_limit_s=0.005", *extra).start()
     limit = 0.005
     period = rig.service.period
     rig.wire.strings_on.clear()
     killed_at = rig.wire.last_string_send
-    assert wait(lambda: bool(_stop_events(rig)), 5.0), "no STOP after the stream died"
+    assert wait(lambda: len(_stop_events(rig)) >= 2, 5.0), "no STOP after the stream died"
     stops = _stop_events(rig)
     assert {e.segment for e in stops} == {"proximal", "distal"}
     for e in stops:
