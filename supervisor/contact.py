@@ -103,6 +103,18 @@ class ContactStage:
         present: npt.NDArray[np.bool_] = np.asarray(
             valid & finite & (np.abs(r) > self.threshold).any(axis=1)
         )
+        if not present.any():
+            # Nothing over the noise floor: no QP to solve this cycle (most cycles).
+            self.solver.reset()
+            for i in range(p):
+                self._none_row(i)
+                if self.unit == "ratio":
+                    self.level[i] = (self._ratio(residual[i], self.threshold[i])
+                                     if valid[i] and finite[i] else (0.0 if finite[i] else
+                                                                     math.nan))
+                else:
+                    self.level[i] = 0.0 if finite[i] else math.nan
+            return
         loc = self.solver.localize(r, self._jac, detect=present)
         for i in range(p):
             if not finite[i]:
