@@ -233,8 +233,7 @@ def _summary(service: Any) -> dict[str, Any]:
         "cycle_p50_us": loop.cycle_p50_us if loop else None,
         "cycle_p99_us": loop.cycle_p99_us if loop else None,
         "cycle_max_us": loop.cycle_max_us if loop else None,
-        "events_committed": service.writer.committed,
-        "last_event_id": service.writer.last_committed_id,
+        "last_event_id": service.final_event_id,
         "recording": str(service.recording_path) if service.recording_path else None,
     }
 

@@ -207,6 +207,7 @@ class Service:
         self.recorder: Recorder | None = None
         self._serve_api = serve_api
         self.error: BaseException | None = None
+        self.final_event_id = 0  # the newest event id when the service stopped
         try:
             self._build(estimator_classes or {})
         except BaseException:
@@ -479,6 +480,8 @@ class Service:
             except Exception:  # the log may be the thing that failed
                 log.exception("could not log the service stop")
             self.handle.close(timeout)
+        if not self.event_log.closed:
+            self.final_event_id = self.event_log.last_id()
         self._close_all()
 
     def _close_all(self) -> None:
