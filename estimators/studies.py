@@ -325,9 +325,11 @@ def _series_plot(path: Path, t: np.ndarray, f_true: np.ndarray, series: dict[str
     li = 1 if len(levels) > 1 else 0
     fig, axes = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
     for ax, c, lab in zip(axes, (0, 1), ("f_x", "f_y"), strict=True):
-        ax.plot(t, f_true[:, c], "k", lw=2, label="true")
-        for name, est in series.items():
-            ax.plot(t, est[:, li * seeds, c], lw=0.8, label=name)
+        # noisiest first, so the quieter estimates and the truth stay visible on top
+        order = sorted(series, key=lambda n: -float(np.std(series[n][:, li * seeds, c])))
+        for name in order:
+            ax.plot(t, series[name][:, li * seeds, c], lw=0.8, label=name, alpha=0.8)
+        ax.plot(t, f_true[:, c], "k", lw=1.5, label="true")
         ax.set_ylabel(f"{lab}, N")
         ax.grid(alpha=0.3)
     axes[0].set_title(f"noise {levels[li]:g} (1/m) peak-to-peak on q")
