@@ -300,7 +300,8 @@ def parse_robot_config(data: dict[str, Any], source: str = "") -> RobotConfig:
             raise ConfigError(
                 f"invalid robot configuration {source}:\n  segments.{name}.string_encoders: "
                 f"the shape-sensing matrix has condition number {cond:.3g} > "
-                f"{MAX_SENSING_CONDITION:g}; spread the encoders over more distinct disks and angles"
+                f"{MAX_SENSING_CONDITION:g}; spread the encoders over more distinct disks and "
+                "angles"
             )
     return cfg
 

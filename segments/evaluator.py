@@ -41,6 +41,16 @@ def _cycle_tuple(p: SegmentParams | ChainParams, with_friction: bool, derivative
     return fn
 
 
+def _disk_jacobians(p: SegmentParams | ChainParams) -> Callable[..., torch.Tensor]:
+    def fn(q: torch.Tensor) -> torch.Tensor:
+        jac = dyn.kinematics(p, q).jacobian  # (B, K, 6, n)
+        b, d = q.shape[0], p.disk_nodes.shape[1]
+        idx = p.disk_nodes.expand(b, d).reshape(b, d, 1, 1).expand(b, d, 6, jac.shape[-1])
+        return torch.gather(jac, 1, idx)
+
+    return fn
+
+
 def _fd_tuple(p: SegmentParams | ChainParams, with_friction: bool, derivatives: str
               ) -> Callable[..., torch.Tensor]:
     def fn(q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, g: torch.Tensor,
@@ -88,8 +98,12 @@ class Evaluator:
             cyc = torch.compile(cyc, fullgraph=True, dynamic=False, options=_COMPILE_OPTIONS)
             if fd is not None:
                 fd = torch.compile(fd, fullgraph=True, dynamic=False, options=_COMPILE_OPTIONS)
+        dj: Callable[..., Any] = _disk_jacobians(params)
+        if compile:
+            dj = torch.compile(dj, fullgraph=True, dynamic=False, options=_COMPILE_OPTIONS)
         self._cycle = cyc
         self._fd = fd
+        self._disk_jac = dj
         self.warmup_s = 0.0
 
     def warm_up(self) -> float:
@@ -98,7 +112,9 @@ class Evaluator:
         p = self.params
         z = torch.zeros(self.batch, p.n_coords, dtype=p.stiffness.dtype, device=p.stiffness.device)
         tau = torch.zeros(self.batch, 2, dtype=z.dtype, device=z.device)
-        self.cycle(z, z, tau)
+        with torch.no_grad():
+            self.cycle(z, z, tau)
+            self.disk_jacobians(z)
         if self._fd is not None:
             self.forward_dynamics(z, z, tau)
         self.warmup_s = time.perf_counter() - t0
@@ -109,6 +125,10 @@ class Evaluator:
         g = self._gravity if gravity_base is None else gravity_base
         m, ctqd, grav, kq, dqd, act, qf, tf, st, slack = self._cycle(q, qd, tau, g)
         return CycleTerms(m, ctqd, grav, kq, dqd, FrictionResult(qf, tf, st, slack), act)
+
+    def disk_jacobians(self, q: torch.Tensor) -> torch.Tensor:
+        """Body Jacobians (B, D, 6, n) at every disk (base to tip), for contact forces."""
+        return self._disk_jac(q)
 
     def forward_dynamics(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
                          kappa: torch.Tensor | None = None,

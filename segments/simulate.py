@@ -19,6 +19,7 @@ import torch
 from scipy.integrate import solve_ivp
 
 from .dynamics import Contacts, forward_dynamics
+from .evaluator import Evaluator
 from .params import SegmentParams
 
 TorqueFn = Callable[[float], torch.Tensor]
@@ -112,3 +113,62 @@ def simulate_rk4(p: SegmentParams, q0: torch.Tensor, qd0: torch.Tensor, dt: floa
             if k < steps:
                 q, qd = q_next, qd_next
     return Trajectory(np.array(ts), torch.stack(qs), torch.stack(qds), torch.stack(qdds))
+
+
+class MomentumPlant:
+    """Semi-implicit stepping of the momentum form of the equations of motion.
+
+    Euler–Lagrange in momentum form needs no ``Ṁ``: ``d/dt (M q̇) = Cᵀq̇ − G − Kq − Dq̇ − Q_f
+    + J_θᵀτ + κ`` (``Cᵀq̇ = ∂T/∂q``). Per step of ``dt``:
+
+        q_{k+1} = q_k + dt q̇_k
+        p_{k+1} = M(q_k) q̇_k + dt · f(q_{k+1}, q̇_k, τ_k)
+        q̇_{k+1} = M(q_{k+1})⁻¹ p_{k+1}
+
+    — one evaluation of the observer's own cycle terms per step (:class:`Evaluator`, compiled
+    or eager), first order and symplectic-Euler-like (energy oscillates, does not drift, for
+    ``ω dt`` well below 2; the reference robot's fastest mode is ~90 Hz, ω·1 ms ≈ 0.56).
+    Contacts must sit at disks (their arc lengths are matched to the disk positions). Call
+    with ``(q, q̇, τ, contacts, dt)`` like any plant stepper; returns ``(q, q̇)``.
+    """
+
+    def __init__(self, params: SegmentParams, batch: int, compile: bool = False,
+                 with_friction: bool = True, gravity_base: torch.Tensor | None = None) -> None:
+        self.params = params
+        self.evaluator = Evaluator(params, batch, compile=compile, with_friction=with_friction)
+        self.evaluator.warm_up()
+        self.gravity_base = gravity_base
+        self._disk_s = torch.gather(params.nodes, 1, params.disk_nodes)  # (P, D)
+        self._mass_prev: torch.Tensor | None = None
+        self._q_prev: torch.Tensor | None = None
+
+    def contact_force(self, q: torch.Tensor, contacts: Contacts | None) -> torch.Tensor:
+        """``κ = Σ J(s_c)ᵀ w_c`` (B, n) with the contacts snapped to their disks."""
+        kappa = torch.zeros_like(q)
+        if contacts is None:
+            return kappa
+        jac = self.evaluator.disk_jacobians(q)  # (B, D, 6, n)
+        gap = (contacts.s.unsqueeze(-1) - self._disk_s.unsqueeze(1)).abs()  # (B, C, D)
+        idx = gap.argmin(-1)  # (B, C)
+        if bool((gap.min(-1).values > 1e-6).any()):
+            raise ValueError("MomentumPlant: contacts must sit at disks")
+        b, c = idx.shape
+        j = torch.gather(jac, 1, idx.view(b, c, 1, 1).expand(b, c, 6, jac.shape[-1]))
+        return (j * contacts.wrench.unsqueeze(-1)).sum((1, 2))
+
+    def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                 contacts: Contacts | None, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            if self._mass_prev is None or self._q_prev is None or not torch.equal(q, self._q_prev):
+                self._mass_prev = self.evaluator.cycle(q, qd, tau, self.gravity_base).mass
+            if dt == 0.0:
+                return q, qd
+            q_new = q + dt * qd
+            t = self.evaluator.cycle(q_new, qd, tau, self.gravity_base)
+            force = (t.actuation + t.coriolis_t_qdot - t.gravity - t.stiffness - t.damping
+                     - t.friction.generalized + self.contact_force(q_new, contacts))
+            momentum = (self._mass_prev @ qd.unsqueeze(-1)).squeeze(-1) + dt * force
+            qd_new = torch.linalg.solve(t.mass, momentum)
+            self._mass_prev = t.mass
+            self._q_prev = q_new
+            return q_new, qd_new
