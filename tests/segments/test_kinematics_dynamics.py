@@ -249,3 +249,24 @@ def test_static_pose_under_gravity_sags_downward(robot):
     assert float(res.abs().max()) < 1e-9
     k = seg.stiffness_matrix().numpy()
     assert np.all(scipy.linalg.eigvalsh(k) > 0)
+
+
+def test_momentum_plant_converges_to_rk4_at_first_order(robot):
+    from crguard.segments.simulate import MomentumPlant
+
+    p = robot.segments["distal"].params
+    q0 = torch.tensor([[1.0, 0.5, -0.3, 0.2, -0.4, 0.1]], dtype=F64)
+    tau = torch.tensor([[0.5, 0.1]], dtype=F64)
+    # frictionless: the smooth-sign friction (v_ε = 1 mm/s) switching at rest would mask the
+    # integrator's order
+    ref = simulate_rk4(p, q0, torch.zeros_like(q0), 1e-4, 200, torque=lambda t: tau,
+                       record_every=200, with_friction=False)
+    errors = []
+    for dt in (1e-3, 5e-4, 2.5e-4):
+        plant = MomentumPlant(p, 1, with_friction=False)
+        q, v = q0, torch.zeros_like(q0)
+        for _ in range(round(0.02 / dt)):
+            q, v = plant(q, v, tau, None, dt)
+        errors.append(float((ref.q[-1] - q).abs().max()))
+    assert 1.8 < errors[0] / errors[1] < 2.2 and 1.8 < errors[1] / errors[2] < 2.2, errors
+    assert errors[0] < 0.02 * float(ref.q[-1].abs().max())
