@@ -31,7 +31,10 @@ unfolds in physics time (contacts, trajectories, dropouts, skin faults).
 **Plants.** ``"model"``: the full nonlinear dynamics, eager torch — tens of milliseconds per
 two-segment step on a small CPU, so physics runs at a few percent of real time; ``"compiled"``:
 the same model through the segments' compiled ``Evaluator`` (minutes of ``torch.compile`` at
-build, then about twenty times faster); ``"linearized"``: the model linearized about the start
+build, then about twenty times faster); ``"momentum"`` / ``"momentum_compiled"``: the full
+model in momentum form with one evaluation of the observers' own cycle terms per step
+(``crguard.segments.simulate.MomentumPlant``; compiled: about 0.3 ms a step after a compile at
+build, so real time at 1 kHz); ``"linearized"``: the model linearized about the start
 pose, tens of microseconds per step, real time (wire, timing and command work, small
 deflections only); or any ``PlantStepper``. Physics is deterministic for a scenario (fixed
 steps, scripted inputs); the sensor noise and loss generators are seeded by ``seed``, but which
@@ -102,6 +105,7 @@ from typing_extensions import Self
 
 from crguard.segments import Contacts, Robot, load_robot
 from crguard.segments.evaluator import Evaluator
+from crguard.segments.simulate import MomentumPlant
 
 from .base import Clock, DriverConfigError, DriverError
 from .can_bus import CanBusConfig
@@ -413,12 +417,20 @@ class SimRobot:
                 # would be recompiled at the first physics step)
                 plant(q0, torch.zeros_like(q0),
                       torch.zeros(self._n_seg, 2, dtype=dtype, device=q0.device), None, 0.0)
+            elif plant in ("momentum", "momentum_compiled"):
+                # the observers' own cycle terms, one evaluation per step (segments.simulate);
+                # compiled: built (and compiled) here, before the robot reports ready
+                plant = MomentumPlant(self.params, self._n_seg,
+                                      compile=plant == "momentum_compiled",
+                                      with_friction=scenario.physics.with_friction,
+                                      gravity_base=self._gravity)
             elif plant == "linearized":
                 disk_s = torch.as_tensor(np.stack(self._disk_s), dtype=dtype,
                                          device=self.params.stiffness.device)
                 plant = LinearizedPlant(self.params, q0, disk_s, self._gravity)
             else:
-                raise DriverConfigError(f"plant must be 'model', 'compiled', 'linearized' or a "
+                raise DriverConfigError(f"plant must be 'model', 'compiled', 'momentum', "
+                                        f"'momentum_compiled', 'linearized' or a "
                                         f"callable, got {plant!r}")
         self.plant: PlantStepper = plant
 
@@ -1009,7 +1021,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "no CAN)")
     parser.add_argument("--can-channel", default="crguard")
     parser.add_argument("--can-bus-kwargs", default="{}", help="JSON object for can.Bus(...)")
-    parser.add_argument("--plant", choices=["model", "compiled", "linearized"], default="model",
+    parser.add_argument("--plant", choices=["model", "compiled", "momentum", "momentum_compiled",
+                                            "linearized"], default="model",
                         help="full nonlinear model (eager torch), the same compiled with "
                              "torch.compile (minutes to build, ~20x faster steps), or "
                              "linearized about the start pose (fast, small deflections)")

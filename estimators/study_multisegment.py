@@ -314,3 +314,30 @@ def format_table(summary: dict[str, Any]) -> str:
         f"coupled chain GMO                 | {summary['coupled_rmse_n']:14.2f} | "
         f"segment named in {100 * summary['segment_identified_fraction']:.1f} % of samples",
     ])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``crguard study multisegment [--robot R] [--out DIR] [--duration S] [--directions N]``."""
+    import argparse
+    import json
+
+    from crguard.segments import load_robot_config
+
+    root = Path(__file__).resolve().parents[1]
+    ap = argparse.ArgumentParser(prog="crguard study multisegment",
+                                 description="two-segment replica: per-segment vs coupled")
+    ap.add_argument("--robot", type=Path, default=root / "configs" / "robots" / "reference.yaml")
+    ap.add_argument("--out", type=Path, default=Path("study-out"))
+    ap.add_argument("--directions", type=int, default=1,
+                    help="force directions per disk in the segment-identification trials")
+    ap.add_argument("--set", dest="overrides", action="append", default=[],
+                    metavar="KEY=VALUE", help="robot config override (repeatable)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    cfg = load_robot_config(args.robot, args.overrides)
+    summary = multisegment_study(cfg, args.out, ReplicaSettings(trial_directions=args.directions))
+    print(format_table(summary))
+    print(f"wrote {args.out / 'multisegment_replica.csv'}, multisegment_force.png, "
+          "multisegment_curvature.png")
+    print(json.dumps(summary))
+    return 0

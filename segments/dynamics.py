@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import torch
+from torch.compiler import is_compiling
 from torch.func import grad, jvp
 
 from .chain import ChainParams
@@ -45,7 +46,10 @@ def mass_from_kinematics(p: SegmentParams, kin: Kinematics) -> torch.Tensor:
     jac = kin.jacobian
     b, k, _, n = jac.shape
     weighted = mm(p.node_inertia, jac)  # (B, K, 6, n)
-    m = (jac.reshape(b, k * 6, n, 1) * weighted.reshape(b, k * 6, 1, n)).sum(1)
+    if is_compiling():  # fused reduction (see tensorops)
+        m = (jac.reshape(b, k * 6, n, 1) * weighted.reshape(b, k * 6, 1, n)).sum(1)
+    else:
+        m = mm(jac.reshape(b, k * 6, n).transpose(1, 2), weighted.reshape(b, k * 6, n))
     return m + p.actuator_mass
 
 

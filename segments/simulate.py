@@ -136,8 +136,16 @@ class MomentumPlant:
                  with_friction: bool = True, gravity_base: torch.Tensor | None = None) -> None:
         self.params = params
         self.evaluator = Evaluator(params, batch, compile=compile, with_friction=with_friction)
-        self.evaluator.warm_up()
-        self.gravity_base = gravity_base
+        dtype, device = params.stiffness.dtype, params.stiffness.device
+        # a contiguous copy: a compiled graph guards on strides, an expanded view would
+        # recompile at the first step
+        self.gravity_base = (None if gravity_base is None else
+                             gravity_base.to(dtype).expand(batch, 3).contiguous().clone())
+        z = torch.zeros(batch, params.n_coords, dtype=dtype, device=device)
+        with torch.no_grad():  # warm up (compile) in the mode the steps run in
+            self.evaluator.cycle(z, z, torch.zeros(batch, int(params.capstan_jac.shape[-2]),
+                                                   dtype=dtype, device=device), self.gravity_base)
+            self.evaluator.disk_jacobians(z)
         self._disk_s = torch.gather(params.nodes, 1, params.disk_nodes)  # (P, D)
         self._mass_prev: torch.Tensor | None = None
         self._q_prev: torch.Tensor | None = None

@@ -217,12 +217,13 @@ class SimSettings(_Strict):
     can_multicast_group: str = Field(
         default="239.74.163.5", description="udp_multicast group of the child-process CAN bus"
     )
-    plant: Literal["linearized", "compiled", "model"] = Field(
+    plant: Literal["linearized", "compiled", "model", "momentum", "momentum_compiled"] = Field(
         default="linearized",
-        description="the simulated robot's physics: linearized about the start pose (keeps "
-        "real time on a small machine; no friction, frozen mass matrix), the full nonlinear "
-        "model compiled with torch.compile (minutes to build the first time, then real time), "
-        "or the full model eager (a few percent of real time)",
+        description="the simulated robot's physics: linearized about the start pose (real "
+        "time; no friction, frozen mass matrix), momentum_compiled (the full nonlinear model "
+        "in momentum form, one compiled model evaluation per 1 ms step: about real time after "
+        "a compile at start-up, cached afterwards), momentum (the same, eager: a fraction of "
+        "real time), compiled / model (RK4 or Euler on the compiled / eager forward dynamics)",
     )
 
 
