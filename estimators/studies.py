@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -430,7 +431,12 @@ def _confusion_plot(path: Path, confusion: dict[float, np.ndarray]) -> Path:
 
 # --- CLI ------------------------------------------------------------------------------------
 def main(argv: Sequence[str] | None = None) -> int:
-    """``crguard study {uncertainty,noise,localization} [--robot R] [--out DIR] [--compile]``."""
+    """``crguard study {uncertainty,noise,localization,multisegment} [--robot R] [--out DIR]``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["multisegment"]:  # the two-segment replica (issue 4) has its own options
+        from .study_multisegment import main as multisegment_main
+
+        return multisegment_main(argv[1:])
     ap = argparse.ArgumentParser(prog="crguard study", description=__doc__.split("\n")[0])
     ap.add_argument("study", choices=("uncertainty", "noise", "localization"))
     ap.add_argument("--robot", type=Path, default=DEFAULT_ROBOT)

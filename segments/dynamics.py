@@ -20,15 +20,17 @@ from .kinematics import Kinematics, node_kinematics, points_kinematics
 from .params import SegmentParams
 from .tensorops import cross, mm, mv, tmv
 
+#: a model the dynamics functions accept: one segment (or a stack) or a coupled chain
+Model = SegmentParams | ChainParams
 
-def kinematics(p: SegmentParams | ChainParams, q: torch.Tensor) -> Kinematics:
+def kinematics(p: Model, q: torch.Tensor) -> Kinematics:
     """Node kinematics of a segment, or of a coupled chain (both node sets, chain Jacobians)."""
     if isinstance(p, ChainParams):
         return p.kinematics(q)  # type: ignore[return-value]
     return node_kinematics(q, p.psi_mid, p.arc_len, p.gauss)
 
 
-def friction_terms(p: SegmentParams | ChainParams, kin: Kinematics, qd: torch.Tensor,
+def friction_terms(p: Model, kin: Kinematics, qd: torch.Tensor,
                    tau: torch.Tensor) -> FrictionResult:
     if isinstance(p, ChainParams):
         return p.friction(kin, qd, tau)  # type: ignore[arg-type]
@@ -41,7 +43,7 @@ def _detach(x: Any) -> Any:
     return type(x)(*(_detach(v) for v in x))
 
 
-def mass_from_kinematics(p: SegmentParams, kin: Kinematics) -> torch.Tensor:
+def mass_from_kinematics(p: Model, kin: Kinematics) -> torch.Tensor:
     """``M = Σ_nodes Jᵀ 𝕄 J + M_A`` (B, n, n)."""
     jac = kin.jacobian
     b, k, _, n = jac.shape
@@ -53,7 +55,7 @@ def mass_from_kinematics(p: SegmentParams, kin: Kinematics) -> torch.Tensor:
     return m + p.actuator_mass
 
 
-def gravity_from_kinematics(p: SegmentParams, kin: Kinematics,
+def gravity_from_kinematics(p: Model, kin: Kinematics,
                             gravity_base: torch.Tensor | None = None) -> torch.Tensor:
     """``G = ∂V_g/∂q = −Σ Jᵀ [m Rᵀg; m c × Rᵀg]`` (B, n)."""
     g = p.gravity_base if gravity_base is None else gravity_base
@@ -66,7 +68,7 @@ def gravity_from_kinematics(p: SegmentParams, kin: Kinematics,
     return -tmv(jac.reshape(b, k * 6, n), wrench.reshape(b, k * 6))
 
 
-def gravity_potential(p: SegmentParams, kin: Kinematics,
+def gravity_potential(p: Model, kin: Kinematics,
                       gravity_base: torch.Tensor | None = None) -> torch.Tensor:
     """``V_g = −Σ gᵀ (m p + R m c)`` (B,), J."""
     g = p.gravity_base if gravity_base is None else gravity_base
@@ -74,20 +76,20 @@ def gravity_potential(p: SegmentParams, kin: Kinematics,
     return -(com.sum(1) * g).sum(-1)
 
 
-def mass_matrix(p: SegmentParams, q: torch.Tensor) -> torch.Tensor:
+def mass_matrix(p: Model, q: torch.Tensor) -> torch.Tensor:
     return mass_from_kinematics(p, kinematics(p, q))
 
 
-def stiffness_force(p: SegmentParams, q: torch.Tensor) -> torch.Tensor:
+def stiffness_force(p: Model, q: torch.Tensor) -> torch.Tensor:
     return mv(p.stiffness, q)
 
 
-def kinetic_energy(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+def kinetic_energy(p: Model, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
     m = mass_matrix(p, q)
     return 0.5 * (qd * mv(m, qd)).sum(-1)
 
 
-def total_energy(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor,
+def total_energy(p: Model, q: torch.Tensor, qd: torch.Tensor,
                  gravity_base: torch.Tensor | None = None) -> torch.Tensor:
     kin = kinematics(p, q)
     m = mass_from_kinematics(p, kin)
@@ -96,12 +98,12 @@ def total_energy(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor,
     return t + v_b + gravity_potential(p, kin, gravity_base)
 
 
-def coriolis_t_qdot(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+def coriolis_t_qdot(p: Model, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
     """``Cᵀ q̇ = ∂T/∂q`` (B, n), one reverse-mode gradient of the kinetic energy (§5)."""
     return grad(lambda qq: kinetic_energy(p, qq, qd).sum())(q)
 
 
-def mass_matrix_rate(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor
+def mass_matrix_rate(p: Model, q: torch.Tensor, qd: torch.Tensor
                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(M, Ṁ)`` with ``Ṁ = dM/dq · q̇`` by one forward-mode product."""
     out = jvp(lambda qq: mass_matrix(p, qq), (q,), (qd,))
@@ -112,7 +114,7 @@ def mass_matrix_rate(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor
 _COMPLEX_STEP = 1e-30
 
 
-def mass_matrix_derivatives(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor
+def mass_matrix_derivatives(p: Model, q: torch.Tensor, qd: torch.Tensor
                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(M, Ṁ, Cᵀq̇)`` from one batched complex-step evaluation of ``M``.
 
@@ -139,13 +141,13 @@ def mass_matrix_derivatives(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor
     return m, dm[:, 0], ctqd
 
 
-def coriolis_qdot(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+def coriolis_qdot(p: Model, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
     """``C q̇ = Ṁ q̇ − Cᵀ q̇`` (§5)."""
     _, m_dot, ctqd = mass_matrix_derivatives(p, q, qd)
     return mv(m_dot, qd) - ctqd
 
 
-def christoffel_coriolis(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+def christoffel_coriolis(p: Model, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
     """Explicit ``C`` (B, n, n) from Christoffel symbols of ``∂M/∂q`` (tests only; slow)."""
     dm = torch.func.vmap(torch.func.jacfwd(lambda qq: mass_matrix(p, qq.unsqueeze(0))[0]))(q)
     # dm[b, i, j, k] = ∂M_ij/∂q_k ; c_ijk = ½(∂M_ij/∂q_k + ∂M_ik/∂q_j − ∂M_jk/∂q_i)
@@ -153,7 +155,7 @@ def christoffel_coriolis(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor) ->
     return (c * qd[:, None, None, :]).sum(-1)
 
 
-def contact_generalized_force(p: SegmentParams, q: torch.Tensor, s_c: torch.Tensor,
+def contact_generalized_force(p: Model, q: torch.Tensor, s_c: torch.Tensor,
                               wrench: torch.Tensor, kin: Kinematics | None = None
                               ) -> torch.Tensor:
     """``κ = Σ_c J(s_c)ᵀ w_c``; ``s_c`` (B, C) m, ``wrench`` (B, C, 6) in the local disk frame.
@@ -175,7 +177,7 @@ class Contacts(NamedTuple):
     wrench: torch.Tensor
 
 
-def forward_dynamics(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+def forward_dynamics(p: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
                      contacts: Contacts | None = None, gravity_base: torch.Tensor | None = None,
                      with_friction: bool = True) -> torch.Tensor:
     """``q̈`` (B, n) for capstan torques ``tau`` (B, 2) N·m and optional contact wrenches."""
@@ -204,7 +206,7 @@ class CycleTerms(NamedTuple):
     actuation: torch.Tensor  # J_θᵀ τ (B, n)
 
 
-def cycle_terms(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+def cycle_terms(p: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
                 gravity_base: torch.Tensor | None = None, with_friction: bool = True,
                 derivatives: str = "autograd") -> CycleTerms:
     """Everything the momentum observer needs at one state, in one pass.

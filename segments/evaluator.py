@@ -20,16 +20,14 @@ from typing import Any
 import torch
 
 from . import dynamics as dyn
-from .chain import ChainParams
 from .dynamics import CycleTerms
 from .friction import FrictionResult
-from .params import SegmentParams
 from .tensorops import mv, tmv
 
 _COMPILE_OPTIONS: dict[str, str | int | bool | Callable[..., Any]] = {"cpp_wrapper": True}
 
 
-def _cycle_tuple(p: SegmentParams | ChainParams, with_friction: bool, derivatives: str
+def _cycle_tuple(p: dyn.Model, with_friction: bool, derivatives: str
                  ) -> Callable[..., tuple[torch.Tensor, ...]]:
     def fn(q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, g: torch.Tensor
            ) -> tuple[torch.Tensor, ...]:
@@ -41,7 +39,7 @@ def _cycle_tuple(p: SegmentParams | ChainParams, with_friction: bool, derivative
     return fn
 
 
-def _disk_jacobians(p: SegmentParams | ChainParams) -> Callable[..., torch.Tensor]:
+def _disk_jacobians(p: dyn.Model) -> Callable[..., torch.Tensor]:
     def fn(q: torch.Tensor) -> torch.Tensor:
         jac = dyn.kinematics(p, q).jacobian  # (B, K, 6, n)
         b, d = q.shape[0], p.disk_nodes.shape[1]
@@ -51,7 +49,7 @@ def _disk_jacobians(p: SegmentParams | ChainParams) -> Callable[..., torch.Tenso
     return fn
 
 
-def _fd_tuple(p: SegmentParams | ChainParams, with_friction: bool, derivatives: str
+def _fd_tuple(p: dyn.Model, with_friction: bool, derivatives: str
               ) -> Callable[..., torch.Tensor]:
     def fn(q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, g: torch.Tensor,
            kappa: torch.Tensor) -> torch.Tensor:
@@ -74,7 +72,7 @@ def _fd_tuple(p: SegmentParams | ChainParams, with_friction: bool, derivatives: 
 class Evaluator:
     """Model terms for ``batch`` states of the stacked segments ``params`` (P = 1 or batch)."""
 
-    def __init__(self, params: SegmentParams | ChainParams, batch: int, compile: bool = False,
+    def __init__(self, params: dyn.Model, batch: int, compile: bool = False,
                  with_friction: bool = True, forward: bool = False) -> None:
         if params.node_mass.shape[0] not in (1, batch):
             raise ValueError(

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from scipy.integrate import solve_ivp
 
-from .dynamics import Contacts, forward_dynamics
+from .dynamics import Contacts, Model, forward_dynamics
 from .evaluator import Evaluator
 from .params import SegmentParams
 
@@ -33,12 +33,12 @@ class Trajectory(NamedTuple):
     qdd: torch.Tensor | None  # (T, B, n) when recorded
 
 
-def _zero_torque(p: SegmentParams, batch: int, like: torch.Tensor) -> TorqueFn:
+def _zero_torque(p: Model, batch: int, like: torch.Tensor) -> TorqueFn:
     z = torch.zeros(batch, int(p.capstan_jac.shape[-2]), dtype=like.dtype, device=like.device)
     return lambda t: z
 
 
-def simulate_ivp(p: SegmentParams, q0: torch.Tensor, qd0: torch.Tensor, t_eval: np.ndarray,
+def simulate_ivp(p: Model, q0: torch.Tensor, qd0: torch.Tensor, t_eval: np.ndarray,
                  torque: TorqueFn | None = None, contacts: ContactFn | None = None,
                  gravity_base: torch.Tensor | None = None, with_friction: bool = True,
                  method: str = "RK45", rtol: float = 1e-8, atol: float = 1e-10,
@@ -66,7 +66,7 @@ def simulate_ivp(p: SegmentParams, q0: torch.Tensor, qd0: torch.Tensor, t_eval: 
     return Trajectory(sol.t, x[..., :n], x[..., n:], None)
 
 
-def rk4_step(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, t: float, dt: float,
+def rk4_step(p: Model, q: torch.Tensor, qd: torch.Tensor, t: float, dt: float,
              torque: TorqueFn, contacts: ContactFn | None = None,
              gravity_base: torch.Tensor | None = None, with_friction: bool = True
              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -88,7 +88,7 @@ def rk4_step(p: SegmentParams, q: torch.Tensor, qd: torch.Tensor, t: float, dt: 
     return q_new, qd_new, a1
 
 
-def simulate_rk4(p: SegmentParams, q0: torch.Tensor, qd0: torch.Tensor, dt: float, steps: int,
+def simulate_rk4(p: Model, q0: torch.Tensor, qd0: torch.Tensor, dt: float, steps: int,
                  torque: TorqueFn | None = None, contacts: ContactFn | None = None,
                  gravity_base: torch.Tensor | None = None, with_friction: bool = True,
                  record_every: int = 1) -> Trajectory:

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+
 from crguard.supervisor.events import Event, EventKind, Fault, SegmentState, fault_names
 from crguard.supervisor.settings import PolicySettings, Reaction, Thresholds
 

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+
 from crguard.supervisor.events import EventKind, LoggedEvent
 from crguard.supervisor.settings import RecordingSettings
 from crguard.supervisor.snapshot import FloatArray, Frame, SnapshotLayout

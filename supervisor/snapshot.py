@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
 from crguard.supervisor.events import SegmentState
 
 FloatArray = npt.NDArray[np.float64]

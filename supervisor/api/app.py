@@ -7,6 +7,9 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+from fastapi import FastAPI, Request, status
+from fastapi.responses import JSONResponse
+
 from crguard.supervisor.api.handle import AckRefused, ServiceHandle
 from crguard.supervisor.api.routes import contact, events, health, mode, segments, stream
 from crguard.supervisor.api.routes import thresholds as thresholds_routes
@@ -18,8 +21,6 @@ from crguard.supervisor.eventlog import (
     UnknownEvent,
 )
 from crguard.supervisor.settings import ApiSettings
-from fastapi import FastAPI, Request, status
-from fastapi.responses import JSONResponse
 
 log = logging.getLogger(__name__)
 

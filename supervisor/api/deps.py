@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
 from crguard.supervisor.api.handle import ServiceHandle
 from crguard.supervisor.auth import TokenChecker
 from crguard.supervisor.settings import ApiSettings
-from fastapi import Depends, HTTPException, Request, status
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 _bearer = HTTPBearer(auto_error=False, description="the service token (CRGUARD_TOKEN)")
 

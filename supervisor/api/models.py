@@ -11,11 +11,12 @@ from collections.abc import Iterable
 from typing import Any, Literal
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
 from crguard.supervisor.api.handle import AckOutcome, Mode, ServiceHealth
 from crguard.supervisor.events import LoggedEvent, SegmentState, fault_names
 from crguard.supervisor.settings import Reaction, Thresholds
 from crguard.supervisor.snapshot import LoopStatsSnapshot, SegmentSnapshot, Snapshot
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 StateName = Literal["RUN", "CONTACT", "STOP", "COMPLIANCE"]
 _STATE_NAMES: dict[SegmentState, StateName] = {

@@ -14,10 +14,11 @@ import time
 from types import TracebackType
 
 import uvicorn
+from fastapi import FastAPI
+
 from crguard.supervisor.api.app import create_app
 from crguard.supervisor.api.handle import ServiceHandle
 from crguard.supervisor.settings import ApiSettings
-from fastapi import FastAPI
 
 log = logging.getLogger(__name__)
 

@@ -8,6 +8,7 @@ from collections.abc import Iterator
 
 import can
 import pytest
+
 from crguard.drivers.can_bus import CanBusConfig
 from crguard.drivers.can_motor import CanMotorConfig, CanMotorDriver
 from crguard.drivers.can_skin import CanSkinConfig, CanSkinDriver

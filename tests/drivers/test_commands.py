@@ -7,6 +7,7 @@ import uuid
 
 import can
 import pytest
+
 from crguard.drivers.can_bus import CanBusConfig
 from crguard.drivers.command_types import (
     ComplianceMode,

@@ -18,6 +18,7 @@ from typing import Any
 
 import can
 import pytest
+
 from crguard.drivers.can_bus import CanBusConfig
 from crguard.drivers.can_motor import CanMotorConfig, CanMotorDriver
 from crguard.drivers.can_skin import CanSkinConfig, CanSkinDriver

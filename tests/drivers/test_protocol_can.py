@@ -6,6 +6,9 @@ import math
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from crguard.drivers.base import DriverConfigError, Malformation, MalformedInput
 from crguard.drivers.command_types import ComplianceMode, Heartbeat, QuickStop
 from crguard.drivers.protocol_can import (
@@ -19,8 +22,6 @@ from crguard.drivers.protocol_can import (
     MotorStatus,
     load_database,
 )
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 # Deterministic examples (same on every run and machine); no deadline on slow CI machines.
 DETERMINISTIC = settings(derandomize=True, database=None, deadline=None)

@@ -7,6 +7,9 @@ import struct
 import zlib
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from crguard.drivers.base import Malformation, MalformedInput
 from crguard.drivers.command_types import ComplianceMode, Heartbeat, QuickStop
 from crguard.drivers.protocol_udp import (
@@ -17,8 +20,6 @@ from crguard.drivers.protocol_udp import (
     encode_command_packet,
     encode_string_packet,
 )
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 u32 = st.integers(0, 2**32 - 1)
 u64 = st.integers(0, 2**64 - 1)

@@ -6,6 +6,7 @@ import uuid
 from typing import Any
 
 import pytest
+
 from crguard.drivers import registry
 from crguard.drivers.base import CommandOutput, Driver, DriverClosedError, Endpoint
 from crguard.drivers.can_motor import CanMotorDriver

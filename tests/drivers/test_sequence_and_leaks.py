@@ -8,10 +8,11 @@ import uuid
 
 import can
 import pytest
-from crguard.drivers.sequence import LATE, SequenceTracker
-from crguard.drivers.testing import LeakTracker
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
+from crguard.drivers.sequence import LATE, SequenceTracker
+from crguard.drivers.testing import LeakTracker
 
 # Deterministic examples (same on every run and machine); no deadline on slow CI machines.
 DETERMINISTIC = settings(derandomize=True, database=None, deadline=None)

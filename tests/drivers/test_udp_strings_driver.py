@@ -7,6 +7,7 @@ import socket
 from collections.abc import Iterator
 
 import pytest
+
 from crguard.drivers.base import DriverClosedError, DriverError
 from crguard.drivers.command_types import Heartbeat
 from crguard.drivers.protocol_udp import encode_command_packet, encode_string_packet

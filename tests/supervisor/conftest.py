@@ -16,6 +16,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+
 from crguard.supervisor.api import ApiServer, LocalService, create_app
 from crguard.supervisor.auth import generate_token
 from crguard.supervisor.eventlog import EventLog, EventWriter

@@ -10,11 +10,12 @@ from collections.abc import Callable
 
 import httpx
 import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
 from crguard.supervisor.api import ApiServer, create_app, start_api
 from crguard.supervisor.auth import AuthConfigError, generate_token
 from crguard.supervisor.settings import ApiSettings
-from websockets.exceptions import ConnectionClosed
-from websockets.sync.client import connect
 
 from .conftest import SEGMENTS, Api, Rig
 

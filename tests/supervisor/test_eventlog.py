@@ -10,6 +10,7 @@ import threading
 from pathlib import Path
 
 import pytest
+
 from crguard.supervisor.eventlog import (
     AlreadyAcknowledged,
     EventLog,

@@ -7,6 +7,9 @@ import tracemalloc
 from typing import Any, cast
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from crguard.supervisor.events import EventKind, Fault, SegmentState
 from crguard.supervisor.policy import (
     AckResult,
@@ -17,8 +20,6 @@ from crguard.supervisor.policy import (
     Transition,
 )
 from crguard.supervisor.settings import PolicySettings, Reaction, Thresholds
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 LOW, HIGH = 5.0, 15.0
 K, M, HYST = 3, 5, 0.8

@@ -7,10 +7,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from rerun.chunk import RrdReader
+
 from crguard.supervisor import recording as rec_mod
 from crguard.supervisor.recording import Recorder, RecordingError, blueprint, default_path
 from crguard.supervisor.settings import RecordingSettings
-from rerun.chunk import RrdReader
 
 from .conftest import SEGMENTS, Rig
 

@@ -7,6 +7,7 @@ import threading
 
 import httpx
 import pytest
+
 from crguard.supervisor.api import ApiServer, create_app
 from crguard.supervisor.api.server import ServerError
 from crguard.supervisor.auth import generate_token

@@ -6,6 +6,8 @@ import os
 from pathlib import Path
 
 import pytest
+from pydantic import SecretStr, ValidationError
+
 from crguard.supervisor.auth import (
     TOKEN_ENV,
     TOKEN_FILE_ENV,
@@ -15,7 +17,6 @@ from crguard.supervisor.auth import (
     load_token,
 )
 from crguard.supervisor.settings import ApiSettings, PolicySettings, RecordingSettings, Thresholds
-from pydantic import SecretStr, ValidationError
 
 TOKEN = "t" * 32
 

@@ -7,6 +7,7 @@ import threading
 
 import numpy as np
 import pytest
+
 from crguard.supervisor.events import SegmentState
 from crguard.supervisor.snapshot import (
     LoopStats,

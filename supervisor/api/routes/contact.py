@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from fastapi import APIRouter, HTTPException, status
+
 from crguard.supervisor.api.deps import ServiceDep
 from crguard.supervisor.api.models import ContactListPublic
-from fastapi import APIRouter, HTTPException, status
 
 router = APIRouter(prefix="/v1/contact", tags=["contact"])
 

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from typing import Annotated
 
+from fastapi import APIRouter, Body, Query
+
 from crguard.supervisor.api.deps import Authorized, ServiceDep
 from crguard.supervisor.api.models import AckPublic, AckUpdate, EventListPublic
-from fastapi import APIRouter, Body, Query
 
 router = APIRouter(prefix="/v1/events", tags=["events"])
 

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from fastapi import APIRouter, Response, status
+
 from crguard.supervisor.api.deps import ServiceDep
 from crguard.supervisor.api.models import HealthPublic
-from fastapi import APIRouter, Response, status
 
 router = APIRouter(prefix="/v1/health", tags=["health"])
 

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from fastapi import APIRouter
+
 from crguard.supervisor.api.deps import Authorized, ServiceDep
 from crguard.supervisor.api.models import ModePublic, ModeUpdate
-from fastapi import APIRouter
 
 router = APIRouter(prefix="/v1/mode", tags=["mode"])
 

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from fastapi import APIRouter, HTTPException, status
+
 from crguard.supervisor.api.deps import ServiceDep
 from crguard.supervisor.api.models import SegmentPublic, SegmentStatePublic, state_name
-from fastapi import APIRouter, HTTPException, status
 
 router = APIRouter(prefix="/v1/segments", tags=["segments"])
 

@@ -7,10 +7,11 @@ import contextlib
 import time
 from typing import Annotated
 
+from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
+
 from crguard.supervisor.api.handle import ServiceHandle
 from crguard.supervisor.api.models import ContactListPublic
 from crguard.supervisor.settings import ApiSettings
-from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 
 router = APIRouter(prefix="/v1/stream", tags=["stream"])
 

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from fastapi import APIRouter, HTTPException
+
 from crguard.supervisor.api.deps import Authorized, ServiceDep
 from crguard.supervisor.api.models import ThresholdsListPublic, ThresholdsUpdate
-from fastapi import APIRouter, HTTPException
 
 router = APIRouter(prefix="/v1/thresholds", tags=["thresholds"])
 
