@@ -14,7 +14,11 @@ Test-only module: it imports pytest.
 
 from __future__ import annotations
 
+import json
+import os
+import select
 import socket
+import subprocess
 import threading
 import time
 import traceback
@@ -122,3 +126,58 @@ def leak_check() -> Iterator[LeakTracker]:
         leaks = tracker.stop()
     if leaks:
         pytest.fail("resource leak:\n" + "\n".join(leaks), pytrace=False)
+
+
+class JsonLinesProcess:
+    """A child process (``argv``) whose stdout is read as JSON lines without blocking.
+
+    Used by the cross-process tests: ``read_events()`` drains what arrived, ``wait_event``
+    waits (bounded) for an event matching a predicate and fails with the child's stderr if it
+    exits first, ``stop()`` kills the child and closes its pipes.
+    """
+
+    def __init__(self, argv: list[str], name: str) -> None:
+        self.name = name
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        if self.proc.stdout is None:
+            raise RuntimeError("child process has no stdout pipe")
+        self._fd = self.proc.stdout.fileno()
+        os.set_blocking(self._fd, False)
+        self._partial = b""
+        self.events: list[dict[str, Any]] = []
+
+    def read_events(self) -> list[dict[str, Any]]:
+        while select.select([self._fd], [], [], 0)[0]:
+            chunk = os.read(self._fd, 65536)
+            if not chunk:
+                break
+            self._partial += chunk
+        *lines, self._partial = self._partial.split(b"\n")
+        self.events += [json.loads(line) for line in lines if line.strip()]
+        return self.events
+
+    def wait_event(self, predicate: Callable[[dict[str, Any]], bool], timeout_s: float = 10.0,
+                   poll: Callable[[], object] | None = None) -> dict[str, Any]:
+        found: list[dict[str, Any]] = []
+
+        def check() -> bool:
+            if poll is not None:
+                poll()
+            found[:] = [e for e in self.read_events() if predicate(e)]
+            if not found and self.proc.poll() is not None:
+                self.read_events()
+                stderr = self.proc.stderr.read().decode() if self.proc.stderr else ""
+                raise AssertionError(f"{self.name} exited ({self.proc.returncode}): {stderr}")
+            return bool(found)
+
+        if not wait_for(check, timeout_s, interval_s=0.002):
+            raise AssertionError(f"no such event from {self.name} in {self.events}")
+        return found[0]
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(timeout=5)
+        for stream in (self.proc.stdout, self.proc.stderr):
+            if stream is not None:
+                stream.close()

@@ -63,6 +63,7 @@ class ReplicaSettings:
     peak_force_n: tuple[float, float] = (-18.0, 12.0)  # local frame of the distal 4th disk
     gain_per_s: float = 25.0
     trial_force_n: float = 20.0  # magnitude of the segment-identification trials
+    #: force directions per disk in the identification trials (0: the replica alone)
     trial_directions: int = 2
 
 
@@ -234,9 +235,9 @@ def multisegment_study(cfg: RobotConfig, out_dir: str | Path | None = None,
     # identification trials (runs 1…): fraction of loaded samples naming the right segment
     trial_seg = (s_c[1:] > chain.proximal.length[0]).numpy().astype(int)
     named = seg_named[:, 1:][active]
-    identified = float((named == trial_seg[None, :]).mean())
+    identified = float((named == trial_seg[None, :]).mean()) if b > 1 else math.nan
     per_disk = {}
-    for d in range(len(disks)):
+    for d in range(len(disks) if b > 1 else 0):
         cols = [i for i in range(len(trial_seg)) if abs(float(s_c[1 + i]) - float(disks[d])) < 1e-9]
         per_disk[f"{'proximal' if d < 6 else 'distal'}_{d % 6 + 1}"] = float(
             (seg_named[:, 1:][active][:, cols] == trial_seg[cols][None, :]).mean())

@@ -93,6 +93,10 @@ class Evaluator:
             _fd_tuple(params, with_friction, "autograd" if compile else "complex")
             if forward else None)
         if compile:
+            # every Evaluator compiles the same code objects with its own constants (and the
+            # batch fixes the shapes): allow one cache entry per evaluator a process builds
+            dynamo_config = torch._dynamo.config
+            dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, 64)
             cyc = torch.compile(cyc, fullgraph=True, dynamic=False, options=_COMPILE_OPTIONS)
             if fd is not None:
                 fd = torch.compile(fd, fullgraph=True, dynamic=False, options=_COMPILE_OPTIONS)
@@ -121,12 +125,14 @@ class Evaluator:
     def cycle(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
               gravity_base: torch.Tensor | None = None) -> CycleTerms:
         g = self._gravity if gravity_base is None else gravity_base
-        m, ctqd, grav, kq, dqd, act, qf, tf, st, slack = self._cycle(q, qd, tau, g)
+        with torch.no_grad():  # one grad mode for every call: a compiled graph guards on it
+            m, ctqd, grav, kq, dqd, act, qf, tf, st, slack = self._cycle(q, qd, tau, g)
         return CycleTerms(m, ctqd, grav, kq, dqd, FrictionResult(qf, tf, st, slack), act)
 
     def disk_jacobians(self, q: torch.Tensor) -> torch.Tensor:
         """Body Jacobians (B, D, 6, n) at every disk (base to tip), for contact forces."""
-        return self._disk_jac(q)
+        with torch.no_grad():
+            return self._disk_jac(q)
 
     def forward_dynamics(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
                          kappa: torch.Tensor | None = None,
@@ -136,4 +142,5 @@ class Evaluator:
             raise RuntimeError("build the Evaluator with forward=True to use forward_dynamics")
         g = self._gravity if gravity_base is None else gravity_base
         k = self._kappa0 if kappa is None else kappa
-        return self._fd(q, qd, tau, g, k)
+        with torch.no_grad():
+            return self._fd(q, qd, tau, g, k)

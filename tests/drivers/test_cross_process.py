@@ -7,10 +7,7 @@ process, and staleness once the test kills the sender.
 from __future__ import annotations
 
 import json
-import os
-import select
 import socket
-import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -30,7 +27,7 @@ from crguard.drivers.commands import (
     UdpCommandOutput,
 )
 from crguard.drivers.protocol_can import MotorStatus
-from crguard.drivers.testing import wait_for
+from crguard.drivers.testing import JsonLinesProcess, wait_for
 from crguard.drivers.udp_io import UdpTarget
 from crguard.drivers.udp_strings import UdpStringEncoderConfig, UdpStringEncoderDriver
 
@@ -38,50 +35,15 @@ MULTICAST_GROUP = "239.74.163.2"
 STALE_LIMIT_S = 0.05
 
 
-class Emitter:
-    """The demo subprocess with a non-blocking reader of its JSON-lines stdout."""
+class Emitter(JsonLinesProcess):
+    """The sim_transport demo subprocess."""
 
     def __init__(self, *args: str) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "crguard.drivers.sim_transport", "--demo", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        )
-        assert self.proc.stdout is not None
-        self._fd = self.proc.stdout.fileno()
-        os.set_blocking(self._fd, False)
-        self._partial = b""
-        self.events: list[dict[str, Any]] = []
-
-    def read_events(self) -> list[dict[str, Any]]:
-        while select.select([self._fd], [], [], 0)[0]:
-            chunk = os.read(self._fd, 65536)
-            if not chunk:
-                break
-            self._partial += chunk
-        *lines, self._partial = self._partial.split(b"\n")
-        self.events += [json.loads(line) for line in lines if line.strip()]
-        return self.events
-
-    def wait_event(self, predicate: Any, timeout_s: float = 10.0) -> dict[str, Any]:
-        found: list[dict[str, Any]] = []
-
-        def check() -> bool:
-            found[:] = [e for e in self.read_events() if predicate(e)]
-            if not found and self.proc.poll() is not None:
-                stderr = self.proc.stderr.read().decode() if self.proc.stderr else ""
-                raise AssertionError(f"emitter exited: {stderr}")
-            return bool(found)
-
-        assert wait_for(check, timeout_s, interval_s=0.002), f"no such event in {self.events}"
-        return found[0]
+        super().__init__([sys.executable, "-m", "crguard.drivers.sim_transport", "--demo", *args],
+                         "emitter")
 
     def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(timeout=5)
-        for stream in (self.proc.stdout, self.proc.stderr):
-            if stream is not None:
-                stream.close()
+        self.stop()
 
 
 @pytest.fixture

@@ -10,10 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import select
 import socket
-import subprocess
 import sys
 import time
 import uuid
@@ -47,7 +44,7 @@ from crguard.drivers.sim_scenario import (
     parse_scenario,
 )
 from crguard.drivers.simrobot import SimRobot, SimWiring, main
-from crguard.drivers.testing import wait_for
+from crguard.drivers.testing import JsonLinesProcess, wait_for
 from crguard.drivers.udp_io import UdpTarget
 from crguard.drivers.udp_strings import UdpStringEncoderConfig, UdpStringEncoderDriver
 from crguard.segments import Contacts, Robot, load_robot
@@ -467,54 +464,16 @@ def test_skin_faults_disagree_with_the_contact(robot: Robot) -> None:
 
 
 # -- as its own process ----------------------------------------------------------------------
-class SimProcess:
-    """``python -m crguard.drivers.simrobot`` with a non-blocking reader of its JSON lines."""
+class SimProcess(JsonLinesProcess):
+    """``python -m crguard.drivers.simrobot`` as a child process."""
 
     def __init__(self, *args: str) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "crguard.drivers.simrobot", "--robot", str(ROBOT_FILE),
-             "--plant", "linearized", "--status-interval-s", "0.25", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        )
-        assert self.proc.stdout is not None
-        self._fd = self.proc.stdout.fileno()
-        os.set_blocking(self._fd, False)
-        self._partial = b""
-        self.events: list[dict[str, Any]] = []
-
-    def read_events(self) -> list[dict[str, Any]]:
-        while select.select([self._fd], [], [], 0)[0]:
-            chunk = os.read(self._fd, 65536)
-            if not chunk:
-                break
-            self._partial += chunk
-        *lines, self._partial = self._partial.split(b"\n")
-        self.events += [json.loads(line) for line in lines if line.strip()]
-        return self.events
-
-    def wait_event(self, predicate: Any, timeout_s: float, poll: Any = None) -> dict[str, Any]:
-        found: list[dict[str, Any]] = []
-
-        def check() -> bool:
-            if poll is not None:
-                poll()
-            found[:] = [e for e in self.read_events() if predicate(e)]
-            if not found and self.proc.poll() is not None:
-                self.read_events()
-                stderr = self.proc.stderr.read().decode() if self.proc.stderr else ""
-                raise AssertionError(f"simrobot exited ({self.proc.returncode}): {stderr}")
-            return bool(found)
-
-        assert wait_for(check, timeout_s, interval_s=0.002), f"no such event in {self.events}"
-        return found[0]
+        super().__init__([sys.executable, "-m", "crguard.drivers.simrobot", "--robot",
+                          str(ROBOT_FILE), "--plant", "linearized", "--status-interval-s", "0.25",
+                          *args], "simrobot")
 
     def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(timeout=5)
-        for stream in (self.proc.stdout, self.proc.stderr):
-            if stream is not None:
-                stream.close()
+        self.stop()
 
 
 @pytest.fixture
