@@ -31,10 +31,11 @@ from .tensorops import mm, mv
 
 def _rotation_about(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """Rodrigues rotation (B, 3, 3) about a unit ``axis`` (3,) by ``angle`` (B,)."""
+    zero = torch.zeros_like(axis[0])
     k = torch.stack([
-        torch.stack([axis[0] * 0, -axis[2], axis[1]]),
-        torch.stack([axis[2], axis[0] * 0, -axis[0]]),
-        torch.stack([-axis[1], axis[0], axis[0] * 0]),
+        torch.stack([zero, -axis[2], axis[1]]),
+        torch.stack([axis[2], zero, -axis[0]]),
+        torch.stack([-axis[1], axis[0], zero]),
     ])
     eye = torch.eye(3, dtype=axis.dtype, device=axis.device)
     s, c = torch.sin(angle)[:, None, None], torch.cos(angle)[:, None, None]
@@ -135,9 +136,8 @@ class ChainParams:
         qdp, _, qdd = self.split(qdot)
         fp = tendon_friction(self.proximal, kin.proximal, qdp, tau[:, 0:2])
         fd = tendon_friction(self.distal, kin.distal, qdd, tau[:, 2:4])
-        gen = torch.zeros_like(qdot)
-        gen = torch.cat([fp.generalized, gen[:, self.n_prox:self.distal_slice.start],
-                         fd.generalized], dim=-1)
+        elbow = torch.zeros_like(qdot[:, self.n_prox:self.distal_slice.start])  # no friction
+        gen = torch.cat([fp.generalized, elbow, fd.generalized], dim=-1)
         return FrictionResult(gen, torch.cat([fp.capstan_torque, fd.capstan_torque], -1),
                               torch.cat([fp.side_tension, fd.side_tension], 1),
                               fp.slack | fd.slack)

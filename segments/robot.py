@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from . import dynamics as dyn
+from .chain import ChainParams, chain_params, per_segment_params
 from .config import RobotConfig, SegmentConfig, load_robot_config
 from .friction import FrictionResult, tendon_friction
 from .kinematics import Frames, points_kinematics
@@ -135,6 +136,14 @@ class Robot:
         for name, seg in cfg.segments.items():
             params = build_params(seg, cfg.gravity_world_m_per_s2, self.dtype, self.device)
             self.segments[name] = Segment(name, seg, params)
+
+    def chain(self) -> ChainParams:
+        """The coupled proximal–distal chain of ``config.coupling`` (MODEL.md §12)."""
+        return chain_params(self.config, self.dtype, self.device)
+
+    def per_segment(self) -> dict[str, SegmentParams]:
+        """The paper's per-segment models: the child lumped into the parent's end disk."""
+        return per_segment_params(self.config, self.dtype, self.device)
 
     def stacked_params(self, names: list[str] | None = None) -> SegmentParams:
         """Parameters of several segments stacked for one batched evaluation."""

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from crguard.segments import dynamics as dyn
-from crguard.segments import load_robot_config
+from crguard.segments import load_robot, load_robot_config
 from crguard.segments.chain import (
     chain_params,
     per_segment_params,
@@ -123,6 +123,8 @@ def test_chain_reduces_to_distal_segment_when_proximal_clamped():
 def test_per_segment_lumps_distal_into_proximal_end_disk():
     cfg = load_robot_config(REFERENCE)
     per = per_segment_params(cfg)
+    robot_per = load_robot(REFERENCE).per_segment()
+    assert torch.equal(robot_per["proximal"].node_mass, per["proximal"].node_mass)
     bare = build_params(cfg.segments["proximal"], cfg.gravity_world_m_per_s2)
     extra = float(per["proximal"].node_mass.sum() - bare.node_mass.sum())
     assert extra == pytest.approx(cfg.coupling.lumped_child.mass_kg)
