@@ -86,6 +86,14 @@ class LoopSettings(_Strict):
         default=1000.0, gt=0.0, le=10_000.0, description="loop rate, Hz (the estimators' rate)"
     )
     stats_window: int = Field(default=10_000, ge=10, description="cycles in the p50/p99 window")
+    settle_s: float = Field(
+        default=0.5,
+        ge=0.0,
+        le=10.0,
+        description="after start-up the residuals are not scored for this long, s: the observer "
+        "and the state estimator settle from their initial state (a contact then reads as none; "
+        "faults are still acted on). Keep the robot still until it has passed",
+    )
     geometry_every: int | None = Field(
         default=None,
         ge=1,

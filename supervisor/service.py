@@ -199,6 +199,7 @@ class Service:
         self._clock = clock
         self.names: tuple[str, ...] = cfg.segment_names
         self.period = cfg.loop.period_s
+        self._settle_s = cfg.loop.settle_s
         self.counters = LoopCounters()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -611,6 +612,8 @@ class Service:
         # cycle's index × dt. A skipped deadline then costs one sample of model error instead
         # of a filter restart (which would forget a contact); overruns fault by policy.
         self._estimate(self.cycle * self.period)
+        if self.cycle * self.period < self._settle_s:
+            self.residual_valid[:] = False  # observer and state estimator still settling
         t3 = clock()
         # 7. wrench, disk, thresholds → policy levels.
         levels = self._levels

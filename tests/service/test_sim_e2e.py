@@ -194,10 +194,10 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
 
 @pytest.mark.xfail(
     strict=False,
-    reason="model-based localization in the simulation wanders over disks 3-6: the distal "
-    "GMO residual oscillates with the 8.5 Hz mode the step contact excites (direction right, "
-    "cos > 0.95 to the true J(s4)ᵀf, magnitude 0.1-0.9 of it), so neighbouring disks fit "
-    "alike; plant/observer mismatch reported to the simrobot and estimators owners",
+    reason="was failing: a spurious start-up contact left the localization on disks 5-6 (and "
+    "the linearized sim plant excites the 8.5 Hz mode, so neighbouring disks fit alike). Since "
+    "the loop's settle period it passes (XPASS in every run here); non-strict until CI "
+    "confirms it over more runs on a loaded machine",
 )
 def test_first_detection_is_at_the_fourth_disk(sim: SimProcess) -> None:
     first = sim.first_detection
