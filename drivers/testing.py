@@ -181,3 +181,41 @@ class JsonLinesProcess:
         for stream in (self.proc.stdout, self.proc.stderr):
             if stream is not None:
                 stream.close()
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def multicast_bus_config_or_skip(group: str, what: str) -> Any:
+    """A ``udp_multicast`` CAN bus config on a fresh port, or skip the test (printing why)
+    when a probe frame cannot make the round trip on this machine's loopback."""
+    from .can_bus import CanBusConfig
+
+    config = CanBusConfig(interface="udp_multicast", channel=group,
+                          bus_kwargs={"port": free_udp_port()})
+    a = b = None
+    reason = ""
+    try:
+        a, b = config.open_bus(), config.open_bus()
+        a.send(can.Message(arbitration_id=0x7FF, data=b"probe", is_extended_id=False))
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            msg = b.recv(0.05)
+            if msg is not None and msg.arbitration_id == 0x7FF:
+                break
+        else:
+            reason = "a probe frame sent on udp_multicast never arrived on loopback"
+    except Exception as exc:  # any failure to open means: unavailable here
+        reason = f"CAN udp_multicast unavailable here: {exc}"
+    finally:
+        for bus in (a, b):
+            if bus is not None:
+                bus.shutdown()
+    if reason:
+        print(f"SKIP {what}: {reason}")
+        pytest.skip(reason)
+    return config

@@ -7,13 +7,11 @@ process, and staleness once the test kills the sender.
 from __future__ import annotations
 
 import json
-import socket
 import sys
 import time
 from collections.abc import Iterator
 from typing import Any
 
-import can
 import pytest
 
 from crguard.drivers.can_bus import CanBusConfig
@@ -27,7 +25,11 @@ from crguard.drivers.commands import (
     UdpCommandOutput,
 )
 from crguard.drivers.protocol_can import MotorStatus
-from crguard.drivers.testing import JsonLinesProcess, wait_for
+from crguard.drivers.testing import (
+    JsonLinesProcess,
+    multicast_bus_config_or_skip,
+    wait_for,
+)
 from crguard.drivers.udp_io import UdpTarget
 from crguard.drivers.udp_strings import UdpStringEncoderConfig, UdpStringEncoderDriver
 
@@ -60,37 +62,11 @@ def emitter_factory() -> Iterator[Any]:
         e.kill()
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _multicast_bus_config() -> CanBusConfig:
-    """A udp_multicast bus on a fresh port, or skip (printing why) if it cannot work here."""
-    config = CanBusConfig(interface="udp_multicast", channel=MULTICAST_GROUP,
-                          bus_kwargs={"port": _free_udp_port()})
-    a = b = None
-    reason = ""
-    try:
-        a, b = config.open_bus(), config.open_bus()
-        a.send(can.Message(arbitration_id=0x7FF, data=b"probe", is_extended_id=False))
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            msg = b.recv(0.05)
-            if msg is not None and msg.arbitration_id == 0x7FF:
-                break
-        else:
-            reason = "a probe frame sent on udp_multicast never arrived on loopback"
-    except Exception as exc:  # any failure to open means: unavailable here
-        reason = f"CAN udp_multicast unavailable here: {exc}"
-    finally:
-        for bus in (a, b):
-            if bus is not None:
-                bus.shutdown()
-    if reason:
-        print(f"SKIP cross-process CAN test: {reason}")
-        pytest.skip(reason)
+    """A udp_multicast bus on a fresh port, or skip (saying why) if it cannot work here."""
+    config: CanBusConfig = multicast_bus_config_or_skip(MULTICAST_GROUP, "cross-process CAN test")
     return config
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import sys
 import time
 import uuid
@@ -18,7 +17,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 import pytest
 import torch
@@ -44,7 +42,11 @@ from crguard.drivers.sim_scenario import (
     parse_scenario,
 )
 from crguard.drivers.simrobot import SimRobot, SimWiring, main
-from crguard.drivers.testing import JsonLinesProcess, wait_for
+from crguard.drivers.testing import (
+    JsonLinesProcess,
+    multicast_bus_config_or_skip,
+    wait_for,
+)
 from crguard.drivers.udp_io import UdpTarget
 from crguard.drivers.udp_strings import UdpStringEncoderConfig, UdpStringEncoderDriver
 from crguard.segments import Contacts, Robot, load_robot
@@ -490,10 +492,6 @@ def sim_process() -> Iterator[Any]:
         p.close()
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def test_runs_as_its_own_process(sim_process: Any) -> None:
@@ -516,29 +514,8 @@ def test_runs_as_its_own_process(sim_process: Any) -> None:
 
 def _multicast_bus_config() -> CanBusConfig:
     """A udp_multicast bus on a fresh port, or skip (saying why) if it cannot work here."""
-    config = CanBusConfig(interface="udp_multicast", channel=MULTICAST_GROUP,
-                          bus_kwargs={"port": _free_udp_port()})
-    a = b = None
-    reason = ""
-    try:
-        a, b = config.open_bus(), config.open_bus()
-        a.send(can.Message(arbitration_id=0x7FF, data=b"probe", is_extended_id=False))
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            msg = b.recv(0.05)
-            if msg is not None and msg.arbitration_id == 0x7FF:
-                break
-        else:
-            reason = "a probe frame sent on udp_multicast never arrived on loopback"
-    except Exception as exc:  # any failure to open means: unavailable here
-        reason = f"CAN udp_multicast unavailable here: {exc}"
-    finally:
-        for bus in (a, b):
-            if bus is not None:
-                bus.shutdown()
-    if reason:
-        print(f"SKIP cross-process simrobot CAN test: {reason}")
-        pytest.skip(reason)
+    config: CanBusConfig = multicast_bus_config_or_skip(MULTICAST_GROUP,
+                                                        "cross-process simrobot CAN test")
     return config
 
 
