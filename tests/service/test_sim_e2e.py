@@ -196,7 +196,7 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
     strict=False,
     reason="was failing: a spurious start-up contact left the localization on disks 5-6 (and "
     "the linearized sim plant excites the 8.5 Hz mode, so neighbouring disks fit alike). Since "
-    "the loop's settle period it passes in most runs here (3 of 4), so it stays a "
+    "the loop's settle period it passes in some runs here (3 of 5), so it stays a "
     "non-strict xfail until the simulated plant matches the observer's model",
 )
 def test_first_detection_is_at_the_fourth_disk(sim: SimProcess) -> None:
