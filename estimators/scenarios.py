@@ -16,7 +16,7 @@ import torch
 
 from crguard.segments import Contacts, SegmentParams
 from crguard.segments import dynamics as dyn
-from crguard.segments.simulate import simulate_rk4
+from crguard.segments.simulate import rk4_advance, simulate_rk4
 
 
 @dataclass
@@ -180,16 +180,7 @@ def simulate_batch(params: SegmentParams, dt: float, steps: int,
     qs[0], qds[0] = q, qd
     with torch.no_grad():
         for k in range(steps):
-            t = k * dt
-            a1 = accel(t, q, qd)
-            q2, v2 = q + 0.5 * dt * qd, qd + 0.5 * dt * a1
-            a2 = accel(t + 0.5 * dt, q2, v2)
-            q3, v3 = q + 0.5 * dt * v2, qd + 0.5 * dt * a2
-            a3 = accel(t + 0.5 * dt, q3, v3)
-            q4, v4 = q + dt * v3, qd + dt * a3
-            a4 = accel(t + dt, q4, v4)
-            q = q + dt / 6.0 * (qd + 2 * v2 + 2 * v3 + v4)
-            qd = qd + dt / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
+            q, qd, _ = rk4_advance(accel, k * dt, q, qd, dt)
             qs[k + 1], qds[k + 1] = q, qd
             if progress is not None:
                 progress(k)

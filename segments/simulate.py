@@ -76,13 +76,22 @@ def rk4_step(p: Model, q: torch.Tensor, qd: torch.Tensor, t: float, dt: float,
         c = contacts(tt) if contacts else None
         return forward_dynamics(p, qq, vv, torque(tt), c, gravity_base, with_friction)
 
-    a1 = f(t, q, qd)
+    return rk4_advance(f, t, q, qd, dt)
+
+
+AccelFn = Callable[[float, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def rk4_advance(accel: AccelFn, t: float, q: torch.Tensor, qd: torch.Tensor, dt: float
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One classical RK4 step of ``q̈ = accel(t, q, q̇)``; returns (q, q̇, q̈ at the start)."""
+    a1 = accel(t, q, qd)
     q2, v2 = q + 0.5 * dt * qd, qd + 0.5 * dt * a1
-    a2 = f(t + 0.5 * dt, q2, v2)
+    a2 = accel(t + 0.5 * dt, q2, v2)
     q3, v3 = q + 0.5 * dt * v2, qd + 0.5 * dt * a2
-    a3 = f(t + 0.5 * dt, q3, v3)
+    a3 = accel(t + 0.5 * dt, q3, v3)
     q4, v4 = q + dt * v3, qd + dt * a3
-    a4 = f(t + dt, q4, v4)
+    a4 = accel(t + dt, q4, v4)
     q_new = q + dt / 6.0 * (qd + 2 * v2 + 2 * v3 + v4)
     qd_new = qd + dt / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
     return q_new, qd_new, a1
