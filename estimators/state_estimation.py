@@ -16,6 +16,14 @@ where the actuator inertia makes ``M`` large. Without a sensing matrix the filte
 
 One ``cycle_terms`` call per cycle; inside the momentum observer (``velocity.source = kalman``)
 the filter reuses the observer's own call, so GMO + filter still cost one model call.
+
+Two implementations of one update, chosen at build (``backend``): on the CPU the filter runs
+the same sequence of operations in numpy on views of its torch buffers (the matrices are tiny,
+18 × 18 for the reference segments, where a torch call costs 5–20 µs of dispatch and a numpy
+call about 1–3 µs; LAPACK ``gesv`` per segment for the gain, as ``torch.linalg.solve`` does),
+with the constant blocks of ``F`` and ``Hᵀ`` built once; elsewhere (or with
+``backend="torch"``) the batched torch path. Both give the same estimates to rounding. No
+``torch.compile`` is involved: ``config.compile`` concerns the model terms of ``step`` only.
 """
 
 from __future__ import annotations
@@ -23,9 +31,11 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
+import numpy as np
 import torch
+from scipy.linalg import get_lapack_funcs
 
 from crguard.segments import SegmentParams
 
@@ -75,7 +85,8 @@ class KalmanStateEstimator:
     def __init__(self, params: SegmentParams,
                  config: StateEstimatorConfig | Mapping[str, Any] | None = None,
                  sensing_matrix: torch.Tensor | Any | None = None,
-                 n_strings: int | None = None, batch: int | None = None) -> None:
+                 n_strings: int | None = None, batch: int | None = None,
+                 backend: Literal["numpy", "torch"] | None = None) -> None:
         if config is None:
             config = StateEstimatorConfig()
         elif not isinstance(config, StateEstimatorConfig):
@@ -132,6 +143,19 @@ class KalmanStateEstimator:
         self._h_full = torch.zeros(p, self._h.shape[1], nx, dtype=self.dtype, device=self.device)
         self._h_full[:, :, :n] = self._h
         self._terms: TermsEvaluator | None = None  # built on the first standalone step
+        # persistent views handed out by update()
+        self._views = (self._x[:, :n], self._x[:, n:2 * n], self._x[:, 2 * n:])
+        if backend is None:
+            backend = "numpy" if self.device.type == "cpu" else "torch"
+        if backend == "numpy" and (self.device.type != "cpu"
+                                   or self.dtype not in (torch.float32, torch.float64)):
+            raise EstimatorConfigError(
+                f"the numpy backend needs float32/float64 CPU tensors, got {self.dtype} on "
+                f"{self.device}; use backend='torch'")
+        if backend not in ("numpy", "torch"):
+            raise EstimatorConfigError(f"backend must be 'numpy' or 'torch', got {backend!r}")
+        self.backend = backend
+        self._kernel = _NumpyUpdate(self) if backend == "numpy" else None
 
     # --- public API -----------------------------------------------------------------------
     @property
@@ -152,12 +176,23 @@ class KalmanStateEstimator:
 
     def observe_terms(self, mass: torch.Tensor, beta: torch.Tensor) -> None:
         """Model terms at this cycle's estimate, for the next prediction."""
+        if self._kernel is not None:
+            self._kernel.observe_terms(mass, beta)
+            return
         self._mass_inv.copy_(torch.linalg.inv(mass))
         self._beta.copy_(beta)
         self._has_terms.copy_(self._started)
 
     def update(self, z: torch.Tensor, tau: torch.Tensor) -> StateEstimate:
         """Predict with the stored terms, correct with measurement ``z`` (P, m) → estimate."""
+        if self._kernel is not None:
+            self._kernel.update(z, tau)
+        else:
+            self._update_torch(z, tau)
+        q, p, d = self._views
+        return StateEstimate(q, self._qd, p, d, self._fault)
+
+    def _update_torch(self, z: torch.Tensor, tau: torch.Tensor) -> None:
         n = self.n_coords
         x, cov = self._x, self._cov
         ok = torch.isfinite(z).all(-1) & torch.isfinite(tau).all(-1)
@@ -206,7 +241,6 @@ class KalmanStateEstimator:
         minv = torch.where(self._has_terms.view(-1, 1, 1), self._mass_inv, torch.zeros_like(
             self._mass_inv))
         self._qd.copy_((minv @ x[:, n:2 * n].unsqueeze(-1)).squeeze(-1))
-        return StateEstimate(x[:, :n], self._qd, x[:, n:2 * n], x[:, 2 * n:], self._fault)
 
     def step(self, z: torch.Tensor, tau: torch.Tensor) -> StateEstimate:
         """Standalone cycle: update with ``z``, then evaluate the model at the estimate."""
@@ -231,6 +265,138 @@ class KalmanStateEstimator:
 
     def as_velocity_source(self) -> VelocitySource:
         return KalmanVelocity(self)
+
+
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    """A CPU tensor's values as an ndarray (shared memory, no copy)."""
+    return (t.detach() if t.requires_grad else t).numpy()
+
+
+class _NumpyUpdate:
+    """``KalmanStateEstimator.update`` on the CPU in numpy, on views of the filter's buffers.
+
+    The torch path's operations (full ``H`` with its zero blocks, Joseph form, the same masks
+    and fault rules), so the two agree to rounding; branches only skip a masked select when
+    its mask is all true. ``F``'s constant blocks (the p and d rows) are written once here;
+    its q rows, ``[I 0 0] + M⁻¹ [−dt² K, dt I, dt² I]``, take one product per update.
+    """
+
+    def __init__(self, kf: KalmanStateEstimator) -> None:
+        n, dt = kf.n_coords, kf.dt
+        self.n, self.dt = n, dt
+        self.np_dtype = np.dtype(np.float64 if kf.dtype == torch.float64 else np.float32)
+        # views of the persistent torch buffers (restart() etc. keep working on them)
+        self.x, self.cov, self.qd = _numpy(kf._x), _numpy(kf._cov), _numpy(kf._qd)
+        self.mass_inv, self.beta = _numpy(kf._mass_inv), _numpy(kf._beta)
+        self.has_terms, self.started = _numpy(kf._has_terms), _numpy(kf._started)
+        self.cycles, self.fault = _numpy(kf._cycles), _numpy(kf._fault)
+        # constants of the build
+        self.h = _numpy(kf._h_full).copy()
+        self.h_t = np.ascontiguousarray(self.h.transpose(0, 2, 1))
+        self.r = _numpy(kf._r).copy()
+        self.pinv = _numpy(kf._pinv).copy()
+        self.stiff = np.ascontiguousarray(_numpy(kf._stiff))
+        self.eye = _numpy(kf._eye).copy()
+        self.eye_n = self.eye[:n, :n].copy()
+        self.process = _numpy(kf._process).copy()
+        self.cov0 = _numpy(kf._cov0).copy()
+        p, nx = self.x.shape
+        f = np.zeros((p, nx, nx), dtype=self.np_dtype)
+        f[:, n:2 * n, :n] = _numpy(-dt * kf._stiff)
+        f[:, n:2 * n, n:2 * n] = self.eye_n
+        f[:, n:2 * n, 2 * n:] = _numpy(dt * kf._eye[:n, :n])
+        f[:, 2 * n:, 2 * n:] = self.eye_n
+        self.f = f
+        # the q rows of F are [I 0 0] + M⁻¹ [−dt² K, dt I, dt² I]: one product per update
+        self.f_q_rows = np.concatenate(
+            [-(dt * dt) * self.stiff, dt * self.eye_n[None].repeat(p, 0),
+             (dt * dt) * self.eye_n[None].repeat(p, 0)], axis=-1)
+        self.f_q_const = np.zeros((p, n, nx), dtype=self.np_dtype)
+        self.f_q_const[:, :, :n] = self.eye_n
+        self.x_pred = np.empty((p, nx), dtype=self.np_dtype)
+        self.gain = np.empty((p, nx, self.h.shape[1]), dtype=self.np_dtype)
+        (self.gesv,) = get_lapack_funcs(("gesv",), (self.h,))
+        self.kf = kf
+
+    def observe_terms(self, mass: torch.Tensor, beta: torch.Tensor) -> None:
+        try:
+            self.mass_inv[...] = np.linalg.inv(_numpy(mass))
+        except np.linalg.LinAlgError:  # singular: raise as the torch path does
+            self.mass_inv[...] = _numpy(torch.linalg.inv(mass))
+        self.beta[...] = _numpy(beta)
+        self.has_terms[...] = self.started
+
+    def update(self, z_t: torch.Tensor, tau_t: torch.Tensor) -> None:
+        n, dt = self.n, self.dt
+        z = np.asarray(_numpy(z_t), dtype=self.np_dtype)
+        tau = _numpy(tau_t)
+        all_ok = _finite(z) and _finite(tau)
+        ok = None if all_ok else np.isfinite(z).all(-1) & np.isfinite(tau).all(-1)
+        if ok is not None:
+            z = np.where(ok[:, None], z, 0.0)
+        x, cov, minv = self.x, self.cov, self.mass_inv
+        # prediction: symplectic Euler on [q; p; d]
+        x_pred = self.x_pred
+        p_new = x_pred[:, n:2 * n]
+        np.multiply(dt, self.beta + x[:, 2 * n:], out=p_new)
+        p_new += x[:, n:2 * n]
+        np.add(x[:, :n], dt * (minv @ p_new[:, :, None])[:, :, 0], out=x_pred[:, :n])
+        x_pred[:, 2 * n:] = x[:, 2 * n:]
+        f = self.f
+        np.add(self.f_q_const, minv @ self.f_q_rows, out=f[:, :n])
+        cov_pred = f @ cov @ f.transpose(0, 2, 1) + self.process
+        if not (_all(self.started) and _all(self.has_terms)):
+            # initialization rows: q from the sensing solve, p = d = 0
+            fresh = ~self.started | ~self.has_terms
+            q0 = (self.pinv @ z[:, :, None])[:, :, 0]
+            x_pred[fresh] = 0.0
+            x_pred[fresh, :n] = q0[fresh]
+            cov_pred[fresh] = self.cov0
+        # correction
+        h = self.h
+        innov = z - (h @ x_pred[:, :, None])[:, :, 0]
+        hc = h @ cov_pred
+        s = hc @ self.h_t + self.r
+        gain = self.gain
+        for i in range(s.shape[0]):  # P Hᵀ S⁻¹ (S symmetric), LAPACK gesv as torch.linalg.solve
+            _, _, sol, info = self.gesv(s[i], hc[i])
+            if info != 0:  # singular S: the torch solve raises (or returns) as it would
+                sol = torch.linalg.solve(torch.from_numpy(s[i]), torch.from_numpy(hc[i])).numpy()
+            gain[i] = sol.T
+        x_upd = x_pred + (gain @ innov[:, :, None])[:, :, 0]
+        ikh = self.eye - gain @ h
+        cov_upd = ikh @ cov_pred @ ikh.transpose(0, 2, 1) \
+            + gain @ self.r @ gain.transpose(0, 2, 1)
+        if all_ok and _finite(x_upd):
+            x[...] = x_upd
+            cov[...] = cov_upd
+            self.started[...] = True
+            self.fault[...] = False
+            self.cycles += 1
+        else:
+            good = np.isfinite(x_upd).all(-1)
+            if ok is not None:
+                good &= ok
+            x[...] = np.where(good[:, None], x_upd, x)
+            cov[...] = np.where(good[:, None, None], cov_upd, cov)
+            self.started[...] = good
+            np.logical_not(good, out=self.fault)
+            self.cycles += good
+            self.cycles *= good
+        # velocity from the latest mass matrix (the previous cycle's; M varies slowly)
+        if not _all(self.has_terms):
+            minv = np.where(self.has_terms[:, None, None], minv, 0.0)
+        np.matmul(minv, x[:, n:2 * n, None], out=self.qd[:, :, None])
+
+
+def _finite(a: np.ndarray) -> bool:
+    """Whether every entry is finite (a sum is finite only then; cheaper than isfinite)."""
+    return math.isfinite(np.add.reduce(a, None))
+
+
+def _all(mask: np.ndarray) -> bool:
+    """``mask.all()`` for a tiny bool array, at a quarter of the cost."""
+    return np.count_nonzero(mask) == mask.size
 
 
 class KalmanVelocity(VelocitySource):
