@@ -1,10 +1,13 @@
 """Driver benchmarks: decode throughput per protocol (msgs/s), emission-to-sample latency (µs).
 
 Throughput: the protocol decoder alone on valid messages, and the whole driver drain (socket
-or bus read + decode + counters) on a backlog. Latency: an emitter sends one message, the
-driver is polled in a busy loop until its `latest()` shows it; loopback UDP and the python-can
-`virtual` bus (plus `udp_multicast` where it opens). Each figure is the median of `--repeats`
-runs. The last line printed is one JSON object.
+or bus read + decode + counters) on a backlog. Per-frame cost (µs, median of 7 batches): the
+CAN motor and skin decoders against cantools' generic `Message.decode` of the same DBC
+message, interleaved in one loop (``can_decode_us``), and python-can's `recv(0.0)` on the
+`virtual` bus with and without a backlog (``can_recv_us``). Latency: an emitter sends one
+message, the driver is polled in a busy loop until its `latest()` shows it; loopback UDP and
+the python-can `virtual` bus (plus `udp_multicast` where it opens). Each figure is the median
+of `--repeats` runs. The last line printed is one JSON object.
 
     python benchmarks/bench_drivers.py [--repeats 5] [--latency-samples 2000]
 """
@@ -24,7 +27,13 @@ from crguard.drivers.can_bus import CanBusConfig
 from crguard.drivers.can_motor import CanMotorConfig, CanMotorDriver
 from crguard.drivers.can_skin import CanSkinConfig, CanSkinDriver
 from crguard.drivers.command_types import ComplianceMode, Heartbeat
-from crguard.drivers.protocol_can import CanCommandAssembler, CanProtocol
+from crguard.drivers.protocol_can import (
+    CanCommandAssembler,
+    CanProtocol,
+    MotorFrame,
+    MotorStatus,
+    load_database,
+)
 from crguard.drivers.protocol_udp import (
     decode_command_packet,
     decode_string_packet,
@@ -66,6 +75,70 @@ def decode_throughput(n: int) -> dict[str, float]:
         "can_skin": _rate(run(lambda: protocol.decode_skin_disk(skin_id, skin_data)), n),
         "can_commands": _rate(run(lambda: assembler.feed(hb_id, hb)), n),
     }
+
+
+def _per_call_us(fns: dict[str, Callable[[], object]], n: int, batches: int = 7
+                 ) -> dict[str, float]:
+    """Median over batches of µs per call; the functions take turns batch by batch."""
+    samples: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(batches):
+        for key, fn in fns.items():
+            t0 = time.perf_counter()
+            for _ in range(n):
+                fn()
+            samples[key].append((time.perf_counter() - t0) / n * 1e6)
+    return {k: round(statistics.median(v), 2) for k, v in samples.items()}
+
+
+def can_decode_cost(n: int) -> dict[str, float]:
+    """µs per frame: crguard's decoders (DBC-built slicers) against cantools' decode."""
+    protocol = CanProtocol()
+    db = load_database(protocol.dbc_path)
+    motor_id, motor = protocol.encode_motor_state(2, -123456, 0.75, 13, 200)
+    skin_id, skin = protocol.encode_skin_disk(3, True, 0.02, 3.5)
+    motor_msg, skin_msg = db.get_message_by_frame_id(motor_id), db.get_message_by_frame_id(skin_id)
+    motor_data, skin_data = bytearray(motor), bytearray(skin)
+    def motor_state_via_cantools() -> MotorFrame:  # the decoder before the slicers
+        d = motor_msg.decode(bytes(motor_data), decode_choices=False)
+        status = MotorStatus(d["Enabled"] | d["Fault"] << 1 | d["CurrentLimited"] << 2
+                             | d["QuickStopActive"] << 3)
+        return MotorFrame(2, int(d["EncoderCounts"]), float(d["Current"]), status,
+                          int(d["Counter"]))
+
+    out = _per_call_us({
+        "motor_state": lambda: protocol.decode_motor_state(motor_id, motor_data),
+        "motor_state_via_cantools": motor_state_via_cantools,
+        "motor_cantools_decode": lambda: motor_msg.decode(bytes(motor_data),
+                                                          decode_choices=False),
+        "skin_disk": lambda: protocol.decode_skin_disk(skin_id, skin_data),
+        "skin_cantools_decode": lambda: skin_msg.decode(bytes(skin_data), decode_choices=False),
+    }, n)
+    out["motor_via_cantools_over_crguard"] = round(out["motor_state_via_cantools"]
+                                                   / out["motor_state"], 2)
+    return out
+
+
+def can_recv_cost(n: int) -> dict[str, float]:
+    """µs per python-can `recv(0.0)` on a `virtual` bus: a frame waiting, and none."""
+    bus = CanBusConfig(channel=f"bench-{uuid.uuid4().hex}")
+    with CanSimPort(bus) as sim:
+        rx = bus.open_bus()
+        try:
+            for i in range(n):
+                sim.emit_motor(0, i, 0.1)
+            t0 = time.perf_counter()
+            got = sum(rx.recv(0.0) is not None for _ in range(n))
+            backlog = (time.perf_counter() - t0) / n * 1e6
+            t0 = time.perf_counter()
+            for _ in range(n):
+                rx.recv(0.0)
+            empty = (time.perf_counter() - t0) / n * 1e6
+        finally:
+            rx.shutdown()
+        sim.poll_commands(time.monotonic(), n, [])
+    if got != n:
+        raise RuntimeError(f"virtual bus lost frames: {got} of {n}")
+    return {"frame_waiting": round(backlog, 2), "empty": round(empty, 2)}
 
 
 def driver_throughput(n: int) -> dict[str, float]:
@@ -179,6 +252,8 @@ def main() -> None:
     for _ in range(args.repeats):
         run: dict[str, Any] = {
             "decode_msgs_per_s": decode_throughput(args.decode_messages),
+            "can_decode_us": can_decode_cost(args.decode_messages // 7),
+            "can_recv_us": can_recv_cost(args.drain_messages),
             "driver_drain_msgs_per_s": driver_throughput(args.drain_messages),
             "latency_udp_loopback": latency_udp(args.latency_samples),
             "latency_can_virtual": latency_can(

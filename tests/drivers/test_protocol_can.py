@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
+import cantools
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -19,7 +21,10 @@ from crguard.drivers.protocol_can import (
     QUICK_STOP_ID,
     CanCommandAssembler,
     CanProtocol,
+    MotorFrame,
     MotorStatus,
+    SignalSlicer,
+    SkinFrame,
     load_database,
 )
 
@@ -72,6 +77,144 @@ def test_skin_disk_round_trips(disk: int, contact: bool, fault: bool, proximity:
     else:
         assert abs(frame.proximity_m - proximity) <= 5e-6 + 1e-12
     assert abs(frame.force_n - force) <= 0.005 + 1e-9
+
+
+def _exactly(values: dict[str, Any]) -> dict[str, tuple[type, str]]:
+    """Values with their types and exact reprs (a float's repr round-trips its bits)."""
+    return {k: (type(v), repr(v)) for k, v in values.items()}
+
+
+def _cantools_motor(protocol: CanProtocol, frame_id: int, data: bytes) -> MotorFrame:
+    """The motor frame as decoded before the slicers: cantools' decode of the DBC message."""
+    d = load_database(protocol.dbc_path).get_message_by_frame_id(frame_id).decode(
+        data, decode_choices=False)
+    status = MotorStatus(d["Enabled"] | d["Fault"] << 1 | d["CurrentLimited"] << 2
+                         | d["QuickStopActive"] << 3)
+    return MotorFrame(frame_id - 0x100, int(d["EncoderCounts"]), float(d["Current"]), status,
+                      int(d["Counter"]))
+
+
+def _cantools_skin(protocol: CanProtocol, frame_id: int, data: bytes) -> SkinFrame:
+    d = load_database(protocol.dbc_path).get_message_by_frame_id(frame_id).decode(
+        data, decode_choices=False)
+    proximity = math.inf if d["Proximity"] >= 655.35 - 0.005 else d["Proximity"] * 1e-3
+    return SkinFrame(frame_id - 0x200, bool(d["Contact"]), bool(d["SensorFault"]), proximity,
+                     float(d["Force"]), int(d["Counter"]))
+
+
+_FRAME_IDS = sorted(m.frame_id for m in load_database(DEFAULT_DBC_PATH).messages)
+
+
+@DETERMINISTIC
+@given(st.sampled_from(_FRAME_IDS), st.data())
+def test_slicers_equal_cantools_on_every_payload(frame_id: int, data: st.DataObject) -> None:
+    """Every crguard frame, any payload of its length: the slicer's signals are cantools'
+    decode of the DBC, value for value, type for type, bit for bit."""
+    protocol = CanProtocol()
+    message = load_database(DEFAULT_DBC_PATH).get_message_by_frame_id(frame_id)
+    payload = data.draw(st.binary(min_size=message.length, max_size=message.length))
+    got = protocol.decode_signals(frame_id, bytearray(payload))
+    assert _exactly(got) == _exactly(message.decode(payload, decode_choices=False))
+    assert list(got) == [s.name for s in message.signals]
+    if 0x100 <= frame_id < 0x110:
+        assert repr(protocol.decode_motor_state(frame_id, payload)) == repr(
+            _cantools_motor(protocol, frame_id, payload))
+    if 0x200 <= frame_id < 0x210:
+        assert repr(protocol.decode_skin_disk(frame_id, payload)) == repr(
+            _cantools_skin(protocol, frame_id, payload))
+
+
+@DETERMINISTIC
+@given(st.integers(0, 15), st.integers(-(2**31), 2**31 - 1), st.integers(-(2**15), 2**15 - 1),
+       st.integers(0, 15), st.integers(0, 255))
+def test_motor_frames_equal_cantools_over_the_signal_ranges(
+        axis: int, counts: int, current_raw: int, status: int, counter: int) -> None:
+    """Raw values over each motor signal's whole range (ends included), encoded by cantools."""
+    protocol = CanProtocol()
+    frame_id = 0x100 + axis
+    message = load_database(DEFAULT_DBC_PATH).get_message_by_frame_id(frame_id)
+    payload = message.encode(
+        {"EncoderCounts": counts, "Current": current_raw, "Enabled": status & 1,
+         "Fault": status >> 1 & 1, "CurrentLimited": status >> 2 & 1,
+         "QuickStopActive": status >> 3 & 1, "Counter": counter}, scaling=False)
+    frame = protocol.decode_motor_state(frame_id, bytearray(payload))
+    assert repr(frame) == repr(_cantools_motor(protocol, frame_id, payload))
+    assert (frame.counts, frame.status, frame.counter) == (counts, MotorStatus(status), counter)
+
+
+@DETERMINISTIC
+@given(st.integers(0, 15), st.booleans(), st.booleans(), st.integers(0, 2**16 - 1),
+       st.integers(0, 2**16 - 1), st.integers(0, 255))
+def test_skin_frames_equal_cantools_over_the_signal_ranges(
+        disk: int, contact: bool, fault: bool, proximity_raw: int, force_raw: int,
+        counter: int) -> None:
+    protocol = CanProtocol()
+    frame_id = 0x200 + disk
+    message = load_database(DEFAULT_DBC_PATH).get_message_by_frame_id(frame_id)
+    payload = message.encode(
+        {"Contact": int(contact), "SensorFault": int(fault), "Counter": counter,
+         "Proximity": proximity_raw, "Force": force_raw}, scaling=False)
+    frame = protocol.decode_skin_disk(frame_id, bytearray(payload))
+    assert repr(frame) == repr(_cantools_skin(protocol, frame_id, payload))
+
+
+_MIXED_DBC = """VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: A
+
+BO_ 100 Mixed: 8 A
+ SG_ BigSigned : 7|12@0- (0.5,-3) [-1024|1023] "" A
+ SG_ BigUnsigned : 11|9@0+ (1,0) [0|511] "" A
+ SG_ LittleScaled : 24|13@1- (0.25,10) [-1014|1033] "" A
+ SG_ Choice : 40|3@1+ (1,0) [0|7] "" A
+ SG_ IntScaled : 43|5@1+ (2,1) [1|63] "" A
+ SG_ Tail : 48|16@1+ (0.001,0) [0|65.535] "" A
+
+BO_ 101 WithFloat: 8 A
+ SG_ Value : 0|32@1- (1,0) [0|0] "" A
+ SG_ Byte : 32|8@1+ (1,0) [0|255] "" A
+
+BO_ 102 Muxed: 4 A
+ SG_ Mux M : 0|8@1+ (1,0) [0|255] "" A
+ SG_ Low m0 : 8|16@1+ (1,0) [0|65535] "" A
+ SG_ Wide m1 : 8|24@1- (0.1,0) [0|0] "" A
+
+VAL_ 100 Choice 0 "Off" 1 "On" 2 "Fault" ;
+SIG_VALTYPE_ 101 Value : 1;
+"""
+
+
+@DETERMINISTIC
+@given(st.binary(min_size=8, max_size=8))
+def test_slicer_covers_motorola_signed_scaled_and_choice_signals(payload: bytes) -> None:
+    """Beyond the crguard layouts: big-endian, signed, integer and float scaling, value
+    choices (off, as the protocol decodes); float signals and multiplexed messages go through
+    cantools itself."""
+    db = cantools.database.load_string(_MIXED_DBC, database_format="dbc")
+    mixed = db.get_message_by_name("Mixed")
+    slicer = SignalSlicer(mixed)
+    assert slicer.sliced
+    want = mixed.decode(payload, decode_choices=False)
+    assert _exactly(dict(zip(slicer.names, slicer(payload), strict=True))) == _exactly(want)
+    with_float = SignalSlicer(db.get_message_by_name("WithFloat"))
+    assert not with_float.sliced
+    assert _exactly(dict(zip(with_float.names, with_float(payload), strict=True))) == _exactly(
+        db.get_message_by_name("WithFloat").decode(payload, decode_choices=False))
+    muxed = db.get_message_by_name("Muxed")
+    slicer = SignalSlicer(muxed, ["Mux"])
+    assert not slicer.sliced
+    short = payload[:4]
+    if short[0] in (0, 1):
+        assert slicer(short) == (muxed.decode(short, decode_choices=False)["Mux"],)
+    else:
+        with pytest.raises(Exception):  # noqa: B017 - cantools' own error for an unknown mux
+            muxed.decode(short, decode_choices=False)
+        with pytest.raises(Exception):  # noqa: B017
+            slicer(short)
 
 
 def test_skin_beyond_range_is_nothing_in_range_and_force_saturates(protocol: CanProtocol) -> None:
