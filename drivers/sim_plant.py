@@ -34,7 +34,8 @@ import torch
 
 from crguard.segments import Contacts, SegmentParams
 from crguard.segments import dynamics as dyn
-from crguard.segments.kinematics import points_kinematics
+from crguard.segments.chain import ChainParams
+from crguard.segments.dynamics import Model
 
 
 class PlantStepper(Protocol):
@@ -119,15 +120,27 @@ class EvaluatorForward:
         return self.evaluator.forward_dynamics(q, qd, tau, kappa, gravity_base)
 
 
-def _gravity(p: SegmentParams, q: torch.Tensor, gravity_base: torch.Tensor | None
-             ) -> torch.Tensor:
+def _gravity(p: Model, q: torch.Tensor, gravity_base: torch.Tensor | None) -> torch.Tensor:
     return dyn.gravity_from_kinematics(p, dyn.kinematics(p, q), gravity_base)
 
 
-def _replicate(p: SegmentParams, times: int) -> SegmentParams:
-    """Each parameter row repeated ``times`` times (row-major), for finite differences."""
+def _replicate(p: Model, times: int) -> Model:
+    """Each parameter row repeated ``times`` times (row-major), for finite differences; a
+    single model (P = 1, e.g. a coupled chain) broadcasts over any batch as it is."""
+    if p.stiffness.shape[0] == 1:
+        return p
+    if isinstance(p, ChainParams):
+        raise ValueError("stacked chains are not supported; simulate one chain per plant")
     index = torch.arange(p.stiffness.shape[0], device=p.stiffness.device)
     return p.select(index.repeat_interleave(times))
+
+
+def _disk_jacobians(p: Model, q: torch.Tensor) -> torch.Tensor:
+    """Body Jacobians (B, D, 6, n) at the disks (every disk is a node of the grid)."""
+    jac = dyn.kinematics(p, q).jacobian
+    b, d = q.shape[0], p.disk_nodes.shape[1]
+    idx = p.disk_nodes.expand(b, d).reshape(b, d, 1, 1).expand(b, d, 6, jac.shape[-1])
+    return torch.gather(jac, 1, idx)
 
 
 class LinearizedPlant:
@@ -135,10 +148,11 @@ class LinearizedPlant:
 
     ``M(q_lin) q̈ + D q̇ + K q + G(q_lin) + ∂G/∂q (q − q_lin) = J_θᵀ τ + Σ J_c(q_lin)ᵀ w_c``;
     tendon friction and Coriolis terms are left out. Contacts must sit at one of the disks
-    (``disk_s_m``, (B, D) arc lengths): their Jacobians are built once.
+    (``disk_s_m``, (B, D) arc lengths, in the order of ``params.disk_nodes``): their Jacobians
+    are built once. ``params`` is a (stack of) segment(s) or a coupled chain.
     """
 
-    def __init__(self, params: SegmentParams, q_lin: torch.Tensor, disk_s_m: torch.Tensor,
+    def __init__(self, params: Model, q_lin: torch.Tensor, disk_s_m: torch.Tensor,
                  gravity_base: torch.Tensor | None = None, fd_step: float = 1e-6) -> None:
         with torch.no_grad():
             b, n = q_lin.shape
@@ -148,7 +162,7 @@ class LinearizedPlant:
             self.mass_inv = torch.linalg.inv(mass)
             self.stiffness = params.stiffness.expand(b, n, n).clone()
             self.damping = params.damping.expand(b).clone()
-            self.capstan_jac_t = params.capstan_jac.expand(b, 2, n).transpose(-1, -2).clone()
+            self.capstan_jac_t = params.capstan_jac.expand(b, -1, n).transpose(-1, -2).clone()
             self.gravity0 = _gravity(params, q_lin, gravity_base)
             # ∂G/∂q by central differences, all segments and coordinates in one call
             rep = _replicate(params, 2 * n)
@@ -159,9 +173,7 @@ class LinearizedPlant:
                      else gravity_base.repeat_interleave(2 * n, 0))
             g = _gravity(rep, qs, g_rep).reshape(b, 2 * n, n)
             self.gravity_jac = ((g[:, :n] - g[:, n:]) / (2 * fd_step)).transpose(1, 2)
-            kin = dyn.kinematics(params, q_lin)
-            _, _, jac = points_kinematics(kin, params.nodes, params.psi_mid, params.gauss,
-                                          disk_s_m)
+            jac = _disk_jacobians(params, q_lin)
             self.contact_jac_t = jac.transpose(-1, -2)  # (B, D, n, 6)
 
     def _contact_force(self, contacts: Contacts | None) -> torch.Tensor | None:
@@ -192,12 +204,100 @@ class LinearizedPlant:
             return q + dt * qd_new, qd_new
 
 
+class CoupledPlant:
+    """A two-segment robot's rows stepped as one coupled chain (MODEL.md §12).
+
+    The simulated robot keeps one row per segment (sensing, motors, contacts, commands); the
+    mechanism is one chain: the child's base rides on the parent's end disk, so the parent
+    carries the child's weight and inertia and feels its contacts and motor reactions. This
+    adapter maps the rows to chain coordinates ``[q_parent; q_child]`` (elbow locked), the
+    segments' contacts to chain arc lengths (child ``s + L_parent``), steps ``inner`` (a plant
+    stepper of the chain, batch 1; settable after construction, since the chain's start pose
+    comes first) and maps the state back. Rows other than the two segments of
+    the chain are not allowed: every segment of the robot is in the chain.
+    """
+
+    def __init__(self, chain: ChainParams, parent_row: int, child_row: int,
+                 inner: PlantStepper | None = None) -> None:
+        if chain.elbow_actuated:
+            raise ValueError("CoupledPlant: the simulated robot holds the elbow locked; set "
+                             "coupling.elbow.actuated: false")
+        if {parent_row, child_row} != {0, 1}:
+            raise ValueError("CoupledPlant: the robot's two segments must be rows 0 and 1")
+        self.chain = chain
+        self.inner = inner
+        self.rows = (parent_row, child_row)
+        self._offset = float(chain.proximal.length[0])
+
+    @classmethod
+    def for_robot(cls, robot: Any, names: list[str]) -> CoupledPlant | None:
+        """The adapter for segment rows ``names`` of a ``crguard.segments.Robot`` whose config
+        couples exactly these two segments (None otherwise: independent segments)."""
+        cp = robot.config.coupling
+        if cp is None or len(names) != 2 or {cp.parent, cp.child} != set(names):
+            return None
+        return cls(robot.chain(), names.index(cp.parent), names.index(cp.child))
+
+    def to_chain(self, x: torch.Tensor) -> torch.Tensor:
+        """Rows (2, n) → chain (1, n_p + n_d)."""
+        return torch.cat([x[self.rows[0]], x[self.rows[1]]]).unsqueeze(0)
+
+    def from_chain(self, x: torch.Tensor) -> torch.Tensor:
+        """Chain (1, n_p + n_d) → rows (2, n)."""
+        n_p = self.chain.n_prox
+        out = torch.empty(2, n_p, dtype=x.dtype, device=x.device)
+        out[self.rows[0]] = x[0, :n_p]
+        out[self.rows[1]] = x[0, n_p:]
+        return out
+
+    def contacts(self, contacts: Contacts | None) -> Contacts | None:
+        """The rows' contacts (arc lengths along each segment) on the chain."""
+        if contacts is None:
+            return None
+        p, c = self.rows
+        s = torch.cat([contacts.s[p], contacts.s[c] + self._offset]).unsqueeze(0)
+        w = torch.cat([contacts.wrench[p], contacts.wrench[c]]).unsqueeze(0)
+        return Contacts(s, w)
+
+    def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                 contacts: Contacts | None, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.inner is None:
+            raise RuntimeError("CoupledPlant: no chain plant set (inner)")
+        qc, qdc = self.inner(self.to_chain(q), self.to_chain(qd), self.to_chain(tau),
+                             self.contacts(contacts), dt)
+        return self.from_chain(qc), self.from_chain(qdc)
+
+
 TorqueAtRest = Callable[[np.ndarray, np.ndarray], np.ndarray]
-"""``(θ (R, 2) rad, segment row (R,) int) → τ (R, 2) N·m``: the controller at rest."""
+"""``(θ (R, A) rad, model row (R,) int) → τ (R, A) N·m``: the controller at rest (A capstan
+angles per model row: 2 for a segment, 4 for a two-segment chain)."""
+
+
+def rest_pose(params: SegmentParams, torque_at_rest: TorqueAtRest,
+              contacts: Contacts | None = None, gravity_base: torch.Tensor | None = None,
+              chain: CoupledPlant | None = None, tolerance: float = 1e-11) -> torch.Tensor:
+    """Rest state (P, n) of the robot's segment rows: each row on its own base, or — with
+    ``chain`` — the coupled mechanism's equilibrium (:func:`static_equilibrium` on the chain;
+    ``torque_at_rest`` keeps its per-segment signature, 2 capstans per row). ``tolerance``:
+    generalized-force residual, N·m²."""
+    if chain is None:
+        return static_equilibrium(params, torque_at_rest, contacts, gravity_base,
+                                  tolerance=tolerance)
+    parent, child = chain.rows
+
+    def chain_torque(theta: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        ones = np.ones(theta.shape[0], dtype=np.int64)
+        return np.concatenate([torque_at_rest(theta[:, :2], parent * ones),
+                               torque_at_rest(theta[:, 2:], child * ones)], axis=1)
+
+    g = None if gravity_base is None else gravity_base[:1]
+    return chain.from_chain(static_equilibrium(chain.chain, chain_torque,
+                                               chain.contacts(contacts), g,
+                                               tolerance=tolerance))
 
 
 def static_equilibrium(
-    params: SegmentParams,
+    params: Model,
     torque_at_rest: TorqueAtRest,
     contacts: Contacts | None = None,
     gravity_base: torch.Tensor | None = None,
@@ -215,7 +315,7 @@ def static_equilibrium(
     b = params.stiffness.shape[0]
     n = params.n_coords
     dtype, device = params.stiffness.dtype, params.stiffness.device
-    jt = params.capstan_jac.expand(b, 2, n)
+    jt = params.capstan_jac.expand(b, -1, n)
     rep = _replicate(params, 2 * n + 1)
     g_rep = None if gravity_base is None else gravity_base.repeat_interleave(2 * n + 1, 0)
     c_rep = None
@@ -228,7 +328,7 @@ def static_equilibrium(
     rows = np.arange(b)
     rows_rep = np.repeat(rows, 2 * n + 1)
 
-    def residuals(q: torch.Tensor, p: SegmentParams, jtr: torch.Tensor,
+    def residuals(q: torch.Tensor, p: Model, jtr: torch.Tensor,
                   g: torch.Tensor | None, c: Contacts | None) -> torch.Tensor:
         theta = (jtr @ q.unsqueeze(-1)).squeeze(-1)
         seg_rows = rows if q.shape[0] == b else rows_rep
@@ -241,7 +341,7 @@ def static_equilibrium(
             r = r + dyn.contact_generalized_force(p, q, c.s, c.wrench, kin)
         return r
 
-    jt_rep = params.capstan_jac.expand(b, 2, n).repeat_interleave(2 * n + 1, 0)
+    jt_rep = params.capstan_jac.expand(b, -1, n).repeat_interleave(2 * n + 1, 0)
     q = (torch.zeros(b, n, dtype=dtype, device=device) if q_init is None
          else q_init.clone().to(dtype))
     with torch.no_grad():

@@ -344,6 +344,10 @@ class Physics(_Strict):
     ``straight``: q = 0 at rest (it then sags under gravity)."""
     max_realtime_factor: PositiveFloat = 1.0
     """Physics never runs ahead of ``max_realtime_factor`` × wall time (it may lag)."""
+    coupled: bool = True
+    """A robot with a ``coupling`` section is one mechanism: simulate it as the coupled chain
+    (the child segment's base rides on the parent's end disk, MODEL.md §12). False: every
+    segment on its own fixed base (bench tests of one segment)."""
 
 
 class Scenario(_Strict):

@@ -104,6 +104,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from typing_extensions import Self
 
 from crguard.segments import Contacts, Robot, load_robot
+from crguard.segments.chain import disk_arc_lengths
+from crguard.segments.dynamics import Model
 from crguard.segments.evaluator import Evaluator
 from crguard.segments.simulate import MomentumPlant
 
@@ -113,12 +115,13 @@ from .command_types import ComplianceMode, Heartbeat, QuickStop, ReceivedCommand
 from .protocol_can import CURRENT_LIMIT_A, MAX_AXES, MAX_DISKS, MotorStatus
 from .protocol_udp import STRING_ENCODERS
 from .sim_plant import (
+    CoupledPlant,
     EvaluatorForward,
     ForwardDynamics,
     LinearizedPlant,
     ModelPlant,
     PlantStepper,
-    static_equilibrium,
+    rest_pose,
 )
 from .sim_scenario import Scenario, load_scenario
 from .sim_transport import SimTransport, SimTransportConfig, UdpStringEmitter
@@ -393,45 +396,64 @@ class SimRobot:
                 torch.as_tensor(s, dtype=dtype, device=device),
                 torch.zeros(self._wrench_np.shape, dtype=dtype, device=device))
 
+        # The mechanism: one coupled chain when the robot says its segments are coupled
+        # (the child rides on the parent's end disk), else every segment on its own base.
+        # (the adapter maps rows ↔ chain; its `inner` plant is built below)
+        try:
+            self.chain = (CoupledPlant.for_robot(robot, self.names)
+                          if scenario.physics.coupled else None)
+        except ValueError as exc:
+            raise SimRobotError(f"{exc} (or physics.coupled: false)") from exc
+        model: Model = self.params if self.chain is None else self.chain.chain
+        gravity = self._gravity
+        if self.chain is not None and gravity is not None:
+            gravity = gravity[:1]
+        self.model = model
+        n_model = 1 if self.chain is not None else self._n_seg
+
         # start pose
         q0 = torch.zeros(self._n_seg, self.params.n_coords, dtype=dtype)
         if scenario.physics.start == "equilibrium":
             self._update_contacts(0.0)
             try:
-                q0 = static_equilibrium(self.params, self._torque_at_rest,
-                                        self._contact_tensors, self._gravity)
+                q0 = rest_pose(self.params, self._torque_at_rest, self._contact_tensors,
+                               self._gravity, self.chain)
             except RuntimeError as exc:
                 raise SimRobotError(f"scenario {scenario.name!r}: {exc}") from exc
         self.q0 = q0
+        q0_model = q0 if self.chain is None else self.chain.to_chain(q0)
         if isinstance(plant, str):
             if plant == "model":
-                plant = ModelPlant(self.params, scenario.physics.integrator,
-                                   scenario.physics.with_friction, self._gravity, forward)
+                plant = ModelPlant(model, scenario.physics.integrator,
+                                   scenario.physics.with_friction, gravity, forward)
             elif plant == "compiled":
-                plant = ModelPlant(self.params, scenario.physics.integrator,
-                                   scenario.physics.with_friction, self._gravity,
+                plant = ModelPlant(model, scenario.physics.integrator,
+                                   scenario.physics.with_friction, gravity,
                                    EvaluatorForward(Evaluator(
-                                       self.params, self._n_seg, compile=True, forward=True,
+                                       model, n_model, compile=True, forward=True,
                                        with_friction=scenario.physics.with_friction)))
                 # compile now, in the plant's own calling mode (no_grad; a grad-mode warm-up
                 # would be recompiled at the first physics step)
-                plant(q0, torch.zeros_like(q0),
-                      torch.zeros(self._n_seg, 2, dtype=dtype, device=q0.device), None, 0.0)
+                plant(q0_model, torch.zeros_like(q0_model),
+                      torch.zeros(n_model, int(model.capstan_jac.shape[-2]), dtype=dtype,
+                                  device=q0.device), None, 0.0)
             elif plant in ("momentum", "momentum_compiled"):
                 # the observers' own cycle terms, one evaluation per step (segments.simulate);
                 # compiled: built (and compiled) here, before the robot reports ready
-                plant = MomentumPlant(self.params, self._n_seg,
+                plant = MomentumPlant(model, n_model,
                                       compile=plant == "momentum_compiled",
                                       with_friction=scenario.physics.with_friction,
-                                      gravity_base=self._gravity)
+                                      gravity_base=gravity)
             elif plant == "linearized":
-                disk_s = torch.as_tensor(np.stack(self._disk_s), dtype=dtype,
-                                         device=self.params.stiffness.device)
-                plant = LinearizedPlant(self.params, q0, disk_s, self._gravity)
+                disk_s = disk_arc_lengths(model).expand(n_model, -1).contiguous()
+                plant = LinearizedPlant(model, q0_model, disk_s, gravity)
             else:
                 raise DriverConfigError(f"plant must be 'model', 'compiled', 'momentum', "
                                         f"'momentum_compiled', 'linearized' or a "
                                         f"callable, got {plant!r}")
+            if self.chain is not None:
+                self.chain.inner = plant
+                plant = self.chain
         self.plant: PlantStepper = plant
 
         self._rng_noise = np.random.default_rng(np.random.SeedSequence([scenario.seed, 1]))

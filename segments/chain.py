@@ -275,3 +275,11 @@ def distal_gravity_base(cfg: RobotConfig, kin_p: Kinematics, phi_e: torch.Tensor
     axis = torch.tensor(cfg.coupling.elbow.axis, dtype=kin_p.rotation.dtype)
     r = mm(kin_p.rotation[:, -1], _rotation_about(axis / axis.norm(), phi_e))
     return mv(r.transpose(-1, -2), gravity_base_p.expand(r.shape[0], 3))
+
+
+def disk_arc_lengths(p: SegmentParams | ChainParams) -> torch.Tensor:
+    """(P, D) arc length of every disk, m: along the segment, or along the chain (proximal
+    disks first, distal ones offset by the proximal length)."""
+    if isinstance(p, ChainParams):
+        return p.disk_positions.unsqueeze(0)
+    return torch.gather(p.nodes, 1, p.disk_nodes)

@@ -18,9 +18,9 @@ import numpy as np
 import torch
 from scipy.integrate import solve_ivp
 
+from .chain import disk_arc_lengths
 from .dynamics import Contacts, Model, forward_dynamics
 from .evaluator import Evaluator
-from .params import SegmentParams
 
 TorqueFn = Callable[[float], torch.Tensor]
 ContactFn = Callable[[float], Contacts | None]
@@ -141,7 +141,7 @@ class MomentumPlant:
     with ``(q, q̇, τ, contacts, dt)`` like any plant stepper; returns ``(q, q̇)``.
     """
 
-    def __init__(self, params: SegmentParams, batch: int, compile: bool = False,
+    def __init__(self, params: Model, batch: int, compile: bool = False,
                  with_friction: bool = True, gravity_base: torch.Tensor | None = None) -> None:
         self.params = params
         self.evaluator = Evaluator(params, batch, compile=compile, with_friction=with_friction)
@@ -155,7 +155,7 @@ class MomentumPlant:
             self.evaluator.cycle(z, z, torch.zeros(batch, int(params.capstan_jac.shape[-2]),
                                                    dtype=dtype, device=device), self.gravity_base)
             self.evaluator.disk_jacobians(z)
-        self._disk_s = torch.gather(params.nodes, 1, params.disk_nodes)  # (P, D)
+        self._disk_s = disk_arc_lengths(params)  # (P, D)
         self._mass_prev: torch.Tensor | None = None
         self._q_prev: torch.Tensor | None = None
 

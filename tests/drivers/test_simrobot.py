@@ -33,7 +33,7 @@ from crguard.drivers.commands import (
     UdpCommandOutput,
 )
 from crguard.drivers.protocol_can import MotorStatus
-from crguard.drivers.sim_plant import EvaluatorForward, ModelPlant
+from crguard.drivers.sim_plant import CoupledPlant, EvaluatorForward, ModelPlant
 from crguard.drivers.sim_scenario import (
     ChirpProfile,
     Scenario,
@@ -194,18 +194,42 @@ def test_chirp_is_model_13_and_its_rate_is_the_derivative() -> None:
     assert chirp.value_at(0.0) == pytest.approx(360.0)  # φ₀ = 90°: starts at the peak
 
 
-def test_start_pose_is_a_static_equilibrium(robot: Robot) -> None:
-    scenario = _scenario("default", contacts=[
+@pytest.mark.parametrize("coupled", [True, False])
+def test_start_pose_is_a_static_equilibrium(robot: Robot, coupled: bool) -> None:
+    """At the start pose the full model does not accelerate: the coupled mechanism (the
+    distal segment rides on the proximal end disk, the default) or each segment on its own
+    base (`physics.coupled: false`)."""
+    scenario = _scenario("default", physics={"coupled": coupled}, contacts=[
         {"segment": "distal", "disk": 4, "force_n": [20.0, -15.0], "kind": "constant"}])
     sim = SimRobot(robot, scenario, SimWiring())
-    assert isinstance(sim.plant, ModelPlant)
     q = sim.q0
     theta = np.einsum("pij,pj->pi", sim._capstan_jac, q.numpy())
     tau = torch.as_tensor(sim._torque_at_rest(theta, np.arange(2)))
     assert sim._contact_tensors is not None
-    acc = sim.plant.acceleration(q, torch.zeros_like(q), tau, sim._contact_tensors)
+    if coupled:
+        chain = sim.plant
+        assert isinstance(chain, CoupledPlant) and isinstance(chain.inner, ModelPlant)
+        acc = chain.inner.acceleration(chain.to_chain(q), chain.to_chain(torch.zeros_like(q)),
+                                       chain.to_chain(tau), chain.contacts(sim._contact_tensors))
+    else:
+        assert isinstance(sim.plant, ModelPlant)
+        acc = sim.plant.acceleration(q, torch.zeros_like(q), tau, sim._contact_tensors)
     assert float(acc.abs().max()) < 1e-6
     assert float(q[1].abs().max()) > 0.01  # the distal segment does bend under the contact
+
+
+def test_coupled_proximal_carries_the_distal_segment(robot: Robot) -> None:
+    """Coupled (the default), the proximal segment holds the distal one up: at rest under
+    gravity it bends several times more than on its own, the distal shape barely changes."""
+    poses = {}
+    for coupled in (True, False):
+        sim = SimRobot(robot, _scenario("default", physics={"coupled": coupled}, contacts=[]),
+                       SimWiring(), plant="linearized")
+        poses[coupled] = sim.q0.numpy()
+    prox, dist = list(robot.segments).index("proximal"), list(robot.segments).index("distal")
+    assert np.abs(poses[True][prox]).max() > 3 * np.abs(poses[False][prox]).max()
+    assert np.abs(poses[True][dist] - poses[False][dist]).max() < 0.05 * np.abs(
+        poses[False][dist]).max()
 
 
 # -- the wire, decoded by the production drivers ---------------------------------------------
@@ -225,7 +249,9 @@ def test_drivers_decode_the_true_shape_within_sensor_noise(robot: Robot) -> None
     sigma = 2e-5
     scenario = _scenario(
         "default", duration_s=0.0,
-        physics={"start": "straight"},
+        # each segment on its own base: it sags at once (coupled, the robot first falls as a
+        # whole and its shape changes slowly; this test is about the wire, not the mechanism)
+        physics={"start": "straight", "coupled": False},
         sensors={"noise": {"string_encoder_m": sigma, "motor_encoder_counts": 0.0,
                            "motor_current_a": 0.0}},
         contacts=[{"segment": "distal", "disk": 4, "force_n": [20.0, -15.0],
@@ -271,9 +297,10 @@ def test_drivers_decode_the_true_shape_within_sensor_noise(robot: Robot) -> None
         # the robot really moved between the matched states (sagging from straight)
         first, last = sim.truth_at(0.0), sim.truth_at(max(matched))
         assert first is not None and last is not None
-        sag = np.abs(last.q["distal"] - first.q["distal"]).max()
-        assert sag > 3 * np.abs(np.linalg.pinv(robot.segments["distal"].sensor.matrix)
-                                  @ _reading_bounds(robot, "distal", sigma)).max()
+        moved = {n: np.abs(last.q[n] - first.q[n]).max() / np.abs(
+            np.linalg.pinv(robot.segments[n].sensor.matrix)
+            @ _reading_bounds(robot, n, sigma)).max() for n in ("proximal", "distal")}
+        assert max(moved.values()) > 3, moved
         skin = rig.skin.latest()
         assert skin is not None
         assert skin.contact == (False, False, False, True, False, False)  # distal disk 4 → id 3
