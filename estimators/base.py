@@ -17,6 +17,14 @@ The base class owns what a plugin must not get wrong:
 Rows: one per stacked segment (``params`` with P rows), or ``batch`` rows sharing one
 parameter row (P = 1) — e.g. many simulated conditions of the same segment in a study.
 
+**Known generalized forces.** :meth:`step` optionally takes ``known`` (P, n), N·m²: forces on
+the right-hand side of the equations of motion that the segment model alone does not hold but
+the caller knows — the coupling terms of a two-segment robot (the child's motor reactions on
+the parent's end disk, the change of the child's gravity with the parent's pose, MODEL.md
+§12). An estimator that uses them sets ``accepts_known_force = True`` and reads
+:attr:`known` (zeros when none was given); passing ``known`` to one that does not is a
+configuration error, never silently ignored.
+
 Plugins implement :meth:`_restart` and :meth:`_update` only.
 """
 
@@ -79,6 +87,8 @@ class Estimator(ABC):
     name: ClassVar[str] = ""
     #: pydantic model validating this estimator's settings
     config_model: ClassVar[type[EstimatorConfig]] = EstimatorConfig
+    #: whether :meth:`step` may be given known generalized forces (see the module docstring)
+    accepts_known_force: ClassVar[bool] = False
 
     def __init__(self, params: SegmentParams,
                  config: EstimatorConfig | Mapping[str, Any] | None = None,
@@ -109,6 +119,9 @@ class Estimator(ABC):
         self._fault = torch.zeros(p, dtype=torch.bool, device=self.device)
         self._code = torch.zeros(p, dtype=torch.int32, device=self.device)
         self._all = torch.ones(p, dtype=torch.bool, device=self.device)
+        #: known generalized forces of this cycle (P, n), N·m²; zeros unless given to step
+        self.known = torch.zeros(p, n, dtype=self.dtype, device=self.device)
+        self._known_set = False
         self._t_prev: float | None = None
         self._t_estimate = math.nan
         self._build()
@@ -151,15 +164,28 @@ class Estimator(ABC):
         self._restart(mask)
 
     def step(self, t: float, q: torch.Tensor, tau: torch.Tensor,
-             qd: torch.Tensor | None = None) -> EstimatorResult:
+             qd: torch.Tensor | None = None, known: torch.Tensor | None = None
+             ) -> EstimatorResult:
         """Process one sample: time ``t`` s, ``q`` (P, n) 1/m, ``tau`` (P, 2) N·m.
 
         ``qd`` (P, n), 1/(m·s), is an externally estimated velocity (used by estimators
-        configured with ``velocity.source = given``; others ignore it).
+        configured with ``velocity.source = given``; others ignore it). ``known`` (P, n),
+        N·m², are known generalized forces (module docstring), for estimators that accept them.
         """
         q = self._as_input(q, self.n_coords, "q")
         tau = self._as_input(tau, self.n_actuators, "tau")
         qd_t = None if qd is None else self._as_input(qd, self.n_coords, "qd")
+        if known is not None:
+            if not self.accepts_known_force:
+                raise EstimatorConfigError(
+                    f"{type(self).__name__} does not take known generalized forces (the "
+                    "coupling terms of a two-segment robot); use an estimator that does "
+                    "(gmo, jfd, skin_fusion) or run the segments uncoupled")
+            self.known.copy_(self._as_input(known, self.n_coords, "known"))
+            self._known_set = True
+        elif self._known_set:
+            self.known.zero_()
+            self._known_set = False
         self._code.zero_()
         if self._t_prev is not None and not math.isfinite(t):
             self._code.fill_(FAULT_TIMING)
@@ -172,6 +198,8 @@ class Estimator(ABC):
         bad = ~(torch.isfinite(q).all(-1) & torch.isfinite(tau).all(-1))
         if qd_t is not None:
             bad |= ~torch.isfinite(qd_t).all(-1)
+        if self._known_set:
+            bad |= ~torch.isfinite(self.known).all(-1)
         if bad.any():
             self._code[bad] |= FAULT_INPUT
             self.reset(bad)
@@ -181,6 +209,8 @@ class Estimator(ABC):
             tau = torch.where(good.unsqueeze(-1), tau, torch.zeros_like(tau))
             if qd_t is not None:
                 qd_t = torch.where(good.unsqueeze(-1), qd_t, torch.zeros_like(qd_t))
+            if self._known_set:
+                self.known.masked_fill_(bad.unsqueeze(-1), 0.0)
         ok = self._code == 0
         with torch.no_grad():
             self._t_estimate = self._update(float(t), q, tau, qd_t, ok)

@@ -1,7 +1,8 @@
 """Generalized momentum observer in modal space (MODEL.md §8, paper §6); forces in N·m².
 
 Per cycle ``k`` (period ``dt``), with ``p = M(q) q̇`` and
-``β = J_θᵀτ + Cᵀq̇ − G − Kq − Dq̇ − Q_f`` integrated by the trapezoidal rule:
+``β = J_θᵀτ + Cᵀq̇ − G − Kq − Dq̇ − Q_f (+ known coupling forces)`` integrated by the
+trapezoidal rule:
 
     ΔS_k = (p_k − p_{k−1}) − (½(β_k + β_{k−1}) + r_{k−1}) dt
     none:     r_k = r_{k−1} + K_o ΔS_k          (ṙ = K_o(κ − r): first-order lag 1/K_o)
@@ -32,6 +33,7 @@ class MomentumObserver(Estimator):
 
     name = "gmo"
     config_model = GmoConfig
+    accepts_known_force = True
     config: GmoConfig
 
     def __init__(self, params: SegmentParams, config: GmoConfig | Mapping[str, Any] | None = None,
@@ -93,11 +95,13 @@ class MomentumObserver(Estimator):
         q_used, qd_used, ready = self.velocity.estimate(q, tau, qd)
         ready = ready & ok
         terms = self._terms(q_used, qd_used, tau)
-        self.velocity.observe_terms(terms.mass, terms.beta)
+        # known generalized forces (coupling terms) belong to β like the actuation
+        beta = terms.beta + self.known if self._known_set else terms.beta
+        self.velocity.observe_terms(terms.mass, beta)
         started = (self._count > 0) & ready
         # ΔS_k = (p_k − p_{k−1}) − (½(β_k + β_{k−1}) + r_{k−1}) dt
         torch.sub(terms.momentum, self._p_prev, out=self._ds)
-        self._ds.sub_(self.dt * (0.5 * (terms.beta + self._beta_prev) + self._r))
+        self._ds.sub_(self.dt * (0.5 * (beta + self._beta_prev) + self._r))
         self._ds.masked_fill_(~started.unsqueeze(-1), 0.0)
         kind = cfg.window.kind
         if self._ring is not None:
@@ -112,7 +116,7 @@ class MomentumObserver(Estimator):
                 self._r.masked_fill_(hit.unsqueeze(-1), 0.0)
         self._r.masked_fill_(~started.unsqueeze(-1), 0.0)
         self._p_prev.copy_(terms.momentum)
-        self._beta_prev.copy_(terms.beta)
+        self._beta_prev.copy_(beta)
         self._count.add_(ready.long())
         self._count.masked_fill_(~ready, 0)
         if not bool(ok.all()):

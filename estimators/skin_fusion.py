@@ -57,6 +57,7 @@ class SkinFusion(Estimator):
 
     name = "skin_fusion"
     config_model = SkinFusionConfig
+    accepts_known_force = True
     config: SkinFusionConfig
 
     def __init__(self, params: SegmentParams,
@@ -96,7 +97,7 @@ class SkinFusion(Estimator):
 
     def _update(self, t: float, q: torch.Tensor, tau: torch.Tensor, qd: torch.Tensor | None,
                 ok: torch.Tensor) -> float:
-        res = self.gmo.step(t, q, tau, qd)
+        res = self.gmo.step(t, q, tau, qd, self.known if self._known_set else None)
         r = res.force
         self._force.copy_(r)
         kin = dyn.kinematics(self.params, q)

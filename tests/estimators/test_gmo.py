@@ -123,3 +123,38 @@ def test_gain_validated_against_period() -> None:
 
         MomentumObserver(load_robot(ROBOT_FILE).segments["distal"].params,
                          {"gain_per_s": (10.0, 10.0, 10.0)})
+
+
+def test_known_generalized_force_is_not_reported(distal, issue_run, exact_none) -> None:  # type: ignore[no-untyped-def]
+    """A generalized force given as `known` (a coupling term, MODEL.md §12) is part of β: the
+    simulated contact passed as known leaves the residual at the numerical floor, while the
+    same run without it reports the contact; a non-finite known force is an input fault."""
+    est = MomentumObserver(distal.params, {"gain_per_s": 20.0, "velocity": {"source": "given"}})
+    kappa = issue_run.kappa[:, 0]
+    out = torch.empty_like(kappa)
+    for k, t in enumerate(issue_run.t):
+        out[k] = est.step(float(t), issue_run.q[k], issue_run.tau[k], qd=issue_run.qd[k],
+                          known=issue_run.kappa[k]).force[0]
+    k5 = at(issue_run, 0.75)
+    assert (exact_none[k5] - kappa[k5]).norm() < 0.01 * kappa[k5].norm()  # reported without
+    # removed with: what is left is the trapezoidal β's error on the force step (0.34 %)
+    assert out.norm(dim=-1).max() < 5e-3 * kappa[k5].norm()
+    assert out[k5:].norm(dim=-1).max() < 1e-3 * kappa[k5].norm()
+    bad = torch.full((1, 6), math.nan, dtype=torch.float64)
+    res = est.step(float(issue_run.t[-1]) + DT, issue_run.q[-1], issue_run.tau[-1],
+                   qd=issue_run.qd[-1], known=bad)
+    assert bool(res.fault[0]) and not bool(res.valid[0])
+    assert torch.isfinite(res.force).all()
+
+
+def test_known_force_refused_where_unsupported(distal) -> None:  # type: ignore[no-untyped-def]
+    from crguard.estimators.base import Estimator
+
+    class Plain(MomentumObserver):
+        accepts_known_force = False
+
+    assert MomentumObserver.accepts_known_force and not Estimator.accepts_known_force
+    est = Plain(distal.params, {"velocity": {"source": "given"}})
+    z = torch.zeros(1, 6, dtype=torch.float64)
+    with pytest.raises(EstimatorConfigError, match="known generalized forces"):
+        est.step(0.0, z, torch.zeros(1, 2, dtype=torch.float64), qd=z, known=z)
