@@ -220,6 +220,13 @@ class Coupling(_Strict):
     child_motor_axes: tuple[
         tuple[FiniteFloat, FiniteFloat, FiniteFloat], tuple[FiniteFloat, FiniteFloat, FiniteFloat]
     ] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+    #: whether the per-segment parent model adds those motors' reaction moments at its end
+    #: disk (MODEL.md §12, as the paper did). False for the reference robot: the child's motors
+    #: sit in its actuation unit, part of the lumped body, and their capstan angles are
+    #: measured against it, so the reaction is internal (the coupled chain, which is exact,
+    #: has no such term; a static check against it: 0.0003 N·m² parent residual without the
+    #: term, 0.042 with it). True where the child's motors push against the parent otherwise.
+    motor_reaction_on_parent: bool = False
 
 
 class RobotConfig(_Strict):

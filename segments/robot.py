@@ -145,6 +145,18 @@ class Robot:
         """The paper's per-segment models: the child lumped into the parent's end disk."""
         return per_segment_params(self.config, self.dtype, self.device)
 
+    def observer_params(self, names: list[str] | None = None) -> SegmentParams:
+        """Parameters of the per-segment observers, stacked: as :meth:`stacked_params`, except
+        that a coupling parent observed together with its child carries the child lumped into
+        its end disk (MODEL.md §12; the coupling forces come from the caller)."""
+        names = list(self.segments) if names is None else names
+        cp = self.config.coupling
+        if cp is None or cp.parent not in names or cp.child not in names:
+            return self.stacked_params(names)
+        lumped = self.per_segment()
+        return stack_params([lumped[n] if n == cp.parent else self.segments[n].params
+                             for n in names])
+
     def stacked_params(self, names: list[str] | None = None) -> SegmentParams:
         """Parameters of several segments stacked for one batched evaluation."""
         names = list(self.segments) if names is None else names

@@ -194,6 +194,15 @@ class EstimatorSettings(_Strict):
     )
     thresholds: ThresholdConfig = Field(default_factory=ThresholdConfig)
     wrench: WrenchConfig = Field(default_factory=WrenchConfig)
+    coupling: Literal["per_segment", "independent"] = Field(
+        default="per_segment",
+        description="two-segment robots (a `coupling` section in the robot file, both segments "
+        "watched): per_segment (default) runs the parent's observer with the child lumped into "
+        "its end disk plus the child's motor reactions, and the child's with its base gravity "
+        "from the parent's pose (MODEL.md §12; without it the parent reports the child's weight "
+        "and motor torques as a contact); independent treats every segment as on a fixed base "
+        "(bench setups only)",
+    )
     plugins: dict[str, dict[str, Any]] = Field(
         default_factory=dict,
         description="configs of estimators registered by other packages, by registry name "

@@ -8,6 +8,10 @@ loop's own kinematics evaluation (the backbone geometry), refreshed every
 floor; the policy's level is then `|f|` in N at the chosen disk (unit "N"), or the largest
 residual-to-threshold ratio (unit "ratio").
 
+Two-segment robots (per-segment observers, supervisor/coupling.py): the child segment is
+solved first, and its contact's load on the parent's end disk is removed from the parent's
+residual before the parent is solved (`residual` holds what each segment was judged on).
+
 Units: κ̂ in N·m², forces N, arc lengths m; disks numbered 1…D base to tip, 0 = none.
 """
 
@@ -23,6 +27,7 @@ from crguard.estimators.config import ThresholdConfig, WrenchConfig
 from crguard.estimators.wrench import WrenchSolver
 from crguard.segments.robot import Robot
 from crguard.supervisor.config import EstimatorSettings
+from crguard.supervisor.coupling import SegmentCoupling
 from crguard.supervisor.policy import RatioLevel
 
 FloatArray = npt.NDArray[np.float64]
@@ -32,7 +37,7 @@ class ContactStage:
     """Preallocated outputs, rewritten in place by `update` every cycle."""
 
     def __init__(self, robot: Robot, names: Sequence[str], estimators: EstimatorSettings,
-                 unit: str, period_s: float) -> None:
+                 unit: str, period_s: float, coupling: SegmentCoupling | None = None) -> None:
         self.names = tuple(names)
         n = robot.segments[self.names[0]].n_coords
         self.wrench_cfg: WrenchConfig = estimators.wrench
@@ -51,11 +56,14 @@ class ContactStage:
                 f"{self.n_disks}"
             )
         self.candidates = np.array(candidates, dtype=np.int64)  # 1-based
-        s_all = np.stack(disks)
-        self.solver = WrenchSolver(robot.stacked_params(list(names)), s_all[0],
-                                   self.wrench_cfg)
-        if not np.allclose(s_all, s_all[0]):
-            raise ValueError("every segment needs its disks at the same arc lengths")
+        # one solver per segment (its own localization hysteresis), solved in dependency order
+        self.solvers = [WrenchSolver(robot.segments[name].params, disks[i], self.wrench_cfg)
+                        for i, name in enumerate(self.names)]
+        self.coupling = coupling
+        self._order = list(range(p))
+        if coupling is not None:  # the child first: its contact loads the parent
+            self._order.remove(coupling.child)
+            self._order.insert(0, coupling.child)
         self._jac: FloatArray = np.zeros((p, len(self.candidates), 6, n))
         self._have_jacobians = False
         noise = self.threshold_cfg.residual_noise
@@ -75,7 +83,9 @@ class ContactStage:
         self.fit_residual: FloatArray = np.full(p, math.nan)
         self.margin: FloatArray = np.full(p, math.nan)
         self.threshold: FloatArray = np.tile(noise_vec, (p, 1)).astype(float)
+        self.residual: FloatArray = np.zeros((p, n))  # what each segment was judged on
         self._ratio = RatioLevel(n)
+        self._detect = np.ones(1, dtype=bool)
 
     def set_jacobians(self, node_jacobians: FloatArray, disk_nodes: npt.NDArray[np.int64]
                       ) -> None:
@@ -91,54 +101,46 @@ class ContactStage:
 
     def update(self, residual: FloatArray, valid: npt.NDArray[np.bool_]) -> None:
         """Localize and size the contact of every segment from κ̂ (`residual`, P×n)."""
-        p = residual.shape[0]
-        finite: npt.NDArray[np.bool_] = np.asarray(np.isfinite(residual).all(axis=1))
-        if not finite.any() or not self._have_jacobians:
-            self._none(np.ones(p, dtype=bool))
-            self.level[:] = np.where(finite, 0.0, math.nan)
+        np.copyto(self.residual, residual)
+        coupling = self.coupling
+        for i in self._order:
+            if coupling is not None and i == coupling.parent and self.detected[coupling.child]:
+                c = coupling.child
+                self.residual[i] -= coupling.transfer(self.force_local[c], int(self.disk[c]))
+            self._update_row(i, self.residual[i], bool(valid[i]))
+
+    def _update_row(self, i: int, r: FloatArray, valid: bool) -> None:
+        finite = bool(np.isfinite(r).all())
+        if not finite or not self._have_jacobians:
+            self.solvers[i].reset()
+            self._none_row(i)
+            self.level[i] = 0.0 if finite else math.nan
             return
-        r = np.where(finite[:, None], residual, 0.0)
         # A contact exists only where the residual leaves the noise floor (MODEL.md §11);
         # below it a weakly detectable disk would turn noise into a large fitted force.
-        present: npt.NDArray[np.bool_] = np.asarray(
-            valid & finite & (np.abs(r) > self.threshold).any(axis=1)
-        )
-        if not present.any():
+        present = valid and bool((np.abs(r) > self.threshold[i]).any())
+        ratio = self.unit == "ratio"
+        if not present:
             # Nothing over the noise floor: no QP to solve this cycle (most cycles).
-            self.solver.reset()
-            for i in range(p):
-                self._none_row(i)
-                if self.unit == "ratio":
-                    self.level[i] = (self._ratio(residual[i], self.threshold[i])
-                                     if valid[i] and finite[i] else (0.0 if finite[i] else
-                                                                     math.nan))
-                else:
-                    self.level[i] = 0.0 if finite[i] else math.nan
+            self.solvers[i].reset()
+            self._none_row(i)
+            self.level[i] = self._ratio(r, self.threshold[i]) if ratio and valid else 0.0
             return
-        loc = self.solver.localize(r, self._jac, detect=present)
-        for i in range(p):
-            if not finite[i]:
-                self._none_row(i)
-                self.level[i] = math.nan
-                continue
-            force = loc.wrench[i]
-            self.detected[i] = bool(present[i])
-            if self.unit == "ratio":
-                self.level[i] = self._ratio(residual[i], self.threshold[i]) if valid[i] else 0.0
-            else:
-                self.level[i] = float(math.hypot(force[0], force[1])) if present[i] else 0.0
-            if present[i]:
-                self.disk[i] = int(loc.disk[i])
-                self.s_c[i] = float(loc.s_c[i])
-                self.force_local[i] = force[:3]
-                self.fit_residual[i] = float(loc.residual[i])
-                self.margin[i] = float(loc.margin[i])
-            else:
-                self._none_row(i)
+        loc = self.solvers[i].localize(r[None], self._jac[i:i + 1], detect=self._detect)
+        force = loc.wrench[0]
+        self.detected[i] = True
+        self.level[i] = (self._ratio(r, self.threshold[i]) if ratio
+                         else float(math.hypot(force[0], force[1])))
+        self.disk[i] = int(loc.disk[0])
+        self.s_c[i] = float(loc.s_c[0])
+        self.force_local[i] = force[:3]
+        self.fit_residual[i] = float(loc.residual[0])
+        self.margin[i] = float(loc.margin[0])
 
     def reset(self) -> None:
         """Forget the chosen disk (hysteresis state) and every output."""
-        self.solver.reset()
+        for solver in self.solvers:
+            solver.reset()
         self._none(np.ones(len(self.names), dtype=bool))
         self.level[:] = 0.0
 

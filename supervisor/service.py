@@ -12,8 +12,13 @@ model evaluation.
 Loop, per cycle `k` (deadline `t0 + k·dt`, absolute, so a late cycle never shifts later ones):
 
   poll drivers → newest samples → staleness → shape sensing `q` → state estimator `q̇` →
-  estimators (batched over segments) → wrench + contact disk → thresholds → policy →
-  commands out (quick stop / compliance / heartbeat) → snapshot publish → recorder
+  coupling forces → estimators (batched over segments) → wrench + contact disk → thresholds →
+  policy → commands out (quick stop / compliance / heartbeat) → snapshot publish → recorder
+
+Two-segment robots run the per-segment observers of MODEL.md §12 (`estimators.coupling`,
+supervisor/coupling.py): the parent's model carries the child lumped into its end disk, the
+child's gravity follows the parent's pose, and a contact on the child is removed from the
+parent's residual before the parent is judged.
 
 Fail-safe: a stale or missing sensor, non-finite state, an estimator exception, an overrun
 streak and a slack tendon all reach the policy as fault bits and latch STOP there. A cycle
@@ -60,6 +65,7 @@ from crguard.supervisor.api.handle import LocalService
 from crguard.supervisor.api.server import ApiServer, start_api
 from crguard.supervisor.config import LoadedConfig
 from crguard.supervisor.contact import ContactStage
+from crguard.supervisor.coupling import SegmentCoupling
 from crguard.supervisor.eventlog import EventLog, EventWriter
 from crguard.supervisor.events import Fault, SegmentState
 from crguard.supervisor.policy import Policy, Transition
@@ -296,11 +302,29 @@ class Service:
         groups: dict[str, list[int]] = {}
         for i, name in enumerate(names):
             groups.setdefault(cfg.segments[name].estimator, []).append(i)
+        # Two-segment robots: per-segment observers with the coupling terms (supervisor/
+        # coupling.py); the parent's model carries the child lumped into its end disk.
+        cp = robot.config.coupling
+        self.coupling: SegmentCoupling | None = None
+        observer_params = self.params
+        if (est.coupling == "per_segment" and cp is not None and cp.parent in names
+                and cp.child in names):
+            try:
+                self.coupling = SegmentCoupling(robot, names)
+            except ValueError as exc:
+                raise ServiceError(f"estimators.coupling: {exc}; or set estimators.coupling: "
+                                   "independent") from exc
+            observer_params = robot.observer_params(names)
         self.groups: list[_Group] = []
         for est_name, rows in groups.items():
             cls = estimator_classes.get(est_name) or resolve_estimator(est_name)
             seg_names = [names[i] for i in rows]
-            params = robot.stacked_params(seg_names)
+            if self.coupling is not None and not cls.accepts_known_force:
+                raise ServiceError(
+                    f"estimator {est_name!r} does not take the two-segment coupling forces "
+                    "(accepts_known_force); use gmo, jfd or skin_fusion for these segments, or "
+                    "set estimators.coupling: independent")
+            params = observer_params.select(torch.tensor(rows))
             config = est.config_for(est_name)
             if config is None or isinstance(config, Mapping):
                 # A plugin's settings: it runs at the loop's period like the built-ins.
@@ -327,7 +351,8 @@ class Service:
         self.estimator_error: list[str | None] = [None] * p
 
         # Contact stage: thresholds, wrench QP and localization, built once.
-        self.contact = ContactStage(robot, names, est, cfg.policy.unit, self.period)
+        self.contact = ContactStage(robot, names, est, cfg.policy.unit, self.period,
+                                    self.coupling)
 
         # Geometry for readers and the recording: backbone nodes in the robot base frame.
         self._geometry_every = cfg.geometry_every
@@ -700,13 +725,18 @@ class Service:
         errors = self.estimator_error
         for i in range(len(errors)):
             errors[i] = None
+        known_all = None
+        if self.coupling is not None:
+            self.coupling.compute(self.tau)
+            known_all = self.coupling.known_t
         for g in self.groups:
             try:
                 q, tau, z = g.take(self.q_t), g.take(self.tau_t), g.take(self.z_t)
+                known = None if known_all is None else g.take(known_all)
                 qd_given = None
                 if g.standalone is not None:
                     qd_given = g.standalone.step(z, tau).qd
-                result = g.estimator.step(t, q, tau, qd_given)
+                result = g.estimator.step(t, q, tau, qd_given, known)
                 if g.velocity is not None and g.velocity.last_qd is not None:
                     qd_given = g.velocity.last_qd
                 force = result.force.numpy()
@@ -827,6 +857,8 @@ class Service:
         rot = kin.rotation.numpy()
         pos = kin.position.numpy()
         self.contact.set_jacobians(kin.jacobian.numpy(), self.disk_nodes)
+        if self.coupling is not None:
+            self.coupling.update_pose(kin)
         for i in range(len(self.names)):
             parent = self._parent[i]
             if parent is None:
@@ -875,7 +907,7 @@ class Service:
             else:
                 out.wrench[:] = 0.0
                 out.contact_point[:] = math.nan
-            out.residual[:] = self.residual[i]
+            out.residual[:] = contact.residual[i]  # as judged (child load removed)
             out.residual_threshold[:] = contact.threshold[i]
             out.q[:] = self.q[i]
             out.qdot[:] = self.qd[i]

@@ -110,3 +110,4 @@ robot:
       com_offset_m: [0.0, 0.0, 0.16]   # 0.16 m beyond the proximal end disk along its z
       inertia_kgm2: [0.0221867, 0.0221867, 0.0]   # slender 0.32 m body: m·l²/12 (ref)
     child_motor_axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]   # (ref)
+    motor_reaction_on_parent: false    # distal motors are in the lumped actuation unit (ref)

@@ -25,10 +25,11 @@ import torch
 from crguard.drivers.can_bus import CanBusConfig
 from crguard.drivers.can_motor import CanMotorConfig
 from crguard.drivers.command_types import ReceivedCommand
+from crguard.drivers.sim_plant import CoupledPlant, rest_pose
 from crguard.drivers.sim_transport import SimTransport, SimTransportConfig, UdpStringEmitter
 from crguard.drivers.testing import leak_check  # noqa: F401  (autouse fixture)
 from crguard.drivers.udp_io import UdpTarget
-from crguard.segments.summary import static_pose
+from crguard.segments import Contacts
 from crguard.supervisor.config import LoadedConfig, load_service_config
 from crguard.supervisor.events import LoggedEvent
 from crguard.supervisor.service import Service
@@ -40,6 +41,19 @@ SIM_CONFIG = REPO / "configs" / "service" / "sim.yaml"
 # an overrun streak only a real stall reaches; the overrun test sets its own streak.
 RIG_LOOP = ("loop.rate_hz=25", "estimators.gmo.gain_per_s=10", "policy.overrun_streak=25",
             "estimators.gmo.compile=false", "policy.debounce_cycles=2", "policy.release_cycles=5")
+
+
+def rest_poses(service: Service, torque_at_rest: Any = None,
+               contacts: Contacts | None = None) -> list[torch.Tensor]:
+    """Static equilibrium of the robot the service watches, one (1, n) pose per segment: the
+    coupled mechanism when the robot couples its segments (the child rides on the parent),
+    capstans free (zero torque) unless ``torque_at_rest`` (the sim robot's signature)."""
+    def free(theta: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return np.zeros_like(theta)
+
+    chain = CoupledPlant.for_robot(service.robot, list(service.names))
+    q = rest_pose(service.params, torque_at_rest or free, contacts, None, chain)
+    return [q[i:i + 1] for i in range(q.shape[0])]
 
 
 class WireRobot:
@@ -82,7 +96,7 @@ class WireRobot:
             emitter.open()
             self.string_emitters.append(emitter)
             self.string_counts.append([0, 0, 0, 0])
-        self.set_pose([static_pose(service.robot.segments[n]) for n in service.names])
+        self.set_pose(rest_poses(service))
 
     def set_pose(self, poses: list[torch.Tensor], torques: list[np.ndarray] | None = None
                  ) -> None:

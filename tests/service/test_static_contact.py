@@ -17,11 +17,10 @@ import pytest
 import torch
 
 from crguard.drivers.command_types import ComplianceMode, QuickStop
-from crguard.drivers.sim_plant import static_equilibrium
 from crguard.segments import Contacts
 from crguard.supervisor.events import SegmentState
 
-from .conftest import Rig, wait
+from .conftest import Rig, rest_poses, wait
 
 KP_NM_PER_RAD = 20.0  # the holding controller's stiffness (the simulated robot's default)
 FORCE_N = (20.0, -15.0)
@@ -29,7 +28,7 @@ DISK = 4
 
 
 def _poses(rig: Rig, force: tuple[float, float]) -> tuple[list[torch.Tensor], list[Any]]:
-    """Static equilibria of both segments (distal force at DISK) and their holding torques."""
+    """Static equilibrium of the robot (distal force at DISK) and the holding torques."""
     service = rig.service
     params = service.params
     s = torch.tensor([[service.robot.segments["distal"].config.disks[DISK - 1].s_m]] * 2,
@@ -40,7 +39,7 @@ def _poses(rig: Rig, force: tuple[float, float]) -> tuple[list[torch.Tensor], li
     def torque_at_rest(theta: Any, rows: Any = None) -> Any:
         return -KP_NM_PER_RAD * theta
 
-    q = static_equilibrium(params, torque_at_rest, Contacts(s, wrench))
+    q = torch.cat(rest_poses(service, torque_at_rest, Contacts(s, wrench)))
     theta = (params.capstan_jac @ q.unsqueeze(-1)).squeeze(-1)
     tau = (-KP_NM_PER_RAD * theta).numpy()
     return [q[i:i + 1] for i in range(2)], [tau[i] for i in range(2)]

@@ -1,0 +1,104 @@
+"""Per-segment observers of the two-segment robot against the coupled chain (MODEL.md §12).
+
+Ground truth is the coupled chain (the simulated robot's mechanism): its static equilibrium,
+held by the simulated robot's capstan controller. At rest the observers' generalized-force
+balance ``J_θᵀτ − G − Kq + known`` must vanish — what is left is what the momentum observer
+would report as a contact.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from crguard.drivers.sim_scenario import load_scenario
+from crguard.drivers.simrobot import SimRobot, SimWiring
+from crguard.segments import dynamics as dyn
+from crguard.segments import load_robot
+from crguard.supervisor.coupling import SegmentCoupling
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _at_rest(bend_deg: float) -> tuple[object, SimRobot, np.ndarray]:
+    robot = load_robot(ROOT / "configs" / "robots" / "reference.yaml")
+    scenario = load_scenario(ROOT / "configs" / "scenarios" / "default.yaml")
+    hold = {"angle_deg": {"kind": "constant", "value": bend_deg}}
+    zero = {"angle_deg": {"kind": "constant", "value": 0.0}}
+    scenario = scenario.model_validate({**scenario.model_dump(), "contacts": [],
+                                        "capstans": {"proximal": [zero, hold],
+                                                     "distal": [zero, zero]}})
+    sim = SimRobot(robot, scenario, SimWiring.default_for(robot), plant="linearized")
+    theta = np.einsum("pij,pj->pi", sim._capstan_jac, sim.q0.numpy())
+    tau = sim._torque_at_rest(theta, np.arange(2))
+    return robot, sim, tau
+
+
+def _static_residual(params: object, q: torch.Tensor, tau: np.ndarray,
+                     known: np.ndarray) -> np.ndarray:
+    kin = dyn.kinematics(params, q)  # type: ignore[arg-type]
+    act = (params.capstan_jac.transpose(-1, -2)  # type: ignore[attr-defined]
+           @ torch.as_tensor(tau).unsqueeze(-1)).squeeze(-1)
+    beta = (act - dyn.gravity_from_kinematics(params, kin)  # type: ignore[arg-type]
+            - dyn.stiffness_force(params, q) + torch.as_tensor(known))  # type: ignore[arg-type]
+    return (-beta).numpy()
+
+
+@pytest.mark.parametrize("bend_deg", [0.0, 60.0])
+def test_per_segment_observers_see_no_phantom_at_rest(bend_deg: float) -> None:
+    """The simulated robot is one chain. Without lumping the parent reports the child's
+    weight as a contact (> 0.4 N·m²); with the child lumped into its end disk and the child's
+    gravity taken from the parent's pose, both residuals are below 1 % of that. Bending the
+    parent (capstan 2 at 60°: the child's base pitches by 6.4°) tilts the child's gravity: then the
+    child needs its gravity term."""
+    robot, sim, tau = _at_rest(bend_deg)
+    names = sim.names
+    q0 = sim.q0
+    coupling = SegmentCoupling(robot, names)  # type: ignore[arg-type]
+    coupling.update_pose(dyn.kinematics(robot.stacked_params(names), q0))  # type: ignore[attr-defined]
+    known = coupling.compute(tau)
+    plain = robot.stacked_params(names)  # type: ignore[attr-defined]
+    observer = robot.observer_params(names)  # type: ignore[attr-defined]
+    independent = _static_residual(plain, q0, tau, np.zeros_like(known))
+    coupled = _static_residual(observer, q0, tau, known)
+    parent, child = coupling.parent, coupling.child
+    phantom = np.abs(independent[parent]).max()
+    assert phantom > 0.4
+    assert np.abs(coupled).max() < 0.01 * phantom, coupled
+    if bend_deg:
+        # the child's base is tilted: without its gravity term it reports its weight change
+        no_gravity = _static_residual(observer, q0, tau, known * 0.0)
+        assert np.abs(no_gravity[child]).max() > 10 * np.abs(coupled[child]).max()
+        assert np.abs(coupling.child_gravity_base - plain.gravity_base[child].numpy()).max() > 0.5
+
+
+def test_child_contact_loads_the_parent_end_disk() -> None:
+    """A contact on the child is carried by the parent's end disk (statically: the chain's
+    equilibrium under the contact). The per-segment parent observer sees that load as the
+    child contact's force and moment at its end disk — exactly, to the lumping error."""
+    robot = load_robot(ROOT / "configs" / "robots" / "reference.yaml")
+    scenario = load_scenario(ROOT / "configs" / "scenarios" / "default.yaml")
+    scenario = scenario.model_validate({**scenario.model_dump(), "contacts": [
+        {"segment": "distal", "disk": 4, "force_n": [20.0, -15.0], "kind": "step",
+         "start_s": 0.0}]})
+    sim = SimRobot(robot, scenario, SimWiring.default_for(robot), plant="linearized")
+    theta = np.einsum("pij,pj->pi", sim._capstan_jac, sim.q0.numpy())
+    tau = sim._torque_at_rest(theta, np.arange(2))
+    names = sim.names
+    q0 = sim.q0
+    plain = robot.stacked_params(names)
+    kin = dyn.kinematics(plain, q0)
+    coupling = SegmentCoupling(robot, names)
+    coupling.update_pose(kin)
+    residual = _static_residual(robot.observer_params(names), q0, tau, coupling.compute(tau))
+    p, c = coupling.parent, coupling.child
+    # the contact's wrench at the parent's end disk (= the child's base frame, elbow locked)
+    disk = int(plain.disk_nodes[c, 3])
+    r_c, p_c = kin.rotation[c, disk].numpy(), kin.position[c, disk].numpy()
+    f = r_c @ np.array([20.0, -15.0, 0.0])
+    wrench = np.concatenate([f, np.cross(p_c, f)])
+    expected = kin.jacobian[p, -1].numpy().T @ wrench
+    assert np.abs(residual[p] - expected).max() < 0.02 * np.abs(expected).max()
