@@ -92,11 +92,14 @@ class CanDriver(Driver[SampleT], Generic[SampleT]):
         bus = self._bus
         if bus is None:
             return
-        protocol = self.protocol
+        # python-can has no batch read: one recv(0.0) per frame (about 2 µs on `virtual`) and
+        # one more that finds the queue empty; the loop body keeps its lookups local
+        recv, known, owns, on_frame = bus.recv, self.protocol.frame_ids, self._owns, \
+            self._on_frame
         counters = self._counters
         for _ in range(budget):
             try:
-                msg = bus.recv(0.0)
+                msg = recv(0.0)
             except can.CanError:
                 counters.io_errors += 1
                 return
@@ -107,15 +110,15 @@ class CanDriver(Driver[SampleT], Generic[SampleT]):
                 counters.received += 1
                 self._count_malformed(Malformation.NOT_DATA_FRAME)
                 continue
-            if msg.is_extended_id or not protocol.is_known(frame_id):
+            if msg.is_extended_id or frame_id not in known:
                 counters.received += 1
                 self._count_malformed(Malformation.UNKNOWN_ID)
                 continue
-            if not self._owns(frame_id):
+            if not owns(frame_id):
                 continue
             counters.received += 1
             try:
-                self._on_frame(frame_id, msg.data, int(msg.timestamp * 1e6), now)
+                on_frame(frame_id, msg.data, int(msg.timestamp * 1e6), now)
             except MalformedInput as exc:
                 self._count_malformed(exc.reason)
 

@@ -205,6 +205,7 @@ class CanProtocol:
                 db, SKIN_DISK_BASE_ID + i, _SKIN_SIGNALS, 6, like=skin0
             )
         self._dlc = {fid: m.length for fid, m in self._messages.items()}
+        self._frame_ids = frozenset(self._messages)
         # a slicer per message (signals in the DBC's order, for decode_signals), and for the
         # motor and skin frames one giving the fields in the order the frame types take them
         self._slicers = {fid: SignalSlicer(m) for fid, m in self._messages.items()}
@@ -242,6 +243,11 @@ class CanProtocol:
     # -- classification ------------------------------------------------------------------
     def is_known(self, frame_id: int) -> bool:
         return frame_id in self._messages
+
+    @property
+    def frame_ids(self) -> frozenset[int]:
+        """Every identifier of the crguard id map."""
+        return self._frame_ids
 
     def expected_dlc(self, frame_id: int) -> int:
         return self._dlc[frame_id]
