@@ -4,8 +4,10 @@ Both reference segments stacked, as the service runs them, with their sensing ma
 numpy (CPU default) and the torch backends are timed side by side in one loop, interleaved
 call by call so machine load hits both alike. Model terms come from the eager model at a fixed
 state (the update's cost does not depend on them). Reports medians and 99th percentiles of
-per-call wall time and the torch / numpy ratio of the medians; the last line printed is one
-JSON object.
+per-call wall time and the torch / numpy ratio of the medians, then the numpy update again in
+a loop of its own (``update_numpy_alone``: warm caches, no torch call in between; the
+interleaved figure is closer to the service loop, where model evaluation runs between two
+updates). The last line printed is one JSON object.
 
     python benchmarks/bench_kalman.py [--iters 5000] [--threads 1]
 """
@@ -76,6 +78,14 @@ def main() -> None:
         result[f"observe_terms_{b}"] = stats(observe[b])
     result["update_torch_over_numpy"] = round(
         float(np.median(update["torch"]) / np.median(update["numpy"])), 2)
+    alone: list[float] = []
+    kf = filters["numpy"]
+    for k in range(args.iters):
+        t0 = time.perf_counter()
+        kf.update(readings[k % len(readings)], tau)
+        alone.append(time.perf_counter() - t0)
+        kf.observe_terms(terms.mass, terms.beta)
+    result["update_numpy_alone"] = stats(alone)
     for key, value in result.items():
         print(f"{key}: {value}")
     print(json.dumps(result))
