@@ -34,7 +34,7 @@ import torch
 
 from crguard.segments import Contacts, SegmentParams
 from crguard.segments import dynamics as dyn
-from crguard.segments.chain import ChainParams
+from crguard.segments.chain import ChainParams, ChainRows
 from crguard.segments.dynamics import Model
 
 
@@ -59,7 +59,7 @@ class ModelPlant:
 
     def __init__(
         self,
-        params: SegmentParams,
+        params: Model,
         integrator: Literal["semi_implicit_euler", "rk4"] = "semi_implicit_euler",
         with_friction: bool = True,
         gravity_base: torch.Tensor | None = None,
@@ -204,30 +204,22 @@ class LinearizedPlant:
             return q + dt * qd_new, qd_new
 
 
-class CoupledPlant:
+class CoupledPlant(ChainRows):
     """A two-segment robot's rows stepped as one coupled chain (MODEL.md §12).
 
     The simulated robot keeps one row per segment (sensing, motors, contacts, commands); the
     mechanism is one chain: the child's base rides on the parent's end disk, so the parent
-    carries the child's weight and inertia and feels its contacts and motor reactions. This
-    adapter maps the rows to chain coordinates ``[q_parent; q_child]`` (elbow locked), the
-    segments' contacts to chain arc lengths (child ``s + L_parent``), steps ``inner`` (a plant
-    stepper of the chain, batch 1; settable after construction, since the chain's start pose
-    comes first) and maps the state back. Rows other than the two segments of
-    the chain are not allowed: every segment of the robot is in the chain.
+    carries the child's weight and inertia and feels its contacts. This adapter maps the rows
+    to chain coordinates ``[q_parent; q_child]`` (elbow locked; :class:`ChainRows`), the
+    segments' contacts to chain arc lengths, steps ``inner`` (a plant stepper of the chain,
+    batch 1; settable after construction, since the chain's start pose comes first) and maps
+    the state back.
     """
 
     def __init__(self, chain: ChainParams, parent_row: int, child_row: int,
                  inner: PlantStepper | None = None) -> None:
-        if chain.elbow_actuated:
-            raise ValueError("CoupledPlant: the simulated robot holds the elbow locked; set "
-                             "coupling.elbow.actuated: false")
-        if {parent_row, child_row} != {0, 1}:
-            raise ValueError("CoupledPlant: the robot's two segments must be rows 0 and 1")
-        self.chain = chain
+        super().__init__(chain, parent_row, child_row)
         self.inner = inner
-        self.rows = (parent_row, child_row)
-        self._offset = float(chain.proximal.length[0])
 
     @classmethod
     def for_robot(cls, robot: Any, names: list[str]) -> CoupledPlant | None:
@@ -238,26 +230,13 @@ class CoupledPlant:
             return None
         return cls(robot.chain(), names.index(cp.parent), names.index(cp.child))
 
-    def to_chain(self, x: torch.Tensor) -> torch.Tensor:
-        """Rows (2, n) → chain (1, n_p + n_d)."""
-        return torch.cat([x[self.rows[0]], x[self.rows[1]]]).unsqueeze(0)
-
-    def from_chain(self, x: torch.Tensor) -> torch.Tensor:
-        """Chain (1, n_p + n_d) → rows (2, n)."""
-        n_p = self.chain.n_prox
-        out = torch.empty(2, n_p, dtype=x.dtype, device=x.device)
-        out[self.rows[0]] = x[0, :n_p]
-        out[self.rows[1]] = x[0, n_p:]
-        return out
-
     def contacts(self, contacts: Contacts | None) -> Contacts | None:
         """The rows' contacts (arc lengths along each segment) on the chain."""
         if contacts is None:
             return None
         p, c = self.rows
-        s = torch.cat([contacts.s[p], contacts.s[c] + self._offset]).unsqueeze(0)
-        w = torch.cat([contacts.wrench[p], contacts.wrench[c]]).unsqueeze(0)
-        return Contacts(s, w)
+        return Contacts(self.chain_s(contacts.s),
+                        torch.cat([contacts.wrench[p], contacts.wrench[c]]).unsqueeze(0))
 
     def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
                  contacts: Contacts | None, dt: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -283,3 +283,48 @@ def disk_arc_lengths(p: SegmentParams | ChainParams) -> torch.Tensor:
     if isinstance(p, ChainParams):
         return p.disk_positions.unsqueeze(0)
     return torch.gather(p.nodes, 1, p.disk_nodes)
+
+
+class ChainRows:
+    """Segment rows ↔ chain coordinates of a two-segment chain with a locked elbow.
+
+    Callers that keep one row per segment (sensing, motors, per-segment state) map them to the
+    chain's ``[q_parent; q_child]`` and back; contact arc lengths along each segment map to
+    chain arc lengths (child ``s + L_parent``) and chain disks (1…D_p + D_d) back to
+    (row, disk 1…D).
+    """
+
+    def __init__(self, chain: ChainParams, parent_row: int, child_row: int) -> None:
+        if chain.elbow_actuated:
+            raise ValueError("segment rows map onto a chain with a locked elbow only; set "
+                             "coupling.elbow.actuated: false")
+        if {parent_row, child_row} != {0, 1}:
+            raise ValueError("the robot's two segments must be rows 0 and 1")
+        if chain.n_prox != chain.n_dist:
+            raise ValueError("segment rows need both segments with the same modal coordinates")
+        self.chain = chain
+        self.rows = (parent_row, child_row)
+        self.parent_length = float(chain.proximal.length[0])
+        self.parent_disks = int(chain.proximal.disk_nodes.shape[1])
+
+    def to_chain(self, x: torch.Tensor) -> torch.Tensor:
+        """Rows (2, w) → chain (1, 2w) (coordinates, rates, torques, residuals)."""
+        return torch.cat([x[self.rows[0]], x[self.rows[1]]]).unsqueeze(0)
+
+    def from_chain(self, x: torch.Tensor) -> torch.Tensor:
+        """Chain (1, 2w) → rows (2, w)."""
+        w = x.shape[1] // 2
+        out = torch.empty(2, w, dtype=x.dtype, device=x.device)
+        out[self.rows[0]] = x[0, :w]
+        out[self.rows[1]] = x[0, w:]
+        return out
+
+    def chain_s(self, s: torch.Tensor) -> torch.Tensor:
+        """Arc lengths per row (2, C) along each segment → chain arc lengths (1, 2C)."""
+        return torch.cat([s[self.rows[0]], s[self.rows[1]] + self.parent_length]).unsqueeze(0)
+
+    def segment_disk(self, chain_disk: int) -> tuple[int, int]:
+        """Chain disk number (1-based, parent's first) → (row, disk number on that segment)."""
+        if chain_disk <= self.parent_disks:
+            return self.rows[0], chain_disk
+        return self.rows[1], chain_disk - self.parent_disks

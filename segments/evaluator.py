@@ -113,7 +113,8 @@ class Evaluator:
         t0 = time.perf_counter()
         p = self.params
         z = torch.zeros(self.batch, p.n_coords, dtype=p.stiffness.dtype, device=p.stiffness.device)
-        tau = torch.zeros(self.batch, 2, dtype=z.dtype, device=z.device)
+        tau = torch.zeros(self.batch, int(p.capstan_jac.shape[-2]), dtype=z.dtype,
+                          device=z.device)  # 2 capstans per segment, 4 on a chain
         with torch.no_grad():
             self.cycle(z, z, tau)
             self.disk_jacobians(z)

@@ -194,14 +194,16 @@ class EstimatorSettings(_Strict):
     )
     thresholds: ThresholdConfig = Field(default_factory=ThresholdConfig)
     wrench: WrenchConfig = Field(default_factory=WrenchConfig)
-    coupling: Literal["per_segment", "independent"] = Field(
-        default="per_segment",
+    coupling: Literal["coupled", "per_segment", "independent"] = Field(
+        default="coupled",
         description="two-segment robots (a `coupling` section in the robot file, both segments "
-        "watched): per_segment (default) runs the parent's observer with the child lumped into "
-        "its end disk plus the child's motor reactions, and the child's with its base gravity "
-        "from the parent's pose (MODEL.md §12; without it the parent reports the child's weight "
-        "and motor torques as a contact); independent treats every segment as on a fixed base "
-        "(bench setups only)",
+        "watched; MODEL.md §12): coupled (default) runs one observer on the coupled chain and "
+        "localizes over the disks of both segments, naming the touched one; per_segment is the "
+        "paper's: the parent's observer with the child lumped into its end disk, the child's "
+        "with its base gravity from the parent's pose, a child contact removed from the "
+        "parent's residual (the lumped child is rigid: its vibration reads as a contact on the "
+        "parent); independent treats every segment as on a fixed base (bench setups only: on a "
+        "coupled robot the parent reports the child's weight as a contact)",
     )
     plugins: dict[str, dict[str, Any]] = Field(
         default_factory=dict,

@@ -8,8 +8,10 @@ loop's own kinematics evaluation (the backbone geometry), refreshed every
 floor; the policy's level is then `|f|` in N at the chosen disk (unit "N"), or the largest
 residual-to-threshold ratio (unit "ratio").
 
-Two-segment robots (per-segment observers, supervisor/coupling.py): the child segment is
-solved first, and its contact's load on the parent's end disk is removed from the parent's
+Two-segment robots: with the coupled chain (`chain`), one localization over the disks of both
+segments on the chain residual `[κ̂_parent; κ̂_child]` names the touched segment and disk (one
+point contact at a time). With per-segment observers (supervisor/coupling.py) the child segment
+is solved first, and its contact's load on the parent's end disk is removed from the parent's
 residual before the parent is solved (`residual` holds what each segment was judged on).
 
 Units: κ̂ in N·m², forces N, arc lengths m; disks numbered 1…D base to tip, 0 = none.
@@ -25,6 +27,7 @@ import numpy.typing as npt
 
 from crguard.estimators.config import ThresholdConfig, WrenchConfig
 from crguard.estimators.wrench import WrenchSolver
+from crguard.segments.chain import ChainRows
 from crguard.segments.robot import Robot
 from crguard.supervisor.config import EstimatorSettings
 from crguard.supervisor.coupling import SegmentCoupling
@@ -37,7 +40,8 @@ class ContactStage:
     """Preallocated outputs, rewritten in place by `update` every cycle."""
 
     def __init__(self, robot: Robot, names: Sequence[str], estimators: EstimatorSettings,
-                 unit: str, period_s: float, coupling: SegmentCoupling | None = None) -> None:
+                 unit: str, period_s: float, coupling: SegmentCoupling | None = None,
+                 chain: ChainRows | None = None) -> None:
         self.names = tuple(names)
         n = robot.segments[self.names[0]].n_coords
         self.wrench_cfg: WrenchConfig = estimators.wrench
@@ -64,6 +68,18 @@ class ContactStage:
         if coupling is not None:  # the child first: its contact loads the parent
             self._order.remove(coupling.child)
             self._order.insert(0, coupling.child)
+        self.chain = chain
+        if chain is not None:
+            # the candidates of both segments, numbered along the chain (parent's first)
+            cand = np.concatenate([self.candidates, self.candidates + chain.parent_disks])
+            cfg = self.wrench_cfg.model_copy(
+                update={"candidate_disks": tuple(int(c) for c in cand)})
+            self.chain_solver = WrenchSolver(chain.chain,  # type: ignore[arg-type]
+                                             chain.chain.disk_positions.numpy(), cfg)
+            self._chain_cand = cand
+            self._chain_jac: FloatArray = np.zeros((1, len(cand), 6, 2 * n))
+            self._chain_r: FloatArray = np.zeros((1, 2 * n))
+            self._chain_thr: FloatArray = np.zeros(2 * n)
         self._jac: FloatArray = np.zeros((p, len(self.candidates), 6, n))
         self._have_jacobians = False
         noise = self.threshold_cfg.residual_noise
@@ -95,6 +111,10 @@ class ContactStage:
         (P, D) node index of each disk. The pose changes slowly against the loop rate, so the
         loop refreshes these with the geometry instead of a second kinematics call per cycle.
         """
+        if self.chain is not None:  # chain Jacobians (1, K_p + K_d, 6, 2n) at the chain's disks
+            self._chain_jac[0] = node_jacobians[0, disk_nodes[0, self._chain_cand - 1]]
+            self._have_jacobians = True
+            return
         for i in range(node_jacobians.shape[0]):
             self._jac[i] = node_jacobians[i, disk_nodes[i, self.candidates - 1]]
         self._have_jacobians = True
@@ -102,12 +122,50 @@ class ContactStage:
     def update(self, residual: FloatArray, valid: npt.NDArray[np.bool_]) -> None:
         """Localize and size the contact of every segment from κ̂ (`residual`, P×n)."""
         np.copyto(self.residual, residual)
+        if self.chain is not None:
+            self._update_chain(valid)
+            return
         coupling = self.coupling
         for i in self._order:
             if coupling is not None and i == coupling.parent and self.detected[coupling.child]:
                 c = coupling.child
                 self.residual[i] -= coupling.transfer(self.force_local[c], int(self.disk[c]))
             self._update_row(i, self.residual[i], bool(valid[i]))
+
+    def _update_chain(self, valid: npt.NDArray[np.bool_]) -> None:
+        """One localization over both segments' disks on the chain residual."""
+        chain = self.chain
+        assert chain is not None
+        p, c = chain.rows
+        n = self.residual.shape[1]
+        r = self._chain_r
+        r[0, :n], r[0, n:] = self.residual[p], self.residual[c]
+        self._chain_thr[:n], self._chain_thr[n:] = self.threshold[p], self.threshold[c]
+        ok = bool(valid[p] and valid[c])
+        finite = bool(np.isfinite(r).all())
+        for i in (p, c):
+            self._none_row(i)
+            rr = self.residual[i]
+            self.level[i] = (math.nan if not finite else
+                             self._ratio(rr, self.threshold[i]) if self.unit == "ratio" and ok
+                             else 0.0)
+        present = (finite and ok and self._have_jacobians
+                   and bool((np.abs(r[0]) > self._chain_thr).any()))
+        if not present:
+            self.chain_solver.reset()
+            return
+        loc = self.chain_solver.localize(r, self._chain_jac, detect=self._detect)
+        row, disk = chain.segment_disk(int(loc.disk[0]))
+        force = loc.wrench[0]
+        self.detected[row] = True
+        if self.unit != "ratio":
+            self.level[row] = float(math.hypot(force[0], force[1]))
+        self.disk[row] = disk
+        s_c = float(loc.s_c[0])
+        self.s_c[row] = s_c - chain.parent_length if row == c else s_c
+        self.force_local[row] = force[:3]
+        self.fit_residual[row] = float(loc.residual[0])
+        self.margin[row] = float(loc.margin[0])
 
     def _update_row(self, i: int, r: FloatArray, valid: bool) -> None:
         finite = bool(np.isfinite(r).all())
@@ -141,6 +199,8 @@ class ContactStage:
         """Forget the chosen disk (hysteresis state) and every output."""
         for solver in self.solvers:
             solver.reset()
+        if self.chain is not None:
+            self.chain_solver.reset()
         self._none(np.ones(len(self.names), dtype=bool))
         self.level[:] = 0.0
 

@@ -15,10 +15,12 @@ Loop, per cycle `k` (deadline `t0 + k·dt`, absolute, so a late cycle never shif
   coupling forces → estimators (batched over segments) → wrench + contact disk → thresholds →
   policy → commands out (quick stop / compliance / heartbeat) → snapshot publish → recorder
 
-Two-segment robots run the per-segment observers of MODEL.md §12 (`estimators.coupling`,
-supervisor/coupling.py): the parent's model carries the child lumped into its end disk, the
-child's gravity follows the parent's pose, and a contact on the child is removed from the
-parent's residual before the parent is judged.
+Two-segment robots (`estimators.coupling`, MODEL.md §12): by default one observer on the coupled
+chain ``[q_parent; q_child]`` and localization over the disks of both segments, which names the
+touched segment; or the paper's per-segment observers (supervisor/coupling.py: the parent's
+model carries the child lumped into its end disk, the child's gravity follows the parent's
+pose, a contact on the child is removed from the parent's residual before the parent is
+judged).
 
 Fail-safe: a stale or missing sensor, non-finite state, an estimator exception, an overrun
 streak and a slack tendon all reach the policy as fault bits and latch STOP there. A cycle
@@ -60,6 +62,7 @@ from crguard.estimators.registry import resolve_estimator
 from crguard.estimators.state_estimation import KalmanStateEstimator
 from crguard.estimators.velocity import VelocitySource
 from crguard.segments import dynamics as dyn
+from crguard.segments.chain import ChainRows
 from crguard.segments.robot import Robot
 from crguard.supervisor.api.handle import LocalService
 from crguard.supervisor.api.server import ApiServer, start_api
@@ -153,20 +156,46 @@ class _SensorVelocity(VelocitySource):
 
 
 class _Group:
-    """One estimator instance and the segment rows it watches."""
+    """One estimator instance and the segment rows it watches: a stack of segments, or the
+    coupled chain of a two-segment robot (`chain`: one estimator row over both segments)."""
 
     def __init__(self, name: str, estimator: Estimator, rows: list[int], n_segments: int,
                  velocity: _SensorVelocity | None,
-                 standalone: KalmanStateEstimator | None) -> None:
+                 standalone: KalmanStateEstimator | None,
+                 chain: ChainRows | None = None, n_strings: int = 4) -> None:
         self.name = name
         self.estimator = estimator
         self.rows = rows
         self._idx = None if len(rows) == n_segments else torch.tensor(rows)
         self.velocity = velocity
         self.standalone = standalone
+        self.chain = chain
+        self._ns = n_strings
 
     def take(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-segment rows (P, w) → this estimator's input rows."""
+        if self.chain is not None:
+            return self.chain.to_chain(x)
         return x if self._idx is None else x[self._idx]
+
+    def take_readings(self, z: torch.Tensor) -> torch.Tensor:
+        """Sensor readings per segment → the state estimator's measurement rows (a chain
+        measures [strings of both segments; capstan angles of both])."""
+        if self.chain is None:
+            return self.take(z)
+        p, c = self.chain.rows
+        ns = self._ns
+        return torch.cat([z[p, :ns], z[c, :ns], z[p, ns:], z[c, ns:]]).unsqueeze(0)
+
+    def per_row(self, y: FloatArray) -> FloatArray:
+        """This estimator's output rows → one row per watched segment (in `rows` order)."""
+        if self.chain is None:
+            return y
+        w = y.shape[1] // 2
+        p, c = self.chain.rows
+        out = np.empty((2, w))
+        out[p], out[c] = y[0, :w], y[0, w:]
+        return out
 
 
 class _Context(Sequence[Mapping[str, Any]]):
@@ -302,20 +331,31 @@ class Service:
         groups: dict[str, list[int]] = {}
         for i, name in enumerate(names):
             groups.setdefault(cfg.segments[name].estimator, []).append(i)
-        # Two-segment robots: per-segment observers with the coupling terms (supervisor/
-        # coupling.py); the parent's model carries the child lumped into its end disk.
+        # Two-segment robots: one observer on the coupled chain (default), or per-segment
+        # observers with the coupling terms (supervisor/coupling.py).
         cp = robot.config.coupling
         self.coupling: SegmentCoupling | None = None
+        self.chain_rows: ChainRows | None = None
         observer_params = self.params
-        if (est.coupling == "per_segment" and cp is not None and cp.parent in names
-                and cp.child in names):
-            try:
+        two_segment = cp is not None and cp.parent in names and cp.child in names
+        try:
+            if two_segment and est.coupling == "per_segment":
                 self.coupling = SegmentCoupling(robot, names)
-            except ValueError as exc:
-                raise ServiceError(f"estimators.coupling: {exc}; or set estimators.coupling: "
-                                   "independent") from exc
-            observer_params = robot.observer_params(names)
+                observer_params = robot.observer_params(names)
+            elif two_segment and est.coupling == "coupled":
+                if len(names) != 2 or len(groups) != 1:
+                    raise ValueError("the coupled chain is watched by one estimator: give both "
+                                     "segments the same `estimator`")
+                assert cp is not None
+                self.chain_rows = ChainRows(robot.chain(), names.index(cp.parent),
+                                            names.index(cp.child))
+        except ValueError as exc:
+            raise ServiceError(f"estimators.coupling: {exc}; or set estimators.coupling: "
+                               "independent") from exc
         self.groups: list[_Group] = []
+        if self.chain_rows is not None:
+            self.groups.append(self._chain_group(robot, estimator_classes))
+            groups = {}
         for est_name, rows in groups.items():
             cls = estimator_classes.get(est_name) or resolve_estimator(est_name)
             seg_names = [names[i] for i in rows]
@@ -352,7 +392,7 @@ class Service:
 
         # Contact stage: thresholds, wrench QP and localization, built once.
         self.contact = ContactStage(robot, names, est, cfg.policy.unit, self.period,
-                                    self.coupling)
+                                    self.coupling, self.chain_rows)
 
         # Geometry for readers and the recording: backbone nodes in the robot base frame.
         self._geometry_every = cfg.geometry_every
@@ -413,13 +453,55 @@ class Service:
         self._stale_limit = cfg.policy.stale_limit_s
         self._stop_repeat = cfg.commands.stop_repeat_s
 
+    def _chain_group(self, robot: Robot,
+                     estimator_classes: Mapping[str, type[Estimator]]) -> _Group:
+        """The one estimator on the coupled chain ``[q_parent; q_child]`` (4 capstans), its
+        state estimator measuring both segments' strings and capstan angles."""
+        chain = self.chain_rows
+        assert chain is not None
+        est = self.config.estimators
+        names = list(self.names)
+        est_name = self.config.segments[names[0]].estimator
+        cls = estimator_classes.get(est_name) or resolve_estimator(est_name)
+        config = est.config_for(est_name)
+        if config is None or isinstance(config, Mapping):
+            config = {**(config or {}), "dt_s": self.period}
+        p, c = chain.rows
+        sp, sc = (robot.segments[names[i]].sensor for i in (p, c))
+        ns = sp.n_strings
+        if sc.n_strings != ns:
+            raise ServiceError("the coupled chain needs both segments with the same encoders")
+        z = np.zeros((sp.matrix.shape[0] + sc.matrix.shape[0], 2 * self.n_coords))
+        n = self.n_coords
+        z[:ns, :n], z[ns:2 * ns, n:] = sp.matrix[:ns], sc.matrix[:ns]
+        z[2 * ns:2 * ns + 2, :n], z[2 * ns + 2:, n:] = sp.matrix[ns:], sc.matrix[ns:]
+        sensing = torch.from_numpy(z).unsqueeze(0)
+        self.z_chain_t = torch.zeros(1, z.shape[0], dtype=torch.float64)
+        params: Any = chain.chain
+        label = ["+".join(names)]
+        velocity: _SensorVelocity | None = None
+        standalone: KalmanStateEstimator | None = None
+        source = getattr(getattr(config, "velocity", None), "source", None)
+        if est.state_estimator is not None and source == "kalman":
+            kf = KalmanStateEstimator(params, est.state_estimator, sensing_matrix=sensing,
+                                      n_strings=2 * ns)
+            velocity = _SensorVelocity(kf, self.z_chain_t, [0], 1)
+            instance = cls(params, config, segment_names=label,  # type: ignore[call-arg]
+                           velocity=velocity)
+        else:
+            if est.state_estimator is not None and source == "given":
+                standalone = KalmanStateEstimator(params, est.state_estimator,
+                                                  sensing_matrix=sensing, n_strings=2 * ns)
+            instance = cls(params, config, segment_names=label)
+        return _Group(est_name, instance, [0, 1], 2, velocity, standalone, chain, ns)
+
     def _warm_up(self, cycles: int = 3) -> None:
         """Run the model path a few times at the straight pose so first-call costs (lazy
         initialisation inside torch) fall in the build, then reset every estimator."""
         with torch.no_grad():
             for k in range(cycles):
                 for g in self.groups:
-                    q, tau, z = g.take(self.q_t), g.take(self.tau_t), g.take(self.z_t)
+                    q, tau, z = g.take(self.q_t), g.take(self.tau_t), self._readings(g)
                     qd = None
                     if g.standalone is not None:
                         qd = g.standalone.step(z, tau).qd
@@ -731,7 +813,7 @@ class Service:
             known_all = self.coupling.known_t
         for g in self.groups:
             try:
-                q, tau, z = g.take(self.q_t), g.take(self.tau_t), g.take(self.z_t)
+                q, tau, z = g.take(self.q_t), g.take(self.tau_t), self._readings(g)
                 known = None if known_all is None else g.take(known_all)
                 qd_given = None
                 if g.standalone is not None:
@@ -739,12 +821,12 @@ class Service:
                 result = g.estimator.step(t, q, tau, qd_given, known)
                 if g.velocity is not None and g.velocity.last_qd is not None:
                     qd_given = g.velocity.last_qd
-                force = result.force.numpy()
+                force = g.per_row(result.force.numpy())
                 valid = result.valid.numpy()
-                qd = qd_given.numpy() if qd_given is not None else None
+                qd = g.per_row(qd_given.numpy()) if qd_given is not None else None
                 for j, i in enumerate(g.rows):
                     self.residual[i] = force[j]
-                    self.residual_valid[i] = bool(valid[j])
+                    self.residual_valid[i] = bool(valid[0 if g.chain is not None else j])
                     if qd is not None:
                         self.qd[i] = qd[j]
             except Exception as exc:
@@ -757,6 +839,14 @@ class Service:
                     errors[i] = message
                     self.residual[i] = math.nan
                     self.residual_valid[i] = False
+
+    def _readings(self, g: _Group) -> torch.Tensor:
+        """The group's sensor readings (a chain's in its own buffer, which its state
+        estimator holds)."""
+        if g.chain is None:
+            return g.take(self.z_t)
+        self.z_chain_t.copy_(g.take_readings(self.z_t))
+        return self.z_chain_t
 
     def _commands(self, now: float, changed: int) -> None:
         """Quick stop on a STOP transition and repeated while stopped; compliance on a
@@ -852,6 +942,19 @@ class Service:
         q = self.q_t
         if not bool(torch.isfinite(q).all()):
             return  # keep the last finite shape for readers
+        chain = self.chain_rows
+        if chain is not None:  # the chain's kinematics: frames of both segments, chain Jacobians
+            with torch.no_grad():
+                ck = chain.chain.kinematics(chain.to_chain(q))
+            self.contact.set_jacobians(ck.jacobian.numpy(), chain.chain.disk_nodes.numpy())
+            k = self.backbone.shape[1]
+            p, c = chain.rows
+            rot_c, pos_c = ck.rotation.numpy()[0], ck.position.numpy()[0]
+            for i, nodes in ((p, slice(0, k)), (c, slice(k, 2 * k))):
+                np.matmul(self._mount_r[p], rot_c[nodes], out=self.node_rotation[i])
+                np.matmul(pos_c[nodes], self._mount_r[p].T, out=self.backbone[i])
+                self.backbone[i] += self._mount_p[p]
+            return
         with torch.no_grad():
             kin = dyn.kinematics(self.params, q)
         rot = kin.rotation.numpy()

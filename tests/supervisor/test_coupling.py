@@ -102,3 +102,35 @@ def test_child_contact_loads_the_parent_end_disk() -> None:
     wrench = np.concatenate([f, np.cross(p_c, f)])
     expected = kin.jacobian[p, -1].numpy().T @ wrench
     assert np.abs(residual[p] - expected).max() < 0.02 * np.abs(expected).max()
+
+
+@pytest.mark.parametrize(("segment", "disk"), [("distal", 4), ("proximal", 3), ("distal", 6)])
+def test_coupled_chain_names_the_touched_segment(segment: str, disk: int) -> None:
+    """Coupled mode: the chain residual of a point force at one disk (κ = J_c(s)ᵀ w at the
+    chain's rest pose) is localized over both segments' disks to that segment and disk, with
+    the force; the other segment reports nothing."""
+    from crguard.segments.chain import ChainRows
+    from crguard.supervisor.config import EstimatorSettings
+    from crguard.supervisor.contact import ContactStage
+
+    robot = load_robot(ROOT / "configs" / "robots" / "reference.yaml")
+    names = list(robot.segments)
+    rows = ChainRows(robot.chain(), names.index("proximal"), names.index("distal"))
+    q = rows.to_chain(torch.tensor(np.random.default_rng(3).uniform(-0.5, 0.5, (2, 6))))
+    kin = rows.chain.kinematics(q)
+    chain_disk = disk + (rows.parent_disks if segment == "distal" else 0)
+    node = int(rows.chain.disk_nodes[0, chain_disk - 1])
+    force = np.array([12.0, -9.0, 0.0])
+    kappa = kin.jacobian[0, node].numpy().T @ np.concatenate([force, np.zeros(3)])
+    est = EstimatorSettings.model_validate({"thresholds": {"residual_noise": 0.01}})
+    stage = ContactStage(robot, names, est, "N", 1e-3, None, rows)
+    stage.set_jacobians(kin.jacobian.numpy(), rows.chain.disk_nodes.numpy())
+    stage.update(rows.from_chain(torch.as_tensor(kappa).unsqueeze(0)).numpy(),
+                 np.ones(2, dtype=bool))
+    touched, other = names.index(segment), 1 - names.index(segment)
+    assert stage.detected[touched] and stage.disk[touched] == disk
+    assert np.allclose(stage.force_local[touched], force, atol=1e-3)  # QP tolerance
+    assert abs(stage.level[touched] - 15.0) < 1e-3
+    s_disk = robot.segments[segment].config.disks[disk - 1].s_m
+    assert abs(stage.s_c[touched] - s_disk) < 1e-9
+    assert not stage.detected[other] and stage.level[other] == 0.0 and stage.disk[other] == 0
