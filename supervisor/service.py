@@ -992,6 +992,8 @@ class Service:
 
     def _fill_frame(self, frame: Any, t: float) -> None:
         frame.t = t
+        newest = self.segment_io[0].strings.latest()
+        frame.sensor_time = newest.sensor_time_us * 1e-6 if newest is not None else math.nan
         frame.cycle = self.cycle
         frame.cycle_us = self.buffer.stats.last_us
         contact = self.contact

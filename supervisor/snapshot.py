@@ -141,10 +141,12 @@ class SegmentFrame:
 class Frame:
     """One cycle's worth of loop state: time, per-segment buffers, driver counters."""
 
-    __slots__ = ("t", "cycle", "wall_time", "cycle_us", "segments", "driver_counters")
+    __slots__ = ("t", "sensor_time", "cycle", "wall_time", "cycle_us", "segments",
+                 "driver_counters")
 
     def __init__(self, layout: SnapshotLayout) -> None:
         self.t = 0.0
+        self.sensor_time = math.nan  # the robot's clock of the samples this cycle used, s
         self.cycle = 0
         self.wall_time = 0.0
         self.cycle_us = 0.0
@@ -268,6 +270,7 @@ class Snapshot:
     loop: LoopStatsSnapshot
     driver_counters: dict[str, int]
     unit: str
+    sensor_time: float = math.nan  # robot clock of the samples the cycle used, s (NaN: none)
 
     def segment(self, name: str) -> SegmentSnapshot:
         for s in self.segments:
@@ -365,6 +368,7 @@ class SnapshotBuffer:
             loop=self.stats.summary(),
             driver_counters=counters,
             unit=self.layout.unit,
+            sensor_time=float(f.sensor_time),
         )
 
 

@@ -168,7 +168,10 @@ class ContactPublic(_Public):
 
 
 class ContactListPublic(_Public):
-    t: float
+    t: float = Field(description="loop time of the cycle, s since the loop started")
+    sensor_time: float | None = Field(
+        description="the robot's clock of the samples that cycle used (string encoders), s; "
+        "compare contact times with the robot's own logs on this clock")
     cycle: int
     seq: int
     segments: list[ContactPublic]
@@ -177,6 +180,7 @@ class ContactListPublic(_Public):
     def of(cls, snap: Snapshot) -> ContactListPublic:
         return cls(
             t=snap.t,
+            sensor_time=_f(snap.sensor_time),
             cycle=snap.cycle,
             seq=snap.seq,
             segments=[ContactPublic.of(s, snap.unit) for s in snap.segments],

@@ -177,6 +177,8 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
     acks = [e for e in sim.events(c) if e["kind"] == "ack" and e["ack_of"] == stop["id"]]
     assert len(acks) == 1 and acks[0]["by"] == "e2e"
     contact = c.get("/v1/contact").json()
+    # the robot's clock of the samples behind it, beside the loop time
+    assert contact["sensor_time"] is not None and contact["sensor_time"] > ONSET_S, contact
     distal_now = next(s for s in contact["segments"] if s["segment"] == "distal")
     # Released: RUN, or (the simulated robot still pressing its held pose on the observer) a
     # new latch, never the acknowledged one.
