@@ -5,38 +5,223 @@
 with ``q̇, q̈`` from finite differences of the sensed ``q``. ``central`` (default) evaluates at
 sample ``k−1`` with ``q̇ = (q_k − q_{k−2})/2dt``, ``q̈ = (q_k − 2q_{k−1} + q_{k−2})/dt²`` and
 ``τ_{k−1}`` (one sample of delay, O(dt²)); ``backward`` evaluates at ``k`` with backward
-differences (O(dt)). ``C q̇ = Ṁ q̇ − Cᵀ q̇`` comes from one complex-step evaluation of ``M`` (MODEL.md
-§5). The raw estimate then passes a causal Gaussian FIR (:class:`~.config.FilterConfig`);
-``t_estimate`` accounts for the difference delay, not for the filter's group delay (the centre
-lag, reported as :attr:`JointForceDeviation.filter_delay_s`).
+differences (O(dt)). ``M`` and ``C q̇`` come from the rigid-body form of the model
+(:func:`rigid_body_terms`: the node Jacobians and one directional derivative of them). The raw
+estimate then passes a causal Gaussian FIR (:class:`~.config.FilterConfig`); ``t_estimate``
+accounts for the difference delay, not for the filter's group delay (the centre lag, reported
+as :attr:`JointForceDeviation.filter_delay_s`).
+
+:class:`RigidBodyModel` evaluates those terms for any number of rows, eagerly or through one
+compiled graph of a fixed batch; a study shares one between its simulation and its estimators.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, NamedTuple
 
 import torch
+from torch.compiler import is_compiling
 
+from crguard.segments import Contacts, SegmentParams
 from crguard.segments import dynamics as dyn
+from crguard.segments.friction import FrictionResult
+from crguard.segments.tensorops import cross, mv, tmv
 
 from .base import Estimator
 from .config import JfdConfig
 
+#: complex-step size: the directional derivative comes out exact to rounding
+_COMPLEX_STEP = 1e-30
 
-def gaussian_kernel(length: int, width: float, centre: float, dtype: torch.dtype,
-                    device: torch.device) -> torch.Tensor:
-    """Weights (length,) over lags 0 (newest) … length−1, normalized to sum 1."""
-    lags = torch.arange(length, dtype=dtype, device=device)
-    w = torch.exp(-0.5 * ((lags - centre) / width) ** 2)
-    return w / w.sum()
+
+class RigidBodyTerms(NamedTuple):
+    """Model terms at a batch of states (B rows), N·m² unless noted."""
+
+    mass: torch.Tensor  # M (B, n, n)
+    coriolis: torch.Tensor  # C q̇ (B, n)
+    coriolis_t: torch.Tensor  # Cᵀ q̇ = ∂T/∂q (B, n)
+    gravity: torch.Tensor  # G (B, n)
+    friction: FrictionResult  # Q_f, capstan friction torques (zeros when left out)
+    contact: torch.Tensor  # κ = Σ_c J(s_c)ᵀ w_c (B, n) of the given contacts (zeros: none)
+
+
+def _node_products(jac: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``J v`` for Jacobians (B, …, 6, n) and one vector (B, n) per row: (B, …, 6)."""
+    if is_compiling():  # fused multiply-and-sum (see segments.tensorops)
+        return (jac * v.view(v.shape[0], *(1,) * (jac.dim() - 2), v.shape[1])).sum(-1)
+    b, n = v.shape
+    return torch.bmm(jac.reshape(b, -1, n), v.unsqueeze(-1)).view(jac.shape[:-1])
+
+
+def _node_sum_t(jac: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``Σ_nodes J_kᵀ x_k`` for Jacobians (B, K, 6, n) and vectors (B, K, 6): (B, n)."""
+    if is_compiling():
+        return (jac * x.unsqueeze(-1)).sum((1, 2))
+    b, n = jac.shape[0], jac.shape[-1]
+    return torch.bmm(x.reshape(b, 1, -1), jac.reshape(b, -1, n)).view(b, n)
+
+
+def _real(x: Any) -> Any:
+    """Real parts of a (nested) tuple of tensors, e.g. a chain's kinematics."""
+    if isinstance(x, torch.Tensor):
+        return x.real
+    return type(x)(*(_real(v) for v in x))
+
+
+def rigid_body_terms(p: dyn.Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                     contacts: Contacts | None = None, with_friction: bool = True,
+                     derivative: str = "complex") -> RigidBodyTerms:
+    """``M, C q̇, Cᵀq̇, G, Q_f`` (and contact forces) from one kinematics evaluation.
+
+    Every node is a rigid body with spatial inertia 𝕄_i about its frame and body twist
+    ``V_i = J_i q̇``; with ``J̇_i = (∂J_i/∂q)·q̇`` the Euler–Lagrange terms of
+    ``T = ½ Σ V_iᵀ 𝕄_i V_i`` (+ the constant actuator inertia) are
+
+        C q̇  = Σ J_iᵀ (𝕄_i J̇_i q̇ − ad_{V_i}ᵀ 𝕄_i V_i)
+        Cᵀq̇ = ∂T/∂q = Σ (J̇_i + ad_{V_i} J_i)ᵀ 𝕄_i V_i
+
+    (the structure equation of body Jacobians, ``∂_j J_k − ∂_k J_j = −ad_{J_j} J_k``, turns
+    ``∂V/∂q`` into ``J̇ + ad_V J``). They equal the Lagrangian terms of
+    ``dynamics.mass_matrix_derivatives`` to ~1e-12 relative, with one directional derivative
+    instead of n + 1. ``derivative``: ``"complex"`` (one complex-step evaluation along ``q̇``;
+    the cheaper one in eager mode) or ``"forward"`` (forward mode, ``torch.func.jvp``; the one
+    that compiles). Twists are ``[v; ω]``, so ``ad_V = [[ω̂, v̂], [0, ω̂]]``.
+    """
+    if derivative == "complex":
+        kc = dyn.kinematics(p, torch.complex(q, _COMPLEX_STEP * qd))
+        kin = _real(kc)
+        jac_rate = kc.jacobian.imag / _COMPLEX_STEP
+    elif derivative == "forward":
+        kin, dkin = torch.func.jvp(lambda x: dyn.kinematics(p, x), (q,), (qd,))[:2]
+        jac_rate = dkin.jacobian
+    else:
+        raise ValueError(f"derivative must be 'complex' or 'forward', not {derivative!r}")
+    jac = kin.jacobian  # (B, K, 6, n)
+    inertia = p.node_inertia.unsqueeze(-3)  # (P, K, 1, 6, 6)
+    # twists V and J̇ q̇ of every node side by side: (B, K, 2, 6)
+    rates = _node_products(torch.stack([jac, jac_rate], 2), qd)
+    # 𝕄 V and 𝕄 J̇ q̇ (small products as multiply-and-sum: the same in eager and compiled)
+    momenta = (inertia * rates.unsqueeze(-2)).sum(-1)
+    twist, momentum, bias = rates[:, :, 0], momenta[:, :, 0], momenta[:, :, 1]
+    lin, ang = twist[..., :3], twist[..., 3:]
+    force, moment = momentum[..., :3], momentum[..., 3:]
+    coadjoint = torch.cat([-cross(ang, force), -cross(lin, force) - cross(ang, moment)], -1)
+    coriolis = _node_sum_t(jac, bias - coadjoint)
+    coriolis_t = _node_sum_t(jac_rate, momentum) + _node_sum_t(jac, coadjoint)
+    fr = (dyn.friction_terms(p, kin, qd, tau) if with_friction
+          else FrictionResult.zeros_like(q, tau))
+    kappa = (torch.zeros_like(q) if contacts is None else
+             dyn.contact_generalized_force(p, q, contacts.s, contacts.wrench, kin))
+    return RigidBodyTerms(dyn.mass_from_kinematics(p, kin), coriolis, coriolis_t,
+                          dyn.gravity_from_kinematics(p, kin), fr, kappa)
+
+
+def _terms_tuple(p: dyn.Model, with_friction: bool, derivative: str
+                 ) -> Callable[..., tuple[torch.Tensor, ...]]:
+    def fn(q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, s: torch.Tensor,
+           w: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        t = rigid_body_terms(p, q, qd, tau, Contacts(s, w), with_friction, derivative)
+        f = t.friction
+        return (t.mass, t.coriolis, t.coriolis_t, t.gravity, f.generalized, f.capstan_torque,
+                f.side_tension, f.slack, t.contact)
+
+    return fn
+
+
+def _terms_from_tuple(x: Sequence[torch.Tensor]) -> RigidBodyTerms:
+    return RigidBodyTerms(x[0], x[1], x[2], x[3], FrictionResult(x[4], x[5], x[6], x[7]), x[8])
+
+
+class RigidBodyModel:
+    """:func:`rigid_body_terms` for any number of rows (states), eager or compiled.
+
+    Eager (default): the complex step, all rows in one call. ``compile=True``: forward mode in
+    one ``torch.compile`` graph (static shapes, tens of seconds to build, then ~50 µs per row
+    on one CPU thread) of ``batch`` rows with ``n_contacts`` contacts per row; more rows are
+    evaluated in chunks of ``batch`` (the last one zero-padded), so one graph serves a
+    simulation of ``batch`` runs and estimators over any multiple of them.
+    """
+
+    def __init__(self, params: dyn.Model, batch: int, compile: bool = False,
+                 with_friction: bool = True, n_contacts: int = 1) -> None:
+        self.params = params
+        self.batch = int(batch)
+        self.compiled = compile
+        self.with_friction = with_friction
+        dtype, device = params.stiffness.dtype, params.stiffness.device
+        self._s0 = torch.zeros(self.batch, n_contacts, dtype=dtype, device=device)
+        self._w0 = torch.zeros(self.batch, n_contacts, 6, dtype=dtype, device=device)
+        self._fn: Callable[..., Any] | None = None
+        if compile:
+            # one cache entry per model a process builds (each closes over its own constants)
+            dynamo_config = torch._dynamo.config
+            dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, 64)
+            self._fn = torch.compile(_terms_tuple(params, with_friction, "forward"),
+                                     fullgraph=True, dynamic=False,
+                                     options={"cpp_wrapper": True})
+        self.warmup_s = 0.0
+
+    def warm_up(self) -> float:
+        """Evaluate once (compiles when compiled); returns the seconds it took."""
+        import time
+
+        t0 = time.perf_counter()
+        n = self.params.n_coords
+        q = torch.zeros(self.batch, n, dtype=self._s0.dtype, device=self._s0.device)
+        qd = torch.zeros_like(q)  # a tensor of its own: a compiled graph guards on aliasing
+        tau = torch.zeros(self.batch, int(self.params.capstan_jac.shape[-2]), dtype=q.dtype,
+                          device=q.device)
+        self(q, qd, tau, Contacts(self._s0.clone(), self._w0.clone()))
+        self.warmup_s = time.perf_counter() - t0
+        return self.warmup_s
+
+    def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                 contacts: Contacts | None = None) -> RigidBodyTerms:
+        with torch.no_grad():  # one grad mode for every call: a compiled graph guards on it
+            if self._fn is None:
+                return rigid_body_terms(self.params, q, qd, tau, contacts, self.with_friction)
+            return self._chunked(self._fn, q, qd, tau, contacts)
+
+    def _chunked(self, fn: Callable[..., Any], q: torch.Tensor, qd: torch.Tensor,
+                 tau: torch.Tensor, contacts: Contacts | None) -> RigidBodyTerms:
+        rows, b = q.shape[0], self.batch
+        outs = []
+        for i in range(0, rows, b):
+            j = min(i + b, rows)
+            args = [q[i:j], qd[i:j], tau[i:j]]
+            if contacts is None:
+                args += [self._s0[: j - i], self._w0[: j - i]]
+            else:
+                args += [contacts.s[i:j], contacts.wrench[i:j]]
+            if j - i < b:
+                args = [torch.cat([a, a.new_zeros((b - (j - i),) + a.shape[1:])]) for a in args]
+            else:
+                args = [a.contiguous() for a in args]
+            outs.append(fn(*args))
+        if len(outs) == 1 and rows == b:
+            return _terms_from_tuple(outs[0])
+        return _terms_from_tuple([torch.cat(parts)[:rows] for parts in zip(*outs, strict=True)])
 
 
 class JointForceDeviation(Estimator):
-    """Inverse-dynamics residual with finite differences and a causal Gaussian filter."""
+    """Inverse-dynamics residual with finite differences and a causal Gaussian filter.
+
+    ``model``: a :class:`RigidBodyModel` of these parameters to evaluate the model terms with
+    (e.g. one compiled graph shared with a simulation); by default the JFD builds its own for
+    its rows, compiled when ``config.compile``.
+    """
 
     name = "jfd"
     config_model = JfdConfig
     config: JfdConfig
+
+    def __init__(self, params: SegmentParams, config: JfdConfig | Mapping[str, Any] | None = None,
+                 segment_names: Sequence[str] | None = None, batch: int | None = None,
+                 model: RigidBodyModel | None = None) -> None:
+        self._model_override = model
+        super().__init__(params, config, segment_names, batch)
 
     def _build(self) -> None:
         p, n = self.n_segments, self.n_coords
@@ -52,9 +237,14 @@ class JointForceDeviation(Estimator):
         self._ring = torch.zeros(2 * self._length, p, n, dtype=self.dtype, device=self.device)
         self._pos = 0
         self._hist = torch.zeros(3, p, n, dtype=self.dtype, device=self.device)  # q_k, k−1, k−2
-        self._tau_prev = torch.zeros(p, 2, dtype=self.dtype, device=self.device)
+        self._tau_prev = torch.zeros(p, self.n_actuators, dtype=self.dtype, device=self.device)
         self._count = torch.zeros(p, dtype=torch.long, device=self.device)
         self._raw = torch.zeros(p, n, dtype=self.dtype, device=self.device)
+        self._model = self._model_override or RigidBodyModel(
+            self.params, p, compile=self.config.compile,
+            with_friction=self.config.include_friction)
+        if self._model.compiled and self._model.warmup_s == 0.0:
+            self._model.warm_up()
 
     def _restart(self, mask: torch.Tensor) -> None:
         self._count[mask] = 0
@@ -104,15 +294,19 @@ class JointForceDeviation(Estimator):
                           tau: torch.Tensor) -> torch.Tensor:
         cfg = self.config
         p = self.params
-        # M, Ṁ and Cᵀq̇ from one complex-step evaluation of M (MODEL.md §5)
-        m, m_dot, ct_qd = dyn.mass_matrix_derivatives(p, q, qd)
-        kin = dyn.kinematics(p, q)
-        c_qd = (m_dot @ qd.unsqueeze(-1)).squeeze(-1) - ct_qd
-        out = (m @ qdd.unsqueeze(-1)).squeeze(-1) + c_qd + dyn.gravity_from_kinematics(p, kin)
-        out = out + dyn.stiffness_force(p, q)
-        out = out - (p.capstan_jac.transpose(-1, -2) @ tau.unsqueeze(-1)).squeeze(-1)
+        terms = self._model(q, qd, tau)
+        out = mv(terms.mass, qdd) + terms.coriolis + terms.gravity + dyn.stiffness_force(p, q)
+        out = out - tmv(p.capstan_jac, tau)
         if cfg.include_damping:
             out = out + p.damping.unsqueeze(-1) * qd
         if cfg.include_friction:
-            out = out + dyn.friction_terms(p, kin, qd, tau).generalized
+            out = out + terms.friction.generalized
         return out
+
+
+def gaussian_kernel(length: int, width: float, centre: float, dtype: torch.dtype,
+                    device: torch.device) -> torch.Tensor:
+    """Weights (length,) over lags 0 (newest) … length−1, normalized to sum 1."""
+    lags = torch.arange(length, dtype=dtype, device=device)
+    w = torch.exp(-0.5 * ((lags - centre) / width) ** 2)
+    return w / w.sum()

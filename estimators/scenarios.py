@@ -17,6 +17,9 @@ import torch
 from crguard.segments import Contacts, SegmentParams
 from crguard.segments import dynamics as dyn
 from crguard.segments.simulate import rk4_advance, simulate_rk4
+from crguard.segments.tensorops import tmv
+
+from .jfd import RigidBodyModel
 
 
 @dataclass
@@ -142,24 +145,25 @@ class BatchRun:
 def simulate_batch(params: SegmentParams, dt: float, steps: int,
                    torque: Callable[[float], torch.Tensor],
                    force: Callable[[float], torch.Tensor], s_c: torch.Tensor,
-                   compile: bool = False, progress: Callable[[int], None] | None = None
-                   ) -> BatchRun:
+                   compile: bool = False, progress: Callable[[int], None] | None = None,
+                   model: RigidBodyModel | None = None) -> BatchRun:
     """RK4 over B runs of one segment (P = 1) with a point force per run.
 
     ``torque(t)`` (B, 2) N·m and ``force(t)`` (B, 3) N (local frame of the disk at ``s_c``).
-    ``compile=True`` integrates with the segment model's compiled evaluator (one compile at
-    the start, then a fraction of the eager cost per step); otherwise the eager model.
+    The accelerations come from the rigid-body model terms (:class:`~.jfd.RigidBodyModel`,
+    equal to ``dynamics.forward_dynamics`` to rounding): ``model`` if given (built for B rows,
+    e.g. shared with the estimators that run on the result), else one built here, compiled
+    when ``compile`` (one compile at the start, then a fraction of the eager cost per step).
     ``progress(k)`` is called after every step (e.g. a tqdm update).
     """
     b = s_c.shape[0]
     dtype, device = params.stiffness.dtype, params.stiffness.device
     s_col = s_c.to(dtype=dtype, device=device).view(b, 1)
     n = params.n_coords
-    if compile:
-        from crguard.segments.evaluator import Evaluator
-
-        ev = Evaluator(params, b, compile=True, forward=True)
-        ev.warm_up()
+    if model is None:
+        model = RigidBodyModel(params, b, compile=compile)
+        if compile:
+            model.warm_up()
 
     def wrench(t: float) -> torch.Tensor:
         w = torch.zeros(b, 1, 6, dtype=dtype, device=device)
@@ -167,11 +171,12 @@ def simulate_batch(params: SegmentParams, dt: float, steps: int,
         return w
 
     def accel(t: float, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
-        w = wrench(t)
-        if compile:
-            kap = dyn.contact_generalized_force(params, q, s_col, w)
-            return ev.forward_dynamics(q, qd, torque(t), kap)
-        return dyn.forward_dynamics(params, q, qd, torque(t), Contacts(s_col, w))
+        tq = torque(t)
+        m = model(q, qd, tq, Contacts(s_col, wrench(t)))
+        rhs = (tmv(params.capstan_jac, tq) + m.contact - m.coriolis - m.gravity
+               - dyn.stiffness_force(params, q) - params.damping.unsqueeze(-1) * qd
+               - m.friction.generalized)
+        return torch.linalg.solve(m.mass, rhs)
 
     q = torch.zeros(b, n, dtype=dtype, device=device)
     qd = torch.zeros_like(q)

@@ -30,10 +30,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from crguard.segments import Robot, load_robot
+from crguard.segments import Robot, SegmentParams, load_robot
+from crguard.segments import dynamics as dyn
+from crguard.segments.tensorops import tmv
 
 from .gmo import MomentumObserver
-from .jfd import JointForceDeviation
+from .jfd import JointForceDeviation, RigidBodyModel
+from .model_terms import ObserverTerms, _combine
 from .scenarios import simulate_batch
 from .wrench import WrenchSolver
 
@@ -83,6 +86,36 @@ def _bar(total: int, desc: str, progress: bool) -> tqdm:
     return tqdm(total=total, desc=desc, disable=not progress, leave=False)
 
 
+class _ModelObserverTerms:
+    """The GMO's model terms (``model_terms.TermsEvaluator``'s call) from a shared
+    :class:`~.jfd.RigidBodyModel`, so the study's simulation, JFD and GMO evaluate the model
+    through one (compiled or eager) function."""
+
+    def __init__(self, model: RigidBodyModel, include_friction: bool,
+                 include_damping: bool) -> None:
+        self.model = model
+        self.include_friction = include_friction
+        self.include_damping = include_damping
+
+    def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor) -> ObserverTerms:
+        p = self.model.params
+        t = self.model(q, qd, tau)
+        ct = dyn.CycleTerms(t.mass, t.coriolis_t, t.gravity, dyn.stiffness_force(p, q),
+                            p.damping.unsqueeze(-1) * qd, t.friction, tmv(p.capstan_jac, tau))
+        return _combine(ct, qd, self.include_friction, self.include_damping)
+
+
+def _momentum_observer(params: SegmentParams, model: RigidBodyModel, config: dict[str, Any],
+                       batch: int) -> MomentumObserver:
+    """A GMO of ``batch`` rows whose model terms come from ``model`` (of ``params``)."""
+    gmo = MomentumObserver(params, {**config, "compile": False}, batch=batch)
+    cfg = gmo.config
+    # MomentumObserver takes no terms evaluator; replace the eager one it built (unused)
+    gmo._terms = _ModelObserverTerms(model, cfg.include_friction,  # type: ignore[assignment]
+                                     cfg.include_damping)
+    return gmo
+
+
 def _run_estimator(est: Any, q: torch.Tensor, tau: torch.Tensor, t: np.ndarray,
                    qd: torch.Tensor | None, bar: tqdm) -> tuple[torch.Tensor, np.ndarray]:
     """Step an estimator over (T, R, n) inputs; return estimates (T, R, n) and a (T,) mask of
@@ -113,7 +146,12 @@ def uncertainty_study(robot: Robot | str | Path | None = None, out_dir: str | Pa
     torques ∈ [−2, 2] N·m ramped from zero over ``duration_s``; constant state errors
     ``error_levels`` (fractions, default 0 … 0.2 in 10 steps) scale q, q̇ (and so q̈) seen by
     the estimators. Force RMSE per run over time (QP at the known end disk every
-    ``qp_every`` samples), then mean and max over runs per estimator and level."""
+    ``qp_every`` samples), then mean and max over runs per estimator and level.
+
+    The simulation, the GMO and the JFD evaluate the model through one
+    :class:`~.jfd.RigidBodyModel` (eager by default; ``compile``: one graph of
+    ``n_wrenches`` rows, which pays once the inductor cache holds it). ``extra["phases_s"]``
+    gives the seconds spent compiling, simulating, in each estimator and in the QPs."""
     t0 = time.perf_counter()
     rb = _robot(robot)
     seg = rb.segments[segment]
@@ -127,26 +165,36 @@ def uncertainty_study(robot: Robot | str | Path | None = None, out_dir: str | Pa
     f3 = torch.cat([fxy, torch.zeros(n_wrenches, 1, dtype=torch.float64)], 1)
     steps = int(round(duration_s / dt))
     s_c = torch.full((n_wrenches,), seg.length, dtype=torch.float64)
+    # one model for the simulation (n_wrenches runs) and both estimators (multiples of it,
+    # in chunks of n_wrenches rows): compiled, a single graph
+    model = RigidBodyModel(params, n_wrenches, compile=compile)
+    phases = {"compile": model.warm_up() if compile else 0.0}
+    tp = time.perf_counter()
     bar = _bar(steps, "uncertainty: simulate", progress)
     run = simulate_batch(params, dt, steps, lambda t: tq * (t / duration_s),
-                         lambda t: f3 * (t / duration_s), s_c, compile=compile,
+                         lambda t: f3 * (t / duration_s), s_c, model=model,
                          progress=lambda k: bar.update(1))
     bar.close()
+    phases["simulate"] = time.perf_counter() - tp
     n_l, n_w = len(levels), n_wrenches
     rows_total = n_l * n_w
     scale = torch.as_tensor(1.0 + levels, dtype=torch.float64).repeat_interleave(n_w)
     q = run.q.repeat(1, n_l, 1) * scale.view(1, -1, 1)
     qd = run.qd.repeat(1, n_l, 1) * scale.view(1, -1, 1)
     tau = run.tau.repeat(1, n_l, 1)
-    cfg_common = {"dt_s": dt, "compile": compile}
-    gmo = MomentumObserver(params, {**cfg_common, "gain_per_s": gain_per_s,
-                                    "velocity": {"source": "given"}}, batch=rows_total)
+    cfg_common = {"dt_s": dt}
+    gmo = _momentum_observer(params, model, {**cfg_common, "gain_per_s": gain_per_s,
+                                     "velocity": {"source": "given"}}, rows_total)
     jfd = JointForceDeviation(params, {**cfg_common, "filter": jfd_filter or {}},
-                              batch=rows_total)
+                              batch=rows_total, model=model)
     bar = _bar(2 * len(run.t), "uncertainty: estimate", progress)
+    tp = time.perf_counter()
     r_gmo, v_gmo = _run_estimator(gmo, q, tau, run.t, qd, bar)
+    phases["gmo"] = time.perf_counter() - tp
     r_jfd, v_jfd = _run_estimator(jfd, q, tau, run.t, None, bar)
+    phases["jfd"] = time.perf_counter() - tp - phases["gmo"]
     bar.close()
+    tp = time.perf_counter()
     # JFD estimates refer to t_{k−1}: shift by one sample so both compare at the same time
     r_jfd = torch.cat([r_jfd[1:], r_jfd[-1:]], 0)
     v_jfd = np.concatenate([v_jfd[1:], v_jfd[-1:]])
@@ -163,6 +211,7 @@ def uncertainty_study(robot: Robot | str | Path | None = None, out_dir: str | Pa
         results["JFD"][i] = solver.solve_at(r_jfd[k], jac).wrench[:, :2]
         bar.update(1)
     bar.close()
+    phases["qp"] = time.perf_counter() - tp
     # compare where both estimators are warmed up (the JFD's filter needs its window)
     keep = (v_gmo & v_jfd)[idx]
     if not keep.any():
@@ -209,7 +258,7 @@ def uncertainty_study(robot: Robot | str | Path | None = None, out_dir: str | Pa
              _write_csv(out / "uncertainty_conditions.csv", per_cond)]
     files.append(_polar_plot(out / "uncertainty_polar.png", results, f_true, levels, n_w))
     return StudyResult("uncertainty", rows, files, time.perf_counter() - t0,
-                       {"conditions": rows_total})
+                       {"conditions": rows_total, "phases_s": phases})
 
 
 def _polar_plot(path: Path, results: dict[str, np.ndarray], f_true: np.ndarray,
@@ -261,10 +310,13 @@ def noise_study(robot: Robot | str | Path | None = None, out_dir: str | Path = "
     rate = torch.tensor([torque_rate], dtype=torch.float64)
     f3 = torch.tensor([[force_n[0], force_n[1], 0.0]], dtype=torch.float64)
     s_c = torch.tensor([seg.disk_positions[disk - 1]], dtype=torch.float64)
+    model = RigidBodyModel(params, 1, compile=compile)  # the simulation and both JFDs
+    if compile:
+        model.warm_up()
     bar = _bar(steps, "noise: simulate", progress)
     run = simulate_batch(params, dt, steps, lambda t: rate * t,
                          lambda t: f3 * (1.0 if t >= onset_s - 1e-9 else 0.0), s_c,
-                         compile=compile, progress=lambda k: bar.update(1))
+                         model=model, progress=lambda k: bar.update(1))
     bar.close()
     levels = list(noise_levels)
     rows_total = len(levels) * seeds
@@ -281,9 +333,10 @@ def noise_study(robot: Robot | str | Path | None = None, out_dir: str | Path = "
         variants[name] = MomentumObserver(params, {**common, "gain_per_s": gain_per_s,
                                           "velocity": {"source": src, "kalman": kal}},
                                           batch=rows_total)
-    variants["JFD centred"] = JointForceDeviation(params, common, batch=rows_total)
+    variants["JFD centred"] = JointForceDeviation(params, common, batch=rows_total,
+                                                  model=model)
     variants["JFD half"] = JointForceDeviation(params, {**common, "filter": {
-        "centre_samples": 0.0}}, batch=rows_total)
+        "centre_samples": 0.0}}, batch=rows_total, model=model)
     bar = _bar(len(variants) * t_n, "noise: estimate", progress)
     est_r: dict[str, torch.Tensor] = {}
     for name, est in variants.items():
@@ -444,9 +497,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--segment", default="distal")
     ap.add_argument("--dt", type=float, default=1e-3, help="sample period, s")
     ap.add_argument("--compile", action="store_true",
-                    help="compile the model (torch.compile) for the batched runs")
+                    help="compile the model (torch.compile) for the batched runs; pays "
+                    "off once torch's inductor cache holds the graph (a first compile "
+                    "takes minutes on 2 cores)")
     ap.add_argument("--quick", action="store_true", help="a reduced protocol (smoke test)")
     args = ap.parse_args(argv)
+    # the model's tensors are small: a second intra-op thread only contends (here, 4-5× slower
+    # on 2 shared cores)
+    torch.set_num_threads(1)
     kw: dict[str, Any] = {"robot": args.robot, "out_dir": args.out, "segment": args.segment}
     if args.study == "uncertainty":
         if args.quick:

@@ -52,3 +52,29 @@ def test_default_config_files_validate() -> None:
         cfg = model.model_validate(data)
         if name != "gmo":  # the file documents the service default (kalman) for the GMO
             assert cfg == model(), name
+
+
+def test_simulate_batch_matches_lagrangian_rk4(distal) -> None:  # type: ignore[no-untyped-def]
+    """The studies' batched simulation (rigid-body model terms) follows the same RK4
+    trajectory as segments.simulate_rk4 on dynamics.forward_dynamics (Lagrangian form)."""
+    import torch
+
+    from crguard.estimators.scenarios import simulate_batch
+    from crguard.segments import Contacts
+    from crguard.segments.simulate import simulate_rk4
+
+    p = distal.params
+    f3 = torch.tensor([[30.0, -20.0, 0.0], [-40.0, 10.0, 0.0]], dtype=torch.float64)
+    tq = torch.tensor([[1.5, -1.0], [-0.5, 2.0]], dtype=torch.float64)
+    s_c = torch.full((2,), distal.length, dtype=torch.float64)
+    run = simulate_batch(p, 1e-3, 20, lambda t: tq * (t / 0.02), lambda t: f3 * (t / 0.02), s_c)
+
+    def contacts(t: float) -> Contacts:
+        w = torch.zeros(2, 1, 6, dtype=torch.float64)
+        w[:, 0, :3] = f3 * (t / 0.02)
+        return Contacts(s_c.view(2, 1), w)
+
+    z = torch.zeros(2, 6, dtype=torch.float64)
+    ref = simulate_rk4(p, z, z, 1e-3, 20, torque=lambda t: tq * (t / 0.02), contacts=contacts)
+    assert float((run.q - ref.q).abs().max() / ref.q.abs().max()) < 1e-11
+    assert float((run.qd - ref.qd).abs().max() / ref.qd.abs().max()) < 1e-10
