@@ -53,6 +53,9 @@ estimators:
                                            # instead of ~6 ms eager; needed for 1 kHz
   state_estimator:
     noise: {string_std_m: 1.0e-4, motor_counts: 1.0}
+  coupling: coupled                        # two segments: one observer on the coupled chain,
+                                           # localization over both segments' disks (names the
+                                           # touched one); per_segment: the paper's lumped model
 
 policy:
   unit: N

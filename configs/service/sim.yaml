@@ -44,6 +44,9 @@ estimators:
                                            # then ~0.3 ms a cycle instead of ~6 ms eager
   state_estimator:
     noise: {string_std_m: 1.0e-4}          # AM4096-based string encoders (paper)
+  coupling: coupled                        # two segments: one observer on the coupled chain,
+                                           # localization over both segments' disks (names the
+                                           # touched one); per_segment: the paper's lumped model
   thresholds:
     residual_noise: 0.1                    # N·m² per coordinate: ~5σ of the residual at rest
                                            # in this simulation (measured σ ≈ 0.02)

@@ -45,9 +45,15 @@ def _poses(rig: Rig, force: tuple[float, float]) -> tuple[list[torch.Tensor], li
     return [q[i:i + 1] for i in range(2)], [tau[i] for i in range(2)]
 
 
-@pytest.mark.parametrize("reaction", ["stop", "compliance"])
-def test_static_contact_found_at_the_fourth_disk(rig_factory: Any, reaction: str) -> None:
-    rig = rig_factory(f"policy.reaction={reaction}")
+@pytest.mark.parametrize(("reaction", "coupling"), [
+    ("stop", "coupled"), ("compliance", "coupled"), ("stop", "per_segment")])
+def test_static_contact_found_at_the_fourth_disk(rig_factory: Any, reaction: str,
+                                                 coupling: str) -> None:
+    """On the coupled robot (the wire presents the mechanism's equilibria), both two-segment
+    modes find the distal contact and leave the proximal segment running: the coupled chain
+    by localizing over both segments' disks, the per-segment observers by removing the
+    distal contact's load from the proximal residual."""
+    rig = rig_factory(f"policy.reaction={reaction}", f"estimators.coupling={coupling}")
     poses, torques = _poses(rig, (0.0, 0.0))
     rig.wire.set_pose(poses, torques)
     rig.start(settle_s=1.0)
@@ -63,7 +69,7 @@ def test_static_contact_found_at_the_fourth_disk(rig_factory: Any, reaction: str
     distal = snap.segment("distal")
     assert distal.state is (SegmentState.STOP if reaction == "stop" else SegmentState.COMPLIANCE)
     assert distal.detected and distal.disk == DISK, (distal.disk, distal.level)
-    force_local = rig.service.contact.force_local[1, :2]
+    force_local = rig.service.contact.force_local[rig.service.names.index("distal"), :2]
     assert np.allclose(force_local, FORCE_N, rtol=0.1, atol=1.0), force_local
     assert abs(distal.level - float(np.hypot(*FORCE_N))) < 2.5
     assert snap.segment("proximal").state is SegmentState.RUN, "phantom proximal contact"
@@ -80,3 +86,12 @@ def test_static_contact_found_at_the_fourth_disk(rig_factory: Any, reaction: str
         expected = distal.wrench[:3] / np.linalg.norm(distal.wrench[:3])
         assert float(np.dot(cmd.direction, expected)) > 0.95
         assert not rig.wire.commands_of(QuickStop)
+
+
+def test_coupled_chain_needs_one_estimator(rig_factory: Any) -> None:
+    """The coupled chain is one observer: different estimators per segment are refused at
+    build with the fix named."""
+    from crguard.supervisor.service import ServiceError
+
+    with pytest.raises(ServiceError, match="same `estimator`.*estimators.coupling"):
+        rig_factory("segments.distal.estimator=jfd")
