@@ -9,9 +9,12 @@ medians and 99th percentiles of per-call wall time, µs:
 - ``localize6`` — localization of one segment over its 6 disks, given the disk Jacobians
   (the cycle already has the kinematics); ``jacobians6`` — those Jacobians from q;
 - ``slsqp_over_proxsuite`` — scipy SLSQP time over proxsuite time on the same QPs;
-- ``uncertainty_study_s`` — the Table 5 protocol end to end (``--skip-study``: null).
+- ``uncertainty_study_s`` — the Table 5 protocol end to end (``--skip-study``: null), eager
+  or with ``--study-compile`` (compile time included); ``uncertainty_study_phases_s`` its
+  compile, simulation, GMO, JFD and QP seconds.
 
-Usage: ``python benchmarks/bench_estimators.py [--iters N] [--skip-study] [--threads T]``.
+Usage: ``python benchmarks/bench_estimators.py [--iters N] [--skip-study] [--study-compile]
+[--threads T]``.
 """
 
 from __future__ import annotations
@@ -55,6 +58,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--iters", type=int, default=200)
     ap.add_argument("--skip-study", action="store_true")
+    ap.add_argument("--study-compile", action="store_true",
+                    help="run the uncertainty study with the compiled model")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch intra-op threads (1: tiny tensors only contend)")
     args = ap.parse_args()
@@ -148,8 +153,10 @@ def main() -> None:
         from crguard.estimators.studies import uncertainty_study
 
         with tempfile.TemporaryDirectory() as tmp:
-            res = uncertainty_study(robot, tmp, progress=False)
+            res = uncertainty_study(robot, tmp, compile=args.study_compile, progress=False)
         out["uncertainty_study_s"] = res.elapsed_s
+        out["uncertainty_study_compiled"] = args.study_compile
+        out["uncertainty_study_phases_s"] = res.extra["phases_s"]
     print(json.dumps(out))
 
 
