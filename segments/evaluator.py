@@ -115,11 +115,12 @@ class Evaluator:
         z = torch.zeros(self.batch, p.n_coords, dtype=p.stiffness.dtype, device=p.stiffness.device)
         tau = torch.zeros(self.batch, int(p.capstan_jac.shape[-2]), dtype=z.dtype,
                           device=z.device)  # 2 capstans per segment, 4 on a chain
-        with torch.no_grad():
-            self.cycle(z, z, tau)
+        zd = torch.zeros_like(z)  # a tensor of its own: a compiled graph guards on aliasing,
+        with torch.no_grad():  # so (z, z) would compile again at the first real call
+            self.cycle(z, zd, tau)
             self.disk_jacobians(z)
         if self._fd is not None:
-            self.forward_dynamics(z, z, tau)
+            self.forward_dynamics(z, zd, tau)
         self.warmup_s = time.perf_counter() - t0
         return self.warmup_s
 
