@@ -152,8 +152,9 @@ class MomentumPlant:
                              gravity_base.to(dtype).expand(batch, 3).contiguous().clone())
         z = torch.zeros(batch, params.n_coords, dtype=dtype, device=device)
         with torch.no_grad():  # warm up (compile) in the mode the steps run in
-            self.evaluator.cycle(z, z, torch.zeros(batch, int(params.capstan_jac.shape[-2]),
-                                                   dtype=dtype, device=device), self.gravity_base)
+            self.evaluator.cycle(z, z.clone(),  # distinct: the graph guards on aliasing
+                                 torch.zeros(batch, int(params.capstan_jac.shape[-2]),
+                                             dtype=dtype, device=device), self.gravity_base)
             self.evaluator.disk_jacobians(z)
         self._disk_s = disk_arc_lengths(params)  # (P, D)
         self._mass_prev: torch.Tensor | None = None
