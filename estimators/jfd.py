@@ -216,6 +216,7 @@ class JointForceDeviation(Estimator):
     name = "jfd"
     config_model = JfdConfig
     config: JfdConfig
+    accepts_known_force = True
 
     def __init__(self, params: SegmentParams, config: JfdConfig | Mapping[str, Any] | None = None,
                  segment_names: Sequence[str] | None = None, batch: int | None = None,
@@ -238,6 +239,7 @@ class JointForceDeviation(Estimator):
         self._pos = 0
         self._hist = torch.zeros(3, p, n, dtype=self.dtype, device=self.device)  # q_k, k−1, k−2
         self._tau_prev = torch.zeros(p, self.n_actuators, dtype=self.dtype, device=self.device)
+        self._known_prev = torch.zeros(p, n, dtype=self.dtype, device=self.device)
         self._count = torch.zeros(p, dtype=torch.long, device=self.device)
         self._raw = torch.zeros(p, n, dtype=self.dtype, device=self.device)
         self._model = self._model_override or RigidBodyModel(
@@ -259,16 +261,18 @@ class JointForceDeviation(Estimator):
         h[0].copy_(q)
         dt = self.dt
         if cfg.differences == "central":
-            q_at, tau_at = h[1], self._tau_prev
+            q_at, tau_at, known_at = h[1], self._tau_prev, self._known_prev
             qd_at = (h[0] - h[2]) / (2.0 * dt)
             t_est = t - dt
         else:
-            q_at, tau_at = h[0], tau
+            q_at, tau_at, known_at = h[0], tau, self.known
             qd_at = (h[0] - h[1]) / dt
             t_est = t
         qdd_at = (h[0] - 2.0 * h[1] + h[2]) / (dt * dt)
         self._raw.copy_(self._inverse_dynamics(q_at, qd_at, qdd_at, tau_at))
+        self._raw.sub_(known_at)  # known generalized forces (coupling terms) are not contact
         self._tau_prev.copy_(tau)
+        self._known_prev.copy_(self.known)
         self._count.add_(ok.long())
         self._count.masked_fill_(~ok, 0)
         diff_ready = self._count >= 3

@@ -34,6 +34,19 @@ def test_central_differences_exact(distal, fine_run) -> None:  # type: ignore[no
     assert float(rel.max()) < 1e-4, float(rel.max())
 
 
+def test_known_force_is_removed_time_aligned(distal, fine_run) -> None:  # type: ignore[no-untyped-def]
+    """The true contact force given as `known` (a coupling term) leaves the central-difference
+    JFD at its numerical floor: it is subtracted at the estimate's own sample (k−1)."""
+    est = JointForceDeviation(distal.params, {"dt_s": 2.5e-4, "filter": {"enabled": False}})
+    kappa = fine_run.kappa[:, 0]
+    out = []
+    for k, t in enumerate(fine_run.t):
+        out.append(est.step(float(t), fine_run.q[k], fine_run.tau[k],
+                            known=fine_run.kappa[k]).force[0].clone())
+    kh = torch.stack(out)
+    assert float(kh[2:].norm(dim=-1).max()) < 1e-4 * float(kappa.norm(dim=-1).max())
+
+
 def test_backward_differences_lag(distal, fine_run) -> None:  # type: ignore[no-untyped-def]
     """Backward differences (no alignment) are markedly worse than central ones."""
     est = JointForceDeviation(distal.params, {"dt_s": 2.5e-4, "differences": "backward",
