@@ -39,6 +39,7 @@ from typing import Any, ClassVar
 import torch
 
 from crguard.segments import SegmentParams
+from crguard.segments.evaluator import Geometry
 
 from .config import EstimatorConfig
 
@@ -89,6 +90,9 @@ class Estimator(ABC):
     config_model: ClassVar[type[EstimatorConfig]] = EstimatorConfig
     #: whether :meth:`step` may be given known generalized forces (see the module docstring)
     accepts_known_force: ClassVar[bool] = False
+    #: whether the constructor takes ``geometry=True`` and :meth:`geometry` then returns the
+    #: frames and disk Jacobians its own model evaluation computed (saves the caller one)
+    provides_geometry: ClassVar[bool] = False
 
     def __init__(self, params: SegmentParams,
                  config: EstimatorConfig | Mapping[str, Any] | None = None,
@@ -235,6 +239,10 @@ class Estimator(ABC):
                 f"({', '.join(self.segment_names)})"
             )
         return x
+
+    def geometry(self) -> Geometry | None:
+        """Node frames and disk Jacobians at the state of the last step (None: not provided)."""
+        return None
 
     # --- plugin hooks ---------------------------------------------------------------------
     @abstractmethod

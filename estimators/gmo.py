@@ -21,6 +21,7 @@ from typing import Any
 import torch
 
 from crguard.segments import SegmentParams
+from crguard.segments.evaluator import Geometry
 
 from .base import Estimator
 from .config import GmoConfig
@@ -34,12 +35,15 @@ class MomentumObserver(Estimator):
     name = "gmo"
     config_model = GmoConfig
     accepts_known_force = True
+    provides_geometry = True
     config: GmoConfig
 
     def __init__(self, params: SegmentParams, config: GmoConfig | Mapping[str, Any] | None = None,
                  segment_names: Sequence[str] | None = None,
-                 velocity: VelocitySource | None = None, batch: int | None = None) -> None:
+                 velocity: VelocitySource | None = None, batch: int | None = None,
+                 geometry: bool = False) -> None:
         self._velocity_override = velocity
+        self._want_geometry = geometry
         super().__init__(params, config, segment_names, batch)
 
     def _build(self) -> None:
@@ -65,7 +69,7 @@ class MomentumObserver(Estimator):
         self._pos = 0
         self.velocity = self._velocity_override or self._make_velocity()
         self._terms = TermsEvaluator(self.params, p, cfg.include_friction, cfg.include_damping,
-                                     cfg.compile)
+                                     cfg.compile, self._want_geometry)
 
     def _make_velocity(self) -> VelocitySource:
         src = self.config.velocity.source
@@ -81,6 +85,13 @@ class MomentumObserver(Estimator):
         kdict["dt_s"] = self.dt
         return KalmanStateEstimator(self.params, kdict,
                                     batch=self.n_segments).as_velocity_source()
+
+    def geometry(self) -> Geometry | None:
+        """Frames and disk Jacobians at the (filtered) state of the last step, from the same
+        compiled model call as the residual (None unless built with ``geometry=True`` and
+        ``compile``)."""
+        terms = self._terms
+        return terms.geometry if isinstance(terms, TermsEvaluator) else None
 
     def _restart(self, mask: torch.Tensor) -> None:
         self._count[mask] = 0

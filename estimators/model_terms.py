@@ -12,7 +12,7 @@ import torch
 
 from crguard.segments import SegmentParams
 from crguard.segments import dynamics as dyn
-from crguard.segments.evaluator import Evaluator
+from crguard.segments.evaluator import Evaluator, Geometry
 
 
 class ObserverTerms(NamedTuple):
@@ -49,12 +49,19 @@ class TermsEvaluator:
     """
 
     def __init__(self, params: SegmentParams, batch: int, include_friction: bool = True,
-                 include_damping: bool = True, compile: bool = False) -> None:
+                 include_damping: bool = True, compile: bool = False,
+                 geometry: bool = False) -> None:
         self.include_friction = include_friction
         self.include_damping = include_damping
-        self._ev = Evaluator(params, batch, compile=compile, with_friction=include_friction)
+        self._ev = Evaluator(params, batch, compile=compile, with_friction=include_friction,
+                             geometry=geometry)
         if compile:
             self._ev.warm_up()
+
+    @property
+    def geometry(self) -> Geometry | None:
+        """Frames and disk Jacobians at the last evaluated state (compiled with geometry)."""
+        return self._ev.last_geometry
 
     def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor) -> ObserverTerms:
         ct = self._ev.cycle(q, qd, tau)

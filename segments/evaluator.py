@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 
@@ -27,24 +27,38 @@ from .tensorops import mv, tmv
 _COMPILE_OPTIONS: dict[str, str | int | bool | Callable[..., Any]] = {"cpp_wrapper": True}
 
 
-def _cycle_tuple(p: dyn.Model, with_friction: bool, derivatives: str
+class Geometry(NamedTuple):
+    """Backbone frames at the nodes and body Jacobians at the disks, from one state."""
+
+    rotation: torch.Tensor  # (B, K, 3, 3) node frames in the (proximal) base
+    position: torch.Tensor  # (B, K, 3), m
+    disk_jacobians: torch.Tensor  # (B, D, 6, n) at every disk, base to tip
+
+
+def _geometry(p: dyn.Model, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    kin = dyn.kinematics(p, q)
+    jac = kin.jacobian  # (B, K, 6, n)
+    b, d = q.shape[0], p.disk_nodes.shape[1]
+    idx = p.disk_nodes.expand(b, d).reshape(b, d, 1, 1).expand(b, d, 6, jac.shape[-1])
+    return kin.rotation, kin.position, torch.gather(jac, 1, idx)
+
+
+def _cycle_tuple(p: dyn.Model, with_friction: bool, derivatives: str, geometry: bool
                  ) -> Callable[..., tuple[torch.Tensor, ...]]:
     def fn(q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, g: torch.Tensor
            ) -> tuple[torch.Tensor, ...]:
         c = dyn.cycle_terms(p, q, qd, tau, g, with_friction, derivatives)
         f = c.friction
-        return (c.mass, c.coriolis_t_qdot, c.gravity, c.stiffness, c.damping, c.actuation,
-                f.generalized, f.capstan_torque, f.side_tension, f.slack)
+        out = (c.mass, c.coriolis_t_qdot, c.gravity, c.stiffness, c.damping, c.actuation,
+               f.generalized, f.capstan_torque, f.side_tension, f.slack)
+        return out + _geometry(p, q) if geometry else out
 
     return fn
 
 
 def _disk_jacobians(p: dyn.Model) -> Callable[..., torch.Tensor]:
     def fn(q: torch.Tensor) -> torch.Tensor:
-        jac = dyn.kinematics(p, q).jacobian  # (B, K, 6, n)
-        b, d = q.shape[0], p.disk_nodes.shape[1]
-        idx = p.disk_nodes.expand(b, d).reshape(b, d, 1, 1).expand(b, d, 6, jac.shape[-1])
-        return torch.gather(jac, 1, idx)
+        return _geometry(p, q)[2]
 
     return fn
 
@@ -73,7 +87,8 @@ class Evaluator:
     """Model terms for ``batch`` states of the stacked segments ``params`` (P = 1 or batch)."""
 
     def __init__(self, params: dyn.Model, batch: int, compile: bool = False,
-                 with_friction: bool = True, forward: bool = False) -> None:
+                 with_friction: bool = True, forward: bool = False,
+                 geometry: bool = False) -> None:
         if params.node_mass.shape[0] not in (1, batch):
             raise ValueError(
                 f"parameter dimension {params.node_mass.shape[0]} does not broadcast to "
@@ -87,8 +102,14 @@ class Evaluator:
         self._gravity = params.gravity_base.expand(batch, 3).clone()
         self._kappa0 = torch.zeros(batch, params.n_coords, dtype=dtype, device=device)
         # compiled: reverse mode compiles into one graph; eager: complex step is cheaper
+        # geometry: the cycle also returns the frames and disk Jacobians of its state (read
+        # them as `last_geometry`), inside the same compiled graph; eager, it would cost a
+        # kinematics evaluation per cycle, so there it is left to the caller
+        self.geometry = geometry and compile
+        self.last_geometry: Geometry | None = None
         cyc: Callable[..., Any] = _cycle_tuple(params, with_friction,
-                                               "autograd" if compile else "complex")
+                                               "autograd" if compile else "complex",
+                                               self.geometry)
         fd: Callable[..., Any] | None = (
             _fd_tuple(params, with_friction, "autograd" if compile else "complex")
             if forward else None)
@@ -128,7 +149,10 @@ class Evaluator:
               gravity_base: torch.Tensor | None = None) -> CycleTerms:
         g = self._gravity if gravity_base is None else gravity_base
         with torch.no_grad():  # one grad mode for every call: a compiled graph guards on it
-            m, ctqd, grav, kq, dqd, act, qf, tf, st, slack = self._cycle(q, qd, tau, g)
+            out = self._cycle(q, qd, tau, g)
+        m, ctqd, grav, kq, dqd, act, qf, tf, st, slack = out[:10]
+        if self.geometry:
+            self.last_geometry = Geometry(*out[10:])
         return CycleTerms(m, ctqd, grav, kq, dqd, FrictionResult(qf, tf, st, slack), act)
 
     def disk_jacobians(self, q: torch.Tensor) -> torch.Tensor:

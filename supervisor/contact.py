@@ -111,12 +111,16 @@ class ContactStage:
         (P, D) node index of each disk. The pose changes slowly against the loop rate, so the
         loop refreshes these with the geometry instead of a second kinematics call per cycle.
         """
-        if self.chain is not None:  # chain Jacobians (1, K_p + K_d, 6, 2n) at the chain's disks
-            self._chain_jac[0] = node_jacobians[0, disk_nodes[0, self._chain_cand - 1]]
-            self._have_jacobians = True
-            return
-        for i in range(node_jacobians.shape[0]):
-            self._jac[i] = node_jacobians[i, disk_nodes[i, self.candidates - 1]]
+        rows = np.arange(node_jacobians.shape[0])[:, None]
+        self.set_disk_jacobians(node_jacobians[rows, disk_nodes])
+
+    def set_disk_jacobians(self, disk_jacobians: FloatArray) -> None:
+        """Body Jacobians (P, D, 6, n) at every disk, base to tip (a chain: (1, D_p + D_d, 6,
+        n_p + n_d), the parent's disks first)."""
+        if self.chain is not None:
+            self._chain_jac[0] = disk_jacobians[0, self._chain_cand - 1]
+        else:
+            self._jac[:] = disk_jacobians[:, self.candidates - 1]
         self._have_jacobians = True
 
     def update(self, residual: FloatArray, valid: npt.NDArray[np.bool_]) -> None:

@@ -482,17 +482,19 @@ class Service:
         velocity: _SensorVelocity | None = None
         standalone: KalmanStateEstimator | None = None
         source = getattr(getattr(config, "velocity", None), "source", None)
+        # the estimator's own model call also gives the loop its geometry, where it can
+        extra: dict[str, Any] = {"geometry": True} if cls.provides_geometry else {}
         if est.state_estimator is not None and source == "kalman":
             kf = KalmanStateEstimator(params, est.state_estimator, sensing_matrix=sensing,
                                       n_strings=2 * ns)
             velocity = _SensorVelocity(kf, self.z_chain_t, [0], 1)
             instance = cls(params, config, segment_names=label,  # type: ignore[call-arg]
-                           velocity=velocity)
+                           velocity=velocity, **extra)
         else:
             if est.state_estimator is not None and source == "given":
                 standalone = KalmanStateEstimator(params, est.state_estimator,
                                                   sensing_matrix=sensing, n_strings=2 * ns)
-            instance = cls(params, config, segment_names=label)
+            instance = cls(params, config, segment_names=label, **extra)
         return _Group(est_name, instance, [0, 1], 2, velocity, standalone, chain, ns)
 
     def _warm_up(self, cycles: int = 3) -> None:
@@ -722,8 +724,13 @@ class Service:
         if self.cycle * self.period < self._settle_s:
             self.residual_valid[:] = False  # observer and state estimator still settling
         t3 = clock()
-        # 7. wrench, disk, thresholds → policy levels.
+        # 7. wrench, disk, thresholds → policy levels (disk Jacobians at this cycle's state
+        # where the observer's model call provides them, else from the last geometry update).
         levels = self._levels
+        if self.chain_rows is not None:
+            geo = self.groups[0].estimator.geometry()
+            if geo is not None:
+                self.contact.set_disk_jacobians(geo.disk_jacobians.numpy())
         self.contact.update(self.residual, self.residual_valid)
         t4 = clock()
         stage[1] += t2 - t1
@@ -944,12 +951,18 @@ class Service:
             return  # keep the last finite shape for readers
         chain = self.chain_rows
         if chain is not None:  # the chain's kinematics: frames of both segments, chain Jacobians
-            with torch.no_grad():
-                ck = chain.chain.kinematics(chain.to_chain(q))
-            self.contact.set_jacobians(ck.jacobian.numpy(), chain.chain.disk_nodes.numpy())
+            geo = self.groups[0].estimator.geometry()  # from the observer's own model call
+            if geo is not None:
+                rot_t, pos_t, disk_jac = geo.rotation, geo.position, geo.disk_jacobians
+            else:
+                with torch.no_grad():
+                    ck = chain.chain.kinematics(chain.to_chain(q))
+                rot_t, pos_t = ck.rotation, ck.position
+                disk_jac = ck.jacobian[:, chain.chain.disk_nodes[0]]
+            self.contact.set_disk_jacobians(disk_jac.numpy())
             k = self.backbone.shape[1]
             p, c = chain.rows
-            rot_c, pos_c = ck.rotation.numpy()[0], ck.position.numpy()[0]
+            rot_c, pos_c = rot_t.numpy()[0], pos_t.numpy()[0]
             for i, nodes in ((p, slice(0, k)), (c, slice(k, 2 * k))):
                 np.matmul(self._mount_r[p], rot_c[nodes], out=self.node_rotation[i])
                 np.matmul(pos_c[nodes], self._mount_r[p].T, out=self.backbone[i])
