@@ -16,9 +16,19 @@ from torch.func import grad, jvp
 
 from .chain import ChainParams
 from .friction import FrictionResult, tendon_friction
-from .kinematics import Kinematics, node_kinematics, points_kinematics
+from .kinematics import (
+    Arcs,
+    Kinematics,
+    arcs_bl,
+    body_twists_bl,
+    jacobians_bl,
+    kinematics_batch_first,
+    node_kinematics,
+    node_kinematics_bl,
+    points_kinematics,
+)
 from .params import SegmentParams
-from .tensorops import cross, mm, mv, tmv
+from .tensorops import _promote, batch_first, batch_last, cross, mm_bl, mv, mv_bl, tmv, tmv_bl
 
 #: a model the dynamics functions accept: one segment (or a stack) or a coupled chain
 Model = SegmentParams | ChainParams
@@ -28,6 +38,30 @@ def kinematics(p: Model, q: torch.Tensor) -> Kinematics:
     if isinstance(p, ChainParams):
         return p.kinematics(q)  # type: ignore[return-value]
     return node_kinematics(q, p.psi_mid, p.arc_len, p.gauss)
+
+
+class _Nodes(NamedTuple):
+    """Node frames and body Jacobians in the batch-last layout (see ``tensorops.batch_last``)."""
+
+    rotation: torch.Tensor  # (3, 3, K, B)
+    position: torch.Tensor  # (3, K, B)
+    jacobian: torch.Tensor  # (6, n, K, B)
+
+
+def _kinematics_both(p: Model, q: torch.Tensor) -> tuple[Kinematics, _Nodes]:
+    """Kinematics in the public layout (views, for friction) and the batch-last node terms."""
+    if isinstance(p, ChainParams):
+        kin = p.kinematics(q)
+        return kin, _nodes_bl(kin)  # type: ignore[return-value,arg-type]
+    q_bl = batch_last(q, 1).contiguous()  # contiguous: loads along the batch vectorize
+    bl = node_kinematics_bl(q_bl, batch_last(p.psi_mid, 1), batch_last(p.arc_len, 0), p.gauss)
+    return kinematics_batch_first(bl, contiguous=False), _Nodes(bl.rotation, bl.position,
+                                                                bl.jacobian)
+
+
+def _nodes_bl(kin: Kinematics) -> _Nodes:
+    return _Nodes(batch_last(kin.rotation, 2), batch_last(kin.position, 1),
+                  batch_last(kin.jacobian, 2))
 
 
 def friction_terms(p: Model, kin: Kinematics, qd: torch.Tensor,
@@ -43,29 +77,39 @@ def _detach(x: Any) -> Any:
     return type(x)(*(_detach(v) for v in x))
 
 
+def _mass_bl(p: Model, jac: torch.Tensor) -> torch.Tensor:
+    """``M = Σ_nodes Jᵀ 𝕄 J + M_A`` (n, n, B) from batch-last Jacobians (6, n, K, B)."""
+    weighted = mm_bl(batch_last(p.node_inertia, 2), jac)  # (6, n, K, B)
+    if is_compiling():  # fused reduction (see tensorops) over adjacent dims (rows, nodes)
+        m = (jac.transpose(0, 1).unsqueeze(1) * weighted.transpose(0, 1).unsqueeze(0)).sum((2, 3))
+    else:
+        six, n, k = jac.shape[:3]
+        a = jac.reshape(six, n, k, -1).permute(3, 1, 0, 2).reshape(-1, n, six * k)
+        w = weighted.reshape(six, n, k, -1).permute(3, 0, 2, 1).reshape(-1, six * k, n)
+        m = torch.matmul(*_promote(a, w)).permute(1, 2, 0).reshape((n, n) + jac.shape[3:])
+    return m + batch_last(p.actuator_mass, 2)
+
+
+def _gravity_bl(p: Model, nodes: _Nodes, g: torch.Tensor) -> torch.Tensor:
+    """``G = ∂V_g/∂q = −Σ Jᵀ [m Rᵀg; m c × Rᵀg]`` (n, B); ``g`` (3, B) or (3, P), batch-last."""
+    g_local = tmv_bl(nodes.rotation, g.unsqueeze(1))  # (3, K, B)
+    force = batch_last(p.node_mass, 0) * g_local
+    moment = cross(batch_last(p.node_mass_com, 1), g_local, dim=0)
+    wrench = torch.cat([force, moment], dim=0)  # (6, K, B)
+    return -(nodes.jacobian.transpose(0, 1) * wrench).sum((1, 2))
+
+
 def mass_from_kinematics(p: Model, kin: Kinematics) -> torch.Tensor:
     """``M = Σ_nodes Jᵀ 𝕄 J + M_A`` (B, n, n)."""
-    jac = kin.jacobian
-    b, k, _, n = jac.shape
-    weighted = mm(p.node_inertia, jac)  # (B, K, 6, n)
-    if is_compiling():  # fused reduction (see tensorops)
-        m = (jac.reshape(b, k * 6, n, 1) * weighted.reshape(b, k * 6, 1, n)).sum(1)
-    else:
-        m = mm(jac.reshape(b, k * 6, n).transpose(1, 2), weighted.reshape(b, k * 6, n))
-    return m + p.actuator_mass
+    return batch_first(_mass_bl(p, batch_last(kin.jacobian, 2)), 2).contiguous()
 
 
 def gravity_from_kinematics(p: Model, kin: Kinematics,
                             gravity_base: torch.Tensor | None = None) -> torch.Tensor:
     """``G = ∂V_g/∂q = −Σ Jᵀ [m Rᵀg; m c × Rᵀg]`` (B, n)."""
     g = p.gravity_base if gravity_base is None else gravity_base
-    g_local = tmv(kin.rotation, g.unsqueeze(-2))
-    force = p.node_mass.unsqueeze(-1) * g_local
-    moment = cross(p.node_mass_com, g_local)
-    wrench = torch.cat([force, moment], dim=-1)  # (B, K, 6)
-    jac = kin.jacobian
-    b, k, _, n = jac.shape
-    return -tmv(jac.reshape(b, k * 6, n), wrench.reshape(b, k * 6))
+    nodes = _nodes_bl(kin)
+    return batch_first(_gravity_bl(p, nodes, batch_last(g, 1)), 1).contiguous()
 
 
 def gravity_potential(p: Model, kin: Kinematics,
@@ -134,7 +178,8 @@ def mass_matrix_derivatives(p: Model, q: torch.Tensor, qd: torch.Tensor
             raise ValueError("stacked chains are not supported; evaluate one chain per call")
         rows = torch.arange(p.node_mass.shape[0], device=q.device).repeat_interleave(n + 1)
         pc = p.select(rows)
-    mc = mass_from_kinematics(pc, kinematics(pc, qc.reshape(b * (n + 1), n))).view(b, n + 1, n, n)
+    nodes = _kinematics_both(pc, qc.reshape(b * (n + 1), n))[1]
+    mc = batch_first(_mass_bl(pc, nodes.jacobian), 2).reshape(b, n + 1, n, n)
     m = mc[:, 0].real
     dm = mc.imag / _COMPLEX_STEP
     ctqd = 0.5 * (qd[:, None, :, None] * dm[:, 1:] * qd[:, None, None, :]).sum((-1, -2))
@@ -218,21 +263,42 @@ def cycle_terms(p: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
     """
     if derivatives == "complex":
         m, _, ctqd = mass_matrix_derivatives(p, q, qd)
-        kin = kinematics(p, q)
-    elif derivatives == "autograd":
+        kin, nodes = _kinematics_both(p, q)
+    elif derivatives == "autograd" and isinstance(p, SegmentParams):
+        # T = ½ Σ_nodes Vᵀ 𝕄 V with the node twists V = J q̇ formed without J (6-vectors along
+        # the backbone), so the reverse pass runs through frames and arc integrals only; M and
+        # the Jacobians come after it, forward only, from the same frames. (M_A is constant.)
+        psi = batch_last(p.psi_mid, 1)
+        qd_bl = batch_last(qd, 1).contiguous()
+        inertia = batch_last(p.node_inertia, 2)
 
-        def energy(qq: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, Kinematics]]:
-            kin = kinematics(p, qq)
-            m = mass_from_kinematics(p, kin)
-            t = 0.5 * (qd * mv(m, qd)).sum()
-            return t, (m, kin)
+        def twist_energy(qq: torch.Tensor) -> tuple[torch.Tensor, Arcs]:
+            arcs = arcs_bl(batch_last(qq, 1).contiguous(), psi, batch_last(p.arc_len, 0), p.gauss)
+            v = body_twists_bl(arcs, psi, qd_bl)
+            return 0.5 * (v * mv_bl(inertia, v)).sum(), arcs
 
-        ctqd, (m, kin) = grad(energy, has_aux=True)(q)
-        kin = _detach(kin)
-        m = m.detach()
+        ctqd, arcs = grad(twist_energy, has_aux=True)(q)
+        kin_bl = jacobians_bl(_detach(arcs), psi)
+        nodes = _Nodes(kin_bl.rotation, kin_bl.position, kin_bl.jacobian)
+        kin = kinematics_batch_first(kin_bl, contiguous=False)
+        m = batch_first(_mass_bl(p, kin_bl.jacobian), 2).contiguous()
+    elif derivatives == "autograd":  # coupled chain: T = ½ q̇ᵀ M(q) q̇ through its Jacobians
+        qd_bl = batch_last(qd, 1).contiguous()
+
+        def energy(qq: torch.Tensor
+                   ) -> tuple[torch.Tensor, tuple[torch.Tensor, Kinematics, _Nodes]]:
+            kin, nodes = _kinematics_both(p, qq)
+            m = _mass_bl(p, nodes.jacobian)
+            t = 0.5 * (qd_bl * mv_bl(m, qd_bl)).sum()
+            return t, (batch_first(m, 2), kin, nodes)
+
+        ctqd, (m, kin, nodes) = grad(energy, has_aux=True)(q)
+        kin, nodes = _detach(kin), _detach(nodes)
+        m = m.detach().contiguous()
     else:
         raise ValueError(f"derivatives must be 'autograd' or 'complex', not {derivatives!r}")
-    g = gravity_from_kinematics(p, kin, gravity_base)
+    g = p.gravity_base if gravity_base is None else gravity_base
+    g = batch_first(_gravity_bl(p, nodes, batch_last(g, 1).contiguous()), 1).contiguous()
     fr = friction_terms(p, kin, qd, tau) if with_friction else None
     if fr is None:
         fr = FrictionResult.zeros_like(q, tau)

@@ -10,8 +10,12 @@ whose within-arc integrals use 3-point Gauss–Legendre quadrature (error ~ (h|u
 differences of :func:`frames` therefore match :func:`node_jacobians` to rounding, and gravity
 built from these Jacobians is the exact gradient of the discrete potential energy.
 
-Shapes: batch ``B`` leads; ``K`` nodes (``N = K − 1`` arcs); ``n = 2·n_modes``. Twists and
-Jacobian rows are ``[v; ω]`` (linear first). Arc lengths m, curvatures 1/m.
+Shapes: the public functions (:func:`node_kinematics`, :func:`points_kinematics`,
+:class:`Kinematics`) take and return batch ``B`` first; ``K`` nodes (``N = K − 1`` arcs);
+``n = 2·n_modes``. Internally every field is batch-last (components first, then nodes, then
+states; see ``tensorops.batch_last``), which lets compiled loops vectorize over states and
+nodes; :func:`node_kinematics_bl` is that form. Twists and Jacobian rows are ``[v; ω]``
+(linear first). Arc lengths m, curvatures 1/m.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .tensorops import cross, mm, mv
+from .tensorops import batch_first, batch_last, cross, mm_bl, mv_bl
 
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(3)
 #: Gauss nodes on [0, 1] and weights summing to 1
@@ -59,13 +63,13 @@ def _series_safe(theta_sq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, to
 
 def arc_transform(curvature: torch.Tensor, length: torch.Tensor
                   ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Transform ``exp(length·[e3; u])`` of a torsion-free arc.
+    """Transform ``exp(length·[e3; u])`` of a torsion-free arc (batch-last layout).
 
-    ``curvature`` (..., 2) = (u_x, u_y) in 1/m, ``length`` broadcastable to (...) in m.
-    Returns rotation (..., 3, 3) and translation (..., 3).
+    ``curvature`` (2, ...) = (u_x, u_y) in 1/m, ``length`` broadcastable to (...) in m.
+    Returns rotation (3, 3, ...) and translation (3, ...).
     """
-    ax = curvature[..., 0] * length
-    ay = curvature[..., 1] * length
+    ax = curvature[0] * length
+    ay = curvature[1] * length
     th2 = ax * ax + ay * ay
     f1, f2, f3 = _series_safe(th2)
     one = torch.ones_like(ax)
@@ -75,23 +79,26 @@ def arc_transform(curvature: torch.Tensor, length: torch.Tensor
             f2 * ax * ay, one + f2 * (ay * ay - th2), -f1 * ax,
             -f1 * ay, f1 * ax, one - f2 * th2,
         ],
-        dim=-1,
-    ).reshape(ax.shape + (3, 3))
+        dim=0,
+    ).reshape((3, 3) + ax.shape)
     length_b = length * one
-    trans = torch.stack([f2 * ay * length_b, -f2 * ax * length_b, (one - f3 * th2) * length_b], -1)
+    trans = torch.stack([f2 * ay * length_b, -f2 * ax * length_b, (one - f3 * th2) * length_b], 0)
     return rot, trans
 
 
 def compose_scan(rot: torch.Tensor, trans: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Inclusive prefix product of transforms along dim 1 (log-depth Hillis–Steele scan)."""
-    n = rot.shape[1]
+    """Inclusive prefix product of transforms (3, 3, N, B), (3, N, B) along the arc dim N.
+
+    Log-depth Hillis–Steele scan.
+    """
+    n = rot.shape[-2]
     shift = 1
     while shift < n:
-        r_prev, p_prev = rot[:, :-shift], trans[:, :-shift]
-        r_tail = mm(r_prev, rot[:, shift:])
-        p_tail = p_prev + mv(r_prev, trans[:, shift:])
-        rot = torch.cat([rot[:, :shift], r_tail], dim=1)
-        trans = torch.cat([trans[:, :shift], p_tail], dim=1)
+        r_prev, p_prev = rot[..., :-shift, :], trans[..., :-shift, :]
+        r_tail = mm_bl(r_prev, rot[..., shift:, :])
+        p_tail = p_prev + mv_bl(r_prev, trans[..., shift:, :])
+        rot = torch.cat([rot[..., :shift, :], r_tail], dim=-2)
+        trans = torch.cat([trans[..., :shift, :], p_tail], dim=-2)
         shift *= 2
     return rot, trans
 
@@ -103,56 +110,126 @@ def gauss_rule(dtype: torch.dtype, device: torch.device | str) -> torch.Tensor:
 
 def _arc_integral(rot0: torch.Tensor, pos0: torch.Tensor, curvature: torch.Tensor,
                   length: torch.Tensor, rule: torch.Tensor) -> torch.Tensor:
-    """``∫_0^length Ad_{T0·exp(σξ)} B[:, :2] dσ`` (..., 6, 2) by 3-point Gauss quadrature."""
-    frac, wts = rule[0], rule[1]
-    sig = length.unsqueeze(-1) * frac  # (..., 3)
-    e_rot, e_pos = arc_transform(curvature.unsqueeze(-2), sig)  # (..., 3, 3, 3), (..., 3, 3)
-    r0 = rot0.unsqueeze(-3)
-    rg = mm(r0, e_rot[..., :, :2])  # first two columns of R(σ): (..., 3, 3, 2)
-    pg = pos0.unsqueeze(-2) + mv(r0, e_pos)  # (..., 3, 3)
-    lin = cross(pg.unsqueeze(-1), rg, dim=-2)
-    y = torch.cat([lin, rg], dim=-2)  # (..., 3 gauss, 6, 2)
-    return (y * (wts * length.unsqueeze(-1)).unsqueeze(-1).unsqueeze(-1)).sum(-3)
+    """``∫_0^length Ad_{T0·exp(σξ)} B[:, :2] dσ`` (6, 2, ...) by 3-point Gauss quadrature.
+
+    Batch-last: ``rot0`` (3, 3, ...), ``pos0`` (3, ...), ``curvature`` (2, ...), ``length`` (...).
+    """
+    shape = (3,) + (1,) * (rot0.dim() - 2)
+    frac, wts = rule[0].reshape(shape), rule[1].reshape(shape)
+    sig = frac * length  # (3 gauss, ...)
+    e_rot, e_pos = arc_transform(curvature.unsqueeze(1), sig)  # (3, 3, 3g, ...), (3, 3g, ...)
+    r0 = rot0.unsqueeze(2)
+    rg = mm_bl(r0, e_rot[:, :2])  # first two columns of R(σ): (3, 2, 3g, ...)
+    pg = pos0.unsqueeze(1) + mv_bl(r0, e_pos)  # (3, 3g, ...)
+    lin = cross(pg.unsqueeze(1), rg, dim=0)
+    y = torch.cat([lin, rg], dim=0)  # (6, 2, 3g, ...)
+    return (y * (wts * length)).sum(2)
 
 
 def _spread_modes(y: torch.Tensor, psi: torch.Tensor) -> torch.Tensor:
-    """(..., 6, 2) ⊗ ψ (..., m) → (..., 6, 2m) in the [q_x; q_y] column order."""
-    out = y.unsqueeze(-1) * psi.unsqueeze(-2).unsqueeze(-2)
-    return out.flatten(-2)
+    """(6, 2, ...) ⊗ ψ (m, ...) → (6, 2m, ...) in the [q_x; q_y] column order (batch-last)."""
+    return (y.unsqueeze(2) * psi).flatten(1, 2)
+
+
+def _prefix_sums(z: torch.Tensor) -> torch.Tensor:
+    """(..., N, B) → (..., N + 1, B): exclusive-then-inclusive running sums along the arcs.
+
+    A running sum rather than ``torch.cumsum``: inductor has no CPU scan and calls ATen's
+    cumsum, which is slow along a non-innermost dimension; the sum fuses into the loops.
+    """
+    acc = [torch.zeros_like(z[..., 0, :])]
+    for k in range(z.shape[-2]):
+        acc.append(acc[-1] + z[..., k, :])
+    return torch.stack(acc, dim=-2)
+
+
+def _adjoint_inverse(rot: torch.Tensor, pos: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """Apply ``Ad_T⁻¹`` to base-frame columns ``s`` (6, n, ...) (batch-last)."""
+    sv, sw = s[:3], s[3:]
+    rt = rot.transpose(0, 1)
+    lin = sv - cross(pos.unsqueeze(1), sw, dim=0)
+    return torch.cat([mm_bl(rt, lin), mm_bl(rt, sw)], dim=0)
 
 
 def _to_body(rot: torch.Tensor, pos: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-    """Apply ``Ad_T⁻¹`` to base-frame columns ``s`` (..., 6, n)."""
-    sv, sw = s[..., :3, :], s[..., 3:, :]
-    rt = rot.transpose(-1, -2)
-    lin = sv - cross(pos.unsqueeze(-1), sw, dim=-2)
-    return torch.cat([mm(rt, lin), mm(rt, sw)], dim=-2)
+    """Apply ``Ad_T⁻¹`` to base-frame columns ``s`` (..., 6, n); batch-first layout."""
+    out = _adjoint_inverse(batch_last(rot, 2), batch_last(pos, 1), batch_last(s, 2))
+    return batch_first(out, 2).contiguous()
 
 
 def midpoint_curvature(q: torch.Tensor, psi_mid: torch.Tensor) -> torch.Tensor:
-    """(B, n) modal coefficients, (P, N, m) basis at arc midpoints → (B, N, 2) curvature."""
-    m = psi_mid.shape[-1]
-    qx, qy = q[..., :m], q[..., m:]
-    ux = (psi_mid * qx.unsqueeze(-2)).sum(-1)
-    uy = (psi_mid * qy.unsqueeze(-2)).sum(-1)
-    return torch.stack([ux, uy], dim=-1)
+    """(n, B) modal coefficients, (m, N, P) basis at arc midpoints → (2, N, B) curvature."""
+    m = psi_mid.shape[0]
+    ux = (psi_mid * q[:m].unsqueeze(1)).sum(0)
+    uy = (psi_mid * q[m:].unsqueeze(1)).sum(0)
+    return torch.stack([ux, uy], dim=0)
+
+
+#: component dims of each Kinematics field
+_COMPONENTS = (2, 1, 2, 2, 1)
+
+
+def kinematics_batch_first(kin: Kinematics, contiguous: bool = True) -> Kinematics:
+    """A batch-last :class:`Kinematics` (from :func:`node_kinematics_bl`) in the public layout."""
+    out = (batch_first(x, c) for x, c in zip(kin, _COMPONENTS, strict=True))
+    return Kinematics(*(x.contiguous() if contiguous else x for x in out))
+
+
+class Arcs(NamedTuple):
+    """The first stage of :func:`node_kinematics_bl`: frames and per-arc integrals (batch-last)."""
+
+    rotation: torch.Tensor  # (3, 3, K, B)
+    position: torch.Tensor  # (3, K, B)
+    integral: torch.Tensor  # (6, 2, N, B) ∫_arc Ad_T B[:, :2] dσ, base frame
+    curvature: torch.Tensor  # (2, N, B)
+
+
+def arcs_bl(q: torch.Tensor, psi_mid: torch.Tensor, arc_len: torch.Tensor, rule: torch.Tensor
+            ) -> Arcs:
+    """Node frames and arc integrals for ``q`` (n, B), ``psi_mid`` (m, N, P), ``arc_len`` (N, P)."""
+    u = midpoint_curvature(q, psi_mid)  # (2, N, B)
+    e_rot, e_pos = arc_transform(u, arc_len)
+    cum_r, cum_p = compose_scan(e_rot, e_pos)  # frames at nodes 1..N
+    b = q.shape[-1]
+    eye = torch.eye(3, dtype=q.dtype, device=q.device).view(3, 3, 1, 1).expand(3, 3, 1, b)
+    rot = torch.cat([eye, cum_r], dim=-2)
+    pos = torch.cat([torch.zeros(3, 1, b, dtype=q.dtype, device=q.device), cum_p], dim=-2)
+    y = _arc_integral(rot[..., :-1, :], pos[..., :-1, :], u, arc_len, rule)  # (6, 2, N, B)
+    return Arcs(rot, pos, y, u)
+
+
+def jacobians_bl(arcs: Arcs, psi_mid: torch.Tensor) -> Kinematics:
+    """Second stage: body Jacobians from :func:`arcs_bl`; a batch-last :class:`Kinematics`."""
+    z = _spread_modes(arcs.integral, psi_mid)  # (6, n, N, B)
+    cumulative = _prefix_sums(z)
+    jac = _adjoint_inverse(arcs.rotation, arcs.position, cumulative)
+    return Kinematics(arcs.rotation, arcs.position, jac, cumulative, arcs.curvature)
+
+
+def body_twists_bl(arcs: Arcs, psi_mid: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+    """Node body twists ``V = J q̇`` (6, K, B) for rates ``qd`` (n, B), without forming ``J``.
+
+    ``J q̇ = Ad_T⁻¹ Σ_arcs (∫ Ad_T B[:, :2]) u̇_mid``: the arc integrals times the midpoint
+    curvature rates, summed along the backbone (6-vectors instead of 6×n columns).
+    """
+    u_dot = midpoint_curvature(qd, psi_mid)  # (2, N, B)
+    spatial = _prefix_sums((arcs.integral * u_dot.unsqueeze(0)).sum(1))  # (6, K, B)
+    return _adjoint_inverse(arcs.rotation, arcs.position, spatial.unsqueeze(1)).squeeze(1)
+
+
+def node_kinematics_bl(q: torch.Tensor, psi_mid: torch.Tensor, arc_len: torch.Tensor,
+                       rule: torch.Tensor) -> Kinematics:
+    """:func:`node_kinematics` in the batch-last layout: ``q`` (n, B), ``psi_mid`` (m, N, P),
+    ``arc_len`` (N, P); fields (3, 3, K, B), (3, K, B), (6, n, K, B), (6, n, K, B), (2, N, B)."""
+    return jacobians_bl(arcs_bl(q, psi_mid, arc_len, rule), psi_mid)
 
 
 def node_kinematics(q: torch.Tensor, psi_mid: torch.Tensor, arc_len: torch.Tensor,
                     rule: torch.Tensor) -> Kinematics:
     """Frames and body Jacobians at every node for states ``q`` (B, n)."""
-    u = midpoint_curvature(q, psi_mid)  # (B, N, 2)
-    e_rot, e_pos = arc_transform(u, arc_len)
-    cum_r, cum_p = compose_scan(e_rot, e_pos)  # frames at nodes 1..N
-    b = q.shape[0]
-    eye = torch.eye(3, dtype=q.dtype, device=q.device).expand(b, 1, 3, 3)
-    rot = torch.cat([eye, cum_r], dim=1)
-    pos = torch.cat([torch.zeros(b, 1, 3, dtype=q.dtype, device=q.device), cum_p], dim=1)
-    y = _arc_integral(rot[:, :-1], pos[:, :-1], u, arc_len.expand(u.shape[:-1]), rule)
-    z = _spread_modes(y, psi_mid.expand(b, -1, -1))  # (B, N, 6, n)
-    cumulative = torch.cat([torch.zeros_like(z[:, :1]), torch.cumsum(z, dim=1)], dim=1)
-    jac = _to_body(rot, pos, cumulative)
-    return Kinematics(rot, pos, jac, cumulative, u)
+    kin = node_kinematics_bl(batch_last(q, 1), batch_last(psi_mid, 1), batch_last(arc_len, 0),
+                             rule)
+    return kinematics_batch_first(kin)
 
 
 def points_kinematics(kin: Kinematics, nodes: torch.Tensor, psi_mid: torch.Tensor,
@@ -168,17 +245,18 @@ def points_kinematics(kin: Kinematics, nodes: torch.Tensor, psi_mid: torch.Tenso
     nodes_b = nodes.expand(b, -1).contiguous()
     n_arcs = nodes_b.shape[1] - 1
     idx = (torch.searchsorted(nodes_b, s.contiguous(), right=True) - 1).clamp(0, n_arcs - 1)
-    delta = s - torch.gather(nodes_b, 1, idx)
-    u = torch.gather(kin.curvature, 1, idx.unsqueeze(-1).expand(b, c, 2))
-    r0 = torch.gather(kin.rotation, 1, idx.view(b, c, 1, 1).expand(b, c, 3, 3))
-    p0 = torch.gather(kin.position, 1, idx.view(b, c, 1).expand(b, c, 3))
+    delta = batch_last(s - torch.gather(nodes_b, 1, idx), 0)
+    u = batch_last(torch.gather(kin.curvature, 1, idx.unsqueeze(-1).expand(b, c, 2)), 1)
+    r0 = batch_last(torch.gather(kin.rotation, 1, idx.view(b, c, 1, 1).expand(b, c, 3, 3)), 2)
+    p0 = batch_last(torch.gather(kin.position, 1, idx.view(b, c, 1).expand(b, c, 3)), 1)
     nq = kin.jacobian.shape[-1]
-    s0 = torch.gather(kin.cumulative, 1, idx.view(b, c, 1, 1).expand(b, c, 6, nq))
-    psi = torch.gather(psi_mid.expand(b, -1, -1), 1,
-                       idx.unsqueeze(-1).expand(b, c, psi_mid.shape[-1]))
+    s0 = batch_last(torch.gather(kin.cumulative, 1, idx.view(b, c, 1, 1).expand(b, c, 6, nq)), 2)
+    psi = batch_last(torch.gather(psi_mid.expand(b, -1, -1), 1,
+                                  idx.unsqueeze(-1).expand(b, c, psi_mid.shape[-1])), 1)
     e_rot, e_pos = arc_transform(u, delta)
-    rot = mm(r0, e_rot)
-    pos = p0 + mv(r0, e_pos)
+    rot = mm_bl(r0, e_rot)
+    pos = p0 + mv_bl(r0, e_pos)
     partial = _spread_modes(_arc_integral(r0, p0, u, delta, rule), psi)
-    jac = _to_body(rot, pos, s0 + partial)
-    return rot, pos, jac
+    jac = _adjoint_inverse(rot, pos, s0 + partial)
+    return (batch_first(rot, 2).contiguous(), batch_first(pos, 1).contiguous(),
+            batch_first(jac, 2).contiguous())
