@@ -24,7 +24,43 @@ from .dynamics import CycleTerms
 from .friction import FrictionResult
 from .tensorops import mv, tmv
 
-_COMPILE_OPTIONS: dict[str, str | int | bool | Callable[..., Any]] = {"cpp_wrapper": True}
+#: inductor options: C++ wrapper; one planned arena instead of ~80 allocations per call;
+#: inline pointwise producers with up to 64 reads into their consumers (the default, 12 on CPU,
+#: stores the 6×n×n×K products of the mass matrix as a buffer before reducing them)
+_COMPILE_OPTIONS: dict[str, str | int | bool | Callable[..., Any]] = {
+    "cpp_wrapper": True, "memory_planning": True, "realize_acc_reads_threshold": 64}
+
+#: compiled evaluators run large batches in chunks of at most this many states: the batch-last
+#: intermediates of a chunk stay in cache (per-state cost rises ~3× from 128 to 1024 states)
+CHUNK = 128
+
+
+def _chunks(batch: int, chunk: int) -> list[tuple[int, int, int]]:
+    """(start, stop, keep-from) per chunk of equal size; the last one overlaps its predecessor."""
+    if batch <= chunk:
+        return [(0, batch, 0)]
+    out, start = [], 0
+    while start + chunk < batch:
+        out.append((start, start + chunk, 0))
+        start += chunk
+    out.append((batch - chunk, batch, start - (batch - chunk)))
+    return out
+
+
+def _chunked(fn: Callable[..., Any], spans: list[tuple[int, int, int]]) -> Callable[..., Any]:
+    """Run ``fn`` on batch slices and concatenate its tensor (or tuple-of-tensor) results."""
+    if len(spans) == 1:
+        return fn
+
+    def run(*args: torch.Tensor) -> Any:
+        parts = [fn(*(a[lo:hi] for a in args)) for lo, hi, _ in spans]
+        trims = [k for _, _, k in spans]
+        if isinstance(parts[0], torch.Tensor):
+            return torch.cat([x[k:] for x, k in zip(parts, trims, strict=True)])
+        return tuple(torch.cat([x[i][k:] for x, k in zip(parts, trims, strict=True)])
+                     for i in range(len(parts[0])))
+
+    return run
 
 
 class Geometry(NamedTuple):
@@ -113,17 +149,21 @@ class Evaluator:
         fd: Callable[..., Any] | None = (
             _fd_tuple(params, with_friction, "autograd" if compile else "complex")
             if forward else None)
+        dj: Callable[..., Any] = _disk_jacobians(params)
         if compile:
             # every Evaluator compiles the same code objects with its own constants (and the
             # batch fixes the shapes): allow one cache entry per evaluator a process builds
             dynamo_config = torch._dynamo.config
             dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, 64)
-            cyc = torch.compile(cyc, fullgraph=True, dynamic=False, options=_COMPILE_OPTIONS)
-            if fd is not None:
-                fd = torch.compile(fd, fullgraph=True, dynamic=False, options=_COMPILE_OPTIONS)
-        dj: Callable[..., Any] = _disk_jacobians(params)
-        if compile:
-            dj = torch.compile(dj, fullgraph=True, dynamic=False, options=_COMPILE_OPTIONS)
+            # per-sample parameters (P == batch) would need one compile per chunk: no chunks
+            spans = _chunks(batch, CHUNK if params.node_mass.shape[0] == 1 else batch)
+
+            def build(f: Callable[..., Any]) -> Callable[..., Any]:
+                return _chunked(torch.compile(f, fullgraph=True, dynamic=False,
+                                              options=_COMPILE_OPTIONS), spans)
+
+            cyc, dj = build(cyc), build(dj)
+            fd = build(fd) if fd is not None else None
         self._cycle = cyc
         self._fd = fd
         self._disk_jac = dj

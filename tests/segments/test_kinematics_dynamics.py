@@ -270,3 +270,52 @@ def test_momentum_plant_converges_to_rk4_at_first_order(robot):
         errors.append(float((ref.q[-1] - q).abs().max()))
     assert 1.8 < errors[0] / errors[1] < 2.2 and 1.8 < errors[1] / errors[2] < 2.2, errors
     assert errors[0] < 0.02 * float(ref.q[-1].abs().max())
+
+
+def test_twist_energy_coriolis_equals_mass_matrix_gradient(robot):
+    """cycle_terms differentiates ½ΣVᵀ𝕄V with V formed without J; same as ∂(½q̇ᵀMq̇)/∂q."""
+    q, qd = random_states(6, seed=8)
+    tau = torch.zeros(6, 2, dtype=F64)
+    for name in ("proximal", "distal"):
+        p = robot.segments[name].params
+        ref = dyn.coriolis_t_qdot(p, q, qd)  # gradient through M(q)
+        got = dyn.cycle_terms(p, q, qd, tau).coriolis_t_qdot
+        assert torch.allclose(got, ref, rtol=1e-12, atol=1e-12 * float(ref.abs().max()))
+
+
+def test_batch_last_products_compiled_form_equals_blas(robot, monkeypatch):
+    """The multiply-and-sum forms used under torch.compile equal the eager BLAS forms."""
+    from crguard.segments import tensorops
+
+    g = torch.Generator().manual_seed(9)
+    a = torch.randn(3, 4, 5, 7, generator=g, dtype=F64)
+    b = torch.randn(4, 2, 7, generator=g, dtype=F64)  # fewer batch dims: broadcast from the right
+    v = torch.randn(4, 5, 7, generator=g, dtype=F64)
+    w = torch.randn(3, 7, generator=g, dtype=F64)
+    q, _ = random_states(7, seed=10)
+    p = robot.segments["distal"].params
+    jac = dyn._kinematics_both(p, q)[1].jacobian
+    eager = (tensorops.mm_bl(a, b), tensorops.mv_bl(a, v), tensorops.tmv_bl(a, w),
+             dyn._mass_bl(p, jac))
+    monkeypatch.setattr(tensorops, "is_compiling", lambda: True)
+    monkeypatch.setattr(dyn, "is_compiling", lambda: True)
+    fused = (tensorops.mm_bl(a, b), tensorops.mv_bl(a, v), tensorops.tmv_bl(a, w),
+             dyn._mass_bl(p, jac))
+    for x, y in zip(eager, fused, strict=True):
+        assert x.shape == y.shape
+        assert torch.allclose(x, y, rtol=1e-13, atol=1e-15)
+    # the layout helpers are inverse views
+    x = torch.randn(2, 5, 3, 4, generator=g, dtype=F64)
+    assert tensorops.batch_last(x, 2).shape == (3, 4, 5, 2)
+    assert torch.equal(tensorops.batch_first(tensorops.batch_last(x, 2), 2), x)
+
+
+def test_evaluator_chunks_cover_the_batch_once():
+    from crguard.segments.evaluator import _chunked, _chunks
+
+    for batch, chunk in [(5, 8), (8, 8), (1024, 128), (1000, 128), (130, 128)]:
+        spans = _chunks(batch, chunk)
+        assert all(hi - lo == min(chunk, batch) for lo, hi, _ in spans)
+        x = torch.arange(batch, dtype=F64).view(batch, 1).expand(batch, 3).contiguous()
+        out = _chunked(lambda t: (t * 2, t[:, :1]), spans)(x)
+        assert torch.equal(out[0], 2 * x) and torch.equal(out[1], x[:, :1])
