@@ -6,8 +6,9 @@ build the state estimator, the contact estimators (one instance per estimator na
 the segments that use it), the wrench/localization workspace and the thresholds, the event log
 and its writer, the policy, the snapshot buffer, the rerun recorder and the REST server. The
 loop then reuses preallocated numpy/torch buffers; what still allocates per cycle is CPython's
-float boxing, the drivers' sample records and torch's small intermediate tensors inside the
-model evaluation.
+float boxing, the drivers' sample records, torch's small intermediate tensors inside the
+model evaluation and, on the coupled chain, the few small tensors that map segment rows to the
+chain and back (`_Group.take`, `per_row`).
 
 Loop, per cycle `k` (deadline `t0 + k·dt`, absolute, so a late cycle never shifts later ones):
 
