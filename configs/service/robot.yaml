@@ -49,8 +49,8 @@ estimators:
     window: {kind: none}
     velocity: {source: kalman}
     compile: true                          # torch.compile the model at start-up (tens of s
-                                           # the first time, cached after): ~0.3 ms a cycle
-                                           # instead of ~6 ms eager; needed for 1 kHz
+                                           # the first time, cached after): ~0.75 ms a cycle
+                                           # on the coupled chain instead of ~17 ms eager
   state_estimator:
     noise: {string_std_m: 1.0e-4, motor_counts: 1.0}
   coupling: coupled                        # two segments: one observer on the coupled chain,

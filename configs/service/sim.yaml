@@ -41,7 +41,8 @@ estimators:
     velocity: {source: kalman}             # q̇ from the Kalman filter on the sensors
     compile: true                          # torch.compile the model at start-up: the first
                                            # run takes tens of seconds (cached afterwards),
-                                           # then ~0.3 ms a cycle instead of ~6 ms eager
+                                           # then ~0.75 ms a cycle on the coupled chain
+                                           # instead of ~17 ms eager
   state_estimator:
     noise: {string_std_m: 1.0e-4}          # AM4096-based string encoders (paper)
   coupling: coupled                        # two segments: one observer on the coupled chain,

@@ -78,8 +78,8 @@ def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
         # Staleness has its own test too; a simulated robot starved of CPU for a few tens of ms
         # by other CI jobs must not end this one.
         "--set", "policy.stale_limit_s=0.1",
-        # The compiled model path (~0.3 ms instead of ~6 ms a cycle; cached after the first
-        # compile) keeps the loop on time beside the simulated robot on two cores.
+        # The compiled model path (~0.75 ms instead of ~17 ms a cycle on the chain; cached
+        # after the first compile) keeps the loop near its rate beside the simulated robot.
         "--set", "estimators.gmo.compile=true",
     ]
     env = {**os.environ, "CRGUARD_TOKEN": TOKEN}
