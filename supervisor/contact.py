@@ -117,10 +117,10 @@ class ContactStage:
     def set_disk_jacobians(self, disk_jacobians: FloatArray) -> None:
         """Body Jacobians (P, D, 6, n) at every disk, base to tip (a chain: (1, D_p + D_d, 6,
         n_p + n_d), the parent's disks first)."""
-        if self.chain is not None:
-            self._chain_jac[0] = disk_jacobians[0, self._chain_cand - 1]
+        if self.chain is not None:  # np.take into the preallocated buffer: no copy made
+            np.take(disk_jacobians[0], self._chain_cand - 1, axis=0, out=self._chain_jac[0])
         else:
-            self._jac[:] = disk_jacobians[:, self.candidates - 1]
+            np.take(disk_jacobians, self.candidates - 1, axis=1, out=self._jac)
         self._have_jacobians = True
 
     def update(self, residual: FloatArray, valid: npt.NDArray[np.bool_]) -> None:

@@ -8,7 +8,7 @@ and its writer, the policy, the snapshot buffer, the rerun recorder and the REST
 loop then reuses preallocated numpy/torch buffers; what still allocates per cycle is CPython's
 float boxing, the drivers' sample records, torch's small intermediate tensors inside the
 model evaluation and, on the coupled chain, the few small tensors that map segment rows to the
-chain and back (`_Group.take`, `per_row`).
+chain (`_Group.take`).
 
 Loop, per cycle `k` (deadline `t0 + k·dt`, absolute, so a late cycle never shifts later ones):
 
@@ -188,13 +188,13 @@ class _Group:
         ns = self._ns
         return torch.cat([z[p, :ns], z[c, :ns], z[p, ns:], z[c, ns:]]).unsqueeze(0)
 
-    def per_row(self, y: FloatArray) -> FloatArray:
-        """This estimator's output rows → one row per watched segment (in `rows` order)."""
+    def per_row(self, y: FloatArray, out: FloatArray) -> FloatArray:
+        """This estimator's output rows → one row per watched segment (in `rows` order),
+        written into the caller's buffer ``out`` (2, w) for a chain."""
         if self.chain is None:
             return y
         w = y.shape[1] // 2
         p, c = self.chain.rows
-        out = np.empty((2, w))
         out[p], out[c] = y[0, :w], y[0, w:]
         return out
 
@@ -389,6 +389,8 @@ class Service:
             self.groups.append(_Group(est_name, instance, rows, len(names), velocity, standalone))
         self.residual: FloatArray = np.zeros((p, n))
         self.residual_valid = np.zeros(p, dtype=bool)
+        self._rows_force: FloatArray = np.zeros((p, n))  # a chain's outputs, per segment
+        self._rows_qd: FloatArray = np.zeros((p, n))
         self.estimator_error: list[str | None] = [None] * p
 
         # Contact stage: thresholds, wrench QP and localization, built once.
@@ -829,9 +831,10 @@ class Service:
                 result = g.estimator.step(t, q, tau, qd_given, known)
                 if g.velocity is not None and g.velocity.last_qd is not None:
                     qd_given = g.velocity.last_qd
-                force = g.per_row(result.force.numpy())
+                force = g.per_row(result.force.numpy(), self._rows_force)
                 valid = result.valid.numpy()
-                qd = g.per_row(qd_given.numpy()) if qd_given is not None else None
+                qd = (g.per_row(qd_given.numpy(), self._rows_qd) if qd_given is not None
+                      else None)
                 for j, i in enumerate(g.rows):
                     self.residual[i] = force[j]
                     self.residual_valid[i] = bool(valid[0 if g.chain is not None else j])
