@@ -2,9 +2,13 @@
 
 One cycle = ``M``, ``Cᵀq̇``, ``G``, ``Kq`` and tendon friction for both reference segments in
 one batched call (what the momentum observer needs each sample). Runs on one CPU thread.
-Prints progress lines, then one JSON object as the last line.
+The compiled evaluator's default backend (AOTInductor packages, ``segments/aot.py``) is timed
+beside ``torch.compile`` (dynamo) in the same process, and the service's model call (the coupled
+chain with its frames and disk Jacobians, batch 1) after them. Prints progress lines, then one
+JSON object as the last line.
 
     python benchmarks/bench_dynamics.py [--calls 5000] [--batches 1,64,1024,4096] [--eager]
+                                        [--no-dynamo] [--no-chain]
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import argparse
 import json
 import platform
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +52,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--calls", type=int, default=5000)
     ap.add_argument("--batches", default="1,64,1024,4096")
-    ap.add_argument("--eager", action="store_true", help="skip torch.compile")
+    ap.add_argument("--eager", action="store_true", help="skip compilation")
+    ap.add_argument("--no-dynamo", action="store_true",
+                    help="skip the torch.compile (dynamo) comparison")
+    ap.add_argument("--no-chain", action="store_true", help="skip the coupled-chain cycle")
     args = ap.parse_args()
     torch.set_num_threads(1)
     compile_ = not args.eager
@@ -60,18 +68,50 @@ def main() -> None:
     ev = Evaluator(stacked, batch=2, compile=compile_)
     result["compile_s_two_segments"] = round(ev.warm_up(), 1)
     q, qd, tau = _states(2)
-    t = _time_calls(lambda: ev.cycle(q, qd, tau), args.calls)
+    runners: dict[str, Callable[[], object]] = {"main": lambda: ev.cycle(q, qd, tau)}
     eager = Evaluator(stacked, batch=2, compile=False)
+    if compile_ and not args.no_dynamo:
+        dyn_ev = Evaluator(stacked, batch=2, compile=True, backend="dynamo")
+        result["compile_s_two_segments_dynamo"] = round(dyn_ev.warm_up(), 1)
+        runners["dynamo"] = lambda: dyn_ev.cycle(q, qd, tau)
+    # interleaved rounds: the backends see the same machine load
+    times: dict[str, list[np.ndarray]] = {k: [] for k in runners}
+    for _ in range(3):
+        for key, fn in runners.items():
+            times[key].append(_time_calls(fn, max(1, args.calls // 3)))
+    t = np.concatenate(times["main"])
     t_eager = _time_calls(lambda: eager.cycle(q, qd, tau), max(200, args.calls // 25))
     result.update(
+        backend=ev.backend,
         cycle_eval_two_segments_p50_us=round(float(np.median(t)), 1),
         cycle_eval_two_segments_p99_us=round(float(np.percentile(t, 99)), 1),
         cycle_eval_two_segments_max_us=round(float(t.max()), 1),
         cycle_eval_two_segments_eager_p50_us=round(float(np.median(t_eager)), 1),
-        cycle_calls=args.calls,
+        cycle_calls=int(t.size),
     )
-    print(f"two-segment cycle: p50 {np.median(t):.1f} µs, p99 {np.percentile(t, 99):.1f} µs "
-          f"(eager p50 {np.median(t_eager):.1f} µs)", flush=True)
+    print(f"two-segment cycle ({ev.backend}): p50 {np.median(t):.1f} µs, "
+          f"p99 {np.percentile(t, 99):.1f} µs (eager p50 {np.median(t_eager):.1f} µs)",
+          flush=True)
+    if "dynamo" in times:
+        td = np.concatenate(times["dynamo"])
+        result["cycle_eval_two_segments_dynamo_p50_us"] = round(float(np.median(td)), 1)
+        result["cycle_eval_two_segments_dynamo_p99_us"] = round(float(np.percentile(td, 99)), 1)
+        result["dynamo_over_aot_p50"] = round(float(np.median(td) / np.median(t)), 2)
+        print(f"  torch.compile (dynamo), same rounds: p50 {np.median(td):.1f} µs", flush=True)
+
+    if not args.no_chain:
+        chain = robot.chain()
+        ev_c = Evaluator(chain, batch=1, compile=compile_, geometry=compile_)
+        result["compile_s_chain"] = round(ev_c.warm_up(), 1)
+        g = torch.Generator().manual_seed(3)
+        qc = 2 * torch.rand(1, chain.n_coords, generator=g, dtype=torch.float64) - 1
+        qdc = 2 * torch.rand(1, chain.n_coords, generator=g, dtype=torch.float64) - 1
+        tauc = torch.zeros(1, int(chain.capstan_jac.shape[-2]), dtype=torch.float64)
+        tc = _time_calls(lambda: ev_c.cycle(qc, qdc, tauc), max(200, args.calls // 2))
+        result["cycle_eval_chain_p50_us"] = round(float(np.median(tc)), 1)
+        result["cycle_eval_chain_p99_us"] = round(float(np.percentile(tc, 99)), 1)
+        print(f"coupled chain cycle with geometry (batch 1): p50 {np.median(tc):.1f} µs, "
+              f"p99 {np.percentile(tc, 99):.1f} µs", flush=True)
 
     per_state: dict[str, float] = {}
     distal = robot.segments["distal"].params

@@ -22,12 +22,11 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
 import torch
-from torch.compiler import is_compiling
 
 from crguard.segments import Contacts, SegmentParams
 from crguard.segments import dynamics as dyn
 from crguard.segments.friction import FrictionResult
-from crguard.segments.tensorops import cross, mv, tmv
+from crguard.segments.tensorops import cross, is_compiling, mv, tmv
 
 from .base import Estimator
 from .config import JfdConfig

@@ -24,9 +24,20 @@ import torch
 
 from .config import RobotConfig
 from .friction import FrictionResult, tendon_friction
-from .kinematics import Kinematics, _to_body, node_kinematics, points_kinematics
+from .kinematics import (
+    Arcs,
+    Kinematics,
+    _adjoint_inverse,
+    _to_body,
+    arcs_bl,
+    body_twists_bl,
+    jacobians_bl,
+    kinematics_batch_first,
+    node_kinematics,
+    points_kinematics,
+)
 from .params import SegmentParams, build_params
-from .tensorops import mm, mv
+from .tensorops import batch_last, mm, mm_bl, mv, mv_bl
 
 
 def _rotation_about(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
@@ -96,11 +107,18 @@ class ChainParams:
         phi = q[:, self.n_prox] if self.elbow_actuated else torch.zeros_like(q[:, 0])
         return qp, phi, qd
 
-    def kinematics(self, q: torch.Tensor) -> ChainKinematics:
+    def kinematics(self, q: torch.Tensor,
+                   local: tuple[Kinematics, Kinematics] | None = None) -> ChainKinematics:
+        """Chain frames and Jacobians; ``local`` = both segments' own kinematics at ``q``'s
+        parts when the caller already has them (:func:`dynamics.cycle_terms`)."""
         qp, phi, qd = self.split(q)
         b = q.shape[0]
-        kp = node_kinematics(qp, self.proximal.psi_mid, self.proximal.arc_len, self.proximal.gauss)
-        kd = node_kinematics(qd, self.distal.psi_mid, self.distal.arc_len, self.distal.gauss)
+        if local is None:
+            kp = node_kinematics(qp, self.proximal.psi_mid, self.proximal.arc_len,
+                                 self.proximal.gauss)
+            kd = node_kinematics(qd, self.distal.psi_mid, self.distal.arc_len, self.distal.gauss)
+        else:
+            kp, kd = local
         r_tip, p_tip = kp.rotation[:, -1], kp.position[:, -1]
         r_e = _rotation_about(self.elbow_axis, phi)  # elbow in the proximal end-disk frame
         p_e = (self.elbow_offset * self.elbow_axis).expand(b, 3)
@@ -129,6 +147,47 @@ class ChainParams:
         mount_r = mm(r_tip, r_e)
         mount_p = p_tip + mv(r_tip, p_e)
         return ChainKinematics(rot, pos, jac, kp, kd, mount_r, mount_p, j_tip)
+
+    def twist_energy(self, q: torch.Tensor, qdot: torch.Tensor
+                     ) -> tuple[torch.Tensor, tuple[Arcs, Arcs]]:
+        """``T − ½q̇ᵀM_Aq̇ = ½ Σ_nodes Vᵀ𝕄V`` summed over the batch, and both segments' arcs.
+
+        The node twists are formed without the chain Jacobians: proximal ones from the arc
+        integrals times curvature rates; a distal node's twist is the proximal end disk's twist
+        moved by ``Ad_{T_pd⁻¹}``, plus the elbow rate's, plus the distal segment's own. Its
+        gradient in ``q`` is ``Cᵀq̇`` (the actuator inertia ``M_A`` is constant).
+        """
+        qp, phi, qdist = self.split(q)
+        qdp, phid, qdd = self.split(qdot)
+        pp, pd = self.proximal, self.distal
+        psi_p, psi_d = batch_last(pp.psi_mid, 1), batch_last(pd.psi_mid, 1)
+        ap = arcs_bl(batch_last(qp, 1).contiguous(), psi_p, batch_last(pp.arc_len, 0), pp.gauss)
+        ad = arcs_bl(batch_last(qdist, 1).contiguous(), psi_d, batch_last(pd.arc_len, 0),
+                     pd.gauss)
+        vp = body_twists_bl(ap, psi_p, batch_last(qdp, 1).contiguous())  # (6, Kp, B)
+        vd = body_twists_bl(ad, psi_d, batch_last(qdd, 1).contiguous())  # (6, Kd, B)
+        r_e = batch_last(_rotation_about(self.elbow_axis, phi), 2).unsqueeze(2)  # (3, 3, 1, B)
+        p_e = (self.elbow_offset * self.elbow_axis).view(3, 1, 1)
+        r_pd = mm_bl(r_e, ad.rotation)  # distal nodes in the proximal end-disk frame
+        p_pd = p_e + mv_bl(r_e, ad.position)
+        tip = vp[:, -1:].unsqueeze(1)  # (6, 1, 1, B)
+        vd = vd + _adjoint_inverse(r_pd, p_pd, tip).squeeze(1)
+        if self.elbow_actuated:
+            joint = torch.cat([torch.zeros_like(self.elbow_axis), self.elbow_axis])
+            rate = joint.view(6, 1, 1, 1) * batch_last(phid, 0).view(1, 1, 1, -1)
+            vd = vd + _adjoint_inverse(ad.rotation, ad.position, rate).squeeze(1)
+        inertia = batch_last(self.node_inertia, 2)  # (6, 6, Kp + Kd, 1)
+        k_p = vp.shape[1]
+        t_p = (vp * mv_bl(inertia[:, :, :k_p], vp)).sum()
+        t_d = (vd * mv_bl(inertia[:, :, k_p:], vd)).sum()
+        return 0.5 * (t_p + t_d), (ap, ad)
+
+    def local_kinematics(self, arcs: tuple[Arcs, Arcs]) -> tuple[Kinematics, Kinematics]:
+        """Both segments' own kinematics (public layout) from :meth:`twist_energy`'s arcs."""
+        kp = jacobians_bl(arcs[0], batch_last(self.proximal.psi_mid, 1))
+        kd = jacobians_bl(arcs[1], batch_last(self.distal.psi_mid, 1))
+        return (kinematics_batch_first(kp, contiguous=False),
+                kinematics_batch_first(kd, contiguous=False))
 
     def friction(self, kin: ChainKinematics, qdot: torch.Tensor, tau: torch.Tensor
                  ) -> FrictionResult:

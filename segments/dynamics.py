@@ -11,7 +11,6 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import torch
-from torch.compiler import is_compiling
 from torch.func import grad, jvp
 
 from .chain import ChainParams
@@ -28,7 +27,18 @@ from .kinematics import (
     points_kinematics,
 )
 from .params import SegmentParams
-from .tensorops import _promote, batch_first, batch_last, cross, mm_bl, mv, mv_bl, tmv, tmv_bl
+from .tensorops import (
+    _promote,
+    batch_first,
+    batch_last,
+    cross,
+    is_compiling,
+    mm_bl,
+    mv,
+    mv_bl,
+    tmv,
+    tmv_bl,
+)
 
 #: a model the dynamics functions accept: one segment (or a stack) or a coupled chain
 Model = SegmentParams | ChainParams
@@ -74,6 +84,8 @@ def friction_terms(p: Model, kin: Kinematics, qd: torch.Tensor,
 def _detach(x: Any) -> Any:
     if isinstance(x, torch.Tensor):
         return x.detach()
+    if type(x) is tuple:
+        return tuple(_detach(v) for v in x)
     return type(x)(*(_detach(v) for v in x))
 
 
@@ -282,19 +294,18 @@ def cycle_terms(p: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
         nodes = _Nodes(kin_bl.rotation, kin_bl.position, kin_bl.jacobian)
         kin = kinematics_batch_first(kin_bl, contiguous=False)
         m = batch_first(_mass_bl(p, kin_bl.jacobian), 2).contiguous()
-    elif derivatives == "autograd":  # coupled chain: T = ½ q̇ᵀ M(q) q̇ through its Jacobians
-        qd_bl = batch_last(qd, 1).contiguous()
+    elif derivatives == "autograd" and isinstance(p, ChainParams):
+        # coupled chain: the same twist energy over both segments (ChainParams.twist_energy)
+        chain = p
 
-        def energy(qq: torch.Tensor
-                   ) -> tuple[torch.Tensor, tuple[torch.Tensor, Kinematics, _Nodes]]:
-            kin, nodes = _kinematics_both(p, qq)
-            m = _mass_bl(p, nodes.jacobian)
-            t = 0.5 * (qd_bl * mv_bl(m, qd_bl)).sum()
-            return t, (batch_first(m, 2), kin, nodes)
+        def chain_energy(qq: torch.Tensor) -> tuple[torch.Tensor, Any]:
+            return chain.twist_energy(qq, qd)
 
-        ctqd, (m, kin, nodes) = grad(energy, has_aux=True)(q)
-        kin, nodes = _detach(kin), _detach(nodes)
-        m = m.detach().contiguous()
+        ctqd, arcs = grad(chain_energy, has_aux=True)(q)
+        chain_kin = chain.kinematics(q, local=chain.local_kinematics(_detach(arcs)))
+        kin = chain_kin  # type: ignore[assignment]
+        nodes = _nodes_bl(kin)
+        m = batch_first(_mass_bl(p, nodes.jacobian), 2).contiguous()
     else:
         raise ValueError(f"derivatives must be 'autograd' or 'complex', not {derivatives!r}")
     g = p.gravity_base if gravity_base is None else gravity_base

@@ -1,9 +1,12 @@
 """Batched dynamics evaluator: the model terms of several segments in one (compiled) call.
 
-Build phase: stack the segments' parameters, fix the batch size, optionally ``torch.compile``
-the cycle function (inductor with its C++ wrapper, whole graph, static shapes) and warm it up.
-Run phase: :meth:`Evaluator.cycle` and :meth:`Evaluator.forward_dynamics` take tensors of the
-built batch size and allocate nothing on the Python side beyond the call itself.
+Build phase: stack the segments' parameters, fix the batch size, optionally compile the cycle
+function (inductor, whole graph, static shapes) and warm it up. Compiled evaluators run an
+AOTInductor package per function by default (``backend="aot"``, see :mod:`.aot`: traced once,
+cached on disk, called without dynamo's guards); ``backend="dynamo"`` is ``torch.compile`` with
+inductor's C++ wrapper. Run phase: :meth:`Evaluator.cycle` and :meth:`Evaluator.forward_dynamics`
+take tensors of the built batch size and allocate nothing on the Python side beyond the call
+itself.
 
 On CPU torch spends microseconds per operator call, and the model has a few hundred small
 operators per state, so eager evaluation is bound by call overhead (about 6 ms per two-segment
@@ -20,6 +23,7 @@ from typing import Any, NamedTuple
 import torch
 
 from . import dynamics as dyn
+from .aot import LazyCompiled
 from .dynamics import CycleTerms
 from .friction import FrictionResult
 from .tensorops import mv, tmv
@@ -29,6 +33,11 @@ from .tensorops import mv, tmv
 #: stores the 6×n×n×K products of the mass matrix as a buffer before reducing them)
 _COMPILE_OPTIONS: dict[str, str | int | bool | Callable[..., Any]] = {
     "cpp_wrapper": True, "memory_planning": True, "realize_acc_reads_threshold": 64}
+
+#: how a compiled evaluator is built: "aot" traces each function once and runs it as an
+#: AOTInductor package (see ``aot``: no dynamo guards or Python wrappers per call, packages
+#: cached on disk); "dynamo" is ``torch.compile`` (recompiles when shapes or dtypes change)
+BACKENDS = ("aot", "dynamo")
 
 #: compiled evaluators run large batches in chunks of at most this many states: the batch-last
 #: intermediates of a chunk stay in cache (per-state cost rises ~3× from 128 to 1024 states)
@@ -124,7 +133,9 @@ class Evaluator:
 
     def __init__(self, params: dyn.Model, batch: int, compile: bool = False,
                  with_friction: bool = True, forward: bool = False,
-                 geometry: bool = False) -> None:
+                 geometry: bool = False, backend: str = "aot") -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, not {backend!r}")
         if params.node_mass.shape[0] not in (1, batch):
             raise ValueError(
                 f"parameter dimension {params.node_mass.shape[0]} does not broadcast to "
@@ -133,6 +144,7 @@ class Evaluator:
         self.params = params
         self.batch = batch
         self.compiled = compile
+        self.backend = backend if compile else "eager"
         self.with_friction = with_friction
         dtype, device = params.stiffness.dtype, params.stiffness.device
         self._gravity = params.gravity_base.expand(batch, 3).clone()
@@ -158,12 +170,14 @@ class Evaluator:
             # per-sample parameters (P == batch) would need one compile per chunk: no chunks
             spans = _chunks(batch, CHUNK if params.node_mass.shape[0] == 1 else batch)
 
-            def build(f: Callable[..., Any]) -> Callable[..., Any]:
+            def build(f: Callable[..., Any], name: str) -> Callable[..., Any]:
+                if backend == "aot":
+                    return _chunked(LazyCompiled(f, name), spans)
                 return _chunked(torch.compile(f, fullgraph=True, dynamic=False,
                                               options=_COMPILE_OPTIONS), spans)
 
-            cyc, dj = build(cyc), build(dj)
-            fd = build(fd) if fd is not None else None
+            cyc, dj = build(cyc, "cycle"), build(dj, "disk_jacobians")
+            fd = build(fd, "forward_dynamics") if fd is not None else None
         self._cycle = cyc
         self._fd = fd
         self._disk_jac = dj
@@ -179,7 +193,8 @@ class Evaluator:
         zd = torch.zeros_like(z)  # a tensor of its own: a compiled graph guards on aliasing,
         with torch.no_grad():  # so (z, z) would compile again at the first real call
             self.cycle(z, zd, tau)
-            self.disk_jacobians(z)
+            if not self.geometry:  # with geometry the cycle carries the disk Jacobians
+                self.disk_jacobians(z)
         if self._fd is not None:
             self.forward_dynamics(z, zd, tau)
         self.warmup_s = time.perf_counter() - t0
@@ -196,7 +211,11 @@ class Evaluator:
         return CycleTerms(m, ctqd, grav, kq, dqd, FrictionResult(qf, tf, st, slack), act)
 
     def disk_jacobians(self, q: torch.Tensor) -> torch.Tensor:
-        """Body Jacobians (B, D, 6, n) at every disk (base to tip), for contact forces."""
+        """Body Jacobians (B, D, 6, n) at every disk (base to tip), for contact forces.
+
+        Compiled with ``geometry=True``, :meth:`warm_up` does not build this function (the
+        cycle returns the same Jacobians): its first call compiles it.
+        """
         with torch.no_grad():
             return self._disk_jac(q)
 

@@ -8,13 +8,36 @@ Under ``torch.compile`` an explicit multiply-and-sum lets inductor fuse whole ch
 3×3 and 6×n products of this model into one loop nest, where ``torch.matmul`` would call an
 external batched GEMM per product (microseconds each, call overhead at these sizes). In eager
 mode the broadcast form would materialize large intermediates at big batches, so there the
-products go to ``torch.matmul``. Both give the same numbers to rounding.
+products go to ``torch.matmul``. Both give the same numbers to rounding. Ahead-of-time traces
+(:mod:`.aot`) select the fused forms with :func:`fused_products`.
 """
 
 from __future__ import annotations
 
+import contextlib
+import threading
+from collections.abc import Iterator
+
 import torch
-from torch.compiler import is_compiling
+from torch.compiler import is_compiling as _dynamo_compiling
+
+_TRACE = threading.local()
+
+
+@contextlib.contextmanager
+def fused_products() -> Iterator[None]:
+    """Use the fused (compiled) product forms while tracing a graph outside dynamo."""
+    prev = getattr(_TRACE, "on", False)
+    _TRACE.on = True
+    try:
+        yield
+    finally:
+        _TRACE.on = prev
+
+
+def is_compiling() -> bool:
+    """True under ``torch.compile`` and inside :func:`fused_products` (ahead-of-time traces)."""
+    return _dynamo_compiling() or getattr(_TRACE, "on", False)
 
 
 def _promote(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

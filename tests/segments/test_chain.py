@@ -73,6 +73,21 @@ def test_chain_mass_spd_skew_and_coriolis(chain):
     assert torch.allclose(ct, ct_cs, rtol=1e-9, atol=1e-12 * float(ct.abs().max()))
 
 
+def test_chain_twist_energy_coriolis_and_mass_equal_the_jacobian_forms(chain):
+    """cycle_terms differentiates ½ΣVᵀ𝕄V with the chain twists formed without J (moved
+    proximal tip twist + elbow rate + distal own); same Cᵀq̇ as ∂(½q̇ᵀMq̇)/∂q, same M."""
+    q, qd = states(chain, 4, seed=11)
+    tau = torch.zeros(4, int(chain.capstan_jac.shape[-2]), dtype=torch.float64)
+    got = dyn.cycle_terms(chain, q, qd, tau)
+    ref = dyn.coriolis_t_qdot(chain, q, qd)  # gradient through M(q)
+    assert torch.allclose(got.coriolis_t_qdot, ref, rtol=1e-12,
+                          atol=1e-12 * float(ref.abs().max()))
+    assert torch.allclose(got.mass, dyn.mass_matrix(chain, q), rtol=1e-13, atol=1e-15)
+    t = chain.twist_energy(q, qd)[0] + 0.5 * (qd * (chain.actuator_mass @ qd.unsqueeze(-1))
+                                              .squeeze(-1)).sum()
+    assert torch.allclose(t, dyn.kinetic_energy(chain, q, qd).sum(), rtol=1e-13)
+
+
 def test_chain_gravity_is_gradient_of_potential(chain):
     q, _ = states(chain, 2, seed=2)
     g = dyn.gravity_from_kinematics(chain, chain.kinematics(q))

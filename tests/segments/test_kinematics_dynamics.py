@@ -283,7 +283,7 @@ def test_twist_energy_coriolis_equals_mass_matrix_gradient(robot):
         assert torch.allclose(got, ref, rtol=1e-12, atol=1e-12 * float(ref.abs().max()))
 
 
-def test_batch_last_products_compiled_form_equals_blas(robot, monkeypatch):
+def test_batch_last_products_compiled_form_equals_blas(robot):
     """The multiply-and-sum forms used under torch.compile equal the eager BLAS forms."""
     from crguard.segments import tensorops
 
@@ -297,10 +297,9 @@ def test_batch_last_products_compiled_form_equals_blas(robot, monkeypatch):
     jac = dyn._kinematics_both(p, q)[1].jacobian
     eager = (tensorops.mm_bl(a, b), tensorops.mv_bl(a, v), tensorops.tmv_bl(a, w),
              dyn._mass_bl(p, jac))
-    monkeypatch.setattr(tensorops, "is_compiling", lambda: True)
-    monkeypatch.setattr(dyn, "is_compiling", lambda: True)
-    fused = (tensorops.mm_bl(a, b), tensorops.mv_bl(a, v), tensorops.tmv_bl(a, w),
-             dyn._mass_bl(p, jac))
+    with tensorops.fused_products():
+        fused = (tensorops.mm_bl(a, b), tensorops.mv_bl(a, v), tensorops.tmv_bl(a, w),
+                 dyn._mass_bl(p, jac))
     for x, y in zip(eager, fused, strict=True):
         assert x.shape == y.shape
         assert torch.allclose(x, y, rtol=1e-13, atol=1e-15)
