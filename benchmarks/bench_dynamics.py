@@ -5,10 +5,11 @@ one batched call (what the momentum observer needs each sample). Runs on one CPU
 The compiled evaluator's default backend (AOTInductor packages, ``segments/aot.py``) is timed
 beside ``torch.compile`` (dynamo) in the same process, and the service's model call (the coupled
 chain with its frames and disk Jacobians, batch 1) after them. Prints progress lines, then one
-JSON object as the last line.
+JSON object as the last line. Like the service, it keeps freed heap memory in the process
+(``segments/realtime.py``; ``--default-malloc`` to compare).
 
     python benchmarks/bench_dynamics.py [--calls 5000] [--batches 1,64,1024,4096] [--eager]
-                                        [--no-dynamo] [--no-chain]
+                                        [--no-dynamo] [--no-chain] [--default-malloc]
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import torch
 
 from crguard.segments import load_robot
 from crguard.segments.evaluator import Evaluator
+from crguard.segments.realtime import keep_heap
 
 REFERENCE = Path(__file__).resolve().parents[1] / "configs" / "robots" / "reference.yaml"
 
@@ -56,13 +58,17 @@ def main() -> None:
     ap.add_argument("--no-dynamo", action="store_true",
                     help="skip the torch.compile (dynamo) comparison")
     ap.add_argument("--no-chain", action="store_true", help="skip the coupled-chain cycle")
+    ap.add_argument("--default-malloc", action="store_true",
+                    help="leave glibc's heap trimming on (the service turns it off: "
+                         "loop.keep_heap, crguard.segments.realtime)")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    kept = False if args.default_malloc else keep_heap()
     compile_ = not args.eager
     robot = load_robot(REFERENCE)
     result: dict[str, object] = {"compiled": compile_, "threads": 1,
                                  "machine": platform.processor() or platform.machine(),
-                                 "torch": torch.__version__}
+                                 "torch": torch.__version__, "keep_heap": kept}
 
     stacked = robot.stacked_params(["proximal", "distal"])
     ev = Evaluator(stacked, batch=2, compile=compile_)

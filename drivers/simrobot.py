@@ -107,6 +107,7 @@ from crguard.segments import Contacts, Robot, load_robot
 from crguard.segments.chain import disk_arc_lengths
 from crguard.segments.dynamics import Model
 from crguard.segments.evaluator import Evaluator
+from crguard.segments.realtime import keep_heap
 from crguard.segments.simulate import MomentumPlant
 
 from .base import Clock, DriverConfigError, DriverError
@@ -1091,6 +1092,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if command_port and command_port in {t.port for t in wiring.strings.values()}:
             parser.error(f"--command-port {command_port} is also a string-packet port")
         torch.set_num_threads(max(1, args.torch_threads))
+        keep_heap()  # as the service does: compiled plant steps without page faults
         if not args.gil_switch_interval_s > 0:
             parser.error("--gil-switch-interval-s must be positive")
         sys.setswitchinterval(args.gil_switch_interval_s)

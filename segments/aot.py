@@ -38,6 +38,20 @@ from .tensorops import fused_products
 #: inductor options for the packages (see ``evaluator._COMPILE_OPTIONS`` for the reasons)
 AOT_OPTIONS: dict[str, Any] = {"memory_planning": True, "realize_acc_reads_threshold": 64}
 
+#: up to this batch the intermediates go into one planned pool per call; above it the pool
+#: outgrows what malloc recycles and each call pays fresh pages. Measured on the distal cycle,
+#: one core, per state: batch 2 → 91 µs planned, 117 µs unplanned; batch 128 → 19 µs planned
+#: (21 µs with outliers), 17 µs unplanned.
+PLANNED_MAX_BATCH = 16
+
+
+def options_for_batch(batch: int) -> dict[str, Any]:
+    """:data:`AOT_OPTIONS`, without memory planning above :data:`PLANNED_MAX_BATCH`."""
+    opts = dict(AOT_OPTIONS)
+    if batch > PLANNED_MAX_BATCH:
+        opts.pop("memory_planning")
+    return opts
+
 
 def cache_dir() -> Path:
     """Where compiled packages are kept (created on first use)."""
@@ -47,6 +61,13 @@ def cache_dir() -> Path:
     xdg = os.environ.get("XDG_CACHE_HOME")
     base = Path(xdg).expanduser() if xdg else Path.home() / ".cache"
     return base / "crguard"
+
+
+def _quiet_torch_internals() -> None:
+    """Inside ``catch_warnings``: torch's own deprecation notices from tracing and export
+    (pytree specs, ``torch.jit.script_method`` at import) concern torch, not this package."""
+    warnings.simplefilter("ignore", FutureWarning)
+    warnings.simplefilter("ignore", DeprecationWarning)
 
 
 def _graph_key(gm: torch.fx.GraphModule, examples: Sequence[torch.Tensor],
@@ -105,7 +126,7 @@ def compile_function(fn: Callable[..., Any], examples: Sequence[torch.Tensor], n
     examples = [x.contiguous() for x in examples]
     opts = dict(AOT_OPTIONS if options is None else options)
     with torch.no_grad(), fused_products(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)  # torch-internal pytree deprecations
+        _quiet_torch_internals()
         gm = make_fx(fn)(*examples)
     single = isinstance(gm.graph.output_node().args[0], torch.fx.Node)
     key = _graph_key(gm, examples, opts)
@@ -115,13 +136,13 @@ def compile_function(fn: Callable[..., Any], examples: Sequence[torch.Tensor], n
     if not cached:
         root.mkdir(parents=True, exist_ok=True)
         with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore", FutureWarning)
+            _quiet_torch_internals()
             ep = torch.export.export(gm, tuple(examples), strict=False)
         fd, tmp = tempfile.mkstemp(prefix=f".{name}-", suffix=".pt2", dir=root)
         os.close(fd)
         try:
             with warnings.catch_warnings():
-                warnings.simplefilter("ignore", FutureWarning)
+                _quiet_torch_internals()
                 torch._inductor.aoti_compile_and_package(ep, package_path=tmp,
                                                          inductor_configs=opts)
             os.chmod(tmp, 0o644)  # mkstemp makes it private; the service may run as another user
@@ -135,12 +156,14 @@ def compile_function(fn: Callable[..., Any], examples: Sequence[torch.Tensor], n
 class LazyCompiled:
     """Compiles ``fn`` at its first call, with that call's tensors as the examples."""
 
-    def __init__(self, fn: Callable[..., Any], name: str) -> None:
+    def __init__(self, fn: Callable[..., Any], name: str,
+                 options: dict[str, Any] | None = None) -> None:
         self.fn = fn
         self.name = name
+        self.options = options
         self.compiled: CompiledFunction | None = None
 
     def __call__(self, *args: torch.Tensor) -> Any:
         if self.compiled is None:
-            self.compiled = compile_function(self.fn, args, self.name)
+            self.compiled = compile_function(self.fn, args, self.name, self.options)
         return self.compiled(*args)

@@ -268,6 +268,19 @@ def cycle_terms(p: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
                 derivatives: str = "autograd") -> CycleTerms:
     """Everything the momentum observer needs at one state, in one pass.
 
+    :func:`cycle_terms_and_kinematics` also returns the node kinematics it used.
+    """
+    return cycle_terms_and_kinematics(p, q, qd, tau, gravity_base, with_friction,
+                                      derivatives)[0]
+
+
+def cycle_terms_and_kinematics(p: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                               gravity_base: torch.Tensor | None = None,
+                               with_friction: bool = True, derivatives: str = "autograd"
+                               ) -> tuple[CycleTerms, Kinematics]:
+    """:func:`cycle_terms` and the node kinematics at ``q`` (a :class:`ChainKinematics` for a
+    chain): frames and Jacobians for contact localization without a second evaluation.
+
     ``derivatives="autograd"``: ``Cᵀq̇`` is the gradient of ``½ q̇ᵀ M(q) q̇`` and the same
     forward pass yields ``M`` and the kinematics (``torch.func.grad`` with auxiliary outputs;
     compiles to one graph). ``"complex"``: one batched complex-step evaluation of ``M``
@@ -321,4 +334,4 @@ def cycle_terms(p: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
         damping=p.damping.unsqueeze(-1) * qd,
         friction=fr,
         actuation=tmv(p.capstan_jac, tau),
-    )
+    ), kin

@@ -23,7 +23,7 @@ from typing import Any, NamedTuple
 import torch
 
 from . import dynamics as dyn
-from .aot import LazyCompiled
+from .aot import LazyCompiled, options_for_batch
 from .dynamics import CycleTerms
 from .friction import FrictionResult
 from .tensorops import mv, tmv
@@ -80,8 +80,9 @@ class Geometry(NamedTuple):
     disk_jacobians: torch.Tensor  # (B, D, 6, n) at every disk, base to tip
 
 
-def _geometry(p: dyn.Model, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    kin = dyn.kinematics(p, q)
+def _geometry(p: dyn.Model, q: torch.Tensor, kin: dyn.Kinematics | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    kin = dyn.kinematics(p, q) if kin is None else kin
     jac = kin.jacobian  # (B, K, 6, n)
     b, d = q.shape[0], p.disk_nodes.shape[1]
     idx = p.disk_nodes.expand(b, d).reshape(b, d, 1, 1).expand(b, d, 6, jac.shape[-1])
@@ -92,11 +93,11 @@ def _cycle_tuple(p: dyn.Model, with_friction: bool, derivatives: str, geometry: 
                  ) -> Callable[..., tuple[torch.Tensor, ...]]:
     def fn(q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, g: torch.Tensor
            ) -> tuple[torch.Tensor, ...]:
-        c = dyn.cycle_terms(p, q, qd, tau, g, with_friction, derivatives)
+        c, kin = dyn.cycle_terms_and_kinematics(p, q, qd, tau, g, with_friction, derivatives)
         f = c.friction
         out = (c.mass, c.coriolis_t_qdot, c.gravity, c.stiffness, c.damping, c.actuation,
                f.generalized, f.capstan_torque, f.side_tension, f.slack)
-        return out + _geometry(p, q) if geometry else out
+        return out + _geometry(p, q, kin) if geometry else out
 
     return fn
 
@@ -151,8 +152,9 @@ class Evaluator:
         self._kappa0 = torch.zeros(batch, params.n_coords, dtype=dtype, device=device)
         # compiled: reverse mode compiles into one graph; eager: complex step is cheaper
         # geometry: the cycle also returns the frames and disk Jacobians of its state (read
-        # them as `last_geometry`), inside the same compiled graph; eager, it would cost a
-        # kinematics evaluation per cycle, so there it is left to the caller
+        # them as `last_geometry`), from the kinematics the cycle computed, in the same
+        # compiled graph; eager, the copies would cost more than they save, so there it is left
+        # to the caller
         self.geometry = geometry and compile
         self.last_geometry: Geometry | None = None
         cyc: Callable[..., Any] = _cycle_tuple(params, with_friction,
@@ -172,7 +174,8 @@ class Evaluator:
 
             def build(f: Callable[..., Any], name: str) -> Callable[..., Any]:
                 if backend == "aot":
-                    return _chunked(LazyCompiled(f, name), spans)
+                    chunk = spans[0][1] - spans[0][0]
+                    return _chunked(LazyCompiled(f, name, options_for_batch(chunk)), spans)
                 return _chunked(torch.compile(f, fullgraph=True, dynamic=False,
                                               options=_COMPILE_OPTIONS), spans)
 

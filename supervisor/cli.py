@@ -1,6 +1,7 @@
 """The `crguard` command line: run the service, simulate, inspect models and configs.
 
-    crguard run --config FILE [--set k=v]... [--dev]        the service on the robot's buses
+    crguard run --config FILE [--set k=v]... [--dev] [--build-only]
+                                                            the service on the robot's buses
     crguard sim [--config FILE] [--scenario FILE] [--port N] [--recording PATH] [--duration S]
                                                             simulated robot + the full service
     crguard simrobot --scenario FILE ...                    the simulated robot on its own
@@ -83,6 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="development mode: start without an API token (mutating calls open)")
     p.add_argument("--token-file", type=Path, default=None,
                    help="file holding the API token (else CRGUARD_TOKEN / api.token_file)")
+    p.add_argument("--build-only", action="store_true",
+                   help="build everything (compiles the model into the package cache, opens "
+                        "and closes the drivers), then exit without starting the loop")
     _add_service_options(p)
     p.set_defaults(func=cmd_run)
 
@@ -208,11 +212,14 @@ def _wait(service: Any, duration: float | None, extra_alive: Callable[[], bool] 
 
 
 def _building_note(loaded: Any, prog: str) -> str:
+    from crguard.segments import aot
+
     est = loaded.service.estimators
     compiled = est.gmo.compile or (est.state_estimator is not None and est.state_estimator.compile)
     note = f"{prog}: building the service ({loaded.robot.name}, {loaded.service.loop.rate_hz:g} Hz"
     if compiled:
-        note += "; compiling the model: tens of seconds the first time, cached afterwards"
+        note += ("; compiling the model: minutes the first time, then loaded from "
+                 f"{aot.cache_dir() / 'aoti'}")
     return note + ")"
 
 
@@ -256,7 +263,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     except AuthConfigError as exc:
         raise CliError(f"refusing to start: {exc}") from None
     _print(_building_note(loaded, "crguard run"))
+    t0 = time.monotonic()
     service = Service(loaded, token=token)
+    if args.build_only:
+        service.stop()
+        _print(f"crguard run: built in {time.monotonic() - t0:.1f} s (--build-only: not started)")
+        return 0
     with _Signals(service.request_stop):
         service.start()
         _print(f"crguard run: API {service.url}")

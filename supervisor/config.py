@@ -107,6 +107,12 @@ class LoopSettings(_Strict):
         "hold the GIL before the loop gets it back (CPython's default is 5 ms)",
     )
     torch_threads: int = Field(default=1, ge=1, description="torch intra-op threads")
+    keep_heap: bool = Field(
+        default=True,
+        description="keep freed heap memory in the process (glibc mallopt: no trimming, no "
+        "mmap): the compiled model's per-call pool then never faults its pages in again "
+        "(crguard.segments.realtime)",
+    )
     startup_timeout_s: float = Field(
         default=5.0,
         gt=0.0,

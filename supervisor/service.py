@@ -64,6 +64,7 @@ from crguard.estimators.state_estimation import KalmanStateEstimator
 from crguard.estimators.velocity import VelocitySource
 from crguard.segments import dynamics as dyn
 from crguard.segments.chain import ChainRows
+from crguard.segments.realtime import keep_heap
 from crguard.segments.robot import Robot
 from crguard.supervisor.api.handle import LocalService
 from crguard.supervisor.api.server import ApiServer, start_api
@@ -256,6 +257,9 @@ class Service:
     def _build(self, estimator_classes: Mapping[str, type[Estimator]]) -> None:
         cfg = self.config
         torch.set_num_threads(cfg.loop.torch_threads)
+        if cfg.loop.keep_heap and not keep_heap():
+            log.warning("loop.keep_heap: this C library has no mallopt; freed memory goes "
+                        "back to the OS and model calls may fault pages in")
         robot = Robot(self.loaded.robot)
         self.robot = robot
         names = list(self.names)

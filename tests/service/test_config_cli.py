@@ -123,3 +123,23 @@ def test_console_script_is_declared() -> None:
 
     data: dict[str, Any] = tomllib.loads((REPO / "pyproject.toml").read_text())
     assert data["project"]["scripts"]["crguard"] == "crguard.supervisor.cli:main"
+
+
+def test_run_build_only_builds_everything_and_exits(capsys: pytest.CaptureFixture[str],
+                                                    tmp_path: Path) -> None:
+    """`run --build-only` (the deploy step that fills the model cache before the robot needs
+    the service) builds the whole service, closes it and exits 0 without running the loop."""
+    log = tmp_path / "events.sqlite3"
+    code, out, _ = run_cli(
+        capsys, "run", "--config", str(SIM), "--dev", "--build-only",
+        "--set", "segments.proximal.strings.bind_port=0",
+        "--set", "segments.distal.strings.bind_port=0", "--set", "api.port=0",
+        "--set", f"eventlog.path={log}", "--set", "recording.enabled=false",
+        "--set", "estimators.gmo.compile=false")
+    assert code == 0, out
+    assert "built in" in out and "not started" in out
+    from crguard.supervisor.eventlog import EventLog
+
+    assert log.is_file()  # the build opened the event log ...
+    with EventLog(log) as events:  # ... and nothing ran: not even the start note was written
+        assert events.since(0, 100) == []

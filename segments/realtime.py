@@ -1,0 +1,46 @@
+"""Process set-up for real-time model calls: keep freed heap memory instead of returning it.
+
+A compiled model call allocates its intermediates as one pool and frees it on return (the
+AOTInductor wrapper does; ``torch.compile``'s does too). glibc gives large blocks back to the
+OS — by ``mmap`` above a (dynamic) threshold, by trimming the top of the heap above another —
+so the next call faults its pages in again. On the coupled-chain cycle (batch 1, one core)
+that is the difference between ~425 µs and ~250 µs a call, and which one a process gets
+depends on its allocation history (``benchmarks/bench_dynamics.py`` shows both).
+
+:func:`keep_heap` turns both off (``M_TRIM_THRESHOLD`` = 256 MiB, ``M_MMAP_MAX`` = 0, the
+usual real-time Linux setting): the heap then stays at its peak size, which for the service is
+the size of its model pools (a few MiB). A no-op where the C library is not glibc.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import sys
+
+#: mallopt parameters (glibc malloc.h)
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_MAX = -4
+TRIM_THRESHOLD_BYTES = 256 << 20
+
+_applied = False
+
+
+def keep_heap() -> bool:
+    """Stop glibc from returning freed memory to the OS; True where it applied (idempotent)."""
+    global _applied
+    if _applied:
+        return True
+    if not sys.platform.startswith("linux"):
+        return False
+    name = ctypes.util.find_library("c") or "libc.so.6"
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # musl and others: no mallopt
+        return False
+    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+    mallopt.restype = ctypes.c_int
+    _applied = bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES)) and bool(
+        mallopt(_M_MMAP_MAX, 0))
+    return _applied
