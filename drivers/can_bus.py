@@ -8,6 +8,7 @@ Times in seconds; bus timestamps become integer microseconds on samples.
 
 from __future__ import annotations
 
+import socket
 import time
 from abc import abstractmethod
 from pathlib import Path
@@ -41,6 +42,13 @@ class CanBusConfig(BaseModel):
     bus_kwargs: dict[str, Any] = Field(default_factory=dict)
     send_timeout_s: float = Field(default=0.0, ge=0.0)
     dbc_path: Path = DEFAULT_DBC_PATH
+    multicast_interface: str | None = Field(
+        default=None,
+        description="udp_multicast only: IPv4 address of the interface the frames use (send "
+        "and group membership), e.g. 127.0.0.1 to keep a simulation on this host; python-can "
+        "otherwise sends on the default route's interface (onto the network, and through a "
+        "virtual machine's NIC at every frame)",
+    )
 
     def open_bus(self) -> can.BusABC:
         """Open the python-can bus; raises `DriverError` naming the interface on failure."""
@@ -50,13 +58,37 @@ class CanBusConfig(BaseModel):
         if self.interface == "virtual":
             kwargs.setdefault("rx_queue_size", VIRTUAL_RX_QUEUE_SIZE)
         try:
-            return can.Bus(interface=self.interface, channel=self.channel, **kwargs)
+            bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
+            if self.multicast_interface is not None and self.interface == "udp_multicast":
+                try:
+                    _pin_multicast(bus, self.channel, self.multicast_interface)
+                except BaseException:
+                    bus.shutdown()
+                    raise
+            return bus
         except (can.CanError, OSError, ImportError, ValueError) as exc:
             hint = _OPEN_HINTS.get(self.interface, "check the interface name and channel")
             raise DriverError(
                 f"could not open CAN interface={self.interface!r} channel={self.channel!r}: "
                 f"{exc} ({hint.format(channel=self.channel)})"
             ) from exc
+
+
+def _pin_multicast(bus: can.BusABC, group: str, address: str) -> None:
+    """Send and receive a python-can ``udp_multicast`` bus's frames on one IPv4 interface.
+
+    python-can joins the group on INADDR_ANY and sends on the default route; it has no option
+    for the interface, so this sets the two socket options on its socket (python-can 4.x keeps
+    it at ``bus._multicast._socket``; a ValueError names the version that does not).
+    """
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if not isinstance(sock, socket.socket) or sock.family != socket.AF_INET:
+        raise ValueError(
+            f"multicast_interface needs an IPv4 group and python-can's udp_multicast socket at "
+            f"bus._multicast._socket (python-can {can.__version__} has none)")
+    iface = socket.inet_aton(address)
+    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, iface)
+    sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + iface)
 
 
 class CanDriver(Driver[SampleT], Generic[SampleT]):

@@ -1044,6 +1044,11 @@ def build_parser() -> argparse.ArgumentParser:
                              "no CAN)")
     parser.add_argument("--can-channel", default="crguard")
     parser.add_argument("--can-bus-kwargs", default="{}", help="JSON object for can.Bus(...)")
+    parser.add_argument("--can-multicast-interface", default=None,
+                        help="udp_multicast: IPv4 address of the interface to use (127.0.0.1 "
+                             "keeps the frames on this host)")
+    parser.add_argument("--no-skin", action="store_true",
+                        help="emit no skin frames (for a supervisor that reads no skin)")
     parser.add_argument("--plant", choices=["model", "compiled", "momentum", "momentum_compiled",
                                             "linearized"], default="model",
                         help="full nonlinear model (eager torch), the same compiled with "
@@ -1081,10 +1086,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         can_config = None
         if args.can_interface:
             can_config = CanBusConfig(interface=args.can_interface, channel=args.can_channel,
-                                      bus_kwargs=json.loads(args.can_bus_kwargs))
+                                      bus_kwargs=json.loads(args.can_bus_kwargs),
+                                      multicast_interface=args.can_multicast_interface)
         command_port = None if args.command_port < 0 else args.command_port
         wiring = SimWiring.default_for(robot, args.strings_port, can_config, command_port,
                                        args.host)
+        if args.no_skin:
+            wiring = wiring.model_copy(update={"skin_disks": {}})
         unknown = set(wiring.strings) - set(robot.segments)
         if unknown:
             parser.error(f"--strings-port names no segment {sorted(unknown)}; the robot has "

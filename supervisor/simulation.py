@@ -186,8 +186,9 @@ class SimulatedRun:
         if self.in_process:
             bus = cfg.sensors.motors.bus
         else:
+            # on loopback only: the frames never reach the network (or a VM's virtual NIC)
             bus = CanBusConfig(interface="udp_multicast", channel=cfg.sim.can_multicast_group,
-                               bus_kwargs={"port": can_port})
+                               bus_kwargs={"port": can_port}, multicast_interface=HOST)
         segments = {
             name: w.model_copy(update={"strings": w.strings.model_copy(
                 update={"bind_host": HOST, "bind_port": string_ports[k]})})
@@ -240,6 +241,11 @@ class SimulatedRun:
                     "--can-interface", bus.interface,
                     "--can-channel", bus.channel,
                     "--can-bus-kwargs", json.dumps(bus.bus_kwargs),
+                    *(["--can-multicast-interface", bus.multicast_interface]
+                      if bus.multicast_interface else []),
+                    # the robot sends the sensors the supervisor reads: no skin frames to a
+                    # service without a skin driver (they would only be drained and dropped)
+                    *(["--no-skin"] if service_cfg.sensors.skin is None else []),
                     "--plant", service_cfg.sim.plant,
                     "--duration-s", "0",
                 ])
