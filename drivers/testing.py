@@ -196,7 +196,7 @@ def multicast_bus_config_or_skip(group: str, what: str) -> Any:
     from .can_bus import CanBusConfig
 
     config = CanBusConfig(interface="udp_multicast", channel=group,
-                          bus_kwargs={"port": free_udp_port()})
+                          bus_kwargs={"port": free_udp_port()}, multicast_interface="127.0.0.1")
     a = b = None
     reason = ""
     try:

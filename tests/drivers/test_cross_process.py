@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 
+from crguard.drivers.base import DriverError
 from crguard.drivers.can_bus import CanBusConfig
 from crguard.drivers.can_motor import CanMotorConfig, CanMotorDriver
 from crguard.drivers.can_skin import CanSkinConfig, CanSkinDriver
@@ -75,6 +76,36 @@ def _wait_stale(driver: UdpStringEncoderDriver | CanMotorDriver | CanSkinDriver)
     t0 = time.monotonic()
     assert wait_for(lambda: (driver.poll(), driver.is_stale(limit_s=STALE_LIMIT_S))[1], 2.0)
     return time.monotonic() - t0
+
+
+def test_multicast_bus_pinned_to_loopback_sends_and_receives_there() -> None:
+    """`multicast_interface` puts a udp_multicast bus's sends and its group membership on the
+    given interface (the simulation's buses stay on loopback, off the network)."""
+    import socket
+
+    import can
+
+    config = _multicast_bus_config()  # pinned to 127.0.0.1, probed by a round trip
+    a, b = config.open_bus(), config.open_bus()
+    try:
+        sock = a._multicast._socket  # type: ignore[attr-defined]
+        iface = sock.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, 4)
+        assert socket.inet_ntoa(iface) == "127.0.0.1"
+        a.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
+        got = None
+        deadline = time.monotonic() + 1.0
+        while got is None and time.monotonic() < deadline:
+            msg = b.recv(0.05)
+            if msg is not None and msg.arbitration_id == 0x123:
+                got = msg
+        assert got is not None and bytes(got.data) == b"\x01\x02"
+    finally:
+        a.shutdown()
+        b.shutdown()
+    with pytest.raises(DriverError, match="multicast_interface"):
+        CanBusConfig(interface="udp_multicast", channel="ff15:7079:7468:6f6e:6465:6d6f:6d63:6173",
+                     bus_kwargs={"port": config.bus_kwargs["port"]},
+                     multicast_interface="127.0.0.1").open_bus()
 
 
 def test_udp_strings_and_commands_across_processes(emitter_factory: Any) -> None:
