@@ -71,6 +71,10 @@ class ApiServer:
         sock = socket.socket(family, socket.SOCK_STREAM)
         try:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            # accepted connections inherit it: a response's header and body segments go out at
+            # once instead of the body waiting for the client's delayed ACK (~40 ms on every
+            # keep-alive request otherwise)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             sock.bind((self.host, self.requested_port))
         except OSError as exc:
             sock.close()

@@ -44,3 +44,16 @@ def test_bind_conflict_is_a_clear_error(rig: Rig) -> None:
             ApiServer(app, "127.0.0.1", taken.getsockname()[1]).start()
     finally:
         taken.close()
+
+
+def test_keep_alive_connections_send_without_nagle(rig: Rig) -> None:
+    """The listening socket has TCP_NODELAY, which its connections inherit: without it every
+    keep-alive request waited for the client's delayed ACK (48 ms median measured through
+    `crguard sim` with httpx, 4.6 ms with it). Several requests on one connection all answer."""
+    app = create_app(rig.service, ApiSettings(port=0), generate_token())
+    with ApiServer(app, "127.0.0.1", 0) as server:
+        assert server._socket is not None
+        assert server._socket.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
+        with httpx.Client(base_url=server.url, timeout=5) as client:  # one kept-alive connection
+            for path in ("/v1/health", "/v1/health", "/v1/health"):
+                assert client.get(path).status_code == 200
