@@ -10,9 +10,9 @@ from crguard.estimators.jfd import (
     RigidBodyModel,
     _terms_tuple,
     gaussian_kernel,
-    rigid_body_terms,
 )
 from crguard.estimators.scenarios import ContactRun
+from crguard.segments.rigid_body import rigid_body_terms
 
 
 def run_jfd(est: JointForceDeviation, run: ContactRun) -> tuple[torch.Tensor, list[float]]:
