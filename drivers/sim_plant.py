@@ -175,6 +175,17 @@ class LinearizedPlant:
             self.gravity_jac = ((g[:, :n] - g[:, n:]) / (2 * fd_step)).transpose(1, 2)
             jac = _disk_jacobians(params, q_lin)
             self.contact_jac_t = jac.transpose(-1, -2)  # (B, D, n, 6)
+            # the step as one affine map, premultiplied by M⁻¹ (numpy on the CPU: a 1 kHz
+            # simulation then spends ~20 µs a step here instead of ~0.3 ms in small torch ops)
+            minv = self.mass_inv
+            self._fast = q_lin.device.type == "cpu"
+            self._a_q = (-(minv @ (self.stiffness + self.gravity_jac))).numpy()  # (B, n, n)
+            self._b_tau = (minv @ self.capstan_jac_t).numpy()  # (B, n, A)
+            offset = (self.gravity_jac @ q_lin.unsqueeze(-1)).squeeze(-1) - self.gravity0
+            self._c0 = (minv @ offset.unsqueeze(-1)).squeeze(-1).numpy()  # M⁻¹(∂G q_lin − G0)
+            self._minv_d = (minv * self.damping.view(b, 1, 1)).numpy()  # (B, n, n)
+            self._c_jac = (minv.unsqueeze(1) @ self.contact_jac_t).numpy()  # (B, D, n, 6)
+            self._disk_s = self.disk_s_m.numpy()
 
     def _contact_force(self, contacts: Contacts | None) -> torch.Tensor | None:
         if contacts is None:
@@ -189,8 +200,28 @@ class LinearizedPlant:
         jt = torch.gather(self.contact_jac_t, 1, idx.view(b, c, 1, 1).expand(b, c, n, 6))
         return (jt @ contacts.wrench.unsqueeze(-1)).squeeze(-1).sum(1)
 
+    def _step_numpy(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                    contacts: Contacts | None, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+        qn, qdn = q.numpy(), qd.numpy()
+        qdd = (np.matmul(self._a_q, qn[:, :, None])
+               + np.matmul(self._b_tau, tau.numpy()[:, :, None])
+               - np.matmul(self._minv_d, qdn[:, :, None]))[:, :, 0] + self._c0
+        if contacts is not None:
+            s, w = contacts.s.numpy(), contacts.wrench.numpy()
+            dist = np.abs(s[:, :, None] - self._disk_s[:, None, :])  # (B, C, D)
+            idx = dist.argmin(-1)
+            if bool((np.take_along_axis(dist, idx[..., None], -1) > 1e-9).any()):
+                raise ValueError("LinearizedPlant: contacts must sit exactly at a disk arc length")
+            rows = np.arange(idx.shape[0])[:, None]
+            qdd += np.matmul(self._c_jac[rows, idx], w[..., None])[..., 0].sum(1)
+        qd_new = qdn + dt * qdd
+        return torch.from_numpy(qn + dt * qd_new), torch.from_numpy(qd_new)
+
     def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
                  contacts: Contacts | None, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+        if (self._fast and q.dtype == tau.dtype == self.q_lin.dtype and q.device.type == "cpu"
+                and not (q.requires_grad or qd.requires_grad or tau.requires_grad)):
+            return self._step_numpy(q, qd, tau, contacts, dt)
         with torch.no_grad():
             rhs = (self.capstan_jac_t @ tau.unsqueeze(-1)).squeeze(-1)
             rhs = rhs - (self.stiffness @ q.unsqueeze(-1)).squeeze(-1) - self.gravity0
