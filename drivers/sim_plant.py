@@ -175,8 +175,8 @@ class LinearizedPlant:
             self.gravity_jac = ((g[:, :n] - g[:, n:]) / (2 * fd_step)).transpose(1, 2)
             jac = _disk_jacobians(params, q_lin)
             self.contact_jac_t = jac.transpose(-1, -2)  # (B, D, n, 6)
-            # the step as one affine map, premultiplied by M⁻¹ (numpy on the CPU: a 1 kHz
-            # simulation then spends ~20 µs a step here instead of ~0.3 ms in small torch ops)
+            # the step as one affine map, premultiplied by M⁻¹, in numpy on the CPU: 16 µs a
+            # step (27 µs with a contact) against 38 µs (99 µs) in small torch ops, coupled chain
             minv = self.mass_inv
             self._fast = q_lin.device.type == "cpu"
             self._a_q = (-(minv @ (self.stiffness + self.gravity_jac))).numpy()  # (B, n, n)

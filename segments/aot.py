@@ -1,9 +1,10 @@
 """Ahead-of-time compiled model functions: trace, export, AOTInductor package, disk cache.
 
 ``torch.compile`` runs a compiled graph behind dynamo's guards and AOTAutograd's Python
-wrappers. At the sizes of one real-time cycle that overhead is most of the call: about 130 µs
-of the ~320 µs two-segment cycle on a 2-core x86 machine (measured side by side in one
-process, ``benchmarks/bench_dynamics.py --backend``). An AOTInductor package runs the same
+wrappers. At the sizes of one real-time cycle that overhead is a large part of the call:
+about 120 µs of the ~320 µs two-segment cycle on one core of a 2-core x86 machine (198 µs as a
+package; both timed in interleaved rounds by ``benchmarks/bench_dynamics.py``). An
+AOTInductor package runs the same
 inductor kernel from C++ with the model parameters embedded as constants, so the Python side
 of a call is one ``loader.run``.
 

@@ -281,10 +281,13 @@ def cycle_terms_and_kinematics(p: Model, q: torch.Tensor, qd: torch.Tensor, tau:
     """:func:`cycle_terms` and the node kinematics at ``q`` (a :class:`ChainKinematics` for a
     chain): frames and Jacobians for contact localization without a second evaluation.
 
-    ``derivatives="autograd"``: ``Cᵀq̇`` is the gradient of ``½ q̇ᵀ M(q) q̇`` and the same
-    forward pass yields ``M`` and the kinematics (``torch.func.grad`` with auxiliary outputs;
-    compiles to one graph). ``"complex"``: one batched complex-step evaluation of ``M``
-    (:func:`mass_matrix_derivatives`), cheaper in eager mode at small batches.
+    ``derivatives="autograd"``: ``Cᵀq̇`` is the gradient of the kinetic energy written as
+    ``½ Σ_nodes Vᵀ𝕄V`` with the node twists formed from the arc integrals (for a chain,
+    :meth:`ChainParams.twist_energy`), so the reverse pass never forms the Jacobians; the
+    frames and arcs of that pass then give ``J``, ``M`` and gravity forward only
+    (``torch.func.grad`` with auxiliary outputs; compiles to one graph). ``"complex"``: one
+    batched complex-step evaluation of ``M`` (:func:`mass_matrix_derivatives`), cheaper in
+    eager mode at small batches.
     """
     if derivatives == "complex":
         m, _, ctqd = mass_matrix_derivatives(p, q, qd)

@@ -153,8 +153,7 @@ class Evaluator:
         # compiled: reverse mode compiles into one graph; eager: complex step is cheaper
         # geometry: the cycle also returns the frames and disk Jacobians of its state (read
         # them as `last_geometry`), from the kinematics the cycle computed, in the same
-        # compiled graph; eager, the copies would cost more than they save, so there it is left
-        # to the caller
+        # compiled graph (the service's path); eager callers evaluate kinematics themselves
         self.geometry = geometry and compile
         self.last_geometry: Geometry | None = None
         cyc: Callable[..., Any] = _cycle_tuple(params, with_friction,

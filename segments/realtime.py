@@ -5,11 +5,12 @@ AOTInductor wrapper does; ``torch.compile``'s does too). glibc gives large block
 OS — by ``mmap`` above a (dynamic) threshold, by trimming the top of the heap above another —
 so the next call faults its pages in again. On the coupled-chain cycle (batch 1, one core)
 that is the difference between ~425 µs and ~250 µs a call, and which one a process gets
-depends on its allocation history (``benchmarks/bench_dynamics.py`` shows both).
+depends on its allocation history (``benchmarks/bench_dynamics.py --default-malloc`` runs
+without this setting).
 
 :func:`keep_heap` turns both off (``M_TRIM_THRESHOLD`` = 256 MiB, ``M_MMAP_MAX`` = 0, the
-usual real-time Linux setting): the heap then stays at its peak size, which for the service is
-the size of its model pools (a few MiB). A no-op where the C library is not glibc.
+usual real-time Linux setting): the heap then stays at its peak size instead of shrinking.
+A no-op where the C library is not glibc.
 """
 
 from __future__ import annotations

@@ -199,8 +199,8 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
     reason="the first detection, in the contact's first tens of ms, can land on a disk next "
     "to the 4th: the linearized sim plant excites the 8.5 Hz mode, so neighbouring disks fit "
     "alike at onset (the settled contact is at disk 4: benchmarks/compare_coupling.py). It "
-    "passed in 3 of 5 runs on the per-segment service; on the coupled default it passed in 1 "
-    "of 4 runs (the others: disk 5), so it stays a non-strict xfail until the simulated plant "
+    "passed in 3 of 5 runs on the per-segment service; on the coupled default it passed in 2 "
+    "of 6 runs (the others: disk 5), so it stays a non-strict xfail until the simulated plant "
     "matches the observer's model",
 )
 def test_first_detection_is_at_the_fourth_disk(sim: SimProcess) -> None:
