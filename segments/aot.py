@@ -24,6 +24,7 @@ start-up) and later start-ups load the package in seconds.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import tempfile
 import time
@@ -35,6 +36,8 @@ from typing import Any
 import torch
 
 from .tensorops import fused_products
+
+log = logging.getLogger(__name__)
 
 #: inductor options for the packages (see ``evaluator._COMPILE_OPTIONS`` for the reasons)
 AOT_OPTIONS: dict[str, Any] = {"memory_planning": True, "realize_acc_reads_threshold": 64}
@@ -133,25 +136,36 @@ def compile_function(fn: Callable[..., Any], examples: Sequence[torch.Tensor], n
     key = _graph_key(gm, examples, opts)
     root = (cache_dir() if directory is None else directory) / "aoti"
     path = root / f"{name}-{key}.pt2"
-    cached = path.is_file()
-    if not cached:
-        root.mkdir(parents=True, exist_ok=True)
-        with torch.no_grad(), warnings.catch_warnings():
-            _quiet_torch_internals()
-            ep = torch.export.export(gm, tuple(examples), strict=False)
-        fd, tmp = tempfile.mkstemp(prefix=f".{name}-", suffix=".pt2", dir=root)
-        os.close(fd)
+    if path.is_file():
         try:
-            with warnings.catch_warnings():
-                _quiet_torch_internals()
-                torch._inductor.aoti_compile_and_package(ep, package_path=tmp,
-                                                         inductor_configs=opts)
-            os.chmod(tmp, 0o644)  # mkstemp makes it private; the service may run as another user
-            os.replace(tmp, path)  # atomic: a concurrent reader sees a whole package or none
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-    return CompiledFunction(path, examples, single, time.perf_counter() - t0, cached)
+            return CompiledFunction(path, examples, single, time.perf_counter() - t0, True)
+        except Exception as exc:  # a damaged file (disk, copy, kill mid-write elsewhere)
+            log.warning("cached model package %s does not load (%s); compiling it again",
+                        path, exc)
+            path.unlink(missing_ok=True)
+    _build_package(gm, examples, name, opts, root, path)
+    return CompiledFunction(path, examples, single, time.perf_counter() - t0, False)
+
+
+def _build_package(gm: torch.fx.GraphModule, examples: Sequence[torch.Tensor], name: str,
+                   opts: dict[str, Any], root: Path, path: Path) -> None:
+    """Export ``gm`` and compile it into ``path`` (atomically: a temporary file, then rename)."""
+    root.mkdir(parents=True, exist_ok=True)
+    with torch.no_grad(), warnings.catch_warnings():
+        _quiet_torch_internals()
+        ep = torch.export.export(gm, tuple(examples), strict=False)
+    fd, tmp = tempfile.mkstemp(prefix=f".{name}-", suffix=".pt2", dir=root)
+    os.close(fd)
+    try:
+        with warnings.catch_warnings():
+            _quiet_torch_internals()
+            torch._inductor.aoti_compile_and_package(ep, package_path=tmp,
+                                                     inductor_configs=opts)
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; the service may run as another user
+        os.replace(tmp, path)  # atomic: a concurrent reader sees a whole package or none
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 class LazyCompiled:

@@ -65,6 +65,12 @@ def test_package_equals_eager_is_cached_and_refuses_other_layouts(robot, tmp_pat
     assert not other.from_cache and other.path != first.path
     assert torch.allclose(other(q), 2 * ref, rtol=1e-12, atol=1e-12)
 
+    # a damaged cached file is compiled again, not loaded (and not a start-up failure)
+    first.path.write_bytes(b"not a package")
+    rebuilt = compile_function(_gravity_fn(p), [q], "gravity", directory=tmp_path)
+    assert not rebuilt.from_cache and rebuilt.path == first.path
+    assert torch.allclose(rebuilt(q), ref, rtol=1e-12, atol=1e-12)
+
     with pytest.raises(ValueError, match="built for torch.float64"):
         first(q.float())
     with pytest.raises(ValueError, match=r"\(3, 6\)"):
