@@ -197,6 +197,13 @@ class WrenchConfig(_Strict):
     #: switch to another disk only when its fit residual is below the current one's by this
     #: fraction (hysteresis)
     hysteresis: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.1
+    #: once a segment holds a contact disk, solve only the candidates within this many places
+    #: of it (a full sweep every ``full_sweep_every`` calls and whenever none is held); None:
+    #: every candidate every call. Cuts the QPs per cycle from D to at most 2w + 1 (a real-time
+    #: budget); a contact that jumps beyond the window is followed w disks a call, or found by
+    #: the next full sweep, whichever comes first
+    track_window: Annotated[int, Field(ge=1)] | None = None
+    full_sweep_every: Annotated[int, Field(ge=1)] = 10
     eps_abs: PositiveFloat = 1e-12
     max_iter: Annotated[int, Field(ge=1)] = 200
 

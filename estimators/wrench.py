@@ -137,6 +137,7 @@ class WrenchSolver:
         self._arbitrary = [self._new_qp() for _ in range(self.n_segments)]
         self._current = np.zeros(self.n_segments, dtype=int)  # index into candidates, −1 none
         self._current[:] = -1
+        self._calls = -1  # localize calls so far − 1 (the first call sweeps every candidate)
 
     def _new_qp(self) -> Any:
         m, k = self.n_vars, self.cone.shape[0]
@@ -239,10 +240,14 @@ class WrenchSolver:
         rr = _np(r)
         a_all = self.design(jac_all)
         p, d = rr.shape[0], self.n_candidates
-        flat = [qp for row in self._qps for qp in row]
-        r_rep = np.repeat(rr, d, axis=0)
-        lam_f, res_f, ok_f = self._solve_batch(flat, a_all.reshape(p * d, *a_all.shape[2:]), r_rep)
-        lam, res, ok = lam_f.reshape(p, d, -1), res_f.reshape(p, d), ok_f.reshape(p, d)
+        solve = self._tracked(p, d)  # (P, D) bool: the candidates solved this call
+        rows_i, disks_i = np.nonzero(solve)
+        qps = [self._qps[i][j] for i, j in zip(rows_i, disks_i, strict=True)]
+        lam_f, res_f, ok_f = self._solve_batch(qps, a_all[rows_i, disks_i], rr[rows_i])
+        lam = np.zeros((p, d, self.n_vars))
+        res = np.full((p, d), np.inf)  # not solved this call: never the best fit
+        ok = np.zeros((p, d), dtype=bool)
+        lam[rows_i, disks_i], res[rows_i, disks_i], ok[rows_i, disks_i] = lam_f, res_f, ok_f
         order = np.argsort(res, axis=1)
         best, second = order[:, 0], order[:, 1] if d > 1 else order[:, 0]
         chosen = best.copy()
@@ -263,6 +268,17 @@ class WrenchSolver:
         return Localization(self.disk_numbers[chosen], self.disk_positions[chosen],
                             wr[rows, chosen], res[rows, chosen], ok[rows, chosen],
                             self.disk_numbers[runner], np.clip(margin, 0.0, 1.0), res, sing, wr)
+
+    def _tracked(self, p: int, d: int) -> np.ndarray:
+        """Which (row, candidate) QPs to solve: all, or a window around each held disk."""
+        w = self.config.track_window
+        self._calls += 1
+        if w is None or self._calls % self.config.full_sweep_every == 0:
+            return np.ones((p, d), dtype=bool)
+        cur = self._current[:p]
+        idx = np.arange(d)
+        near = np.abs(idx[None, :] - cur[:, None]) <= w
+        return np.where((cur >= 0)[:, None], near, True)
 
     def _candidate_index(self, disk: int) -> int:
         hits = np.nonzero(self.disk_numbers == disk)[0]

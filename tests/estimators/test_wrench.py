@@ -137,6 +137,44 @@ def test_hysteresis_keeps_current_disk(poses) -> None:  # type: ignore[no-untype
     assert (ws.localize(k5, jac).disk == 5).all()  # a clear change switches
 
 
+def test_tracking_window_solves_fewer_qps_and_finds_the_same_contact(poses) -> None:  # type: ignore[no-untyped-def]
+    """track_window = 1: after a full sweep only the held disk and its neighbours are solved,
+    with the full sweep's disk and force; after a jump beyond the window the window walks to
+    the new disk, one disk a call (or a full sweep finds it, every full_sweep_every calls)."""
+    seg, params, q = poses
+    full = WrenchSolver(params, seg.disk_positions)
+    tracked = WrenchSolver(params, seg.disk_positions, {"track_window": 1, "full_sweep_every": 5})
+    sizes: list[int] = []
+    solve = tracked._solve_batch
+
+    def counting(qps, a, r):  # type: ignore[no-untyped-def]
+        sizes.append(len(qps))
+        return solve(qps, a, r)
+
+    tracked._solve_batch = counting  # type: ignore[method-assign]
+    jac = full.jacobians(q)
+    f = np.array([[20.0, -15.0, 0.0]] * N_POSES)
+    k5 = truth(params, q, np.full(N_POSES, seg.disk_positions[4]), f)
+    for _ in range(5):  # calls 0 (full sweep), 1–4 (windows)
+        loc, ref = tracked.localize(k5, jac), full.localize(k5, jac)
+        np.testing.assert_array_equal(loc.disk, ref.disk)
+        np.testing.assert_allclose(loc.wrench, ref.wrench, rtol=1e-9, atol=1e-9)
+        assert np.isfinite(loc.margin).all()
+    d = len(seg.disk_positions)
+    held = np.minimum(ref.disk - 1, d - 1)  # candidate index of each row's disk
+    window = sum(min(i + 1, d - 1) - max(i - 1, 0) + 1 for i in held)
+    assert sizes == [N_POSES * d] + [window] * 4  # D QPs per row once, then ≤ 3
+    tracked.localize(k5, jac)  # call 5: a full sweep (5 % 5 == 0), disk 5 held again
+    k2 = truth(params, q, np.full(N_POSES, seg.disk_positions[1]), f)  # disk 2: outside
+    ref2 = full.localize(k2, jac)
+    step = tracked.localize(k2, jac)  # call 6: the window around disk 5 cannot name disk 2
+    assert ((step.disk >= 4) & (step.disk <= 6)).all()
+    for _ in range(3):  # calls 7–9: the window walks toward the better fit, a disk a call
+        found = tracked.localize(k2, jac)
+    np.testing.assert_array_equal(found.disk, ref2.disk)  # 3 disks away: found by call 8
+    assert (ref2.disk == 2).mean() >= 0.8
+
+
 def test_config_errors(poses) -> None:  # type: ignore[no-untyped-def]
     seg, params, _ = poses
     with pytest.raises(EstimatorConfigError, match="disk 9 does not exist"):
