@@ -199,12 +199,19 @@ class Estimator(ABC):
                 self._code.fill_(FAULT_TIMING)
         if self._code.any():
             self.reset()
-        bad = ~(torch.isfinite(q).all(-1) & torch.isfinite(tau).all(-1))
+        # a sum is finite only if every entry is: one reduction per input on the usual path,
+        # the per-row masks only when something is not finite
+        total = float(q.sum()) + float(tau.sum())
         if qd_t is not None:
-            bad |= ~torch.isfinite(qd_t).all(-1)
+            total += float(qd_t.sum())
         if self._known_set:
-            bad |= ~torch.isfinite(self.known).all(-1)
-        if bad.any():
+            total += float(self.known.sum())
+        if not math.isfinite(total):
+            bad = ~(torch.isfinite(q).all(-1) & torch.isfinite(tau).all(-1))
+            if qd_t is not None:
+                bad |= ~torch.isfinite(qd_t).all(-1)
+            if self._known_set:
+                bad |= ~torch.isfinite(self.known).all(-1)
             self._code[bad] |= FAULT_INPUT
             self.reset(bad)
             good = ~bad
@@ -218,8 +225,9 @@ class Estimator(ABC):
         ok = self._code == 0
         with torch.no_grad():
             self._t_estimate = self._update(float(t), q, tau, qd_t, ok)
-        out_bad = ~torch.isfinite(self._force).all(-1)
-        if out_bad.any():
+        # the same sum test on the output; the per-row mask only when it fails
+        if not math.isfinite(float(self._force.sum())):
+            out_bad = ~torch.isfinite(self._force).all(-1)
             self._code[out_bad] |= FAULT_OUTPUT
             self.reset(out_bad)
         torch.ne(self._code, 0, out=self._fault)
