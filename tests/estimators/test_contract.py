@@ -87,6 +87,16 @@ def test_nonfinite_input_is_flagged_not_raised(make) -> None:  # type: ignore[no
         assert not fault.any() and float(force.abs().max()) < 1e-9
 
 
+def test_inputs_whose_sum_overflows_are_not_faults(make) -> None:  # type: ignore[no-untyped-def]
+    """The input check sums each input first: a sum that overflows although every entry is
+    finite falls through to the per-row test, which finds nothing to flag."""
+    est = make()
+    drive(est, 4)
+    tau = torch.tensor([[1e308, 1e308], [0.0, 0.0]], dtype=torch.float64)  # sum: inf
+    res = est.step(4 * est.dt, torch.zeros(2, est.n_coords, dtype=torch.float64), tau)
+    assert not (res.fault_code & FAULT_INPUT).any()
+
+
 def test_timing_fault_restarts(make) -> None:  # type: ignore[no-untyped-def]
     est = make()
     drive(est, 4)
