@@ -57,7 +57,8 @@ class Localization(WrenchEstimate):
 
     runner_up: np.ndarray  # (P,) 1-based disk with the second-best fit
     margin: np.ndarray  # (P,) (residual of runner-up − best) / ‖r‖_W, 0 … 1
-    residuals: np.ndarray  # (P, D) fit residual at every candidate, N·m²
+    residuals: np.ndarray  # (P, D) fit residual at every candidate, N·m² (inf: not solved
+    # this call: outside a `track_window`)
     detectability: np.ndarray  # (P, D) σ_min(J(s_i)ᵀ S), m
     wrenches: np.ndarray  # (P, D, 6) solution at every candidate
 
