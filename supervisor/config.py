@@ -107,6 +107,16 @@ class LoopSettings(_Strict):
         "hold the GIL before the loop gets it back (CPython's default is 5 ms)",
     )
     torch_threads: int = Field(default=1, ge=1, description="torch intra-op threads")
+    stall_limit_s: float = Field(
+        default=0.25,
+        gt=0.0,
+        le=1.0,
+        description="a loop that completes no cycle for this long (at least 3 periods) is "
+        "stalled: a watchdog thread sends quick stop (FAULT) on every command output and logs "
+        "where the loop is; its next cycle latches STOP with the fault LOOP_STALL. Slow "
+        "cycles are the overrun streak's business; this catches a stuck loop, well above the "
+        "worst cycle a loaded machine shows (17 ms measured at 200 Hz under REST load)",
+    )
     keep_heap: bool = Field(
         default=True,
         description="keep freed heap memory in the process (glibc mallopt: no trimming, no "

@@ -35,6 +35,7 @@ class Fault(enum.IntFlag):
     ESTIMATOR_EXCEPTION = 8  # the estimator raised during its step
     OVERRUN_STREAK = 16  # too many consecutive loop deadline overruns
     TENDON_SLACK = 32  # a released tendon went slack (tension below its floor)
+    LOOP_STALL = 64  # the loop completed no cycle for loop.stall_limit_s (watchdog thread)
 
 
 def fault_names(flags: int) -> list[str]:

@@ -36,6 +36,7 @@ import math
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,6 +92,7 @@ _F_MISSING = int(Fault.SENSOR_MISSING)
 _F_NON_FINITE = int(Fault.NON_FINITE_STATE)
 _F_ESTIMATOR = int(Fault.ESTIMATOR_EXCEPTION)
 _F_SLACK = int(Fault.TENDON_SLACK)
+_F_STALL = int(Fault.LOOP_STALL)
 _F_OVERRUN = int(Fault.OVERRUN_STREAK)
 _QUICK_STOP_ACTIVE = int(MotorStatus.QUICK_STOP_ACTIVE)
 
@@ -113,6 +115,7 @@ class LoopCounters:
     estimator_exceptions: int = 0
     commands_sent: int = 0
     command_errors: int = 0
+    loop_stalls: int = 0  # stalls the watchdog caught (no cycle for loop.stall_limit_s)
     started_at_t: float = math.nan  # loop time when every sensor had delivered (s)
 
 
@@ -453,6 +456,12 @@ class Service:
         self._compliance_sent: list[bool] = [False] * p
         self._overrun = False
         self._sensors_ready = False
+        # watchdog: monotonic end of the newest loop iteration (inf: the loop has not run yet);
+        # a stall it caught, for the loop's next cycle to latch as a fault
+        self._last_cycle_end = math.inf
+        self._stall_pending = False
+        self._watchdog: threading.Thread | None = None
+        self.stall_limit_s = max(cfg.loop.stall_limit_s, 3.0 * self.period)
         self.t = 0.0
         self.cycle = 0
         self.stage_s: FloatArray = np.zeros(len(STAGES))
@@ -550,7 +559,38 @@ class Service:
             self.api = start_api(self.handle, self.config.api, self.token)
         self._thread = threading.Thread(target=self._run, name="crguard-loop", daemon=True)
         self._thread.start()
+        self._watchdog = threading.Thread(target=self._watch, name="crguard-watchdog",
+                                          daemon=True)
+        self._watchdog.start()
         return self
+
+    def _watch(self) -> None:
+        """Watchdog thread: a loop that completes no cycle for `stall_limit_s` gets the robot
+        stopped from here (quick stop, FAULT, on every output) and its stack logged, once per
+        stall. It needs the GIL: it acts while the loop waits (I/O, a lock, a native call that
+        releases the GIL), and the robot's own heartbeat watchdog covers a loop that holds it."""
+        limit = self.stall_limit_s
+        stalled_since = math.nan
+        loop_thread = self._thread
+        while not self._stop.wait(limit / 4.0):
+            now = self._clock()
+            quiet = now - self._last_cycle_end
+            if not quiet > limit:
+                if math.isfinite(stalled_since):
+                    log.warning("the loop resumed after a %.3f s stall", now - stalled_since)
+                    stalled_since = math.nan
+                continue
+            if math.isfinite(stalled_since):
+                continue  # this stall is already handled
+            stalled_since = self._last_cycle_end
+            self.counters.loop_stalls += 1
+            self._stall_pending = True
+            self._send_all(QuickStop(StopReason.FAULT))
+            ident = loop_thread.ident if loop_thread is not None else None
+            frame = sys._current_frames().get(ident) if ident is not None else None
+            where = "".join(traceback.format_stack(frame)) if frame is not None else "?"
+            log.error("the loop completed no cycle for %.3f s (limit %.3f s): quick stop sent; "
+                      "the loop is at:\n%s", quiet, limit, where)
 
     @property
     def running(self) -> bool:
@@ -585,6 +625,9 @@ class Service:
             thread.join(timeout)
             if thread.is_alive():
                 log.error("the loop thread did not stop within %.1f s", timeout)
+        watchdog, self._watchdog = self._watchdog, None
+        if watchdog is not None:
+            watchdog.join(timeout)
         if self.api is not None:
             try:
                 self.api.stop()
@@ -671,6 +714,7 @@ class Service:
                 counters.missed_deadlines += missed
                 k += missed
             self._overrun = overrun
+            self._last_cycle_end = end
             if self._sensors_ready:
                 stats.record(cycle_us, overrun)
                 counters.cycles += 1
@@ -752,7 +796,10 @@ class Service:
                 f |= _F_ESTIMATOR
             if slack[i]:
                 f |= _F_SLACK
+            if self._stall_pending:
+                f |= _F_STALL
             faults[i] = f
+        self._stall_pending = False
         # 8. policy (events queued for the writer thread).
         frame = self.buffer.begin()
         handle = self.handle

@@ -144,6 +144,45 @@ def test_an_overrun_streak_stops_and_deadlines_do_not_drift(rig_factory: Any) ->
     assert abs(slots * rig.service.period - elapsed) < 0.5, (slots, elapsed)
 
 
+class StallingObserver(MomentumObserver):
+    """The real GMO, blocking once for 0.6 s after 15 samples (a stuck call)."""
+
+    def _update(self, t: float, q: torch.Tensor, tau: torch.Tensor, qd: torch.Tensor | None,
+                ok: torch.Tensor) -> float:
+        self._steps = getattr(self, "_steps", 0) + 1
+        if self._steps == 15:
+            self.stalled_at = time.monotonic()
+            time.sleep(0.6)
+        return super()._update(t, q, tau, qd, ok)
+
+
+def test_a_stalled_loop_is_stopped_by_the_watchdog(rig_factory: Any,
+                                                   caplog: pytest.LogCaptureFixture) -> None:
+    """While the loop is stuck, the watchdog thread sends quick stop (FAULT) within the stall
+    limit and logs where the loop is; the loop's next cycle latches STOP with LOOP_STALL."""
+    rig = rig_factory("loop.stall_limit_s=0.15", "policy.overrun_streak=1000",
+                      estimator_classes={"gmo": StallingObserver})
+    service = rig.service
+    limit = service.stall_limit_s  # 0.15 s, or 3 periods where those are longer
+    caplog.set_level("ERROR", logger="crguard.supervisor.service")
+    rig.start(settle_s=0.0)
+    est = service.groups[0].estimator
+    assert wait(lambda: hasattr(est, "stalled_at"), 10.0)
+    assert wait(lambda: bool(rig.wire.commands_of(QuickStop)), 2.0)
+    stop = rig.wire.commands_of(QuickStop)[0]
+    assert stop.command.reason == StopReason.FAULT
+    took = stop.receive_time_s - est.stalled_at
+    print(f"watchdog quick stop {took * 1e3:.0f} ms into a 600 ms stall (limit "
+          f"{limit * 1e3:.0f} ms)")
+    assert took < 0.6, "the quick stop came only after the loop resumed"
+    assert service.counters.loop_stalls == 1
+    assert any("StallingObserver" in r.getMessage() or "_update" in r.getMessage()
+               for r in caplog.records), "the loop's stack is not in the log"
+    assert wait(lambda: bool(_stop_events(rig)), 5.0)
+    assert any("LOOP_STALL" in e.data["faults"] for e in _stop_events(rig))
+    assert service.running
+
+
 def test_a_slack_tendon_stops(rig_factory: Any) -> None:
     """2 A on a distal capstan ≈ 3.6 N·m: one side's tension 208 N − τ/(2 r_c) < 0."""
     rig = rig_factory().start()
