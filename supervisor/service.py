@@ -6,9 +6,8 @@ build the state estimator, the contact estimators (one instance per estimator na
 the segments that use it), the wrench/localization workspace and the thresholds, the event log
 and its writer, the policy, the snapshot buffer, the rerun recorder and the REST server. The
 loop then reuses preallocated numpy/torch buffers; what still allocates per cycle is CPython's
-float boxing, the drivers' sample records, torch's small intermediate tensors inside the
-model evaluation and, on the coupled chain, the few small tensors that map segment rows to the
-chain (`_Group.take`).
+float boxing, the drivers' sample records and torch's small intermediate tensors inside the
+model evaluation.
 
 Loop, per cycle `k` (deadline `t0 + k·dt`, absolute, so a late cycle never shifts later ones):
 
@@ -171,26 +170,49 @@ class _Group:
         self.name = name
         self.estimator = estimator
         self.rows = rows
-        self._idx = None if len(rows) == n_segments else torch.tensor(rows)
+        self._all_rows = len(rows) == n_segments
         self.velocity = velocity
         self.standalone = standalone
         self.chain = chain
         self._ns = n_strings
+        # (source tensor) → (flat index, output buffer): built at the first (warm-up) cycle,
+        # then every cycle selects into the same buffer (no allocation on the loop's path)
+        self._selections: dict[tuple[int, tuple[int, ...]],
+                               tuple[torch.Tensor, torch.Tensor]] = {}
+        self._reading_idx: torch.Tensor | None = None
 
     def take(self, x: torch.Tensor) -> torch.Tensor:
-        """Per-segment rows (P, w) → this estimator's input rows."""
-        if self.chain is not None:
-            return self.chain.to_chain(x)
-        return x if self._idx is None else x[self._idx]
+        """Per-segment rows (P, w) → this estimator's input rows: ``x`` itself when the group
+        watches every segment, else the rows (a chain: (1, 2w), parent's first) in a buffer of
+        this group's, rewritten each call. ``x`` is one of the loop's preallocated tensors."""
+        if self._all_rows and self.chain is None:
+            return x
+        key = (x.data_ptr(), tuple(x.shape))
+        sel = self._selections.get(key)
+        if sel is None:
+            w = x.shape[1]
+            rows = self.chain.rows if self.chain is not None else self.rows
+            idx = torch.cat([torch.arange(r * w, (r + 1) * w) for r in rows]).to(x.device)
+            shape = (1, len(rows) * w) if self.chain is not None else (len(rows), w)
+            sel = self._selections[key] = (idx, torch.empty(shape, dtype=x.dtype,
+                                                            device=x.device))
+        idx, out = sel
+        torch.index_select(x.view(-1), 0, idx, out=out.view(-1))
+        return out
 
-    def take_readings(self, z: torch.Tensor) -> torch.Tensor:
-        """Sensor readings per segment → the state estimator's measurement rows (a chain
-        measures [strings of both segments; capstan angles of both])."""
+    def take_readings(self, z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """A chain's sensor readings: per segment (2, w) → the chain state estimator's
+        measurement row [strings of both segments; capstan angles of both], into ``out``."""
         if self.chain is None:
-            return self.take(z)
-        p, c = self.chain.rows
-        ns = self._ns
-        return torch.cat([z[p, :ns], z[c, :ns], z[p, ns:], z[c, ns:]]).unsqueeze(0)
+            raise TypeError("take_readings maps a coupled chain's readings; use take")
+        if self._reading_idx is None:
+            p, c = self.chain.rows
+            ns, w = self._ns, z.shape[1]
+            parts = [(p, 0, ns), (c, 0, ns), (p, ns, w), (c, ns, w)]
+            self._reading_idx = torch.cat([torch.arange(r * w + a, r * w + b)
+                                           for r, a, b in parts]).to(z.device)
+        torch.index_select(z.view(-1), 0, self._reading_idx, out=out.view(-1))
+        return out
 
     def per_row(self, y: FloatArray, out: FloatArray) -> FloatArray:
         """This estimator's output rows → one row per watched segment (in `rows` order),
@@ -907,8 +929,7 @@ class Service:
         estimator holds)."""
         if g.chain is None:
             return g.take(self.z_t)
-        self.z_chain_t.copy_(g.take_readings(self.z_t))
-        return self.z_chain_t
+        return g.take_readings(self.z_t, self.z_chain_t)
 
     def _commands(self, now: float, changed: int) -> None:
         """Quick stop on a STOP transition and repeated while stopped; compliance on a
@@ -1007,14 +1028,14 @@ class Service:
         chain = self.chain_rows
         if chain is not None:  # the chain's kinematics: frames of both segments, chain Jacobians
             geo = self.groups[0].estimator.geometry()  # from the observer's own model call
-            if geo is not None:
-                rot_t, pos_t, disk_jac = geo.rotation, geo.position, geo.disk_jacobians
+            if geo is not None:  # its disk Jacobians reach the contact stage every cycle
+                rot_t, pos_t = geo.rotation, geo.position
             else:
                 with torch.no_grad():
                     ck = chain.chain.kinematics(chain.to_chain(q))
                 rot_t, pos_t = ck.rotation, ck.position
-                disk_jac = ck.jacobian[:, chain.chain.disk_nodes[0]]
-            self.contact.set_disk_jacobians(disk_jac.numpy())
+                self.contact.set_disk_jacobians(
+                    ck.jacobian[:, chain.chain.disk_nodes[0]].numpy())
             k = self.backbone.shape[1]
             p, c = chain.rows
             rot_c, pos_c = rot_t.numpy()[0], pos_t.numpy()[0]
