@@ -4,8 +4,10 @@ Given ``r ≈ J(s_c)ᵀ w`` (n equations, N·m²) solve the small QP
 
     min_λ  ½ ‖J(s_c)ᵀ S λ − r‖²_W + ½ ε ‖λ‖²   s.t.  lb ≤ λ ≤ ub,  C λ ≤ 0,   w = S λ
 
-with proxsuite's dense solver: one QP object per (segment, candidate disk), built once at
-construction and warm-started from its previous solution every cycle. Contact types:
+in closed form where the unconstrained optimum ``(AᵀWA + εI)⁻¹AᵀWr`` (``A = J(s_c)ᵀS``)
+already satisfies the constraints (then it is the QP's solution: the QP is strictly convex),
+else with proxsuite's dense solver: one QP object per (segment, candidate disk), built once at
+construction and warm-started from its previous solution. Contact types:
 
 - ``point`` (default): λ = [f_x, f_y] in the local disk frame, no moment, f_z = 0 (the
   inextensible segment cannot resist along its tangent, MODEL.md §10);
@@ -139,6 +141,9 @@ class WrenchSolver:
         self._current = np.zeros(self.n_segments, dtype=int)  # index into candidates, −1 none
         self._current[:] = -1
         self._calls = -1  # localize calls so far − 1 (the first call sweeps every candidate)
+        self._eps_eye = self.config.regularization * np.eye(self.n_vars)
+        #: QPs handed to proxsuite so far (the others had a feasible closed-form optimum)
+        self.qp_solves = 0
 
     def _new_qp(self) -> Any:
         m, k = self.n_vars, self.cone.shape[0]
@@ -190,22 +195,45 @@ class WrenchSolver:
         return np.linalg.svd(a, compute_uv=False)[..., -1]
 
     # --- solves ---------------------------------------------------------------------------
-    def _solve_batch(self, qps: list[Any], a: np.ndarray, r: np.ndarray
+    def _normal_matrix(self, a: np.ndarray) -> np.ndarray:
+        """``AᵀWA`` (…, m, m) for designs ``a`` (…, n, m)."""
+        return np.swapaxes(a, -1, -2) @ (a * self.weights[:, None])
+
+    def _solve_batch(self, qps: list[Any], a: np.ndarray, r: np.ndarray,
+                     normal: np.ndarray | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Solve QPs ``qps`` (k) for designs ``a`` (k, n, m) and targets ``r`` (k, n)."""
+        """Solve QPs ``qps`` (k) for designs ``a`` (k, n, m) and targets ``r`` (k, n).
+
+        The QP is strictly convex (ε > 0 or A of full column rank), so where the unconstrained
+        minimizer ``(AᵀWA + εI)⁻¹AᵀWr`` satisfies the bounds and the cone it is the solution:
+        it is taken in closed form (one batched solve) and proxsuite runs only for the rest.
+        ``normal``: ``AᵀWA`` when the caller has it.
+        """
         w = self.weights
         aw = a * w[:, None]
-        at = np.swapaxes(a, -1, -2)
-        h = at @ aw + self.config.regularization * np.eye(self.n_vars)
-        g = -(np.swapaxes(aw, -1, -2) @ r[..., None])[..., 0]
-        lam = np.empty((len(qps), self.n_vars))
-        ok = np.empty(len(qps), dtype=bool)
-        solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
-        for i, qp in enumerate(qps):
-            qp.update(H=h[i], g=g[i], update_preconditioner=True)
-            qp.solve()
-            lam[i] = qp.results.x
-            ok[i] = qp.results.info.status == solved
+        h = (self._normal_matrix(a) if normal is None else normal) + self._eps_eye
+        rhs = (np.swapaxes(aw, -1, -2) @ r[..., None])  # AᵀWr (k, m, 1)
+        k = len(qps)
+        lam = np.empty((k, self.n_vars))
+        ok = np.ones(k, dtype=bool)
+        try:
+            lam[:] = np.linalg.solve(h, rhs)[..., 0]
+            feasible = np.isfinite(lam).all(-1)
+        except np.linalg.LinAlgError:  # a singular design (ε = 0): every row to the QP
+            feasible = np.zeros(k, dtype=bool)
+        feasible &= ((lam >= self.lb) & (lam <= self.ub)).all(-1)
+        if self.cone.shape[0]:
+            feasible &= ((lam @ self.cone.T) <= 0.0).all(-1)
+        if not feasible.all():
+            solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+            g = -rhs[..., 0]
+            for i in np.flatnonzero(~feasible):
+                qp = qps[i]
+                qp.update(H=h[i], g=g[i], update_preconditioner=True)
+                qp.solve()
+                lam[i] = qp.results.x
+                ok[i] = qp.results.info.status == solved
+                self.qp_solves += 1
         res = (a @ lam[..., None])[..., 0] - r
         return lam, np.sqrt((res * res * w).sum(-1)), ok
 
@@ -244,7 +272,9 @@ class WrenchSolver:
         solve = self._tracked(p, d)  # (P, D) bool: the candidates solved this call
         rows_i, disks_i = np.nonzero(solve)
         qps = [self._qps[i][j] for i, j in zip(rows_i, disks_i, strict=True)]
-        lam_f, res_f, ok_f = self._solve_batch(qps, a_all[rows_i, disks_i], rr[rows_i])
+        normal = self._normal_matrix(a_all)  # (P, D, m, m): the solves and detectability
+        lam_f, res_f, ok_f = self._solve_batch(qps, a_all[rows_i, disks_i], rr[rows_i],
+                                               normal[rows_i, disks_i])
         lam = np.zeros((p, d, self.n_vars))
         res = np.full((p, d), np.inf)  # not solved this call: never the best fit
         ok = np.zeros((p, d), dtype=bool)
@@ -264,7 +294,9 @@ class WrenchSolver:
             self._current = chosen.copy()
         else:
             self._current = np.where(np.asarray(detect, bool), chosen, -1)
-        sing = np.linalg.svd(a_all * np.sqrt(self.weights)[:, None], compute_uv=False)[..., -1]
+        # σ_min(W^½ A) = √λ_min(AᵀWA): the eigenvalues of the m×m normal matrices already
+        # formed, rather than an SVD of every n×m design
+        sing = np.sqrt(np.maximum(np.linalg.eigvalsh(normal)[..., 0], 0.0))
         wr = lam @ self.basis.T
         return Localization(self.disk_numbers[chosen], self.disk_positions[chosen],
                             wr[rows, chosen], res[rows, chosen], ok[rows, chosen],

@@ -91,6 +91,45 @@ def test_matches_slsqp_with_active_constraints(poses, contact) -> None:  # type:
         assert np.allclose(np.abs(lam_bounded[:, 1]), 0.3 * lam_bounded[:, 0], atol=1e-6)
 
 
+def test_closed_form_path_equals_proxsuite_and_qps_run_only_where_constraints_bind(poses
+                                                                                  ) -> None:  # type: ignore[no-untyped-def]
+    """Localization takes the unconstrained optimum where it is feasible: the same λ as
+    proxsuite on the same QP (solved here directly), and no proxsuite call; a force past the
+    bound sends exactly the rows whose optimum violates it to proxsuite."""
+    seg, params, q = poses
+    ws = WrenchSolver(params, seg.disk_positions, {"force_bound_n": 40.0})
+    jac = ws.jacobians(q)
+    f = np.array([[20.0, -15.0, 0.0]] * N_POSES)
+    kappa = truth(params, q, np.full(N_POSES, seg.disk_positions[3]), f).numpy()
+    loc = ws.localize(kappa, jac)
+    a = ws.design(jac)
+    h = np.swapaxes(a, -1, -2) @ a + ws.config.regularization * np.eye(ws.n_vars)
+    g = -(np.swapaxes(a, -1, -2) @ kappa[:, None, :, None])[..., 0]
+
+    def violating(g: np.ndarray) -> int:  # candidates whose unconstrained optimum is > 40 N
+        return int((np.abs(np.linalg.solve(h, -g[..., None])[..., 0]) > 40.0).any(-1).sum())
+
+    # at the true disk 25 N fits inside the bound; only weak disks ask for more
+    assert ws.qp_solves == violating(g) < N_POSES * a.shape[1] // 2
+    np.testing.assert_allclose(loc.wrench[:, :2], f[:, :2], rtol=1e-5)  # up to the ε bias
+    for i in range(N_POSES):
+        for j in range(a.shape[1]):
+            qp = ws._new_qp()
+            qp.update(H=h[i, j], g=g[i, j], update_preconditioner=True)
+            qp.solve()
+            x = qp.results.x
+            if (np.abs(x) < 40.0 - 1e-6).all():  # the bound not active: the closed form holds
+                np.testing.assert_allclose(loc.wrenches[i, j, :2], x, rtol=1e-7, atol=1e-9)
+    # σ_min from the normal matrices' eigenvalues = the SVD of the designs
+    np.testing.assert_allclose(loc.detectability, ws.detectability(jac), rtol=1e-7)
+    before = ws.qp_solves
+    big = truth(params, q, np.full(N_POSES, seg.disk_positions[3]), 3.0 * f).numpy()  # 75 N
+    loc = ws.localize(big, jac)
+    g_big = -(np.swapaxes(a, -1, -2) @ big[:, None, :, None])[..., 0]
+    assert ws.qp_solves - before == violating(g_big) > violating(g)
+    assert np.allclose(np.abs(loc.wrenches[:, 3, :2]).max(-1), 40.0, atol=1e-6)  # bound-active
+
+
 def test_localization_noise_free(poses) -> None:  # type: ignore[no-untyped-def]
     """|f| ≥ 10 N at disks 3–6, several directions and poses: ≥ 95 % correct (reported)."""
     seg, params, q = poses
@@ -147,9 +186,9 @@ def test_tracking_window_solves_fewer_qps_and_finds_the_same_contact(poses) -> N
     sizes: list[int] = []
     solve = tracked._solve_batch
 
-    def counting(qps, a, r):  # type: ignore[no-untyped-def]
+    def counting(qps, a, r, *rest):  # type: ignore[no-untyped-def]
         sizes.append(len(qps))
-        return solve(qps, a, r)
+        return solve(qps, a, r, *rest)
 
     tracked._solve_batch = counting  # type: ignore[method-assign]
     jac = full.jacobians(q)
