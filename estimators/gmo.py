@@ -11,6 +11,11 @@ trapezoidal rule:
 
 The residual starts at zero on the first sample after a (re)start, i.e. assumes no contact
 then. One batched ``cycle_terms`` call per cycle evaluates all P segments.
+
+On the CPU the update after the model call (``β``, ``p``, the recursion and its masks) runs in
+numpy on views of the same buffers (:class:`_NumpyUpdate`): the same operations in the same
+order, so the two paths agree to rounding, at a few µs instead of ~20 small torch calls of
+~5 µs each — a real-time budget item at 1 kHz.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 
 from crguard.segments import SegmentParams
@@ -25,7 +31,7 @@ from crguard.segments.evaluator import Geometry
 
 from .base import Estimator
 from .config import GmoConfig
-from .model_terms import TermsEvaluator
+from .model_terms import TermsEvaluator, observer_terms_numpy
 from .velocity import BackwardDifference, GivenVelocity, VelocitySource
 
 
@@ -70,6 +76,9 @@ class MomentumObserver(Estimator):
         self.velocity = self._velocity_override or self._make_velocity()
         self._terms = TermsEvaluator(self.params, p, cfg.include_friction, cfg.include_damping,
                                      cfg.compile, self._want_geometry)
+        #: the numpy update on the CPU (None: the torch update; set it None to force that)
+        self.numpy_update: _NumpyUpdate | None = (
+            _NumpyUpdate(self) if self.device.type == "cpu" else None)
 
     def _make_velocity(self) -> VelocitySource:
         src = self.config.velocity.source
@@ -104,6 +113,9 @@ class MomentumObserver(Estimator):
                 ok: torch.Tensor) -> float:
         cfg = self.config
         q_used, qd_used, ready = self.velocity.estimate(q, tau, qd)
+        if self.numpy_update is not None:
+            self.numpy_update(q_used, qd_used, tau, ready, ok)
+            return t
         ready = ready & ok
         terms = self._terms(q_used, qd_used, tau)
         # known generalized forces (coupling terms) belong to β like the actuation
@@ -134,3 +146,73 @@ class MomentumObserver(Estimator):
             self.velocity.restart(~ok)
         self._valid.copy_(started)
         return t
+
+
+class _NumpyUpdate:
+    """:meth:`MomentumObserver._update` after the velocity estimate, in numpy on views of the
+    observer's torch buffers (CPU only): the torch path's operations in its order."""
+
+    def __init__(self, obs: MomentumObserver) -> None:
+        self.obs = obs
+        p, n = obs.n_segments, obs.n_coords
+        self.dt = obs.dt
+        self.r = obs._r.numpy()
+        self.p_prev = obs._p_prev.numpy()
+        self.beta_prev = obs._beta_prev.numpy()
+        self.ds = obs._ds.numpy()
+        self.count = obs._count.numpy()
+        self.valid = obs._valid.numpy()
+        self.known = obs.known.numpy()
+        self.gain = obs.gain.numpy()
+        self.ring = obs._ring.numpy() if obs._ring is not None else None
+        self.beta_t = torch.zeros(p, n, dtype=obs.dtype)
+        self.beta = self.beta_t.numpy()
+        self.momentum = np.zeros((p, n, 1), dtype=self.beta.dtype)
+        self.tmp = np.zeros((p, n), dtype=self.beta.dtype)
+        self.started = np.zeros(p, dtype=bool)
+        self.ready = np.zeros(p, dtype=bool)
+        self.reset_window = obs.config.window.kind == "reset"
+
+    def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                 ready_t: torch.Tensor, ok_t: torch.Tensor) -> None:
+        obs = self.obs
+        beta, tmp, ds, r = self.beta, self.tmp, self.ds, self.r
+        # β = J_θᵀτ + Cᵀq̇ − G − Kq (− Dq̇) (− Q_f) (+ known), p = M q̇
+        mass = observer_terms_numpy(obs._terms, q, qd, tau, beta, self.momentum)
+        if obs._known_set:
+            beta += self.known
+        momentum = self.momentum[..., 0]
+        obs.velocity.observe_terms(mass, self.beta_t)
+        ready, started = self.ready, self.started
+        np.logical_and(ready_t.numpy(), ok_t.numpy(), out=ready)
+        np.greater(self.count, 0, out=started)
+        started &= ready
+        # ΔS_k = (p_k − p_{k−1}) − (½(β_k + β_{k−1}) + r_{k−1}) dt
+        np.subtract(momentum, self.p_prev, out=ds)
+        np.add(beta, self.beta_prev, out=tmp)
+        tmp *= 0.5
+        tmp += r
+        tmp *= self.dt
+        ds -= tmp
+        not_started = ~started
+        ds[not_started] = 0.0
+        if self.ring is not None:
+            self.ring[obs._pos] = ds
+            obs._pos = (obs._pos + 1) % obs._n_w
+            np.sum(self.ring, axis=0, out=r)
+            r *= self.gain
+        else:
+            np.multiply(self.gain, ds, out=tmp)
+            r += tmp
+            if self.reset_window:
+                hit = started & (self.count % obs._n_w == 0)
+                r[hit] = 0.0
+        r[not_started] = 0.0
+        self.p_prev[...] = momentum
+        self.beta_prev[...] = beta
+        self.count += ready
+        self.count[~ready] = 0
+        ok = ok_t.numpy()
+        if not ok.all():
+            obs.velocity.restart(torch.from_numpy(~ok))
+        self.valid[...] = started

@@ -6,8 +6,10 @@ the momentum ``p = M q̇`` (N·m²·s).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from crguard.segments import SegmentParams
@@ -66,3 +68,31 @@ class TermsEvaluator:
     def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor) -> ObserverTerms:
         ct = self._ev.cycle(q, qd, tau)
         return _combine(ct, qd, self.include_friction, self.include_damping)
+
+    def into_numpy(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                   beta: np.ndarray, momentum: np.ndarray) -> torch.Tensor:
+        """β and p written into ``beta`` (P, n) and ``momentum`` (P, n, 1) with numpy (CPU
+        tensors only); returns M. The same sums as :meth:`__call__`, in its order."""
+        ct = self._ev.cycle(q, qd, tau)
+        np.add(ct.actuation.numpy(), ct.coriolis_t_qdot.numpy(), out=beta)
+        beta -= ct.gravity.numpy()
+        beta -= ct.stiffness.numpy()
+        if self.include_damping:
+            beta -= ct.damping.numpy()
+        if self.include_friction:
+            beta -= ct.friction.generalized.numpy()
+        np.matmul(ct.mass.numpy(), qd.numpy()[..., None], out=momentum)
+        return ct.mass
+
+
+def observer_terms_numpy(terms: TermsEvaluator | Callable[..., ObserverTerms], q: torch.Tensor,
+                         qd: torch.Tensor, tau: torch.Tensor, beta: np.ndarray,
+                         momentum: np.ndarray) -> torch.Tensor:
+    """β and p of ``terms`` (a TermsEvaluator, or any callable returning ObserverTerms) written
+    into ``beta`` (P, n) and ``momentum`` (P, n, 1); returns M. CPU tensors only."""
+    if isinstance(terms, TermsEvaluator):
+        return terms.into_numpy(q, qd, tau, beta, momentum)
+    out = terms(q, qd, tau)
+    beta[...] = out.beta.numpy()
+    momentum[..., 0] = out.momentum.numpy()
+    return out.mass

@@ -158,3 +158,40 @@ def test_known_force_refused_where_unsupported(distal) -> None:  # type: ignore[
     z = torch.zeros(1, 6, dtype=torch.float64)
     with pytest.raises(EstimatorConfigError, match="known generalized forces"):
         est.step(0.0, z, torch.zeros(1, 2, dtype=torch.float64), qd=z, known=z)
+
+
+@pytest.mark.parametrize("window", [{"kind": "none"}, {"kind": "reset", "n_w": 100},
+                                    {"kind": "sliding", "n_w": 100}])
+@pytest.mark.parametrize("velocity", ["given", "backward"])
+def test_numpy_update_agrees_with_the_torch_update(distal, issue_run, window, velocity
+                                                   ) -> None:  # type: ignore[no-untyped-def]
+    """The CPU's numpy update and the torch update give the same residual, valid and fault
+    flags sample by sample: through a contact, known forces on, a NaN sample (one row's
+    restart) and a timing fault (every row's)."""
+    cfg = {"gain_per_s": 20.0, "window": window, "velocity": {"source": velocity}}
+    fast = MomentumObserver(distal.params, cfg, batch=3)
+    ref = MomentumObserver(distal.params, cfg, batch=3)
+    assert fast.numpy_update is not None
+    ref.numpy_update = None
+    gen = torch.Generator().manual_seed(5)
+    steps = len(issue_run.t)
+    known = 0.05 * torch.randn(steps, 3, distal.n_coords, generator=gen, dtype=torch.float64)
+    scale = issue_run.kappa.abs().max()
+    t_shift, peak = 0.0, 0.0
+    for k in range(steps):
+        q = issue_run.q[k].expand(3, -1).clone()
+        qd = issue_run.qd[k].expand(3, -1).clone()
+        if k == 120:
+            q[1, 2] = math.nan  # row 1 restarts
+        if k == 200:
+            t_shift = 0.5e-3  # a half-period jump: every row restarts
+        t = float(issue_run.t[k]) + t_shift
+        tau = issue_run.tau[k].expand(3, -1)
+        a = fast.step(t, q, tau, qd=qd, known=known[k])
+        b = ref.step(t, q, tau, qd=qd, known=known[k])
+        torch.testing.assert_close(a.force, b.force, rtol=1e-12, atol=1e-12 * float(scale))
+        assert torch.equal(a.valid, b.valid) and torch.equal(a.fault_code, b.fault_code), k
+        peak = max(peak, float(a.force.abs().max()))
+        if k in (120, 200):
+            assert a.fault.any() and not a.valid[a.fault].any(), k
+    assert peak > 0.5 * float(scale)  # it ran into the contact
