@@ -5,8 +5,9 @@ Given ``r ≈ J(s_c)ᵀ w`` (n equations, N·m²) solve the small QP
     min_λ  ½ ‖J(s_c)ᵀ S λ − r‖²_W + ½ ε ‖λ‖²   s.t.  lb ≤ λ ≤ ub,  C λ ≤ 0,   w = S λ
 
 in closed form where the unconstrained optimum ``(AᵀWA + εI)⁻¹AᵀWr`` (``A = J(s_c)ᵀS``)
-already satisfies the constraints (then it is the QP's solution: the QP is strictly convex),
-else with proxsuite's dense solver: one QP object per (segment, candidate disk), built once at
+already satisfies the constraints (then it is the QP's solution: the QP is strictly convex);
+else, for a point contact (two variables, box bounds), exactly on the box's edges; else with
+proxsuite's dense solver: one QP object per (segment, candidate disk), built once at
 construction and warm-started from its previous solution. Contact types:
 
 - ``point`` (default): λ = [f_x, f_y] in the local disk frame, no moment, f_z = 0 (the
@@ -142,8 +143,11 @@ class WrenchSolver:
         self._current[:] = -1
         self._calls = -1  # localize calls so far − 1 (the first call sweeps every candidate)
         self._eps_eye = self.config.regularization * np.eye(self.n_vars)
-        #: QPs handed to proxsuite so far (the others had a feasible closed-form optimum)
+        #: QPs handed to proxsuite so far (the others had a feasible closed-form optimum, or
+        #: were two-variable box QPs solved exactly on their edges: ``box_solves``)
         self.qp_solves = 0
+        self.box_solves = 0
+        self._box2 = self.n_vars == 2 and self.cone.shape[0] == 0
 
     def _new_qp(self) -> Any:
         m, k = self.n_vars, self.cone.shape[0]
@@ -224,6 +228,12 @@ class WrenchSolver:
         feasible &= ((lam >= self.lb) & (lam <= self.ub)).all(-1)
         if self.cone.shape[0]:
             feasible &= ((lam @ self.cone.T) <= 0.0).all(-1)
+        if not feasible.all() and self._box2:
+            rows = np.flatnonzero(~feasible)
+            lam_b, good = _box_qp2(h[rows], rhs[rows, :, 0], self.lb, self.ub)
+            lam[rows[good]] = lam_b[good]
+            feasible[rows[good]] = True
+            self.box_solves += int(good.sum())
         if not feasible.all():
             solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
             g = -rhs[..., 0]
@@ -319,6 +329,34 @@ class WrenchSolver:
             raise EstimatorConfigError(
                 f"disk {disk} is not a candidate (candidates: {self.disk_numbers.tolist()})")
         return int(hits[0])
+
+
+def _box_qp2(h: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ``argmin ½λᵀHλ − bᵀλ`` over the box ``lb ≤ λ ≤ ub`` for k two-variable QPs whose
+    unconstrained optimum lies outside the box (``h`` (k, 2, 2) SPD, ``b`` (k, 2)).
+
+    The optimum is then on the box's boundary; on each of its four edges (one variable at a
+    bound) the objective is a convex parabola in the other, minimized by clipping its vertex to
+    the edge. The best of the four edge minima is the solution. Returns (λ (k, 2), usable (k,)):
+    rows with a non-positive diagonal (a degenerate design) are not usable.
+    """
+    h00, h01, h11 = h[:, 0, 0], h[:, 0, 1], h[:, 1, 1]
+    usable = (h00 > 0.0) & (h11 > 0.0)
+    d00 = np.where(usable, h00, 1.0)
+    d11 = np.where(usable, h11, 1.0)
+    cand = np.empty((4, len(b), 2))
+    for j, (fixed, value) in enumerate(((0, lb[0]), (0, ub[0]), (1, lb[1]), (1, ub[1]))):
+        cand[j, :, fixed] = value
+        if fixed == 0:  # λ0 held: λ1 = clip((b1 − h01 λ0)/h11)
+            cand[j, :, 1] = np.clip((b[:, 1] - h01 * value) / d11, lb[1], ub[1])
+        else:
+            cand[j, :, 0] = np.clip((b[:, 0] - h01 * value) / d00, lb[0], ub[0])
+    x0, x1 = cand[..., 0], cand[..., 1]
+    cost = 0.5 * (h00 * x0 * x0 + 2.0 * h01 * x0 * x1 + h11 * x1 * x1) - b[:, 0] * x0 \
+        - b[:, 1] * x1
+    best = np.argmin(cost, axis=0)
+    return cand[best, np.arange(len(b))], usable
 
 
 def _np(x: torch.Tensor | np.ndarray) -> np.ndarray:

@@ -91,43 +91,54 @@ def test_matches_slsqp_with_active_constraints(poses, contact) -> None:  # type:
         assert np.allclose(np.abs(lam_bounded[:, 1]), 0.3 * lam_bounded[:, 0], atol=1e-6)
 
 
-def test_closed_form_path_equals_proxsuite_and_qps_run_only_where_constraints_bind(poses
-                                                                                  ) -> None:  # type: ignore[no-untyped-def]
-    """Localization takes the unconstrained optimum where it is feasible: the same λ as
-    proxsuite on the same QP (solved here directly), and no proxsuite call; a force past the
-    bound sends exactly the rows whose optimum violates it to proxsuite."""
+@pytest.mark.parametrize("contact", ["point", "normal"])
+def test_closed_form_paths_equal_proxsuite(poses, contact) -> None:  # type: ignore[no-untyped-def]
+    """Localization takes the unconstrained optimum where it is feasible and, for a point
+    contact, the exact two-variable box solution where it is not: the same λ as proxsuite on
+    the same QP (solved here directly). Only a cone (``normal``) still reaches proxsuite, and
+    then exactly for the candidates whose unconstrained optimum violates a constraint."""
     seg, params, q = poses
-    ws = WrenchSolver(params, seg.disk_positions, {"force_bound_n": 40.0})
+    bound = 40.0
+    ws = WrenchSolver(params, seg.disk_positions, {"contact": contact, "force_bound_n": bound,
+                                                   "normal": (0.8, -0.6, 0.0),
+                                                   "friction_coefficient": 0.5})
     jac = ws.jacobians(q)
-    f = np.array([[20.0, -15.0, 0.0]] * N_POSES)
-    kappa = truth(params, q, np.full(N_POSES, seg.disk_positions[3]), f).numpy()
-    loc = ws.localize(kappa, jac)
     a = ws.design(jac)
     h = np.swapaxes(a, -1, -2) @ a + ws.config.regularization * np.eye(ws.n_vars)
-    g = -(np.swapaxes(a, -1, -2) @ kappa[:, None, :, None])[..., 0]
+    f = np.array([[20.0, -15.0, 0.0]] * N_POSES)  # along the normal: inside the cone
 
-    def violating(g: np.ndarray) -> int:  # candidates whose unconstrained optimum is > 40 N
-        return int((np.abs(np.linalg.solve(h, -g[..., None])[..., 0]) > 40.0).any(-1).sum())
+    def infeasible(kappa: np.ndarray) -> np.ndarray:  # (P, D): unconstrained optimum outside
+        lam = np.linalg.solve(h, (np.swapaxes(a, -1, -2) @ kappa[:, None, :, None]))[..., 0]
+        bad = (lam < ws.lb - 1e-12).any(-1) | (lam > ws.ub + 1e-12).any(-1)
+        if ws.cone.shape[0]:
+            bad |= ((lam @ ws.cone.T) > 1e-12).any(-1)
+        return bad
 
-    # at the true disk 25 N fits inside the bound; only weak disks ask for more
-    assert ws.qp_solves == violating(g) < N_POSES * a.shape[1] // 2
-    np.testing.assert_allclose(loc.wrench[:, :2], f[:, :2], rtol=1e-5)  # up to the ε bias
-    for i in range(N_POSES):
-        for j in range(a.shape[1]):
-            qp = ws._new_qp()
-            qp.update(H=h[i, j], g=g[i, j], update_preconditioner=True)
-            qp.solve()
-            x = qp.results.x
-            if (np.abs(x) < 40.0 - 1e-6).all():  # the bound not active: the closed form holds
-                np.testing.assert_allclose(loc.wrenches[i, j, :2], x, rtol=1e-7, atol=1e-9)
+    for scale in (1.0, 3.0):  # 25 N fits inside the bound at the true disk; 75 N does not
+        kappa = truth(params, q, np.full(N_POSES, seg.disk_positions[3]), scale * f).numpy()
+        before = ws.qp_solves, ws.box_solves
+        loc = ws.localize(kappa, jac)
+        bad = infeasible(kappa)
+        assert bad.any() and not bad.all()
+        proxsuite_calls, box_calls = ws.qp_solves - before[0], ws.box_solves - before[1]
+        if contact == "point":
+            assert (proxsuite_calls, box_calls) == (0, int(bad.sum()))
+        else:
+            assert (proxsuite_calls, box_calls) == (int(bad.sum()), 0)
+        g = -(np.swapaxes(a, -1, -2) @ kappa[:, None, :, None])[..., 0]
+        for i in range(N_POSES):
+            for j in range(a.shape[1]):
+                qp = ws._new_qp()
+                qp.update(H=h[i, j], g=g[i, j], update_preconditioner=True)
+                qp.solve()
+                np.testing.assert_allclose(loc.wrenches[i, j] @ ws.basis, qp.results.x,
+                                           rtol=1e-6, atol=1e-6 * bound)
+        if scale == 1.0:
+            np.testing.assert_allclose(loc.wrench[:, :2], f[:, :2], rtol=1e-5)  # up to ε
+        elif contact == "point":
+            assert np.allclose(np.abs(loc.wrenches[:, 3, :2]).max(-1), bound)  # bound-active
     # σ_min from the normal matrices' eigenvalues = the SVD of the designs
     np.testing.assert_allclose(loc.detectability, ws.detectability(jac), rtol=1e-7)
-    before = ws.qp_solves
-    big = truth(params, q, np.full(N_POSES, seg.disk_positions[3]), 3.0 * f).numpy()  # 75 N
-    loc = ws.localize(big, jac)
-    g_big = -(np.swapaxes(a, -1, -2) @ big[:, None, :, None])[..., 0]
-    assert ws.qp_solves - before == violating(g_big) > violating(g)
-    assert np.allclose(np.abs(loc.wrenches[:, 3, :2]).max(-1), 40.0, atol=1e-6)  # bound-active
 
 
 def test_localization_noise_free(poses) -> None:  # type: ignore[no-untyped-def]
@@ -222,3 +233,37 @@ def test_config_errors(poses) -> None:  # type: ignore[no-untyped-def]
         WrenchSolver(params, seg.disk_positions, {"contact": "normal", "normal": (0, 0, 1.0)})
     with pytest.raises(EstimatorConfigError, match="unit vector"):
         WrenchSolver(params, seg.disk_positions, {"contact": "normal", "normal": (2, 0, 0)})
+
+
+def test_box_qp2_equals_proxsuite_on_random_problems() -> None:
+    """The exact two-variable box solver against proxsuite: 500 random SPD problems (condition
+    numbers up to ~1e6), optima inside, on an edge and in a corner of the box."""
+    import proxsuite
+
+    from crguard.estimators.wrench import _box_qp2
+
+    rng = np.random.default_rng(11)
+    k = 500
+    rot = rng.normal(size=(k, 2, 2))
+    u, _ = np.linalg.qr(rot)
+    eig = 10.0 ** rng.uniform(-3, 3, size=(k, 2))
+    h = u @ (eig[..., None] * np.swapaxes(u, -1, -2))
+    b = rng.normal(scale=30.0, size=(k, 2)) * eig.max(-1, keepdims=True)
+    lb, ub = np.array([-10.0, -5.0]), np.array([10.0, 5.0])
+    lam, usable = _box_qp2(h, b, lb, ub)
+    assert usable.all()
+    for i in range(k):
+        qp = proxsuite.proxqp.dense.QP(2, 0, 0, True)
+        qp.settings.eps_abs, qp.settings.eps_rel = 1e-12, 0.0
+        qp.init(h[i], -b[i], None, None, None, None, None, lb, ub)
+        qp.solve()
+        x = qp.results.x
+        unc = np.linalg.solve(h[i], b[i])
+        if ((unc >= lb) & (unc <= ub)).all():
+            continue  # the solver is only called for an infeasible unconstrained optimum
+
+        def cost(v: np.ndarray, i: int = i) -> float:
+            return float(0.5 * v @ h[i] @ v - b[i] @ v)
+
+        assert cost(lam[i]) <= cost(x) + 1e-9 * max(1.0, abs(cost(x))), i
+        np.testing.assert_allclose(lam[i], x, atol=1e-5 * 10.0)
