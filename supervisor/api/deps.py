@@ -1,4 +1,9 @@
-"""Shared FastAPI dependencies as Annotated aliases: the service handle, settings, auth."""
+"""Shared FastAPI dependencies as Annotated aliases: the service handle, settings, auth.
+
+They are ``async``: FastAPI runs a plain ``def`` dependency in its thread pool, and every such
+hop is two more GIL hand-offs against the real-time loop in the same process. The GET routes
+that only copy the loop's snapshot are ``async`` for the same reason; routes that wait on the
+event log (disk) stay plain functions in the pool."""
 
 from __future__ import annotations
 
@@ -14,17 +19,17 @@ from crguard.supervisor.settings import ApiSettings
 _bearer = HTTPBearer(auto_error=False, description="the service token (CRGUARD_TOKEN)")
 
 
-def get_service(request: Request) -> ServiceHandle:
+async def get_service(request: Request) -> ServiceHandle:
     service: ServiceHandle = request.app.state.service
     return service
 
 
-def get_settings(request: Request) -> ApiSettings:
+async def get_settings(request: Request) -> ApiSettings:
     settings: ApiSettings = request.app.state.settings
     return settings
 
 
-def require_token(
+async def require_token(
     request: Request,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:

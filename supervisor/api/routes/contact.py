@@ -11,7 +11,7 @@ router = APIRouter(prefix="/v1/contact", tags=["contact"])
 
 
 @router.get("", operation_id="get_contact", response_model=ContactListPublic)
-def get_contact(service: ServiceDep) -> ContactListPublic:
+async def get_contact(service: ServiceDep) -> ContactListPublic:
     snap = service.snapshot()
     if snap is None:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "the loop has not run yet")

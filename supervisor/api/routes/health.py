@@ -16,7 +16,7 @@ router = APIRouter(prefix="/v1/health", tags=["health"])
     response_model=HealthPublic,
     responses={503: {"model": HealthPublic, "description": "the loop has stalled"}},
 )
-def get_health(service: ServiceDep, response: Response) -> HealthPublic:
+async def get_health(service: ServiceDep, response: Response) -> HealthPublic:
     """Liveness: 200 while the loop publishes snapshots (or is starting), 503 when stalled."""
     health = service.health()
     if health.status == "stalled":

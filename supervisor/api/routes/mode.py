@@ -11,7 +11,7 @@ router = APIRouter(prefix="/v1/mode", tags=["mode"])
 
 
 @router.get("", operation_id="get_mode", response_model=ModePublic)
-def get_mode(service: ServiceDep) -> ModePublic:
+async def get_mode(service: ServiceDep) -> ModePublic:
     return ModePublic.of(service.mode())
 
 

@@ -11,7 +11,7 @@ router = APIRouter(prefix="/v1/segments", tags=["segments"])
 
 
 @router.get("", operation_id="list_segments", response_model=list[SegmentPublic])
-def list_segments(service: ServiceDep) -> list[SegmentPublic]:
+async def list_segments(service: ServiceDep) -> list[SegmentPublic]:
     snap = service.snapshot()
     out = []
     for name in service.segment_names:
@@ -34,7 +34,7 @@ def list_segments(service: ServiceDep) -> list[SegmentPublic]:
     response_model=SegmentStatePublic,
     responses={404: {"description": "no segment of that name"}},
 )
-def get_segment_state(name: str, service: ServiceDep) -> SegmentStatePublic:
+async def get_segment_state(name: str, service: ServiceDep) -> SegmentStatePublic:
     if name not in service.segment_names:
         raise HTTPException(
             status.HTTP_404_NOT_FOUND,

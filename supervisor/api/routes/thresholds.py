@@ -16,7 +16,7 @@ def _unit(service: ServiceDep) -> str:
 
 
 @router.get("", operation_id="get_thresholds", response_model=ThresholdsListPublic)
-def get_thresholds(service: ServiceDep) -> ThresholdsListPublic:
+async def get_thresholds(service: ServiceDep) -> ThresholdsListPublic:
     return ThresholdsListPublic.of(service.thresholds(), _unit(service))
 
 
