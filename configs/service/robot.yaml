@@ -48,9 +48,10 @@ estimators:
     gain_per_s: 20.0
     window: {kind: none}
     velocity: {source: kalman}
-    compile: true                          # torch.compile the model at start-up (tens of s
-                                           # the first time, cached after): ~0.75 ms a cycle
-                                           # on the coupled chain instead of ~17 ms eager
+    compile: true                          # compile the model at start-up (AOTInductor;
+                                           # ~2 min the first time, cached after; or at
+                                           # install: `crguard run --build-only`): ~0.25 ms
+                                           # a cycle on the coupled chain, ~8 ms eager
   state_estimator:
     noise: {string_std_m: 1.0e-4, motor_counts: 1.0}
   coupling: coupled                        # two segments: one observer on the coupled chain,

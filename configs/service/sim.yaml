@@ -39,10 +39,10 @@ estimators:
     gain_per_s: 20.0                       # K_o, 1/s (ROBOT.md starting point)
     window: {kind: none}
     velocity: {source: kalman}             # q̇ from the Kalman filter on the sensors
-    compile: true                          # torch.compile the model at start-up: the first
-                                           # run takes tens of seconds (cached afterwards),
-                                           # then ~0.75 ms a cycle on the coupled chain
-                                           # instead of ~17 ms eager
+    compile: true                          # compile the model at start-up (AOTInductor):
+                                           # the first run takes ~2 min (cached afterwards),
+                                           # then ~0.25 ms a cycle on the coupled chain
+                                           # instead of ~8 ms eager (bench_dynamics.py)
   state_estimator:
     noise: {string_std_m: 1.0e-4}          # AM4096-based string encoders (paper)
   coupling: coupled                        # two segments: one observer on the coupled chain,

@@ -78,7 +78,7 @@ def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
         # Staleness has its own test too; a simulated robot starved of CPU for a few tens of ms
         # by other CI jobs must not end this one.
         "--set", "policy.stale_limit_s=0.1",
-        # The compiled model path (~0.75 ms instead of ~17 ms a cycle on the chain; cached
+        # The compiled model path (~0.25 ms instead of ~8 ms a cycle on the chain; cached
         # after the first compile) keeps the loop near its rate beside the simulated robot.
         "--set", "estimators.gmo.compile=true",
     ]
