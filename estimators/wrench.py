@@ -210,8 +210,9 @@ class WrenchSolver:
 
         The QP is strictly convex (ε > 0 or A of full column rank), so where the unconstrained
         minimizer ``(AᵀWA + εI)⁻¹AᵀWr`` satisfies the bounds and the cone it is the solution:
-        it is taken in closed form (one batched solve) and proxsuite runs only for the rest.
-        ``normal``: ``AᵀWA`` when the caller has it.
+        it is taken in closed form (one batched solve); a point contact's other rows are
+        solved exactly on the box's edges (:func:`_box_qp2`), and proxsuite runs only for what
+        is left. ``normal``: ``AᵀWA`` when the caller has it.
         """
         w = self.weights
         aw = a * w[:, None]
@@ -220,9 +221,10 @@ class WrenchSolver:
         k = len(qps)
         lam = np.empty((k, self.n_vars))
         ok = np.ones(k, dtype=bool)
+        feasible: np.ndarray
         try:
             lam[:] = np.linalg.solve(h, rhs)[..., 0]
-            feasible = np.isfinite(lam).all(-1)
+            feasible = np.asarray(np.isfinite(lam).all(-1))
         except np.linalg.LinAlgError:  # a singular design (ε = 0): every row to the QP
             feasible = np.zeros(k, dtype=bool)
         feasible &= ((lam >= self.lb) & (lam <= self.ub)).all(-1)

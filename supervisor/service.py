@@ -703,6 +703,7 @@ class Service:
         counters = self.counters
         startup_deadline = self.config.loop.startup_timeout_s
         t0 = clock()
+        self.handle.loop_started(t0)
         k = 0
         while not self._stop.is_set():
             deadline = t0 + k * period

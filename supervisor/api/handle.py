@@ -135,6 +135,7 @@ class LocalService(ServiceHandle):
         self.stale_after_s = stale_after_s
         self._clock = clock
         self._started = clock()
+        self._loop_t0: float | None = None
         self.hold = False  # read by the loop every cycle: True commands a hold
         self._mode_lock = threading.Lock()
         # Acks are serialised: a release and its record must not interleave with another ack
@@ -331,8 +332,16 @@ class LocalService(ServiceHandle):
         self.writer.publish([row])
         return row
 
+    def loop_started(self, t0: float) -> None:
+        """The loop's time zero (this handle's clock, s): events before its first published
+        cycle are stamped with loop time from here, and with 0 before the loop runs."""
+        self._loop_t0 = t0
+
     def _now(self) -> float:
+        """Loop time (s) for an event: the newest published cycle's, else the time since the
+        loop started, else 0 (start-up, before the loop runs)."""
         t = self.snapshot_buffer.latest_t
         if t is not None and math.isfinite(t):
             return t
-        return self._clock() - self._started
+        t0 = self._loop_t0
+        return 0.0 if t0 is None else max(0.0, self._clock() - t0)

@@ -37,6 +37,13 @@ def test_quiet_robot_stays_in_run(rig_factory: Any) -> None:
         "proximal": SegmentState.RUN, "distal": SegmentState.RUN}
     assert rig.service.counters.cycles > 20
     assert not rig.wire.commands_of(QuickStop)
+    # Events carry loop time: start-up at 0 (the model was built before it), "sensors
+    # ready" within the first cycles, and never out of order with the ids.
+    notes = {e.message: e.t for e in rig.events("service")}
+    assert notes["service started"] == 0.0, notes
+    assert 0.0 <= notes["sensors ready"] < 0.5, notes
+    times = [e.t for e in rig.events()]
+    assert times == sorted(times), times
 
 
 @pytest.mark.parametrize("rate", ["rig", pytest.param("sim", marks=pytest.mark.slow)])
