@@ -19,6 +19,7 @@ import threading
 import time
 import uuid
 from collections.abc import Sequence
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -73,8 +74,33 @@ def default_path(settings: RecordingSettings, now: datetime | None = None) -> Pa
     return settings.directory / f"crguard-{now.strftime('%Y%m%dT%H%M%SZ')}.rrd"
 
 
-def blueprint(layout: SnapshotLayout) -> rrb.Blueprint:
-    """Default layout: 3D robot | residuals beside thresholds, force level, loop timing | events."""
+@dataclass(frozen=True)
+class Camera:
+    """Where the 3D view's eye starts: its position and look target, m, robot base frame."""
+
+    position: tuple[float, float, float]
+    look_target: tuple[float, float, float]
+
+
+def side_camera(base_m: Sequence[float], axis: Sequence[float], length_m: float) -> Camera:
+    """An eye beside and a little above a robot that leaves ``base_m`` along the unit
+    ``axis`` for ``length_m`` (its straight pose), framing the whole length (+z is up)."""
+    base = np.asarray(base_m, dtype=float)
+    ax = np.asarray(axis, dtype=float)
+    ax = ax / np.linalg.norm(ax)
+    up = np.array([0.0, 0.0, 1.0])
+    side = np.cross(up, ax)
+    if np.linalg.norm(side) < 1e-6:  # a vertical robot: look from −y
+        side = np.array([0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    target = base + 0.5 * length_m * ax - 0.1 * length_m * up
+    eye = target - 1.6 * length_m * side + 0.5 * length_m * up  # fits a tall, narrow view
+    return Camera(tuple(map(float, eye)), tuple(map(float, target)))  # type: ignore[arg-type]
+
+
+def blueprint(layout: SnapshotLayout, camera: Camera | None = None) -> rrb.Blueprint:
+    """Default layout: 3D robot | residuals beside thresholds, force level, loop timing | events.
+    ``camera``: the 3D view's starting eye (None: the viewer's own choice)."""
     series: list[Any] = [
         rrb.TimeSeriesView(origin=RESIDUALS.format(segment=s), name=f"{s} residuals")
         for s in layout.names
@@ -83,7 +109,10 @@ def blueprint(layout: SnapshotLayout) -> rrb.Blueprint:
     series.append(rrb.TimeSeriesView(origin="loop", name="loop cycle (µs)"))
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin=ROBOT, name="robot"),
+            rrb.Spatial3DView(origin=ROBOT, name="robot", eye_controls=None if camera is None
+                              else rrb.EyeControls3D(position=camera.position,
+                                                     look_target=camera.look_target,
+                                                     eye_up=(0.0, 0.0, 1.0))),
             rrb.Vertical(*series),
             rrb.TextLogView(origin=EVENTS, name="events"),
             column_shares=[3, 3, 2],
@@ -122,6 +151,7 @@ class Recorder:
         *,
         force_scale: float = 0.01,
         recording_id: str | None = None,
+        camera: Camera | None = None,
     ) -> None:
         if not settings.enabled:
             raise RecordingError("recording is disabled in the settings; build no Recorder")
@@ -132,7 +162,7 @@ class Recorder:
         self.path: Path | None = default_path(settings) if settings.save else None
         self.recording_id = recording_id or str(uuid.uuid4())
         self.rec = rr.RecordingStream(settings.application_id, recording_id=self.recording_id)
-        self._blueprint = blueprint(layout)
+        self._blueprint = blueprint(layout, camera)
         self._open_sinks()
         self._log_static()
         size = settings.block_samples

@@ -74,7 +74,7 @@ from crguard.supervisor.coupling import SegmentCoupling
 from crguard.supervisor.eventlog import EventLog, EventWriter
 from crguard.supervisor.events import Fault, SegmentState
 from crguard.supervisor.policy import Policy, Transition
-from crguard.supervisor.recording import Recorder
+from crguard.supervisor.recording import Recorder, side_camera
 from crguard.supervisor.snapshot import SegmentLayout, SnapshotBuffer, SnapshotLayout
 
 log = logging.getLogger(__name__)
@@ -467,7 +467,10 @@ class Service:
             stale_after_s=max(0.1, 20 * self.period), clock=self._clock,
         )
         if cfg.recording.enabled:
-            self.recorder = Recorder(cfg.recording, layout)
+            root = self._parent.index(None)  # the 3D view frames the robot's straight pose
+            camera = side_camera(self._mount_p[root], self._mount_r[root][:, 2],
+                                 sum(robot.segments[s].length for s in names))
+            self.recorder = Recorder(cfg.recording, layout, camera=camera)
             self._opened.append(self.recorder)
             self.writer.add_listener(self.recorder.log_events)
         self._levels = [0.0] * p

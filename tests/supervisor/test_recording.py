@@ -10,7 +10,13 @@ import pytest
 from rerun.chunk import RrdReader
 
 from crguard.supervisor import recording as rec_mod
-from crguard.supervisor.recording import Recorder, RecordingError, blueprint, default_path
+from crguard.supervisor.recording import (
+    Recorder,
+    RecordingError,
+    blueprint,
+    default_path,
+    side_camera,
+)
 from crguard.supervisor.settings import RecordingSettings
 
 from .conftest import SEGMENTS, Rig
@@ -83,6 +89,23 @@ def test_default_path_and_blueprint(rig: Rig, tmp_path: Path) -> None:
     assert blueprint(rig.layout) is not None
     with pytest.raises(RecordingError):
         Recorder(RecordingSettings(enabled=False, path=tmp_path / "x.rrd"), rig.layout)
+
+
+def test_side_camera_frames_the_straight_robot(rig: Rig) -> None:
+    """A horizontal 0.6 m robot along +x: the eye looks at its middle from the side (−y) and
+    above, far enough back to see both ends; a vertical robot is seen from the side too."""
+    cam = side_camera((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 0.6)
+    target, eye = np.array(cam.look_target), np.array(cam.position)
+    assert abs(target[0] - 0.3) < 1e-9 and abs(target[1]) < 1e-9
+    view = target - eye
+    assert eye[1] < 0 and eye[2] > target[2]
+    assert abs(view[0]) < 1e-9  # square to the robot's axis
+    half_angle = np.degrees(np.arctan(0.3 / np.linalg.norm(view)))
+    assert 10.0 < half_angle < 30.0  # both ends inside a normal field of view
+    up = side_camera((0.1, 0.2, 0.0), (0.0, 0.0, 1.0), 0.5)
+    assert np.isfinite(up.position).all() and abs(up.look_target[2] - 0.2) < 1e-9
+    assert blueprint(rig.layout, cam) is not None
+
 
 
 def test_log_cycle_is_cheap(rig: Rig, tmp_path: Path) -> None:
