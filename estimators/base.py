@@ -93,6 +93,9 @@ class Estimator(ABC):
     #: whether the constructor takes ``geometry=True`` and :meth:`geometry` then returns the
     #: frames and disk Jacobians its own model evaluation computed (saves the caller one)
     provides_geometry: ClassVar[bool] = False
+    #: whether the estimator reads the sensory skin: the caller hands it the newest skin
+    #: sample with ``set_skin(contact (P, D) bool, force_n (P, D))`` before every step
+    uses_skin: ClassVar[bool] = False
 
     def __init__(self, params: SegmentParams,
                  config: EstimatorConfig | Mapping[str, Any] | None = None,

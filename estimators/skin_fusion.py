@@ -31,6 +31,7 @@ from crguard.segments import dynamics as dyn
 from .base import Estimator
 from .config import GmoConfig, PositiveFloat, WrenchConfig
 from .gmo import MomentumObserver
+from .velocity import VelocitySource
 from .wrench import WrenchSolver
 
 AGREE = 0
@@ -58,19 +59,25 @@ class SkinFusion(Estimator):
     name = "skin_fusion"
     config_model = SkinFusionConfig
     accepts_known_force = True
+    uses_skin = True
     config: SkinFusionConfig
 
     def __init__(self, params: SegmentParams,
                  config: SkinFusionConfig | Mapping[str, Any] | None = None,
-                 segment_names: Sequence[str] | None = None, batch: int | None = None) -> None:
+                 segment_names: Sequence[str] | None = None, batch: int | None = None,
+                 velocity: VelocitySource | None = None) -> None:
+        self._velocity_override = velocity
         super().__init__(params, config, segment_names, batch)
 
     def _build(self) -> None:
         cfg = self.config
         gmo_fields = set(GmoConfig.model_fields)
         gmo_cfg = GmoConfig(**{k: v for k, v in cfg.model_dump().items() if k in gmo_fields})
+        # compiled, the observer's model call also returns the disk Jacobians (no second
+        # kinematics evaluation per cycle)
         self.gmo = MomentumObserver(self.params, gmo_cfg, self.segment_names,
-                                    batch=self.n_segments)
+                                    velocity=self._velocity_override, batch=self.n_segments,
+                                    geometry=gmo_cfg.compile)
         disk_s = torch.gather(self.params.nodes, 1, self.params.disk_nodes)[0]
         self.solver = WrenchSolver(self.params, disk_s.cpu().numpy(), cfg.wrench)
         p, d = self.n_segments, len(disk_s)
@@ -80,6 +87,10 @@ class SkinFusion(Estimator):
         self.diagnostic = np.zeros(p, dtype=int)
         self.disk = np.zeros(p, dtype=int)  # 1-based disk used this cycle (0: none)
         self.force_local = np.zeros((p, 3))  # fused local-frame force, N
+        #: the contact force as the observer residual alone fits it (local frame, N; at the
+        #: skin's disk where the skin feels contact): what another segment's observer, which
+        #: lags the same way, sees of this contact through the coupling
+        self.residual_force_local = np.zeros((p, 3))
         self.residual_force_n = np.zeros(p)
         self._w_r = 1.0 / cfg.residual_force_std_n**2
         self._w_s = 1.0 / cfg.skin_force_std_n**2
@@ -100,13 +111,18 @@ class SkinFusion(Estimator):
         res = self.gmo.step(t, q, tau, qd, self.known if self._known_set else None)
         r = res.force
         self._force.copy_(r)
-        kin = dyn.kinematics(self.params, q)
-        jac_all = kin.jacobian[:, self.params.disk_nodes[0]]  # (P, D, 6, n)
+        geo = self.gmo.geometry()
+        if geo is not None:  # at the observer's (filtered) state, from its own model call
+            jac_all = geo.disk_jacobians
+        else:
+            kin = dyn.kinematics(self.params, q)
+            jac_all = kin.jacobian[:, self.params.disk_nodes[0]]  # (P, D, 6, n)
         fit = self.solver.localize(r, jac_all)
         self.residual_force_n[:] = np.linalg.norm(fit.wrench[:, :3], axis=-1)
         skin_any = self._skin_contact.any(-1)
         self.disk[:] = 0
         self.force_local[:] = fit.wrench[:, :3]
+        self.residual_force_local[:] = fit.wrench[:, :3]
         resid_contact = self.residual_force_n > self.config.residual_contact_n
         if skin_any.any():
             loaded = np.where(self._skin_contact, self._skin_force, -np.inf)
@@ -121,6 +137,7 @@ class SkinFusion(Estimator):
             for i in rows:
                 self.disk[i] = disk[i]
                 self.force_local[i] = unit[i] * fused[i]
+                self.residual_force_local[i] = lam[i]
                 resid_contact[i] = mag_r[i] > self.config.residual_contact_n
                 self.residual_force_n[i] = mag_r[i]
             wrench = torch.zeros(self.n_segments, 6, dtype=self.dtype, device=self.device)

@@ -123,8 +123,15 @@ class ContactStage:
             np.take(disk_jacobians, self.candidates - 1, axis=1, out=self._jac)
         self._have_jacobians = True
 
-    def update(self, residual: FloatArray, valid: npt.NDArray[np.bool_]) -> None:
-        """Localize and size the contact of every segment from κ̂ (`residual`, P×n)."""
+    def update(self, residual: FloatArray, valid: npt.NDArray[np.bool_],
+               observed_force: FloatArray | None = None) -> None:
+        """Localize and size the contact of every segment from κ̂ (`residual`, P×n).
+
+        Per-segment coupling removes the child's contact load from the parent's residual.
+        ``observed_force`` (P, 3), N, local frame: where a row is finite, the child's contact
+        force as its observer residual alone sees it (an estimator that fuses a lag-free
+        sensor, such as the skin, reports more than the parent's lagging observer holds yet);
+        elsewhere the child's fitted force is used."""
         np.copyto(self.residual, residual)
         if self.chain is not None:
             self._update_chain(valid)
@@ -133,7 +140,10 @@ class ContactStage:
         for i in self._order:
             if coupling is not None and i == coupling.parent and self.detected[coupling.child]:
                 c = coupling.child
-                self.residual[i] -= coupling.transfer(self.force_local[c], int(self.disk[c]))
+                force = self.force_local[c]
+                if observed_force is not None and np.isfinite(observed_force[c]).all():
+                    force = observed_force[c]
+                self.residual[i] -= coupling.transfer(force, int(self.disk[c]))
             self._update_row(i, self.residual[i], bool(valid[i]))
 
     def _update_chain(self, valid: npt.NDArray[np.bool_]) -> None:

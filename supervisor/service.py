@@ -47,7 +47,7 @@ import torch
 
 from crguard.drivers.base import CommandOutput, Driver
 from crguard.drivers.can_motor import CanMotorDriver
-from crguard.drivers.can_skin import CanSkinDriver
+from crguard.drivers.can_skin import CanSkinDriver, SkinSample
 from crguard.drivers.command_types import (
     ComplianceMode,
     Heartbeat,
@@ -159,6 +159,15 @@ class _SensorVelocity(VelocitySource):
         self._terms[:] = True
 
 
+def _velocity_source(config: Any) -> str | None:
+    """``velocity.source`` of an estimator config (a model or a plugin's mapping), if any."""
+    velocity = (config.get("velocity") if isinstance(config, Mapping)
+                else getattr(config, "velocity", None))
+    if isinstance(velocity, Mapping):
+        return velocity.get("source")
+    return getattr(velocity, "source", None)
+
+
 class _Group:
     """One estimator instance and the segment rows it watches: a stack of segments, or the
     coupled chain of a two-segment robot (`chain`: one estimator row over both segments)."""
@@ -180,6 +189,31 @@ class _Group:
         self._selections: dict[tuple[int, tuple[int, ...]],
                                tuple[torch.Tensor, torch.Tensor]] = {}
         self._reading_idx: torch.Tensor | None = None
+        #: an estimator that reads the skin: each row's disks' slots in the skin sample
+        #: (rows, D), and the contact flags and forces (N) handed to it every cycle
+        self.skin_slots: npt.NDArray[np.int64] | None = None
+        self.skin_contact: npt.NDArray[np.bool_] | None = None
+        self.skin_force: FloatArray | None = None
+
+    def set_skin(self, sample: SkinSample | None) -> None:
+        """The newest skin sample → this group's estimator (no contact before the first one;
+        a disk flagged faulty reports no contact)."""
+        slots, contact, force = self.skin_slots, self.skin_contact, self.skin_force
+        if slots is None or contact is None or force is None:
+            return
+        if sample is None:
+            contact[...] = False
+            force[...] = 0.0
+        else:
+            for i in range(slots.shape[0]):
+                for j in range(slots.shape[1]):
+                    k = int(slots[i, j])
+                    disk = sample.disks[k]
+                    contact[i, j] = bool(sample.contact[k]) and disk is not None and \
+                        not disk.sensor_fault
+                    f = sample.force_n[k]
+                    force[i, j] = f if math.isfinite(f) else 0.0
+        self.estimator.set_skin(contact, force)  # type: ignore[attr-defined]
 
     def take(self, x: torch.Tensor) -> torch.Tensor:
         """Per-segment rows (P, w) → this estimator's input rows: ``x`` itself when the group
@@ -404,7 +438,7 @@ class Service:
             )
             velocity: _SensorVelocity | None = None
             standalone: KalmanStateEstimator | None = None
-            source = getattr(getattr(config, "velocity", None), "source", None)
+            source = _velocity_source(config)
             if est.state_estimator is not None and source == "kalman":
                 kf = KalmanStateEstimator(params, est.state_estimator, sensing_matrix=sensing)
                 velocity = _SensorVelocity(kf, self.z_t, rows, len(names))
@@ -415,12 +449,18 @@ class Service:
                     standalone = KalmanStateEstimator(params, est.state_estimator,
                                                       sensing_matrix=sensing)
                 instance = cls(params, config, segment_names=seg_names)
-            self.groups.append(_Group(est_name, instance, rows, len(names), velocity, standalone))
+            group = _Group(est_name, instance, rows, len(names), velocity, standalone)
+            if cls.uses_skin:
+                self._wire_skin(group, est_name)
+            self.groups.append(group)
         self.residual: FloatArray = np.zeros((p, n))
         self.residual_valid = np.zeros(p, dtype=bool)
         self._rows_force: FloatArray = np.zeros((p, n))  # a chain's outputs, per segment
         self._rows_qd: FloatArray = np.zeros((p, n))
         self.estimator_error: list[str | None] = [None] * p
+        # the child's contact force as its observer residual sees it, for the per-segment
+        # coupling (rows of skin-fusing estimators; NaN: the contact stage's own fit)
+        self._observed_force: FloatArray = np.full((p, 3), math.nan)
 
         # Contact stage: thresholds, wrench QP and localization, built once.
         self.contact = ContactStage(robot, names, est, cfg.policy.unit, self.period,
@@ -494,6 +534,19 @@ class Service:
         self._stale_limit = cfg.policy.stale_limit_s
         self._stop_repeat = cfg.commands.stop_repeat_s
 
+    def _wire_skin(self, group: _Group, est_name: str) -> None:
+        """Map the skin sample's disks to the rows of an estimator that reads the skin."""
+        missing = [self.names[i] for i in group.rows if self.segment_io[i].skin_slots is None]
+        if self.skin is None or missing:
+            raise ServiceError(
+                f"estimator {est_name!r} reads the sensory skin: configure sensors.skin and "
+                f"segments.<name>.skin_disks for {missing or [self.names[i] for i in group.rows]}"
+                " (or use gmo or jfd there)")
+        slots = np.array([self.segment_io[i].skin_slots for i in group.rows], dtype=np.int64)
+        group.skin_slots = slots
+        group.skin_contact = np.zeros(slots.shape, dtype=bool)
+        group.skin_force = np.zeros(slots.shape)
+
     def _chain_group(self, robot: Robot,
                      estimator_classes: Mapping[str, type[Estimator]]) -> _Group:
         """The one estimator on the coupled chain ``[q_parent; q_child]`` (4 capstans), its
@@ -504,6 +557,10 @@ class Service:
         names = list(self.names)
         est_name = self.config.segments[names[0]].estimator
         cls = estimator_classes.get(est_name) or resolve_estimator(est_name)
+        if cls.uses_skin:
+            raise ServiceError(
+                f"estimator {est_name!r} fuses the skin per segment and does not run on the "
+                "coupled chain: set estimators.coupling: per_segment")
         config = est.config_for(est_name)
         if config is None or isinstance(config, Mapping):
             config = {**(config or {}), "dt_s": self.period}
@@ -522,7 +579,7 @@ class Service:
         label = ["+".join(names)]
         velocity: _SensorVelocity | None = None
         standalone: KalmanStateEstimator | None = None
-        source = getattr(getattr(config, "velocity", None), "source", None)
+        source = _velocity_source(config)
         # the estimator's own model call also gives the loop its geometry, where it can
         extra: dict[str, Any] = {"geometry": True} if cls.provides_geometry else {}
         if est.state_estimator is not None and source == "kalman":
@@ -549,7 +606,7 @@ class Service:
                     if g.standalone is not None:
                         qd = g.standalone.step(z, tau).qd
                     g.estimator.step(k * self.period, q, tau, qd)
-                self.contact.update(self.residual, self.residual_valid)
+                self.contact.update(self.residual, self.residual_valid, self._observed_force)
         for g in self.groups:
             g.estimator.reset()
             if g.standalone is not None:
@@ -808,7 +865,7 @@ class Service:
             geo = self.groups[0].estimator.geometry()
             if geo is not None:
                 self.contact.set_disk_jacobians(geo.disk_jacobians.numpy())
-        self.contact.update(self.residual, self.residual_valid)
+        self.contact.update(self.residual, self.residual_valid, self._observed_force)
         t4 = clock()
         stage[1] += t2 - t1
         stage[2] += t3 - t2
@@ -905,6 +962,8 @@ class Service:
                 qd_given = None
                 if g.standalone is not None:
                     qd_given = g.standalone.step(z, tau).qd
+                if g.skin_slots is not None and self.skin is not None:
+                    g.set_skin(self.skin.latest())
                 result = g.estimator.step(t, q, tau, qd_given, known)
                 if g.velocity is not None and g.velocity.last_qd is not None:
                     qd_given = g.velocity.last_qd
@@ -912,6 +971,10 @@ class Service:
                 valid = result.valid.numpy()
                 qd = (g.per_row(qd_given.numpy(), self._rows_qd) if qd_given is not None
                       else None)
+                if g.skin_slots is not None:
+                    observed = g.estimator.residual_force_local  # type: ignore[attr-defined]
+                    for j, i in enumerate(g.rows):
+                        self._observed_force[i] = observed[j]
                 for j, i in enumerate(g.rows):
                     self.residual[i] = force[j]
                     self.residual_valid[i] = bool(valid[0 if g.chain is not None else j])

@@ -229,7 +229,9 @@ class SimulatedRun:
                                        plant=service_cfg.sim.plant)
                 self.service.writer.add_listener(self._on_events)
             else:
-                self._check_default_wiring(service_cfg.segments, names)
+                self._check_default_wiring(
+                    service_cfg.segments, names,
+                    {n: len(loaded.robot.segments[n].disks) for n in names})
                 self._process = _RobotProcess([
                     sys.executable, "-m", "crguard.drivers.simrobot",
                     "--scenario", str(self.scenario_path),
@@ -254,8 +256,10 @@ class SimulatedRun:
             raise
 
     @staticmethod
-    def _check_default_wiring(segments: dict[str, Any], names: list[str]) -> None:
-        """The child uses SimWiring.default_for: capstans of segment k on axes 2k, 2k+1."""
+    def _check_default_wiring(segments: dict[str, Any], names: list[str],
+                              disk_counts: dict[str, int]) -> None:
+        """The child uses SimWiring.default_for: capstans of segment k on axes 2k, 2k+1;
+        skin ids 0… on the last segment's disks, then the other segments' in order."""
         for k, name in enumerate(names):
             if tuple(segments[name].capstan_axes) != (2 * k, 2 * k + 1):
                 raise ServiceError(
@@ -263,6 +267,16 @@ class SimulatedRun:
                     "child-process simulated robot (its default wiring); or set "
                     "sim.robot_process: false"
                 )
+        next_id = 0
+        for name in [names[-1], *names[:-1]]:
+            ids = list(range(next_id, next_id + disk_counts[name]))
+            next_id += disk_counts[name]
+            wired = segments[name].skin_disks
+            if wired is not None and list(wired) != ids:
+                raise ServiceError(
+                    f"segments.{name}.skin_disks must be {ids} for the child-process simulated "
+                    "robot (its default wiring: the tip segment's disks first); or set "
+                    "sim.robot_process: false")
 
     @property
     def robot(self) -> SimRobot | None:

@@ -71,6 +71,8 @@ class WireRobot:
         self.strings_on.set()
         self.fault_flags = 0
         self.last_string_send = math.nan  # monotonic time of the newest string packet
+        #: skin frames to send every cycle, wire disk id → (contact, force N); empty: none
+        self.skin: dict[int, tuple[bool, float]] = {}
         self.commands: list[ReceivedCommand] = []
         self._lock = threading.Lock()
         self._service: Service | None = None
@@ -135,6 +137,8 @@ class WireRobot:
             for axis in range(4):
                 self.transport.emit_motor(axis, self.motor_counts[axis],
                                           self.motor_current_a[axis])
+            for disk, (contact, force) in list(self.skin.items()):
+                self.transport.emit_skin(disk, contact, 0.0 if contact else math.inf, force)
             received = self.transport.poll_commands()
             if received:
                 with self._lock:
@@ -208,9 +212,16 @@ def rig_factory(tmp_path: Path) -> Iterator[Callable[..., Rig]]:
     """Build rigs: `rig_factory(*overrides, estimator_classes=...)`; all torn down after."""
     made: list[Rig] = []
 
-    def make(*overrides: str, **service_kwargs: Any) -> Rig:
+    def make(*overrides: str, skin_disks: tuple[int, ...] = (), **service_kwargs: Any) -> Rig:
+        """``skin_disks``: wire ids of a sensory skin on the rig's CAN bus, read by the
+        service (``sensors.skin``); map them to segments with ``segments.<name>.skin_disks``."""
         bus = CanBusConfig(interface="virtual", channel=f"crguard-test-{uuid.uuid4().hex[:8]}")
         wire = WireRobot(bus).open()
+        if skin_disks:
+            ids = ", ".join(map(str, skin_disks))
+            overrides = (f"sensors.skin={{bus: {{interface: virtual, channel: {bus.channel}}}, "
+                         f"disks: [{ids}]}}", *overrides)
+            wire.skin = {d: (False, 0.0) for d in skin_disks}
         try:
             loaded = load_sim_config(tmp_path / f"rig{len(made)}", bus, wire.command_port,
                                      *overrides)

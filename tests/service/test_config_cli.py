@@ -143,3 +143,25 @@ def test_run_build_only_builds_everything_and_exits(capsys: pytest.CaptureFixtur
     assert log.is_file()  # the build opened the event log ...
     with EventLog(log) as events:  # ... and nothing ran: not even the start note was written
         assert events.since(0, 100) == []
+
+
+def test_child_process_sim_refuses_skin_ids_it_does_not_send() -> None:
+    """The child-process simulated robot sends skin ids 0… on the tip segment's disks first;
+    other ids would never arrive (a SENSOR_MISSING stop at start-up), so they are refused
+    at build with the ids that work."""
+    from crguard.supervisor.service import ServiceError
+    from crguard.supervisor.simulation import SimulatedRun
+
+    loaded = load_service_config(REPO / "configs" / "service" / "sim.yaml", [
+        "sensors.skin={disks: [8, 9, 10, 11, 12, 13]}",
+        "segments.distal.skin_disks=[8, 9, 10, 11, 12, 13]"])
+    segments = loaded.service.segments
+    counts = {n: len(loaded.robot.segments[n].disks) for n in segments}
+    refused = r"segments.distal.skin_disks must be \[0, 1, 2, 3, 4, 5\]"
+    with pytest.raises(ServiceError, match=refused):
+        SimulatedRun._check_default_wiring(segments, list(segments), counts)
+    ok = load_service_config(REPO / "configs" / "service" / "sim.yaml", [
+        "sensors.skin={disks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11]}",
+        "segments.distal.skin_disks=[0, 1, 2, 3, 4, 5]",
+        "segments.proximal.skin_disks=[6, 7, 8, 9, 10, 11]"])
+    SimulatedRun._check_default_wiring(ok.service.segments, list(ok.service.segments), counts)

@@ -95,3 +95,66 @@ def test_coupled_chain_needs_one_estimator(rig_factory: Any) -> None:
 
     with pytest.raises(ServiceError, match="same `estimator`.*estimators.coupling"):
         rig_factory("segments.distal.estimator=jfd")
+
+
+SKIN_FUSION = ("estimators.coupling=per_segment", "segments.distal.estimator=skin_fusion",
+               "segments.distal.skin_disks=[0, 1, 2, 3, 4, 5]",
+               "estimators.plugins.skin_fusion={gain_per_s: 10.0, compile: false, "
+               "velocity: {source: kalman}}")
+
+
+@pytest.mark.parametrize("residual", ["agrees", "absent"])
+def test_skin_fusion_runs_in_the_loop(rig_factory: Any, residual: str) -> None:
+    """`estimator: skin_fusion` on the distal segment reads the skin frames on the CAN bus
+    every cycle. The skin reports 25 N at the 4th disk: with the contact also in the strings
+    (pressed on quasi-statically to the pose under [20, −15] N) the fusion localizes at the
+    skin's disk, sizes the force
+    from both (inverse-variance: 25 N from each) and the diagnostic is "agree"; with the skin
+    alone (robot at rest) the same disk, the skin-weighted magnitude (σ 2 N against 3 N:
+    25·(1/4)/(1/4 + 1/9) = 17.3 N) and "skin without residual". Both STOP (over 12 N)."""
+    from crguard.estimators.skin_fusion import AGREE, SKIN_WITHOUT_RESIDUAL, SkinFusion
+
+    rig = rig_factory(*SKIN_FUSION, skin_disks=(0, 1, 2, 3, 4, 5))
+    poses, torques = _poses(rig, (0.0, 0.0))
+    rig.wire.set_pose(poses, torques)
+    rig.start(settle_s=1.0)
+    fusion = next(g.estimator for g in rig.service.groups if g.name == "skin_fusion")
+    assert isinstance(fusion, SkinFusion)
+    assert not rig.events("stop"), [e.message for e in rig.events()]
+    assert fusion.disk[0] == 0 and fusion.diagnostic[0] == AGREE  # skin quiet, no residual
+    if residual == "agrees":
+        # pressed on over 0.5 s (quasi-static: the strings and the skin load up together)
+        steps = [_poses(rig, (a * FORCE_N[0], a * FORCE_N[1])) for a in np.linspace(0.1, 1, 10)]
+        for k, (poses, torques) in enumerate(steps):
+            rig.wire.set_pose(poses, torques)
+            rig.wire.skin[DISK - 1] = (True, 0.1 * (k + 1) * float(np.hypot(*FORCE_N)))
+            time.sleep(0.05)
+    rig.wire.skin[DISK - 1] = (True, float(np.hypot(*FORCE_N)))
+    assert wait(lambda: bool(rig.events("stop", "distal")), 10.0), [
+        e.message for e in rig.events()]
+    time.sleep(1.0)  # the observer converges (1/K_o = 0.1 s)
+    snap = rig.service.handle.snapshot()
+    assert snap is not None
+    distal = snap.segment("distal")
+    assert distal.state is SegmentState.STOP and distal.disk == DISK
+    assert fusion.disk[0] == DISK
+    if residual == "agrees":
+        assert fusion.diagnostic[0] == AGREE
+        assert abs(distal.level - 25.0) < 2.5, distal.level
+        force_local = rig.service.contact.force_local[rig.service.names.index("distal"), :2]
+        assert np.allclose(force_local, FORCE_N, rtol=0.1, atol=1.0), force_local
+    else:
+        assert fusion.diagnostic[0] == SKIN_WITHOUT_RESIDUAL
+        assert abs(distal.level - 25.0 * 0.25 / (0.25 + 1.0 / 9.0)) < 1.5, distal.level
+    assert snap.segment("proximal").state is SegmentState.RUN, [
+        (e.kind.value, e.segment, e.message) for e in rig.events()]
+
+
+def test_skin_fusion_needs_a_skin_and_per_segment_observers(rig_factory: Any) -> None:
+    from crguard.supervisor.service import ServiceError
+
+    with pytest.raises(ServiceError, match="reads the sensory skin: configure sensors.skin"):
+        rig_factory(*SKIN_FUSION[:2], SKIN_FUSION[3])
+    with pytest.raises(ServiceError, match="estimators.coupling: per_segment"):
+        rig_factory("segments.proximal.estimator=skin_fusion", *SKIN_FUSION[1:],
+                    skin_disks=(0, 1, 2, 3, 4, 5))
