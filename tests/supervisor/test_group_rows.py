@@ -38,3 +38,37 @@ def test_subset_and_chain_rows_equal_indexing_and_reuse_their_buffers() -> None:
         expect = torch.cat([x[1, :4], x[0, :4], x[1, 4:], x[0, 4:]]).unsqueeze(0)
         assert torch.equal(out, expect)
         x -= 7.0
+
+
+def test_skin_sample_reaches_the_estimator_rows() -> None:
+    """Each row's disks take their slots of the skin sample; a disk flagged faulty or never
+    heard from reports no contact, a non-finite force reads 0 N, and no sample at all is no
+    contact anywhere."""
+    import math
+
+    import numpy as np
+
+    from crguard.drivers.can_skin import SkinDiskState, SkinSample
+
+    class Sink:
+        def set_skin(self, contact: np.ndarray, force: np.ndarray) -> None:
+            self.contact, self.force = contact.copy(), force.copy()
+
+    sink = Sink()
+    grp = _Group("skin_fusion", sink, [1], 2, None, None)  # type: ignore[arg-type]
+    grp.skin_slots = np.array([[3, 2, 1]])
+    grp.skin_contact = np.zeros((1, 3), dtype=bool)
+    grp.skin_force = np.zeros((1, 3))
+
+    def disk(i: int, contact: bool, fault: bool, force: float) -> SkinDiskState:
+        return SkinDiskState(i, 0, 0, 0.0, contact, fault, 0.0, force)
+
+    states = (None, disk(1, True, True, 9.0), disk(2, True, False, math.nan),
+              disk(3, True, False, 4.0))
+    sample = SkinSample(1, 0, 0.0, tuple(bool(s and s.contact) for s in states),
+                        (0.0,) * 4, tuple(s.force_n if s else math.nan for s in states), states)
+    grp.set_skin(sample)
+    assert sink.contact.tolist() == [[True, True, False]]  # slot 1 is faulty
+    assert sink.force.tolist() == [[4.0, 0.0, 9.0]]
+    grp.set_skin(None)
+    assert not sink.contact.any() and not sink.force.any()
