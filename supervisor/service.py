@@ -30,6 +30,7 @@ caught up in a burst. Units: SI; loop time `t` in s since the loop started; cycl
 
 from __future__ import annotations
 
+import inspect
 import logging
 import math
 import sys
@@ -439,7 +440,10 @@ class Service:
             velocity: _SensorVelocity | None = None
             standalone: KalmanStateEstimator | None = None
             source = _velocity_source(config)
-            if est.state_estimator is not None and source == "kalman":
+            # the loop's Kalman filter on the raw sensors, for an estimator that takes a
+            # velocity source (a plugin that does not builds its own from its config)
+            takes_velocity = "velocity" in inspect.signature(cls).parameters
+            if est.state_estimator is not None and source == "kalman" and takes_velocity:
                 kf = KalmanStateEstimator(params, est.state_estimator, sensing_matrix=sensing)
                 velocity = _SensorVelocity(kf, self.z_t, rows, len(names))
                 instance = cls(params, config, segment_names=seg_names,  # type: ignore[call-arg]
