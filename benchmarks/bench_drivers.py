@@ -6,8 +6,10 @@ CAN motor and skin decoders against cantools' generic `Message.decode` of the sa
 message, interleaved in one loop (``can_decode_us``), and python-can's `recv(0.0)` on the
 `virtual` bus with and without a backlog (``can_recv_us``). Latency: an emitter sends one
 message, the driver is polled in a busy loop until its `latest()` shows it; loopback UDP and
-the python-can `virtual` bus (plus `udp_multicast` where it opens). Each figure is the median
-of `--repeats` runs. The last line printed is one JSON object.
+the python-can `virtual` bus (plus `udp_multicast` where it opens). Shared bus
+(``poll_motor_and_skin_udp_multicast_us``): a cycle's poll of a motor and a skin driver, each on
+its own bus against both on one CanBusHub, alternating. Each figure is the median of
+`--repeats` runs. The last line printed is one JSON object.
 
     python benchmarks/bench_drivers.py [--repeats 5] [--latency-samples 2000]
 """
@@ -215,6 +217,41 @@ def latency_can(samples: int, bus: CanBusConfig) -> dict[str, float]:
     return _percentiles(lat)
 
 
+def shared_bus_poll(bus: CanBusConfig, cycles: int = 400, motor_frames: int = 4,
+                    skin_frames: int = 3) -> dict[str, float]:
+    """One loop cycle's poll of a motor and a skin driver on one bus, µs per cycle (median):
+    each driver on its own python-can bus (every frame received twice) against both on one
+    CanBusHub (once), in alternating cycles, ``motor_frames`` + ``skin_frames`` a cycle (the
+    simulated robot at 1 kHz with the skin at 500 Hz)."""
+    from crguard.drivers.can_hub import CanBusHub
+
+    times: dict[str, list[float]] = {"own_buses": [], "shared_bus": []}
+    motor_cfg = CanMotorConfig(bus=bus, axes=tuple(range(motor_frames)))
+    skin_cfg = CanSkinConfig(bus=bus, disks=tuple(range(6)))
+    with CanSimPort(bus) as sim, CanBusHub(bus) as hub, \
+            CanMotorDriver(motor_cfg) as m_own, CanSkinDriver(skin_cfg) as s_own, \
+            CanMotorDriver(motor_cfg, hub=hub) as m_hub, CanSkinDriver(skin_cfg, hub=hub) as s_hub:
+        pairs = {"own_buses": (m_own, s_own), "shared_bus": (m_hub, s_hub)}
+        for k in range(cycles):
+            for key in ("own_buses", "shared_bus") if k % 2 else ("shared_bus", "own_buses"):
+                for a in range(motor_frames):
+                    sim.emit_motor(a, k, 0.1)
+                for d in range(skin_frames):
+                    sim.emit_skin((k + d) % 6, False, 0.1, 0.0)
+                time.sleep(0.0005)  # the frames arrive (udp_multicast is asynchronous)
+                motor, skin = pairs[key]
+                t0 = time.perf_counter()
+                motor.poll()
+                skin.poll()
+                times[key].append((time.perf_counter() - t0) * 1e6)
+                other = pairs["own_buses" if key == "shared_bus" else "shared_bus"]
+                for drv in other:  # the other pair's copies of these frames: not timed
+                    drv.poll()
+    out = {k: statistics.median(v) for k, v in times.items()}
+    out["own_over_shared"] = out["own_buses"] / out["shared_bus"]
+    return out
+
+
 def _multicast_config() -> CanBusConfig | None:
     import socket
 
@@ -261,6 +298,7 @@ def main() -> None:
         }
         if multicast is not None:
             run["latency_can_udp_multicast"] = latency_can(args.latency_samples, multicast)
+            run["poll_motor_and_skin_udp_multicast_us"] = shared_bus_poll(multicast)
         runs.append(run)
     result = _median_dicts(runs)
     result["repeats"] = args.repeats

@@ -12,13 +12,24 @@ import socket
 import time
 from abc import abstractmethod
 from pathlib import Path
-from typing import Any, Generic
+from typing import TYPE_CHECKING, Any, Generic
 
 import can
 from pydantic import BaseModel, ConfigDict, Field
 
-from .base import Clock, Driver, DriverError, Malformation, MalformedInput, SampleT
+from .base import (
+    Clock,
+    Driver,
+    DriverConfigError,
+    DriverError,
+    Malformation,
+    MalformedInput,
+    SampleT,
+)
 from .protocol_can import DEFAULT_DBC_PATH, CanProtocol
+
+if TYPE_CHECKING:
+    from .can_hub import CanBusHub, Subscription
 
 VIRTUAL_RX_QUEUE_SIZE = 65536
 """Bound on a `virtual` bus receive queue (python-can's default is unbounded)."""
@@ -106,53 +117,90 @@ class CanDriver(Driver[SampleT], Generic[SampleT]):
         max_packets_per_poll: int,
         clock: Clock = time.monotonic,
         resync_after_s: float = 0.05,
+        hub: CanBusHub | None = None,
     ) -> None:
         super().__init__(n_channels, max_packets_per_poll, clock, resync_after_s)
+        if hub is not None and hub.config != bus_config:
+            raise DriverConfigError(
+                f"{type(self).__name__}: the shared bus is {hub.config.interface}/"
+                f"{hub.config.channel}, the driver's config names {bus_config.interface}/"
+                f"{bus_config.channel}")
         self.bus_config = bus_config
         self.protocol = CanProtocol(bus_config.dbc_path)
+        self._known = self.protocol.frame_ids
         self._bus: can.BusABC | None = None
+        self._hub = hub
+        self._sub: Subscription | None = None
 
     def _open_transport(self) -> None:
-        self._bus = self.bus_config.open_bus()
+        if self._hub is not None:
+            self._sub = self._hub.subscribe()
+        else:
+            self._bus = self.bus_config.open_bus()
 
     def _close_transport(self) -> None:
+        sub, self._sub = self._sub, None
+        if sub is not None and self._hub is not None:
+            self._hub.unsubscribe(sub)
         bus, self._bus = self._bus, None
         if bus is not None:
             bus.shutdown()
 
     def _drain(self, now: float, budget: int) -> None:
+        if self._sub is not None:
+            self._drain_shared(now, budget)
+            return
         bus = self._bus
         if bus is None:
             return
         # python-can has no batch read: one recv(0.0) per frame (about 2 µs on `virtual`) and
-        # one more that finds the queue empty; the loop body keeps its lookups local
-        recv, known, owns, on_frame = bus.recv, self.protocol.frame_ids, self._owns, \
-            self._on_frame
-        counters = self._counters
+        # one more that finds the queue empty
+        recv, handle = bus.recv, self._handle
         for _ in range(budget):
             try:
                 msg = recv(0.0)
             except can.CanError:
-                counters.io_errors += 1
+                self._counters.io_errors += 1
                 return
             if msg is None:
                 return
-            frame_id = msg.arbitration_id
-            if msg.is_error_frame or msg.is_remote_frame:
-                counters.received += 1
-                self._count_malformed(Malformation.NOT_DATA_FRAME)
-                continue
-            if msg.is_extended_id or frame_id not in known:
-                counters.received += 1
-                self._count_malformed(Malformation.UNKNOWN_ID)
-                continue
-            if not owns(frame_id):
-                continue
+            handle(msg, now)
+
+    def _drain_shared(self, now: float, budget: int) -> None:
+        """Frames of a shared bus: the hub moves what arrived into every subscriber's queue,
+        this driver handles its own queue (at most ``budget`` frames a poll)."""
+        sub, hub = self._sub, self._hub
+        assert sub is not None and hub is not None
+        try:
+            hub.pump(budget)
+        except can.CanError:
+            self._counters.io_errors += 1
+        if sub.overflowed:  # frames lost while this driver was not polled
+            self._counters.io_errors += sub.overflowed
+            sub.overflowed = 0
+        frames, handle = sub.frames, self._handle
+        for _ in range(min(budget, len(frames))):
+            handle(frames.popleft(), now)
+
+    def _handle(self, msg: can.Message, now: float) -> None:
+        """One received frame: counted, and decoded when this driver owns its identifier."""
+        counters = self._counters
+        frame_id = msg.arbitration_id
+        if msg.is_error_frame or msg.is_remote_frame:
             counters.received += 1
-            try:
-                on_frame(frame_id, msg.data, int(msg.timestamp * 1e6), now)
-            except MalformedInput as exc:
-                self._count_malformed(exc.reason)
+            self._count_malformed(Malformation.NOT_DATA_FRAME)
+            return
+        if msg.is_extended_id or frame_id not in self._known:
+            counters.received += 1
+            self._count_malformed(Malformation.UNKNOWN_ID)
+            return
+        if not self._owns(frame_id):
+            return
+        counters.received += 1
+        try:
+            self._on_frame(frame_id, msg.data, int(msg.timestamp * 1e6), now)
+        except MalformedInput as exc:
+            self._count_malformed(exc.reason)
 
     @abstractmethod
     def _owns(self, frame_id: int) -> bool:

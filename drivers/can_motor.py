@@ -20,6 +20,7 @@ from typing_extensions import Self
 
 from .base import Clock, DriverConfigError
 from .can_bus import CanBusConfig, CanDriver
+from .can_hub import CanBusHub
 from .protocol_can import COUNTER_MODULUS, MAX_AXES, MOTOR_STATE_BASE_ID, MotorFrame, MotorStatus
 from .sequence import SequenceTracker
 
@@ -110,11 +111,12 @@ class CanMotorDriver(CanDriver[MotorSample]):
 
     config_model = CanMotorConfig
 
-    def __init__(self, config: CanMotorConfig | None = None, clock: Clock = time.monotonic):
+    def __init__(self, config: CanMotorConfig | None = None, clock: Clock = time.monotonic,
+                 hub: CanBusHub | None = None):
         self.config = config if config is not None else CanMotorConfig()
         n = len(self.config.axes)
         super().__init__(self.config.bus, n, self.config.max_packets_per_poll, clock,
-                         self.config.resync_after_s)
+                         self.config.resync_after_s, hub)
         self._slot_of_frame = {MOTOR_STATE_BASE_ID + a: i for i, a in enumerate(self.config.axes)}
         self._signs = self.config.direction_signs or (1,) * n
         self._zeros = self.config.zero_offset_counts or (0,) * n

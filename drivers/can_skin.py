@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .base import Clock
 from .can_bus import CanBusConfig, CanDriver
+from .can_hub import CanBusHub
 from .protocol_can import COUNTER_MODULUS, MAX_DISKS, SKIN_DISK_BASE_ID, SkinFrame
 from .sequence import SequenceTracker
 
@@ -76,11 +77,12 @@ class CanSkinDriver(CanDriver[SkinSample]):
 
     config_model = CanSkinConfig
 
-    def __init__(self, config: CanSkinConfig | None = None, clock: Clock = time.monotonic):
+    def __init__(self, config: CanSkinConfig | None = None, clock: Clock = time.monotonic,
+                 hub: CanBusHub | None = None):
         self.config = config if config is not None else CanSkinConfig()
         n = len(self.config.disks)
         super().__init__(self.config.bus, n, self.config.max_packets_per_poll, clock,
-                         self.config.resync_after_s)
+                         self.config.resync_after_s, hub)
         self._slot_of_frame = {SKIN_DISK_BASE_ID + d: i for i, d in enumerate(self.config.disks)}
         self._trackers = [
             SequenceTracker(COUNTER_MODULUS, self.config.reorder_window) for _ in range(n)

@@ -14,8 +14,9 @@ import time
 import can
 from pydantic import BaseModel, ConfigDict, Field
 
-from .base import Clock, CommandOutput
+from .base import Clock, CommandOutput, DriverConfigError
 from .can_bus import CanBusConfig
+from .can_hub import CanBusHub
 from .command_types import Command
 from .protocol_can import CanProtocol
 from .protocol_udp import COMMAND_PACKET_SIZE, encode_command_packet_into
@@ -80,32 +81,40 @@ class UdpCommandOutput(CommandOutput):
 class CanCommandOutput(CommandOutput):
     """Sends command frames (configs/can/crguard.dbc) on a python-can bus.
 
-    Call `poll()` once per cycle: it discards inbound frames so the bus's receive queue (a
-    `virtual` bus queues every frame for every instance) cannot grow.
+    Call `poll()` once per cycle: on its own bus it discards inbound frames so the bus's
+    receive queue (a `virtual` bus queues every frame for every instance) cannot grow. On a
+    shared bus (``hub``, drivers/can_hub.py) it only sends: it reads nothing.
     """
 
     config_model = CanCommandConfig
 
-    def __init__(self, config: CanCommandConfig | None = None, clock: Clock = time.monotonic):
+    def __init__(self, config: CanCommandConfig | None = None, clock: Clock = time.monotonic,
+                 hub: CanBusHub | None = None):
         super().__init__(clock)
         self.config = config if config is not None else CanCommandConfig()
+        if hub is not None and hub.config != self.config.bus:
+            raise DriverConfigError(
+                f"CanCommandOutput: the shared bus is {hub.config.interface}/"
+                f"{hub.config.channel}, the output's config names {self.config.bus.interface}/"
+                f"{self.config.bus.channel}")
         self.protocol = CanProtocol(self.config.bus.dbc_path)
         self._bus: can.BusABC | None = None
+        self._hub = hub
         self._counter = 0
 
     def _open_transport(self) -> None:
-        self._bus = self.config.bus.open_bus()
+        self._bus = self._hub.bus if self._hub is not None else self.config.bus.open_bus()
 
     def _close_transport(self) -> None:
         bus, self._bus = self._bus, None
-        if bus is not None:
+        if bus is not None and self._hub is None:  # a shared bus is the hub's to close
             bus.shutdown()
 
     def poll(self, now: float | None = None) -> int:
         """Discard waiting inbound frames (bounded); returns how many were discarded."""
         self._require_open()
         bus = self._bus
-        if bus is None:  # pragma: no cover - open() sets it
+        if bus is None or self._hub is not None:
             return 0
         n = 0
         try:

@@ -47,6 +47,8 @@ import numpy.typing as npt
 import torch
 
 from crguard.drivers.base import CommandOutput, Driver
+from crguard.drivers.can_bus import CanBusConfig
+from crguard.drivers.can_hub import CanBusHub
 from crguard.drivers.can_motor import CanMotorDriver
 from crguard.drivers.can_skin import CanSkinDriver, SkinSample
 from crguard.drivers.command_types import (
@@ -331,10 +333,15 @@ class Service:
         self.params = robot.stacked_params(names)
         dtype = self.params.stiffness.dtype
 
-        # Drivers: opened now, so a port in use fails the build, not the first cycle.
-        self.motors = CanMotorDriver(cfg.sensors.motors, clock=self._clock)
+        # Drivers: opened now, so a port in use fails the build, not the first cycle. Those on
+        # the same CAN bus share one python-can bus (drivers/can_hub.py): each frame is then
+        # received and unpacked once, not once per driver and output.
+        self._hubs: dict[str, CanBusHub] = {}
+        self.motors = CanMotorDriver(cfg.sensors.motors, clock=self._clock,
+                                     hub=self._hub_for(cfg.sensors.motors.bus))
         self.skin = (
-            CanSkinDriver(cfg.sensors.skin, clock=self._clock) if cfg.sensors.skin else None
+            CanSkinDriver(cfg.sensors.skin, clock=self._clock,
+                          hub=self._hub_for(cfg.sensors.skin.bus)) if cfg.sensors.skin else None
         )
         axes = cfg.sensors.motors.axes
         skin_ids = cfg.sensors.skin.disks if cfg.sensors.skin else ()
@@ -365,7 +372,8 @@ class Service:
         if cfg.commands.udp is not None:
             self.outputs.append(UdpCommandOutput(cfg.commands.udp, clock=self._clock))
         if cfg.commands.can is not None:
-            self.outputs.append(CanCommandOutput(cfg.commands.can, clock=self._clock))
+            self.outputs.append(CanCommandOutput(cfg.commands.can, clock=self._clock,
+                                                 hub=self._hub_for(cfg.commands.can.bus)))
         for o in self.outputs:
             self._open(o)
 
@@ -620,6 +628,24 @@ class Service:
     def _open(self, endpoint: Any) -> None:
         endpoint.open()
         self._opened.append(endpoint)
+
+    def _hub_for(self, bus: CanBusConfig) -> CanBusHub | None:
+        """The shared bus for ``bus`` when more than one of the service's CAN users names it
+        (opened now, closed after them), else None (the user opens its own)."""
+        cfg = self.config
+        users = [cfg.sensors.motors.bus]
+        if cfg.sensors.skin is not None:
+            users.append(cfg.sensors.skin.bus)
+        if cfg.commands.can is not None:
+            users.append(cfg.commands.can.bus)
+        if sum(u == bus for u in users) < 2:
+            return None
+        key = bus.model_dump_json()
+        hub = self._hubs.get(key)
+        if hub is None:
+            hub = self._hubs[key] = CanBusHub(bus)
+            self._open(hub)
+        return hub
 
     def _driver_names(self) -> list[str]:
         out = [f"strings.{io.name}" for io in self.segment_io] + ["motors"]

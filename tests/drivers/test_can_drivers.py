@@ -193,3 +193,61 @@ def test_backwards_counter_after_silence_is_a_restart_not_late(bus_config: CanBu
         _poll_until(driver, 3)
         assert (driver.counters.late, driver.counters.resyncs) == (1, 1)
         assert driver.latest().axes[0].counter == 251
+
+
+def test_a_shared_bus_gives_each_driver_what_its_own_bus_would(bus_config: CanBusConfig,
+                                                                sim: CanSimPort,
+                                                                raw_bus: can.BusABC) -> None:
+    """Motor and skin drivers (and a command output) on one CanBusHub: one python-can bus
+    receives each frame once; each driver ends with the samples and counters of a driver on
+    its own bus beside them; the output sends on the shared bus and reads nothing."""
+    from crguard.drivers.can_hub import CanBusHub
+    from crguard.drivers.command_types import Heartbeat, SupervisorState
+    from crguard.drivers.commands import CanCommandConfig, CanCommandOutput
+
+    motor_cfg = CanMotorConfig(bus=bus_config, axes=(0, 1))
+    skin_cfg = CanSkinConfig(bus=bus_config, disks=(0, 1, 2))
+    with CanBusHub(bus_config) as hub, \
+            CanMotorDriver(motor_cfg, hub=hub) as m_shared, \
+            CanSkinDriver(skin_cfg, hub=hub) as s_shared, \
+            CanCommandOutput(CanCommandConfig(bus=bus_config), hub=hub) as out, \
+            CanMotorDriver(motor_cfg) as m_own, CanSkinDriver(skin_cfg) as s_own:
+        for k in range(50):
+            sim.emit_motor(k % 2, 1000 + k, 0.1 * k)
+            sim.emit_skin(k % 3, k % 2 == 0, 0.01, float(k))
+        raw_bus.send(can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False))
+        raw_bus.send(can.Message(arbitration_id=0x100, data=bytes(7), is_extended_id=False))
+        for d in (m_own, s_own, m_shared, s_shared):
+            assert wait_for(lambda d=d: (d.poll(), d.counters.received)[1] >= 52 - 25)
+        for _ in range(5):  # let every frame arrive everywhere
+            for d in (m_own, s_own, m_shared, s_shared):
+                d.poll()
+        assert m_shared.counters.as_dict() == m_own.counters.as_dict()
+        assert s_shared.counters.as_dict() == s_own.counters.as_dict()
+        assert m_shared.malformed_by_reason() == m_own.malformed_by_reason() == {
+            "wrong_dlc": 1, "unknown_id": 1}
+        values = [[(a.counter, a.bus_time_us, a.counts, a.torque_nm) for a in d.latest().axes]
+                  for d in (m_shared, m_own)]  # (receive times differ: each its own poll)
+        assert values[0] == values[1]
+        assert s_shared.latest().force_n == s_own.latest().force_n
+        assert hub.received == 102  # 50 motor + 50 skin + 2 bad frames, each read once
+        assert out.poll() == 0 and out.send(Heartbeat(SupervisorState.MONITORING))
+        assert m_own.poll() == 0  # the heartbeat is not a motor frame
+    with pytest.raises(Exception, match="shared bus is virtual"):
+        CanMotorDriver(CanMotorConfig(bus=CanBusConfig(interface="virtual", channel="other")),
+                       hub=CanBusHub(bus_config))
+
+
+def test_a_shared_bus_counts_frames_lost_to_a_full_queue(bus_config: CanBusConfig,
+                                                         sim: CanSimPort) -> None:
+    from crguard.drivers.can_hub import CanBusHub
+
+    with CanBusHub(bus_config, queue_size=8) as hub, \
+            CanMotorDriver(CanMotorConfig(bus=bus_config, axes=(0,)), hub=hub) as slow, \
+            CanMotorDriver(CanMotorConfig(bus=bus_config, axes=(0,),
+                                          max_packets_per_poll=64), hub=hub) as fast:
+        for k in range(20):
+            sim.emit_motor(0, k, 0.0)
+        assert wait_for(lambda: (fast.poll(), fast.counters.accepted)[1] >= 8)
+        slow.poll()
+        assert slow.counters.io_errors >= 12 - 8  # frames that fell off its 8-frame queue

@@ -117,6 +117,8 @@ def test_skin_fusion_runs_in_the_loop(rig_factory: Any, residual: str) -> None:
     rig = rig_factory(*SKIN_FUSION, skin_disks=(0, 1, 2, 3, 4, 5))
     poses, torques = _poses(rig, (0.0, 0.0))
     rig.wire.set_pose(poses, torques)
+    # the press, solved before the loop runs (the solves would hold the GIL against it)
+    ramp = [_poses(rig, (a * FORCE_N[0], a * FORCE_N[1])) for a in np.linspace(0.1, 1, 10)]
     rig.start(settle_s=1.0)
     fusion = next(g.estimator for g in rig.service.groups if g.name == "skin_fusion")
     assert isinstance(fusion, SkinFusion)
@@ -124,8 +126,7 @@ def test_skin_fusion_runs_in_the_loop(rig_factory: Any, residual: str) -> None:
     assert fusion.disk[0] == 0 and fusion.diagnostic[0] == AGREE  # skin quiet, no residual
     if residual == "agrees":
         # pressed on over 0.5 s (quasi-static: the strings and the skin load up together)
-        steps = [_poses(rig, (a * FORCE_N[0], a * FORCE_N[1])) for a in np.linspace(0.1, 1, 10)]
-        for k, (poses, torques) in enumerate(steps):
+        for k, (poses, torques) in enumerate(ramp):
             rig.wire.set_pose(poses, torques)
             rig.wire.skin[DISK - 1] = (True, 0.1 * (k + 1) * float(np.hypot(*FORCE_N)))
             time.sleep(0.05)
