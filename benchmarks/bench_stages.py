@@ -1,0 +1,135 @@
+"""Benchmark of the service cycle's two big stages in isolation: no threads, no robot.
+
+The real service is built from configs/service/sim.yaml (coupled chain, compiled model) at
+1 kHz, without its API and recording, and two of its cycle stages are called directly on
+sensor readings of the robot's straight pose plus encoder-size noise:
+
+- ``estimators``: the state estimator, the observer (one compiled model call) and its update,
+  timed with the GMO's numpy update and with its torch update in alternating rounds;
+- ``contact``: localization over the chain's 12 disks of a residual that is a 25 N point
+  force at the distal 4th disk plus noise (the stage solves only while in contact).
+
+    python benchmarks/bench_stages.py [--cycles 2000] [--rounds 4]
+
+Medians and 99th percentiles of per-call wall time, µs. Pin it for stable figures
+(`taskset -c 1`). The last line printed is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from crguard.segments.realtime import keep_heap
+from crguard.supervisor.config import load_service_config
+from crguard.supervisor.service import Service
+
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "service" / "sim.yaml"
+FORCE_N = (20.0, -15.0)
+DISTAL_DISK = 4
+
+
+def _p(samples: list[float], q: float) -> float:
+    return round(float(np.percentile(samples, q)) * 1e6, 1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cycles", type=int, default=2000, help="calls per round")
+    ap.add_argument("--rounds", type=int, default=4)
+    args = ap.parse_args(argv)
+    keep_heap()
+    with tempfile.TemporaryDirectory(prefix="crguard-stages-") as tmp:
+        loaded = load_service_config(CONFIG, [f"eventlog.path={Path(tmp) / 'ev.sqlite3'}",
+                                              "recording.enabled=false", "loop.rate_hz=1000"])
+        svc = Service(loaded, token=None, serve_api=False)
+        try:
+            result = _run(svc, args.cycles, args.rounds)
+        finally:
+            svc.stop()
+    print(json.dumps(result))
+    return 0
+
+
+def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
+    rng = np.random.default_rng(0)
+    observer = svc.groups[0].estimator
+    fast_update = getattr(observer, "numpy_update", None)
+    readings = np.stack([svc.robot.segments[n].sensor_readings(
+        np.zeros((1, svc.n_coords)))[0].numpy() for n in svc.names])
+    # the chain residual of the force at the distal disk, from the contact stage's design
+    contact = svc.contact
+    n = svc.n_coords
+    chain = contact.chain
+    assert chain is not None, "the benchmark needs the coupled chain (configs/service/sim.yaml)"
+
+    def cycle(k: int, in_contact: bool, times_e: list[float], times_c: list[float]) -> None:
+        svc.z[:] = readings + rng.normal(0.0, 1e-4, readings.shape)
+        for i, io in enumerate(svc.segment_io):
+            np.matmul(svc._pinv[i], io.readings, out=svc.q[i])
+        t0 = time.perf_counter()
+        svc._estimate(k * svc.period)
+        t1 = time.perf_counter()
+        if in_contact:
+            svc.residual[:] = kappa + rng.normal(0.0, 0.02, kappa.shape)
+            svc.residual_valid[:] = True
+        geo = observer.geometry()
+        if geo is not None:
+            contact.set_disk_jacobians(geo.disk_jacobians.numpy())
+        contact.update(svc.residual, svc.residual_valid, svc._observed_force)
+        t2 = time.perf_counter()
+        times_e.append(t1 - t0)
+        times_c.append(t2 - t1)
+
+    warm_e: list[float] = []
+    for k in range(200):  # the filters settle; the disk Jacobians exist
+        cycle(k, False, warm_e, [])
+    design = contact.chain_solver.design(contact._chain_jac)[0]  # (D, 2n, 2)
+    numbers = list(contact.chain_solver.disk_numbers)  # chain disk numbers, parent's first
+    candidate = numbers.index(chain.parent_disks + DISTAL_DISK)
+    kappa_chain = design[candidate] @ np.array(FORCE_N)
+    kappa = np.zeros_like(svc.residual)
+    p_row, c_row = chain.rows
+    kappa[p_row], kappa[c_row] = kappa_chain[:n], kappa_chain[n:]
+
+    est: dict[str, list[float]] = {"numpy_update": [], "torch_update": []}
+    loc: list[float] = []
+    k = 200
+    for r in range(rounds):
+        for key in (("numpy_update", "torch_update") if r % 2 == 0
+                    else ("torch_update", "numpy_update")):
+            observer.numpy_update = fast_update if key == "numpy_update" else None
+            times_c: list[float] = []
+            for _ in range(cycles):
+                cycle(k, True, est[key], times_c)
+                k += 1
+            loc += times_c
+    observer.numpy_update = fast_update
+    disk = int(contact.disk[c_row])
+    out: dict[str, Any] = {
+        "estimators_p50_us": _p(est["numpy_update"], 50),
+        "estimators_p99_us": _p(est["numpy_update"], 99),
+        "estimators_torch_update_p50_us": _p(est["torch_update"], 50),
+        "estimators_torch_update_p99_us": _p(est["torch_update"], 99),
+        "contact_p50_us": _p(loc, 50),
+        "contact_p99_us": _p(loc, 99),
+        "contact_disk": disk,
+        "contact_qp_solves": contact.chain_solver.qp_solves,
+        "contact_box_solves": contact.chain_solver.box_solves,
+        "cycles_per_round": cycles,
+        "rounds": rounds,
+    }
+    out["torch_over_numpy_update"] = round(
+        statistics.median(est["torch_update"]) / statistics.median(est["numpy_update"]), 2)
+    return out
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
