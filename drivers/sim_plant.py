@@ -16,9 +16,10 @@ signature of ``crguard.segments.dynamics.forward_dynamics``), so a faster evalua
 without touching the simulated robot. All segments go through one batched call.
 
 :class:`LinearizedPlant` is the same model linearized about a rest state (constant mass
-matrix, gravity linearized, contact Jacobians frozen, friction left out): a small-deflection
-approximation that steps in microseconds, for runs that must keep real time on a small machine
-(wire, timing and command tests). It says so in its name; use :class:`ModelPlant` for physics.
+matrix, gravity linearized, contact Jacobians and the tendon path of the friction frozen,
+Coriolis left out): a small-deflection approximation that steps in tens of microseconds, for
+runs that must keep real time on a small machine (the service's simulated robot, wire, timing
+and command tests). It says so in its name; use :class:`ModelPlant` for physics.
 
 :func:`static_equilibrium` finds the rest state where actuation, contacts, gravity and
 stiffness balance (Newton on the generalized-force residual, finite-difference Jacobian).
@@ -36,6 +37,7 @@ from crguard.segments import Contacts, SegmentParams
 from crguard.segments import dynamics as dyn
 from crguard.segments.chain import ChainParams, ChainRows
 from crguard.segments.dynamics import Model
+from crguard.segments.friction import SQRT_EPS, leg_turn_cosines
 
 
 class PlantStepper(Protocol):
@@ -143,17 +145,79 @@ def _disk_jacobians(p: Model, q: torch.Tensor) -> torch.Tensor:
     return torch.gather(jac, 1, idx)
 
 
+class FrozenPathFriction:
+    """Tendon friction ``Q_f(q̇, τ)`` (segments/friction.py) with the wire path frozen at one
+    pose ``q_lin``: the legs' turning angles at the disks (pose-dependent only) are taken there,
+    the speed and tension dependence is kept. In numpy, for the linearized plant's step (the
+    same small-deflection approximation as its frozen mass matrix and contact Jacobians).
+    ``params`` is a (stack of) segment(s) or a coupled chain (each segment's friction mapped
+    into chain coordinates, none on the elbow)."""
+
+    def __init__(self, params: Model, q_lin: torch.Tensor) -> None:
+        with torch.no_grad():
+            kin: Any = dyn.kinematics(params, q_lin)  # a chain's: ChainKinematics
+            parts: list[tuple[SegmentParams, Any, slice, slice]]
+            if isinstance(params, ChainParams):
+                parts = [(params.proximal, kin.proximal, slice(0, params.n_prox), slice(0, 2)),
+                         (params.distal, kin.distal, params.distal_slice, slice(2, 4))]
+            else:
+                parts = [(params, kin, slice(None), slice(None))]
+            self.n = q_lin.shape[-1]
+            self._parts = [self._part(seg, seg_kin, qs, ts) for seg, seg_kin, qs, ts in parts]
+
+    @staticmethod
+    def _part(p: SegmentParams, kin: Any, q_slice: slice, tau_slice: slice) -> dict[str, Any]:
+        cos_phi, omc = leg_turn_cosines(p, kin)  # (B, 4, D), at the frozen pose
+        legs = [(cos_phi, omc) if leg % 2 == 0 else (cos_phi.flip(-1), omc.flip(-1))
+                for leg in range(p.legs_per_side)]
+        return {
+            "q": q_slice, "tau": tau_slice,
+            "cos": torch.cat([c for c, _ in legs], -1).numpy(),  # (B, 4, L)
+            "omc": torch.cat([o for _, o in legs], -1).numpy(),
+            "jac": p.capstan_jac.numpy(),  # (P, 2, n_seg)
+            "r_c": p.capstan_radius.unsqueeze(-1).numpy(),  # (P, 1)
+            "v_eps": p.friction_v_eps.unsqueeze(-1).numpy(),
+            "mu": p.friction_mu.numpy(),  # (P, 2)
+            "pre": p.pretension.numpy(),  # (P,)
+        }
+
+    def __call__(self, qd: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """``Q_f`` (B, n), N·m², for rates ``qd`` (B, n) and capstan torques ``tau`` (B, A)."""
+        out = np.zeros((qd.shape[0], self.n))
+        for part in self._parts:
+            jac, r_c = part["jac"], part["r_c"]
+            theta_dot = np.matmul(jac, qd[:, part["q"], None])[..., 0]  # (B, 2)
+            c_cap = part["mu"] * np.tanh(r_c * theta_dot / part["v_eps"])
+            c = np.stack([c_cap[:, 0], -c_cap[:, 0], c_cap[:, 1], -c_cap[:, 1]], -1)[..., None]
+            c2 = c * c
+            cos, omc = part["cos"], part["omc"]
+            root = np.sqrt(omc * (2.0 - c2 * (1.0 + cos)) + SQRT_EPS)
+            through = (((1.0 - c2 * cos) - c * root) / (1.0 - c2)).prod(-1)  # (B, 4)
+            half = tau[:, part["tau"]] / (2.0 * r_c)
+            pre = part["pre"]
+            t0 = np.stack([pre + half[:, 0], pre - half[:, 0], pre + half[:, 1],
+                           pre - half[:, 1]], -1)
+            loss = np.maximum(t0, 0.0) * (1.0 - through)
+            tau_f = r_c * np.stack([loss[:, 0] - loss[:, 1], loss[:, 2] - loss[:, 3]], -1)
+            out[:, part["q"]] = np.matmul(np.swapaxes(jac, -1, -2), tau_f[..., None])[..., 0]
+        return out
+
+
 class LinearizedPlant:
     """The model linearized about a rest state ``q_lin`` (small-deflection approximation).
 
-    ``M(q_lin) q̈ + D q̇ + K q + G(q_lin) + ∂G/∂q (q − q_lin) = J_θᵀ τ + Σ J_c(q_lin)ᵀ w_c``;
-    tendon friction and Coriolis terms are left out. Contacts must sit at one of the disks
-    (``disk_s_m``, (B, D) arc lengths, in the order of ``params.disk_nodes``): their Jacobians
-    are built once. ``params`` is a (stack of) segment(s) or a coupled chain.
+    ``M(q_lin) q̈ + D q̇ + K q + G(q_lin) + ∂G/∂q (q − q_lin) + Q_f(q̇, τ) = J_θᵀ τ +
+    Σ J_c(q_lin)ᵀ w_c``; Coriolis terms are left out, and tendon friction (``with_friction``)
+    is taken on the wire path frozen at ``q_lin`` (:class:`FrozenPathFriction`). Contacts must
+    sit at one of the disks (``disk_s_m``, (B, D) arc lengths, in the order of
+    ``params.disk_nodes``): their Jacobians are built once. ``params`` is a (stack of)
+    segment(s) or a coupled chain.
     """
 
     def __init__(self, params: Model, q_lin: torch.Tensor, disk_s_m: torch.Tensor,
-                 gravity_base: torch.Tensor | None = None, fd_step: float = 1e-6) -> None:
+                 gravity_base: torch.Tensor | None = None, fd_step: float = 1e-6,
+                 with_friction: bool = False) -> None:
+        self.friction = FrozenPathFriction(params, q_lin) if with_friction else None
         with torch.no_grad():
             b, n = q_lin.shape
             self.q_lin = q_lin.clone()
@@ -185,6 +249,7 @@ class LinearizedPlant:
             self._c0 = (minv @ offset.unsqueeze(-1)).squeeze(-1).numpy()  # M⁻¹(∂G q_lin − G0)
             self._minv_d = (minv * self.damping.view(b, 1, 1)).numpy()  # (B, n, n)
             self._c_jac = (minv.unsqueeze(1) @ self.contact_jac_t).numpy()  # (B, D, n, 6)
+            self._minv = minv.numpy()
             self._disk_s = self.disk_s_m.numpy()
 
     def _contact_force(self, contacts: Contacts | None) -> torch.Tensor | None:
@@ -203,9 +268,12 @@ class LinearizedPlant:
     def _step_numpy(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
                     contacts: Contacts | None, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
         qn, qdn = q.numpy(), qd.numpy()
+        tau_n = tau.numpy()
         qdd = (np.matmul(self._a_q, qn[:, :, None])
-               + np.matmul(self._b_tau, tau.numpy()[:, :, None])
+               + np.matmul(self._b_tau, tau_n[:, :, None])
                - np.matmul(self._minv_d, qdn[:, :, None]))[:, :, 0] + self._c0
+        if self.friction is not None:
+            qdd -= np.matmul(self._minv, self.friction(qdn, tau_n)[:, :, None])[:, :, 0]
         if contacts is not None:
             s, w = contacts.s.numpy(), contacts.wrench.numpy()
             dist = np.abs(s[:, :, None] - self._disk_s[:, None, :])  # (B, C, D)
@@ -227,6 +295,8 @@ class LinearizedPlant:
             rhs = rhs - (self.stiffness @ q.unsqueeze(-1)).squeeze(-1) - self.gravity0
             rhs = rhs - (self.gravity_jac @ (q - self.q_lin).unsqueeze(-1)).squeeze(-1)
             rhs = rhs - self.damping.unsqueeze(-1) * qd
+            if self.friction is not None:
+                rhs = rhs - torch.from_numpy(self.friction(qd.numpy(), tau.numpy()))
             kappa = self._contact_force(contacts)
             if kappa is not None:
                 rhs = rhs + kappa

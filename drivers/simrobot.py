@@ -447,7 +447,8 @@ class SimRobot:
                                       gravity_base=gravity)
             elif plant == "linearized":
                 disk_s = disk_arc_lengths(model).expand(n_model, -1).contiguous()
-                plant = LinearizedPlant(model, q0_model, disk_s, gravity)
+                plant = LinearizedPlant(model, q0_model, disk_s, gravity,
+                                        with_friction=scenario.physics.with_friction)
             else:
                 raise DriverConfigError(f"plant must be 'model', 'compiled', 'momentum', "
                                         f"'momentum_compiled', 'linearized' or a "

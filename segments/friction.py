@@ -24,7 +24,7 @@ from .params import SegmentParams
 from .tensorops import mv, tmv
 
 #: keeps ``sqrt`` differentiable at the straight pose (where the argument is exactly 0)
-_SQRT_EPS = 1e-24
+SQRT_EPS = 1e-24
 
 
 class FrictionResult(NamedTuple):
@@ -45,7 +45,7 @@ def tension_ratio(c: torch.Tensor, cos_phi: torch.Tensor, one_minus_cos: torch.T
                   ) -> torch.Tensor:
     """``T_out/T_in`` for friction factor ``c`` (|c| < 1) and turning angle ``φ``."""
     c2 = c * c
-    root = torch.sqrt(one_minus_cos * (2.0 - c2 * (1.0 + cos_phi)) + _SQRT_EPS)
+    root = torch.sqrt(one_minus_cos * (2.0 - c2 * (1.0 + cos_phi)) + SQRT_EPS)
     return ((1.0 - c2 * cos_phi) - c * root) / (1.0 - c2)
 
 

@@ -196,12 +196,12 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
 
 @pytest.mark.xfail(
     strict=False,
-    reason="the first detection, in the contact's first tens of ms, can land on a disk next "
-    "to the 4th: the linearized sim plant excites the 8.5 Hz mode, so neighbouring disks fit "
-    "alike at onset (the settled contact is at disk 4: benchmarks/compare_coupling.py). It "
-    "passed in 3 of 5 runs on the per-segment service; on the coupled default it passed in 2 "
-    "of 6 runs (the others: disk 5), so it stays a non-strict xfail until the simulated plant "
-    "matches the observer's model",
+    reason="the first detection, at the low threshold (5 N of the 25 N step, tens of ms in), "
+    "can land on the 5th disk beside the 4th: at that size the two fit alike within the "
+    "residual's noise (the settled contact is at disk 4: benchmarks/compare_coupling.py). With "
+    "tendon friction in the linearized sim plant, as the observer models it, the onset was at "
+    "disk 4 in 3 of 7 runs and the STOP (12 N) in 5 of 7; without it, 2 of 6 runs on the "
+    "coupled default. So it stays a non-strict xfail",
 )
 def test_first_detection_is_at_the_fourth_disk(sim: SimProcess) -> None:
     first = sim.first_detection
