@@ -170,6 +170,7 @@ class _NumpyUpdate:
         self.momentum = np.zeros((p, n, 1), dtype=self.beta.dtype)
         self.tmp = np.zeros((p, n), dtype=self.beta.dtype)
         self.started = np.zeros(p, dtype=bool)
+        self.not_started = np.zeros((p, 1), dtype=bool)  # broadcasts over coordinates
         self.ready = np.zeros(p, dtype=bool)
         self.reset_window = obs.config.window.kind == "reset"
 
@@ -194,8 +195,9 @@ class _NumpyUpdate:
         tmp += r
         tmp *= self.dt
         ds -= tmp
-        not_started = ~started
-        ds[not_started] = 0.0
+        not_started = self.not_started
+        np.logical_not(started[:, None], out=not_started)
+        np.copyto(ds, 0.0, where=not_started)
         if self.ring is not None:
             self.ring[obs._pos] = ds
             obs._pos = (obs._pos + 1) % obs._n_w
@@ -207,11 +209,11 @@ class _NumpyUpdate:
             if self.reset_window:
                 hit = started & (self.count % obs._n_w == 0)
                 r[hit] = 0.0
-        r[not_started] = 0.0
+        np.copyto(r, 0.0, where=not_started)
         self.p_prev[...] = momentum
         self.beta_prev[...] = beta
         self.count += ready
-        self.count[~ready] = 0
+        self.count *= ready  # a row not ready restarts its count
         ok = ok_t.numpy()
         if not ok.all():
             obs.velocity.restart(torch.from_numpy(~ok))
