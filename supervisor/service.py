@@ -143,7 +143,10 @@ class _SensorVelocity(VelocitySource):
         self._z = z
         self._rows = rows
         self._idx = None if len(rows) == n_segments else torch.tensor(rows)
+        # a subset's readings and the ready mask, selected into buffers built once
+        self._z_rows = None if self._idx is None else z[self._idx].clone()
         self._terms = torch.zeros(len(rows), dtype=torch.bool)
+        self._ready = torch.zeros(len(rows), dtype=torch.bool)
         self.last_qd: torch.Tensor | None = None
 
     def restart(self, mask: torch.Tensor) -> None:
@@ -152,10 +155,14 @@ class _SensorVelocity(VelocitySource):
 
     def estimate(self, q: torch.Tensor, tau: torch.Tensor, qd_given: torch.Tensor | None
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        z = self._z if self._idx is None else self._z[self._idx]
+        z = self._z
+        if self._idx is not None and self._z_rows is not None:
+            z = torch.index_select(self._z, 0, self._idx, out=self._z_rows)
         est = self.kf.update(z, tau)
         self.last_qd = est.qd
-        return est.q, est.qd, self._terms & ~est.fault
+        torch.logical_not(est.fault, out=self._ready)
+        self._ready &= self._terms
+        return est.q, est.qd, self._ready
 
     def observe_terms(self, mass: torch.Tensor, beta: torch.Tensor) -> None:
         self.kf.observe_terms(mass, beta)
