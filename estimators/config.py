@@ -7,7 +7,7 @@ unknown keys, so a misspelt option fails loudly instead of silently keeping a de
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -91,6 +91,38 @@ class VelocityConfig(_Strict):
     kalman: StateEstimatorConfig | None = None
 
 
+class ResidualFilterConfig(_Strict):
+    """Low-pass filter on the GMO's reported residual, outside the observer's recursion.
+
+    ``order`` first-order sections ``T ẏ = x − y`` in cascade, each discretized exactly for a
+    sample-and-hold input (``y += (1 − e^{−dt/T})(x − y)``), unit DC gain: a settled contact
+    force is reported unchanged. One scalar filter for every coordinate, so it keeps the
+    direction of the generalized force, which localization reads; a velocity filter such as
+    the Kalman filter's does not (its gain differs per direction). Its purpose: a
+    backward-difference velocity passes encoder noise into the residual directly (the GMO is
+    a high-pass on ``p``); two sections roll that off. Each section adds about ``T`` of delay.
+    ``order = 0``: off.
+    """
+
+    order: Literal[0, 1, 2] = 0
+    #: time constant T of each section, s
+    time_constant_s: PositiveFloat = 0.01
+    #: the largest delay the filter may add, order × T, s: a safety supervisor's detection
+    #: budget (100 ms to a detected contact) must not go to a filter
+    max_delay_s: ClassVar[float] = 0.05
+
+    @model_validator(mode="after")
+    def _delay(self) -> ResidualFilterConfig:
+        if self.order * self.time_constant_s > self.max_delay_s:
+            raise ValueError(
+                f"residual_filter: order {self.order} × time_constant_s "
+                f"{self.time_constant_s} s = {self.order * self.time_constant_s:.3g} s of "
+                f"delay on every detection, over {self.max_delay_s} s. Lower time_constant_s "
+                "or the order"
+            )
+        return self
+
+
 class GmoConfig(EstimatorConfig):
     """Generalized momentum observer (MODEL.md §8)."""
 
@@ -98,6 +130,7 @@ class GmoConfig(EstimatorConfig):
     gain_per_s: PositiveFloat | tuple[PositiveFloat, ...] = 20.0
     window: WindowConfig = WindowConfig()
     velocity: VelocityConfig = VelocityConfig()
+    residual_filter: ResidualFilterConfig = ResidualFilterConfig()
 
     @model_validator(mode="after")
     def _gain_against_period(self) -> GmoConfig:

@@ -12,6 +12,11 @@ trapezoidal rule:
 The residual starts at zero on the first sample after a (re)start, i.e. assumes no contact
 then. One batched ``cycle_terms`` call per cycle evaluates all P segments.
 
+``residual_filter`` (order 1 or 2) reports ``r`` through that many first-order low-pass
+sections ``y += a (x − y)``, ``a = 1 − e^{−dt/T}``, outside the recursion (which keeps using
+the unfiltered ``r_{k−1}``): with a backward-difference velocity, the quiet residual a safety
+threshold needs, in the direction of the true generalized force at every instant of a step.
+
 On the CPU the update after the model call (``β``, ``p``, the recursion and its masks) runs in
 numpy on views of the same buffers (:class:`_NumpyUpdate`): the same operations in the same
 order, so the two paths agree to rounding, at a few µs instead of ~20 small torch calls of
@@ -20,6 +25,7 @@ order, so the two paths agree to rounding, at a few µs instead of ~20 small tor
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -63,7 +69,13 @@ class MomentumObserver(Estimator):
                 f"gain_per_s has {len(gains)} values for {n} generalized coordinates")
         self.gain = torch.tensor(gains, dtype=self.dtype, device=self.device)
         z = torch.zeros(p, n, dtype=self.dtype, device=self.device)
-        self._r = self._force  # the residual is the estimate
+        filt = cfg.residual_filter
+        #: the residual's low-pass sections (order, P, n), the last one reported; None: off
+        self._stages = (torch.zeros(filt.order, p, n, dtype=self.dtype, device=self.device)
+                        if filt.order else None)
+        self._filter_a = 1.0 - math.exp(-self.dt / filt.time_constant_s)
+        # the residual is the estimate, unless it is filtered for reporting
+        self._r = self._force if self._stages is None else z.clone()
         self._p_prev = z.clone()
         self._beta_prev = z.clone()
         self._ds = z.clone()
@@ -105,6 +117,8 @@ class MomentumObserver(Estimator):
     def _restart(self, mask: torch.Tensor) -> None:
         self._count[mask] = 0
         self._r[mask] = 0.0
+        if self._stages is not None:
+            self._stages[:, mask] = 0.0
         if self._ring is not None:
             self._ring[:, mask] = 0.0
         self.velocity.restart(mask)
@@ -138,6 +152,13 @@ class MomentumObserver(Estimator):
                 hit = started & (self._count % self._n_w == 0)
                 self._r.masked_fill_(hit.unsqueeze(-1), 0.0)
         self._r.masked_fill_(~started.unsqueeze(-1), 0.0)
+        if self._stages is not None:
+            x = self._r
+            for stage in self._stages:
+                stage.add_(self._filter_a * (x - stage))
+                stage.masked_fill_(~started.unsqueeze(-1), 0.0)
+                x = stage
+            self._force.copy_(x)
         self._p_prev.copy_(terms.momentum)
         self._beta_prev.copy_(beta)
         self._count.add_(ready.long())
@@ -165,6 +186,9 @@ class _NumpyUpdate:
         self.known = obs.known.numpy()
         self.gain = obs.gain.numpy()
         self.ring = obs._ring.numpy() if obs._ring is not None else None
+        self.stages = obs._stages.numpy() if obs._stages is not None else None
+        self.force = obs._force.numpy()
+        self.filter_a = obs._filter_a
         self.beta_t = torch.zeros(p, n, dtype=obs.dtype)
         self.beta = self.beta_t.numpy()
         self.momentum = np.zeros((p, n, 1), dtype=self.beta.dtype)
@@ -210,6 +234,15 @@ class _NumpyUpdate:
                 hit = started & (self.count % obs._n_w == 0)
                 r[hit] = 0.0
         np.copyto(r, 0.0, where=not_started)
+        if self.stages is not None:
+            x = r
+            for stage in self.stages:
+                np.subtract(x, stage, out=tmp)
+                tmp *= self.filter_a
+                stage += tmp
+                np.copyto(stage, 0.0, where=not_started)
+                x = stage
+            np.copyto(self.force, x)
         self.p_prev[...] = momentum
         self.beta_prev[...] = beta
         self.count += ready

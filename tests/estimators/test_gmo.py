@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -163,12 +164,14 @@ def test_known_force_refused_where_unsupported(distal) -> None:  # type: ignore[
 @pytest.mark.parametrize("window", [{"kind": "none"}, {"kind": "reset", "n_w": 100},
                                     {"kind": "sliding", "n_w": 100}])
 @pytest.mark.parametrize("velocity", ["given", "backward"])
-def test_numpy_update_agrees_with_the_torch_update(distal, issue_run, window, velocity
+@pytest.mark.parametrize("order", [0, 2])
+def test_numpy_update_agrees_with_the_torch_update(distal, issue_run, window, velocity, order
                                                    ) -> None:  # type: ignore[no-untyped-def]
     """The CPU's numpy update and the torch update give the same residual, valid and fault
-    flags sample by sample: through a contact, known forces on, a NaN sample (one row's
-    restart) and a timing fault (every row's)."""
-    cfg = {"gain_per_s": 20.0, "window": window, "velocity": {"source": velocity}}
+    flags sample by sample, unfiltered and through the residual filter: through a contact,
+    known forces on, a NaN sample (one row's restart) and a timing fault (every row's)."""
+    cfg = {"gain_per_s": 20.0, "window": window, "velocity": {"source": velocity},
+           "residual_filter": {"order": order, "time_constant_s": 0.01}}
     fast = MomentumObserver(distal.params, cfg, batch=3)
     ref = MomentumObserver(distal.params, cfg, batch=3)
     assert fast.numpy_update is not None
@@ -195,3 +198,123 @@ def test_numpy_update_agrees_with_the_torch_update(distal, issue_run, window, ve
         if k in (120, 200):
             assert a.fault.any() and not a.valid[a.fault].any(), k
     assert peak > 0.5 * float(scale)  # it ran into the contact
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_residual_filter_step_response(distal, issue_run, order: int) -> None:  # type: ignore[no-untyped-def]
+    """The reported residual through `order` low-pass sections of T = 10 ms:
+
+    - is the raw residual convolved with the sections' closed-form discrete impulse response,
+      ``a(1 − a)^k`` (one) or ``a²(k + 1)(1 − a)^k`` (two), ``a = 1 − e^{−dt/T}`` (to 1e-9);
+    - follows the continuous cascade K_o/(s + K_o) · 1/(Ts + 1)^order on the contact step
+      (scipy's step response) within 3 % of |κ| from 5 ms to 100 ms after onset (the discrete
+      observer leads it by about a sample);
+    - has unit DC gain: within 1 % of κ 0.25 s after onset;
+    - leaves the observer's own recursion alone: its raw residual equals the unfiltered one.
+    """
+    from scipy import signal
+
+    k_o, tc = 20.0, 0.01
+    est = MomentumObserver(distal.params, {"gain_per_s": k_o, "velocity": {"source": "given"},
+                                           "residual_filter": {"order": order,
+                                                               "time_constant_s": tc}})
+    plain = MomentumObserver(distal.params, {"gain_per_s": k_o, "velocity": {"source": "given"}})
+    kappa = issue_run.kappa[:, 0]
+    out, raw = torch.empty_like(kappa), torch.empty_like(kappa)
+    for k, t in enumerate(issue_run.t):
+        args = (float(t), issue_run.q[k], issue_run.tau[k])
+        out[k] = est.step(*args, qd=issue_run.qd[k]).force[0]
+        raw[k] = plain.step(*args, qd=issue_run.qd[k]).force[0]
+        torch.testing.assert_close(est._r[0], raw[k], rtol=1e-12, atol=1e-12)
+    a = 1.0 - math.exp(-DT / tc)
+    lags = torch.arange(len(raw), dtype=torch.float64)
+    h = a * (1 - a) ** lags if order == 1 else a * a * (lags + 1) * (1 - a) ** lags
+    conv = torch.stack([(h[:k + 1].flip(0)[:, None] * raw[:k + 1]).sum(0)
+                        for k in range(len(raw))])
+    torch.testing.assert_close(out, conv, rtol=0.0, atol=1e-9 * float(kappa.abs().max()))
+    den = [1.0 / k_o, 1.0]
+    for _ in range(order):
+        den = list(np.polymul(den, [tc, 1.0]))
+    grid = np.linspace(0.0, 0.1, 1001)  # scipy wants equal steps: 0.1 ms
+    _, g_grid = signal.step(signal.lti([1.0], den), T=grid)
+    for dt_after in (0.005, 0.01, 0.02, 0.04, 0.06, 0.1):
+        k = at(issue_run, 0.5 + dt_after)
+        ratio = float((out[k] @ kappa[k]) / (kappa[k] @ kappa[k]))
+        gain = float(np.interp(dt_after, grid, g_grid))
+        assert abs(ratio - gain) < 0.03, (dt_after, ratio, gain)
+    k5 = at(issue_run, 0.75)
+    assert (out[k5] - kappa[k5]).norm() / kappa[k5].norm() < 0.01
+
+
+def _angle_deg(a: torch.Tensor, b: torch.Tensor) -> float:
+    c = float(a @ b) / (float(a.norm()) * float(b.norm()))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def _residual(params, issue_run, q: torch.Tensor, cfg: dict) -> torch.Tensor:  # type: ignore[no-untyped-def,type-arg]
+    est = MomentumObserver(params, cfg)
+    if cfg["velocity"]["source"] == "backward":  # states known in advance: one model call
+        est._terms = ReplayTerms(params, q, backward_velocity(q, DT), issue_run.tau)
+    return run_gmo(est, issue_run, q=q, given_qd=False)[:, 0]
+
+
+def test_residual_filter_keeps_the_direction_a_velocity_filter_bends(robot, issue_run
+                                                                       ) -> None:  # type: ignore[no-untyped-def]
+    """Localization reads the residual's direction. On the contact step (1 kHz, q exact), a
+    backward difference with the two-section residual filter (T = 10 ms) points within 2° of
+    κ from the moment it reaches 20 % of |κ|: a scalar filter cannot turn it. A Kalman
+    velocity whose lag differs per direction can: tuned for 1e-3 (1/m) p-p noise on q, its
+    residual first reaches 20 % of |κ| tens of degrees off κ. Both settle within 2 %."""
+    params = robot.segments["distal"].params
+    kappa = issue_run.kappa[:, 0]
+    q = issue_run.q.expand(len(issue_run.t), 1, 6)
+    configs = {
+        "kalman": {"gain_per_s": 20.0, "velocity": {"source": "kalman", "kalman": {
+            "noise": {"modal_std_per_m": 1e-3 / math.sqrt(12.0)}}}},
+        "filtered": {"gain_per_s": 20.0, "velocity": {"source": "backward"},
+                     "residual_filter": {"order": 2, "time_constant_s": 0.01}},
+    }
+    k0, k_end, k_settled = at(issue_run, 0.5), at(issue_run, 0.56), at(issue_run, 0.75)
+    angles, settled = {}, {}
+    for name, cfg in configs.items():
+        r = _residual(params, issue_run, q, cfg)
+        angles[name] = [_angle_deg(r[k], kappa[k]) for k in range(k0, k_end)
+                        if r[k].norm() > 0.2 * kappa[k].norm()]
+        settled[name] = float((r[k_settled] - kappa[k_settled]).norm() / kappa[k_settled].norm())
+    print(f"first angle kalman {angles['kalman'][0]:.1f}°, filtered "
+          f"{angles['filtered'][0]:.1f}° (worst {max(angles['filtered']):.1f}°); settled "
+          f"error {settled}")
+    assert angles["kalman"][0] > 45.0
+    assert max(angles["filtered"]) < 2.0
+    assert settled["filtered"] < 0.02 and settled["kalman"] < 0.02
+
+
+def test_residual_filter_quiets_the_backward_difference(robot, issue_run) -> None:  # type: ignore[no-untyped-def]
+    """With 1e-4 (1/m) p-p uniform noise on q at 1 kHz, the GMO on a backward difference
+    passes the differentiated noise into the residual; the two-section filter (T = 10 ms)
+    cuts its largest value at rest at least threefold, and the filtered residual settles
+    within 2 % of κ 0.25 s after onset."""
+    params = robot.segments["distal"].params
+    gen = torch.Generator().manual_seed(1234)
+    shape = (len(issue_run.t), 1, 6)
+    q = issue_run.q.expand(shape) + uniform_noise(shape, 1e-4, gen)
+    kappa = issue_run.kappa[:, 0]
+    base = {"gain_per_s": 20.0, "velocity": {"source": "backward"}}
+    raw = _residual(params, issue_run, q, base)
+    filtered = _residual(params, issue_run, q, {**base, "residual_filter": {
+        "order": 2, "time_constant_s": 0.01}})
+    rest = slice(at(issue_run, 0.47), at(issue_run, 0.5))
+    rest_raw = float(raw[rest].norm(dim=-1).max())
+    rest_filtered = float(filtered[rest].norm(dim=-1).max())
+    k = at(issue_run, 0.75)
+    err = float((filtered[k] - kappa[k]).norm() / kappa[k].norm())
+    print(f"rest max |r|: raw {rest_raw:.3f}, filtered {rest_filtered:.3f} (|κ| "
+          f"{float(kappa[k].norm()):.2f}); settled error {err:.4f}")
+    assert rest_filtered < rest_raw / 3.0
+    assert err < 0.02
+
+
+def test_residual_filter_delay_is_bounded() -> None:
+    GmoConfig(residual_filter={"order": 2, "time_constant_s": 0.025})
+    with pytest.raises(ValueError, match="time_constant_s"):
+        GmoConfig(residual_filter={"order": 2, "time_constant_s": 0.03})
