@@ -47,7 +47,15 @@ estimators:
   gmo:
     gain_per_s: 20.0
     window: {kind: none}
-    velocity: {source: kalman}
+    velocity: {source: kalman}             # the simulation config instead runs a backward
+                                           # difference with residual_filter {order: 2,
+                                           # time_constant_s: 0.015}: it keeps a step
+                                           # contact's direction, where the Kalman's lag
+                                           # bends it for ~25 ms (benchmarks/
+                                           # first_detection.py). Measured at 200 Hz only:
+                                           # at 1 kHz a backward difference carries more
+                                           # encoder noise; compare both on the robot's
+                                           # own logs (`crguard replay --config`) first
     compile: true                          # compile the model at start-up (AOTInductor;
                                            # ~2 min the first time, cached after; or at
                                            # install: `crguard run --build-only`): ~0.25 ms

@@ -38,19 +38,30 @@ estimators:
   gmo:
     gain_per_s: 20.0                       # K_o, 1/s (ROBOT.md starting point)
     window: {kind: none}
-    velocity: {source: kalman}             # q̇ from the Kalman filter on the sensors
+    velocity: {source: backward}           # q̇ as the backward difference of the sensed q,
+    residual_filter:                       # and the residual through two low-pass sections
+      order: 2                             # of 15 ms (~30 ms delay). Measured beside the
+      time_constant_s: 0.015               # simulated robot (benchmarks/first_detection.py):
+                                           # quieter at rest than the Kalman velocity, and
+                                           # the step contact's direction kept from its first
+                                           # cycles (the Kalman's lag bends it toward the
+                                           # 5th disk for ~25 ms). The Kalman filter:
+                                           # velocity: {source: kalman}
     compile: true                          # compile the model at start-up (AOTInductor):
                                            # the first run takes ~2 min (cached afterwards),
                                            # then ~0.25 ms a cycle on the coupled chain
                                            # instead of ~8 ms eager (bench_dynamics.py)
-  state_estimator:
+  state_estimator:                         # for estimators with velocity.source kalman
     noise: {string_std_m: 1.0e-4}          # AM4096-based string encoders (paper)
   coupling: coupled                        # two segments: one observer on the coupled chain,
                                            # localization over both segments' disks (names the
                                            # touched one); per_segment: the paper's lumped model
   thresholds:
-    residual_noise: 0.1                    # N·m² per coordinate: ~5σ of the residual at rest
-                                           # in this simulation (measured σ ≈ 0.02)
+    residual_noise: 0.1                    # N·m² per coordinate, the floor a contact must
+                                           # leave. Measured at rest in this simulation:
+                                           # σ 0.010 (median coordinate) to 0.06 (largest),
+                                           # |r| up to 0.19–0.21 (the Kalman velocity:
+                                           # σ 0.015 to 0.065, |r| up to 0.17)
 
 policy:
   unit: N                                  # thresholds on the estimated contact force

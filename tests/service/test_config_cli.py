@@ -57,7 +57,10 @@ def test_overrides_apply_and_are_validated() -> None:
         ("estimators.gmo.gain_per_s=200", ["estimators.gmo", "gain_per_s", "K_o·dt"]),
         ("segments.distal.capstan_axes=[0, 3]", ["segments.distal.capstan_axes", "axis 0"]),
         ("segments.distal.capstan_axes=[2, 9]", ["axis 9", "sensors.motors.axes"]),
-        ("estimators.state_estimator=null", ["velocity.source", "state_estimator"]),
+        (("estimators.gmo.velocity={source: kalman}", "estimators.state_estimator=null"),
+         ["velocity.source", "state_estimator"]),
+        ("estimators.gmo.residual_filter.time_constant_s=0.03",
+         ["estimators.gmo", "residual_filter", "time_constant_s", "delay"]),
         ("commands.udp=null", ["commands", "no output"]),
         ("api.host=0.0.0.0", ["api.host", "loopback"]),
         ("policy.thresholds={elbow: {low: 1, high: 2}}", ["policy.thresholds", "elbow"]),
@@ -67,9 +70,11 @@ def test_overrides_apply_and_are_validated() -> None:
         ("segments.distal.estimator=gmoo", ["segments.distal.estimator", "gmoo", "gmo"]),
     ],
 )
-def test_bad_values_are_refused_naming_the_field(override: str, names: list[str]) -> None:
+def test_bad_values_are_refused_naming_the_field(override: str | tuple[str, ...],
+                                                names: list[str]) -> None:
+    overrides = [override] if isinstance(override, str) else list(override)
     with pytest.raises(ConfigError) as info:
-        load_service_config(SIM, [override])
+        load_service_config(SIM, overrides)
     message = str(info.value)
     for name in names:
         assert name in message, message

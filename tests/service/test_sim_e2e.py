@@ -194,16 +194,12 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
     assert detect_s <= 0.100, f"detected {detect_s * 1e3:.0f} ms after onset"
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="the first detection, at the low threshold (5 N of the 25 N step, tens of ms in), "
-    "can land on the 5th disk beside the 4th: at that size the two fit alike within the "
-    "residual's noise (the settled contact is at disk 4: benchmarks/compare_coupling.py). With "
-    "tendon friction in the linearized sim plant, as the observer models it, the onset was at "
-    "disk 4 in 3 of 7 runs and the STOP (12 N) in 5 of 7; without it, 2 of 6 runs on the "
-    "coupled default. So it stays a non-strict xfail",
-)
 def test_first_detection_is_at_the_fourth_disk(sim: SimProcess) -> None:
+    """The first detection (the 5 N onset, tens of ms into the step) names the touched disk.
+    The sim config's backward-difference velocity and residual filter keep the step's
+    direction from its first cycles (disk 4 at onset and STOP in 10 of 10 runs of
+    benchmarks/first_detection.py); on the Kalman velocity the onset named disk 4 in 5 of 16
+    runs and the STOP in 12 of 16."""
     first = sim.first_detection
     if first is None:
         pytest.skip("the end-to-end story did not get to a detection")
