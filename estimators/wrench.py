@@ -214,6 +214,8 @@ class WrenchSolver:
         solved exactly on the box's edges (:func:`_box_qp2`), and proxsuite runs only for what
         is left. ``normal``: ``AᵀWA`` when the caller has it.
         """
+        if self._box2:
+            return self._solve_point(qps, a, r, normal)
         w = self.weights
         aw = a * w[:, None]
         h = (self._normal_matrix(a) if normal is None else normal) + self._eps_eye
@@ -230,24 +232,62 @@ class WrenchSolver:
         feasible &= ((lam >= self.lb) & (lam <= self.ub)).all(-1)
         if self.cone.shape[0]:
             feasible &= ((lam @ self.cone.T) <= 0.0).all(-1)
-        if not feasible.all() and self._box2:
-            rows = np.flatnonzero(~feasible)
-            lam_b, good = _box_qp2(h[rows], rhs[rows, :, 0], self.lb, self.ub)
-            lam[rows[good]] = lam_b[good]
-            feasible[rows[good]] = True
-            self.box_solves += int(good.sum())
         if not feasible.all():
-            solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
-            g = -rhs[..., 0]
-            for i in np.flatnonzero(~feasible):
-                qp = qps[i]
-                qp.update(H=h[i], g=g[i], update_preconditioner=True)
-                qp.solve()
-                lam[i] = qp.results.x
-                ok[i] = qp.results.info.status == solved
-                self.qp_solves += 1
+            rest = np.flatnonzero(~feasible)
+            lam[rest], ok[rest] = self._solve_qps([qps[i] for i in rest], h[rest],
+                                                  rhs[rest, :, 0])
         res = (a @ lam[..., None])[..., 0] - r
         return lam, np.sqrt((res * res * w).sum(-1)), ok
+
+    def _solve_point(self, qps: Sequence[Any], a: np.ndarray, r: np.ndarray,
+                     normal: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_solve_batch` for a point contact (two variables, box bounds, no cone): the
+        2×2 systems ``(AᵀWA + εI) λ = AᵀWr`` solved by Cramer's rule on arrays of k, the rows
+        whose λ leaves the box (or whose system is singular) on the box's edges
+        (:func:`_box_qp2`), and only degenerate designs (a zero column) to proxsuite. The
+        same problems as the general path, without its per-call LAPACK and broadcasting
+        overhead: tens of numpy calls on arrays of k in all."""
+        w = self.weights
+        aw = a * w[:, None]
+        if normal is None:
+            normal = self._normal_matrix(a)
+        eps = self.config.regularization
+        h00, h01, h11 = normal[:, 0, 0] + eps, normal[:, 0, 1], normal[:, 1, 1] + eps
+        b = np.einsum("knm,kn->km", aw, r)  # AᵀWr (k, 2)
+        det = h00 * h11 - h01 * h01
+        k = len(b)
+        lam = np.empty((k, 2))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.divide(h11 * b[:, 0] - h01 * b[:, 1], det, out=lam[:, 0])
+            np.divide(h00 * b[:, 1] - h01 * b[:, 0], det, out=lam[:, 1])
+        # NaN (a singular system) fails every comparison: it goes to the box's edges too
+        inside = (det > 0.0) & ((lam >= self.lb) & (lam <= self.ub)).all(-1)
+        ok = np.ones(k, dtype=bool)
+        if not inside.all():
+            rows = np.flatnonzero(~inside)
+            h = normal[rows] + self._eps_eye
+            lam_b, good = _box_qp2(h, b[rows], self.lb, self.ub)
+            lam[rows[good]] = lam_b[good]
+            self.box_solves += int(good.sum())
+            if not good.all():  # a degenerate design: the general path's proxsuite solve
+                rest = rows[~good]
+                lam[rest], ok[rest] = self._solve_qps([qps[i] for i in rest], h[~good], b[rest])
+        res = (a @ lam[..., None])[..., 0] - r
+        return lam, np.sqrt((res * res * w).sum(-1)), ok
+
+    def _solve_qps(self, qps: Sequence[Any], h: np.ndarray, b: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """proxsuite on ``min ½λᵀHλ − bᵀλ`` in the bounds and cone, one QP object each."""
+        solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        lam = np.empty((len(qps), self.n_vars))
+        ok = np.ones(len(qps), dtype=bool)
+        for i, qp in enumerate(qps):
+            qp.update(H=h[i], g=-b[i], update_preconditioner=True)
+            qp.solve()
+            lam[i] = qp.results.x
+            ok[i] = qp.results.info.status == solved
+            self.qp_solves += 1
+        return lam, ok
 
     def solve_at(self, r: torch.Tensor | np.ndarray, jac: torch.Tensor | np.ndarray,
                  s_c: np.ndarray | None = None) -> WrenchEstimate:
@@ -283,7 +323,7 @@ class WrenchSolver:
         p, d = rr.shape[0], self.n_candidates
         solve = self._tracked(p, d)  # (P, D) bool: the candidates solved this call
         rows_i, disks_i = np.nonzero(solve)
-        qps = [self._qps[i][j] for i, j in zip(rows_i, disks_i, strict=True)]
+        qps = _QpView(self._qps, rows_i, disks_i)
         normal = self._normal_matrix(a_all)  # (P, D, m, m): the solves and detectability
         lam_f, res_f, ok_f = self._solve_batch(qps, a_all[rows_i, disks_i], rr[rows_i],
                                                normal[rows_i, disks_i])
@@ -308,7 +348,7 @@ class WrenchSolver:
             self._current = np.where(np.asarray(detect, bool), chosen, -1)
         # σ_min(W^½ A) = √λ_min(AᵀWA): the eigenvalues of the m×m normal matrices already
         # formed, rather than an SVD of every n×m design
-        sing = np.sqrt(np.maximum(np.linalg.eigvalsh(normal)[..., 0], 0.0))
+        sing = np.sqrt(np.maximum(_lambda_min(normal), 0.0))
         wr = lam @ self.basis.T
         return Localization(self.disk_numbers[chosen], self.disk_positions[chosen],
                             wr[rows, chosen], res[rows, chosen], ok[rows, chosen],
@@ -333,6 +373,28 @@ class WrenchSolver:
         return int(hits[0])
 
 
+class _QpView(Sequence[Any]):
+    """The (row, candidate) QP objects of a localization, looked up only when one is used."""
+
+    def __init__(self, qps: list[list[Any]], rows: np.ndarray, disks: np.ndarray) -> None:
+        self._qps, self._rows, self._disks = qps, rows, disks
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def __getitem__(self, i: int) -> Any:  # type: ignore[override]
+        return self._qps[self._rows[i]][self._disks[i]]
+
+
+def _lambda_min(h: np.ndarray) -> np.ndarray:
+    """Smallest eigenvalue of symmetric matrices ``h`` (…, m, m): closed form for m = 2."""
+    if h.shape[-1] != 2:
+        return np.linalg.eigvalsh(h)[..., 0]
+    h00, h01, h11 = h[..., 0, 0], h[..., 0, 1], h[..., 1, 1]
+    half_trace = 0.5 * (h00 + h11)
+    return half_trace - np.sqrt(0.25 * (h00 - h11) ** 2 + h01 * h01)
+
+
 def _box_qp2(h: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
     """Exact ``argmin ½λᵀHλ − bᵀλ`` over the box ``lb ≤ λ ≤ ub`` for k two-variable QPs whose
@@ -347,13 +409,15 @@ def _box_qp2(h: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray
     usable = (h00 > 0.0) & (h11 > 0.0)
     d00 = np.where(usable, h00, 1.0)
     d11 = np.where(usable, h11, 1.0)
+    # edges 0, 1: λ0 held at lb0, ub0, λ1 = clip((b1 − h01 λ0)/h11); edges 2, 3: λ1 held at
+    # lb1, ub1, λ0 = clip((b0 − h01 λ1)/h00); the two pairs each in one set of array calls
     cand = np.empty((4, len(b), 2))
-    for j, (fixed, value) in enumerate(((0, lb[0]), (0, ub[0]), (1, lb[1]), (1, ub[1]))):
-        cand[j, :, fixed] = value
-        if fixed == 0:  # λ0 held: λ1 = clip((b1 − h01 λ0)/h11)
-            cand[j, :, 1] = np.clip((b[:, 1] - h01 * value) / d11, lb[1], ub[1])
-        else:
-            cand[j, :, 0] = np.clip((b[:, 0] - h01 * value) / d00, lb[0], ub[0])
+    held0 = np.array([lb[0], ub[0]])[:, None]
+    held1 = np.array([lb[1], ub[1]])[:, None]
+    cand[:2, :, 0] = held0
+    cand[2:, :, 1] = held1
+    np.clip((b[:, 1] - h01 * held0) / d11, lb[1], ub[1], out=cand[:2, :, 1])
+    np.clip((b[:, 0] - h01 * held1) / d00, lb[0], ub[0], out=cand[2:, :, 0])
     x0, x1 = cand[..., 0], cand[..., 1]
     cost = 0.5 * (h00 * x0 * x0 + 2.0 * h01 * x0 * x1 + h11 * x1 * x1) - b[:, 0] * x0 \
         - b[:, 1] * x1

@@ -267,3 +267,56 @@ def test_box_qp2_equals_proxsuite_on_random_problems() -> None:
 
         assert cost(lam[i]) <= cost(x) + 1e-9 * max(1.0, abs(cost(x))), i
         np.testing.assert_allclose(lam[i], x, atol=1e-5 * 10.0)
+
+
+def test_point_solve_equals_proxsuite_on_random_designs(poses) -> None:  # type: ignore[no-untyped-def]
+    """The point contact's solve (Cramer's rule, box edges, proxsuite only for a degenerate
+    design) against proxsuite's dense QP on 400 random designs A (n × 2, condition numbers
+    up to ~1e4) and targets r (optima inside, on an edge, in a corner of the box), and with
+    ε = 0 on a design with a zero column (unobservable f_y), which proxsuite solves. The
+    fit residual is ‖Aλ − r‖."""
+    import proxsuite
+
+    seg, params, _ = poses
+    rng = np.random.default_rng(3)
+    n, k, bound = params.n_coords, 400, 40.0
+    ws = WrenchSolver(seg.params, seg.disk_positions, {"force_bound_n": bound})
+    a = rng.normal(size=(k, n, 2)) * 10.0 ** rng.uniform(-2, 0, size=(k, 1, 2))
+    r = np.einsum("knm,km->kn", a, rng.normal(scale=30.0, size=(k, 2)))
+    r += rng.normal(scale=0.05, size=(k, n))
+    qps = [ws._new_qp() for _ in range(k)]
+    lam, res, ok = ws._solve_point(qps, a, r, None)
+    assert ok.all() and ws.qp_solves == 0 and 0 < ws.box_solves < k
+    eps = ws.config.regularization
+    for i in range(k):
+        qp = proxsuite.proxqp.dense.QP(2, 0, 0, True)
+        qp.settings.eps_abs = 1e-12
+        qp.settings.eps_rel = 0.0
+        h = a[i].T @ a[i] + eps * np.eye(2)
+        qp.init(h, -(a[i].T @ r[i]), None, None, None, None, None, ws.lb, ws.ub)
+        qp.solve()
+        np.testing.assert_allclose(lam[i], qp.results.x, rtol=1e-6, atol=1e-6 * bound)
+        np.testing.assert_allclose(res[i], np.linalg.norm(a[i] @ lam[i] - r[i]), rtol=1e-12)
+
+    singular = WrenchSolver(seg.params, seg.disk_positions, {"force_bound_n": bound,
+                                                        "regularization": 0.0})
+    a0 = a[:1].copy()
+    a0[0, :, 1] = 0.0
+    lam0, _, ok0 = singular._solve_point([singular._new_qp()], a0, r[:1], None)
+    assert ok0.all() and singular.qp_solves == 1
+    ls = np.clip(np.linalg.lstsq(a0[0][:, :1], r[0], rcond=None)[0][0], -bound, bound)
+    np.testing.assert_allclose(lam0[0, 0], ls, rtol=1e-6, atol=1e-6)
+    assert abs(lam0[0, 1]) <= bound
+
+
+def test_lambda_min_closed_form() -> None:
+    from crguard.estimators.wrench import _lambda_min
+
+    rng = np.random.default_rng(4)
+    m = rng.normal(size=(200, 2, 2))
+    h = m @ np.swapaxes(m, -1, -2)
+    np.testing.assert_allclose(_lambda_min(h), np.linalg.eigvalsh(h)[:, 0], rtol=1e-9,
+                               atol=1e-12)
+    h3 = rng.normal(size=(5, 3, 3))
+    h3 = h3 @ np.swapaxes(h3, -1, -2)
+    np.testing.assert_allclose(_lambda_min(h3), np.linalg.eigvalsh(h3)[:, 0])
