@@ -4,6 +4,13 @@
 `udp_multicast` across processes on one host (needs msgpack: `pip install python-can[multicast]`),
 `socketcan` on the robot (e.g. channel `can0`; set `bitrate_bps` where the interface takes it).
 Times in seconds; bus timestamps become integer microseconds on samples.
+
+`receive_filter: crguard` asks the interface to deliver only the identifiers of the DBC (exact
+11-bit matches): on SocketCAN the kernel drops every other node's frames before they cost the
+loop a receive. Interfaces that would filter in python-can instead (``virtual``,
+``udp_multicast``) keep no filter: python-can's software filter ends a zero-timeout
+``recv`` at the first frame it rejects, which would leave the frames behind it for the next
+cycle; the drivers' own identifier check applies there, as without a filter.
 """
 
 from __future__ import annotations
@@ -12,10 +19,10 @@ import socket
 import time
 from abc import abstractmethod
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Generic
+from typing import TYPE_CHECKING, Any, Generic, Literal
 
 import can
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .base import (
     Clock,
@@ -61,6 +68,28 @@ class CanBusConfig(BaseModel):
         "virtual machine's NIC at every frame)",
     )
 
+    receive_filter: Literal["none", "crguard"] = Field(
+        default="none",
+        description="crguard: have the interface deliver only the DBC's identifiers (kernel "
+        "filters on SocketCAN; see the module docstring); none: every frame, other nodes' "
+        "counted as unknown identifiers",
+    )
+
+    @model_validator(mode="after")
+    def _one_filter(self) -> CanBusConfig:
+        if self.receive_filter != "none" and "can_filters" in self.bus_kwargs:
+            raise ValueError(
+                "receive_filter and bus_kwargs.can_filters both set filters: give one "
+                "(receive_filter: none to pass your own can_filters)")
+        return self
+
+    def receive_filters(self) -> list[dict[str, Any]] | None:
+        """python-can ``can_filters`` for `receive_filter` (None: no filter)."""
+        if self.receive_filter == "none":
+            return None
+        ids = sorted(CanProtocol(self.dbc_path).frame_ids)
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+
     def open_bus(self) -> can.BusABC:
         """Open the python-can bus; raises `DriverError` naming the interface on failure."""
         kwargs = dict(self.bus_kwargs)
@@ -68,14 +97,19 @@ class CanBusConfig(BaseModel):
             kwargs.setdefault("bitrate", self.bitrate_bps)
         if self.interface == "virtual":
             kwargs.setdefault("rx_queue_size", VIRTUAL_RX_QUEUE_SIZE)
+        filters = self.receive_filters()
+        if filters is not None:
+            kwargs["can_filters"] = filters
         try:
             bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
-            if self.multicast_interface is not None and self.interface == "udp_multicast":
-                try:
+            try:
+                if self.multicast_interface is not None and self.interface == "udp_multicast":
                     _pin_multicast(bus, self.channel, self.multicast_interface)
-                except BaseException:
-                    bus.shutdown()
-                    raise
+                if filters is not None and not kernel_filtered(bus):
+                    bus.set_filters(None)  # python-can would filter in software: see above
+            except BaseException:
+                bus.shutdown()
+                raise
             return bus
         except (can.CanError, OSError, ImportError, ValueError) as exc:
             hint = _OPEN_HINTS.get(self.interface, "check the interface name and channel")
@@ -83,6 +117,13 @@ class CanBusConfig(BaseModel):
                 f"could not open CAN interface={self.interface!r} channel={self.channel!r}: "
                 f"{exc} ({hint.format(channel=self.channel)})"
             ) from exc
+
+
+def kernel_filtered(bus: can.BusABC) -> bool:
+    """Whether ``bus`` applies its receive filters itself (SocketCAN's kernel, a device's
+    hardware), so that python-can's ``recv`` does not filter again (python-can 4.x marks
+    this with ``bus._is_filtered``)."""
+    return bool(getattr(bus, "_is_filtered", False))
 
 
 def _pin_multicast(bus: can.BusABC, group: str, address: str) -> None:

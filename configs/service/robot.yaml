@@ -25,7 +25,9 @@ segments:
 
 sensors:
   motors:
-    bus: {interface: socketcan, channel: can0}
+    # receive_filter: the kernel delivers only crguard's identifiers (the DBC's), not the
+    # other nodes' frames; the same bus settings everywhere, so the three share one socket
+    bus: {interface: socketcan, channel: can0, receive_filter: crguard}
     axes: [0, 1, 2, 3]
     counts_per_motor_rev: 4096             # calibrate (reference value)
     gearhead_ratio: 62.0                   # GPX22HP (paper)
@@ -33,12 +35,12 @@ sensors:
     torque_constant_nm_per_a: 0.0192       # DCX22L (reference value)
     efficiency: 0.75
   skin:
-    bus: {interface: socketcan, channel: can0}
+    bus: {interface: socketcan, channel: can0, receive_filter: crguard}
     disks: [0, 1, 2, 3, 4, 5, 8, 9, 10, 11, 12, 13]
 
 commands:
   udp: {target: {host: 192.168.10.2, port: 47802}}   # the real-time motor computer
-  can: {bus: {interface: socketcan, channel: can0}}
+  can: {bus: {interface: socketcan, channel: can0, receive_filter: crguard}}
   stop_repeat_s: 0.01
   heartbeat_period_s: 0.02
   compliance: {virtual_mass_kg: 2.0, damping_ns_per_m: 40.0, stiffness_n_per_m: 0.0}

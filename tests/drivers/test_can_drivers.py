@@ -251,3 +251,60 @@ def test_a_shared_bus_counts_frames_lost_to_a_full_queue(bus_config: CanBusConfi
         assert wait_for(lambda: (fast.poll(), fast.counters.accepted)[1] >= 8)
         slow.poll()
         assert slow.counters.io_errors >= 12 - 8  # frames that fell off its 8-frame queue
+
+
+def test_receive_filter_lists_the_dbc_identifiers_and_refuses_two_filters(
+        bus_config: CanBusConfig) -> None:
+    assert bus_config.receive_filters() is None
+    filtered = bus_config.model_copy(update={"receive_filter": "crguard"})
+    filters = filtered.receive_filters()
+    assert filters is not None
+    ids = sorted(CanProtocol().frame_ids)
+    assert [f["can_id"] for f in filters] == ids and len(ids) > 4
+    assert all(f["can_mask"] == 0x7FF and f["extended"] is False for f in filters)
+    with pytest.raises(ValueError, match="can_filters"):
+        CanBusConfig(interface="virtual", receive_filter="crguard",
+                     bus_kwargs={"can_filters": [{"can_id": 1, "can_mask": 0x7FF}]})
+
+
+def test_python_can_software_filter_stops_a_zero_timeout_recv() -> None:
+    """Why a software-filtering interface keeps no filter: python-can's ``recv(0.0)`` returns
+    None at the first frame its filter rejects, with wanted frames still queued behind it."""
+    channel = f"test-{uuid.uuid4().hex}"
+    rx = can.Bus(interface="virtual", channel=channel,
+                 can_filters=[{"can_id": 0x100, "can_mask": 0x7FF, "extended": False}])
+    tx = can.Bus(interface="virtual", channel=channel)
+    try:
+        tx.send(can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False))
+        tx.send(can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False))
+        assert rx.recv(0.0) is None  # the 0x100 frame waits behind the rejected one
+        assert rx.recv(0.0) is not None
+    finally:
+        rx.shutdown()
+        tx.shutdown()
+
+
+def test_receive_filter_on_a_software_interface_loses_no_frame(bus_config: CanBusConfig,
+                                                               raw_bus: can.BusABC) -> None:
+    """`receive_filter: crguard` on `virtual` (no kernel filter): the bus keeps no python-can
+    filter, so one poll drains a foreign frame and the motor frames behind it; the foreign
+    identifier is counted by the driver's own check."""
+    from crguard.drivers.can_bus import kernel_filtered
+
+    filtered = bus_config.model_copy(update={"receive_filter": "crguard"})
+    bus = filtered.open_bus()
+    try:
+        assert not kernel_filtered(bus) and bus.filters is None
+    finally:
+        bus.shutdown()
+    protocol = CanProtocol()
+    with CanMotorDriver(CanMotorConfig(bus=filtered, axes=(0, 1))) as driver:
+        raw_bus.send(can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False))
+        for axis in (0, 1):
+            frame_id, data = protocol.encode_motor_state(axis, 10, 0.0, counter=0)
+            raw_bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        queue = driver._bus.queue  # type: ignore[union-attr]  # the virtual bus's receive queue
+        assert wait_for(lambda: queue.qsize() == 3)
+        driver.poll()  # one poll: all three
+        assert driver.counters.accepted == 2
+        assert driver.malformed_by_reason() == {"unknown_id": 1}
