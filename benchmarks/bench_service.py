@@ -10,6 +10,8 @@ turn) from a separate client process. Cycle compute time is the loop's own measu
 
     python benchmarks/bench_service.py                  # 30 s + 30 s at the config's rate
     python benchmarks/bench_service.py --duration 5 --rate 100
+    python benchmarks/bench_service.py --rate 1000 --pin-robot 0   # robot on CPU 0, all else
+                                                                   # on the other CPUs
 
 The last line printed is one JSON object; keys: cycle_p50_us, cycle_p99_us, cycle_max_us,
 missed_deadlines, overruns, cycle_p99_us_under_rest_load, (…_under_rest_load for the others),
@@ -76,6 +78,20 @@ def _phase(service: Any, duration_s: float) -> dict[str, float]:
     }
 
 
+def _pin(robot_pid: int | None, cpu: int) -> None:
+    """Every thread of the robot's process onto ``cpu``, every thread of this one (the loop,
+    REST, writer, recorder; children started later inherit it) onto the other CPUs."""
+    if robot_pid is None:
+        raise SystemExit("--pin-robot needs the simulated robot in its own process "
+                         "(sim.robot_process: true)")
+    others = set(range(os.cpu_count() or 1)) - {cpu}
+    if not others:
+        raise SystemExit("--pin-robot needs at least two CPUs")
+    for pid, cpus in ((robot_pid, {cpu}), (os.getpid(), others)):
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setaffinity(int(tid), cpus)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
@@ -83,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=30.0, help="seconds per phase")
     parser.add_argument("--rest-rate", type=float, default=200.0, help="REST requests/s")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--pin-robot", type=int, metavar="CPU", default=None,
+                        help="run the simulated robot's process on this CPU and the service "
+                        "(and the REST client) on the others (Linux)")
     parser.add_argument("--rest-load", metavar="URL", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.rest_load:
@@ -108,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         loaded = load_service_config(args.config, [*overrides, f"loop.stats_window={window}"])
         run = SimulatedRun(loaded, token=generate_token())
         run.start()
+        if args.pin_robot is not None:
+            _pin(run.robot_pid, args.pin_robot)
         try:
             deadline = time.monotonic() + 30.0
             while run.service.counters.cycles < 10 and time.monotonic() < deadline:
@@ -137,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         "duration_s": args.duration,
         "stage_mean_us": {k: round(v, 1) for k, v in stages.items()},
         "cpu_count": os.cpu_count(),
+        "robot_cpu": args.pin_robot,
     }
     print(json.dumps(result))
     return 0

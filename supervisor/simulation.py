@@ -296,6 +296,13 @@ class SimulatedRun:
             raise
         return self
 
+    @property
+    def robot_pid(self) -> int | None:
+        """Process id of the simulated robot's child process (None: in-process or not
+        started)."""
+        proc = self._process.proc if self._process is not None else None
+        return proc.pid if proc is not None else None
+
     def robot_alive(self) -> bool:
         if self._robot is not None:
             return self._robot.error is None and self._robot.running
