@@ -14,8 +14,9 @@ then. One batched ``cycle_terms`` call per cycle evaluates all P segments.
 
 ``residual_filter`` (order 1 or 2) reports ``r`` through that many first-order low-pass
 sections ``y += a (x − y)``, ``a = 1 − e^{−dt/T}``, outside the recursion (which keeps using
-the unfiltered ``r_{k−1}``): with a backward-difference velocity, the quiet residual a safety
-threshold needs, in the direction of the true generalized force at every instant of a step.
+the unfiltered ``r_{k−1}``). One scalar filter for every coordinate: it quiets a
+backward-difference velocity's residual without turning it, so the residual keeps the
+direction localization reads (a velocity filter whose lag differs per direction does not).
 
 On the CPU the update after the model call (``β``, ``p``, the recursion and its masks) runs in
 numpy on views of the same buffers (:class:`_NumpyUpdate`): the same operations in the same

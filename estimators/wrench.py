@@ -203,16 +203,16 @@ class WrenchSolver:
         """``AᵀWA`` (…, m, m) for designs ``a`` (…, n, m)."""
         return np.swapaxes(a, -1, -2) @ (a * self.weights[:, None])
 
-    def _solve_batch(self, qps: list[Any], a: np.ndarray, r: np.ndarray,
+    def _solve_batch(self, qps: Sequence[Any], a: np.ndarray, r: np.ndarray,
                      normal: np.ndarray | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Solve QPs ``qps`` (k) for designs ``a`` (k, n, m) and targets ``r`` (k, n).
 
         The QP is strictly convex (ε > 0 or A of full column rank), so where the unconstrained
         minimizer ``(AᵀWA + εI)⁻¹AᵀWr`` satisfies the bounds and the cone it is the solution:
-        it is taken in closed form (one batched solve); a point contact's other rows are
-        solved exactly on the box's edges (:func:`_box_qp2`), and proxsuite runs only for what
-        is left. ``normal``: ``AᵀWA`` when the caller has it.
+        it is taken in closed form (one batched solve), and proxsuite runs only for the other
+        rows. A point contact goes to :meth:`_solve_point` (its other rows on the box's
+        edges). ``normal``: ``AᵀWA`` when the caller has it.
         """
         if self._box2:
             return self._solve_point(qps, a, r, normal)
