@@ -234,7 +234,7 @@ class WrenchSolver:
             feasible &= ((lam @ self.cone.T) <= 0.0).all(-1)
         if not feasible.all():
             rest = np.flatnonzero(~feasible)
-            lam[rest], ok[rest] = self._solve_qps([qps[i] for i in rest], h[rest],
+            lam[rest], ok[rest] = self._solve_qps([qps[int(i)] for i in rest], h[rest],
                                                   rhs[rest, :, 0])
         res = (a @ lam[..., None])[..., 0] - r
         return lam, np.sqrt((res * res * w).sum(-1)), ok
@@ -271,7 +271,8 @@ class WrenchSolver:
             self.box_solves += int(good.sum())
             if not good.all():  # a degenerate design: the general path's proxsuite solve
                 rest = rows[~good]
-                lam[rest], ok[rest] = self._solve_qps([qps[i] for i in rest], h[~good], b[rest])
+                lam[rest], ok[rest] = self._solve_qps([qps[int(i)] for i in rest], h[~good],
+                                                      b[rest])
         res = (a @ lam[..., None])[..., 0] - r
         return lam, np.sqrt((res * res * w).sum(-1)), ok
 
