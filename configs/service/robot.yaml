@@ -49,15 +49,17 @@ estimators:
   gmo:
     gain_per_s: 20.0
     window: {kind: none}
-    velocity: {source: kalman}             # the simulation config instead runs a backward
+    velocity: {source: kalman}             # At 1 kHz on one segment with the robot's
+                                           # encoder noise, it names the 4th disk of a step
+                                           # contact 17-35 ms sooner than a backward
                                            # difference with residual_filter {order: 2,
-                                           # time_constant_s: 0.015}: it keeps a step
-                                           # contact's direction, where the Kalman's lag
-                                           # bends it for ~25 ms (benchmarks/
-                                           # first_detection.py). Measured at 200 Hz only:
-                                           # at 1 kHz a backward difference carries more
-                                           # encoder noise; compare both on the robot's
-                                           # own logs (`crguard replay --config`) first
+                                           # time_constant_s: 0.015}
+                                           # (benchmarks/velocity_sources.py). The
+                                           # simulation config (200 Hz, coupled chain) runs
+                                           # the latter: there the Kalman's lag bent the
+                                           # first 25 ms toward the 5th disk
+                                           # (benchmarks/first_detection.py). Compare both on
+                                           # the robot's own logs (`crguard replay --config`)
     compile: true                          # compile the model at start-up (AOTInductor;
                                            # ~2 min the first time, cached after; or at
                                            # install: `crguard run --build-only`): ~0.25 ms
