@@ -7,7 +7,10 @@ sensor readings of the robot's straight pose plus encoder-size noise:
 - ``estimators``: the state estimator, the observer (one compiled model call) and its update,
   timed with the GMO's numpy update and with its torch update in alternating rounds;
 - ``contact``: localization over the chain's 12 disks of a residual that is a 25 N point
-  force at the distal 4th disk plus noise (the stage solves only while in contact).
+  force at the distal 4th disk plus noise (the stage solves only while in contact);
+- where the estimator stage's time goes: the compiled model call alone in a loop, and the
+  stage with that call answered from a cache (its output at the stage's first call): what
+  is left is the Python and numpy around it.
 
     python benchmarks/bench_stages.py [--cycles 2000] [--rounds 4]
 
@@ -26,7 +29,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from crguard.estimators.gmo import MomentumObserver
 from crguard.segments.realtime import keep_heap
 from crguard.supervisor.config import load_service_config
 from crguard.supervisor.service import Service
@@ -61,9 +66,10 @@ def main(argv: list[str] | None = None) -> int:
 def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     observer = svc.groups[0].estimator
-    fast_update = getattr(observer, "numpy_update", None)
+    assert isinstance(observer, MomentumObserver), "the benchmark needs the GMO (sim.yaml)"
+    fast_update = observer.numpy_update
     readings = np.stack([svc.robot.segments[n].sensor_readings(
-        np.zeros((1, svc.n_coords)))[0].numpy() for n in svc.names])
+        torch.zeros((1, svc.n_coords), dtype=torch.float64))[0].numpy() for n in svc.names])
     # the chain residual of the force at the distal disk, from the contact stage's design
     contact = svc.contact
     n = svc.n_coords
@@ -128,8 +134,42 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     }
     out["torch_over_numpy_update"] = round(
         statistics.median(est["torch_update"]) / statistics.median(est["numpy_update"]), 2)
+    out.update(_model_share(svc, cycle, k, cycles))
     return out
 
+
+def _model_share(svc: Service, cycle: Any, k: int, cycles: int) -> dict[str, float]:
+    """The model call alone, and the estimator stage with the model answered from a cache."""
+    observer = svc.groups[0].estimator
+    assert isinstance(observer, MomentumObserver)
+    ev = observer._terms._ev
+    model = ev._cycle
+    q = torch.zeros(1, svc.n_coords * len(svc.names), dtype=torch.float64)
+    args = (q, q.clone(), torch.zeros(1, 2 * len(svc.names), dtype=torch.float64),
+            ev._gravity)
+    alone: list[float] = []
+    with torch.no_grad():
+        for _ in range(cycles):
+            t0 = time.perf_counter()
+            model(*args)
+            alone.append(time.perf_counter() - t0)
+    cached: list[Any] = []
+
+    def from_cache(*a: torch.Tensor) -> Any:
+        if not cached:  # the real output at the stage's own state, then that one again
+            cached.append(model(*a))
+        return cached[0]
+
+    ev._cycle = from_cache
+    without: list[float] = []
+    try:
+        for _ in range(cycles):
+            cycle(k, False, without, [])
+            k += 1
+    finally:
+        ev._cycle = model
+    return {"model_call_alone_p50_us": _p(alone, 50),
+            "estimators_without_model_p50_us": _p(without, 50)}
 
 if __name__ == "__main__":
     raise SystemExit(main())
