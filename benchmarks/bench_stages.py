@@ -8,7 +8,8 @@ sensor readings of the robot's straight pose plus encoder-size noise:
   timed with the GMO's numpy update and with its torch update in alternating rounds;
 - ``contact``: localization over the chain's 12 disks of a residual that is a 25 N point
   force at the distal 4th disk plus noise (the stage solves only while in contact);
-- where the estimator stage's time goes: the compiled model call alone in a loop, and the
+- where the estimator stage's time goes: the compiled model call alone in a loop, the same
+  with 4 MB of memory written between calls (how much it depends on the caches), and the
   stage with that call answered from a cache (its output at the stage's first call): what
   is left is the Python and numpy around it.
 
@@ -39,6 +40,7 @@ from crguard.supervisor.service import Service
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "service" / "sim.yaml"
 FORCE_N = (20.0, -15.0)
 DISTAL_DISK = 4
+L2_FLUSH_BYTES = 4 << 20  # this machine's L2 (lscpu)
 
 
 def _p(samples: list[float], q: float) -> float:
@@ -148,11 +150,18 @@ def _model_share(svc: Service, cycle: Any, k: int, cycles: int) -> dict[str, flo
     args = (q, q.clone(), torch.zeros(1, 2 * len(svc.names), dtype=torch.float64),
             ev._gravity)
     alone: list[float] = []
+    flushed: list[float] = []
+    l2 = np.ones(L2_FLUSH_BYTES // 8)
     with torch.no_grad():
         for _ in range(cycles):
             t0 = time.perf_counter()
             model(*args)
             alone.append(time.perf_counter() - t0)
+        for _ in range(cycles):
+            l2 += 1.0  # write 4 MB (this machine's L2) between calls
+            t0 = time.perf_counter()
+            model(*args)
+            flushed.append(time.perf_counter() - t0)
     cached: list[Any] = []
 
     def from_cache(*a: torch.Tensor) -> Any:
@@ -169,6 +178,7 @@ def _model_share(svc: Service, cycle: Any, k: int, cycles: int) -> dict[str, flo
     finally:
         ev._cycle = model
     return {"model_call_alone_p50_us": _p(alone, 50),
+            "model_call_after_4mb_written_p50_us": _p(flushed, 50),
             "estimators_without_model_p50_us": _p(without, 50)}
 
 if __name__ == "__main__":
