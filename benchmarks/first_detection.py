@@ -99,8 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         first = _first_events(events)
     numbers = list(solver.disk_numbers)
     true_idx = numbers.index(chain.parent_disks + DISTAL_DISK)
-    print(json.dumps(_report(rows, numbers, true_idx, chain.parent_disks, first, args.rows,
-                                     svc.period)))
+    report = _report(rows, numbers, true_idx, chain.parent_disks, first, args.rows, svc.period)
+    print(json.dumps(report))
     return 0
 
 

@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         r = torch.empty_like(kappa)
         for k, t in enumerate(run.t):
             r[k] = obs.step(float(t), q_sensed[k:k + 1], run.tau[k]).force[0]
-        out[name] = _summary(run.t, r.numpy(), kappa.numpy(), solver, jac, dt)
+        out[name] = _summary(run.t, r.numpy(), kappa.numpy(), solver, jac)
     for name in observers:
         print(name, out[name])
     print(json.dumps(out))
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _summary(t: np.ndarray, r: np.ndarray, kappa: np.ndarray, solver: Any,
-             jac: dict[int, Any], dt: float) -> dict[str, Any]:
+             jac: dict[int, Any]) -> dict[str, Any]:
     onset = int(np.argmax(t >= ONSET_S - 1e-9))
     rest = slice(int(np.argmax(t >= ONSET_S - REST_S)), onset)
     norm = np.linalg.norm(r, axis=1)
