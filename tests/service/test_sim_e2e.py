@@ -197,7 +197,7 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
 def test_first_detection_is_at_the_fourth_disk(sim: SimProcess) -> None:
     """The first detection (the 5 N onset, tens of ms into the step) names the touched disk.
     The sim config's backward-difference velocity and residual filter keep the step's
-    direction from its first cycles (disk 4 at onset and STOP in 10 of 10 runs of
+    direction from its first cycles (disk 4 at onset and STOP in 11 of 11 runs of
     benchmarks/first_detection.py); on the Kalman velocity the onset named disk 4 in 5 of 16
     runs and the STOP in 12 of 16."""
     first = sim.first_detection
