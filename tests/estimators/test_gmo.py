@@ -290,27 +290,40 @@ def test_residual_filter_keeps_the_direction_a_velocity_filter_bends(robot, issu
 
 
 def test_residual_filter_quiets_the_backward_difference(robot, issue_run) -> None:  # type: ignore[no-untyped-def]
-    """With 1e-4 (1/m) p-p uniform noise on q at 1 kHz, the GMO on a backward difference
-    passes the differentiated noise into the residual; the two-section filter (T = 10 ms)
-    cuts its largest value at rest at least threefold, and the filtered residual settles
-    within 2 % of κ 0.25 s after onset."""
+    """1e-4 (1/m) p-p uniform noise on q at 1 kHz. At a held pose (the run's first state and
+    torques, 0.8 s), the GMO on a backward difference passes the differentiated noise into the
+    residual; the two-section filter (T = 10 ms) cuts the residual's noise (its spread about
+    its mean after 0.3 s) at least 20-fold (38–53× over four seeds), below the spread of the
+    GMO on the Kalman velocity tuned to this noise. Through the contact run, the filtered
+    residual settles within 2 % of κ 0.25 s after onset."""
     params = robot.segments["distal"].params
     gen = torch.Generator().manual_seed(1234)
+    base = {"gain_per_s": 20.0, "velocity": {"source": "backward"}}
+    filtered = {**base, "residual_filter": {"order": 2, "time_constant_s": 0.01}}
+    steps = 800
+    q_held = issue_run.q[:1].expand(steps, 1, 6) + uniform_noise((steps, 1, 6), 1e-4, gen)
+    tau_held = issue_run.tau[:1].expand(steps, 1, 2)
+    spread = {}
+    kalman = {"gain_per_s": 20.0, "velocity": {"source": "kalman", "kalman": {
+        "noise": {"modal_std_per_m": 1e-4 / math.sqrt(12.0)}}}}
+    for name, cfg in (("raw", base), ("filtered", filtered), ("kalman", kalman)):
+        est = MomentumObserver(params, cfg)
+        if name != "kalman":  # states known in advance: one batched model call
+            est._terms = ReplayTerms(params, q_held, backward_velocity(q_held, DT), tau_held)
+        r = torch.stack([est.step(k * DT, q_held[k], tau_held[k]).force[0].clone()
+                         for k in range(steps)])[300:]
+        spread[name] = float(r.std(0).norm())
     shape = (len(issue_run.t), 1, 6)
     q = issue_run.q.expand(shape) + uniform_noise(shape, 1e-4, gen)
+    r = _residual(params, issue_run, q, filtered)
     kappa = issue_run.kappa[:, 0]
-    base = {"gain_per_s": 20.0, "velocity": {"source": "backward"}}
-    raw = _residual(params, issue_run, q, base)
-    filtered = _residual(params, issue_run, q, {**base, "residual_filter": {
-        "order": 2, "time_constant_s": 0.01}})
-    rest = slice(at(issue_run, 0.47), at(issue_run, 0.5))
-    rest_raw = float(raw[rest].norm(dim=-1).max())
-    rest_filtered = float(filtered[rest].norm(dim=-1).max())
     k = at(issue_run, 0.75)
-    err = float((filtered[k] - kappa[k]).norm() / kappa[k].norm())
-    print(f"rest max |r|: raw {rest_raw:.3f}, filtered {rest_filtered:.3f} (|κ| "
-          f"{float(kappa[k].norm()):.2f}); settled error {err:.4f}")
-    assert rest_filtered < rest_raw / 3.0
+    err = float((r[k] - kappa[k]).norm() / kappa[k].norm())
+    print(f"noise spread at a held pose: raw {spread['raw']:.4f}, filtered "
+          f"{spread['filtered']:.4f} N·m² ({spread['raw'] / spread['filtered']:.0f}×), Kalman "
+          f"{spread['kalman']:.4f}; settled error {err:.4f}")
+    assert spread["filtered"] < spread["raw"] / 20.0
+    assert spread["filtered"] < spread["kalman"]
     assert err < 0.02
 
 
