@@ -2,7 +2,9 @@
 
 Per segment and cycle (MODEL.md §10): the estimators' `WrenchSolver` (proxsuite QPs built once,
 warm-started) solves the configured contact type at every candidate disk and picks the best fit
-with hysteresis, reporting the runner-up margin. The Jacobians at the disks come from the
+with hysteresis, reporting the runner-up margin (a point contact with every candidate solved,
+the default, through the solver's one-row `PointLocalizer`, which allocates nothing a cycle).
+The Jacobians at the disks come from the
 loop's own kinematics evaluation (the backbone geometry), refreshed every
 `loop.geometry_every` cycles. A contact is present only where the residual leaves its noise
 floor; the policy's level is then `|f|` in N at the chosen disk (unit "N"), or the largest
@@ -26,6 +28,7 @@ import numpy as np
 import numpy.typing as npt
 
 from crguard.estimators.config import ThresholdConfig, WrenchConfig
+from crguard.estimators.point_localizer import PointLocalizer
 from crguard.estimators.wrench import WrenchSolver
 from crguard.segments.chain import ChainRows
 from crguard.segments.robot import Robot
@@ -63,6 +66,7 @@ class ContactStage:
         # one solver per segment (its own localization hysteresis), solved in dependency order
         self.solvers = [WrenchSolver(robot.segments[name].params, disks[i], self.wrench_cfg)
                         for i, name in enumerate(self.names)]
+        self._fast = [_point_localizer(s) for s in self.solvers]
         self.coupling = coupling
         self._order = list(range(p))
         if coupling is not None:  # the child first: its contact loads the parent
@@ -76,6 +80,7 @@ class ContactStage:
                 update={"candidate_disks": tuple(int(c) for c in cand)})
             self.chain_solver = WrenchSolver(chain.chain,  # type: ignore[arg-type]
                                              chain.chain.disk_positions.numpy(), cfg)
+            self._chain_fast = _point_localizer(self.chain_solver)
             self._chain_cand = cand
             self._chain_jac: FloatArray = np.zeros((1, len(cand), 6, 2 * n))
             self._chain_r: FloatArray = np.zeros((1, 2 * n))
@@ -168,18 +173,25 @@ class ContactStage:
         if not present:
             self.chain_solver.reset()
             return
-        loc = self.chain_solver.localize(r, self._chain_jac, detect=self._detect)
-        row, disk = chain.segment_disk(int(loc.disk[0]))
-        force = loc.wrench[0]
+        fast = self._chain_fast
+        if fast is not None:
+            fast.localize(r[0], self._chain_jac[0])
+            chain_disk, s_c, fx, fy = fast.disk, fast.s_c, fast.force[0], fast.force[1]
+            fit, margin = fast.residual, fast.margin
+        else:
+            loc = self.chain_solver.localize(r, self._chain_jac, detect=self._detect)
+            chain_disk, s_c = int(loc.disk[0]), float(loc.s_c[0])
+            fx, fy = loc.wrench[0, 0], loc.wrench[0, 1]
+            fit, margin = float(loc.residual[0]), float(loc.margin[0])
+        row, disk = chain.segment_disk(chain_disk)
         self.detected[row] = True
         if self.unit != "ratio":
-            self.level[row] = float(math.hypot(force[0], force[1]))
+            self.level[row] = float(math.hypot(fx, fy))
         self.disk[row] = disk
-        s_c = float(loc.s_c[0])
         self.s_c[row] = s_c - chain.parent_length if row == c else s_c
-        self.force_local[row] = force[:3]
-        self.fit_residual[row] = float(loc.residual[0])
-        self.margin[row] = float(loc.margin[0])
+        self.force_local[row, 0], self.force_local[row, 1] = fx, fy  # f_z = 0 (point)
+        self.fit_residual[row] = fit
+        self.margin[row] = margin
 
     def _update_row(self, i: int, r: FloatArray, valid: bool) -> None:
         finite = bool(np.isfinite(r).all())
@@ -198,16 +210,21 @@ class ContactStage:
             self._none_row(i)
             self.level[i] = self._ratio(r, self.threshold[i]) if ratio and valid else 0.0
             return
-        loc = self.solvers[i].localize(r[None], self._jac[i:i + 1], detect=self._detect)
-        force = loc.wrench[0]
+        fast = self._fast[i]
         self.detected[i] = True
+        if fast is not None:
+            fast.localize(r, self._jac[i])
+            self.disk[i], self.s_c[i] = fast.disk, fast.s_c
+            self.force_local[i, :2], self.force_local[i, 2] = fast.force, 0.0
+            self.fit_residual[i], self.margin[i] = fast.residual, fast.margin
+        else:
+            loc = self.solvers[i].localize(r[None], self._jac[i:i + 1], detect=self._detect)
+            self.disk[i], self.s_c[i] = int(loc.disk[0]), float(loc.s_c[0])
+            self.force_local[i] = loc.wrench[0, :3]
+            self.fit_residual[i], self.margin[i] = float(loc.residual[0]), float(loc.margin[0])
+        force = self.force_local[i]
         self.level[i] = (self._ratio(r, self.threshold[i]) if ratio
                          else float(math.hypot(force[0], force[1])))
-        self.disk[i] = int(loc.disk[0])
-        self.s_c[i] = float(loc.s_c[0])
-        self.force_local[i] = force[:3]
-        self.fit_residual[i] = float(loc.residual[0])
-        self.margin[i] = float(loc.margin[0])
 
     def reset(self) -> None:
         """Forget the chosen disk (hysteresis state) and every output."""
@@ -229,3 +246,12 @@ class ContactStage:
         self.force_local[i] = 0.0
         self.fit_residual[i] = math.nan
         self.margin[i] = math.nan
+
+
+def _point_localizer(solver: WrenchSolver) -> PointLocalizer | None:
+    """The loop's fast path where it applies (a point contact, every candidate solved), else
+    None: the solver's general localization."""
+    cfg = solver.config
+    if cfg.contact != "point" or cfg.track_window is not None:
+        return None
+    return PointLocalizer(solver)
