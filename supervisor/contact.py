@@ -3,7 +3,7 @@
 Per segment and cycle (MODEL.md §10): the estimators' `WrenchSolver` (proxsuite QPs built once,
 warm-started) solves the configured contact type at every candidate disk and picks the best fit
 with hysteresis, reporting the runner-up margin (a point contact with every candidate solved,
-the default, through the solver's one-row `PointLocalizer`, which allocates nothing a cycle).
+the default, through the one-row `PointLocalizer` on the solver, its arrays allocated once).
 The Jacobians at the disks come from the
 loop's own kinematics evaluation (the backbone geometry), refreshed every
 `loop.geometry_every` cycles. A contact is present only where the residual leaves its noise
