@@ -5,7 +5,9 @@ The real service is built from configs/service/sim.yaml (coupled chain, compiled
 sensor readings of the robot's straight pose plus encoder-size noise:
 
 - ``estimators``: the state estimator, the observer (one compiled model call) and its update,
-  timed with the GMO's numpy update and with its torch update in alternating rounds;
+  timed with the GMO's numpy update, with its torch update, and with the numpy update but the
+  base class's per-cycle checks and the backward difference as torch operators (what the
+  numpy views of ``estimators/base.py`` and ``velocity.py`` replace), in rotating rounds;
 - ``contact``: localization over the chain's 12 disks of a residual that is a 25 N point
   force at the distal 4th disk plus noise (the stage solves only while in contact);
 - where the estimator stage's time goes: the compiled model call alone in a loop, the same
@@ -107,25 +109,32 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     p_row, c_row = chain.rows
     kappa[p_row], kappa[c_row] = kappa_chain[:n], kappa_chain[n:]
 
-    est: dict[str, list[float]] = {"numpy_update": [], "torch_update": []}
+    variants = ("numpy_update", "torch_update", "torch_checks")
+    est: dict[str, list[float]] = {key: [] for key in variants}
     loc: list[float] = []
+    flags, views = observer._flags, getattr(observer.velocity, "_views", None)
     k = 200
     for r in range(rounds):
-        for key in (("numpy_update", "torch_update") if r % 2 == 0
-                    else ("torch_update", "numpy_update")):
-            observer.numpy_update = fast_update if key == "numpy_update" else None
+        for key in variants[r % 3:] + variants[:r % 3]:
+            observer.numpy_update = None if key == "torch_update" else fast_update
+            observer._flags = None if key == "torch_checks" else flags
+            if views is not None:
+                observer.velocity._views = None if key == "torch_checks" else views  # type: ignore[attr-defined]
             times_c: list[float] = []
             for _ in range(cycles):
                 cycle(k, True, est[key], times_c)
                 k += 1
             loc += times_c
-    observer.numpy_update = fast_update
+    observer.numpy_update, observer._flags = fast_update, flags
+    if views is not None:
+        observer.velocity._views = views  # type: ignore[attr-defined]
     disk = int(contact.disk[c_row])
     out: dict[str, Any] = {
         "estimators_p50_us": _p(est["numpy_update"], 50),
         "estimators_p99_us": _p(est["numpy_update"], 99),
         "estimators_torch_update_p50_us": _p(est["torch_update"], 50),
         "estimators_torch_update_p99_us": _p(est["torch_update"], 99),
+        "estimators_torch_checks_p50_us": _p(est["torch_checks"], 50),
         "contact_p50_us": _p(loc, 50),
         "contact_p99_us": _p(loc, 99),
         "contact_disk": disk,
@@ -136,6 +145,8 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     }
     out["torch_over_numpy_update"] = round(
         statistics.median(est["torch_update"]) / statistics.median(est["numpy_update"]), 2)
+    out["torch_checks_over_numpy_checks"] = round(
+        statistics.median(est["torch_checks"]) / statistics.median(est["numpy_update"]), 2)
     out.update(_model_share(svc, cycle, k, cycles))
     return out
 

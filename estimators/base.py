@@ -36,6 +36,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 
 from crguard.segments import SegmentParams
@@ -131,6 +132,9 @@ class Estimator(ABC):
         self._known_set = False
         self._t_prev: float | None = None
         self._t_estimate = math.nan
+        #: ``ok`` handed to :meth:`_update`: rows without a fault this cycle
+        self._ok = torch.zeros(p, dtype=torch.bool, device=self.device)
+        self._flags = _FlagViews(self) if self.device.type == "cpu" else None
         self._build()
         self.reset()
 
@@ -193,29 +197,35 @@ class Estimator(ABC):
         elif self._known_set:
             self.known.zero_()
             self._known_set = False
-        self._code.zero_()
-        if self._t_prev is not None and not math.isfinite(t):
-            self._code.fill_(FAULT_TIMING)
-        elif self._t_prev is not None:
-            gap = t - self._t_prev
-            if abs(gap - self.dt) > self.config.timing_tolerance * self.dt:
-                self._code.fill_(FAULT_TIMING)
-        if self._code.any():
+        flags = self._flags
+        code = self._code
+        if flags is not None:  # CPU: the flag checks on numpy views (see _FlagViews)
+            flags.code[...] = 0
+        else:
+            code.zero_()
+        timing = self._t_prev is not None and (
+            not math.isfinite(t) or
+            abs(t - self._t_prev - self.dt) > self.config.timing_tolerance * self.dt)
+        if timing:
+            code.fill_(FAULT_TIMING)
             self.reset()
         # a sum is finite only if every entry is: one reduction per input on the usual path,
         # the per-row masks only when something is not finite
-        total = float(q.sum()) + float(tau.sum())
-        if qd_t is not None:
-            total += float(qd_t.sum())
-        if self._known_set:
-            total += float(self.known.sum())
+        if flags is not None:
+            total = flags.total(q, tau, qd_t, self.known if self._known_set else None)
+        else:
+            total = float(q.sum()) + float(tau.sum())
+            if qd_t is not None:
+                total += float(qd_t.sum())
+            if self._known_set:
+                total += float(self.known.sum())
         if not math.isfinite(total):
             bad = ~(torch.isfinite(q).all(-1) & torch.isfinite(tau).all(-1))
             if qd_t is not None:
                 bad |= ~torch.isfinite(qd_t).all(-1)
             if self._known_set:
                 bad |= ~torch.isfinite(self.known).all(-1)
-            self._code[bad] |= FAULT_INPUT
+            code[bad] |= FAULT_INPUT
             self.reset(bad)
             good = ~bad
             # keep the batched model call finite: faulted rows see a neutral state
@@ -225,16 +235,25 @@ class Estimator(ABC):
                 qd_t = torch.where(good.unsqueeze(-1), qd_t, torch.zeros_like(qd_t))
             if self._known_set:
                 self.known.masked_fill_(bad.unsqueeze(-1), 0.0)
-        ok = self._code == 0
+        ok = self._ok
+        if flags is not None:
+            np.equal(flags.code, 0, out=flags.ok)
+        else:
+            torch.eq(code, 0, out=ok)
         with torch.no_grad():
             self._t_estimate = self._update(float(t), q, tau, qd_t, ok)
         # the same sum test on the output; the per-row mask only when it fails
-        if not math.isfinite(float(self._force.sum())):
+        out_total = float(flags.force.sum()) if flags is not None else float(self._force.sum())
+        if not math.isfinite(out_total):
             out_bad = ~torch.isfinite(self._force).all(-1)
-            self._code[out_bad] |= FAULT_OUTPUT
+            code[out_bad] |= FAULT_OUTPUT
             self.reset(out_bad)
-        torch.ne(self._code, 0, out=self._fault)
-        self._valid &= ~self._fault
+        if flags is not None:
+            np.not_equal(flags.code, 0, out=flags.fault)
+            np.greater(flags.valid, flags.fault, out=flags.valid)  # valid ∧ ¬fault
+        else:
+            torch.ne(code, 0, out=self._fault)
+            self._valid &= ~self._fault
         self._t_prev = float(t) if math.isfinite(t) else None
         return EstimatorResult(float(t), self._t_estimate, self._force, self._valid,
                                self._fault, self._code)
@@ -265,3 +284,27 @@ class Estimator(ABC):
                 ok: torch.Tensor) -> float:
         """Advance one sample, write ``self._force`` and ``self._valid``; return the estimate
         time. Rows where ``ok`` is False were just restarted and hold neutral inputs."""
+
+
+class _FlagViews:
+    """numpy views of an estimator's flag and output buffers on the CPU, for the checks
+    :meth:`Estimator.step` makes every cycle: on arrays of a few entries a numpy call costs a
+    fraction of a torch operator's dispatch, and the views share the tensors' memory."""
+
+    def __init__(self, est: Estimator) -> None:
+        self.code = est._code.numpy()
+        self.fault = est._fault.numpy()
+        self.valid = est._valid.numpy()
+        self.force = est._force.numpy()
+        self.ok = est._ok.numpy()
+
+    @staticmethod
+    def total(q: torch.Tensor, tau: torch.Tensor, qd: torch.Tensor | None,
+              known: torch.Tensor | None) -> float:
+        """The sum of every input entry (finite iff each is)."""
+        total = float(q.numpy().sum()) + float(tau.numpy().sum())
+        if qd is not None:
+            total += float(qd.numpy().sum())
+        if known is not None:
+            total += float(known.numpy().sum())
+        return total

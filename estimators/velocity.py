@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
+import numpy as np
 import torch
 
 from .base import EstimatorConfigError
@@ -64,12 +65,28 @@ class BackwardDifference(VelocitySource):
         self._qd = torch.zeros_like(self._prev)
         self._has = torch.zeros(n_segments, dtype=torch.bool, device=device)
         self._ready = torch.zeros_like(self._has)
+        # on the CPU the same operations on numpy views (a fraction of torch's per-call cost
+        # on arrays this small): previous q, q̇, has-previous, ready, and ¬has
+        self._views = None if self._prev.device.type != "cpu" else (
+            self._prev.numpy(), self._qd.numpy(), self._has.numpy(), self._ready.numpy(),
+            np.zeros((n_segments, 1), dtype=bool))
 
     def restart(self, mask: torch.Tensor) -> None:
         self._has[mask] = False
 
     def estimate(self, q: torch.Tensor, tau: torch.Tensor, qd_given: torch.Tensor | None
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if self._views is not None and q.device.type == "cpu":
+            prev, qd, has, ready, fresh = self._views
+            qn = q.numpy()
+            np.subtract(qn, prev, out=qd)
+            qd *= 1.0 / self.dt
+            np.logical_not(has[:, None], out=fresh)
+            np.copyto(qd, 0.0, where=fresh)
+            ready[...] = has
+            prev[...] = qn
+            has[...] = True
+            return q, self._qd, self._ready
         torch.sub(q, self._prev, out=self._qd)
         self._qd.mul_(1.0 / self.dt)
         self._qd.masked_fill_(~self._has.unsqueeze(-1), 0.0)

@@ -178,6 +178,27 @@ def _velocity_source(config: Any) -> str | None:
     return getattr(velocity, "source", None)
 
 
+class _Selection:
+    """Entries ``idx`` of a flat source tensor gathered into ``out``, every cycle: on the CPU
+    one ``np.take`` on numpy views of both (a torch ``index_select`` costs several times as
+    much on arrays this small), elsewhere ``index_select``."""
+
+    def __init__(self, source: torch.Tensor, idx: torch.Tensor, out: torch.Tensor) -> None:
+        self.idx, self.out = idx, out
+        cpu = source.device.type == "cpu" and out.is_contiguous()
+        self._np = (source.view(-1).numpy(), idx.numpy(), out.view(-1).numpy()) if cpu else None
+        self._source_ptr = source.data_ptr()
+
+    def take(self, source: torch.Tensor) -> torch.Tensor:
+        """``out`` ← ``source.view(-1)[idx]`` (the numpy path for the source it was built on)."""
+        if self._np is not None and source.data_ptr() == self._source_ptr:
+            src, idx, out = self._np
+            np.take(src, idx, out=out)
+        else:
+            torch.index_select(source.view(-1), 0, self.idx, out=self.out.view(-1))
+        return self.out
+
+
 class _Group:
     """One estimator instance and the segment rows it watches: a stack of segments, or the
     coupled chain of a two-segment robot (`chain`: one estimator row over both segments)."""
@@ -196,9 +217,8 @@ class _Group:
         self._ns = n_strings
         # (source tensor) → (flat index, output buffer): built at the first (warm-up) cycle,
         # then every cycle selects into the same buffer (no allocation on the loop's path)
-        self._selections: dict[tuple[int, tuple[int, ...]],
-                               tuple[torch.Tensor, torch.Tensor]] = {}
-        self._reading_idx: torch.Tensor | None = None
+        self._selections: dict[tuple[int, tuple[int, ...]], _Selection] = {}
+        self._reading_idx: _Selection | None = None
         #: an estimator that reads the skin: each row's disks' slots in the skin sample
         #: (rows, D), and the contact flags and forces (N) handed to it every cycle
         self.skin_slots: npt.NDArray[np.int64] | None = None
@@ -238,11 +258,9 @@ class _Group:
             rows = self.chain.rows if self.chain is not None else self.rows
             idx = torch.cat([torch.arange(r * w, (r + 1) * w) for r in rows]).to(x.device)
             shape = (1, len(rows) * w) if self.chain is not None else (len(rows), w)
-            sel = self._selections[key] = (idx, torch.empty(shape, dtype=x.dtype,
-                                                            device=x.device))
-        idx, out = sel
-        torch.index_select(x.view(-1), 0, idx, out=out.view(-1))
-        return out
+            sel = self._selections[key] = _Selection(x, idx, torch.empty(
+                shape, dtype=x.dtype, device=x.device))
+        return sel.take(x)
 
     def take_readings(self, z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
         """A chain's sensor readings: per segment (2, w) → the chain state estimator's
@@ -253,10 +271,9 @@ class _Group:
             p, c = self.chain.rows
             ns, w = self._ns, z.shape[1]
             parts = [(p, 0, ns), (c, 0, ns), (p, ns, w), (c, ns, w)]
-            self._reading_idx = torch.cat([torch.arange(r * w + a, r * w + b)
-                                           for r, a, b in parts]).to(z.device)
-        torch.index_select(z.view(-1), 0, self._reading_idx, out=out.view(-1))
-        return out
+            idx = torch.cat([torch.arange(r * w + a, r * w + b) for r, a, b in parts])
+            self._reading_idx = _Selection(z, idx.to(z.device), out)
+        return self._reading_idx.take(z)
 
     def per_row(self, y: FloatArray, out: FloatArray) -> FloatArray:
         """This estimator's output rows → one row per watched segment (in `rows` order),
