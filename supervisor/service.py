@@ -411,10 +411,14 @@ class Service:
         self.tau_t = torch.from_numpy(self.tau)
         if dtype != torch.float64:
             raise ServiceError("the service runs the model in float64 (robot dtype float64)")
-        self._pretension = np.array([robot.segments[s].config.tendons.pretension_n for s in names])
-        self._capstan_radius = np.array(
-            [robot.segments[s].config.tendons.capstan_radius_m for s in names]
-        )
+        pretension = np.array([robot.segments[s].config.tendons.pretension_n for s in names])
+        capstan_radius = np.array(
+            [robot.segments[s].config.tendons.capstan_radius_m for s in names])
+        #: capstan torque (N·m) at which a released tendon goes slack, per segment (P, 1)
+        self._slack_torque = (2.0 * capstan_radius * pretension)[:, None]
+        self._abs_tau = np.zeros_like(self.tau)
+        self._slack_sides = np.zeros(self.tau.shape, dtype=bool)
+        self._slack_rows = np.zeros(len(names), dtype=bool)
 
         # Estimators: one instance per estimator name, batched over its segments; a GMO with
         # velocity.source kalman gets the state estimator on the raw sensor readings.
@@ -991,10 +995,13 @@ class Service:
 
     def _slack(self) -> npt.NDArray[np.bool_]:
         """A released tendon goes slack when its side's tension at the capstan,
-        pretension ∓ τ/(2 r_c), reaches zero (the test of segments/friction.py)."""
-        half = np.abs(self.tau) / (2.0 * self._capstan_radius[:, None])
-        with np.errstate(invalid="ignore"):
-            return np.asarray((half >= self._pretension[:, None]).any(axis=1))
+        pretension ∓ τ/(2 r_c), reaches zero (the test of segments/friction.py): where
+        |τ| ≥ 2 r_c · pretension (NaN τ: not slack; a missing sensor faults on its own)."""
+        torque = self._abs_tau
+        np.abs(self.tau, out=torque)
+        np.greater_equal(torque, self._slack_torque, out=self._slack_sides)
+        return np.logical_or(self._slack_sides[:, 0], self._slack_sides[:, 1],
+                             out=self._slack_rows)
 
     def _estimate(self, t: float) -> None:
         """q̇ (state estimator or backward difference) and every estimator once, on the rows
