@@ -9,7 +9,9 @@ sensor readings of the robot's straight pose plus encoder-size noise:
   base class's per-cycle checks and the backward difference as torch operators (what the
   numpy views of ``estimators/base.py`` and ``velocity.py`` replace), in rotating rounds;
 - ``contact``: localization over the chain's 12 disks of a residual that is a 25 N point
-  force at the distal 4th disk plus noise (the stage solves only while in contact);
+  force at the distal 4th disk plus noise (the stage solves only while in contact), on
+  alternate calls through the loop's point localizer (``estimators/point_localizer.py``)
+  and through the wrench solver's general ``localize``;
 - where the estimator stage's time goes: the compiled model call alone in a loop, the same
   with 4 MB of memory written between calls (how much it depends on the caches), and the
   stage with that call answered from a cache (its output at the stage's first call): what
@@ -79,6 +81,8 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     n = svc.n_coords
     chain = contact.chain
     assert chain is not None, "the benchmark needs the coupled chain (configs/service/sim.yaml)"
+    point = contact._chain_fast
+    assert point is not None, "the benchmark needs a point contact without a track_window"
 
     def cycle(k: int, in_contact: bool, times_e: list[float], times_c: list[float]) -> None:
         svc.z[:] = readings + rng.normal(0.0, 1e-4, readings.shape)
@@ -90,6 +94,7 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
         if in_contact:
             svc.residual[:] = kappa + rng.normal(0.0, 0.02, kappa.shape)
             svc.residual_valid[:] = True
+            contact._chain_fast = point if k % 2 == 0 else None
         geo = observer.geometry()
         if geo is not None:
             contact.set_disk_jacobians(geo.disk_jacobians.numpy())
@@ -112,6 +117,7 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     variants = ("numpy_update", "torch_update", "torch_checks")
     est: dict[str, list[float]] = {key: [] for key in variants}
     loc: list[float] = []
+    loc_general: list[float] = []
     flags, views = observer._flags, getattr(observer.velocity, "_views", None)
     k = 200
     for r in range(rounds):
@@ -124,8 +130,11 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
             for _ in range(cycles):
                 cycle(k, True, est[key], times_c)
                 k += 1
-            loc += times_c
+            first = k - cycles  # the round's first call: even k went to the point localizer
+            loc += times_c[(first % 2)::2]
+            loc_general += times_c[1 - (first % 2)::2]
     observer.numpy_update, observer._flags = fast_update, flags
+    contact._chain_fast = point
     if views is not None:
         observer.velocity._views = views  # type: ignore[attr-defined]
     disk = int(contact.disk[c_row])
@@ -137,6 +146,8 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
         "estimators_torch_checks_p50_us": _p(est["torch_checks"], 50),
         "contact_p50_us": _p(loc, 50),
         "contact_p99_us": _p(loc, 99),
+        "contact_general_localize_p50_us": _p(loc_general, 50),
+        "contact_general_localize_p99_us": _p(loc_general, 99),
         "contact_disk": disk,
         "contact_qp_solves": contact.chain_solver.qp_solves,
         "contact_box_solves": contact.chain_solver.box_solves,
@@ -145,6 +156,8 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     }
     out["torch_over_numpy_update"] = round(
         statistics.median(est["torch_update"]) / statistics.median(est["numpy_update"]), 2)
+    out["general_over_point_localizer"] = round(
+        statistics.median(loc_general) / statistics.median(loc), 2)
     out["torch_checks_over_numpy_checks"] = round(
         statistics.median(est["torch_checks"]) / statistics.median(est["numpy_update"]), 2)
     out.update(_model_share(svc, cycle, k, cycles))
