@@ -302,9 +302,14 @@ class _FlagViews:
     def total(q: torch.Tensor, tau: torch.Tensor, qd: torch.Tensor | None,
               known: torch.Tensor | None) -> float:
         """The sum of every input entry (finite iff each is)."""
-        total = float(q.numpy().sum()) + float(tau.numpy().sum())
+        total = float(_array(q).sum()) + float(_array(tau).sum())
         if qd is not None:
-            total += float(qd.numpy().sum())
+            total += float(_array(qd).sum())
         if known is not None:
-            total += float(known.numpy().sum())
+            total += float(_array(known).sum())
         return total
+
+
+def _array(x: torch.Tensor) -> np.ndarray:
+    """A CPU tensor's numpy view (through ``detach`` where it is part of an autograd graph)."""
+    return x.detach().numpy() if x.requires_grad else x.numpy()

@@ -78,7 +78,7 @@ class BackwardDifference(VelocitySource):
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if self._views is not None and q.device.type == "cpu":
             prev, qd, has, ready, fresh = self._views
-            qn = q.numpy()
+            qn = q.detach().numpy() if q.requires_grad else q.numpy()
             np.subtract(qn, prev, out=qd)
             qd *= 1.0 / self.dt
             np.logical_not(has[:, None], out=fresh)

@@ -187,16 +187,18 @@ class _Selection:
         self.idx, self.out = idx, out
         cpu = source.device.type == "cpu" and out.is_contiguous()
         self._np = (source.view(-1).numpy(), idx.numpy(), out.view(-1).numpy()) if cpu else None
-        self._source_ptr = source.data_ptr()
+        self._ptrs = (source.data_ptr(), out.data_ptr())
 
-    def take(self, source: torch.Tensor) -> torch.Tensor:
-        """``out`` ← ``source.view(-1)[idx]`` (the numpy path for the source it was built on)."""
-        if self._np is not None and source.data_ptr() == self._source_ptr:
-            src, idx, out = self._np
-            np.take(src, idx, out=out)
+    def take(self, source: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """``out`` (default: the one built with) ← ``source.view(-1)[idx]``; the numpy path
+        for the source and output it was built on."""
+        out = self.out if out is None else out
+        if self._np is not None and (source.data_ptr(), out.data_ptr()) == self._ptrs:
+            src, idx, dst = self._np
+            np.take(src, idx, out=dst)
         else:
-            torch.index_select(source.view(-1), 0, self.idx, out=self.out.view(-1))
-        return self.out
+            torch.index_select(source.view(-1), 0, self.idx, out=out.view(-1))
+        return out
 
 
 class _Group:
@@ -273,7 +275,7 @@ class _Group:
             parts = [(p, 0, ns), (c, 0, ns), (p, ns, w), (c, ns, w)]
             idx = torch.cat([torch.arange(r * w + a, r * w + b) for r, a, b in parts])
             self._reading_idx = _Selection(z, idx.to(z.device), out)
-        return self._reading_idx.take(z)
+        return self._reading_idx.take(z, out)
 
     def per_row(self, y: FloatArray, out: FloatArray) -> FloatArray:
         """This estimator's output rows → one row per watched segment (in `rows` order),

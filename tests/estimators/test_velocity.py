@@ -35,3 +35,14 @@ def test_backward_difference_numpy_path_equals_torch_path() -> None:
                                                                                    dtype=q.dtype)
                 torch.testing.assert_close(qd_f[i], want, rtol=1e-12, atol=0.0)
         q_prev = q.clone()
+
+
+def test_backward_difference_takes_a_tensor_that_requires_grad() -> None:
+    """A caller's q inside an autograd graph: the numpy path reads it through detach."""
+    bd = BackwardDifference(1, 6, 1e-3, torch.float64, torch.device("cpu"))
+    q0 = torch.zeros(1, 6, dtype=torch.float64, requires_grad=True)
+    bd.estimate(q0, torch.zeros(1, 2), None)
+    q1 = torch.full((1, 6), 2e-3, dtype=torch.float64, requires_grad=True)
+    _, qd, ready = bd.estimate(q1, torch.zeros(1, 2), None)
+    assert bool(ready[0])
+    torch.testing.assert_close(qd, torch.full((1, 6), 2.0, dtype=torch.float64))
