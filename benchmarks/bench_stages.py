@@ -12,6 +12,8 @@ sensor readings of the robot's straight pose plus encoder-size noise:
   force at the distal 4th disk plus noise (the stage solves only while in contact), on
   alternate calls through the loop's point localizer (``estimators/point_localizer.py``)
   and through the wrench solver's general ``localize``;
+- a full garbage collection of the built service, before and after its start-up objects are
+  frozen out of the collector (``loop.freeze_gc``, ``crguard.segments.realtime``), ms;
 - where the estimator stage's time goes: the compiled model call alone in a loop, the same
   with 4 MB of memory written between calls (how much it depends on the caches), and the
   stage with that call answered from a cache (its output at the stage's first call): what
@@ -26,6 +28,7 @@ Medians and 99th percentiles of per-call wall time, µs. Pin it for stable figur
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import statistics
 import tempfile
@@ -37,7 +40,7 @@ import numpy as np
 import torch
 
 from crguard.estimators.gmo import MomentumObserver
-from crguard.segments.realtime import keep_heap
+from crguard.segments.realtime import freeze_objects, keep_heap, unfreeze_objects
 from crguard.supervisor.config import load_service_config
 from crguard.supervisor.service import Service
 
@@ -55,18 +58,38 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cycles", type=int, default=2000, help="calls per round")
     ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--set", dest="overrides", action="append", default=[],
+                    help="config override, as `crguard sim --set` (robot.… for the robot file)")
     args = ap.parse_args(argv)
     keep_heap()
     with tempfile.TemporaryDirectory(prefix="crguard-stages-") as tmp:
         loaded = load_service_config(CONFIG, [f"eventlog.path={Path(tmp) / 'ev.sqlite3'}",
-                                              "recording.enabled=false", "loop.rate_hz=1000"])
+                                              "recording.enabled=false", "loop.rate_hz=1000",
+                                              *args.overrides])
         svc = Service(loaded, token=None, serve_api=False)
         try:
-            result = _run(svc, args.cycles, args.rounds)
+            result = _gc_pause()
+            result.update(_run(svc, args.cycles, args.rounds))
         finally:
             svc.stop()
     print(json.dumps(result))
     return 0
+
+
+def _gc_pause(repeats: int = 3) -> dict[str, Any]:
+    """Median wall time of a full collection, ms, with the heap as built and frozen."""
+    out: dict[str, Any] = {"gc_objects": len(gc.get_objects())}
+    for key in ("gc_full_collection_ms", "gc_full_collection_frozen_ms"):
+        if key.endswith("frozen_ms"):
+            out["gc_frozen_objects"] = freeze_objects()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            gc.collect()
+            times.append(time.perf_counter() - t0)
+        out[key] = round(statistics.median(times) * 1e3, 3)
+    unfreeze_objects()
+    return out
 
 
 def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:

@@ -1,9 +1,9 @@
 """Where the first detection lands: the chain localization, cycle by cycle, after a step contact.
 
-The real service (configs/service/sim.yaml: coupled chain, compiled model, Kalman velocity)
+The real service (configs/service/sim.yaml: coupled chain, compiled model, backward difference)
 runs beside the simulated robot, as `crguard sim` does. The scenario is the end-to-end test's:
 a [20, −15] N step at the distal 4th disk from 1.0 s to 1.8 s. Every localization the contact
-stage makes is recorded (the solver's own result object, read after each call), and the script
+stage makes is recorded (the localizer's own outputs, read after each call), and the script
 reports, from the step on:
 
 - each cycle's best disk, the fit residual of the true disk and of the best other disk, and
@@ -90,6 +90,16 @@ def main(argv: list[str] | None = None) -> int:
                          loc.wrench[0, :2].copy()))
             return loc
 
+        point = svc.contact._chain_fast  # the loop's point localizer, where it runs
+        if point is not None:
+            point_localize = point.localize
+
+            def recorded_point(r: Any, jac: Any) -> None:
+                point_localize(r, jac)
+                rows.append((svc.t, np.array(r), point.residuals.copy(), point.disk,
+                             point.force.copy()))
+
+            point.localize = recorded_point  # type: ignore[method-assign]
         solver.localize = recorded  # type: ignore[method-assign,assignment]
         run.start()
         try:

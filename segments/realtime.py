@@ -1,4 +1,5 @@
-"""Process set-up for real-time model calls: keep freed heap memory instead of returning it.
+"""Process set-up for a real-time loop: keep freed heap memory instead of returning it, and
+keep the start-up heap out of the garbage collector.
 
 A compiled model call allocates its intermediates as one pool and frees it on return (the
 AOTInductor wrapper does; ``torch.compile``'s does too). glibc gives large blocks back to the
@@ -11,12 +12,21 @@ without this setting).
 :func:`keep_heap` turns both off (``M_TRIM_THRESHOLD`` = 256 MiB, ``M_MMAP_MAX`` = 0, the
 usual real-time Linux setting): the heap then stays at its peak size instead of shrinking.
 A no-op where the C library is not glibc.
+
+:func:`freeze_objects` takes the objects alive after start-up out of the cyclic garbage
+collector's sight (``gc.freeze``). A built service holds ~640 000 of them (torch, the web
+stack, rerun); a full collection of that heap takes 0.2–0.5 s on the 2-core test machine, and
+the loop waits for it whichever thread triggers it (it holds the GIL): the watchdog then
+stops the robot for a stalled loop. Frozen, a full collection visits only what was created
+since, tens of µs (``benchmarks/bench_stages.py``: ``gc_full_collection_ms``).
+:func:`unfreeze_objects` hands them back (at shutdown, so they are freed as usual).
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import sys
 
 #: mallopt parameters (glibc malloc.h)
@@ -45,3 +55,16 @@ def keep_heap() -> bool:
     _applied = bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES)) and bool(
         mallopt(_M_MMAP_MAX, 0))
     return _applied
+
+
+def freeze_objects() -> int:
+    """Collect once, then move every object alive into the collector's permanent generation;
+    returns how many are frozen. Call after start-up, before the real-time loop runs."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
+def unfreeze_objects() -> None:
+    """Return the frozen objects to the collector (the oldest generation)."""
+    gc.unfreeze()

@@ -117,6 +117,13 @@ class LoopSettings(_Strict):
         "cycles are the overrun streak's business; this catches a stuck loop, well above the "
         "worst cycle a loaded machine shows (17 ms measured at 200 Hz under REST load)",
     )
+    freeze_gc: bool = Field(
+        default=True,
+        description="after start-up, freeze every live object out of the cyclic garbage "
+        "collector (gc.freeze; crguard.segments.realtime): a full collection of the built "
+        "service's ~640 000 objects takes 0.2-0.5 s, long enough for the watchdog to stop the "
+        "robot for a stalled loop; frozen, it visits only objects made since",
+    )
     keep_heap: bool = Field(
         default=True,
         description="keep freed heap memory in the process (glibc mallopt: no trimming, no "
@@ -236,6 +243,22 @@ class EstimatorSettings(_Strict):
         return self.plugins.get(name)
 
 
+class ModelSettings(_Strict):
+    """The service's own model of the robot: what its estimators, localization and backbone
+    shape evaluate (the simulated robot integrates the robot file as written)."""
+
+    n_nodes: int | None = Field(
+        default=None,
+        ge=4,
+        le=512,
+        description="integration intervals per segment in the service's model; default: the "
+        "robot file's n_nodes. Fewer cost less per cycle; the inertia and gravity node sums "
+        "converge as h²: on the reference robot at 12 intervals gravity is within 2.6e-3 N·m² "
+        "and the disk Jacobians within 0.5 % of a 96-interval model (6.2e-4 and 0.11 % at 24; "
+        "tests/segments/test_kinematics_dynamics.py), against a residual floor of 0.1 N·m²",
+    )
+
+
 class SimSettings(_Strict):
     """`crguard sim`: the simulated robot run in-process beside the service."""
 
@@ -278,6 +301,7 @@ class ServiceConfig(_Strict):
     recording: RecordingSettings = Field(default_factory=RecordingSettings)
     eventlog: EventLogSettings = Field(default_factory=EventLogSettings)
     sim: SimSettings = Field(default_factory=SimSettings)
+    model: ModelSettings = Field(default_factory=ModelSettings)
 
     @model_validator(mode="after")
     def _consistent(self) -> ServiceConfig:
@@ -364,9 +388,17 @@ class LoadedConfig(BaseModel):
     model_config = ConfigDict(arbitrary_types_allowed=True, frozen=True)
 
     service: ServiceConfig
+    #: the robot file as written (overrides applied): what the simulated robot integrates
     robot: RobotConfig
     source: Path | None
     robot_overrides: tuple[str, ...] = ()
+    #: the robot as the service models it (``model`` settings applied; else ``robot``)
+    model_robot: RobotConfig | None = None
+
+    @property
+    def service_robot(self) -> RobotConfig:
+        """The robot description the service builds its models from."""
+        return self.robot if self.model_robot is None else self.model_robot
 
 
 def _format(err: ValidationError, source: str) -> str:
@@ -461,11 +493,17 @@ def parse_service_config(
                 f"invalid service configuration {source}:\n  segments.{name}.skin_disks: "
                 f"{len(wiring.skin_disks)} ids for {len(seg.disks)} disks; give one per disk"
             )
+    model_robot = None
+    if cfg.model.n_nodes is not None:
+        model_robot = load_robot_config(robot_path, [
+            *robot_overrides, *(f"segments.{name}.n_nodes={cfg.model.n_nodes}"
+                                for name in robot.segments)])
     return LoadedConfig(
         service=cfg,
         robot=robot,
         source=None if not source else Path(source),
         robot_overrides=tuple(robot_overrides),
+        model_robot=model_robot,
     )
 
 

@@ -67,7 +67,7 @@ from crguard.estimators.state_estimation import KalmanStateEstimator
 from crguard.estimators.velocity import VelocitySource
 from crguard.segments import dynamics as dyn
 from crguard.segments.chain import ChainRows
-from crguard.segments.realtime import keep_heap
+from crguard.segments.realtime import freeze_objects, keep_heap, unfreeze_objects
 from crguard.segments.robot import Robot
 from crguard.supervisor.api.handle import LocalService
 from crguard.supervisor.api.server import ApiServer, start_api
@@ -334,6 +334,9 @@ class Service:
         self._serve_api = serve_api
         self.error: BaseException | None = None
         self.final_event_id = 0  # the newest event id when the service stopped
+        #: objects frozen out of the garbage collector at start (loop.freeze_gc; the freeze is
+        #: process-wide: stopping one of several services in a process unfreezes all)
+        self.frozen_objects = 0
         try:
             self._build(estimator_classes or {})
         except BaseException:
@@ -348,7 +351,7 @@ class Service:
         if cfg.loop.keep_heap and not keep_heap():
             log.warning("loop.keep_heap: this C library has no mallopt; freed memory goes "
                         "back to the OS and model calls may fault pages in")
-        robot = Robot(self.loaded.robot)
+        robot = Robot(self.loaded.service_robot)  # the model settings applied
         self.robot = robot
         names = list(self.names)
         n = robot.segments[names[0]].n_coords
@@ -699,6 +702,8 @@ class Service:
         )
         if self._serve_api:
             self.api = start_api(self.handle, self.config.api, self.token)
+        if self.config.loop.freeze_gc:  # the start-up heap out of the collector's sight
+            self.frozen_objects = freeze_objects()
         self._thread = threading.Thread(target=self._run, name="crguard-loop", daemon=True)
         self._thread.start()
         self._watchdog = threading.Thread(target=self._watch, name="crguard-watchdog",
@@ -785,6 +790,9 @@ class Service:
         if not self.event_log.closed:
             self.final_event_id = self.event_log.last_id()
         self._close_all()
+        if self.frozen_objects:  # the loop has ended: the collector may have them back
+            unfreeze_objects()
+            self.frozen_objects = 0
 
     def _close_all(self) -> None:
         while self._opened:

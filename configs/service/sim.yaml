@@ -3,6 +3,13 @@
 # Check with `crguard config check configs/service/sim.yaml`; the schema is
 # `crguard config schema --kind service`.
 robot_file: ../robots/reference.yaml      # relative to this file
+model:
+  n_nodes: 12                              # the service's model: 12 integration intervals per
+                                           # segment (the robot file, which the simulated robot
+                                           # integrates, has 24). Within 2.6e-3 N·m² of gravity
+                                           # and 0.5 % of the disk Jacobians (a 96-interval
+                                           # reference), a third less per model call
+                                           # (benchmarks/bench_stages.py)
 
 loop:
   # The estimators run at this rate (dt = 1/rate_hz). The GMO needs it well above the

@@ -157,6 +157,32 @@ def test_first_frequency_matches_euler_bernoulli_cantilever():
     assert abs(f[0] - f1) / f1 < 0.01
 
 
+def test_node_sums_converge_at_second_order_in_the_interval():
+    """Gravity, mass matrix and disk Jacobians of the distal segment at 12 and 24 integration
+    intervals against 96, over 20 bent poses (|q| ≤ 2 1/m): the trapezoid node sums and the
+    interval steps are second order, so halving the interval cuts each error about 4×, and
+    12 intervals (the service's model, ``model.n_nodes``) stay within 3e-3 N·m² of gravity
+    (3 % of the service's residual floor, 0.1 N·m²), 1e-4 of M and 0.6 % of the Jacobians."""
+    gen = torch.Generator().manual_seed(0)
+    q = (torch.rand(20, 6, generator=gen, dtype=F64) - 0.5) * 4.0
+    terms = {}
+    for n in (12, 24, 96):
+        p = load_robot(REFERENCE, [f"segments.distal.n_nodes={n}"]).stacked_params(
+            ["distal"] * 20)
+        kin = dyn.kinematics(p, q)
+        terms[n] = (dyn.gravity_from_kinematics(p, kin), dyn.mass_from_kinematics(p, kin),
+                    kin.jacobian[:, p.disk_nodes[0]])
+    scale = [float(x.abs().max()) for x in terms[96]]
+    err = {n: [float((a - b).abs().max()) / (1.0 if k == 0 else scale[k])
+               for k, (a, b) in enumerate(zip(terms[n], terms[96], strict=True))]
+           for n in (12, 24)}
+    print("errors against 96 intervals (G N·m², M rel, J rel):", err)
+    g12, m12, j12 = err[12]
+    assert g12 < 3e-3 and m12 < 1e-4 and j12 < 6e-3
+    for k in range(3):
+        assert 3.3 < err[12][k] / err[24][k] < 4.8  # (24/12)² = 4 (96 is not exact)
+
+
 def test_energy_conserved_without_friction_or_damping(distal):
     p = distal.params
     q0 = torch.tensor([[1.0, 0.5, -0.3, 0.2, -0.4, 0.1]], dtype=F64)

@@ -49,6 +49,20 @@ def test_overrides_apply_and_are_validated() -> None:
     assert loaded.robot.segments["distal"].damping == 0.01
 
 
+def test_model_resolution_reaches_the_service_model_only() -> None:
+    """``model.n_nodes`` sets the service's model (every segment), with the robot file's other
+    values and overrides; the robot as written, which the simulated robot integrates, keeps
+    its own intervals. Unset, the service models the robot file as written."""
+    loaded = load_service_config(SIM, ["model.n_nodes=10", "robot.segments.distal.damping=0.01"])
+    written = {n: s.n_nodes for n, s in loaded.robot.segments.items()}
+    assert written == {"proximal": 24, "distal": 24}
+    modelled = loaded.service_robot.segments
+    assert {n: s.n_nodes for n, s in modelled.items()} == {"proximal": 10, "distal": 10}
+    assert modelled["distal"].damping == 0.01
+    plain = load_service_config(SIM, ["model.n_nodes=null"])
+    assert plain.service_robot is plain.robot
+
+
 @pytest.mark.parametrize(
     ("override", "names"),
     [
@@ -63,6 +77,7 @@ def test_overrides_apply_and_are_validated() -> None:
          ["estimators.gmo", "residual_filter", "time_constant_s", "delay"]),
         ("commands.udp=null", ["commands", "no output"]),
         ("api.host=0.0.0.0", ["api.host", "loopback"]),
+        ("model.n_nodes=2", ["model.n_nodes", "greater than or equal to 4"]),
         ("policy.thresholds={elbow: {low: 1, high: 2}}", ["policy.thresholds", "elbow"]),
         ("robot.segments.distal.length_m=0", ["segments.distal.length_m"]),
         ("robot_file=nowhere.yaml", ["robot_file", "does not exist"]),

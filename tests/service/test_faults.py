@@ -235,3 +235,25 @@ def test_hold_mode_sends_quick_stop(rig_factory: Any) -> None:
     rig.service.handle.set_mode(motion="hold", reaction=None, by="test")
     assert wait(lambda: any(c.command.reason == StopReason.OPERATOR
                             for c in rig.wire.commands_of(QuickStop)), 2.0)
+
+
+def test_the_start_up_heap_is_frozen_out_of_the_garbage_collector(rig_factory: Any) -> None:
+    """With ``loop.freeze_gc`` (the default) the service freezes the objects alive at start,
+    so a full collection while the loop runs traverses only those made since, not the
+    start-up heap (whose full collection holds the GIL for 0.2–0.5 s on this machine:
+    ``gc_full_collection_ms`` in benchmarks/bench_stages.py; the watchdog stopped the
+    robot for it). Stopping returns them to the collector; off, nothing is frozen."""
+    import gc
+
+    rig = rig_factory().start(settle_s=0.2)
+    service = rig.service
+    assert service.frozen_objects > 100_000
+    assert gc.get_freeze_count() > service.frozen_objects // 2  # frozen ones may still die
+    gc.collect()
+    tracked = len(gc.get_objects())  # what a full collection traverses now
+    print(f"frozen {service.frozen_objects}, traversed by a collection {tracked}")
+    assert tracked < service.frozen_objects / 10
+    service.stop()
+    assert service.frozen_objects == 0 and gc.get_freeze_count() == 0
+    plain = rig_factory("loop.freeze_gc=false").start(settle_s=0.0)
+    assert plain.service.frozen_objects == 0 and gc.get_freeze_count() == 0
