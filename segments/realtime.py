@@ -15,10 +15,10 @@ A no-op where the C library is not glibc.
 
 :func:`freeze_objects` takes the objects alive after start-up out of the cyclic garbage
 collector's sight (``gc.freeze``). A built service holds ~640 000 of them (torch, the web
-stack, rerun); a full collection of that heap takes 0.2–0.5 s on the 2-core test machine, and
+stack, rerun); a full collection of that heap takes 0.15–0.46 s on the 2-core test machine, and
 the loop waits for it whichever thread triggers it (it holds the GIL): the watchdog then
 stops the robot for a stalled loop. Frozen, a full collection visits only what was created
-since, tens of µs (``benchmarks/bench_stages.py``: ``gc_full_collection_ms``).
+since: a few µs (``benchmarks/bench_stages.py``: ``gc_full_collection_ms``).
 :func:`unfreeze_objects` hands them back (at shutdown, so they are freed as usual).
 """
 

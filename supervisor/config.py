@@ -121,7 +121,7 @@ class LoopSettings(_Strict):
         default=True,
         description="after start-up, freeze every live object out of the cyclic garbage "
         "collector (gc.freeze; crguard.segments.realtime): a full collection of the built "
-        "service's ~640 000 objects takes 0.2-0.5 s, long enough for the watchdog to stop the "
+        "service's ~640 000 objects takes 0.15-0.46 s, long enough for the watchdog to stop the "
         "robot for a stalled loop; frozen, it visits only objects made since",
     )
     keep_heap: bool = Field(
