@@ -92,6 +92,22 @@ def _pin(robot_pid: int | None, cpu: int) -> None:
             os.sched_setaffinity(int(tid), cpus)
 
 
+def _isolate_loop(service: Any, robot_pid: int | None, cpu: int) -> None:
+    """The loop thread alone on ``cpu``; every other thread of this process and of the
+    robot's (REST, writer, recorder, rerun's, the watchdog) on the other CPUs."""
+    thread = service._thread
+    if thread is None or thread.native_id is None:
+        raise SystemExit("--loop-cpu: the loop thread is not running")
+    others = set(range(os.cpu_count() or 1)) - {cpu}
+    if not others:
+        raise SystemExit("--loop-cpu needs at least two CPUs")
+    for pid in (os.getpid(), robot_pid):
+        if pid is None:
+            continue
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setaffinity(int(tid), {cpu} if int(tid) == thread.native_id else others)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
@@ -102,10 +118,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pin-robot", type=int, metavar="CPU", default=None,
                         help="run the simulated robot's process on this CPU and the service "
                         "(and the REST client) on the others (Linux)")
+    parser.add_argument("--loop-cpu", type=int, metavar="CPU", default=None,
+                        help="run the loop thread alone on this CPU, every other thread (the "
+                        "service's helpers, the simulated robot, the REST client) on the "
+                        "others (Linux)")
     parser.add_argument("--rest-load", metavar="URL", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.rest_load:
         return rest_load(args.rest_load, args.rest_rate, args.duration)
+    if args.pin_robot is not None and args.loop_cpu is not None:
+        raise SystemExit("give --pin-robot or --loop-cpu, not both")
 
     from crguard.supervisor.auth import generate_token
     from crguard.supervisor.config import load_service_config
@@ -129,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         run.start()
         if args.pin_robot is not None:
             _pin(run.robot_pid, args.pin_robot)
+        if args.loop_cpu is not None:
+            _isolate_loop(run.service, run.robot_pid, args.loop_cpu)
         try:
             deadline = time.monotonic() + 30.0
             while run.service.counters.cycles < 10 and time.monotonic() < deadline:
@@ -159,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         "stage_mean_us": {k: round(v, 1) for k, v in stages.items()},
         "cpu_count": os.cpu_count(),
         "robot_cpu": args.pin_robot,
+        "loop_cpu": args.loop_cpu,
     }
     print(json.dumps(result))
     return 0
