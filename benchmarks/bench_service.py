@@ -12,10 +12,13 @@ turn) from a separate client process. Cycle compute time is the loop's own measu
     python benchmarks/bench_service.py --duration 5 --rate 100
     python benchmarks/bench_service.py --rate 1000 --pin-robot 0   # robot on CPU 0, all else
                                                                    # on the other CPUs
+    python benchmarks/bench_service.py --rate 1000 --loop-cpu 1    # the loop thread alone on
+                                                                   # CPU 1, all else elsewhere
 
 The last line printed is one JSON object; keys: cycle_p50_us, cycle_p99_us, cycle_max_us,
 missed_deadlines, overruns, cycle_p99_us_under_rest_load, (…_under_rest_load for the others),
-rest_requests, rest_errors, rate_hz, duration_s, stage_mean_us, cpu_count.
+rest_requests, rest_errors, rate_hz, duration_s, stage_mean_us, cpu_count, robot_cpu,
+loop_cpu.
 """
 
 from __future__ import annotations
