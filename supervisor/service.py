@@ -97,6 +97,9 @@ _F_SLACK = int(Fault.TENDON_SLACK)
 _F_STALL = int(Fault.LOOP_STALL)
 _F_OVERRUN = int(Fault.OVERRUN_STREAK)
 _QUICK_STOP_ACTIVE = int(MotorStatus.QUICK_STOP_ACTIVE)
+#: the decoded status words (4 bits) with the quick-stop bit: a set lookup per axis and cycle
+#: costs a fraction of an IntFlag ``&``, which builds a new flag member
+_QUICK_STOP_STATUSES = frozenset(b for b in range(16) if b & _QUICK_STOP_ACTIVE)
 
 STAGES = ("poll", "sensing", "estimators", "contact", "publish")
 DRIVER_COUNTERS = ("received", "accepted", "malformed", "dropped", "sequence_gaps", "io_errors")
@@ -1244,7 +1247,7 @@ class Service:
             out.q[:] = self.q[i]
             out.qdot[:] = self.qd[i]
             out.backbone[:] = self.backbone[i]
-            out.disks[:] = self.backbone[i, self.disk_nodes[i]]
+            np.take(self.backbone[i], self.disk_nodes[i], axis=0, out=out.disks)
         dc = frame.driver_counters
         j = 0
         for d in self.drivers:
@@ -1260,7 +1263,7 @@ class Service:
         stopped_axes = 0
         if motor is not None:
             for status in motor.status:
-                if status & _QUICK_STOP_ACTIVE:
+                if status in _QUICK_STOP_STATUSES:
                     stopped_axes += 1
         dc[j] = stopped_axes  # axes whose controller reports its quick stop active
         counters = self.counters
