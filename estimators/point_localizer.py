@@ -57,6 +57,8 @@ class PointLocalizer:
         self._ok = np.ones(d, dtype=bool)  # False: proxsuite did not converge there
         self._abs = np.empty((d, 2))
         self._in2 = np.empty((d, 2), dtype=bool)
+        self._pos = np.empty(d, dtype=bool)
+        self._r2 = np.empty(n)
         self.bound = float(solver.ub[0])  # the point box is symmetric: ±force_bound_n
         # outputs of the last call
         self.disk = 0  # 1-based candidate disk number
@@ -98,7 +100,8 @@ class PointLocalizer:
         np.multiply(det, self.bound, out=t)
         np.less_equal(scaled, t[:, None], out=self._in2)
         np.logical_and(self._in2[:, 0], self._in2[:, 1], out=inside)
-        inside &= det > 0.0
+        np.greater(det, 0.0, out=self._pos)
+        inside &= self._pos
         np.divide(lam, det[:, None], out=lam, where=inside[:, None])
         ok = self._ok
         ok[:] = True
@@ -135,7 +138,8 @@ class PointLocalizer:
             chosen = cur
         runner = second if chosen == best else best
         solver._current[0] = chosen
-        norm_r = math.sqrt(float(np.dot(r * r, self.weights)))
+        np.multiply(r, r, out=self._r2)
+        norm_r = math.sqrt(float(np.dot(self._r2, self.weights)))
         margin = (fits[runner] - fits[chosen]) / max(norm_r, 1e-300)
         self.disk = int(solver.disk_numbers[chosen])
         self.s_c = float(solver.disk_positions[chosen])
