@@ -55,9 +55,10 @@ estimators:
                                            # 5th disk for ~25 ms). The Kalman filter:
                                            # velocity: {source: kalman}
     compile: true                          # compile the model at start-up (AOTInductor):
-                                           # the first run takes ~2 min (cached afterwards),
-                                           # then ~0.25 ms a cycle on the coupled chain
-                                           # instead of ~8 ms eager (bench_dynamics.py)
+                                           # the first run takes ~1 min at 12 intervals
+                                           # (~2 at 24; cached afterwards), then ~0.17 ms a
+                                           # call on the coupled chain (0.25 ms at 24; ~8 ms
+                                           # eager: bench_dynamics.py, bench_stages.py)
   state_estimator:                         # for estimators with velocity.source kalman
     noise: {string_std_m: 1.0e-4}          # AM4096-based string encoders (paper)
   coupling: coupled                        # two segments: one observer on the coupled chain,
