@@ -4,11 +4,8 @@
 # Commands (quick stop, compliance, heartbeat) go to the real-time motor computer over UDP and
 # on CAN. Units in the key names (SI). Validate: `crguard config check configs/service/robot.yaml`.
 robot_file: ../robots/reference.yaml
-model:
-  n_nodes: 12                              # the service's model: 12 integration intervals per
-                                           # segment (robot file: 24); within 2.6e-3 N·m² of
-                                           # gravity and 0.5 % of the disk Jacobians of a
-                                           # 96-interval model, a third less per model call
+# model: {n_nodes: 12}                    # the service's own model resolution (robot file:
+                                           # 24): a third less per model call; see sim.yaml
 
 loop:
   rate_hz: 1000.0                          # the estimators' rate; lower it if `crguard run`

@@ -3,13 +3,12 @@
 # Check with `crguard config check configs/service/sim.yaml`; the schema is
 # `crguard config schema --kind service`.
 robot_file: ../robots/reference.yaml      # relative to this file
-model:
-  n_nodes: 12                              # the service's model: 12 integration intervals per
-                                           # segment (the robot file, which the simulated robot
-                                           # integrates, has 24). Within 2.6e-3 N·m² of gravity
-                                           # and 0.5 % of the disk Jacobians (a 96-interval
-                                           # reference), a third less per model call
-                                           # (benchmarks/bench_stages.py)
+# model: {n_nodes: 12}                    # the service's own model resolution (the simulated
+                                           # robot keeps the robot file's 24): a third less per
+                                           # model call, within 2.6e-3 N·m² of gravity; not the
+                                           # default: the per-segment skin-fusion rig test
+                                           # failed in 4 of 22 runs with it, 0 of 6 without
+                                           # (README, "The service's model resolution")
 
 loop:
   # The estimators run at this rate (dt = 1/rate_hz). The GMO needs it well above the
@@ -55,10 +54,9 @@ estimators:
                                            # 5th disk for ~25 ms). The Kalman filter:
                                            # velocity: {source: kalman}
     compile: true                          # compile the model at start-up (AOTInductor):
-                                           # the first run takes ~1 min at 12 intervals
-                                           # (~2 at 24; cached afterwards), then ~0.17 ms a
-                                           # call on the coupled chain (0.25 ms at 24; ~8 ms
-                                           # eager: bench_dynamics.py, bench_stages.py)
+                                           # the first run takes ~2 min (cached afterwards),
+                                           # then ~0.25 ms a cycle on the coupled chain
+                                           # instead of ~8 ms eager (bench_dynamics.py)
   state_estimator:                         # for estimators with velocity.source kalman
     noise: {string_std_m: 1.0e-4}          # AM4096-based string encoders (paper)
   coupling: coupled                        # two segments: one observer on the coupled chain,
