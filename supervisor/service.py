@@ -30,6 +30,7 @@ caught up in a burst. Units: SI; loop time `t` in s since the loop started; cycl
 
 from __future__ import annotations
 
+import gc
 import inspect
 import logging
 import math
@@ -581,6 +582,11 @@ class Service:
         self._ages: FloatArray = np.full(len(self.drivers), math.inf)
         self._stale_limit = cfg.policy.stale_limit_s
         self._stop_repeat = cfg.commands.stop_repeat_s
+        if cfg.loop.freeze_gc:
+            # The build's full collection (0.15–0.46 s on a 2-core machine), here: `start` then
+            # freezes in ~1 ms, and a robot started before it (`crguard sim`'s) does not run
+            # that long unwatched (its scenario clock would eat into `loop.settle_s`).
+            gc.collect()
 
     def _wire_skin(self, group: _Group, est_name: str) -> None:
         """Map the skin sample's disks to the rows of an estimator that reads the skin."""
@@ -706,7 +712,7 @@ class Service:
         if self._serve_api:
             self.api = start_api(self.handle, self.config.api, self.token)
         if self.config.loop.freeze_gc:  # the start-up heap out of the collector's sight
-            self.frozen_objects = freeze_objects()
+            self.frozen_objects = freeze_objects(full_collection=False)
         self._thread = threading.Thread(target=self._run, name="crguard-loop", daemon=True)
         self._thread.start()
         self._watchdog = threading.Thread(target=self._watch, name="crguard-watchdog",
@@ -853,8 +859,13 @@ class Service:
                 self._sensors_ready = self._poll_startup(start) or t >= startup_deadline
                 if self._sensors_ready:
                     counters.started_at_t = t
+                    newest = self.segment_io[0].strings.latest()
                     self.handle.note("sensors ready" if self._all_sensors_seen() else
-                                     "sensors missing at start-up; failing safe", t=t)
+                                     "sensors missing at start-up; failing safe", t=t,
+                                     # the robot's clock then, and when scoring begins
+                                     sensor_time_s=None if newest is None else
+                                     newest.sensor_time_us * 1e-6,
+                                     settle_s=self._settle_s)
             if self._sensors_ready:
                 self.step(t, start)
             end = clock()

@@ -134,6 +134,16 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
     def distal(kind: str) -> list[dict[str, Any]]:
         return [e for e in sim.events(c) if e["kind"] == kind and e["segment"] == "distal"]
 
+    # The loop scores residuals only after `loop.settle_s` of sensor samples; a contact that
+    # starts before then is detected when the window ends, not at its onset. `crguard sim`
+    # starts the robot after the service is built, so the window must close (robot clock)
+    # well before the scenario's onset.
+    ready = [e for e in sim.events(c) if e["message"] == "sensors ready"]
+    assert ready, sim.events(c)
+    scoring_from = ready[0]["data"]["sensor_time_s"] + ready[0]["data"]["settle_s"]
+    assert scoring_from < ONSET_S - 0.2, (
+        f"the service scores residuals from robot time {scoring_from:.3f} s: start-up took "
+        f"{ready[0]['data']['sensor_time_s']:.3f} s of the scenario's clock")
     onset = _wait(lambda: distal("contact_onset") or distal("stop"), 15.0)
     assert onset, f"no contact detected; events: {sim.events(c)}"
     first = onset[0]
