@@ -32,7 +32,6 @@ from .tensorops import (
     batch_first,
     batch_last,
     cross,
-    is_compiling,
     mm_bl,
     mv,
     mv_bl,
@@ -90,15 +89,17 @@ def _detach(x: Any) -> Any:
 
 
 def _mass_bl(p: Model, jac: torch.Tensor) -> torch.Tensor:
-    """``M = Σ_nodes Jᵀ 𝕄 J + M_A`` (n, n, B) from batch-last Jacobians (6, n, K, B)."""
+    """``M = Σ_nodes Jᵀ 𝕄 J + M_A`` (n, n, B) from batch-last Jacobians (6, n, K, B).
+
+    One GEMM per state, ``(n × 6K)·(6K × n)``, compiled too: as a fused multiply-and-sum
+    inductor inlined ``𝕄J`` into the reduction and recomputed it for every ``(i, j)`` (six
+    times the multiplies, in a scalar loop); the chain's cycle package went from 238 µs to
+    190 µs a call with the GEMM (one core, batch 1)."""
     weighted = mm_bl(batch_last(p.node_inertia, 2), jac)  # (6, n, K, B)
-    if is_compiling():  # fused reduction (see tensorops) over adjacent dims (rows, nodes)
-        m = (jac.transpose(0, 1).unsqueeze(1) * weighted.transpose(0, 1).unsqueeze(0)).sum((2, 3))
-    else:
-        six, n, k = jac.shape[:3]
-        a = jac.reshape(six, n, k, -1).permute(3, 1, 0, 2).reshape(-1, n, six * k)
-        w = weighted.reshape(six, n, k, -1).permute(3, 0, 2, 1).reshape(-1, six * k, n)
-        m = torch.matmul(*_promote(a, w)).permute(1, 2, 0).reshape((n, n) + jac.shape[3:])
+    six, n, k = jac.shape[:3]
+    a = jac.reshape(six, n, k, -1).permute(3, 1, 0, 2).reshape(-1, n, six * k)
+    w = weighted.reshape(six, n, k, -1).permute(3, 0, 2, 1).reshape(-1, six * k, n)
+    m = torch.matmul(*_promote(a, w)).permute(1, 2, 0).reshape((n, n) + jac.shape[3:])
     return m + batch_last(p.actuator_mass, 2)
 
 

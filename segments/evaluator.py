@@ -29,8 +29,9 @@ from .friction import FrictionResult
 from .tensorops import mv, tmv
 
 #: inductor options: C++ wrapper; one planned arena instead of ~80 allocations per call;
-#: inline pointwise producers with up to 64 reads into their consumers (the default, 12 on CPU,
-#: stores the 6×n×n×K products of the mass matrix as a buffer before reducing them)
+#: inline pointwise producers with up to 64 reads into their consumers (the default is 12 on
+#: CPU; chosen when the mass matrix was a fused reduction, whose 6×n×n×K products 12 stored as a
+#: buffer; since it is one GEMM, 12 and 64 measured the same on the chain's cycle package)
 _COMPILE_OPTIONS: dict[str, str | int | bool | Callable[..., Any]] = {
     "cpp_wrapper": True, "memory_planning": True, "realize_acc_reads_threshold": 64}
 
