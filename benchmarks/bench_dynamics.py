@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from collections.abc import Callable
@@ -136,8 +137,14 @@ def main() -> None:
         if "1" in per_state:
             result["per_state_speedup_b1024"] = round(per_state["1"] / per_state["1024"], 1)
     result["targets"] = {"cycle_eval_two_segments_p50_us": 250, "per_state_us_b1024": 20}
+    result["malloc_tunables"] = os.environ.get("GLIBC_TUNABLES")
     print(json.dumps(result))
 
 
 if __name__ == "__main__":
+    # as the `crguard` command does: glibc's malloc tunable, set by re-executing this script
+    # once (crguard.supervisor.process_env; CRGUARD_MALLOC_TUNABLES=off runs without it)
+    from crguard.supervisor.process_env import reexec_with_malloc_tunables
+
+    reexec_with_malloc_tunables()
     main()

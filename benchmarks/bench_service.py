@@ -188,9 +188,15 @@ def main(argv: list[str] | None = None) -> int:
         "robot_cpu": args.pin_robot,
         "loop_cpu": args.loop_cpu,
     }
+    result["malloc_tunables"] = os.environ.get("GLIBC_TUNABLES")
     print(json.dumps(result))
     return 0
 
 
 if __name__ == "__main__":
+    # as the `crguard` command does: glibc's malloc tunable, set by re-executing this script
+    # once (crguard.supervisor.process_env; CRGUARD_MALLOC_TUNABLES=off runs without it)
+    from crguard.supervisor.process_env import reexec_with_malloc_tunables
+
+    reexec_with_malloc_tunables()
     raise SystemExit(main())

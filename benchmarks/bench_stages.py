@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import statistics
 import tempfile
 import time
@@ -72,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
             result.update(_run(svc, args.cycles, args.rounds))
         finally:
             svc.stop()
+    result["malloc_tunables"] = os.environ.get("GLIBC_TUNABLES")
     print(json.dumps(result))
     return 0
 
@@ -229,4 +231,9 @@ def _model_share(svc: Service, cycle: Any, k: int, cycles: int) -> dict[str, flo
             "estimators_without_model_p50_us": _p(without, 50)}
 
 if __name__ == "__main__":
+    # as the `crguard` command does: glibc's malloc tunable, set by re-executing this script
+    # once (crguard.supervisor.process_env; CRGUARD_MALLOC_TUNABLES=off runs without it)
+    from crguard.supervisor.process_env import reexec_with_malloc_tunables
+
+    reexec_with_malloc_tunables()
     raise SystemExit(main())

@@ -1,5 +1,5 @@
 """`python -m crguard.supervisor` is the `crguard` command."""
 
-from crguard.supervisor.cli import main
+from crguard.supervisor.cli import entry
 
-raise SystemExit(main())
+raise SystemExit(entry())

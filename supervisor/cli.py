@@ -358,6 +358,16 @@ def cmd_config_schema(args: argparse.Namespace) -> int:
     return 0
 
 
+def entry() -> int:
+    """The ``crguard`` command: the process's malloc tunables first (they can only be set at
+    start-up: :mod:`crguard.supervisor.process_env` re-executes the process once), then
+    :func:`main`. Tests call :func:`main` in their own process."""
+    from crguard.supervisor.process_env import reexec_with_malloc_tunables
+
+    reexec_with_malloc_tunables()
+    return main()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in DELEGATES:
@@ -384,4 +394,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(entry())

@@ -142,7 +142,14 @@ def test_console_script_is_declared() -> None:
     import tomllib
 
     data: dict[str, Any] = tomllib.loads((REPO / "pyproject.toml").read_text())
-    assert data["project"]["scripts"]["crguard"] == "crguard.supervisor.cli:main"
+    # `entry`: the malloc tunable (a re-exec, crguard.supervisor.process_env), then `main`
+    assert data["project"]["scripts"]["crguard"] == "crguard.supervisor.cli:entry"
+    from importlib.metadata import entry_points
+
+    from crguard.supervisor import cli
+
+    installed = [e for e in entry_points(group="console_scripts") if e.name == "crguard"]
+    assert installed and installed[0].load() is cli.entry  # the editable install agrees
 
 
 def test_run_build_only_builds_everything_and_exits(capsys: pytest.CaptureFixture[str],

@@ -1,0 +1,71 @@
+"""The service process's C-library settings that can only be made before it starts.
+
+glibc keeps a per-thread cache of freed small blocks ("tcache"), 7 per size class by default.
+Each compiled model call (an AOTInductor package, :mod:`crguard.segments.aot`) creates and
+frees ~540 tensor handles, two or three small blocks each, so most of its frees overflow that
+cache into the shared bins, and the next call's mallocs sort and consolidate them again: in a
+profile of the coupled chain's cycle package, malloc and free took about a third of the call.
+With a cache of :data:`TCACHE_COUNT` blocks per size class the call went from 188–195 µs to
+143–160 µs on one core of the 2-core test machine (batch 1; 1024 to 8192 measured alike).
+
+The cache size is a glibc *tunable*: it is read from ``GLIBC_TUNABLES`` when the process
+starts, and no call changes it later. :func:`reexec_with_malloc_tunables` therefore replaces
+the process with itself (``exec``: the same pid, arguments and environment plus the tunable),
+once, before anything heavy is imported. The ``crguard`` command and the service benchmarks
+call it first; the simulated robot's child process inherits the setting.
+
+Cost: a thread keeps up to that many freed blocks per size class for its own reuse instead of
+returning them to the shared bins, so a thread that once freed many blocks holds on to them
+(bounded by what it had allocated at its peak).
+
+It does nothing where the C library is not glibc, where ``GLIBC_TUNABLES`` already sets
+``glibc.malloc.tcache_count`` (the operator's own choice stays), or with
+``CRGUARD_MALLOC_TUNABLES=off``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+#: freed blocks a thread keeps per size class (glibc's default is 7; its maximum 65535)
+TCACHE_COUNT = 4096
+TUNABLE = f"glibc.malloc.tcache_count={TCACHE_COUNT}"
+#: set in the re-executed process (so it never executes itself again), and the opt-out
+MARK_ENV = "CRGUARD_MALLOC_TUNED"
+OPT_OUT_ENV = "CRGUARD_MALLOC_TUNABLES"
+
+
+def tunables_env(environ: dict[str, str]) -> dict[str, str] | None:
+    """The environment to re-execute with, or None when nothing is to be done."""
+    if environ.get(MARK_ENV) or environ.get(OPT_OUT_ENV, "").strip().lower() in (
+            "off", "0", "false", "no"):
+        return None
+    current = environ.get("GLIBC_TUNABLES", "")
+    if "glibc.malloc.tcache_count=" in current:
+        return None
+    env = dict(environ)
+    env["GLIBC_TUNABLES"] = f"{current}:{TUNABLE}" if current else TUNABLE
+    env[MARK_ENV] = "1"
+    return env
+
+
+def _is_glibc() -> bool:
+    try:
+        return os.confstr("CS_GNU_LIBC_VERSION") is not None  # "glibc 2.36"; musl: None
+    except (ValueError, OSError, AttributeError):  # no such name here (not Linux)
+        return False
+
+
+def reexec_with_malloc_tunables() -> None:
+    """Replace this process with itself under :data:`TUNABLE` (see the module docstring);
+    returns only where nothing is to be done."""
+    if not _is_glibc():
+        return
+    env = tunables_env(dict(os.environ))
+    if env is None:
+        return
+    argv = list(getattr(sys, "orig_argv", [])) or [sys.executable, *sys.argv]
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, [sys.executable, *argv[1:]], env)
