@@ -8,6 +8,7 @@ N·m per unit curvature (work conjugate to ``q`` in 1/m), i.e. N·m².
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import torch
@@ -32,6 +33,7 @@ from .tensorops import (
     batch_first,
     batch_last,
     cross,
+    is_compiling,
     mm_bl,
     mv,
     mv_bl,
@@ -88,18 +90,29 @@ def _detach(x: Any) -> Any:
     return type(x)(*(_detach(v) for v in x))
 
 
+#: compiled graphs form ``M`` as a GEMM per state up to this batch, as a fused reduction above
+GEMM_MASS_MAX_BATCH = 16
+
+
 def _mass_bl(p: Model, jac: torch.Tensor) -> torch.Tensor:
     """``M = Σ_nodes Jᵀ 𝕄 J + M_A`` (n, n, B) from batch-last Jacobians (6, n, K, B).
 
-    One GEMM per state, ``(n × 6K)·(6K × n)``, compiled too: as a fused multiply-and-sum
-    inductor inlined ``𝕄J`` into the reduction and recomputed it for every ``(i, j)`` (six
-    times the multiplies, in a scalar loop); the chain's cycle package went from 238 µs to
-    190 µs a call with the GEMM (one core, batch 1)."""
+    Eager, and compiled at small batches: one GEMM per state, ``(n × 6K)·(6K × n)``. As a fused
+    multiply-and-sum, inductor inlines ``𝕄J`` into the reduction and recomputes it for every
+    ``(i, j)`` (six times the multiplies, in a scalar loop at batch 1): the chain's cycle
+    package (n = 12, batch 1) took 238 µs a call fused, 190 µs with the GEMM. Above
+    :data:`GEMM_MASS_MAX_BATCH` the fused form vectorizes over the states (batch-last) and
+    needs no transposed copy of ``J``: per state 16.6–17.1 µs against 18.3–18.8 µs at batch
+    128 on the distal segment (one core, the same process)."""
     weighted = mm_bl(batch_last(p.node_inertia, 2), jac)  # (6, n, K, B)
     six, n, k = jac.shape[:3]
-    a = jac.reshape(six, n, k, -1).permute(3, 1, 0, 2).reshape(-1, n, six * k)
-    w = weighted.reshape(six, n, k, -1).permute(3, 0, 2, 1).reshape(-1, six * k, n)
-    m = torch.matmul(*_promote(a, w)).permute(1, 2, 0).reshape((n, n) + jac.shape[3:])
+    batch = math.prod(jac.shape[3:])
+    if is_compiling() and batch > GEMM_MASS_MAX_BATCH:  # reduction over (rows, nodes)
+        m = (jac.transpose(0, 1).unsqueeze(1) * weighted.transpose(0, 1).unsqueeze(0)).sum((2, 3))
+    else:
+        a = jac.reshape(six, n, k, -1).permute(3, 1, 0, 2).reshape(-1, n, six * k)
+        w = weighted.reshape(six, n, k, -1).permute(3, 0, 2, 1).reshape(-1, six * k, n)
+        m = torch.matmul(*_promote(a, w)).permute(1, 2, 0).reshape((n, n) + jac.shape[3:])
     return m + batch_last(p.actuator_mass, 2)
 
 

@@ -318,14 +318,15 @@ def test_batch_last_products_compiled_form_equals_blas(robot):
     b = torch.randn(4, 2, 7, generator=g, dtype=F64)  # fewer batch dims: broadcast from the right
     v = torch.randn(4, 5, 7, generator=g, dtype=F64)
     w = torch.randn(3, 7, generator=g, dtype=F64)
-    q, _ = random_states(7, seed=10)
     p = robot.segments["distal"].params
-    jac = dyn._kinematics_both(p, q)[1].jacobian
+    # the mass matrix: a GEMM per state up to GEMM_MASS_MAX_BATCH, a fused reduction above
+    small, large = (dyn._kinematics_both(p, random_states(b, seed=10)[0])[1].jacobian
+                    for b in (7, dyn.GEMM_MASS_MAX_BATCH + 4))
     eager = (tensorops.mm_bl(a, b), tensorops.mv_bl(a, v), tensorops.tmv_bl(a, w),
-             dyn._mass_bl(p, jac))
+             dyn._mass_bl(p, small), dyn._mass_bl(p, large))
     with tensorops.fused_products():
         fused = (tensorops.mm_bl(a, b), tensorops.mv_bl(a, v), tensorops.tmv_bl(a, w),
-                 dyn._mass_bl(p, jac))
+                 dyn._mass_bl(p, small), dyn._mass_bl(p, large))
     for x, y in zip(eager, fused, strict=True):
         assert x.shape == y.shape
         assert torch.allclose(x, y, rtol=1e-13, atol=1e-15)
