@@ -118,12 +118,15 @@ class SkinFusion(Estimator):
             kin = dyn.kinematics(self.params, q)
             jac_all = kin.jacobian[:, self.params.disk_nodes[0]]  # (P, D, 6, n)
         fit = self.solver.localize(r, jac_all)
-        self.residual_force_n[:] = np.linalg.norm(fit.wrench[:, :3], axis=-1)
+        # This cycle's outputs are built in locals and published together at the end: a
+        # reader on another thread (a test, a debugger) sees last cycle's or this one's,
+        # never the zeros in between.
+        residual_force_n = np.linalg.norm(fit.wrench[:, :3], axis=-1)
         skin_any = self._skin_contact.any(-1)
-        self.disk[:] = 0
-        self.force_local[:] = fit.wrench[:, :3]
-        self.residual_force_local[:] = fit.wrench[:, :3]
-        resid_contact = self.residual_force_n > self.config.residual_contact_n
+        disk_used = np.zeros_like(self.disk)
+        force_local = fit.wrench[:, :3].copy()
+        residual_force_local = fit.wrench[:, :3].copy()
+        resid_contact = residual_force_n > self.config.residual_contact_n
         if skin_any.any():
             loaded = np.where(self._skin_contact, self._skin_force, -np.inf)
             disk = loaded.argmax(-1) + 1
@@ -135,19 +138,24 @@ class SkinFusion(Estimator):
             unit = np.where(mag_r[:, None] > 1e-9, lam / np.maximum(mag_r, 1e-300)[:, None], 0.0)
             rows = np.nonzero(skin_any)[0]
             for i in rows:
-                self.disk[i] = disk[i]
-                self.force_local[i] = unit[i] * fused[i]
-                self.residual_force_local[i] = lam[i]
+                disk_used[i] = disk[i]
+                force_local[i] = unit[i] * fused[i]
+                residual_force_local[i] = lam[i]
                 resid_contact[i] = mag_r[i] > self.config.residual_contact_n
-                self.residual_force_n[i] = mag_r[i]
+                residual_force_n[i] = mag_r[i]
             wrench = torch.zeros(self.n_segments, 6, dtype=self.dtype, device=self.device)
-            wrench[:, :3] = torch.as_tensor(self.force_local, dtype=self.dtype)
+            wrench[:, :3] = torch.as_tensor(force_local, dtype=self.dtype)
             j = jac_all[torch.arange(self.n_segments), torch.as_tensor(disk - 1)]
             kappa = (j * wrench.unsqueeze(-1)).sum(-2)
             sel = torch.as_tensor(skin_any, device=self.device).unsqueeze(-1)
             self._force.copy_(torch.where(sel, kappa, r))
-        self.diagnostic[:] = AGREE
-        self.diagnostic[skin_any & ~resid_contact] = SKIN_WITHOUT_RESIDUAL
-        self.diagnostic[resid_contact & ~skin_any] = RESIDUAL_WITHOUT_SKIN
+        diagnostic = np.full_like(self.diagnostic, AGREE)
+        diagnostic[skin_any & ~resid_contact] = SKIN_WITHOUT_RESIDUAL
+        diagnostic[resid_contact & ~skin_any] = RESIDUAL_WITHOUT_SKIN
+        np.copyto(self.residual_force_n, residual_force_n)
+        np.copyto(self.force_local, force_local)
+        np.copyto(self.residual_force_local, residual_force_local)
+        np.copyto(self.disk, disk_used)
+        np.copyto(self.diagnostic, diagnostic)
         self._valid.copy_(res.valid)
         return res.t_estimate
