@@ -97,6 +97,10 @@ class Estimator(ABC):
     #: whether the estimator reads the sensory skin: the caller hands it the newest skin
     #: sample with ``set_skin(contact (P, D) bool, force_n (P, D))`` before every step
     uses_skin: ClassVar[bool] = False
+    #: an estimator that judges its sources against each other keeps a per-segment code in
+    #: ``self.diagnostic`` (numpy ints, (P,)) and names the codes here, code i → name i; the
+    #: service publishes the name in the snapshot, ``GET /v1/contact`` and the events
+    diagnostic_names: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, params: SegmentParams,
                  config: EstimatorConfig | Mapping[str, Any] | None = None,

@@ -60,6 +60,7 @@ class SkinFusion(Estimator):
     config_model = SkinFusionConfig
     accepts_known_force = True
     uses_skin = True
+    diagnostic_names = tuple(DIAGNOSTIC_NAMES[k] for k in sorted(DIAGNOSTIC_NAMES))
     config: SkinFusionConfig
 
     def __init__(self, params: SegmentParams,

@@ -541,10 +541,19 @@ class Service:
         counters = [f"{d}.{c}" for d in self._driver_names() for c in DRIVER_COUNTERS]
         counters += ["motors.quick_stop_active", "loop.missed_deadlines", "loop.overruns",
                      "commands.sent", "commands.errors", "estimators.exceptions"]
+        # (segment row, the estimator's diagnostic codes, its row there) for the estimators
+        # that judge their sources (skin fusion), copied into each cycle's snapshot
+        self._diagnostics: list[tuple[int, npt.NDArray[np.integer], int]] = [
+            (i, g.estimator.diagnostic, j)  # type: ignore[attr-defined]
+            for g in self.groups if type(g.estimator).diagnostic_names and self.chain_rows is None
+            for j, i in enumerate(g.rows)]
+        diagnostic_names = {i: type(g.estimator).diagnostic_names for g in self.groups
+                            for i in g.rows if self.chain_rows is None}
         layout = SnapshotLayout(
             segments=tuple(
-                SegmentLayout(name, cfg.segments[name].estimator, n, n, k_nodes, self.n_disks)
-                for name in names
+                SegmentLayout(name, cfg.segments[name].estimator, n, n, k_nodes, self.n_disks,
+                              diagnostic_names.get(i, ()))
+                for i, name in enumerate(names)
             ),
             driver_counters=tuple(counters),
             unit=cfg.policy.unit,
@@ -1259,6 +1268,9 @@ class Service:
             out.qdot[:] = self.qd[i]
             out.backbone[:] = self.backbone[i]
             np.take(self.backbone[i], self.disk_nodes[i], axis=0, out=out.disks)
+        segments = frame.segments
+        for i, codes, j in self._diagnostics:
+            segments[i].diagnostic = int(codes[j])
         dc = frame.driver_counters
         j = 0
         for d in self.drivers:
@@ -1284,6 +1296,14 @@ class Service:
         dc[j + 4] = counters.command_errors
         dc[j + 5] = counters.estimator_exceptions
 
+    def _diagnostic_name(self, i: int) -> str | None:
+        """Segment i's estimator diagnostic by name (None: its estimator has none)."""
+        names = self.layout.segments[i].diagnostic_names
+        for row, codes, j in self._diagnostics:
+            if row == i and 0 <= int(codes[j]) < len(names):
+                return names[int(codes[j])]
+        return None
+
     def event_context(self, i: int) -> dict[str, Any]:
         """Extra data of segment i's events: contact estimate, sensor ages, faults' causes."""
         contact = self.contact
@@ -1294,6 +1314,7 @@ class Service:
             "s_c": float(contact.s_c[i]) if contact.detected[i] else None,
             "force_local_n": [float(v) for v in contact.force_local[i]],
             "margin": float(contact.margin[i]),
+            "diagnostic": self._diagnostic_name(i),
             # ages when this cycle polled (what the staleness check saw)
             "sensor_age_s": {
                 name: float(a) for name, a in zip(self._driver_names(), self._ages, strict=True)

@@ -43,6 +43,8 @@ class SegmentLayout:
     n_residual: int  # estimator residual coordinates
     n_points: int  # backbone sample points
     n_disks: int  # disks including the end disk, numbered 1..n_disks base to tip
+    #: names of the estimator's diagnostic codes (code i → name i); empty: it has none
+    diagnostic_names: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         for field in ("n_coords", "n_residual", "n_points", "n_disks"):
@@ -85,6 +87,7 @@ class SegmentFrame:
         "high",
         "faults",
         "latch_id",
+        "diagnostic",
         "wrench",
         "contact_point",
         "residual",
@@ -105,6 +108,7 @@ class SegmentFrame:
         self.high = math.nan
         self.faults = 0
         self.latch_id = 0
+        self.diagnostic = -1  # the estimator's diagnostic code (SegmentLayout); -1: none
         self.wrench: FloatArray = np.zeros(WRENCH_SIZE)
         self.contact_point: FloatArray = np.full(3, np.nan)
         self.residual: FloatArray = np.zeros(layout.n_residual)
@@ -248,6 +252,9 @@ class SegmentSnapshot:
     margin: float
     faults: int
     latch_id: int
+    #: the estimator's judgement of its sources (skin fusion: agree, skin_without_residual,
+    #: residual_without_skin); None for estimators without one
+    diagnostic: str | None
     wrench: FloatArray
     contact_point: FloatArray
     residual: FloatArray
@@ -345,6 +352,8 @@ class SnapshotBuffer:
                     margin=high - level,
                     faults=int(s.faults),
                     latch_id=int(s.latch_id),
+                    diagnostic=(lay.diagnostic_names[s.diagnostic]
+                                if 0 <= s.diagnostic < len(lay.diagnostic_names) else None),
                     wrench=s.wrench.copy(),
                     contact_point=s.contact_point.copy(),
                     residual=s.residual.copy(),

@@ -142,6 +142,9 @@ class ContactPublic(_Public):
     residual: list[float | None]
     residual_threshold: list[float | None]
     estimator: str
+    diagnostic: str | None = Field(
+        description="the estimator's judgement of its sources, where it has one (skin_fusion: "
+        "agree, skin_without_residual, residual_without_skin)")
     faults: list[str]
     latch_id: int | None
 
@@ -162,6 +165,7 @@ class ContactPublic(_Public):
             residual=_fl(s.residual),
             residual_threshold=_fl(s.residual_threshold),
             estimator=s.estimator,
+            diagnostic=s.diagnostic,
             faults=fault_names(s.faults),
             latch_id=s.latch_id or None,
         )

@@ -113,6 +113,7 @@ def test_skin_fusion_runs_in_the_loop(rig_factory: Any, residual: str) -> None:
     alone (robot at rest) the same disk, the skin-weighted magnitude (σ 2 N against 3 N:
     25·(1/4)/(1/4 + 1/9) = 17.3 N) and "skin without residual". Both STOP (over 12 N)."""
     from crguard.estimators.skin_fusion import AGREE, SKIN_WITHOUT_RESIDUAL, SkinFusion
+    from crguard.supervisor.api.models import ContactPublic
 
     rig = rig_factory(*SKIN_FUSION, skin_disks=(0, 1, 2, 3, 4, 5))
     poses, torques = _poses(rig, (0.0, 0.0))
@@ -139,13 +140,21 @@ def test_skin_fusion_runs_in_the_loop(rig_factory: Any, residual: str) -> None:
     distal = snap.segment("distal")
     assert distal.state is SegmentState.STOP and distal.disk == DISK
     assert fusion.disk[0] == DISK
+    # published with the snapshot, the REST contact body and the events, by name
+    stop = rig.events("stop", "distal")[-1]
+    assert ContactPublic.of(distal, "N").diagnostic == distal.diagnostic
+    assert snap.segment("proximal").diagnostic is None  # the proximal GMO has none
     if residual == "agrees":
-        assert fusion.diagnostic[0] == AGREE
+        assert fusion.diagnostic[0] == AGREE and distal.diagnostic == "agree"
+        # at the STOP (mid-ramp) the observer may still trail the skin by up to 1/K_o
+        assert stop.data["diagnostic"] in ("agree", "skin_without_residual"), stop.data
         assert abs(distal.level - 25.0) < 2.5, distal.level
         force_local = rig.service.contact.force_local[rig.service.names.index("distal"), :2]
         assert np.allclose(force_local, FORCE_N, rtol=0.1, atol=1.0), force_local
     else:
         assert fusion.diagnostic[0] == SKIN_WITHOUT_RESIDUAL
+        assert distal.diagnostic == "skin_without_residual"
+        assert stop.data["diagnostic"] == "skin_without_residual"
         assert abs(distal.level - 25.0 * 0.25 / (0.25 + 1.0 / 9.0)) < 1.5, distal.level
     assert snap.segment("proximal").state is SegmentState.RUN, [
         (e.kind.value, e.segment, e.message) for e in rig.events()]

@@ -52,6 +52,7 @@ def test_health_contact_segments(rig: Rig, api: Api) -> None:
     assert d["state"] == "RUN" and not d["detected"] and d["disk"] is None
     assert d["thresholds"] == {"low": 5.0, "high": 15.0} and d["unit"] == "N"
     assert d["estimator"] == "gmo" and len(d["wrench"]["force"]) == 3
+    assert d["diagnostic"] is None  # the GMO does not judge sources against each other
     segs = c.get("/v1/segments").json()
     assert [s["name"] for s in segs] == list(SEGMENTS) and segs[0]["n_coords"] == 6
     st = c.get("/v1/segments/distal/state").json()

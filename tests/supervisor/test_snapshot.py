@@ -45,6 +45,28 @@ def test_read_before_and_after_publish() -> None:
     assert b.wrench[0] == 1.0
 
 
+def test_the_estimator_diagnostic_is_published_by_name() -> None:
+    """A segment whose estimator names diagnostic codes (skin fusion) gets the name of the
+    code the loop wrote; a code out of range, or an estimator without any, reads None."""
+    names = ("agree", "skin_without_residual", "residual_without_skin")
+    layout = SnapshotLayout((SegmentLayout("p", "gmo", 6, 6, 10, 6),
+                             SegmentLayout("d", "skin_fusion", 6, 6, 10, 6, names)))
+    buf = SnapshotBuffer(layout)
+    f = buf.begin()
+    assert f.segments[0].diagnostic == -1 and f.segments[1].diagnostic == -1
+    f.segments[1].diagnostic = 1
+    buf.publish()
+    snap = buf.read()
+    assert snap is not None
+    assert snap.segment("d").diagnostic == "skin_without_residual"
+    assert snap.segment("p").diagnostic is None
+    f = buf.begin()
+    f.segments[1].diagnostic = 7
+    buf.publish()
+    snap = buf.read()
+    assert snap is not None and snap.segment("d").diagnostic is None
+
+
 def test_publish_needs_begin() -> None:
     buf = SnapshotBuffer(layout_for(["a"], ["gmo"]))
     with pytest.raises(SnapshotError):
