@@ -61,9 +61,10 @@ def freeze_objects(full_collection: bool = True) -> int:
     """Collect, then move every object alive into the collector's permanent generation;
     returns how many are frozen. Call after start-up, before the real-time loop runs.
 
-    ``full_collection=False`` collects only the two young generations first (about a
-    millisecond): for a caller that ran the full collection (``gc.collect()``, the 0.15–0.46 s
-    above) at the end of its build, while nothing was waiting on it yet."""
+    ``full_collection=False`` collects only the two young generations first (0.04 s with the
+    freeze, measured in ``crguard sim``'s start): for a caller that ran the full collection
+    (``gc.collect()``, the 0.15–0.46 s above) at the end of its build, while nothing was
+    waiting on it yet."""
     gc.collect() if full_collection else gc.collect(1)
     gc.freeze()
     return gc.get_freeze_count()

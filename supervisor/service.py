@@ -593,7 +593,7 @@ class Service:
         self._stop_repeat = cfg.commands.stop_repeat_s
         if cfg.loop.freeze_gc:
             # The build's full collection (0.15–0.46 s on a 2-core machine), here: `start` then
-            # freezes in ~1 ms, and a robot started before it (`crguard sim`'s) does not run
+            # freezes in 0.04 s, and a robot started before it (`crguard sim`'s) does not run
             # that long unwatched (its scenario clock would eat into `loop.settle_s`).
             gc.collect()
 
