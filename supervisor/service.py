@@ -1183,8 +1183,8 @@ class Service:
 
     def _update_geometry(self) -> None:
         """Backbone node positions and frames of every segment, in the robot base frame."""
-        q = self.q_t
-        if not bool(torch.isfinite(q).all()):
+        q = self.q_t  # a view of self.q; tested in numpy: 1.0 µs, torch's three ops 5.1 µs
+        if not np.isfinite(self.q).all():
             return  # keep the last finite shape for readers
         chain = self.chain_rows
         if chain is not None:  # the chain's kinematics: frames of both segments, chain Jacobians
