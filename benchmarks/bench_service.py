@@ -18,7 +18,7 @@ turn) from a separate client process. Cycle compute time is the loop's own measu
 The last line printed is one JSON object; keys: cycle_p50_us, cycle_p99_us, cycle_max_us,
 missed_deadlines, overruns, cycle_p99_us_under_rest_load, (…_under_rest_load for the others),
 rest_requests, rest_errors, rate_hz, duration_s, stage_mean_us, cpu_count, robot_cpu,
-loop_cpu.
+loop_cpu, malloc_tunables, max_rss_mib (the service process's peak resident memory).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -189,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
         "loop_cpu": args.loop_cpu,
     }
     result["malloc_tunables"] = os.environ.get("GLIBC_TUNABLES")
+    # the service process's peak resident memory (what the malloc tunable may cost), MiB
+    result["max_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     print(json.dumps(result))
     return 0
 

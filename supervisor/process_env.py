@@ -15,8 +15,10 @@ once, before anything heavy is imported. The ``crguard`` command and the service
 call it first; the simulated robot's child process inherits the setting.
 
 Cost: a thread keeps up to that many freed blocks per size class for its own reuse instead of
-returning them to the shared bins, so a thread that once freed many blocks holds on to them
-(bounded by what it had allocated at its peak).
+returning them to the shared bins, so a thread that once freed many blocks holds on to them.
+The service's peak resident memory beside the simulated robot (``bench_service.py``,
+``max_rss_mib``) was 539–541 MiB without the tunable, 571 MiB at 1024 and 639–646 MiB at 4096;
+the model call measured the same at 1024 and 4096 (143–145 µs alone, ``bench_stages.py``).
 
 It does nothing where the C library is not glibc, where ``GLIBC_TUNABLES`` already sets
 ``glibc.malloc.tcache_count`` (the operator's own choice stays), or with
@@ -29,7 +31,7 @@ import os
 import sys
 
 #: freed blocks a thread keeps per size class (glibc's default is 7; its maximum 65535)
-TCACHE_COUNT = 4096
+TCACHE_COUNT = 1024
 TUNABLE = f"glibc.malloc.tcache_count={TCACHE_COUNT}"
 #: set in the re-executed process (so it never executes itself again), and the opt-out
 MARK_ENV = "CRGUARD_MALLOC_TUNED"
