@@ -1296,14 +1296,6 @@ class Service:
         dc[j + 4] = counters.command_errors
         dc[j + 5] = counters.estimator_exceptions
 
-    def _diagnostic_name(self, i: int) -> str | None:
-        """Segment i's estimator diagnostic by name (None: its estimator has none)."""
-        names = self.layout.segments[i].diagnostic_names
-        for row, codes, j in self._diagnostics:
-            if row == i and 0 <= int(codes[j]) < len(names):
-                return names[int(codes[j])]
-        return None
-
     def event_context(self, i: int) -> dict[str, Any]:
         """Extra data of segment i's events: contact estimate, sensor ages, faults' causes."""
         contact = self.contact
@@ -1314,7 +1306,8 @@ class Service:
             "s_c": float(contact.s_c[i]) if contact.detected[i] else None,
             "force_local_n": [float(v) for v in contact.force_local[i]],
             "margin": float(contact.margin[i]),
-            "diagnostic": self._diagnostic_name(i),
+            "diagnostic": self.layout.segments[i].diagnostic_name(
+                next((int(codes[j]) for row, codes, j in self._diagnostics if row == i), -1)),
             # ages when this cycle polled (what the staleness check saw)
             "sensor_age_s": {
                 name: float(a) for name, a in zip(self._driver_names(), self._ages, strict=True)

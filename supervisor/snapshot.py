@@ -46,6 +46,10 @@ class SegmentLayout:
     #: names of the estimator's diagnostic codes (code i → name i); empty: it has none
     diagnostic_names: tuple[str, ...] = ()
 
+    def diagnostic_name(self, code: int) -> str | None:
+        """The name of an estimator diagnostic code; None for -1, unknown codes, or none."""
+        return self.diagnostic_names[code] if 0 <= code < len(self.diagnostic_names) else None
+
     def __post_init__(self) -> None:
         for field in ("n_coords", "n_residual", "n_points", "n_disks"):
             if getattr(self, field) < 1:
@@ -352,8 +356,7 @@ class SnapshotBuffer:
                     margin=high - level,
                     faults=int(s.faults),
                     latch_id=int(s.latch_id),
-                    diagnostic=(lay.diagnostic_names[s.diagnostic]
-                                if 0 <= s.diagnostic < len(lay.diagnostic_names) else None),
+                    diagnostic=lay.diagnostic_name(s.diagnostic),
                     wrench=s.wrench.copy(),
                     contact_point=s.contact_point.copy(),
                     residual=s.residual.copy(),
