@@ -3,28 +3,43 @@
 Units: positions m (robot base frame), forces N (drawn at `force_scale` m per N), residuals in
 the estimator's units, cycle times µs; the `loop_time` timeline is the loop's time in s.
 
-Build, then run: `Recorder(...)` opens an explicit `rr.RecordingStream` (never the global one)
-with its sinks (an .rrd file per run by default; optionally a spawned or connected viewer),
-sends the blueprint and logs static data once. `log_cycle` is called by the loop every cycle;
-it keeps every `decimation`-th cycle by copying floats into a preallocated column block, and a
-background thread sends full blocks with `send_columns`, so the loop never calls into rerun.
-Events go to a text log from the event writer's thread (`log_events`).
+Build, then run: `Recorder(...)` starts a writer process that opens an explicit
+`rr.RecordingStream` (never the global one) with its sinks (an .rrd file per run by default;
+optionally a spawned or connected viewer), sends the blueprint and logs static data once.
+`log_cycle` is called by the loop every cycle; it keeps every `decimation`-th cycle by copying
+floats into a preallocated column block, and a forwarding thread writes each full block to the
+writer process with one pipe write; the writer sends it with `send_columns`. Events go to a text
+log the same way (`log_events`, from the event writer's thread). The loop's process never calls
+into rerun after the build.
+
+Why a process: rerun's Python side spends ~4 ms of interpreter time per block (37 entity
+columns, measured). On a thread of the loop's process it held the GIL in 0.5 ms slices while
+the loop waited for it: at 1 kHz the loop's p99 cycle was 2.3-2.4 ms with the sends and
+1.4 ms with them replaced by a sleep (benchmarks/bench_service.py, README).
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import logging
 import queue
+import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -121,73 +136,82 @@ def blueprint(layout: SnapshotLayout, camera: Camera | None = None) -> rrb.Bluep
     )
 
 
+def _block_fields(layout: SnapshotLayout, n: int) -> list[tuple[str, tuple[int, ...], Any]]:
+    """(name, shape, dtype) of every column of an ``n``-sample block, in buffer order."""
+    fields: list[tuple[str, tuple[int, ...], Any]] = [("t", (n,), np.float64),
+                                                      ("cycle_us", (n,), np.float64)]
+    for s in layout.segments:
+        fields += [("backbone", (n, s.n_points, 3), np.float64),
+                   ("disks", (n, s.n_disks, 3), np.float64),
+                   ("origin", (n, 3), np.float64),
+                   ("vector", (n, 3), np.float64),
+                   ("detected", (n,), np.int64),
+                   ("residual", (n, s.n_residual), np.float64),
+                   ("threshold", (n, s.n_residual), np.float64),
+                   ("level", (n, 3), np.float64)]  # level, low, high
+    return fields
+
+
 class _Block:
-    """Preallocated columns for `n` decimated samples of every entity."""
+    """Columns for ``size`` decimated samples of every entity, all views into one contiguous
+    byte buffer: the loop's process writes it to the writer process with one pipe write, and
+    the writer receives it into a block of the same layout."""
 
-    def __init__(self, layout: SnapshotLayout, n: int) -> None:
+    def __init__(self, layout: SnapshotLayout, size: int) -> None:
         self.n = 0
-        self.t: FloatArray = np.zeros(n)
-        self.cycle_us: FloatArray = np.zeros(n)
-        self.backbone = [np.zeros((n, s.n_points, 3)) for s in layout.segments]
-        self.disks = [np.zeros((n, s.n_disks, 3)) for s in layout.segments]
-        self.origin = [np.zeros((n, 3)) for _ in layout.segments]
-        self.vector = [np.zeros((n, 3)) for _ in layout.segments]
-        self.detected = [np.zeros(n, dtype=np.int64) for _ in layout.segments]
-        self.residual = [np.zeros((n, s.n_residual)) for s in layout.segments]
-        self.threshold = [np.zeros((n, s.n_residual)) for s in layout.segments]
-        self.level = [np.zeros((n, 3)) for _ in layout.segments]  # level, low, high
+        fields = _block_fields(layout, size)
+        self.buffer = np.zeros(sum(int(np.prod(shape)) * 8 for _, shape, _ in fields),
+                               dtype=np.uint8)  # every dtype is 8 bytes: views stay aligned
+        views: dict[str, list[Any]] = {}
+        offset = 0
+        for name, shape, dtype in fields:
+            view = np.ndarray(shape, dtype=dtype, buffer=self.buffer, offset=offset)
+            offset += view.nbytes
+            views.setdefault(name, []).append(view)
+        self.t: FloatArray = views["t"][0]
+        self.cycle_us: FloatArray = views["cycle_us"][0]
+        self.backbone: list[FloatArray] = views.get("backbone", [])
+        self.disks: list[FloatArray] = views.get("disks", [])
+        self.origin: list[FloatArray] = views.get("origin", [])
+        self.vector: list[FloatArray] = views.get("vector", [])
+        self.detected: list[npt.NDArray[np.int64]] = views.get("detected", [])
+        self.residual: list[FloatArray] = views.get("residual", [])
+        self.threshold: list[FloatArray] = views.get("threshold", [])
+        self.level: list[FloatArray] = views.get("level", [])
 
 
-_STOP = object()
+@dataclass(frozen=True)
+class _WriterSpec:
+    """What the writer process needs to open the recording (pickled to it at start)."""
+
+    settings: RecordingSettings
+    layout: SnapshotLayout
+    path: Path | None
+    recording_id: str
+    camera: Camera | None
+    block_samples: int
 
 
-class Recorder:
-    """The service's rerun recording: build once, then `log_cycle` from the loop."""
+class _Writer:
+    """The rerun side, in the writer process: the stream, its sinks, blueprint and static
+    data; then blocks of samples and event texts as they come."""
 
-    def __init__(
-        self,
-        settings: RecordingSettings,
-        layout: SnapshotLayout,
-        *,
-        force_scale: float = 0.01,
-        recording_id: str | None = None,
-        camera: Camera | None = None,
-    ) -> None:
-        if not settings.enabled:
-            raise RecordingError("recording is disabled in the settings; build no Recorder")
-        self.settings = settings
-        self.layout = layout
-        self.force_scale = float(force_scale)
-        self.decimation = settings.decimation
-        self.path: Path | None = default_path(settings) if settings.save else None
-        self.recording_id = recording_id or str(uuid.uuid4())
-        self.rec = rr.RecordingStream(settings.application_id, recording_id=self.recording_id)
-        self._blueprint = blueprint(layout, camera)
+    def __init__(self, spec: _WriterSpec) -> None:
+        self.spec = spec
+        self.rec = rr.RecordingStream(spec.settings.application_id,
+                                      recording_id=spec.recording_id)
+        self._blueprint = blueprint(spec.layout, spec.camera)
         self._open_sinks()
         self._log_static()
-        size = settings.block_samples
-        self._blocks = [_Block(layout, size), _Block(layout, size)]
-        self._active = 0
-        self._busy = [False, False]
-        self._free = threading.Condition()
-        self._count = 0
-        self.samples = 0
-        self.dropped_blocks = 0
-        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._run, name="crguard-recorder", daemon=True)
-        self._thread.start()
-        self._closed = False
-
-    # -- build -------------------------------------------------------------------------------
 
     def _open_sinks(self) -> None:
         sinks: list[Any] = []
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(self.path)))
-        url = self.settings.connect
-        if self.settings.spawn:
-            port = self.settings.spawn_port
+        if self.spec.path is not None:
+            self.spec.path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(self.spec.path)))
+        url = self.spec.settings.connect
+        if self.spec.settings.spawn:
+            port = self.spec.settings.spawn_port
             self.rec.spawn(port=port, connect=False)
             url = url or f"rerun+http://127.0.0.1:{port}/proxy"
         if url:
@@ -202,7 +226,7 @@ class Recorder:
     def _log_static(self) -> None:
         rec = self.rec
         rec.log(ROBOT, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        for k, seg in enumerate(self.layout.segments):
+        for k, seg in enumerate(self.spec.layout.segments):
             colour = _SEGMENT_COLOURS[k % len(_SEGMENT_COLOURS)]
             name = seg.name
             for i in range(seg.n_residual):
@@ -250,7 +274,198 @@ class Recorder:
         rec.log(CYCLE_US, rr.SeriesLines(names=["cycle compute (µs)"]), static=True)
         # Not static: a static text would shadow every later event on the same entity.
         rec.set_time(TIMELINE, duration=0.0)
-        rec.log(EVENTS, rr.TextLog(f"recording {self.recording_id} started", level="INFO"))
+        rec.log(EVENTS, rr.TextLog(f"recording {self.spec.recording_id} started", level="INFO"))
+
+    def log_events(self, events: Sequence[tuple[float, str, str]]) -> None:
+        """``(loop time s, text, level)`` of committed events, as a text log."""
+        for t, text, level in events:
+            self.rec.set_time(TIMELINE, duration=t)
+            self.rec.log(EVENTS, rr.TextLog(text, level=level))
+
+    def send(self, b: _Block, n: int) -> None:
+        """Send the first ``n`` samples of ``b`` with one ``send_columns`` per entity."""
+        if n == 0:
+            return
+        rec = self.rec
+        times = [rr.TimeColumn(TIMELINE, duration=b.t[:n].copy())]
+        rec.send_columns(
+            CYCLE_US, indexes=times, columns=rr.Scalars.columns(scalars=b.cycle_us[:n])
+        )
+        for k, seg in enumerate(self.spec.layout.segments):
+            name = seg.name
+            rec.send_columns(
+                BACKBONE.format(segment=name),
+                indexes=times,
+                columns=rr.LineStrips3D.columns(strips=list(b.backbone[k][:n])).partition(
+                    np.ones(n, dtype=np.int64)
+                ),
+            )
+            rec.send_columns(
+                DISKS.format(segment=name),
+                indexes=times,
+                columns=rr.Points3D.columns(
+                    positions=b.disks[k][:n].reshape(n * seg.n_disks, 3)
+                ).partition(np.full(n, seg.n_disks, dtype=np.int64)),
+            )
+            mask = b.detected[k][:n].astype(bool)
+            rec.send_columns(
+                CONTACT_FORCE.format(segment=name),
+                indexes=times,
+                columns=rr.Arrows3D.columns(
+                    origins=b.origin[k][:n][mask],
+                    vectors=b.vector[k][:n][mask],
+                ).partition(b.detected[k][:n]),
+            )
+            for i in range(seg.n_residual):
+                rec.send_columns(
+                    RESIDUAL.format(segment=name, i=i),
+                    indexes=times,
+                    columns=rr.Scalars.columns(scalars=b.residual[k][:n, i]),
+                )
+                rec.send_columns(
+                    THRESHOLD.format(segment=name, i=i),
+                    indexes=times,
+                    columns=rr.Scalars.columns(scalars=b.threshold[k][:n, i]),
+                )
+            lv = b.level[k][:n]
+            for path, col in ((FORCE_LEVEL, 0), (FORCE_LOW, 1), (FORCE_HIGH, 2)):
+                rec.send_columns(
+                    path.format(segment=name),
+                    indexes=times,
+                    columns=rr.Scalars.columns(scalars=lv[:, col]),
+                )
+
+    def close(self) -> None:
+        """Flush every sink and finish the .rrd (its footer)."""
+        self.rec.flush(timeout_sec=10.0)
+        self.rec.disconnect()
+
+
+def _writer_main(fd: int) -> None:
+    """The writer process on socket ``fd``: read the spec, open the recording, report ready
+    (or why not), then log what the loop's process sends until it says stop or goes away (its
+    end of the socket closes)."""
+    # A terminal's Ctrl-C or a service manager's SIGTERM reaches the whole process group:
+    # this process ends when its parent closes the recording, so the file gets its footer.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    logging.basicConfig(format="crguard-recorder %(levelname)s %(name)s: %(message)s")
+    conn = Connection(fd)
+    try:
+        spec: _WriterSpec = conn.recv()
+        writer = _Writer(spec)
+    except Exception as exc:
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ready", None))
+    block = _Block(spec.layout, spec.block_samples)
+    blocks = 0
+    try:
+        while True:
+            try:
+                kind, arg = conn.recv()
+                if kind == "block":
+                    conn.recv_bytes_into(block.buffer)
+            except (EOFError, OSError):
+                log.error("the supervisor's process went away; finishing the recording")
+                break
+            if kind == "stop":
+                break
+            try:
+                if kind == "block":
+                    writer.send(block, arg)
+                    blocks += 1
+                elif kind == "events":
+                    writer.log_events(arg)
+            except Exception:
+                log.exception("writing to the recording failed")
+    finally:
+        writer.close()
+        with contextlib.suppress(OSError):
+            conn.send(("closed", blocks))
+
+
+_STOP = object()
+
+
+class Recorder:
+    """The service's rerun recording: build once, then `log_cycle` from the loop.
+
+    Building starts the writer process (``python -m crguard.supervisor.recording``, ~0.6 s) and
+    waits until it has opened the sinks; a sink that cannot open is a :class:`RecordingError`
+    here, at build. ``start_timeout_s`` bounds that wait (a spawned viewer can be slow).
+    """
+
+    def __init__(
+        self,
+        settings: RecordingSettings,
+        layout: SnapshotLayout,
+        *,
+        force_scale: float = 0.01,
+        recording_id: str | None = None,
+        camera: Camera | None = None,
+        start_timeout_s: float = 60.0,
+    ) -> None:
+        if not settings.enabled:
+            raise RecordingError("recording is disabled in the settings; build no Recorder")
+        self.settings = settings
+        self.layout = layout
+        self.force_scale = float(force_scale)
+        self.decimation = settings.decimation
+        self.path: Path | None = default_path(settings) if settings.save else None
+        self.recording_id = recording_id or str(uuid.uuid4())
+        size = settings.block_samples
+        self._blocks = [_Block(layout, size), _Block(layout, size)]
+        self._active = 0
+        self._busy = [False, False]
+        self._free = threading.Condition()
+        self._count = 0
+        self.samples = 0
+        self.dropped_blocks = 0
+        #: blocks or event batches the writer process could not be sent (it had gone)
+        self.lost_messages = 0
+        #: blocks the writer process reported written, once closed (None before)
+        self.written_blocks: int | None = None
+        self._closed = False
+        # The writer is `python -m crguard.supervisor.recording FD`, not a multiprocessing
+        # child: spawn would re-run the parent's main script, and fork is unsafe in a threaded
+        # process. The spec goes over the socket as the first message.
+        ours, theirs = socket.socketpair()
+        try:
+            self.process = subprocess.Popen(
+                [sys.executable, "-m", "crguard.supervisor.recording", str(theirs.fileno())],
+                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+        except OSError as exc:
+            ours.close()
+            raise RecordingError(f"cannot start the recording writer: {exc}") from exc
+        finally:
+            theirs.close()
+        self._conn = Connection(ours.detach())
+        self._conn.send(_WriterSpec(settings, layout, self.path, self.recording_id, camera,
+                                    size))
+        self._await_ready(start_timeout_s)
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._forward, name="crguard-recorder",
+                                        daemon=True)
+        self._thread.start()
+        # a process that exits without close() still ends the writer (its footer written)
+        atexit.register(self.close)
+
+    def _await_ready(self, timeout_s: float) -> None:
+        reason = f"it did not report ready within {timeout_s:.0f} s"
+        try:
+            if self._conn.poll(timeout_s):
+                kind, message = self._conn.recv()
+                if kind == "ready":
+                    return
+                reason = str(message)
+        except (EOFError, OSError):
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.process.wait(5.0)
+            reason = f"it exited with code {self.process.returncode} before opening the sinks"
+        self._end_process(5.0)
+        self._conn.close()
+        raise RecordingError(f"cannot open the recording ({self.path or 'no file'}): {reason}")
 
     # -- run ---------------------------------------------------------------------------------
 
@@ -303,108 +518,99 @@ class Recorder:
                     self._blocks[full].n = 0
                     return
         self._busy[full] = True
-        self._queue.put(full)
+        self._queue.put(("block", full))
         self._active = other
 
     def log_events(self, events: Sequence[LoggedEvent]) -> None:
         """Text-log committed events at their loop time (an EventWriter listener)."""
-        for e in events:
-            self.rec.set_time(TIMELINE, duration=e.t)
-            where = f"[{e.segment}] " if e.segment else ""
-            self.rec.log(
-                EVENTS,
-                rr.TextLog(f"#{e.id} {where}{e.message}", level=_EVENT_LEVEL.get(e.kind, "INFO")),
-            )
+        if self._closed:
+            return
+        items = [(e.t, f"#{e.id} {f'[{e.segment}] ' if e.segment else ''}{e.message}",
+                  _EVENT_LEVEL.get(e.kind, "INFO")) for e in events]
+        self._queue.put(("events", items))
 
-    def _run(self) -> None:
+    def _forward(self) -> None:
+        """This process's side of the pipe: full blocks and event texts to the writer, in
+        order. Python work here is a pickled tuple and one buffer write per block; the
+        rerun calls (``send_columns``, ~4 ms of Python a block) run in the writer process,
+        so they never hold this process's GIL while the loop waits for it."""
+        conn = self._conn
+        gone = False
         while True:
             item = self._queue.get()
             if item is _STOP:
+                if not gone:
+                    with contextlib.suppress(OSError):
+                        conn.send(("stop", None))
                 return
+            kind, arg = item
             try:
-                self._send(self._blocks[item])
-            except Exception:
-                log.exception("sending a recording block failed")
+                if gone:
+                    self.lost_messages += 1
+                elif kind == "block":
+                    conn.send(("block", self._blocks[arg].n))
+                    conn.send_bytes(self._blocks[arg].buffer)
+                else:
+                    conn.send(item)
+            except OSError:
+                gone = True
+                self.lost_messages += 1
+                log.error("the recording writer process is gone (exit code %s); the rest of "
+                          "this run is not recorded", self.process.poll())
             finally:
-                self._blocks[item].n = 0
-                with self._free:
-                    self._busy[item] = False
-                    self._free.notify_all()
-
-    def _send(self, b: _Block) -> None:
-        n = b.n
-        if n == 0:
-            return
-        rec = self.rec
-        times = [rr.TimeColumn(TIMELINE, duration=b.t[:n].copy())]
-        rec.send_columns(
-            CYCLE_US, indexes=times, columns=rr.Scalars.columns(scalars=b.cycle_us[:n])
-        )
-        for k, seg in enumerate(self.layout.segments):
-            name = seg.name
-            rec.send_columns(
-                BACKBONE.format(segment=name),
-                indexes=times,
-                columns=rr.LineStrips3D.columns(strips=list(b.backbone[k][:n])).partition(
-                    np.ones(n, dtype=np.int64)
-                ),
-            )
-            rec.send_columns(
-                DISKS.format(segment=name),
-                indexes=times,
-                columns=rr.Points3D.columns(
-                    positions=b.disks[k][:n].reshape(n * seg.n_disks, 3)
-                ).partition(np.full(n, seg.n_disks, dtype=np.int64)),
-            )
-            mask = b.detected[k][:n].astype(bool)
-            rec.send_columns(
-                CONTACT_FORCE.format(segment=name),
-                indexes=times,
-                columns=rr.Arrows3D.columns(
-                    origins=b.origin[k][:n][mask],
-                    vectors=b.vector[k][:n][mask],
-                ).partition(b.detected[k][:n]),
-            )
-            for i in range(seg.n_residual):
-                rec.send_columns(
-                    RESIDUAL.format(segment=name, i=i),
-                    indexes=times,
-                    columns=rr.Scalars.columns(scalars=b.residual[k][:n, i]),
-                )
-                rec.send_columns(
-                    THRESHOLD.format(segment=name, i=i),
-                    indexes=times,
-                    columns=rr.Scalars.columns(scalars=b.threshold[k][:n, i]),
-                )
-            lv = b.level[k][:n]
-            for path, col in ((FORCE_LEVEL, 0), (FORCE_LOW, 1), (FORCE_HIGH, 2)):
-                rec.send_columns(
-                    path.format(segment=name),
-                    indexes=times,
-                    columns=rr.Scalars.columns(scalars=lv[:, col]),
-                )
+                if kind == "block":
+                    self._blocks[arg].n = 0
+                    with self._free:
+                        self._busy[arg] = False
+                        self._free.notify_all()
 
     # -- lifecycle ---------------------------------------------------------------------------
 
     def close(self, timeout: float = 10.0) -> None:
-        """Send the partial block, stop the sender, flush and finish the .rrd (its footer)."""
+        """Send the partial block, stop the writer and wait for it to flush and finish the
+        .rrd (its footer)."""
         if self._closed:
             return
         self._closed = True
+        atexit.unregister(self.close)
         deadline = time.monotonic() + timeout
         b = self._blocks[self._active]
         if b.n and not self._busy[self._active]:
             self._busy[self._active] = True
-            self._queue.put(self._active)
+            self._queue.put(("block", self._active))
         self._queue.put(_STOP)
         self._thread.join(max(0.0, deadline - time.monotonic()))
         if self._thread.is_alive():
-            log.error("the recording sender did not stop within %.1f s", timeout)
-        self.rec.flush(timeout_sec=max(0.1, deadline - time.monotonic()))
-        self.rec.disconnect()
+            log.error("the recording forwarder did not stop within %.1f s", timeout)
+        try:
+            while self._conn.poll(max(0.0, deadline - time.monotonic())):
+                kind, arg = self._conn.recv()
+                if kind == "closed":
+                    self.written_blocks = int(arg)
+                    break
+        except (EOFError, OSError):
+            pass
+        self._end_process(max(0.0, deadline - time.monotonic()))
+        self._conn.close()
+
+    def _end_process(self, timeout: float) -> None:
+        try:
+            self.process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            log.error("the recording writer did not finish within %.1f s; killing it", timeout)
+            self.process.kill()
+            self.process.wait(5.0)
 
     def __enter__(self) -> Recorder:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+if __name__ == "__main__":
+    # the writer process (started by Recorder): its classes come from the package module, so
+    # the pickled spec and this code agree
+    from crguard.supervisor.recording import _writer_main as main
+
+    main(int(sys.argv[1]))

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+import rerun as rr
 from rerun.chunk import RrdReader
 
 from crguard.supervisor import recording as rec_mod
@@ -107,21 +112,72 @@ def test_side_camera_frames_the_straight_robot(rig: Rig) -> None:
     assert blueprint(rig.layout, cam) is not None
 
 
+def test_the_loop_process_never_calls_rerun_after_the_build(
+        rig: Rig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every rerun call of a running recording happens in the writer process: with rerun's
+    logging calls broken in this process, 50 blocks still arrive whole in the file."""
+    path = tmp_path / "w.rrd"
+    recorder = Recorder(RecordingSettings(path=path, decimation=1, block_samples=10,
+                                          drop_when_behind=False), rig.layout)
+    assert recorder.process.pid != os.getpid() and recorder.process.poll() is None
 
-def test_log_cycle_is_cheap(rig: Rig, tmp_path: Path) -> None:
-    import time
+    def refused(*args: object, **kwargs: object) -> None:
+        raise AssertionError("rerun called from the loop's process")
 
-    recorder = Recorder(
-        RecordingSettings(path=tmp_path / "c.rrd", decimation=1, block_samples=10_000), rig.layout
-    )
+    for name in ("send_columns", "log", "set_time", "flush"):
+        monkeypatch.setattr(rr.RecordingStream, name, refused)
     try:
         rig.cycle()
         frame = rig.buffer._frames[0]
-        times = []
-        for i in range(2000):
-            t0 = time.perf_counter()
+        for i in range(500):
             recorder.log_cycle(i * 1e-3, frame)
-            times.append(time.perf_counter() - t0)
     finally:
         recorder.close()
-    assert float(np.percentile(times, 99)) < 200e-6  # µs-scale copy, no rerun call
+    monkeypatch.undo()
+    assert recorder.written_blocks == 50 and recorder.dropped_blocks == 0
+    assert recorder.process.returncode == 0
+    times = column(read_chunks(path)["/" + rec_mod.CYCLE_US], "loop_time")
+    assert len(times) == 500
+
+
+def test_an_unopenable_sink_fails_the_build_with_the_reason(rig: Rig, tmp_path: Path) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    with pytest.raises(RecordingError, match="cannot open the recording.*a-file"):
+        Recorder(RecordingSettings(path=blocker / "run.rrd"), rig.layout)
+
+
+WRITER_SCRIPT = """
+import os, signal, sys, time
+from crguard.supervisor.recording import Recorder
+from crguard.supervisor.settings import RecordingSettings
+from crguard.supervisor.snapshot import SnapshotBuffer, layout_for
+
+layout = layout_for(("proximal", "distal"), ("gmo", "gmo"))
+buffer = SnapshotBuffer(layout)
+frame = buffer.begin()
+recorder = Recorder(RecordingSettings(path=sys.argv[1], decimation=1, block_samples=10,
+                                      drop_when_behind=False), layout)
+os.kill(recorder.process.pid, signal.SIGINT)  # a terminal's Ctrl-C reaches it too
+os.kill(recorder.process.pid, signal.SIGTERM)
+for i in range(300):
+    recorder.log_cycle(i * 1e-3, frame)
+while any(recorder._busy):
+    time.sleep(0.01)
+print(recorder.process.pid, flush=True)
+os._exit(0)  # no close(), no atexit: the writer must notice by itself
+"""
+
+
+def test_the_writer_outlives_signals_and_finishes_the_file_when_the_loop_dies(
+        tmp_path: Path) -> None:
+    path = tmp_path / "orphan.rrd"
+    out = subprocess.run([sys.executable, "-c", WRITER_SCRIPT, str(path)], capture_output=True,
+                         text=True, timeout=120, check=True)
+    writer_pid = int(out.stdout.split()[-1])
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline and Path(f"/proc/{writer_pid}").exists():
+        time.sleep(0.05)
+    assert not Path(f"/proc/{writer_pid}").exists(), "the orphaned writer did not exit"
+    times = column(read_chunks(path)["/" + rec_mod.CYCLE_US], "loop_time")
+    assert len(times) == 300  # every forwarded block, in a file rerun reads back
