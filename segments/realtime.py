@@ -1,5 +1,6 @@
-"""Process set-up for a real-time loop: keep freed heap memory instead of returning it, and
-keep the start-up heap out of the garbage collector.
+"""Process set-up for a real-time loop: keep freed heap memory instead of returning it, keep
+the start-up heap out of the garbage collector, and give the loop's thread a real-time
+scheduling class and its own CPUs.
 
 A compiled model call allocates its intermediates as one pool and frees it on return (the
 AOTInductor wrapper does; ``torch.compile``'s does too). glibc gives large blocks back to the
@@ -20,6 +21,13 @@ the loop waits for it whichever thread triggers it (it holds the GIL): the watch
 stops the robot for a stalled loop. Frozen, a full collection visits only what was created
 since: a few µs (``benchmarks/bench_stages.py``: ``gc_full_collection_ms``).
 :func:`unfreeze_objects` hands them back (at shutdown, so they are freed as usual).
+
+:func:`set_thread_scheduling` puts the calling thread under ``SCHED_FIFO`` at a priority
+and/or onto a set of CPUs (Linux, per thread): a normal-priority thread or process on the
+loop's CPU (a simulated robot, a recording writer, the REST client) then waits for the loop
+instead of the loop waiting for it. :func:`check_thread_scheduling` tries the same on the
+calling thread and puts it back, so a service can refuse a setting it will not get at build,
+before anything runs.
 """
 
 from __future__ import annotations
@@ -27,7 +35,9 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import gc
+import os
 import sys
+from collections.abc import Collection
 
 #: mallopt parameters (glibc malloc.h)
 _M_TRIM_THRESHOLD = -1
@@ -73,3 +83,62 @@ def freeze_objects(full_collection: bool = True) -> int:
 def unfreeze_objects() -> None:
     """Return the frozen objects to the collector (the oldest generation)."""
     gc.unfreeze()
+
+
+class SchedulingError(RuntimeError):
+    """The requested thread scheduling is not available to this process."""
+
+
+def set_thread_scheduling(fifo_priority: int | None = None,
+                          cpus: Collection[int] | None = None) -> None:
+    """The calling thread under ``SCHED_FIFO`` at ``fifo_priority`` (1–99) and/or on
+    ``cpus``; None leaves that part as it is. Raises :class:`SchedulingError` naming the fix."""
+    if fifo_priority is None and cpus is None:
+        return
+    if not sys.platform.startswith("linux"):
+        raise SchedulingError("real-time priority and CPU affinity of the loop thread are "
+                              "Linux-only here; unset loop.realtime_priority and loop.cpus")
+    if cpus is not None:
+        wanted = set(cpus)
+        allowed = os.sched_getaffinity(0)
+        if not wanted or not wanted <= allowed:
+            raise SchedulingError(
+                f"loop.cpus {sorted(wanted)}: this process may run on CPUs {sorted(allowed)} "
+                f"only; choose among them")
+        os.sched_setaffinity(0, wanted)  # pid 0: the calling thread
+    if fifo_priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+        except PermissionError as exc:
+            limit = _rtprio_limit()
+            raise SchedulingError(
+                f"loop.realtime_priority {fifo_priority}: SCHED_FIFO refused ({exc.strerror}; "
+                f"RLIMIT_RTPRIO is {limit}). Run with CAP_SYS_NICE (systemd: "
+                f"AmbientCapabilities=CAP_SYS_NICE) or an RLIMIT_RTPRIO of at least "
+                f"{fifo_priority} (systemd: LimitRTPRIO={fifo_priority}; "
+                f"/etc/security/limits.conf: rtprio), or unset loop.realtime_priority"
+            ) from exc
+
+
+def check_thread_scheduling(fifo_priority: int | None = None,
+                            cpus: Collection[int] | None = None) -> None:
+    """Raise :class:`SchedulingError` where :func:`set_thread_scheduling` would; the calling
+    thread's policy and CPUs are put back either way (lowering needs no privilege)."""
+    if fifo_priority is None and cpus is None:
+        return
+    if not sys.platform.startswith("linux"):
+        set_thread_scheduling(fifo_priority, cpus)  # raises
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    affinity = os.sched_getaffinity(0)
+    try:
+        set_thread_scheduling(fifo_priority, cpus)
+    finally:
+        os.sched_setscheduler(0, policy, param)
+        os.sched_setaffinity(0, affinity)
+
+
+def _rtprio_limit() -> str:
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    return "unlimited" if soft == resource.RLIM_INFINITY else str(soft)

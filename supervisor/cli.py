@@ -368,6 +368,18 @@ def entry() -> int:
     return main()
 
 
+def _service_error() -> type[Exception]:
+    from crguard.supervisor.service import ServiceError
+
+    return ServiceError
+
+
+def _recording_error() -> type[Exception]:
+    from crguard.supervisor.recording import RecordingError
+
+    return RecordingError
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in DELEGATES:
@@ -391,6 +403,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except (_service_error(), _recording_error()) as exc:  # the build refused: say why
+        sys.stderr.write(f"crguard {args.command}: cannot start: {exc}\n")
+        return 2
 
 
 if __name__ == "__main__":

@@ -107,6 +107,24 @@ class LoopSettings(_Strict):
         "hold the GIL before the loop gets it back (CPython's default is 5 ms)",
     )
     torch_threads: int = Field(default=1, ge=1, description="torch intra-op threads")
+    realtime_priority: int | None = Field(
+        default=None,
+        ge=1,
+        le=98,
+        description="run the loop thread under SCHED_FIFO at this priority (Linux; needs "
+        "CAP_SYS_NICE or RLIMIT_RTPRIO, systemd: LimitRTPRIO=, docs/deploy.md). Other threads "
+        "and processes on its CPU then wait for the loop, not the loop for them; the loop sleeps "
+        "every cycle, and the kernel's RT throttling keeps 5 % of each CPU for others. Below 99 "
+        "(the kernel's own watchdogs). None: the normal scheduler; a priority the process "
+        "cannot get fails the build",
+    )
+    cpus: tuple[Annotated[int, Field(ge=0)], ...] | None = Field(
+        default=None,
+        min_length=1,
+        description="CPUs the loop thread may run on (sched_setaffinity; pair with isolcpus= "
+        "or systemd CPUAffinity= for the rest of the machine). None: any; a CPU the process may "
+        "not use fails the build",
+    )
     stall_limit_s: float = Field(
         default=0.25,
         gt=0.0,

@@ -68,7 +68,14 @@ from crguard.estimators.state_estimation import KalmanStateEstimator
 from crguard.estimators.velocity import VelocitySource
 from crguard.segments import dynamics as dyn
 from crguard.segments.chain import ChainRows
-from crguard.segments.realtime import freeze_objects, keep_heap, unfreeze_objects
+from crguard.segments.realtime import (
+    SchedulingError,
+    check_thread_scheduling,
+    freeze_objects,
+    keep_heap,
+    set_thread_scheduling,
+    unfreeze_objects,
+)
 from crguard.segments.robot import Robot
 from crguard.supervisor.api.handle import LocalService
 from crguard.supervisor.api.server import ApiServer, start_api
@@ -351,6 +358,10 @@ class Service:
 
     def _build(self, estimator_classes: Mapping[str, type[Estimator]]) -> None:
         cfg = self.config
+        try:  # before anything is built: a setting the loop will not get fails here
+            check_thread_scheduling(cfg.loop.realtime_priority, cfg.loop.cpus)
+        except SchedulingError as exc:
+            raise ServiceError(str(exc)) from exc
         torch.set_num_threads(cfg.loop.torch_threads)
         if cfg.loop.keep_heap and not keep_heap():
             log.warning("loop.keep_heap: this C library has no mallopt; freed memory goes "
@@ -832,6 +843,8 @@ class Service:
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(self.config.loop.switch_interval_s)
         try:
+            loop = self.config.loop
+            set_thread_scheduling(loop.realtime_priority, loop.cpus)  # checked at build
             self._loop()
         except BaseException as exc:  # the loop itself broke: tell the robot, then end
             self.error = exc

@@ -83,6 +83,9 @@ def test_model_resolution_reaches_the_service_model_only() -> None:
         ("robot_file=nowhere.yaml", ["robot_file", "does not exist"]),
         ("not-a-setting", ["expected dotted.key=value"]),
         ("segments.distal.estimator=gmoo", ["segments.distal.estimator", "gmoo", "gmo"]),
+        ("loop.realtime_priority=99", ["loop.realtime_priority", "less than or equal to 98"]),
+        ("loop.cpus=[]", ["loop.cpus", "at least 1"]),
+        ("loop.cpus=[-1]", ["loop.cpus", "greater than or equal to 0"]),
     ],
 )
 def test_bad_values_are_refused_naming_the_field(override: str | tuple[str, ...],

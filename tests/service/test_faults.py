@@ -9,6 +9,9 @@ quick stop on the wire.
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 import time
 from typing import Any
 
@@ -18,8 +21,10 @@ import torch
 from crguard.drivers.command_types import QuickStop, StopReason
 from crguard.estimators.gmo import MomentumObserver
 from crguard.estimators.registry import resolve_estimator
+from crguard.segments.realtime import SchedulingError, check_thread_scheduling
 from crguard.supervisor.api.handle import AckRefused
 from crguard.supervisor.events import EventKind, SegmentState
+from crguard.supervisor.service import ServiceError
 
 from .conftest import Rig, wait
 
@@ -257,3 +262,53 @@ def test_the_start_up_heap_is_frozen_out_of_the_garbage_collector(rig_factory: A
     assert service.frozen_objects == 0 and gc.get_freeze_count() == 0
     plain = rig_factory("loop.freeze_gc=false").start(settle_s=0.0)
     assert plain.service.frozen_objects == 0 and gc.get_freeze_count() == 0
+
+
+def test_the_loop_thread_gets_its_configured_priority_and_cpu(rig_factory: Any) -> None:
+    """``loop.realtime_priority`` / ``loop.cpus`` apply to the loop thread alone: the thread
+    that built the service and the service's other threads keep the normal scheduler."""
+    cpu = max(os.sched_getaffinity(0))
+    try:
+        check_thread_scheduling(10, [cpu])
+    except SchedulingError as exc:
+        pytest.skip(f"this process may not use SCHED_FIFO here: {exc}")
+    before = (os.sched_getscheduler(0), os.sched_getaffinity(0))
+    rig = rig_factory("loop.realtime_priority=10", f"loop.cpus=[{cpu}]").start(settle_s=0.0)
+    thread = rig.service._thread
+    assert thread is not None and thread.native_id is not None
+    tid = thread.native_id
+    assert os.sched_getscheduler(tid) == os.SCHED_FIFO
+    assert os.sched_getparam(tid).sched_priority == 10
+    assert os.sched_getaffinity(tid) == {cpu}
+    assert (os.sched_getscheduler(0), os.sched_getaffinity(0)) == before
+    watchdog = rig.service._watchdog
+    assert watchdog is not None and watchdog.native_id is not None
+    assert os.sched_getscheduler(watchdog.native_id) == os.SCHED_OTHER
+    assert wait(lambda: rig.service.counters.cycles > 5, 10.0)
+
+
+def test_a_cpu_the_process_may_not_use_fails_the_build(rig_factory: Any) -> None:
+    with pytest.raises(ServiceError, match=r"loop.cpus \[4096\].*choose among them"):
+        rig_factory("loop.cpus=[4096]")
+
+
+REFUSED_FIFO = """
+import os, resource
+from crguard.segments.realtime import SchedulingError, check_thread_scheduling
+resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+os.setgid(65534); os.setuid(65534)  # nobody: no CAP_SYS_NICE left
+try:
+    check_thread_scheduling(20, None)
+except SchedulingError as exc:
+    print(exc)
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "getuid") or os.getuid() != 0,
+                    reason="needs root to run the check as an unprivileged user")
+def test_a_refused_realtime_priority_names_the_fix() -> None:
+    out = subprocess.run([sys.executable, "-c", REFUSED_FIFO], capture_output=True, text=True,
+                         timeout=60, check=True).stdout
+    for part in ("loop.realtime_priority 20", "RLIMIT_RTPRIO is 0", "LimitRTPRIO=20",
+                 "CAP_SYS_NICE", "unset loop.realtime_priority"):
+        assert part in out, out
