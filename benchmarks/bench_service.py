@@ -71,7 +71,7 @@ def _phase(service: Any, duration_s: float) -> dict[str, float]:
     missed0, overruns0, cycles0 = c.missed_deadlines, c.overruns, c.cycles
     service.buffer.stats.reset()
     time.sleep(duration_s)
-    s = service.buffer.stats.summary()
+    s = service.buffer.stats.summary(max_age_s=0.0)
     return {
         "cycle_p50_us": round(s.cycle_p50_us, 1),
         "cycle_p99_us": round(s.cycle_p99_us, 1),

@@ -162,10 +162,15 @@ class Frame:
         self.driver_counters = np.zeros(len(layout.driver_counters), dtype=np.int64)
 
 
+#: loop-time percentiles a reader gets may be this old, s (LoopStats.summary)
+PERCENTILES_MAX_AGE_S = 0.1
+
+
 class LoopStats:
     """Cycle compute times over a sliding window plus totals; written by the loop only."""
 
-    __slots__ = ("_ring", "_i", "_n", "cycles", "overruns", "max_us", "last_us", "_lock")
+    __slots__ = ("_ring", "_i", "_n", "cycles", "overruns", "max_us", "last_us", "_lock",
+                 "_percentiles")
 
     def __init__(self, window: int = 10_000) -> None:
         if window < 1:
@@ -178,6 +183,8 @@ class LoopStats:
         self.max_us = 0.0
         self.last_us = 0.0
         self._lock = threading.Lock()  # only for reset() vs. summary(); record() takes none
+        #: (monotonic time, cycles recorded, p50, p99) at the last percentile computation
+        self._percentiles: tuple[float, int, float, float] | None = None
 
     def record(self, cycle_us: float, overrun: bool = False) -> None:
         """Add one cycle's compute time (µs); `overrun`: it missed its deadline."""
@@ -194,13 +201,30 @@ class LoopStats:
             self.max_us = cycle_us
         self.last_us = cycle_us
 
-    def summary(self) -> LoopStatsSnapshot:
-        """Percentiles over the window (computed on the reader's time, not the loop's)."""
+    def summary(self, max_age_s: float = PERCENTILES_MAX_AGE_S) -> LoopStatsSnapshot:
+        """Percentiles over the window (computed on the reader's time, not the loop's); the
+        totals, the maximum and the last cycle are current.
+
+        The percentiles of the previous call are reused while they are at most ``max_age_s``
+        old and less than 1 % of the window has been recorded since: a pass over a
+        10 000-cycle window takes ~260 µs (36 000: ~640 µs), and every REST read of the
+        snapshot paid it in the loop's process (at 1 kHz, 200 requests/s now cost 10 passes
+        a second)."""
+        now = time.monotonic()
         with self._lock:
             n = self._n
-            window = self._ring[:n].copy()
-        if n:
-            p50, p99 = np.percentile(window, [50.0, 99.0])
+            cycles = self.cycles
+            cached = self._percentiles
+            fresh = (cached is not None and now - cached[0] <= max_age_s
+                     and 0 <= cycles - cached[1] < max(1, n // 100))
+            window = None if fresh or not n else self._ring[:n].copy()
+        if cached is not None and fresh:
+            p50, p99 = cached[2], cached[3]
+        elif window is not None:
+            p50, p99 = (float(v) for v in np.percentile(window, [50.0, 99.0]))
+            with self._lock:
+                if self._percentiles is cached:  # no reset() in between
+                    self._percentiles = (now, cycles, p50, p99)
         else:
             p50 = p99 = math.nan
         return LoopStatsSnapshot(
@@ -215,6 +239,7 @@ class LoopStats:
 
     def reset(self) -> None:
         with self._lock:
+            self._percentiles = None
             self._i = 0
             self._n = 0
             self.cycles = 0

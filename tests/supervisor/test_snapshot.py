@@ -146,3 +146,26 @@ def test_loop_stats_percentiles_and_window() -> None:
     assert s.cycle_p99_us == pytest.approx(np.percentile(window, 99))
     stats.reset()
     assert stats.summary().cycles == 0
+
+
+def test_loop_stats_reuse_percentiles_only_while_the_window_barely_changed() -> None:
+    """Readers share one percentile pass while under 1 % of the window is new (and it is at
+    most max_age_s old); the totals are always current."""
+    stats = LoopStats(window=1000)
+    for _ in range(1000):
+        stats.record(100.0)
+    assert stats.summary().cycle_p50_us == 100.0
+    for _ in range(9):  # 0.9 % of the window
+        stats.record(900.0)
+    s = stats.summary()
+    assert s.cycle_p50_us == 100.0 and s.cycle_p99_us == 100.0  # reused
+    assert s.cycles == 1009 and s.cycle_max_us == 900.0 and s.cycle_last_us == 900.0
+    assert stats._percentiles is not None and stats._percentiles[1] == 1000  # the pass reused
+    stats.summary(max_age_s=0.0)  # too old for this caller: computed afresh
+    assert stats._percentiles[1] == 1009
+    for _ in range(600):
+        stats.record(900.0)
+    assert stats.summary().cycle_p50_us == 900.0  # 60 % new: computed afresh
+    stats.reset()
+    stats.record(5.0)
+    assert stats.summary().cycle_p50_us == 5.0  # a reset forgets the old pass
