@@ -73,7 +73,11 @@ class AlreadyAcknowledged(EventLogError):
 
     def __init__(self, event_id: int, ack: LoggedEvent) -> None:
         super().__init__(f"event {event_id} was acknowledged by {ack.by!r} (ack id {ack.id})")
+        self.event_id = event_id
         self.ack = ack
+
+    def __reduce__(self) -> tuple[Any, ...]:  # to the API's process and back
+        return type(self), (self.event_id, self.ack)
 
 
 class NotAcknowledgeable(EventLogError):

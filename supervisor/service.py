@@ -78,6 +78,7 @@ from crguard.segments.realtime import (
 )
 from crguard.segments.robot import Robot
 from crguard.supervisor.api.handle import LocalService
+from crguard.supervisor.api.process import ApiProcess
 from crguard.supervisor.api.server import ApiServer, start_api
 from crguard.supervisor.config import LoadedConfig
 from crguard.supervisor.contact import ContactStage
@@ -340,7 +341,7 @@ class Service:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._opened: list[Any] = []
-        self.api: ApiServer | None = None
+        self.api: ApiServer | ApiProcess | None = None
         self.recorder: Recorder | None = None
         self._serve_api = serve_api
         self.error: BaseException | None = None
@@ -575,6 +576,11 @@ class Service:
             self.policy, self.event_log, self.writer, self.buffer,
             stale_after_s=max(0.1, 20 * self.period), clock=self._clock,
         )
+        if self._serve_api and cfg.api.process:
+            # launched now, so its imports and its bind overlap the rest of the build: a
+            # started robot does not wait for them (start() only checks that it serves)
+            self.api = ApiProcess(self.handle, cfg.api, self.token).launch()
+            self._opened.append(self.api)
         if cfg.recording.enabled:
             root = self._parent.index(None)  # the 3D view frames the robot's straight pose
             camera = side_camera(self._mount_p[root], self._mount_r[root][:, 2],
@@ -730,7 +736,10 @@ class Service:
             recording=str(self.recorder.path) if self.recorder and self.recorder.path else None,
         )
         if self._serve_api:
-            self.api = start_api(self.handle, self.config.api, self.token)
+            if isinstance(self.api, ApiProcess):
+                self.api.wait_serving()  # launched at build
+            else:
+                self.api = start_api(self.handle, self.config.api, self.token)
         if self.config.loop.freeze_gc:  # the start-up heap out of the collector's sight
             self.frozen_objects = freeze_objects(full_collection=False)
         self._thread = threading.Thread(target=self._run, name="crguard-loop", daemon=True)

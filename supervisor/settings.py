@@ -92,6 +92,13 @@ class ApiSettings(BaseModel):
     dev: bool = False
     stream_rate_hz: float = Field(default=50.0, gt=0.0, le=200.0)
     graceful_shutdown_s: float = Field(default=2.0, gt=0.0)
+    process: bool = Field(
+        default=True,
+        description="serve REST from a process of its own (crguard.supervisor.api.process), "
+        "calling the service over a socket: the HTTP, routing and JSON work of a request "
+        "(~1 ms of interpreter time) then never holds the real-time loop's GIL. false: a "
+        "thread of the service's process",
+    )
 
     @model_validator(mode="after")
     def _safe(self) -> ApiSettings:

@@ -11,6 +11,7 @@ from fastapi import FastAPI, Request, status
 from fastapi.responses import JSONResponse
 
 from crguard.supervisor.api.handle import AckRefused, ServiceHandle
+from crguard.supervisor.api.remote import RemoteError
 from crguard.supervisor.api.routes import contact, events, health, mode, segments, stream
 from crguard.supervisor.api.routes import thresholds as thresholds_routes
 from crguard.supervisor.auth import AuthConfigError, TokenChecker
@@ -87,6 +88,11 @@ def _install_error_handlers(app: FastAPI) -> None:
             f"acknowledgement refused, latch kept: {exc}",
             refusal_id=exc.refusal.id,
         )
+
+    @app.exception_handler(RemoteError)
+    async def _remote(_: Request, exc: RemoteError) -> JSONResponse:
+        log.error("%s", exc)
+        return _error(status.HTTP_503_SERVICE_UNAVAILABLE, f"supervisor unavailable: {exc}")
 
     @app.exception_handler(EventLogError)
     async def _log_error(_: Request, exc: EventLogError) -> JSONResponse:

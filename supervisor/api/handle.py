@@ -54,6 +54,9 @@ class AckRefused(Exception):
         super().__init__(message)
         self.refusal = refusal
 
+    def __reduce__(self) -> tuple[Any, ...]:  # to the API's process and back
+        return type(self), (str(self), self.refusal)
+
 
 @dataclass(frozen=True, slots=True)
 class ServiceHealth:

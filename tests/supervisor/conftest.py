@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from crguard.supervisor.api import ApiServer, LocalService, create_app
+from crguard.supervisor.api.process import ApiProcess
 from crguard.supervisor.auth import generate_token
 from crguard.supervisor.eventlog import EventLog, EventWriter
 from crguard.supervisor.policy import Policy
@@ -115,18 +116,24 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
 
 
 class Api:
-    def __init__(self, server: ApiServer, token: str) -> None:
+    def __init__(self, server: ApiServer | ApiProcess, token: str) -> None:
         self.server = server
         self.token = token
         self.client = httpx.Client(base_url=server.url, timeout=5.0)
         self.auth = {"Authorization": f"Bearer {token}"}
 
 
-@pytest.fixture
-def api(rig: Rig) -> Iterator[Api]:
+@pytest.fixture(params=["thread", "process"])
+def api(rig: Rig, request: pytest.FixtureRequest) -> Iterator[Api]:
+    """The app served on a thread of this process, and from a process of its own calling the
+    rig's LocalService through the bridge (``api.process``, the service's default)."""
     token = generate_token()
-    app = create_app(rig.service, ApiSettings(port=0, stream_rate_hz=50.0), token)
-    server = ApiServer(app, "127.0.0.1", 0).start()
+    settings = ApiSettings(port=0, stream_rate_hz=50.0)
+    server: ApiServer | ApiProcess
+    if request.param == "process":
+        server = ApiProcess(rig.service, settings, token).start()
+    else:
+        server = ApiServer(create_app(rig.service, settings, token), "127.0.0.1", 0).start()
     a = Api(server, token)
     try:
         yield a
