@@ -114,9 +114,10 @@ class LoopSettings(_Strict):
         description="run the loop thread under SCHED_FIFO at this priority (Linux; needs "
         "CAP_SYS_NICE or RLIMIT_RTPRIO, systemd: LimitRTPRIO=, docs/deploy.md). Other threads "
         "and processes on its CPU then wait for the loop, not the loop for them; the loop sleeps "
-        "every cycle, and the kernel's RT throttling keeps 5 % of each CPU for others. Below 99 "
-        "(the kernel's own watchdogs). None: the normal scheduler; a priority the process "
-        "cannot get fails the build",
+        "every cycle; keep its p99 well inside the period: the kernel's RT throttling "
+        "(sched_rt_runtime_us, 95 % by default) pauses real-time threads that use more of a CPU "
+        "for the rest of that second. Below 99 (the kernel's own watchdogs). None: the normal "
+        "scheduler; a priority the process cannot get fails the build",
     )
     cpus: tuple[Annotated[int, Field(ge=0)], ...] | None = Field(
         default=None,

@@ -71,3 +71,15 @@ def reexec_with_malloc_tunables() -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os.execve(sys.executable, [sys.executable, *argv[1:]], env)
+
+
+#: niceness the service's helper processes (the REST server, the recording writer) give
+#: themselves: under the normal scheduler the loop's thread (nice 0) then wins the CPU when both
+#: are runnable, without any privilege (raising one's own niceness needs none)
+HELPER_PROCESS_NICE = 5
+
+
+def lower_own_priority(nice: int = HELPER_PROCESS_NICE) -> None:
+    """Add ``nice`` to this process's niceness (a helper process, at its start)."""
+    if hasattr(os, "nice"):
+        os.nice(nice)

@@ -44,6 +44,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from crguard.supervisor.events import EventKind, LoggedEvent
+from crguard.supervisor.process_env import lower_own_priority
 from crguard.supervisor.settings import RecordingSettings
 from crguard.supervisor.snapshot import FloatArray, Frame, SnapshotLayout
 
@@ -349,6 +350,7 @@ def _writer_main(fd: int) -> None:
     # this process ends when its parent closes the recording, so the file gets its footer.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    lower_own_priority()  # the loop's thread comes first (crguard.supervisor.process_env)
     logging.basicConfig(format="crguard-recorder %(levelname)s %(name)s: %(message)s")
     conn = Connection(fd)
     try:

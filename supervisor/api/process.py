@@ -27,6 +27,7 @@ from typing import Any
 from crguard.supervisor.api.handle import ServiceHandle
 from crguard.supervisor.api.remote import HandleBridge
 from crguard.supervisor.api.server import ServerError
+from crguard.supervisor.process_env import lower_own_priority
 from crguard.supervisor.settings import ApiSettings
 
 log = logging.getLogger(__name__)
@@ -153,6 +154,7 @@ def _serve(control_fd: int, calls_fd: int) -> int:
     # SIGTERM reaches the whole process group; the service then stops us in order).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    lower_own_priority()  # the loop's thread comes first (crguard.supervisor.process_env)
     logging.basicConfig(format="crguard-api %(levelname)s %(name)s: %(message)s")
     from crguard.supervisor.api.app import create_app
     from crguard.supervisor.api.remote import RemoteService

@@ -18,6 +18,7 @@ import pytest
 from crguard.supervisor.api.process import ApiProcess
 from crguard.supervisor.api.server import ServerError
 from crguard.supervisor.auth import generate_token
+from crguard.supervisor.process_env import HELPER_PROCESS_NICE
 from crguard.supervisor.settings import ApiSettings
 
 from .conftest import Rig
@@ -41,6 +42,9 @@ def test_calls_after_the_service_stops_answering_get_503(rig: Rig) -> None:
             assert client.get("/v1/contact").status_code == 200
             bridge = server._bridge
             assert bridge is not None and bridge.calls >= 1
+            assert server.process is not None  # below the loop under the normal scheduler
+            assert (os.getpriority(os.PRIO_PROCESS, server.process.pid)
+                    == min(19, os.getpriority(os.PRIO_PROCESS, 0) + HELPER_PROCESS_NICE))
             bridge.stop(5.0)  # the service's side stops answering
             r = client.get("/v1/contact")
             assert r.status_code == 503 and "supervisor unavailable" in r.json()["detail"]
