@@ -380,6 +380,12 @@ def _recording_error() -> type[Exception]:
     return RecordingError
 
 
+def _server_error() -> type[Exception]:
+    from crguard.supervisor.api.server import ServerError
+
+    return ServerError
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in DELEGATES:
@@ -403,7 +409,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
-    except (_service_error(), _recording_error()) as exc:  # the build refused: say why
+    except (_service_error(), _recording_error(), _server_error()) as exc:  # say why
         sys.stderr.write(f"crguard {args.command}: cannot start: {exc}\n")
         return 2
 

@@ -356,8 +356,9 @@ def _writer_main(fd: int) -> None:
     try:
         spec: _WriterSpec = conn.recv()
         writer = _Writer(spec)
-    except Exception as exc:
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    except Exception as exc:  # the reason goes to the build, which raises RecordingError
+        with contextlib.suppress(OSError):
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
     conn.send(("ready", None))
     block = _Block(spec.layout, spec.block_samples)

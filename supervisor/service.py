@@ -736,10 +736,14 @@ class Service:
             recording=str(self.recorder.path) if self.recorder and self.recorder.path else None,
         )
         if self._serve_api:
-            if isinstance(self.api, ApiProcess):
-                self.api.wait_serving()  # launched at build
-            else:
-                self.api = start_api(self.handle, self.config.api, self.token)
+            try:
+                if isinstance(self.api, ApiProcess):
+                    self.api.wait_serving()  # launched at build
+                else:
+                    self.api = start_api(self.handle, self.config.api, self.token)
+            except BaseException:  # no API (a port in use, …): nothing of the service stays
+                self.stop()
+                raise
         if self.config.loop.freeze_gc:  # the start-up heap out of the collector's sight
             self.frozen_objects = freeze_objects(full_collection=False)
         self._thread = threading.Thread(target=self._run, name="crguard-loop", daemon=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -23,6 +24,7 @@ from crguard.estimators.gmo import MomentumObserver
 from crguard.estimators.registry import resolve_estimator
 from crguard.segments.realtime import SchedulingError, check_thread_scheduling
 from crguard.supervisor.api.handle import AckRefused
+from crguard.supervisor.api.server import ServerError
 from crguard.supervisor.events import EventKind, SegmentState
 from crguard.supervisor.service import ServiceError
 
@@ -312,3 +314,19 @@ def test_a_refused_realtime_priority_names_the_fix() -> None:
     for part in ("loop.realtime_priority 20", "RLIMIT_RTPRIO is 0", "LimitRTPRIO=20",
                  "CAP_SYS_NICE", "unset loop.realtime_priority"):
         assert part in out, out
+
+
+def test_an_api_port_in_use_fails_the_start_and_leaves_nothing_running(rig_factory: Any) -> None:
+    """The REST server's process cannot bind: start() raises with the reason and stops what
+    it had started (the drivers' leak check of this module then finds nothing open)."""
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        rig = rig_factory(f"api.port={port}")
+        api = rig.service.api
+        assert api is not None and api.process is not None  # launched at build
+        with pytest.raises(ServerError, match=f"cannot bind 127.0.0.1:{port}"):
+            rig.service.start()
+    assert rig.service.api is None and not rig.service.running
+    assert api.process is None and not rig.service.writer.running
