@@ -83,3 +83,18 @@ def lower_own_priority(nice: int = HELPER_PROCESS_NICE) -> None:
     """Add ``nice`` to this process's niceness (a helper process, at its start)."""
     if hasattr(os, "nice"):
         os.nice(nice)
+
+
+def become_helper_process(name: str) -> None:
+    """Set up a helper process of the service (the REST server, the recording writer) at its
+    start: it ignores SIGINT and SIGTERM (a terminal's Ctrl-C and a service manager's SIGTERM
+    reach the whole process group; the service ends its helpers in order, and a helper also
+    ends when the service's end of its socket closes), runs :data:`HELPER_PROCESS_NICE`
+    below the service, and logs to stderr under ``name``."""
+    import logging
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    lower_own_priority()
+    logging.basicConfig(format=f"{name} %(levelname)s %(name)s: %(message)s")

@@ -24,7 +24,6 @@ import atexit
 import contextlib
 import logging
 import queue
-import signal
 import socket
 import subprocess
 import sys
@@ -44,7 +43,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from crguard.supervisor.events import EventKind, LoggedEvent
-from crguard.supervisor.process_env import lower_own_priority
+from crguard.supervisor.process_env import become_helper_process
 from crguard.supervisor.settings import RecordingSettings
 from crguard.supervisor.snapshot import FloatArray, Frame, SnapshotLayout
 
@@ -346,12 +345,8 @@ def _writer_main(fd: int) -> None:
     """The writer process on socket ``fd``: read the spec, open the recording, report ready
     (or why not), then log what the loop's process sends until it says stop or goes away (its
     end of the socket closes)."""
-    # A terminal's Ctrl-C or a service manager's SIGTERM reaches the whole process group:
-    # this process ends when its parent closes the recording, so the file gets its footer.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    lower_own_priority()  # the loop's thread comes first (crguard.supervisor.process_env)
-    logging.basicConfig(format="crguard-recorder %(levelname)s %(name)s: %(message)s")
+    # signals ignored: it ends when its parent closes the recording, so the file is finished
+    become_helper_process("crguard-recorder")
     conn = Connection(fd)
     try:
         spec: _WriterSpec = conn.recv()

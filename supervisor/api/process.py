@@ -26,8 +26,8 @@ from typing import Any
 
 from crguard.supervisor.api.handle import ServiceHandle
 from crguard.supervisor.api.remote import HandleBridge
-from crguard.supervisor.api.server import ServerError
-from crguard.supervisor.process_env import lower_own_priority
+from crguard.supervisor.api.server import ServerError, http_url
+from crguard.supervisor.process_env import become_helper_process
 from crguard.supervisor.settings import ApiSettings
 
 log = logging.getLogger(__name__)
@@ -55,10 +55,7 @@ class ApiProcess:
 
     @property
     def url(self) -> str:
-        if self.port is None:
-            raise ServerError("the server is not started")
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{host}:{self.port}"
+        return http_url(self.host, self.port)
 
     @property
     def running(self) -> bool:
@@ -150,12 +147,7 @@ class ApiProcess:
 def _serve(control_fd: int, calls_fd: int) -> int:
     """The server process: build the app on a `RemoteService`, serve until told to stop or
     until the service's process goes away."""
-    # The service decides when its API stops (a terminal's Ctrl-C or a service manager's
-    # SIGTERM reaches the whole process group; the service then stops us in order).
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    lower_own_priority()  # the loop's thread comes first (crguard.supervisor.process_env)
-    logging.basicConfig(format="crguard-api %(levelname)s %(name)s: %(message)s")
+    become_helper_process("crguard-api")  # the service decides when its API stops
     from crguard.supervisor.api.app import create_app
     from crguard.supervisor.api.remote import RemoteService
     from crguard.supervisor.api.server import ApiServer

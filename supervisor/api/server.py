@@ -27,6 +27,13 @@ class ServerError(RuntimeError):
     """The API server failed to start or to stop in time."""
 
 
+def http_url(host: str, port: int | None) -> str:
+    """The server's base URL (IPv6 hosts bracketed); ServerError before it has a port."""
+    if port is None:
+        raise ServerError("the server is not started")
+    return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
+
+
 class ApiServer:
     """uvicorn on a daemon thread: `start()` returns once it accepts connections."""
 
@@ -58,10 +65,7 @@ class ApiServer:
 
     @property
     def url(self) -> str:
-        if self.port is None:
-            raise ServerError("the server is not started")
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{host}:{self.port}"
+        return http_url(self.host, self.port)
 
     def start(self, timeout: float = 10.0) -> ApiServer:
         """Bind, start the thread, wait until uvicorn serves; raise ServerError on failure."""
