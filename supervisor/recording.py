@@ -580,14 +580,12 @@ class Recorder:
         self._thread.join(max(0.0, deadline - time.monotonic()))
         if self._thread.is_alive():
             log.error("the recording forwarder did not stop within %.1f s", timeout)
-        try:
+        with contextlib.suppress(EOFError, OSError):  # a writer gone already: nothing to read
             while self._conn.poll(max(0.0, deadline - time.monotonic())):
                 kind, arg = self._conn.recv()
                 if kind == "closed":
                     self.written_blocks = int(arg)
                     break
-        except (EOFError, OSError):
-            pass
         self._end_process(max(0.0, deadline - time.monotonic()))
         self._conn.close()
 
