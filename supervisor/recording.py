@@ -415,6 +415,8 @@ class Recorder:
         size = settings.block_samples
         self._blocks = [_Block(layout, size), _Block(layout, size)]
         self._active = 0
+        #: the forwarder's message for each full block, built once (the loop allocates nothing)
+        self._block_items = (("block", 0), ("block", 1))
         self._busy = [False, False]
         self._free = threading.Condition()
         self._count = 0
@@ -516,7 +518,7 @@ class Recorder:
                     self._blocks[full].n = 0
                     return
         self._busy[full] = True
-        self._queue.put(("block", full))
+        self._queue.put(self._block_items[full])
         self._active = other
 
     def log_events(self, events: Sequence[LoggedEvent]) -> None:
@@ -575,7 +577,7 @@ class Recorder:
         b = self._blocks[self._active]
         if b.n and not self._busy[self._active]:
             self._busy[self._active] = True
-            self._queue.put(("block", self._active))
+            self._queue.put(self._block_items[self._active])
         self._queue.put(_STOP)
         self._thread.join(max(0.0, deadline - time.monotonic()))
         if self._thread.is_alive():
