@@ -8,9 +8,11 @@ scenario:
   duration_s: 6.5
   seed: 2
   physics:
-    dt_s: 0.001
+    dt_s: 0.0025                   # 400 Hz, as the default scenario (stable, and light)
     integrator: semi_implicit_euler
     start: equilibrium             # at rest at the chirp's start (capstan 1 at +360°)
+  sensors:
+    rate_hz: 400.0                 # twice the service's 200 Hz loop
   controller:
     kp_nm_per_rad: 20.0
     kd_nm_s_per_rad: 1.0
@@ -21,3 +23,5 @@ scenario:
       - angle_deg: {kind: chirp, amplitude: 360.0, f_start_hz: 0.01, f_end_hz: 0.25,
                     sweep_s: 6.0, phase_deg: 0.0}
   contacts: []
+  skin:
+    rate_hz: 200.0                 # every 2nd sensor cycle
