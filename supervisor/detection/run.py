@@ -1,0 +1,157 @@
+"""Run the detection suite: one batched plant, every estimator setting watching it.
+
+:func:`run_suite` draws the plant's parameters per scenario, builds the plant
+(:mod:`.plant`) and one :class:`~.watch.Watcher` per estimator setting (a service config with
+``--set`` overrides, validated like the service's), then steps them together at the loop's
+rate: references → contact forces → plant → sensors → shape sensing ``q`` (each segment's
+least-squares map, as the service) → every watcher. Each row is one run of the suite.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from crguard.segments.config import RobotConfig
+from crguard.segments.draws import draw_chains
+from crguard.segments.robot import Robot
+from crguard.supervisor.config import load_service_config
+
+from .plant import ChainPlant, SensorModel, gravity_for
+from .suite import Scenario, capstan_reference
+from .watch import Outcome, Watcher
+
+#: contact disks and directions are judged this long after the onset, s
+ISOLATION_S = 0.25
+
+
+@dataclass(frozen=True)
+class Setting:
+    """An estimator setting of the service: a name and its ``--set`` overrides."""
+
+    name: str
+    overrides: tuple[str, ...] = ()
+
+
+#: the settings the suite knows: the config as given ("shipped"), and the GMO on each velocity
+#: source (the backward difference keeps the config's residual filter)
+SETTINGS = (Setting("shipped"),
+            Setting("gmo_backward", ("estimators.gmo.velocity.source=backward",)),
+            Setting("gmo_kalman", ("estimators.gmo.velocity.source=kalman",)))
+#: what the suite compares by default
+DEFAULT_SETTINGS = ("shipped", "gmo_kalman")
+
+
+@dataclass
+class SuiteRun:
+    """What :func:`run_suite` returns: the scenarios, each setting's outcome, timings."""
+
+    scenarios: list[Scenario]
+    outcomes: dict[str, Outcome]
+    rate_hz: float
+    duration_s: float
+    substeps: int
+    wall_s: float
+    compile_s: float
+
+
+def _contact_force(plant: ChainPlant, scenarios: Sequence[Scenario], t: float,
+                   chain_disk: np.ndarray, local: np.ndarray, active: np.ndarray,
+                   kappa: torch.Tensor) -> None:
+    """κ = J(disk)ᵀ w for every row in contact at ``t`` into ``kappa`` (B, n)."""
+    kappa.zero_()
+    scale = np.array([s.contact_scale(t) if a else 0.0
+                      for s, a in zip(scenarios, active, strict=True)])
+    rows = np.flatnonzero(scale > 0)
+    if rows.size == 0:
+        return
+    jac = plant.disk_jacobians()  # (B, D, 6, n)
+    idx = torch.from_numpy(rows)
+    j = jac[idx, torch.from_numpy(chain_disk[rows])]  # (R, 6, n)
+    w = torch.zeros(rows.size, 6, dtype=kappa.dtype)
+    w[:, :2] = torch.from_numpy(local[rows] * scale[rows, None])
+    kappa[idx] = (j.transpose(-1, -2) @ w.unsqueeze(-1)).squeeze(-1)
+
+
+def run_suite(config: str | Path, scenarios: list[Scenario],
+              duration_s: float, rate_hz: float = 1000.0,
+              settings: Sequence[Setting] | None = None, overrides: Sequence[str] = (),
+              sensors: SensorModel | None = None, compile: bool = True,
+              progress: bool = True, seed: int = 0, shortcuts: bool = True,
+              plant_robot: RobotConfig | None = None) -> SuiteRun:
+    """Simulate every scenario for ``duration_s`` at ``rate_hz`` under each setting (default:
+    :data:`DEFAULT_SETTINGS`). The plant is ``plant_robot`` (default: the config's robot
+    file) under each scenario's model-error factors; the estimators see the config's file."""
+    t_start = time.perf_counter()
+    if settings is None:
+        settings = [s for s in SETTINGS if s.name in DEFAULT_SETTINGS]
+    base = [*overrides, f"loop.rate_hz={rate_hz:g}"]
+    loaded = {s.name: load_service_config(config, [*base, *s.overrides]) for s in settings}
+    first = next(iter(loaded.values()))
+    names = list(first.service.segments)
+    b = len(scenarios)
+    plant_file = plant_robot if plant_robot is not None else first.robot
+    plant_params = draw_chains(plant_file, [s.factors for s in scenarios])
+    robot_file = Robot(plant_file)  # the plant's geometry, sensors and actuators
+    gravity = torch.cat([gravity_for(robot_file, s.base, 1) for s in scenarios])
+    plant = ChainPlant(robot_file, plant_params, (names[0], names[1]), gravity,
+                       1.0 / rate_hz, compile=compile, sensors=sensors, seed=seed)
+    onset = np.array([s.onset_s for s in scenarios])
+    service_robot = Robot(first.service_robot)
+    watchers = [Watcher(s.name, loaded[s.name], service_robot, b, gravity, onset, ISOLATION_S,
+                        shortcuts) for s in settings]
+    # shape sensing per segment, as the service: q = pinv(A) · readings
+    pinv = [np.ascontiguousarray(service_robot.segments[n].sensor.solve(
+        torch.eye(service_robot.segments[n].sensor.matrix.shape[0], dtype=torch.float64)
+    ).numpy().T) for n in names]
+    n = service_robot.segments[names[0]].n_coords
+    n_disks = plant.n_disks
+    active = np.array([s.has_contact for s in scenarios])
+    chain_disk = np.array([(names.index(s.segment) * n_disks if s.segment else 0)
+                           + max(s.disk, 1) - 1 for s in scenarios], dtype=np.int64)
+    local = np.array([[s.force_n * math.cos(s.direction_rad), s.force_n * math.sin(s.direction_rad)]
+                      for s in scenarios])
+    kappa = torch.zeros(b, 2 * n, dtype=torch.float64)
+    period = 1.0 / rate_hz
+    theta0, _ = capstan_reference(scenarios, 0.0)
+    t_compile = time.perf_counter()
+    plant.start(theta0)
+    for w in watchers:  # the first model calls compile (or load) the estimators' packages
+        w.estimator.step(0.0, torch.zeros(b, 2 * n, dtype=torch.float64),
+                         torch.zeros(b, 4, dtype=torch.float64))
+        w.estimator.reset()
+        if w.standalone is not None:
+            w.standalone.restart()
+    compile_s = time.perf_counter() - t_compile
+    steps = int(round(duration_s * rate_hz))
+    q = torch.zeros(b, 2 * n, dtype=torch.float64)
+    qn = q.numpy()
+    ns = service_robot.segments[names[0]].sensor.n_strings
+    bar = tqdm(total=steps, desc="detection suite", unit="cycle", disable=not progress,
+               leave=False)
+    for k in range(steps):
+        t = k * period
+        ref, rate = capstan_reference(scenarios, t)
+        _contact_force(plant, scenarios, t, chain_disk, local, active, kappa)
+        plant.step(ref, rate, kappa)
+        readings, tau = plant.sense()
+        for i in range(2):
+            qn[:, i * n:(i + 1) * n] = readings[:, i] @ pinv[i].T
+        tau_t = torch.from_numpy(tau)
+        for w in watchers:
+            z = w.z.numpy()  # [strings p; strings c; capstans p; capstans c]
+            z[:, :ns], z[:, ns:2 * ns] = readings[:, 0, :ns], readings[:, 1, :ns]
+            z[:, 2 * ns:2 * ns + 2], z[:, 2 * ns + 2:] = readings[:, 0, ns:], readings[:, 1, ns:]
+            w.step(t, q, tau_t)
+        bar.update()
+    bar.close()
+    return SuiteRun(scenarios, {w.name: w.outcome for w in watchers}, rate_hz, duration_s,
+                    plant.substeps, time.perf_counter() - t_start, compile_s)
+

@@ -1,0 +1,241 @@
+"""One estimator setting of the service, watching every row of the detection study.
+
+:class:`Watcher` builds what the service's loop builds for a coupled two-segment robot — the
+chain estimator with its velocity source (:func:`crguard.supervisor.estimation.
+build_chain_estimator`), the :class:`~crguard.supervisor.contact.ContactStage` and the
+:class:`~crguard.supervisor.policy.Policy` — with the estimator batched over the study's rows
+and one contact stage and policy per row, and steps them in the loop's order: estimator (the
+settle window masks the residual), disk Jacobians from the estimator's own model call, contact
+stage, policy levels and faults.
+
+Two shortcuts keep the suite fast and change no result (both are checked against the plain
+calls in tests/supervisor/test_detection.py): a row whose residual stays inside the noise
+floor is not handed to its contact stage again once that stage has been cleared (its outputs
+stay "no contact", level 0 N); and a policy that is quiet (RUN, counters settled, no fault)
+is not stepped on a zero level, which would leave it as it is.
+
+What each row reports is kept in :class:`Outcome` arrays: times s on the loop clock, disks
+1…D per segment, forces N in the disk's local frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from crguard.estimators.registry import resolve_estimator
+from crguard.estimators.thresholds import model_error_threshold
+from crguard.segments.chain import ChainRows
+from crguard.segments.evaluator import Evaluator
+from crguard.segments.robot import Robot
+from crguard.supervisor.config import LoadedConfig
+from crguard.supervisor.contact import ContactStage
+from crguard.supervisor.estimation import build_chain_estimator, chain_sensing_matrix
+from crguard.supervisor.events import Fault, SegmentState
+from crguard.supervisor.policy import Policy, Transition
+
+_RUN = int(SegmentState.RUN)
+_ONSET = int(Transition.CONTACT_ONSET)
+_STOP = int(Transition.STOP)
+_COMPLIANCE = int(Transition.COMPLIANCE)
+_F_SLACK = int(Fault.TENDON_SLACK)
+_F_NON_FINITE = int(Fault.NON_FINITE_STATE)
+
+
+@dataclass
+class Outcome:
+    """Per row: the first alarms and what the stages reported at the isolation time."""
+
+    rows: int
+    #: loop time of the first CONTACT onset / STOP (s, inf: none), and the segment row of it
+    first_contact_t: np.ndarray = field(init=False)
+    first_stop_t: np.ndarray = field(init=False)
+    stop_faults: np.ndarray = field(init=False)  # fault bits latched with the first STOP
+    #: alarms before the row's contact onset (all of a contact-free run): counts
+    early_contacts: np.ndarray = field(init=False)
+    early_stops: np.ndarray = field(init=False)
+    #: first CONTACT / STOP at or after the onset (s)
+    late_contact_t: np.ndarray = field(init=False)
+    late_stop_t: np.ndarray = field(init=False)
+    #: at the isolation time: the segment row (−1: none detected), disk, local force (N)
+    iso_row: np.ndarray = field(init=False)
+    iso_disk: np.ndarray = field(init=False)
+    iso_force: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        b = self.rows
+        self.first_contact_t = np.full(b, math.inf)
+        self.first_stop_t = np.full(b, math.inf)
+        self.stop_faults = np.zeros(b, dtype=np.int64)
+        self.early_contacts = np.zeros(b, dtype=np.int64)
+        self.early_stops = np.zeros(b, dtype=np.int64)
+        self.late_contact_t = np.full(b, math.inf)
+        self.late_stop_t = np.full(b, math.inf)
+        self.iso_row = np.full(b, -1, dtype=np.int64)
+        self.iso_disk = np.zeros(b, dtype=np.int64)
+        self.iso_force = np.zeros((b, 2))
+
+
+class Watcher:
+    """The service's chain estimator, contact stage and policy over ``batch`` rows."""
+
+    def __init__(self, name: str, loaded: LoadedConfig, robot: Robot, batch: int,
+                 gravity_base: torch.Tensor, onset_s: np.ndarray, isolation_s: float,
+                 shortcuts: bool = True) -> None:
+        cfg = loaded.service
+        self.name = name
+        self.batch = batch
+        names = list(cfg.segments)
+        self.names = names
+        cp = robot.config.coupling
+        if cp is None or len(names) != 2 or {cp.parent, cp.child} != set(names):
+            raise ValueError("the detection study runs a coupled two-segment robot: the "
+                             "service config must watch both segments of the robot's coupling")
+        if cfg.estimators.coupling != "coupled":
+            raise ValueError("the detection study runs the coupled chain: set "
+                             "estimators.coupling: coupled")
+        est_names = {cfg.segments[n].estimator for n in names}
+        if len(est_names) != 1:
+            raise ValueError("the coupled chain is watched by one estimator: give both "
+                             "segments the same `estimator`")
+        est_name = est_names.pop()
+        cls = resolve_estimator(est_name)
+        if not cls.provides_geometry:
+            raise ValueError(f"estimator {est_name!r} does not provide the disk Jacobians of "
+                             "its model call, which the study's contact stage reads")
+        self.period = cfg.loop.period_s
+        self.settle_s = cfg.loop.settle_s
+        chain = robot.chain()
+        self.chain_rows = ChainRows(chain, names.index(cp.parent), names.index(cp.child))
+        p, c = self.chain_rows.rows
+        sp, sc = robot.segments[names[p]].sensor, robot.segments[names[c]].sensor
+        n = robot.segments[names[0]].n_coords
+        self.n = n
+        sensing = chain_sensing_matrix(sp, sc, n)
+        self.z = torch.zeros(batch, sensing.shape[0], dtype=torch.float64)
+        config = cfg.estimators.config_for(est_name)
+        self.estimator, self.velocity, self.standalone = build_chain_estimator(
+            cls, chain, cfg.estimators, config, "+".join(names), sensing,
+            sp.n_strings + sc.n_strings, self.z, batch)
+        self._kinematics = Evaluator(chain, batch)  # eager estimators' disk Jacobians
+        set_gravity = getattr(self.estimator, "set_gravity", None)
+        if set_gravity is not None:
+            set_gravity(gravity_base)
+        self.contact = [ContactStage(robot, names, cfg.estimators, cfg.policy.unit,
+                                     self.period, None, self.chain_rows) for _ in range(batch)]
+        self.policy = [Policy(cfg.policy, names) for _ in range(batch)]
+        self.unit = cfg.policy.unit
+        #: False: every row's contact stage and policy stepped every cycle (the reference the
+        #: shortcuts are tested against)
+        self.shortcuts = shortcuts
+        self.floor = np.concatenate([self.contact[0].threshold[p], self.contact[0].threshold[c]])
+        self._cleared = np.ones(batch, dtype=bool)  # the contact stage holds "no contact"
+        self._uncertainty = cfg.estimators.thresholds.model_uncertainty
+        self._model_terms = (getattr(self.estimator, "model_terms", None)
+                             if self.contact[0].uses_model_terms else None)
+        self._thr = np.zeros((batch, 2 * n))
+        self._thr_tmp = np.zeros((batch, 2 * n))
+        self._residual = np.zeros((2, n))
+        self._valid2 = np.zeros(2, dtype=bool)
+        self.onset_s = onset_s
+        self.isolation_s = isolation_s
+        self._iso_pending = np.isfinite(onset_s)
+        self.outcome = Outcome(batch)
+        pretension = np.array([robot.segments[s].config.tendons.pretension_n for s in names])
+        radius = np.array([robot.segments[s].config.tendons.capstan_radius_m for s in names])
+        self._slack_torque = np.repeat(2.0 * radius * pretension, 2)  # per capstan, N·m
+
+    def step(self, t: float, q: torch.Tensor, tau: torch.Tensor) -> None:
+        """One loop cycle at loop time ``t`` (s): ``q`` (B, 2n) sensed chain coordinates,
+        ``tau`` (B, 4) measured torques; the readings are already in :attr:`z`."""
+        qd = None if self.standalone is None else self.standalone.step(self.z, tau).qd
+        res = self.estimator.step(t, q, tau, qd)
+        force = res.force.numpy()
+        valid = res.valid.numpy() & (t >= self.settle_s)
+        finite = np.isfinite(force).all(-1)
+        thr = self.floor
+        terms = self._model_terms() if self._model_terms is not None else None
+        if terms is not None:  # the contact stage's threshold follows the model's terms
+            k, g, fr = (terms.stiffness.numpy(), terms.gravity.numpy(),
+                        terms.friction.generalized.numpy())
+            thr = model_error_threshold(self.floor, self._uncertainty, k, g, fr,
+                                        out=self._thr, scratch=self._thr_tmp)
+        present = valid & (np.abs(force) > thr).any(-1) & finite
+        geo = self.estimator.geometry()
+        if geo is not None:
+            jac = geo.disk_jacobians.numpy()
+        elif present.any():  # an eager estimator: the Jacobians at the sensed state
+            jac = self._kinematics.disk_jacobians(q).numpy()
+        else:
+            jac = None
+        slack = (np.abs(tau.numpy()) >= self._slack_torque).any(-1)
+        p, c = self.chain_rows.rows
+        n = self.n
+        out = self.outcome
+        iso_now = self._iso_pending & (t >= self.onset_s + self.isolation_s)
+        for b in range(self.batch):
+            stage = self.contact[b]
+            if (present[b] or not self._cleared[b] or not finite[b] or self.unit != "N"
+                    or not self.shortcuts):
+                if jac is not None:
+                    stage.set_disk_jacobians(jac[b:b + 1])
+                if terms is not None:
+                    rows = (k[b], g[b], fr[b])
+                    stage.set_model_terms(*(np.stack([x[:n], x[n:]] if p == 0 else
+                                                     [x[n:], x[:n]]) for x in rows))
+                r = self._residual
+                r[p], r[c] = force[b, :n], force[b, n:]
+                self._valid2[:] = valid[b]
+                stage.update(r, self._valid2)
+                self._cleared[b] = not present[b] and finite[b] and self.unit == "N"
+                l0, l1 = float(stage.level[0]), float(stage.level[1])
+            else:
+                l0 = l1 = 0.0
+            f = (_F_SLACK if slack[b] else 0) | (0 if finite[b] else _F_NON_FINITE)
+            pol = self.policy[b]
+            if f or l0 or l1 or not self.shortcuts or not _quiet(pol):
+                pol.step([l0, l1], [f, f])
+                self._record(b, t, pol)
+            if iso_now[b]:
+                self._iso_pending[b] = False
+                det = stage.detected
+                if det[p] or det[c]:
+                    row = p if det[p] else c
+                    out.iso_row[b] = row
+                    out.iso_disk[b] = int(stage.disk[row])
+                    out.iso_force[b] = stage.force_local[row, :2]
+
+    def _record(self, b: int, t: float, pol: Policy) -> None:
+        out = self.outcome
+        before = t < self.onset_s[b]
+        for code, seg in zip(pol.transitions, pol.segments, strict=True):
+            if code == _ONSET:
+                out.first_contact_t[b] = min(out.first_contact_t[b], t)
+                if before:
+                    out.early_contacts[b] += 1
+                else:
+                    out.late_contact_t[b] = min(out.late_contact_t[b], t)
+            elif code in (_STOP, _COMPLIANCE):
+                if out.first_stop_t[b] == math.inf:
+                    out.first_stop_t[b] = t
+                    out.stop_faults[b] = seg.latched_faults
+                # a STOP without a CONTACT before it is also the first contact report
+                out.first_contact_t[b] = min(out.first_contact_t[b], t)
+                if before:
+                    out.early_stops[b] += 1
+                else:
+                    out.late_stop_t[b] = min(out.late_stop_t[b], t)
+                    out.late_contact_t[b] = min(out.late_contact_t[b], t)
+
+
+def _quiet(pol: Policy) -> bool:
+    """Whether stepping ``pol`` on a zero level without faults would leave it unchanged."""
+    for s in pol.segments:
+        if (s.state != _RUN or s.contact or s.low_count or s.high_count or s.active_faults
+                or s.release_count != s.release_cycles
+                or s.fault_clear_count != s.release_cycles or s.level != 0.0):
+            return False
+    return pol.overrun_count == 0
