@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI, Request, status
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
-from crguard.supervisor.api.handle import AckRefused, ServiceHandle
+from crguard.supervisor.api.guard import RequestGuard
+from crguard.supervisor.api.handle import AckRefused, ServiceHandle, ThresholdRefused
 from crguard.supervisor.api.remote import RemoteError
 from crguard.supervisor.api.routes import contact, events, health, mode, segments, stream
 from crguard.supervisor.api.routes import thresholds as thresholds_routes
@@ -26,6 +30,10 @@ from crguard.supervisor.settings import ApiSettings
 log = logging.getLogger(__name__)
 
 API_VERSION = "1"
+#: a refused input is shown back up to this many characters (its repr), else left out
+SHOWN_INPUT_CHARS = 80
+#: a 422 lists at most this many problems
+SHOWN_ERRORS = 20
 
 
 def create_app(service: ServiceHandle, settings: ApiSettings, token: str | None) -> FastAPI:
@@ -61,6 +69,7 @@ def create_app(service: ServiceHandle, settings: ApiSettings, token: str | None)
     for module in (health, contact, segments, events, mode, thresholds_routes, stream):
         app.include_router(module.router)
     _install_error_handlers(app)
+    app.add_middleware(RequestGuard, max_body_bytes=settings.max_body_bytes)
     return app
 
 
@@ -68,7 +77,44 @@ def _error(code: int, detail: str, **extra: object) -> JSONResponse:
     return JSONResponse(status_code=code, content={"detail": detail, **extra})
 
 
+def _shown_input(value: Any) -> Any:
+    """A refused input as the 422 shows it: JSON-safe, short; None leaves it out."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)  # JSON has no NaN or Infinity: 'nan', 'inf'
+    if value is None or isinstance(value, (bool, int, float)):
+        return value
+    if isinstance(value, str) and len(value) <= SHOWN_INPUT_CHARS:
+        return value
+    shown = repr(value)
+    return shown if len(shown) <= SHOWN_INPUT_CHARS else None
+
+
+def _validation_errors(exc: RequestValidationError) -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = []
+    for e in list(exc.errors())[:SHOWN_ERRORS]:
+        item: dict[str, Any] = {
+            "loc": [str(p) for p in e.get("loc", ())],
+            "msg": str(e.get("msg", "invalid")),
+            "type": str(e.get("type", "value_error")),
+        }
+        shown = _shown_input(e.get("input"))
+        if shown is not None:
+            item["input"] = shown
+        out.append(item)
+    return out
+
+
 def _install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's own handler echoes the whole input back and fails on NaN/Infinity
+        return JSONResponse(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+                            content={"detail": _validation_errors(exc)})
+
+    @app.exception_handler(ThresholdRefused)
+    async def _threshold(_: Request, exc: ThresholdRefused) -> JSONResponse:
+        return _error(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc))
+
     @app.exception_handler(UnknownEvent)
     async def _unknown(_: Request, exc: UnknownEvent) -> JSONResponse:
         return _error(status.HTTP_404_NOT_FOUND, f"no event with id {exc.args[0]}")

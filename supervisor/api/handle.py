@@ -16,15 +16,28 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from crguard.supervisor.eventlog import EventLog, EventLogError, EventWriter
-from crguard.supervisor.events import Event, EventKind, LoggedEvent, SegmentState
+from crguard.supervisor.eventlog import EventLog, EventLogError, EventWriter, NotAcknowledgeable
+from crguard.supervisor.events import Event, EventKind, LoggedEvent, SegmentState, fault_names
 from crguard.supervisor.policy import AckResult, Policy
-from crguard.supervisor.settings import Reaction, Thresholds
+from crguard.supervisor.settings import Reaction, Thresholds, threshold_over_max
 from crguard.supervisor.snapshot import Frame, Snapshot, SnapshotBuffer
 
 log = logging.getLogger(__name__)
 
 Motion = Literal["run", "hold"]
+HealthStatus = Literal["ok", "starting", "stalled", "degraded", "stopped"]
+
+#: health is "degraded" when more than this fraction of the statistics window's cycles overran
+OVERRUN_DEGRADED_FRACTION = 0.05
+
+
+class ThresholdRefused(ValueError):
+    """A threshold change outside what the configuration allows (policy.max_thresholds)."""
+
+
+class EarlierRunEvent(NotAcknowledgeable):
+    """The event was logged by an earlier run of the service; this run holds none of its
+    latches."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,10 +73,11 @@ class AckRefused(Exception):
 
 @dataclass(frozen=True, slots=True)
 class ServiceHealth:
-    """Liveness: `alive` when the loop published a snapshot within `stale_after_s`
-    ("degraded": alive, but the event log is failing to commit)."""
+    """Liveness: `alive` when the loop published a snapshot within `stale_after_s`.
+    "stopped": alive, a segment latched in STOP or COMPLIANCE; "degraded": alive, but faults,
+    overruns or a failing event log; `reasons` says which."""
 
-    status: Literal["ok", "starting", "stalled", "degraded"]
+    status: HealthStatus
     alive: bool
     uptime_s: float
     snapshot_age_s: float | None
@@ -72,6 +86,7 @@ class ServiceHealth:
     event_log_failures: int
     event_log_error: str | None
     details: dict[str, Any] = field(default_factory=dict)
+    reasons: tuple[str, ...] = ()
 
 
 class ServiceHandle(ABC):
@@ -138,6 +153,8 @@ class LocalService(ServiceHandle):
         self.stale_after_s = stale_after_s
         self._clock = clock
         self._started = clock()
+        #: the first event id of this run: older rows of a shared log are an earlier run's
+        self.first_event_id = event_log.last_id() + 1
         self._loop_t0: float | None = None
         self.hold = False  # read by the loop every cycle: True commands a hold
         self._mode_lock = threading.Lock()
@@ -193,17 +210,38 @@ class LocalService(ServiceHandle):
         snap = self.snapshot_buffer.read()
         age = None if snap is None else max(0.0, time.time() - snap.wall_time)
         writer_ok = self.writer.running and not self.writer.failing
+        reasons: list[str] = []
+        stopped = False
+        if not writer_ok:
+            reasons.append("event log not committing: " + (self.writer.last_error or "writer "
+                                                            "stopped"))
+        if snap is not None:
+            loop = snap.loop
+            if loop.window and loop.window_overruns > OVERRUN_DEGRADED_FRACTION * loop.window:
+                reasons.append(f"{loop.window_overruns} of the last {loop.window} cycles "
+                               f"overran ({100.0 * loop.window_overruns / loop.window:.0f} %)")
+            for seg in snap.segments:
+                if SegmentState(seg.state).latched:
+                    stopped = True
+                    reasons.append(f"{seg.name}: latched {SegmentState(seg.state).name} "
+                                   f"(latch {seg.latch_id}; acknowledge it)")
+                if seg.faults:
+                    reasons.append(f"{seg.name}: faults {', '.join(fault_names(seg.faults))}")
+        status: HealthStatus
         if snap is None:
-            status: Literal["ok", "starting", "stalled", "degraded"] = "starting"
+            status = "starting"
         elif age is not None and age > self.stale_after_s:
             status = "stalled"
-        elif not writer_ok:
+            reasons.insert(0, f"no loop cycle published for {age:.3f} s")
+        elif stopped:
+            status = "stopped"
+        elif reasons:
             status = "degraded"
         else:
             status = "ok"
         return ServiceHealth(
             status=status,
-            alive=status in ("ok", "degraded"),
+            alive=status in ("ok", "degraded", "stopped"),
             uptime_s=self._clock() - self._started,
             snapshot_age_s=age,
             events_committed=self.writer.committed,
@@ -211,6 +249,7 @@ class LocalService(ServiceHandle):
             event_log_failures=self.writer.failures,
             event_log_error=self.writer.last_error,
             details={"writer_running": self.writer.running},
+            reasons=tuple(reasons),
         )
 
     def ack(self, event_id: int, by: str) -> AckOutcome:
@@ -219,6 +258,10 @@ class LocalService(ServiceHandle):
 
     def _ack(self, event_id: int, by: str) -> AckOutcome:
         target = self._log.check_ackable(event_id)
+        if event_id < self.first_event_id:
+            raise EarlierRunEvent(
+                f"event {event_id} belongs to an earlier run of the service (this run's events "
+                f"start at id {self.first_event_id}); its latches ended with that run")
         t = self._now()
         if not (target.latching and target.segment in self.policy.index):
             ack = self._log.ack(event_id, by, t=t)
@@ -300,6 +343,12 @@ class LocalService(ServiceHandle):
         unknown = [n for n in update if n not in self.policy.index]
         if unknown:
             raise KeyError(f"unknown segments {unknown}; segments are {list(self.policy.names)}")
+        cap = self.policy.settings.max_thresholds
+        for name, th in update.items():
+            problem = threshold_over_max(th, cap)
+            if problem:
+                raise ThresholdRefused(f"segments.{name}: {problem}, set in the service's "
+                                       "configuration")
         old = self.policy.thresholds()
         self._append(
             Event(

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from crguard.supervisor.api.handle import AckOutcome, Mode, ServiceHealth
+from crguard.supervisor.api.handle import AckOutcome, HealthStatus, Mode, ServiceHealth
 from crguard.supervisor.events import LoggedEvent, SegmentState, fault_names
 from crguard.supervisor.settings import Reaction, Thresholds
 from crguard.supervisor.snapshot import LoopStatsSnapshot, SegmentSnapshot, Snapshot
@@ -83,7 +83,10 @@ class ModePublic(_Public):
 
 
 class HealthPublic(_Public):
-    status: Literal["ok", "starting", "stalled", "degraded"]
+    status: HealthStatus = Field(
+        description="ok; starting (no cycle yet); stalled (no cycle lately, 503); stopped (a "
+        "segment latched); degraded (faults, overruns or the event log failing)")
+    reasons: list[str] = Field(description="why the status is not ok, one line each")
     alive: bool
     uptime_s: float
     snapshot_age_s: float | None
@@ -100,6 +103,7 @@ class HealthPublic(_Public):
     def of(cls, h: ServiceHealth, snap: Snapshot | None, mode: Mode) -> HealthPublic:
         return cls(
             status=h.status,
+            reasons=list(h.reasons),
             alive=h.alive,
             uptime_s=h.uptime_s,
             snapshot_age_s=h.snapshot_age_s,
@@ -332,10 +336,37 @@ class ThresholdsListPublic(_Public):
         )
 
 
+#: a threshold as the API takes it: a JSON number (no strings, no booleans), finite, positive
+StrictThreshold = Annotated[float, Field(strict=True, gt=0.0, allow_inf_nan=False)]
+
+
+class ThresholdsInput(BaseModel):
+    """One segment's new pair; the configured maximum is checked by the service."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    low: StrictThreshold = Field(description="CONTACT above this (unit)")
+    high: StrictThreshold = Field(description="STOP/COMPLIANCE above this (unit)")
+
+    @model_validator(mode="after")
+    def _low_below_high(self) -> ThresholdsInput:
+        if not self.low < self.high:
+            raise ValueError(
+                f"low threshold ({self.low}) must be below the high threshold ({self.high})"
+            )
+        return self
+
+    def to_thresholds(self) -> Thresholds:
+        return Thresholds(low=self.low, high=self.high)
+
+
 class ThresholdsUpdate(BaseModel):
     """PUT /v1/thresholds: new low/high per named segment (others unchanged)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    segments: dict[str, Thresholds] = Field(min_length=1)
+    segments: dict[str, ThresholdsInput] = Field(min_length=1, max_length=64)
     by: str = Field(default="operator", min_length=1, max_length=100)
+
+    def thresholds(self) -> dict[str, Thresholds]:
+        return {name: th.to_thresholds() for name, th in self.segments.items()}

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from typing import Annotated
 
-from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect, status
 
 from crguard.supervisor.api.handle import ServiceHandle
 from crguard.supervisor.api.models import ContactListPublic
@@ -29,20 +30,39 @@ async def _until_closed(websocket: WebSocket, closed: asyncio.Event) -> None:
         closed.set()
 
 
+def _rate(raw: str | None, limit_hz: float) -> float | str:
+    """The stream rate (Hz) asked for, or why it is refused."""
+    if raw is None:
+        return limit_hz
+    try:
+        rate = float(raw)
+    except ValueError:
+        rate = math.nan
+    if not (math.isfinite(rate) and rate > 0.0):
+        return f"rate_hz must be a number above 0 (at most {limit_hz:g}), got {raw[:20]!r}"
+    return min(rate, limit_hz)
+
+
 @router.websocket("")
 async def stream_contact(
     websocket: WebSocket,
     rate_hz: Annotated[
-        float | None, Query(gt=0.0, description="at most api.stream_rate_hz")
+        str | None, Query(description="Hz, above 0; at most api.stream_rate_hz")
     ] = None,
 ) -> None:
     """Send the contact state (same schema as GET /v1/contact) at min(rate_hz, the configured
-    rate); a tick is skipped when the loop published nothing new since the last message."""
+    rate); a tick is skipped when the loop published nothing new since the last message. A bad
+    rate_hz is accepted and closed at once with code 1008 (policy violation) and the reason:
+    refused before the accept it would read as a bare HTTP 403, like an auth failure."""
     service: ServiceHandle = websocket.app.state.service
     settings: ApiSettings = websocket.app.state.settings
     shutdown: asyncio.Event = websocket.app.state.shutdown
-    period = 1.0 / min(rate_hz or settings.stream_rate_hz, settings.stream_rate_hz)
+    rate = _rate(rate_hz, settings.stream_rate_hz)
     await websocket.accept()
+    if isinstance(rate, str):
+        await websocket.close(code=status.WS_1008_POLICY_VIOLATION, reason=rate)
+        return
+    period = 1.0 / rate
     closed = asyncio.Event()
     watcher = asyncio.create_task(_until_closed(websocket, closed))
     last_seq = -1

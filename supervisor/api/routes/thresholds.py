@@ -27,7 +27,8 @@ async def get_thresholds(service: ServiceDep) -> ThresholdsListPublic:
     dependencies=[Authorized],
     responses={
         401: {"description": "missing or wrong bearer token"},
-        422: {"description": "not positive, low ≥ high, or unknown segment"},
+        422: {"description": "not a positive finite number, low ≥ high, above "
+              "policy.max_thresholds, or an unknown segment"},
     },
 )
 def set_thresholds(update: ThresholdsUpdate, service: ServiceDep) -> ThresholdsListPublic:
@@ -38,5 +39,5 @@ def set_thresholds(update: ThresholdsUpdate, service: ServiceDep) -> ThresholdsL
             f"unknown segments {unknown}; segments are {list(service.segment_names)}",
         )
     return ThresholdsListPublic.of(
-        service.set_thresholds(update.segments, update.by), _unit(service)
+        service.set_thresholds(update.thresholds(), update.by), _unit(service)
     )
