@@ -7,11 +7,13 @@
     crguard simrobot --scenario FILE ...                    the simulated robot on its own
     crguard replay ... / crguard study ...                  the estimators' offline tools
     crguard model --config FILE [--json]                    natural frequencies, static pose
-    crguard config check FILE / crguard config schema       validate / JSON schema
+    crguard config check FILE [--kind K] / crguard config schema [--kind K]
+                                                            validate / JSON schema
 
 Every command that takes `--config` takes repeated `--set dotted.key=value` overrides, validated
 like the file (for a service config, `--set robot.<key>=v` overrides its robot file). Exit
-codes: 0 success, 1 runtime failure, 2 bad usage or configuration.
+codes: 0 success, 1 runtime failure, 2 bad usage or configuration, 130 interrupted (Ctrl-C).
+Every refusal is one line on stderr, never a traceback.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import json
 import logging
 import os
 import signal
+import socket
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -29,8 +32,9 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_SIM_CONFIG = REPO_ROOT / "configs" / "service" / "sim.yaml"
+from crguard.configs import shipped
+
+DEFAULT_SIM_CONFIG = shipped("service", "sim.yaml")
 
 log = logging.getLogger("crguard")
 
@@ -38,8 +42,14 @@ log = logging.getLogger("crguard")
 DELEGATES = {
     "simrobot": ("crguard.drivers.simrobot", "main"),
     "replay": ("crguard.estimators.replay", "main"),
-    "study": ("crguard.estimators.studies", "main"),
+    # the estimators' studies, with the supervisor's detection suite registered beside them
+    "study": ("crguard.supervisor.detection.cli", "study_main"),
+    "chirp": ("crguard.supervisor.calibration.cli", "chirp_main"),
+    "calibrate": ("crguard.supervisor.calibration.cli", "calibrate_main"),
 }
+
+
+CONFIG_KINDS = ("robot", "service", "scenario")
 
 
 class CliError(Exception):
@@ -79,7 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("run", help="run the supervisor on the robot (hardware drivers)")
-    p.add_argument("--config", type=Path, required=True, help="service config YAML")
+    p.add_argument("--config", type=Path, action="append", required=True,
+                   help="service config YAML; again for an overlay on top (crguard calibrate)")
     p.add_argument("--dev", action="store_true",
                    help="development mode: start without an API token (mutating calls open)")
     p.add_argument("--token-file", type=Path, default=None,
@@ -91,8 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sim", help="simulated robot in-process + the full service + REST")
-    p.add_argument("--config", type=Path, default=DEFAULT_SIM_CONFIG,
-                   help=f"service config YAML (default {DEFAULT_SIM_CONFIG.name})")
+    p.add_argument("--config", type=Path, action="append", default=None,
+                   help=f"service config YAML (default {DEFAULT_SIM_CONFIG.name}); again, or "
+                        "alone, for an overlay on top (crguard calibrate)")
     p.add_argument("--scenario", type=Path, default=None,
                    help="simulated-robot scenario YAML (default: the config's sim.scenario)")
     _add_service_options(p)
@@ -109,24 +121,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_delegate(*DELEGATES["replay"]))
 
     p = sub.add_parser("study", add_help=False,
-                       help="the paper's studies: uncertainty, noise, localization")
+                       help="the paper's studies: uncertainty, noise, localization, "
+                            "multisegment (crguard study --help lists them all)")
     p.add_argument("args", nargs=argparse.REMAINDER)
     p.set_defaults(func=_delegate(*DELEGATES["study"]))
 
+    for name, text in (("chirp", "the calibration chirp as a trajectory CSV, a scenario, or "
+                                 "recorded on the simulated plant (see crguard chirp -h)"),
+                       ("calibrate", "fit stiffness and friction to a recorded chirp; writes "
+                                     "a config overlay (see crguard calibrate -h)")):
+        p = sub.add_parser(name, add_help=False, help=text)
+        p.add_argument("args", nargs=argparse.REMAINDER)
+        p.set_defaults(func=_delegate(*DELEGATES[name]))
+
     p = sub.add_parser("model", help="model summary: natural frequencies, static pose, ...")
-    p.add_argument("--config", type=Path, required=True, help="robot or service config YAML")
+    p.add_argument("--config", type=Path, action="append", required=True,
+                   help="robot or service config YAML; again for an overlay on top")
     p.add_argument("--json", action="store_true", help="print JSON")
     _add_set(p)
     p.set_defaults(func=cmd_model)
 
     p = sub.add_parser("config", help="validate a config or print its JSON schema")
     csub = p.add_subparsers(dest="config_command", required=True, metavar="ACTION")
-    c = csub.add_parser("check", help="validate a robot or service config file")
+    c = csub.add_parser("check", help="validate a robot, service or scenario file")
     c.add_argument("file", type=Path)
+    c.add_argument("--kind", choices=("auto", *CONFIG_KINDS), default="auto",
+                   help="what the file is (default: told by its top-level key)")
     _add_set(c)
     c.set_defaults(func=cmd_config_check)
-    c = csub.add_parser("schema", help="print the JSON schema of a config kind")
-    c.add_argument("--kind", choices=("robot", "service"), default="robot")
+    c = csub.add_parser("schema", help="print the JSON schema of a config file kind")
+    c.add_argument("--kind", choices=CONFIG_KINDS, default="robot")
     c.set_defaults(func=cmd_config_schema)
     return parser
 
@@ -171,10 +195,35 @@ def _service_overrides(args: argparse.Namespace) -> list[str]:
     return out
 
 
-def _load(path: Path, overrides: Sequence[str]) -> Any:
+def _check_port(api: Any) -> None:
+    """Refuse a REST port that is taken now, before the build (which can take minutes)."""
+    if api.port == 0:
+        return
+    family = socket.AF_INET6 if ":" in api.host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds
+        try:
+            probe.bind((api.host, api.port))
+        except OSError as exc:
+            raise CliError(
+                f"cannot serve REST on {api.host}:{api.port}: {exc.strerror or exc}; stop what "
+                "uses it or pick another port with --port (0: any free port)") from None
+
+
+def _configs(paths: Sequence[Path] | None, default: Path | None = None
+             ) -> tuple[Path, list[str]]:
+    from crguard.supervisor.config import compose_configs
+
+    return compose_configs(paths or (), default)
+
+
+def _load(paths: Sequence[Path] | Path, overrides: Sequence[str],
+          default: Path | None = None) -> Any:
+    """The service config of ``--config`` (base and overlays), then ``--set`` on top."""
     from crguard.supervisor.config import load_service_config
 
-    return load_service_config(path, overrides)
+    base, from_overlays = _configs([paths] if isinstance(paths, Path) else paths, default)
+    return load_service_config(base, [*from_overlays, *overrides])
 
 
 class _Signals:
@@ -262,6 +311,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         token = load_token(loaded.service.api)
     except AuthConfigError as exc:
         raise CliError(f"refusing to start: {exc}") from None
+    _check_port(loaded.service.api)
     _print(_building_note(loaded, "crguard run"))
     t0 = time.monotonic()
     service = Service(loaded, token=token)
@@ -283,11 +333,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    from crguard.drivers.sim_scenario import load_scenario
     from crguard.supervisor.auth import TOKEN_ENV, generate_token
-    from crguard.supervisor.simulation import SimulatedRun
+    from crguard.supervisor.simulation import DEFAULT_SCENARIO, SimulatedRun
 
-    loaded = _load(args.config, _service_overrides(args))
+    loaded = _load(args.config, _service_overrides(args), DEFAULT_SIM_CONFIG)
     token = os.environ.get(TOKEN_ENV, "").strip() or generate_token()
+    load_scenario(args.scenario or loaded.service.sim.scenario or DEFAULT_SCENARIO)  # fail now
+    _check_port(loaded.service.api)
     _print(_building_note(loaded, "crguard sim"))
     run = SimulatedRun(loaded, token=token, scenario=args.scenario)
     duration = args.duration if args.duration is not None else loaded.service.sim.duration_s
@@ -300,7 +353,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         _print(f"crguard sim: scenario {run.scenario_path}")
         if run.service.recording_path:
             _print(f"crguard sim: recording {run.service.recording_path}")
-        _print(f"crguard sim: event log {loaded.service.eventlog.path}")
+        _print(f"crguard sim: event log {run.service.event_log.path}")
         _print("crguard sim: running" + (f" for {duration:g} s" if duration else " (^C stops)"))
         try:
             _wait(run.service, duration, run.robot_alive)
@@ -311,25 +364,33 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_model(args: argparse.Namespace) -> int:
-    from crguard.segments.config import load_robot_config
     from crguard.segments.robot import Robot
     from crguard.segments.summary import format_summary, model_summary
-    from crguard.supervisor.config import config_kind
+    from crguard.supervisor.config import load_robot_of
 
-    if config_kind(args.config) == "service":
-        robot_cfg = _load(args.config, args.overrides).robot
-    else:
-        robot_cfg = load_robot_config(args.config, args.overrides)
-    summary = model_summary(Robot(robot_cfg))
+    summary = model_summary(Robot(load_robot_of(args.config, args.overrides)))
     _print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
     return 0
 
 
 def cmd_config_check(args: argparse.Namespace) -> int:
-    from crguard.segments.config import load_robot_config
-    from crguard.supervisor.config import config_kind
+    from crguard.drivers.sim_scenario import load_scenario
+    from crguard.supervisor.config import config_kind, load_robot_file
 
-    if config_kind(args.file) == "service":
+    kind = config_kind(args.file) if args.kind == "auto" else args.kind
+    if kind == "scenario":
+        if args.overrides:
+            raise CliError("--set is not taken for a scenario file; edit the file")
+        scenario = load_scenario(args.file)
+        _print(f"{args.file}: valid scenario {scenario.name!r} "
+               f"({len(scenario.contacts)} contacts, duration {scenario.duration_s:g} s)")
+    elif kind == "overlay":
+        from crguard.supervisor.config import overlay_overrides
+
+        settings = overlay_overrides(args.file)
+        _print(f"{args.file}: valid overlay ({len(settings)} settings; apply it with a second "
+               "--config after the robot's service configuration)")
+    elif kind == "service":
         loaded = _load(args.file, args.overrides)
         cfg = loaded.service
         _print(
@@ -337,7 +398,7 @@ def cmd_config_check(args: argparse.Namespace) -> int:
             f"{cfg.robot_file}; segments {', '.join(cfg.segments)}; loop {cfg.loop.rate_hz:g} Hz)"
         )
     else:
-        robot = load_robot_config(args.file, args.overrides)
+        robot = load_robot_file(args.file, args.overrides)
         _print(
             f"{args.file}: valid robot configuration {robot.name!r} "
             f"(segments {', '.join(robot.segments)})"
@@ -345,11 +406,31 @@ def cmd_config_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _file_schema(model: Any, key: str, title: str) -> dict[str, Any]:
+    """The JSON schema of a file that nests `model` under its one top-level `key`, as the
+    shipped robot (`robot:`) and scenario (`scenario:`) files do."""
+    inner = model.model_json_schema()
+    defs = inner.pop("$defs", {})
+    defs[model.__name__] = inner
+    return {
+        "title": title,
+        "type": "object",
+        "properties": {key: {"$ref": f"#/$defs/{model.__name__}"}},
+        "required": [key],
+        "additionalProperties": False,
+        "$defs": defs,
+    }
+
+
 def cmd_config_schema(args: argparse.Namespace) -> int:
     if args.kind == "robot":
         from crguard.segments.config import RobotConfig
 
-        schema = RobotConfig.model_json_schema()
+        schema = _file_schema(RobotConfig, "robot", "crguard robot file (configs/robots/)")
+    elif args.kind == "scenario":
+        from crguard.drivers.sim_scenario import Scenario
+
+        schema = _file_schema(Scenario, "scenario", "crguard scenario file (configs/scenarios/)")
     else:
         from crguard.supervisor.config import ServiceConfig
 
@@ -364,8 +445,33 @@ def entry() -> int:
     :func:`main`. Tests call :func:`main` in their own process."""
     from crguard.supervisor.process_env import reexec_with_malloc_tunables
 
-    reexec_with_malloc_tunables()
-    return main()
+    try:
+        reexec_with_malloc_tunables()
+        return main()
+    except KeyboardInterrupt:
+        return _interrupted(sys.argv[1:2])
+
+
+#: the exit status of a command ended by SIGINT (Ctrl-C), as a shell reports a signal death
+INTERRUPTED = 130
+
+
+def _interrupted(command: Sequence[str]) -> int:
+    name = " ".join(["crguard", *command[:1]])
+    sys.stderr.write(f"{name}: interrupted\n")
+    return INTERRUPTED
+
+
+def _config_error() -> type[Exception]:
+    from crguard.segments.config import ConfigError
+
+    return ConfigError
+
+
+def _scenario_error() -> type[Exception]:
+    from crguard.drivers.sim_scenario import ScenarioError
+
+    return ScenarioError
 
 
 def _service_error() -> type[Exception]:
@@ -393,22 +499,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         module, function = DELEGATES[argv[0]]
         try:
             return _delegate(module, function)(argparse.Namespace(args=argv[1:]))
-        except CliError as exc:
+        except KeyboardInterrupt:  # first, as in the commands below
+            return _interrupted(argv)
+        except (CliError, _config_error()) as exc:
             sys.stderr.write(f"crguard {argv[0]}: {exc}\n")
             return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from crguard.segments.config import ConfigError
-
     try:
         return int(args.func(args))
-    except (CliError, ConfigError) as exc:
+    except KeyboardInterrupt:  # first: the clauses below import modules (a half-imported
+        return _interrupted([args.command])  # torch after an interrupt would fail them)
+    except (CliError, _config_error(), _scenario_error()) as exc:
         sys.stderr.write(f"crguard {args.command}: {exc}\n")
         return 2
-    except KeyboardInterrupt:
-        return 130
     except (_service_error(), _recording_error(), _server_error()) as exc:  # say why
         sys.stderr.write(f"crguard {args.command}: cannot start: {exc}\n")
         return 2

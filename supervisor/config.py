@@ -25,6 +25,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from crguard.configs import yaml_error_line
 from crguard.drivers.can_motor import CanMotorConfig
 from crguard.drivers.can_skin import CanSkinConfig
 from crguard.drivers.commands import CanCommandConfig, UdpCommandConfig
@@ -44,6 +45,7 @@ from crguard.segments.config import (
     RobotConfig,
     apply_overrides,
     load_robot_config,
+    parse_robot_config,
 )
 from crguard.supervisor.settings import (
     ApiSettings,
@@ -63,7 +65,9 @@ __all__ = [
     "SensorSettings",
     "ServiceConfig",
     "SimSettings",
+    "check_overrides",
     "config_kind",
+    "load_robot_file",
     "load_service_config",
     "parse_service_config",
 ]
@@ -420,18 +424,19 @@ class LoadedConfig(BaseModel):
         return self.robot if self.model_robot is None else self.model_robot
 
 
-def _format(err: ValidationError, source: str) -> str:
-    lines = [f"invalid service configuration {source}:"]
+def _format(err: ValidationError, source: str, what: str = "service") -> str:
+    lines = [f"invalid {what} configuration {source}:"]
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "<root>"
         msg = e["msg"]
         if e["type"] == "extra_forbidden":
             msg = (
                 "unknown key; remove it or check its spelling against "
-                "`crguard config schema --kind service`"
+                f"`crguard config schema --kind {what}`"
             )
         elif e["type"] == "missing":
-            msg = "required; add it (see configs/service/robot.yaml for an example)"
+            example = "service/robot.yaml" if what == "service" else "robots/reference.yaml"
+            msg = f"required; add it (see configs/{example} for an example)"
         elif e["type"] == "value_error":
             msg = msg.removeprefix("Value error, ")
         if "input" in e and e["type"] not in ("missing", "extra_forbidden", "value_error"):
@@ -442,8 +447,23 @@ def _format(err: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
+def check_overrides(overrides: Sequence[str] | None) -> None:
+    """ConfigError, in one line naming the item, for a `--set` that is not `key=YAML value`."""
+    for item in overrides or ():
+        key, eq, raw = item.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected dotted.key=value")
+        try:
+            yaml.safe_load(raw)
+        except yaml.YAMLError as err:
+            problem = str(getattr(err, "problem", None) or "not valid YAML")
+            raise ConfigError(f"--set {item!r}: the value is not valid YAML ({problem}); "
+                              "quote it or fix its brackets") from None
+
+
 def split_overrides(overrides: Sequence[str] | None) -> tuple[list[str], list[str]]:
     """(service overrides, robot overrides): `robot.x.y=v` applies `x.y=v` to the robot file."""
+    check_overrides(overrides)
     service: list[str] = []
     robot: list[str] = []
     for item in overrides or ():
@@ -482,7 +502,7 @@ def parse_service_config(
             f"invalid service configuration {source}:\n  robot_file: {robot_path} does not "
             "exist; give the robot description's path (relative to the service file)"
         )
-    robot = load_robot_config(robot_path, list(robot_overrides))
+    robot = load_robot_file(robot_path, list(robot_overrides))
     missing = [n for n in robot.segments if n not in cfg.segments]
     extra = [n for n in cfg.segments if n not in robot.segments]
     if missing or extra:
@@ -531,24 +551,132 @@ def _read_yaml(path: Path, what: str) -> dict[str, Any]:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{what} {path} does not exist") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{what} {path} is a directory; give a YAML file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        reason = err.strerror if isinstance(err, OSError) else "not UTF-8 text"
+        raise ConfigError(f"{what} {path} cannot be read: {reason}") from None
     except yaml.YAMLError as err:
-        raise ConfigError(f"{what} {path} is not valid YAML: {err}") from None
+        raise ConfigError(f"{what} {path} is {yaml_error_line(err)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{what} {path}: expected a mapping at the top level")
     return data
 
 
-def config_kind(path: str | Path) -> Literal["service", "robot"]:
-    """Whether `path` is a service config (has `robot_file`) or a robot description."""
+ConfigKind = Literal["service", "robot", "scenario", "overlay"]
+
+
+def config_kind(path: str | Path) -> ConfigKind:
+    """Whether `path` is a service config (has `robot_file`), a robot description (`robot:`),
+    a simulated-robot scenario (`scenario:`) or an overlay (`overlay:`, as `crguard calibrate`
+    writes) to apply on top of one of the first two."""
     data = _read_yaml(Path(path), "configuration")
+    if isinstance(data.get("overlay"), dict):
+        return "overlay"
     if "robot_file" in data:
         return "service"
     if "segments" in data or isinstance(data.get("robot"), dict):
         return "robot"
+    if isinstance(data.get("scenario"), dict):
+        return "scenario"
     raise ConfigError(
-        f"{path}: neither a service configuration (no `robot_file` key) nor a robot "
-        "description (no `robot:` or `segments:` key)"
+        f"{path}: neither a service configuration (no `robot_file` key), a robot "
+        "description (no `robot:` or `segments:` key) nor a scenario (no `scenario:` key)"
     )
+
+
+OVERLAY_SECTIONS = ("robot", "service")
+
+
+def _flatten(prefix: str, node: Any, out: list[str]) -> None:
+    if isinstance(node, dict) and node:
+        for key, value in node.items():
+            _flatten(f"{prefix}.{key}" if prefix else str(key), value, out)
+    else:
+        out.append(f"{prefix}={yaml.safe_dump(node, default_flow_style=True).strip()}"
+                   .removesuffix("\n..."))
+
+
+def overlay_overrides(path: str | Path) -> list[str]:
+    """An overlay file's settings as `--set` overrides (`robot.`-prefixed for its `robot:`
+    section), in file order: an overlay changes only the fields it names.
+
+    Format: ``overlay: {robot: {segments: {distal: {backbone: {bending_stiffness_nm2: [..]}}}},
+    service: {...}}`` (list items by index where a list's other items must stay: ``disks:
+    {3: {mass_kg: 0.21}}``); any other top-level key (``calibration:``, the fit's record) is
+    kept for the reader and ignored here."""
+    data = _read_yaml(Path(path), "overlay")
+    return overlay_settings(data.get("overlay"), f"overlay {path}")
+
+
+def overlay_settings(body: Any, source: str = "overlay") -> list[str]:
+    """The ``overlay:`` mapping ``{robot: …, service: …}`` as `--set` overrides."""
+    if not isinstance(body, dict) or not body:
+        raise ConfigError(f"{source}: expected `overlay:` with a `robot:` and/or `service:` "
+                          "mapping")
+    out: list[str] = []
+    for key, section in body.items():
+        if key not in OVERLAY_SECTIONS or not isinstance(section, dict):
+            raise ConfigError(f"{source}: overlay.{key}: expected one of "
+                              f"{', '.join(OVERLAY_SECTIONS)}, each a mapping")
+        _flatten(ROBOT_OVERRIDE_PREFIX.rstrip(".") if key == "robot" else "", section, out)
+    return out
+
+
+def compose_configs(paths: Sequence[str | Path], default: str | Path | None = None
+                    ) -> tuple[Path, list[str]]:
+    """The one base file among repeated ``--config`` paths (``default`` when only overlays
+    are given) and the overlays' settings as overrides, in the order given."""
+    base: list[Path] = []
+    overrides: list[str] = []
+    for path in paths:
+        if config_kind(path) == "overlay":
+            overrides += overlay_overrides(path)
+        else:
+            base.append(Path(path))
+    if not base and default is not None:
+        base = [Path(default)]
+    if len(base) != 1:
+        raise ConfigError(f"--config: give one base configuration and any overlays after it; "
+                          f"got {len(base)} base files ({', '.join(map(str, base)) or 'none'})")
+    return base[0], overrides
+
+
+def load_robot_of(paths: Sequence[str | Path], overrides: Sequence[str] | None = None,
+                  default: str | Path | None = None) -> RobotConfig:
+    """The robot of ``--config`` paths (a service configuration's robot file, or a robot
+    description, with any overlays on top), then ``overrides`` (``robot.``-prefixed for a
+    service base; either form for a robot file)."""
+    base, from_overlays = compose_configs(paths, default)
+    kind = config_kind(base)
+    if kind == "service":
+        return load_service_config(base, [*from_overlays, *(overrides or ())]).robot
+    if kind != "robot":
+        raise ConfigError(f"{base} is a {kind}; give a robot or service configuration")
+    service, robot = split_overrides(from_overlays)
+    if service:
+        raise ConfigError(f"overlay setting {service[0]}: a service setting, and {base} is a "
+                          "robot description; apply the overlay on top of a service "
+                          "configuration")
+    own = [o.removeprefix(ROBOT_OVERRIDE_PREFIX) for o in overrides or ()]
+    return load_robot_file(base, [*robot, *own])
+
+
+def load_robot_file(path: str | Path, overrides: Sequence[str] | None = None) -> RobotConfig:
+    """`load_robot_config` with refusals that show the refused value beside the field."""
+    path = Path(path)
+    check_overrides(overrides)
+    data = _read_yaml(path, "robot configuration")
+    body = data.get("robot", data)
+    if isinstance(body, dict):
+        try:
+            RobotConfig.model_validate(apply_overrides(body, list(overrides or ())))
+        except ValidationError as err:
+            raise ConfigError(_format(err, str(path), "robot")) from None
+        except (ValueError, IndexError, TypeError, AttributeError) as exc:
+            raise ConfigError(f"--set: cannot apply {list(overrides or ())}: {exc}") from None
+        return parse_robot_config(body, str(path))  # and its shape-sensing checks
+    return load_robot_config(path, list(overrides or ()))
 
 
 def load_service_config(path: str | Path, overrides: Sequence[str] | None = None) -> LoadedConfig:

@@ -35,6 +35,15 @@ class Thresholds(BaseModel):
         return self
 
 
+def threshold_over_max(th: Thresholds, cap: Thresholds) -> str | None:
+    """Why `th` exceeds the operator's maximum `cap`, or None when it does not."""
+    if th.high > cap.high:
+        return f"high {th.high:g} is above the maximum {cap.high:g} (policy.max_thresholds.high)"
+    if th.low > cap.low:
+        return f"low {th.low:g} is above the maximum {cap.low:g} (policy.max_thresholds.low)"
+    return None
+
+
 class PolicySettings(BaseModel):
     """Event policy: thresholds, debounce, hysteresis, reaction and fault limits."""
 
@@ -57,6 +66,24 @@ class PolicySettings(BaseModel):
         default=0.005, gt=0.0, description="sensor age that counts as stale"
     )
     overrun_streak: int = Field(default=5, ge=1, description="consecutive overruns that fault")
+    max_thresholds: Thresholds = Field(
+        default=Thresholds(low=40.0, high=60.0),
+        description="the largest low and high an operator may set, in `unit` (config and PUT "
+        "/v1/thresholds): a high threshold above every force the robot can feel turns STOP off",
+    )
+
+    @model_validator(mode="after")
+    def _within_max(self) -> PolicySettings:
+        cap = self.max_thresholds
+        pairs = {"default_thresholds": self.default_thresholds}
+        pairs.update({f"thresholds.{n}": th for n, th in self.thresholds.items()})
+        for where, th in pairs.items():
+            problem = threshold_over_max(th, cap)
+            if problem:
+                raise ValueError(
+                    f"policy.{where}: {problem}; lower it or raise policy.max_thresholds"
+                )
+        return self
 
     def thresholds_for(self, segment: str) -> Thresholds:
         return self.thresholds.get(segment, self.default_thresholds)
@@ -67,7 +94,13 @@ class EventLogSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    path: Path = Path("crguard-events.sqlite3")
+    path: Path | None = Field(
+        default=None,
+        description="the SQLite file; None: a log of this run's own beside its recording "
+        "(`<recording>.events.sqlite3`, or `<recording.directory>/crguard-<UTC time>"
+        ".events.sqlite3`), so runs never share a log. A fixed path keeps every run's events "
+        "in one file; an acknowledgement then only reaches this run's events",
+    )
 
 
 def _is_loopback(host: str) -> bool:
@@ -91,6 +124,13 @@ class ApiSettings(BaseModel):
     token_file: Path | None = None
     dev: bool = False
     stream_rate_hz: float = Field(default=50.0, gt=0.0, le=200.0)
+    max_body_bytes: int = Field(
+        default=65_536,
+        ge=1024,
+        le=16 * 1024 * 1024,
+        description="largest request body accepted, bytes (413 above): the API's bodies are "
+        "a few hundred bytes",
+    )
     graceful_shutdown_s: float = Field(default=2.0, gt=0.0)
     process: bool = Field(
         default=True,

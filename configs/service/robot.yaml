@@ -68,6 +68,11 @@ estimators:
                                            # a cycle on the coupled chain, ~8 ms eager
   state_estimator:
     noise: {string_std_m: 1.0e-4, motor_counts: 1.0}
+  thresholds:
+    model_uncertainty:                     # relative error of the model's terms until the
+      stiffness: 0.12                      # robot is calibrated (EI ±10 %, masses ±5 %,
+      gravity: 0.06                        # friction μ ±50 % and pretension ±10 %); lower
+      friction: 1.0                        # them to what calibration leaves (docs/model.md §11)
   coupling: coupled                        # two segments: one observer on the coupled chain,
                                            # localization over both segments' disks (names the
                                            # touched one); per_segment: the paper's lumped model

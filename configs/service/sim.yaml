@@ -63,6 +63,13 @@ estimators:
                                            # localization over both segments' disks (names the
                                            # touched one); per_segment: the paper's lumped model
   thresholds:
+    model_uncertainty:                     # relative error of the model's terms left by
+      stiffness: 0.12                      # calibration (EI ±10 %), masses (±5 %) and tendon
+      gravity: 0.06                        # friction (μ ±50 %, pretension ±10 %): each
+      friction: 1.0                        # coordinate's threshold adds f·|term| to the floor
+                                           # so a robot that differs from its file this much
+                                           # is not read as touched (docs/model.md §11;
+                                           # the record: docs/validation.md)
     residual_noise: 0.1                    # N·m² per coordinate, the floor a contact must
                                            # leave. Measured at rest in this simulation:
                                            # σ 0.010 (median coordinate) to 0.06 (largest),
@@ -91,7 +98,8 @@ recording:
   block_samples: 25
 
 eventlog:
-  path: crguard-sim-events.sqlite3
+  path: null                               # each run's own log beside its recording:
+                                           # recordings/crguard-<UTC time>.events.sqlite3
 
 sim:
-  scenario: ../scenarios/default.yaml      # contact at the distal 4th disk at t = 1 s
+  scenario: ../scenarios/default.yaml      # contact at the distal 4th disk, t = 1 s to 2.5 s

@@ -106,7 +106,9 @@ def test_config_check_and_schema(capsys: pytest.CaptureFixture[str]) -> None:
     code, _, err = run_cli(capsys, "config", "check", str(SIM), "--set", "loop.rate_hz=0")
     assert code == 2 and "loop.rate_hz" in err
     code, out, _ = run_cli(capsys, "config", "schema")
-    assert code == 0 and "segments" in json.loads(out)["properties"]
+    robot = json.loads(out)  # the robot file as shipped: everything under `robot:`
+    assert code == 0 and set(robot["properties"]) == {"robot"}
+    assert "segments" in robot["$defs"]["RobotConfig"]["properties"]
     code, out, _ = run_cli(capsys, "config", "schema", "--kind", "service")
     schema = json.loads(out)
     assert {"robot_file", "loop", "segments", "policy", "api"} <= set(schema["properties"])
