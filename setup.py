@@ -2,7 +2,9 @@
 
 `segments/` imports as `crguard.segments`, `supervisor/` as `crguard.supervisor`, and so on, so
 nothing here shadows PyPI's `supervisor` (supervisord) or `segments`. `crguard` itself is an
-implicit namespace package with no folder of its own. All metadata lives in pyproject.toml.
+implicit namespace package with no folder of its own. `configs/` is `crguard.configs`: the
+shipped config files as package data, found by `crguard.configs.shipped` from anywhere. All
+other metadata lives in pyproject.toml.
 """
 
 from setuptools import find_packages, setup
@@ -16,4 +18,8 @@ for room in ROOMS:
     package_dir[f"crguard.{room}"] = room
     packages += [f"crguard.{room}.{sub}" for sub in find_packages(room)]
 
-setup(packages=packages, package_dir=package_dir)
+packages.append("crguard.configs")
+package_dir["crguard.configs"] = "configs"
+CONFIG_FILES = ["*/*.yaml", "*/*.dbc", "*/*.md"]
+
+setup(packages=packages, package_dir=package_dir, package_data={"crguard.configs": CONFIG_FILES})

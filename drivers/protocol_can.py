@@ -32,10 +32,12 @@ from cantools.database.conversion import (
     LinearIntegerConversion,
 )
 
+from crguard.configs import shipped
+
 from .base import DriverConfigError, Malformation, MalformedInput
 from .command_types import Command, ComplianceMode, Heartbeat, QuickStop
 
-DEFAULT_DBC_PATH = Path(__file__).resolve().parent.parent / "configs" / "can" / "crguard.dbc"
+DEFAULT_DBC_PATH = shipped("can", "crguard.dbc")
 
 QUICK_STOP_ID = 0x010
 COMPLIANCE_WRENCH_ID = 0x011

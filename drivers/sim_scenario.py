@@ -31,6 +31,8 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from typing_extensions import Self
 
+from crguard.configs import yaml_error_line
+
 if TYPE_CHECKING:
     from crguard.segments import Robot
 
@@ -435,5 +437,5 @@ def load_scenario(path: str | Path) -> Scenario:
     except FileNotFoundError:
         raise ScenarioError(f"scenario file {path} does not exist") from None
     except yaml.YAMLError as err:
-        raise ScenarioError(f"scenario file {path} is not valid YAML: {err}") from None
+        raise ScenarioError(f"scenario file {path} is {yaml_error_line(err)}") from None
     return parse_scenario(data, str(path))

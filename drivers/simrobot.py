@@ -94,7 +94,6 @@ import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any, NamedTuple
 
@@ -103,6 +102,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from typing_extensions import Self
 
+from crguard.configs import shipped
 from crguard.segments import Contacts, Robot, load_robot
 from crguard.segments.chain import disk_arc_lengths
 from crguard.segments.dynamics import Model
@@ -997,7 +997,7 @@ class SimRobot:
 
 
 # -- process entry point ---------------------------------------------------------------------
-DEFAULT_ROBOT = Path(__file__).resolve().parent.parent / "configs" / "robots" / "reference.yaml"
+DEFAULT_ROBOT = shipped("robots", "reference.yaml")
 
 
 def _print(obj: dict[str, Any]) -> None:

@@ -194,6 +194,25 @@ class JfdConfig(EstimatorConfig):
     filter: FilterConfig = FilterConfig()
 
 
+class ModelUncertainty(_Strict):
+    """Relative error of the model's terms that the robot's calibration leaves (fractions).
+
+    A contact-free robot whose stiffness, masses and tendon friction differ from the model's
+    shows a residual of about ``ΔK q + ΔG + ΔQ_f``; the contact stage's per-coordinate
+    threshold adds ``stiffness·|Kq| + gravity·|G| + friction·|Q_f|`` (from the observer's own
+    model call) to the noise floor, so that bias is not read as a contact (MODEL.md §11;
+    the floor is `residual_noise`). 0 (the default) leaves the floor alone.
+    """
+
+    stiffness: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0
+    gravity: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0
+    friction: Annotated[float, Field(ge=0.0, le=2.0, allow_inf_nan=False)] = 0.0
+
+    @property
+    def any(self) -> bool:
+        return bool(self.stiffness or self.gravity or self.friction)
+
+
 class ThresholdConfig(_Strict):
     """Dynamic per-coordinate thresholds and detection logic (MODEL.md §11)."""
 
@@ -203,6 +222,8 @@ class ThresholdConfig(_Strict):
     state_error_floor: tuple[NonNegFloat, NonNegFloat, NonNegFloat] = (1e-3, 1e-2, 1.0)
     #: residual noise floor per coordinate, N·m² (one value or one per coordinate)
     residual_noise: NonNegFloat | tuple[NonNegFloat, ...] = 0.05
+    #: relative model-term errors added to the floor (the contact stage's threshold)
+    model_uncertainty: ModelUncertainty = ModelUncertainty()
     #: contact declared after this many consecutive cycles over threshold (ROBOT.md: 3)
     consecutive: Annotated[int, Field(ge=1)] = 3
     #: contact released after this many consecutive cycles under threshold; ≥ the GMO

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from crguard.segments import SegmentParams
+from crguard.segments.dynamics import CycleTerms
 from crguard.segments.evaluator import Geometry
 
 from .base import Estimator
@@ -114,6 +115,22 @@ class MomentumObserver(Estimator):
         ``compile``)."""
         terms = self._terms
         return terms.geometry if isinstance(terms, TermsEvaluator) else None
+
+    def model_terms(self) -> CycleTerms | None:
+        """The model terms of the last step's model call (stiffness ``Kq``, gravity, friction,
+        … per row, N·m²), for thresholds that follow the state; None before the first step or
+        with a study's injected evaluator."""
+        terms = self._terms
+        return terms.last_terms if isinstance(terms, TermsEvaluator) else None
+
+    def set_gravity(self, gravity_base: torch.Tensor) -> None:
+        """Gravity in each row's base frame (rows, 3), m/s²: rows watching robots on bases
+        mounted differently from the robot file's (the model's gravity is an input of its
+        compiled call)."""
+        terms = self._terms
+        if not isinstance(terms, TermsEvaluator):
+            raise TypeError("set_gravity needs the observer's own model evaluator")
+        terms.set_gravity(gravity_base)
 
     def _restart(self, mask: torch.Tensor) -> None:
         self._count[mask] = 0

@@ -57,6 +57,8 @@ class TermsEvaluator:
         self.include_damping = include_damping
         self._ev = Evaluator(params, batch, compile=compile, with_friction=include_friction,
                              geometry=geometry)
+        #: the model terms of the last call (stiffness, gravity, friction, … per row)
+        self.last_terms: dyn.CycleTerms | None = None
         if compile:
             self._ev.warm_up()
 
@@ -65,8 +67,13 @@ class TermsEvaluator:
         """Frames and disk Jacobians at the last evaluated state (compiled with geometry)."""
         return self._ev.last_geometry
 
+    def set_gravity(self, gravity_base: torch.Tensor) -> None:
+        """Gravity per row in its base frame (batch, 3), m/s² (see ``Evaluator.set_gravity``)."""
+        self._ev.set_gravity(gravity_base)
+
     def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor) -> ObserverTerms:
         ct = self._ev.cycle(q, qd, tau)
+        self.last_terms = ct
         return _combine(ct, qd, self.include_friction, self.include_damping)
 
     def into_numpy(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
@@ -74,6 +81,7 @@ class TermsEvaluator:
         """β and p written into ``beta`` (P, n) and ``momentum`` (P, n, 1) with numpy (CPU
         tensors only); returns M. The same sums as :meth:`__call__`, in its order."""
         ct = self._ev.cycle(q, qd, tau)
+        self.last_terms = ct
         np.add(ct.actuation.numpy(), ct.coriolis_t_qdot.numpy(), out=beta)
         beta -= ct.gravity.numpy()
         beta -= ct.stiffness.numpy()

@@ -14,6 +14,13 @@ the local disk frame (empty when no contact); ``residual_norm`` ‖κ̂‖ (N·m
 detection margin max_i |r_i|/r_th,i − 1 — then ``runner_up, loc_margin, fit_residual, fault``
 (the localization's second-best disk, its relative margin, the QP fit residual N·m², the
 estimator's fault code) and the carried columns.
+
+Input is checked before any estimator runs, each refusal one line naming the file, the row (its
+line in the file, the header is line 1) and the column: an empty file, no data rows, a row with
+another number of fields than the header, text in a column the estimators read, and time that
+is not finite or does not increase strictly. A NaN or infinite sensor or torque value is a
+sample the estimators are meant to survive (they raise a fault code for it): the replay runs and
+says how many rows held one.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,8 +36,11 @@ from typing import Any
 import numpy as np
 import torch
 import yaml
+from pydantic import ValidationError
 
+from crguard.configs import shipped
 from crguard.segments import Robot, load_robot
+from crguard.segments.config import ConfigError
 
 from .base import Estimator, EstimatorConfigError
 from .config import StateEstimatorConfig, ThresholdConfig, WrenchConfig
@@ -43,6 +54,10 @@ OUTPUT_COLUMNS = ["t", "segment", "estimator", "detected", "disk", "s_c", "fx", 
                   "residual_norm", "margin", "runner_up", "loc_margin", "fit_residual", "fault"]
 
 
+class ReplayInputError(EstimatorConfigError):
+    """The input CSV cannot be replayed; the message names the file, row and column."""
+
+
 def _float(v: str) -> float:
     try:
         return float(v)
@@ -50,14 +65,78 @@ def _float(v: str) -> float:
         return math.nan
 
 
-def _read_csv(path: Path) -> tuple[list[str], list[list[str]], np.ndarray]:
-    """Header, the raw rows (strings, for carried columns) and all values as floats."""
-    with open(path, newline="") as fh:
-        reader = csv.reader(fh)
-        header = next(reader)
-        raw = [row for row in reader if row]
+def _read_csv(path: Path) -> tuple[list[str], list[list[str]], np.ndarray, list[int]]:
+    """Header, the raw rows (strings, for carried columns), all values as floats (NaN where
+    a cell is not a number) and each row's line in the file."""
+    try:
+        with open(path, newline="") as fh:
+            reader = csv.reader(fh)
+            header = next(reader, None)
+            if header is None:
+                raise ReplayInputError(f"{path}: the file is empty; expected a header row "
+                                       "(t, <segment>.q0…, <segment>.tau0, …)")
+            raw: list[list[str]] = []
+            lines: list[int] = []
+            for row in reader:
+                if not row:
+                    continue
+                if len(row) != len(header):
+                    raise ReplayInputError(
+                        f"{path}: row {reader.line_num} has {len(row)} fields, the header "
+                        f"has {len(header)}")
+                raw.append(row)
+                lines.append(reader.line_num)
+    except FileNotFoundError:
+        raise ReplayInputError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ReplayInputError(f"{path}: cannot be read as CSV: {exc}") from None
+    if not raw:
+        raise ReplayInputError(f"{path}: a header but no data rows")
     values = np.asarray([[_float(v) for v in row] for row in raw], dtype=float)
-    return header, raw, values.reshape(len(raw), len(header))
+    return header, raw, values.reshape(len(raw), len(header)), lines
+
+
+def _check_values(path: Path, header: list[str], raw: list[list[str]], values: np.ndarray,
+                  lines: list[int], used: Sequence[int], t_col: int) -> list[int]:
+    """Refuse text in the used columns and time that is not finite or not increasing; return
+    the lines of rows with a NaN/infinite sample (which the estimators fault on)."""
+    cols = sorted(used)
+    for k, row in enumerate(raw):
+        for c in cols:
+            if math.isnan(values[k, c]) and row[c].strip().lower() not in ("nan", "+nan", "-nan"):
+                raise ReplayInputError(
+                    f"{path}: row {lines[k]}, column {header[c]}: {row[c][:40]!r} is not a number")
+    t = values[:, t_col]
+    for k in range(len(t)):
+        if not math.isfinite(t[k]):
+            raise ReplayInputError(
+                f"{path}: row {lines[k]}, column t: time {raw[k][t_col]!r} is not finite")
+        if k and not t[k] > t[k - 1]:
+            how = "repeats" if t[k] == t[k - 1] else "goes back from"
+            raise ReplayInputError(
+                f"{path}: row {lines[k]}, column t: time {raw[k][t_col]} {how} the previous "
+                f"row's {raw[k - 1][t_col]}; time must increase strictly")
+    bad = ~np.isfinite(values[:, cols]).all(axis=1)
+    return [lines[k] for k in np.flatnonzero(bad).tolist()]
+
+
+def load_columns(path: str | Path, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Sample times (T,) and the named columns (T, len(names)) of a log in this module's CSV
+    format, with its checks (numbers, strictly increasing time); a missing column is a
+    :class:`ReplayInputError` naming it and the columns the file has."""
+    path = Path(path)
+    header, raw, values, lines = _read_csv(path)
+    missing = [c for c in ("t", *names) if c not in header]
+    if missing:
+        raise ReplayInputError(f"{path}: no column {', '.join(missing)} (the file has "
+                               f"{', '.join(header[:12])}{', …' if len(header) > 12 else ''})")
+    cols = [header.index(c) for c in names]
+    t_col = header.index("t")
+    bad = _check_values(path, header, raw, values, lines, cols, t_col)
+    if bad:
+        raise ReplayInputError(f"{path}: rows {bad[:5]} hold a NaN or infinite value in "
+                               f"{', '.join(names[:4])}…")
+    return values[:, t_col].copy(), values[:, cols].copy()
 
 
 def _columns(header: list[str], names: Sequence[str]) -> list[int] | None:
@@ -70,8 +149,10 @@ def _columns(header: list[str], names: Sequence[str]) -> list[int] | None:
 def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
            estimators: Sequence[str] = ("gmo", "jfd"),
            config: Mapping[str, Any] | str | Path | None = None,
-           segments: Sequence[str] | None = None) -> int:
+           segments: Sequence[str] | None = None,
+           faulted_rows: list[int] | None = None) -> int:
     """Run ``estimators`` over a logged CSV; write ``out_csv``; return the rows written.
+    ``faulted_rows``, when given, receives the file lines of samples with a NaN/infinite value.
 
     ``config`` (a mapping or a YAML file) may hold ``gmo``, ``jfd`` (or any registered name),
     ``state_estimator``, ``thresholds`` and ``wrench`` sections; an ``estimators:`` section
@@ -80,7 +161,7 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
     """
     cfg = _load_config(config)
     rb = robot if isinstance(robot, Robot) else load_robot(robot)
-    header, raw_rows, data = _read_csv(Path(data_csv))
+    header, raw_rows, data, lines = _read_csv(Path(data_csv))
     if "t" not in header:
         raise EstimatorConfigError(f"{data_csv}: no 't' column")
     names = list(segments) if segments is not None else [
@@ -111,6 +192,10 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
         used.update(tc)
         used.update(rc or [])
     carried = [i for i in range(len(header)) if i not in used]
+    faulted = _check_values(Path(data_csv), header, raw_rows, data, lines, sorted(used),
+                            header.index("t"))
+    if faulted_rows is not None:
+        faulted_rows[:] = faulted
     t = data[:, header.index("t")]
     tau = torch.from_numpy(np.stack([data[:, c] for c in tau_cols], 1))  # (T, P, 2)
     have_raw = all(c is not None for c in raw_cols)
@@ -220,15 +305,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--segments", default=None, help="comma-separated segments (default: all "
                     "with columns in the file)")
     args = ap.parse_args(argv)
-    robot_path = args.robot
-    if robot_path is None and args.config is not None:
-        with open(args.config) as fh:
-            raw = yaml.safe_load(fh) or {}
-        if "robot_file" in raw:
-            robot_path = (args.config.parent / raw["robot_file"]).resolve()
-    if robot_path is None:
-        robot_path = Path("configs/robots/reference.yaml")
-    rows = replay(args.data, robot_path, args.out, args.estimators.split(","), args.config,
-                  args.segments.split(",") if args.segments else None)
+    faulted: list[int] = []
+    try:
+        robot_path = args.robot
+        if robot_path is None and args.config is not None:
+            with open(args.config) as fh:
+                raw = yaml.safe_load(fh) or {}
+            if isinstance(raw, Mapping) and "robot_file" in raw:
+                robot_path = (args.config.parent / raw["robot_file"]).resolve()
+        if robot_path is None:
+            robot_path = shipped("robots", "reference.yaml")
+        rows = replay(args.data, robot_path, args.out, args.estimators.split(","), args.config,
+                      args.segments.split(",") if args.segments else None, faulted)
+    except (EstimatorConfigError, ConfigError, ValidationError, OSError, yaml.YAMLError) as exc:
+        message = " ".join(str(exc).split())  # a config error's field list, on one line
+        sys.stderr.write(f"crguard replay: {message}\n")
+        return 2
     print(f"wrote {rows} rows to {args.out}")
+    if faulted:
+        shown = ", ".join(map(str, faulted[:10])) + (", …" if len(faulted) > 10 else "")
+        print(f"{len(faulted)} input rows held a NaN or infinite sample (rows {shown}): their "
+              "outputs carry the estimators' fault codes")
     return 0

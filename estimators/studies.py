@@ -21,7 +21,7 @@ import csv
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from crguard.configs import shipped
 from crguard.segments import Robot, SegmentParams, load_robot
 from crguard.segments import dynamics as dyn
 from crguard.segments.tensorops import tmv
@@ -40,7 +41,7 @@ from .model_terms import ObserverTerms, _combine
 from .scenarios import simulate_batch
 from .wrench import WrenchSolver
 
-DEFAULT_ROBOT = Path("configs/robots/reference.yaml")
+DEFAULT_ROBOT = shipped("robots", "reference.yaml")
 
 
 @dataclass
@@ -377,12 +378,15 @@ def _series_plot(path: Path, t: np.ndarray, f_true: np.ndarray, series: dict[str
     import matplotlib.pyplot as plt
 
     li = 1 if len(levels) > 1 else 0
+    # one colour per estimator in both panels (the legend is drawn in the upper one only)
+    colours = {name: f"C{k}" for k, name in enumerate(series)}
     fig, axes = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
     for ax, c, lab in zip(axes, (0, 1), ("f_x", "f_y"), strict=True):
         # noisiest first, so the quieter estimates and the truth stay visible on top
         order = sorted(series, key=lambda n: -float(np.std(series[n][:, li * seeds, c])))
         for name in order:
-            ax.plot(t, series[name][:, li * seeds, c], lw=0.8, label=name, alpha=0.8)
+            ax.plot(t, series[name][:, li * seeds, c], lw=0.8, label=name, alpha=0.8,
+                    color=colours[name])
         ax.plot(t, f_true[:, c], "k", lw=1.5, label="true")
         ax.set_ylabel(f"{lab}, N")
         ax.grid(alpha=0.3)
@@ -483,15 +487,34 @@ def _confusion_plot(path: Path, confusion: dict[float, np.ndarray]) -> Path:
 
 
 # --- CLI ------------------------------------------------------------------------------------
-def main(argv: Sequence[str] | None = None) -> int:
-    """``crguard study {uncertainty,noise,localization,multisegment} [--robot R] [--out DIR]``."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["multisegment"]:  # the two-segment replica (issue 4) has its own options
-        from .study_multisegment import main as multisegment_main
+def _multisegment(argv: list[str]) -> int:
+    from .study_multisegment import main as multisegment_main
 
-        return multisegment_main(argv[1:])
-    ap = argparse.ArgumentParser(prog="crguard study", description=__doc__.split("\n")[0])
-    ap.add_argument("study", choices=("uncertainty", "noise", "localization"))
+    return multisegment_main(argv)
+
+
+#: studies with options of their own: name → (main(argv) -> exit code, one-line help). Register
+#: a new one here; `crguard study --help` lists every name in this table.
+STUDY_COMMANDS: dict[str, tuple[Callable[[list[str]], int], str]] = {
+    "multisegment": (_multisegment, "two-segment replica: per-segment vs coupled "
+                                    "(crguard study multisegment --help)"),
+}
+#: the studies this module runs itself, with the options below
+OWN_STUDIES = ("uncertainty", "noise", "localization")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``crguard study {uncertainty,noise,localization,…} [--robot R] [--out DIR]``; the names
+    in `STUDY_COMMANDS` take their own options."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] and argv[0] in STUDY_COMMANDS:
+        return STUDY_COMMANDS[argv[0]][0](argv[1:])
+    others = "; ".join(f"{name}: {text}" for name, (_, text) in STUDY_COMMANDS.items())
+    ap = argparse.ArgumentParser(
+        prog="crguard study", description=__doc__.split("\n")[0],
+        epilog=f"also: {others}" if others else None)
+    ap.add_argument("study", choices=(*OWN_STUDIES, *STUDY_COMMANDS),
+                    help="which study: " + ", ".join((*OWN_STUDIES, *STUDY_COMMANDS)))
     ap.add_argument("--robot", type=Path, default=DEFAULT_ROBOT)
     ap.add_argument("--out", type=Path, default=Path("study-out"))
     ap.add_argument("--segment", default="distal")

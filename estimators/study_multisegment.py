@@ -322,12 +322,12 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     import json
 
+    from crguard.configs import shipped
     from crguard.segments import load_robot_config
 
-    root = Path(__file__).resolve().parents[1]
     ap = argparse.ArgumentParser(prog="crguard study multisegment",
                                  description="two-segment replica: per-segment vs coupled")
-    ap.add_argument("--robot", type=Path, default=root / "configs" / "robots" / "reference.yaml")
+    ap.add_argument("--robot", type=Path, default=shipped("robots", "reference.yaml"))
     ap.add_argument("--out", type=Path, default=Path("study-out"))
     ap.add_argument("--directions", type=int, default=1,
                     help="force directions per disk in the segment-identification trials")

@@ -15,6 +15,11 @@ Contact is declared when some ``|r_i| > r_th,i`` for ``consecutive`` cycles and 
 ``release`` cycles with none over (a GMO ``reset`` window dips to zero every ``n_w`` cycles:
 make ``release`` longer than its re-convergence to the threshold). The margin is
 ``max_i |r_i|/r_th,i − 1`` (> 0: over threshold).
+
+:func:`model_error_threshold` is the loop's threshold under *parameter* uncertainty: the
+residual of a contact-free robot whose stiffness, masses and friction are off by the given
+fractions is about ``ΔK q + ΔG + ΔQ_f``, bounded per coordinate by
+``f_K |Kq| + f_G |G| + f_F |Q_f|``, which is added to the noise floor.
 """
 
 from __future__ import annotations
@@ -23,6 +28,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
 import torch
 from torch.func import jvp
 
@@ -31,7 +38,7 @@ from crguard.segments import dynamics as dyn
 from crguard.segments.friction import tendon_friction
 
 from .base import EstimatorConfigError
-from .config import ThresholdConfig
+from .config import ModelUncertainty, ThresholdConfig
 
 
 def steady_residual(params: SegmentParams, q: torch.Tensor, qd: torch.Tensor,
@@ -152,3 +159,25 @@ class ThresholdDetector:
             self._over_count >= self.config.consecutive)
         count = torch.where(self._detected, self._under_count, self._over_count)
         return Detection(self._detected.clone(), over, ratio.max(-1).values - 1.0, count)
+
+
+def model_error_threshold(noise: npt.NDArray[np.float64], uncertainty: ModelUncertainty,
+                          stiffness: npt.NDArray[np.float64], gravity: npt.NDArray[np.float64],
+                          friction: npt.NDArray[np.float64],
+                          out: npt.NDArray[np.float64] | None = None,
+                          scratch: npt.NDArray[np.float64] | None = None
+                          ) -> npt.NDArray[np.float64]:
+    """``r_th = noise + f_K|Kq| + f_G|G| + f_F|Q_f|`` (…, n), N·m², from the model's terms at
+    this cycle's state (…, n) and the noise floor (n,) or (…, n); into ``out`` if given, with
+    ``scratch`` (same shape) as the one temporary (a per-cycle caller allocates nothing)."""
+    shape = np.broadcast_shapes(stiffness.shape, np.shape(noise))
+    out = np.empty(shape) if out is None else out
+    tmp = np.empty(shape) if scratch is None else scratch
+    np.abs(stiffness, out=out)
+    out *= uncertainty.stiffness
+    for term, fraction in ((gravity, uncertainty.gravity), (friction, uncertainty.friction)):
+        np.abs(term, out=tmp)
+        tmp *= fraction
+        out += tmp
+    out += noise
+    return out

@@ -203,6 +203,12 @@ class Evaluator:
         self.warmup_s = time.perf_counter() - t0
         return self.warmup_s
 
+    def set_gravity(self, gravity_base: torch.Tensor) -> None:
+        """Gravity in each row's base frame, (batch, 3) or (3,), m/s², for calls that do not
+        pass their own: rows of robots mounted differently. It is an input of the compiled
+        functions, so nothing recompiles."""
+        self._gravity.copy_(gravity_base.to(self._gravity).expand_as(self._gravity))
+
     def cycle(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
               gravity_base: torch.Tensor | None = None) -> CycleTerms:
         g = self._gravity if gravity_base is None else gravity_base

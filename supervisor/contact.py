@@ -8,7 +8,9 @@ The Jacobians at the disks come from the
 loop's own kinematics evaluation (the backbone geometry), refreshed every
 `loop.geometry_every` cycles. A contact is present only where the residual leaves its noise
 floor; the policy's level is then `|f|` in N at the chosen disk (unit "N"), or the largest
-residual-to-threshold ratio (unit "ratio").
+residual-to-threshold ratio (unit "ratio"). With `thresholds.model_uncertainty` the floor of
+each coordinate grows with the model's own terms (`set_model_terms`): the bias a robot that
+differs from its model shows is not read as a contact.
 
 Two-segment robots: with the coupled chain (`chain`), one localization over the disks of both
 segments on the chain residual `[κ̂_parent; κ̂_child]` names the touched segment and disk (one
@@ -29,6 +31,7 @@ import numpy.typing as npt
 
 from crguard.estimators.config import ThresholdConfig, WrenchConfig
 from crguard.estimators.point_localizer import PointLocalizer
+from crguard.estimators.thresholds import model_error_threshold
 from crguard.estimators.wrench import WrenchSolver
 from crguard.segments.chain import ChainRows
 from crguard.segments.robot import Robot
@@ -104,6 +107,11 @@ class ContactStage:
         self.fit_residual: FloatArray = np.full(p, math.nan)
         self.margin: FloatArray = np.full(p, math.nan)
         self.threshold: FloatArray = np.tile(noise_vec, (p, 1)).astype(float)
+        self._noise: FloatArray = np.array(noise_vec, dtype=float)
+        self._scratch: FloatArray = np.zeros_like(self.threshold)
+        #: whether the threshold follows the model's terms (thresholds.model_uncertainty):
+        #: the loop then hands them over every cycle (:meth:`set_model_terms`)
+        self.uses_model_terms = self.threshold_cfg.model_uncertainty.any
         self.residual: FloatArray = np.zeros((p, n))  # what each segment was judged on
         self._ratio = RatioLevel(n)
         self._detect = np.ones(1, dtype=bool)
@@ -127,6 +135,14 @@ class ContactStage:
         else:
             np.take(disk_jacobians, self.candidates - 1, axis=1, out=self._jac)
         self._have_jacobians = True
+
+    def set_model_terms(self, stiffness: FloatArray, gravity: FloatArray,
+                        friction: FloatArray) -> None:
+        """This cycle's model terms per segment (P, n), N·m² (``Kq``, ``G``, ``Q_f`` from the
+        observer's model call): the per-coordinate threshold becomes the noise floor plus
+        their configured relative uncertainty (``model_error_threshold``)."""
+        model_error_threshold(self._noise, self.threshold_cfg.model_uncertainty, stiffness,
+                              gravity, friction, out=self.threshold, scratch=self._scratch)
 
     def update(self, residual: FloatArray, valid: npt.NDArray[np.bool_],
                observed_force: FloatArray | None = None) -> None:

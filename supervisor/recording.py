@@ -89,6 +89,18 @@ def default_path(settings: RecordingSettings, now: datetime | None = None) -> Pa
     return settings.directory / f"crguard-{now.strftime('%Y%m%dT%H%M%SZ')}.rrd"
 
 
+def events_path_beside(recording: Path) -> Path:
+    """A new event log for the run that writes `recording`: `<name>.events.sqlite3` beside it,
+    or `<name>-2.events.sqlite3`, … when a run of the same second (or an earlier run that wrote
+    the same recording path) has one there already: runs never share a log by default."""
+    path = recording.with_suffix(".events.sqlite3")
+    k = 2
+    while path.exists():
+        path = recording.with_name(f"{recording.stem}-{k}.events.sqlite3")
+        k += 1
+    return path
+
+
 @dataclass(frozen=True)
 class Camera:
     """Where the 3D view's eye starts: its position and look target, m, robot base frame."""

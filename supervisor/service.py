@@ -65,7 +65,6 @@ from crguard.drivers.udp_strings import UdpStringEncoderDriver
 from crguard.estimators.base import Estimator
 from crguard.estimators.registry import resolve_estimator
 from crguard.estimators.state_estimation import KalmanStateEstimator
-from crguard.estimators.velocity import VelocitySource
 from crguard.segments import dynamics as dyn
 from crguard.segments.chain import ChainRows
 from crguard.segments.realtime import (
@@ -83,10 +82,21 @@ from crguard.supervisor.api.server import ApiServer, start_api
 from crguard.supervisor.config import LoadedConfig
 from crguard.supervisor.contact import ContactStage
 from crguard.supervisor.coupling import SegmentCoupling
+from crguard.supervisor.estimation import (
+    SensorVelocity,
+    build_chain_estimator,
+    chain_sensing_matrix,
+    velocity_source,
+)
 from crguard.supervisor.eventlog import EventLog, EventWriter
 from crguard.supervisor.events import Fault, SegmentState
 from crguard.supervisor.policy import Policy, Transition
-from crguard.supervisor.recording import Recorder, side_camera
+from crguard.supervisor.recording import (
+    Recorder,
+    default_path,
+    events_path_beside,
+    side_camera,
+)
 from crguard.supervisor.snapshot import SegmentLayout, SnapshotBuffer, SnapshotLayout
 
 log = logging.getLogger(__name__)
@@ -145,51 +155,6 @@ class _SegmentIO:
         self.readings: FloatArray = np.zeros(n_readings)
 
 
-class _SensorVelocity(VelocitySource):
-    """The momentum observer's q̇: the Kalman filter fed with the raw sensor readings
-    (string lengths, capstan angles), reusing the observer's model terms for its prediction."""
-
-    def __init__(self, kf: KalmanStateEstimator, z: torch.Tensor, rows: list[int],
-                 n_segments: int) -> None:
-        self.kf = kf
-        self._z = z
-        self._rows = rows
-        self._idx = None if len(rows) == n_segments else torch.tensor(rows)
-        # a subset's readings and the ready mask, selected into buffers built once
-        self._z_rows = None if self._idx is None else z[self._idx].clone()
-        self._terms = torch.zeros(len(rows), dtype=torch.bool)
-        self._ready = torch.zeros(len(rows), dtype=torch.bool)
-        self.last_qd: torch.Tensor | None = None
-
-    def restart(self, mask: torch.Tensor) -> None:
-        self.kf.restart(mask)
-        self._terms[mask] = False
-
-    def estimate(self, q: torch.Tensor, tau: torch.Tensor, qd_given: torch.Tensor | None
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        z = self._z
-        if self._idx is not None and self._z_rows is not None:
-            z = torch.index_select(self._z, 0, self._idx, out=self._z_rows)
-        est = self.kf.update(z, tau)
-        self.last_qd = est.qd
-        torch.logical_not(est.fault, out=self._ready)
-        self._ready &= self._terms
-        return est.q, est.qd, self._ready
-
-    def observe_terms(self, mass: torch.Tensor, beta: torch.Tensor) -> None:
-        self.kf.observe_terms(mass, beta)
-        self._terms[:] = True
-
-
-def _velocity_source(config: Any) -> str | None:
-    """``velocity.source`` of an estimator config (a model or a plugin's mapping), if any."""
-    velocity = (config.get("velocity") if isinstance(config, Mapping)
-                else getattr(config, "velocity", None))
-    if isinstance(velocity, Mapping):
-        return velocity.get("source")
-    return getattr(velocity, "source", None)
-
-
 class _Selection:
     """Entries ``idx`` of a flat source tensor gathered into ``out``, every cycle: on the CPU
     one ``np.take`` on numpy views of both (a torch ``index_select`` costs several times as
@@ -218,7 +183,7 @@ class _Group:
     coupled chain of a two-segment robot (`chain`: one estimator row over both segments)."""
 
     def __init__(self, name: str, estimator: Estimator, rows: list[int], n_segments: int,
-                 velocity: _SensorVelocity | None,
+                 velocity: SensorVelocity | None,
                  standalone: KalmanStateEstimator | None,
                  chain: ChainRows | None = None, n_strings: int = 4) -> None:
         self.name = name
@@ -346,6 +311,7 @@ class Service:
         self._serve_api = serve_api
         self.error: BaseException | None = None
         self.final_event_id = 0  # the newest event id when the service stopped
+        self._started_noted = False  # "service started" is in the log: "stopped" goes too
         #: objects frozen out of the garbage collector at start (loop.freeze_gc; the freeze is
         #: process-wide: stopping one of several services in a process unfreezes all)
         self.frozen_objects = 0
@@ -494,15 +460,15 @@ class Service:
             sensing = torch.from_numpy(
                 np.stack([robot.segments[s].sensor.matrix for s in seg_names])
             )
-            velocity: _SensorVelocity | None = None
+            velocity: SensorVelocity | None = None
             standalone: KalmanStateEstimator | None = None
-            source = _velocity_source(config)
+            source = velocity_source(config)
             # the loop's Kalman filter on the raw sensors, for an estimator that takes a
             # velocity source (a plugin that does not builds its own from its config)
             takes_velocity = "velocity" in inspect.signature(cls).parameters
             if est.state_estimator is not None and source == "kalman" and takes_velocity:
                 kf = KalmanStateEstimator(params, est.state_estimator, sensing_matrix=sensing)
-                velocity = _SensorVelocity(kf, self.z_t, rows, len(names))
+                velocity = SensorVelocity(kf, self.z_t, rows, len(names))
                 instance = cls(params, config, segment_names=seg_names,  # type: ignore[call-arg]
                                velocity=velocity)
             else:
@@ -518,6 +484,14 @@ class Service:
         self.residual_valid = np.zeros(p, dtype=bool)
         self._rows_force: FloatArray = np.zeros((p, n))  # a chain's outputs, per segment
         self._rows_qd: FloatArray = np.zeros((p, n))
+        # the estimators' model terms per segment row, for thresholds that follow the state
+        self._terms_k: FloatArray = np.zeros((p, n))
+        self._terms_g: FloatArray = np.zeros((p, n))
+        self._terms_f: FloatArray = np.zeros((p, n))
+        #: (group, its estimator's model_terms, its segment rows): bound once, read per cycle
+        getters = [(g, getattr(g.estimator, "model_terms", None)) for g in self.groups]
+        self._terms_sources = [(g, get, np.array(g.rows, dtype=np.int64))
+                               for g, get in getters if get is not None]
         self.estimator_error: list[str | None] = [None] * p
         # the child's contact force as its observer residual sees it, for the per-segment
         # coupling (rows of skin-fusing estimators; NaN: the contact stage's own fit)
@@ -545,8 +519,11 @@ class Service:
         self._update_geometry()
         self._warm_up()
 
-        # Events, policy, snapshot, API handle, recorder.
-        self.event_log = EventLog(cfg.eventlog.path)
+        # Events, policy, snapshot, API handle, recorder. One timestamp names this run's
+        # recording and, unless eventlog.path is set, its own event log beside it.
+        run_recording = default_path(cfg.recording)
+        recording = cfg.recording.model_copy(update={"path": run_recording})
+        self.event_log = EventLog(cfg.eventlog.path or events_path_beside(run_recording))
         self._opened.append(self.event_log)
         self.writer = EventWriter(self.event_log)
         self.policy = Policy(cfg.policy, names)
@@ -585,7 +562,7 @@ class Service:
             root = self._parent.index(None)  # the 3D view frames the robot's straight pose
             camera = side_camera(self._mount_p[root], self._mount_r[root][:, 2],
                                  sum(robot.segments[s].length for s in names))
-            self.recorder = Recorder(cfg.recording, layout, camera=camera)
+            self.recorder = Recorder(recording, layout, camera=camera)
             self._opened.append(self.recorder)
             self.writer.add_listener(self.recorder.log_events)
         self._levels = [0.0] * p
@@ -647,32 +624,13 @@ class Service:
         p, c = chain.rows
         sp, sc = (robot.segments[names[i]].sensor for i in (p, c))
         ns = sp.n_strings
-        if sc.n_strings != ns:
-            raise ServiceError("the coupled chain needs both segments with the same encoders")
-        z = np.zeros((sp.matrix.shape[0] + sc.matrix.shape[0], 2 * self.n_coords))
-        n = self.n_coords
-        z[:ns, :n], z[ns:2 * ns, n:] = sp.matrix[:ns], sc.matrix[:ns]
-        z[2 * ns:2 * ns + 2, :n], z[2 * ns + 2:, n:] = sp.matrix[ns:], sc.matrix[ns:]
-        sensing = torch.from_numpy(z).unsqueeze(0)
+        try:
+            z = chain_sensing_matrix(sp, sc, self.n_coords)
+        except ValueError as exc:
+            raise ServiceError(str(exc)) from exc
         self.z_chain_t = torch.zeros(1, z.shape[0], dtype=torch.float64)
-        params: Any = chain.chain
-        label = ["+".join(names)]
-        velocity: _SensorVelocity | None = None
-        standalone: KalmanStateEstimator | None = None
-        source = _velocity_source(config)
-        # the estimator's own model call also gives the loop its geometry, where it can
-        extra: dict[str, Any] = {"geometry": True} if cls.provides_geometry else {}
-        if est.state_estimator is not None and source == "kalman":
-            kf = KalmanStateEstimator(params, est.state_estimator, sensing_matrix=sensing,
-                                      n_strings=2 * ns)
-            velocity = _SensorVelocity(kf, self.z_chain_t, [0], 1)
-            instance = cls(params, config, segment_names=label,  # type: ignore[call-arg]
-                           velocity=velocity, **extra)
-        else:
-            if est.state_estimator is not None and source == "given":
-                standalone = KalmanStateEstimator(params, est.state_estimator,
-                                                  sensing_matrix=sensing, n_strings=2 * ns)
-            instance = cls(params, config, segment_names=label, **extra)
+        instance, velocity, standalone = build_chain_estimator(
+            cls, chain.chain, est, config, "+".join(names), z, 2 * ns, self.z_chain_t)
         return _Group(est_name, instance, [0, 1], 2, velocity, standalone, chain, ns)
 
     def _warm_up(self, cycles: int = 3) -> None:
@@ -728,6 +686,15 @@ class Service:
         if self._thread is not None:
             raise ServiceError("the service is already started")
         self.writer.start()
+        if self._serve_api:
+            try:
+                if isinstance(self.api, ApiProcess):
+                    self.api.wait_serving()  # launched at build
+                else:
+                    self.api = start_api(self.handle, self.config.api, self.token)
+            except BaseException:  # no API (a port in use, …): nothing of the service stays,
+                self.stop()        # and its log gets no start or stop of a run that never ran
+                raise
         self.handle.note(
             "service started",
             robot=self.robot.config.name,
@@ -735,15 +702,7 @@ class Service:
             segments=list(self.names),
             recording=str(self.recorder.path) if self.recorder and self.recorder.path else None,
         )
-        if self._serve_api:
-            try:
-                if isinstance(self.api, ApiProcess):
-                    self.api.wait_serving()  # launched at build
-                else:
-                    self.api = start_api(self.handle, self.config.api, self.token)
-            except BaseException:  # no API (a port in use, …): nothing of the service stays
-                self.stop()
-                raise
+        self._started_noted = True
         if self.config.loop.freeze_gc:  # the start-up heap out of the collector's sight
             self.frozen_objects = freeze_objects(full_collection=False)
         self._thread = threading.Thread(target=self._run, name="crguard-loop", daemon=True)
@@ -823,11 +782,12 @@ class Service:
             finally:
                 self.api = None
         if self.writer.running:
-            try:
-                self.handle.note("service stopped", cycles=self.counters.cycles,
-                                 missed_deadlines=self.counters.missed_deadlines)
-            except Exception:  # the log may be the thing that failed
-                log.exception("could not log the service stop")
+            if self._started_noted:
+                try:
+                    self.handle.note("service stopped", cycles=self.counters.cycles,
+                                     missed_deadlines=self.counters.missed_deadlines)
+                except Exception:  # the log may be the thing that failed
+                    log.exception("could not log the service stop")
             self.handle.close(timeout)
         if not self.event_log.closed:
             self.final_event_id = self.event_log.last_id()
@@ -982,6 +942,8 @@ class Service:
             geo = self.groups[0].estimator.geometry()
             if geo is not None:
                 self.contact.set_disk_jacobians(geo.disk_jacobians.numpy())
+        if self.contact.uses_model_terms:
+            self._model_terms_to_contact()
         self.contact.update(self.residual, self.residual_valid, self._observed_force)
         t4 = clock()
         stage[1] += t2 - t1
@@ -1110,6 +1072,23 @@ class Service:
                     errors[i] = message
                     self.residual[i] = math.nan
                     self.residual_valid[i] = False
+
+    def _model_terms_to_contact(self) -> None:
+        """The estimators' model terms (Kq, G, Q_f) per segment row → the contact stage's
+        thresholds (`thresholds.model_uncertainty`); rows without them keep the floor."""
+        k, g_, f = self._terms_k, self._terms_g, self._terms_f
+        for grp, get, rows in self._terms_sources:
+            terms = get()
+            if terms is None:
+                continue
+            parts = (terms.stiffness.numpy(), terms.gravity.numpy(),
+                     terms.friction.generalized.numpy())
+            for y, out in zip(parts, (k, g_, f), strict=True):
+                if grp.chain is not None:
+                    grp.per_row(y, out)
+                else:
+                    out[rows] = y
+        self.contact.set_model_terms(k, g_, f)
 
     def _readings(self, g: _Group) -> torch.Tensor:
         """The group's sensor readings (a chain's in its own buffer, which its state

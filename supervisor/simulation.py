@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from crguard.configs import shipped
 from crguard.drivers.can_bus import CanBusConfig
 from crguard.drivers.sim_scenario import Scenario, load_scenario
 from crguard.drivers.simrobot import SimRobot, SimWiring
@@ -47,8 +48,7 @@ from crguard.supervisor.service import Service, ServiceError
 
 log = logging.getLogger(__name__)
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_SCENARIO = REPO_ROOT / "configs" / "scenarios" / "default.yaml"
+DEFAULT_SCENARIO = shipped("scenarios", "default.yaml")
 HOST = "127.0.0.1"
 
 

@@ -169,17 +169,20 @@ PERCENTILES_MAX_AGE_S = 0.1
 class LoopStats:
     """Cycle compute times over a sliding window plus totals; written by the loop only."""
 
-    __slots__ = ("_ring", "_i", "_n", "cycles", "overruns", "max_us", "last_us", "_lock",
-                 "_percentiles")
+    __slots__ = ("_ring", "_late", "_i", "_n", "cycles", "overruns", "window_overruns",
+                 "max_us", "last_us", "_lock", "_percentiles")
 
     def __init__(self, window: int = 10_000) -> None:
         if window < 1:
             raise SnapshotError("the loop statistics window must hold at least 1 cycle")
         self._ring: FloatArray = np.zeros(window)
+        #: which of the window's cycles overran (a Python list: one item set per cycle)
+        self._late: list[bool] = [False] * window
         self._i = 0
         self._n = 0
         self.cycles = 0
         self.overruns = 0
+        self.window_overruns = 0  # overruns among the window's cycles (health's fraction)
         self.max_us = 0.0
         self.last_us = 0.0
         self._lock = threading.Lock()  # only for reset() vs. summary(); record() takes none
@@ -190,6 +193,9 @@ class LoopStats:
         """Add one cycle's compute time (µs); `overrun`: it missed its deadline."""
         i = self._i
         self._ring[i] = cycle_us
+        if self._late[i] != overrun:
+            self.window_overruns += 1 if overrun else -1
+            self._late[i] = overrun
         i += 1
         self._i = 0 if i == self._ring.shape[0] else i
         if self._n < self._ring.shape[0]:
@@ -230,6 +236,7 @@ class LoopStats:
         return LoopStatsSnapshot(
             cycles=self.cycles,
             overruns=self.overruns,
+            window_overruns=self.window_overruns,
             cycle_p50_us=float(p50),
             cycle_p99_us=float(p99),
             cycle_max_us=self.max_us if n else math.nan,
@@ -244,6 +251,8 @@ class LoopStats:
             self._n = 0
             self.cycles = 0
             self.overruns = 0
+            self.window_overruns = 0
+            self._late = [False] * len(self._late)
             self.max_us = 0.0
             self.last_us = 0.0
 
@@ -259,6 +268,7 @@ class LoopStatsSnapshot:
     cycle_max_us: float
     cycle_last_us: float
     window: int
+    window_overruns: int = 0  # of the window's cycles, how many overran
 
 
 @dataclass(frozen=True, slots=True)

@@ -2,22 +2,25 @@
 #
 # The paper's multi-segment experiment (ROBOT.md): both segments horizontal under gravity (the
 # reference robot's default mounting), capstans holding 0°, and a contact on the distal 4th
-# spacer disk from t = 1 s on, [20, −15] N in the local disk frame, constant afterwards.
+# spacer disk from t = 1 s to t = 2.5 s, [20, −15] N (25 N) in the local disk frame: the
+# segment latches STOP, and once the contact is gone the latch can be acknowledged.
 # Units: SI, angles in degrees where a key says `_deg`; times are simulation (physics) time.
 scenario:
   name: default
-  description: distal 4th-disk contact at 1 s, [20, -15] N, robot horizontal and holding
+  description: distal 4th-disk contact from 1 s to 2.5 s, [20, -15] N, robot horizontal and holding
   duration_s: 3.0
   seed: 1
   physics:
-    dt_s: 0.001                    # 1 kHz; semi-implicit Euler is stable (fastest mode ~49 Hz)
+    dt_s: 0.0025                   # 400 Hz: semi-implicit Euler is stable (fastest mode of the
+                                   # linearized plant ~49 Hz: ω·dt = 0.77 < 2), and the robot
+                                   # leaves the service room on two shared cores
     integrator: semi_implicit_euler
     with_friction: true
     gravity: true
     start: equilibrium             # at rest, sagging under gravity
     max_realtime_factor: 1.0
   sensors:
-    rate_hz: 1000.0
+    rate_hz: 400.0                 # twice the service's 200 Hz loop (configs/service/sim.yaml)
     noise:
       string_encoder_m: 1.0e-4     # ROBOT.md: mean string-encoder error 0.1 mm (paper)
       motor_encoder_counts: 0.0
@@ -34,10 +37,10 @@ scenario:
       - {angle_deg: {kind: constant, value: 0.0}}
       - {angle_deg: {kind: constant, value: 0.0}}
   contacts:
-    - {segment: distal, disk: 4, force_n: [20.0, -15.0], kind: step, start_s: 1.0}
+    - {segment: distal, disk: 4, force_n: [20.0, -15.0], kind: step, start_s: 1.0, end_s: 2.5}
   skin:
     enabled: true
-    rate_hz: 500.0                 # all disks every 2nd sensor cycle
+    rate_hz: 200.0                 # all disks every 2nd sensor cycle
     contact_threshold_n: 0.5
     force_noise_n: 0.1
     proximity_noise_m: 0.001

@@ -2,8 +2,10 @@
 
 The command runs as a subprocess (its own simulated-robot child process, loopback UDP and CAN
 `udp_multicast`), REST on an ephemeral port, the token from CRGUARD_TOKEN. The scenario: the
-default one (robot horizontal, holding) with the distal 4th-disk contact [20, −15] N from
-t = 1.0 s to 1.8 s (physics time), so the latch can be acknowledged once the contact is gone.
+shipped default (robot horizontal, holding; the distal 4th-disk contact [20, −15] N from
+t = 1.0 s to 2.5 s, physics time), so the README's acknowledgement works once the contact is
+gone. A run whose story failed on an overloaded loop is run again with the loop at 100 Hz, up
+to ATTEMPTS runs, then the test fails; a loaded run whose story held passes, its load printed.
 """
 
 from __future__ import annotations
@@ -27,9 +29,15 @@ from crguard.supervisor import recording as rec_mod
 
 REPO = Path(__file__).resolve().parents[2]
 ONSET_S = 1.0
-CONTACT_END_S = 1.8
+CONTACT_END_S = 2.5
 DURATION_S = 12.0
 TOKEN = "e2e-test-token-0123456789abcdef"
+#: runs of a story that failed on an overloaded loop (more than a fifth of its cycles late)
+#: before the test fails; never skipped
+ATTEMPTS = 3
+#: the loop rate of each attempt: the shipped 200 Hz first; an attempt after an overloaded one
+#: runs the loop slower (100 Hz: 10 ms a cycle), which a loaded 2-core machine can hold
+RATES_HZ = (200.0, 100.0, 100.0)
 
 
 class SimProcess:
@@ -42,6 +50,7 @@ class SimProcess:
         self.auth = {"Authorization": f"Bearer {TOKEN}"}
         self.first_detection: dict[str, Any] | None = None
         self.overloaded: str | None = None
+        self.story_error: AssertionError | None = None
 
     def events(self, c: httpx.Client, since: int = 0) -> list[dict[str, Any]]:
         r = c.get("/v1/events", params={"since": since, "limit": 1000})
@@ -54,24 +63,20 @@ class SimProcess:
         return out
 
 
-def _write_scenario(path: Path) -> Path:
+def test_the_default_scenario_releases_its_contact() -> None:
     data = yaml.safe_load((REPO / "configs" / "scenarios" / "default.yaml").read_text())
-    data["scenario"]["contacts"] = [{
-        "segment": "distal", "disk": 4, "force_n": [20.0, -15.0], "kind": "step",
-        "start_s": ONSET_S, "end_s": CONTACT_END_S,
-    }]
-    path.write_text(yaml.safe_dump(data))
-    return path
+    (contact,) = data["scenario"]["contacts"]
+    assert (contact["segment"], contact["disk"], contact["start_s"], contact["end_s"]) == (
+        "distal", 4, ONSET_S, CONTACT_END_S)
+    assert np.hypot(*contact["force_n"]) == 25.0
 
 
-@pytest.fixture(scope="module")
-def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
-    tmp = tmp_path_factory.mktemp("sim")
+def _launch(tmp: Path, rate_hz: float) -> SimProcess:
     rrd = tmp / "run.rrd"
     argv = [
         sys.executable, "-m", "crguard.supervisor", "sim",
-        "--scenario", str(_write_scenario(tmp / "scenario.yaml")),
         "--port", "0", "--recording", str(rrd), "--duration", str(DURATION_S),
+        "--set", f"loop.rate_hz={rate_hz:g}",
         "--set", f"eventlog.path={tmp / 'events.sqlite3'}",
         # The overrun fault has its own test; here a loaded CI machine must not end the story.
         "--set", "policy.overrun_streak=50",
@@ -102,13 +107,42 @@ def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
     if url is None:
         proc.kill()
         pytest.fail("crguard sim did not come up:\n" + "".join(lines) + proc.stdout.read())
-    s = SimProcess(proc, url, rrd, lines)
+    return SimProcess(proc, url, rrd, lines)
+
+
+def _end(s: SimProcess) -> None:
+    if s.proc.poll() is None:
+        s.proc.terminate()
+        s.proc.wait(30)
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
+    """The first run whose story held (up to ATTEMPTS runs). A run whose story failed on an
+    overloaded loop is run again (slower); a story that failed on a loop that kept its rate
+    fails at once. The story's own targets (detection within 100 ms at the touched disk,
+    STOP, quick stop, acknowledgement) are asserted on every run, loaded or not."""
+    runs: list[SimProcess] = []
     try:
-        yield s
+        for attempt in range(ATTEMPTS):
+            s = _launch(tmp_path_factory.mktemp(f"sim{attempt}"), RATES_HZ[attempt])
+            runs.append(s)
+            with httpx.Client(base_url=s.url, timeout=5.0) as c:
+                s.story_error = None
+                try:
+                    _story(s, c)
+                except AssertionError as exc:
+                    s.story_error = exc
+            if s.overloaded is not None:
+                print(f"attempt {attempt + 1}: {s.overloaded}")
+            if s.story_error is None or s.overloaded is None:
+                break
+            if attempt + 1 < ATTEMPTS:
+                _end(s)  # the last run is kept: its recording is checked below
+        yield runs[-1]
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            proc.wait(30)
+        for s in runs:
+            _end(s)
 
 
 def _wait(predicate: Any, timeout_s: float, interval_s: float = 0.02) -> Any:
@@ -122,12 +156,16 @@ def _wait(predicate: Any, timeout_s: float, interval_s: float = 0.02) -> Any:
 
 
 def test_contact_detected_stopped_acknowledged(sim: SimProcess) -> None:
-    with httpx.Client(base_url=sim.url, timeout=5.0) as c:
-        _story(sim, c)
+    if sim.story_error is not None:
+        if sim.overloaded is not None:
+            raise AssertionError(f"{sim.overloaded}, and the story failed in all {ATTEMPTS} "
+                                 f"runs: {sim.story_error}") from sim.story_error
+        raise sim.story_error
 
 
 def _story(sim: SimProcess, c: httpx.Client) -> None:
-    assert _wait(lambda: c.get("/v1/health").json()["status"] == "ok", 30.0)
+    # alive: "ok", or "degraded" by overruns on a loaded machine (judged at the end)
+    assert _wait(lambda: c.get("/v1/health").json()["alive"], 30.0)
     printed = "".join(sim.lines)
     assert TOKEN in printed and sim.url in printed  # the command prints what a user needs
 
@@ -144,6 +182,9 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
     assert scoring_from < ONSET_S - 0.2, (
         f"the service scores residuals from robot time {scoring_from:.3f} s: start-up took "
         f"{ready[0]['data']['sensor_time_s']:.3f} s of the scenario's clock")
+    # the loop's load is judged over the story (from here to the detection), not over the
+    # start-up, whose first cycles load packages and warm caches before anything is scored
+    before = c.get("/v1/health").json()["loop"]
     onset = _wait(lambda: distal("contact_onset") or distal("stop"), 15.0)
     assert onset, f"no contact detected; events: {sim.events(c)}"
     first = onset[0]
@@ -154,6 +195,13 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
           f"{first['data']['disk']}, loop {health['mode']} p50 {loop['cycle_p50_us']:.0f} µs "
           f"p99 {loop['cycle_p99_us']:.0f} µs overruns {loop['overruns']}/{loop['cycles']}")
     sim.first_detection = first
+    # The loop's load over the story: noted, and a reason to run again only if the story
+    # then fails (an overloaded run can stop the robot on its overrun streak first).
+    overruns = loop["overruns"] - before["overruns"]
+    cycles = loop["cycles"] - before["cycles"]
+    if overruns > 0.2 * max(1, cycles):
+        sim.overloaded = (f"loop overloaded ({overruns} of the story's {cycles} cycles "
+                          f"overran; first detection {detect_s * 1e3:.0f} ms after onset)")
     assert detect_s > 0.0, "detected before the contact began"
     assert first["data"]["disk"] is not None
 
@@ -195,12 +243,6 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
     assert distal_now["state"] in ("RUN", "CONTACT") or distal_now["latch_id"] != stop[
         "latch_id"], distal_now
 
-    # Latency target, kept honest: only meaningful when the loop held its rate.
-    if loop["overruns"] > 0.2 * max(1, loop["cycles"]):
-        sim.overloaded = (f"loop overloaded ({loop['overruns']} of {loop['cycles']} cycles "
-                          "overran)")
-        pytest.skip(f"{sim.overloaded}: detection {detect_s * 1e3:.0f} ms not judged against "
-                    "100 ms")
     assert detect_s <= 0.100, f"detected {detect_s * 1e3:.0f} ms after onset"
 
 
@@ -211,8 +253,8 @@ def test_first_detection_is_at_the_fourth_disk(sim: SimProcess) -> None:
     benchmarks/first_detection.py); on the Kalman velocity the onset named disk 4 in 5 of 16
     runs and the STOP in 12 of 16."""
     first = sim.first_detection
-    if first is None:
-        pytest.skip("the end-to-end story did not get to a detection")
+    assert sim.story_error is None and first is not None, (
+        f"the end-to-end story did not get to a detection: {sim.story_error}")
     print(f"first detection at disk {first['data']['disk']}")
     assert first["data"]["disk"] == 4, first["data"]
 
