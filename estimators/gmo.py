@@ -39,7 +39,7 @@ from crguard.segments.evaluator import Geometry
 
 from .base import Estimator
 from .config import GmoConfig
-from .model_terms import TermsEvaluator, observer_terms_numpy
+from .model_terms import TermsEvaluator, TermsFunction, observer_terms_numpy
 from .velocity import BackwardDifference, GivenVelocity, VelocitySource
 
 
@@ -55,9 +55,13 @@ class MomentumObserver(Estimator):
     def __init__(self, params: SegmentParams, config: GmoConfig | Mapping[str, Any] | None = None,
                  segment_names: Sequence[str] | None = None,
                  velocity: VelocitySource | None = None, batch: int | None = None,
-                 geometry: bool = False) -> None:
+                 geometry: bool = False, terms: TermsFunction | None = None) -> None:
+        """``terms``: the model terms' source in place of the observer's own evaluator, a
+        callable ``(q, q̇, τ) → ObserverTerms`` for its rows (a study's shared model, a
+        replay's precomputed terms); ``geometry`` and ``compile`` then do not apply."""
         self._velocity_override = velocity
         self._want_geometry = geometry
+        self._terms_override = terms
         super().__init__(params, config, segment_names, batch)
 
     def _build(self) -> None:
@@ -88,8 +92,10 @@ class MomentumObserver(Estimator):
                       if kind == "sliding" else None)
         self._pos = 0
         self.velocity = self._velocity_override or self._make_velocity()
-        self._terms = TermsEvaluator(self.params, p, cfg.include_friction, cfg.include_damping,
-                                     cfg.compile, self._want_geometry)
+        self._terms: TermsEvaluator | TermsFunction = (
+            self._terms_override if self._terms_override is not None else TermsEvaluator(
+                self.params, p, cfg.include_friction, cfg.include_damping, cfg.compile,
+                self._want_geometry))
         #: the numpy update on the CPU (None: the torch update; set it None to force that)
         self.numpy_update: _NumpyUpdate | None = (
             _NumpyUpdate(self) if self.device.type == "cpu" else None)
@@ -108,6 +114,11 @@ class MomentumObserver(Estimator):
         kdict["dt_s"] = self.dt
         return KalmanStateEstimator(self.params, kdict,
                                     batch=self.n_segments).as_velocity_source()
+
+    @property
+    def model_function(self) -> TermsEvaluator | TermsFunction:
+        """What answers this observer's model calls: ``(q, q̇, τ) → ObserverTerms``."""
+        return self._terms
 
     def geometry(self) -> Geometry | None:
         """Frames and disk Jacobians at the (filtered) state of the last step, from the same

@@ -25,12 +25,16 @@ import torch
 
 from crguard.segments import Contacts, SegmentParams
 from crguard.segments import dynamics as dyn
+from crguard.segments.aot import LazyCompiled, options_for_batch
 from crguard.segments.friction import FrictionResult
 from crguard.segments.rigid_body import RigidBodyTerms, rigid_body_terms
 from crguard.segments.tensorops import mv, tmv
 
 from .base import Estimator
 from .config import JfdConfig
+
+#: a source of the rigid-body terms of a fixed set of rows: ``(q, q̇, τ) → RigidBodyTerms``
+RigidBodyFunction = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], RigidBodyTerms]
 
 
 def _terms_tuple(p: dyn.Model, with_friction: bool, derivative: str
@@ -53,14 +57,19 @@ class RigidBodyModel:
     """:func:`rigid_body_terms` for any number of rows (states), eager or compiled.
 
     Eager (default): the complex step, all rows in one call. ``compile=True``: forward mode in
-    one ``torch.compile`` graph (static shapes, tens of seconds to build, then ~50 µs per row
-    on one CPU thread) of ``batch`` rows with ``n_contacts`` contacts per row; more rows are
-    evaluated in chunks of ``batch`` (the last one zero-padded), so one graph serves a
-    simulation of ``batch`` runs and estimators over any multiple of them.
+    one graph of ``batch`` rows with ``n_contacts`` contacts per row (static shapes, then
+    ~50 µs per row on one CPU thread); more rows are evaluated in chunks of ``batch`` (the
+    last one zero-padded), so one graph serves a simulation of ``batch`` runs and estimators
+    over any multiple of them. ``backend``: ``"dynamo"`` is ``torch.compile`` (tens of
+    seconds to build in every process), ``"aot"`` an AOTInductor package from the disk cache
+    the service's evaluator uses (minutes to build once, seconds to load after).
     """
 
     def __init__(self, params: dyn.Model, batch: int, compile: bool = False,
-                 with_friction: bool = True, n_contacts: int = 1) -> None:
+                 with_friction: bool = True, n_contacts: int = 1,
+                 backend: str = "dynamo") -> None:
+        if backend not in ("dynamo", "aot"):
+            raise ValueError(f"backend must be 'dynamo' or 'aot', not {backend!r}")
         self.params = params
         self.batch = int(batch)
         self.compiled = compile
@@ -69,7 +78,10 @@ class RigidBodyModel:
         self._s0 = torch.zeros(self.batch, n_contacts, dtype=dtype, device=device)
         self._w0 = torch.zeros(self.batch, n_contacts, 6, dtype=dtype, device=device)
         self._fn: Callable[..., Any] | None = None
-        if compile:
+        if compile and backend == "aot":
+            self._fn = LazyCompiled(_terms_tuple(params, with_friction, "forward"),
+                                    "rigid_body", options_for_batch(self.batch))
+        elif compile:
             # one cache entry per model a process builds (each closes over its own constants)
             dynamo_config = torch._dynamo.config
             dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, 64)
@@ -123,9 +135,10 @@ class RigidBodyModel:
 class JointForceDeviation(Estimator):
     """Inverse-dynamics residual with finite differences and a causal Gaussian filter.
 
-    ``model``: a :class:`RigidBodyModel` of these parameters to evaluate the model terms with
-    (e.g. one compiled graph shared with a simulation); by default the JFD builds its own for
-    its rows, compiled when ``config.compile``.
+    ``model``: what evaluates the model terms of its rows: a :class:`RigidBodyModel` of these
+    parameters (e.g. one compiled graph shared with a simulation) or any callable
+    ``(q, q̇, τ) → RigidBodyTerms`` (a replay's precomputed terms); by default the JFD builds
+    its own, compiled when ``config.compile``.
     """
 
     name = "jfd"
@@ -135,7 +148,7 @@ class JointForceDeviation(Estimator):
 
     def __init__(self, params: SegmentParams, config: JfdConfig | Mapping[str, Any] | None = None,
                  segment_names: Sequence[str] | None = None, batch: int | None = None,
-                 model: RigidBodyModel | None = None) -> None:
+                 model: RigidBodyModel | RigidBodyFunction | None = None) -> None:
         self._model_override = model
         super().__init__(params, config, segment_names, batch)
 
@@ -157,11 +170,17 @@ class JointForceDeviation(Estimator):
         self._known_prev = torch.zeros(p, n, dtype=self.dtype, device=self.device)
         self._count = torch.zeros(p, dtype=torch.long, device=self.device)
         self._raw = torch.zeros(p, n, dtype=self.dtype, device=self.device)
-        self._model = self._model_override or RigidBodyModel(
-            self.params, p, compile=self.config.compile,
-            with_friction=self.config.include_friction)
-        if self._model.compiled and self._model.warmup_s == 0.0:
+        self._model: RigidBodyModel | RigidBodyFunction = (
+            self._model_override or RigidBodyModel(self.params, p, compile=self.config.compile,
+                                                   with_friction=self.config.include_friction))
+        if (isinstance(self._model, RigidBodyModel) and self._model.compiled
+                and self._model.warmup_s == 0.0):
             self._model.warm_up()
+
+    @property
+    def model_function(self) -> RigidBodyModel | RigidBodyFunction:
+        """What answers this estimator's model calls: ``(q, q̇, τ) → RigidBodyTerms``."""
+        return self._model
 
     def _restart(self, mask: torch.Tensor) -> None:
         self._count[mask] = 0

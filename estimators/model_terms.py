@@ -24,16 +24,21 @@ class ObserverTerms(NamedTuple):
     terms: dyn.CycleTerms
 
 
+#: a source of observer terms: ``(q, q̇, τ) → ObserverTerms`` for a fixed set of rows
+TermsFunction = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], ObserverTerms]
+
+
 def observer_terms(params: SegmentParams, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
                    include_friction: bool = True, include_damping: bool = True
                    ) -> ObserverTerms:
     """``M``, ``β`` and ``p`` at one state per segment."""
     ct = dyn.cycle_terms(params, q, qd, tau, with_friction=include_friction)
-    return _combine(ct, qd, include_friction, include_damping)
+    return combine_terms(ct, qd, include_friction, include_damping)
 
 
-def _combine(ct: dyn.CycleTerms, qd: torch.Tensor, include_friction: bool,
-             include_damping: bool) -> ObserverTerms:
+def combine_terms(ct: dyn.CycleTerms, qd: torch.Tensor, include_friction: bool,
+                  include_damping: bool) -> ObserverTerms:
+    """``β`` and ``p = M q̇`` from a model call's terms (damping and friction as configured)."""
     beta = ct.actuation + ct.coriolis_t_qdot - ct.gravity - ct.stiffness
     if include_damping:
         beta = beta - ct.damping
@@ -74,7 +79,7 @@ class TermsEvaluator:
     def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor) -> ObserverTerms:
         ct = self._ev.cycle(q, qd, tau)
         self.last_terms = ct
-        return _combine(ct, qd, self.include_friction, self.include_damping)
+        return combine_terms(ct, qd, self.include_friction, self.include_damping)
 
     def into_numpy(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
                    beta: np.ndarray, momentum: np.ndarray) -> torch.Tensor:
@@ -93,7 +98,7 @@ class TermsEvaluator:
         return ct.mass
 
 
-def observer_terms_numpy(terms: TermsEvaluator | Callable[..., ObserverTerms], q: torch.Tensor,
+def observer_terms_numpy(terms: TermsEvaluator | TermsFunction, q: torch.Tensor,
                          qd: torch.Tensor, tau: torch.Tensor, beta: np.ndarray,
                          momentum: np.ndarray) -> torch.Tensor:
     """β and p of ``terms`` (a TermsEvaluator, or any callable returning ObserverTerms) written

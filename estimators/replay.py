@@ -29,7 +29,8 @@ import argparse
 import csv
 import math
 import sys
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -37,11 +38,14 @@ import numpy as np
 import torch
 import yaml
 from pydantic import ValidationError
+from tqdm import tqdm
 
 from crguard.configs import shipped
-from crguard.segments import Robot, load_robot
+from crguard.segments import Robot, SegmentParams, load_robot
+from crguard.segments.aot import cache_dir
 from crguard.segments.config import ConfigError
 
+from . import series
 from .base import Estimator, EstimatorConfigError
 from .config import StateEstimatorConfig, ThresholdConfig, WrenchConfig
 from .gmo import MomentumObserver
@@ -150,15 +154,23 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
            estimators: Sequence[str] = ("gmo", "jfd"),
            config: Mapping[str, Any] | str | Path | None = None,
            segments: Sequence[str] | None = None,
-           faulted_rows: list[int] | None = None) -> int:
+           faulted_rows: list[int] | None = None, compile: bool | None = None,
+           progress: bool = False, notes: list[str] | None = None,
+           timings: dict[str, float] | None = None) -> int:
     """Run ``estimators`` over a logged CSV; write ``out_csv``; return the rows written.
     ``faulted_rows``, when given, receives the file lines of samples with a NaN/infinite value.
 
     ``config`` (a mapping or a YAML file) may hold ``gmo``, ``jfd`` (or any registered name),
     ``state_estimator``, ``thresholds`` and ``wrench`` sections; an ``estimators:`` section
     of a service config is accepted too. ``segments`` defaults to every segment of the robot
-    with columns in the file.
+    with columns in the file. ``compile``: evaluate the model through compiled packages (the
+    service's cache; minutes the first time), None: when the log is long enough to pay for
+    it (:data:`COMPILE_FROM_ROWS`). ``notes``, when given, receives one line per choice the
+    replay made (the model path, where the noise on ``q`` came from); ``timings`` the wall
+    seconds of its phases (``read``, ``build``: the estimators and their model packages,
+    compiled or loaded, ``estimators``: their runs, ``thresholds``, ``write``).
     """
+    clock = _Clock(timings)
     cfg = _load_config(config)
     rb = robot if isinstance(robot, Robot) else load_robot(robot)
     header, raw_rows, data, lines = _read_csv(Path(data_csv))
@@ -208,73 +220,268 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
             torch.from_numpy(z_all[:, i])).numpy() for i, s in enumerate(names)], 1))
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 1e-3
     params = rb.stacked_params(names)
-
     if not estimators:
         raise EstimatorConfigError("no estimators to replay")
-    instances: dict[str, Estimator] = {}
+    _check_applies(cfg, estimators, have_raw)
+    said = notes if notes is not None else []
+    if compile is None:
+        compile = len(t) * len(names) >= COMPILE_FROM_ROWS
+    said.append("model: compiled packages (cache: " + str(cache_dir() / "aoti") + ")"
+                if compile else "model: eager (short log; --compile to use the compiled path)")
+    inputs = series.Inputs(t, q, tau)
+    clock.lap("read")
+    bar = tqdm(total=len(t) * (len(estimators) + 1), desc="replay", unit="sample",
+               disable=not progress, leave=False, delay=2.0)
+    results: dict[str, series.Estimates] = {}
+    building = running = 0.0
     for name in estimators:
+        t_build = time.perf_counter()
         cls = resolve_estimator(name)
         ecfg = dict(cfg.get(name, {}) or {})
         ecfg["dt_s"] = dt
-        if cls is MomentumObserver and have_raw:
-            src = ecfg.get("velocity", {}).get("source", "kalman")
-            if src == "kalman":
-                kcfg = dict(cfg.get("state_estimator", {}) or {})
-                kcfg["dt_s"] = dt
-                kf = KalmanStateEstimator(params, StateEstimatorConfig.model_validate(kcfg),
-                                          sensing_matrix=sensing)
-                instances[name] = MomentumObserver(params, ecfg, segment_names=names,
-                                                   velocity=kf.as_velocity_source())
-                continue
-        instances[name] = cls(params, ecfg, segment_names=names)
+        if cls is MomentumObserver:
+            ecfg = _gmo_velocity(ecfg, q, have_raw, said, name)
+        make = _stepped_factory(cls, params, ecfg, names, cfg, dt, have_raw, sensing, compile)
+        how = series.plan(cls, params, ecfg, names, compile, make)
+        t_run = time.perf_counter()
+        results[name], _ = series.run(how, inputs, bar)
+        running += time.perf_counter() - t_run
+        building += t_run - t_build
+        said.append(f"{name}: {how.how}")
+    clock.lap("estimators")
+    if timings is not None:  # the estimators' phase split: models built, then run
+        timings["build"], timings["estimators"] = building, running
     th_cfg = ThresholdConfig.model_validate(cfg.get("thresholds", {}) or {})
-    detectors = {name: ThresholdDetector(params, th_cfg) for name in instances}
-    wr_cfg = WrenchConfig.model_validate(cfg.get("wrench", {}) or {})
-    solvers = {name: WrenchSolver(params, rb.segments[names[0]].disk_positions, wr_cfg)
-               for name in instances}
     every = int(cfg.get("threshold_every", 10))
+    thr = _threshold_series(params, th_cfg, q, tau, dt, every, bar)
+    bar.close()
+    clock.lap("thresholds")
+    wr_cfg = WrenchConfig.model_validate(cfg.get("wrench", {}) or {})
+    disk_positions = rb.segments[names[0]].disk_positions
+    rows = _write(out_csv, header, raw_rows, carried, t, names, results, thr, params, th_cfg,
+                  wr_cfg, disk_positions, q)
+    clock.lap("write")
+    return rows
 
+
+class _Clock:
+    """Wall seconds per phase into ``into`` (None: not kept)."""
+
+    def __init__(self, into: dict[str, float] | None) -> None:
+        self.into = into
+        self.t = time.perf_counter()
+
+    def lap(self, phase: str) -> None:
+        now = time.perf_counter()
+        if self.into is not None:
+            self.into[phase] = now - self.t
+        self.t = now
+
+
+#: samples × segments from which a replay compiles its model by default (20 s at 1 kHz of
+#: one segment: the eager model takes ~10 ms a sample, a cold compile minutes, a cached
+#: package seconds to load)
+COMPILE_FROM_ROWS = 20_000
+
+
+def _check_applies(cfg: Mapping[str, Any], estimators: Sequence[str], have_raw: bool) -> None:
+    """A ``state_estimator`` section that this replay would not use is an error that says
+    where the setting goes."""
+    if "state_estimator" not in cfg:
+        return
+    if not have_raw:
+        raise EstimatorConfigError(
+            "the state_estimator section applies to raw sensor columns (<segment>.string…, "
+            "<segment>.theta0/1), and this log has q columns: set the GMO's Kalman velocity "
+            "under gmo.velocity.kalman instead (its noise on q: "
+            "gmo.velocity.kalman.noise.modal_std_per_m, 1/m)")
+    gmo = [e for e in estimators if resolve_estimator(e) is MomentumObserver]
+    sources = {e: ((cfg.get(e) or {}).get("velocity") or {}).get("source", "kalman")
+               for e in gmo}
+    if not any(src == "kalman" for src in sources.values()):
+        raise EstimatorConfigError(
+            "the state_estimator section is the GMO's Kalman velocity on raw sensor columns, "
+            f"and no replayed estimator uses one ({', '.join(estimators)}"
+            f"{'; velocity ' + ', '.join(sources.values()) if sources else ''}): drop it, or "
+            "replay gmo with velocity.source: kalman")
+
+
+def _gmo_velocity(ecfg: dict[str, Any], q: torch.Tensor, have_raw: bool, said: list[str],
+                  name: str) -> dict[str, Any]:
+    """The GMO's velocity settings: on raw columns the Kalman filter by default; on ``q``
+    columns a Kalman velocity's noise on ``q`` from the config, or estimated from the data
+    (said in ``said``), never zero."""
+    vel = dict(ecfg.get("velocity", {}) or {})
+    if have_raw:
+        vel.setdefault("source", "kalman")
+        ecfg["velocity"] = vel
+        return ecfg
+    if vel.get("source") != "kalman":
+        return ecfg
+    kal = dict(vel.get("kalman", {}) or {})
+    noise = dict(kal.get("noise", {}) or {})
+    if float(noise.get("modal_std_per_m", 0.0)) > 0.0:
+        said.append(f"{name}: noise on q from the config: {noise['modal_std_per_m']:.3g} (1/m)")
+        return ecfg
+    flat = q.reshape(len(q), -1).numpy()
+    flat = flat[np.isfinite(flat).all(-1)]
+    std = float(np.median(q_noise_std(flat))) if len(flat) > 3 else 0.0
+    if not std > 0.0:
+        raise EstimatorConfigError(
+            f"{name}: the noise on q cannot be estimated from this log (too short or "
+            "constant); set gmo.velocity.kalman.noise.modal_std_per_m (1/m)")
+    said.append(f"{name}: noise on q estimated from the data: {std:.3g} (1/m) "
+                "(set gmo.velocity.kalman.noise.modal_std_per_m to override)")
+    noise["modal_std_per_m"] = std
+    kal["noise"] = noise
+    vel["kalman"] = kal
+    ecfg["velocity"] = vel
+    return ecfg
+
+
+def q_noise_std(x: np.ndarray) -> np.ndarray:
+    """White-noise σ per column of a record (T, m) from its second differences, robustly:
+    noise of σ gives ``var(Δ²x) = 6σ²``; the median absolute deviation (× 1.4826 for a
+    normal law) ignores the signal's own fast content."""
+    d2 = np.diff(x, n=2, axis=0)
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+    return np.asarray(1.482602218505602 * mad / math.sqrt(6.0))
+
+
+def _stepped_factory(cls: type[Estimator], params: SegmentParams, ecfg: dict[str, Any],
+                     names: Sequence[str], cfg: Mapping[str, Any], dt: float, have_raw: bool,
+                     sensing: torch.Tensor, compile: bool) -> Callable[[], Estimator]:
+    """The estimator to step sample by sample (compiled per-cycle model call if asked)."""
+    def make() -> Estimator:
+        conf = dict(ecfg)
+        if "compile" in cls.config_model.model_fields:
+            conf["compile"] = compile
+        if cls is MomentumObserver and have_raw:
+            kcfg = dict(cfg.get("state_estimator", {}) or {})
+            kcfg["dt_s"] = dt
+            kf = KalmanStateEstimator(params, StateEstimatorConfig.model_validate(kcfg),
+                                      sensing_matrix=sensing)
+            return MomentumObserver(params, conf, segment_names=names,
+                                    velocity=kf.as_velocity_source())
+        return cls(params, conf, segment_names=names)
+
+    return make
+
+
+def _threshold_series(params: SegmentParams, th_cfg: ThresholdConfig, q: torch.Tensor,
+                      tau: torch.Tensor, dt: float, every: int, bar: tqdm) -> np.ndarray:
+    """Thresholds (T, P, n) at every ``every``-th sample, held in between: at each, from the
+    state ``q`` and its finite differences (zero for the first two samples) where they are
+    finite, else the last thresholds (∞ before the first)."""
+    t_len, p, n = q.shape
+    at = np.arange(0, t_len, every)
+    qd = torch.zeros_like(q)
+    qdd = torch.zeros_like(q)
+    qd[2:] = (q[2:] - q[1:-1]) / dt
+    qdd[2:] = (q[2:] - 2 * q[1:-1] + q[:-2]) / dt**2
+    ok = (torch.isfinite(q).all(-1) & torch.isfinite(qd).all(-1)).all(-1).numpy()[at]
+    rows = at[ok]
+    thr_at = np.full((len(at), p, n), math.inf)
+    for i in range(p):
+        det = ThresholdDetector(params.select(torch.tensor([i])), th_cfg)
+        for lo in range(0, len(rows), THRESHOLD_BATCH):
+            k = torch.from_numpy(rows[lo:lo + THRESHOLD_BATCH])
+            thr_at[np.flatnonzero(ok)[lo:lo + THRESHOLD_BATCH], i] = det.thresholds(
+                q[k, i], qd[k, i], qdd[k, i], tau[k, i]).numpy()
+            if i == p - 1:
+                bar.update(len(k) * every)
+    # hold the last finite evaluation
+    have = np.where(ok, np.arange(len(at)), -1)
+    last = np.maximum.accumulate(have)
+    held = np.where((last >= 0)[:, None, None], thr_at[np.maximum(last, 0)], math.inf)
+    bar.update(max(0, t_len - len(rows) * every))
+    return np.repeat(held, every, axis=0)[:t_len]
+
+
+#: threshold states per batched sensitivity call
+THRESHOLD_BATCH = 64
+
+
+def _write(out_csv: str | Path, header: list[str], raw_rows: list[list[str]],
+           carried: list[int], t: np.ndarray, names: Sequence[str],
+           results: Mapping[str, series.Estimates], thr: np.ndarray, params: SegmentParams,
+           th_cfg: ThresholdConfig, wr_cfg: WrenchConfig, disk_positions: Any,
+           q: torch.Tensor) -> int:
+    """Detection, localization at the detected samples, and the output rows."""
+    fields: dict[str, list[list[str]]] = {}
+    for name, est in results.items():
+        detector = ThresholdDetector(params, th_cfg)
+        detected, margin = detector.update_series(est.force, thr, est.valid)
+        solver = WrenchSolver(params, disk_positions, wr_cfg)
+        hits = np.flatnonzero(detected.any(-1))
+        jac = _disk_jacobians(params, disk_positions, wr_cfg,
+                              torch.nan_to_num(q[torch.from_numpy(hits)]))
+        norm = np.sqrt((est.force ** 2).sum(-1))
+        cols: list[list[str]] = []
+        hit_index = {int(k): j for j, k in enumerate(hits)}
+        idle = 0
+        for k in range(len(t)):
+            j = hit_index.get(k)
+            loc = None
+            if j is None:
+                idle += 1
+            else:
+                if idle:
+                    solver.idle(idle)
+                    idle = 0
+                loc = solver.localize(est.force[k], jac[j], detected[k])
+            for i in range(len(names)):
+                hit = bool(detected[k, i])
+                if hit and loc is not None:
+                    cols.append([f"{int(loc.disk[i])}", f"{loc.s_c[i]:.6f}",
+                                 f"{loc.wrench[i, 0]:.4f}", f"{loc.wrench[i, 1]:.4f}",
+                                 f"{float(norm[k, i]):.6g}", f"{float(margin[k, i]):.4f}",
+                                 f"{int(loc.runner_up[i])}", f"{loc.margin[i]:.4f}",
+                                 f"{loc.residual[i]:.6g}"])
+                else:
+                    cols.append(["0", "", "", "", f"{float(norm[k, i]):.6g}",
+                                 f"{float(margin[k, i]):.4f}", "0", "", ""])
+        fields[name] = cols
     out_rows = 0
     with open(out_csv, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(OUTPUT_COLUMNS + [header[i] for i in carried])
-        q_prev = q_prev2 = None
-        thr = None
+        p = len(names)
         for k in range(len(t)):
-            qk, tk = q[k], tau[k]
-            jac = solvers[next(iter(solvers))].jacobians(torch.nan_to_num(qk))
-            if k % every == 0 or thr is None:
-                if q_prev is not None and q_prev2 is not None:
-                    qd_k = (qk - q_prev) / dt
-                    qdd_k = (qk - 2 * q_prev + q_prev2) / dt**2
-                else:
-                    qd_k = qdd_k = torch.zeros_like(qk)
-                if torch.isfinite(qk).all() and torch.isfinite(qd_k).all():
-                    thr = detectors[next(iter(detectors))].thresholds(qk, qd_k, qdd_k, tk)
-                elif thr is None:
-                    thr = torch.full_like(qk, math.inf)
-            q_prev2, q_prev = q_prev, qk
             extra = [raw_rows[k][i] for i in carried]
-            for name, est in instances.items():
-                res = est.step(float(t[k]), qk, tk)
-                force = res.force.clone()
-                det = detectors[name].update(force, thr, res.valid)
-                loc = solvers[name].localize(force, jac, det.detected.numpy())
+            stamp = f"{t[k]:.6f}"
+            for name, est in results.items():
+                rows = fields[name]
                 for i, s in enumerate(names):
-                    hit = bool(det.detected[i])
-                    row = [f"{t[k]:.6f}", s, name, int(hit),
-                           int(loc.disk[i]) if hit else 0,
-                           f"{loc.s_c[i]:.6f}" if hit else "",
-                           f"{loc.wrench[i, 0]:.4f}" if hit else "",
-                           f"{loc.wrench[i, 1]:.4f}" if hit else "",
-                           f"{float(force[i].norm()):.6g}", f"{float(det.margin[i]):.4f}",
-                           int(loc.runner_up[i]) if hit else 0,
-                           f"{loc.margin[i]:.4f}" if hit else "",
-                           f"{loc.residual[i]:.6g}" if hit else "",
-                           int(res.fault_code[i])]
-                    writer.writerow(row + extra)
+                    f = rows[k * p + i]
+                    writer.writerow([stamp, s, name, "1" if f[0] != "0" else "0", *f,
+                                     str(int(est.code[k, i]))] + extra)
                     out_rows += 1
     return out_rows
+
+
+def _disk_jacobians(params: SegmentParams, disk_positions: Any, wr_cfg: WrenchConfig,
+                    q: torch.Tensor) -> np.ndarray:
+    """Body Jacobians at every candidate disk (K, P, D, 6, n) for states ``q`` (K, P, n),
+    per segment in batched calls."""
+    k, p, _ = q.shape
+    if k == 0:
+        return np.zeros((0,))
+    out = []
+    for i in range(p):
+        parts = []
+        for lo in range(0, k, EAGER_JACOBIAN_BATCH):
+            rows = q[lo:lo + EAGER_JACOBIAN_BATCH, i]
+            # the solver's Jacobians are per parameter row: one row per state
+            solver = WrenchSolver(params.select(torch.full((len(rows),), i)), disk_positions,
+                                  wr_cfg)
+            parts.append(solver.jacobians(rows))
+        out.append(torch.cat(parts).numpy())
+    return np.stack(out, 1)
+
+
+#: states per batched Jacobian call
+EAGER_JACOBIAN_BATCH = 256
 
 
 def _load_config(config: Mapping[str, Any] | str | Path | None) -> dict[str, Any]:
@@ -304,6 +511,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--estimators", default="gmo,jfd", help="comma-separated registry names")
     ap.add_argument("--segments", default=None, help="comma-separated segments (default: all "
                     "with columns in the file)")
+    how = ap.add_mutually_exclusive_group()
+    how.add_argument("--compile", dest="compile", action="store_const", const=True,
+                     default=None, help="evaluate the model through compiled packages (cached "
+                     "like the service's; minutes the first time); default: for logs of "
+                     f"{COMPILE_FROM_ROWS} samples × segments or more")
+    how.add_argument("--eager", dest="compile", action="store_const", const=False,
+                     help="evaluate the model eagerly (no compile)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     faulted: list[int] = []
     try:
@@ -315,12 +530,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 robot_path = (args.config.parent / raw["robot_file"]).resolve()
         if robot_path is None:
             robot_path = shipped("robots", "reference.yaml")
+        notes: list[str] = []
         rows = replay(args.data, robot_path, args.out, args.estimators.split(","), args.config,
-                      args.segments.split(",") if args.segments else None, faulted)
+                      args.segments.split(",") if args.segments else None, faulted,
+                      compile=args.compile, progress=not args.no_progress and sys.stderr.isatty(),
+                      notes=notes)
     except (EstimatorConfigError, ConfigError, ValidationError, OSError, yaml.YAMLError) as exc:
         message = " ".join(str(exc).split())  # a config error's field list, on one line
         sys.stderr.write(f"crguard replay: {message}\n")
         return 2
+    for line in notes:
+        print(line)
     print(f"wrote {rows} rows to {args.out}")
     if faulted:
         shown = ", ".join(map(str, faulted[:10])) + (", …" if len(faulted) > 10 else "")

@@ -37,7 +37,7 @@ from crguard.segments.tensorops import tmv
 
 from .gmo import MomentumObserver
 from .jfd import JointForceDeviation, RigidBodyModel
-from .model_terms import ObserverTerms, _combine
+from .model_terms import ObserverTerms, combine_terms
 from .scenarios import simulate_batch
 from .wrench import WrenchSolver
 
@@ -103,18 +103,15 @@ class _ModelObserverTerms:
         t = self.model(q, qd, tau)
         ct = dyn.CycleTerms(t.mass, t.coriolis_t, t.gravity, dyn.stiffness_force(p, q),
                             p.damping.unsqueeze(-1) * qd, t.friction, tmv(p.capstan_jac, tau))
-        return _combine(ct, qd, self.include_friction, self.include_damping)
+        return combine_terms(ct, qd, self.include_friction, self.include_damping)
 
 
 def _momentum_observer(params: SegmentParams, model: RigidBodyModel, config: dict[str, Any],
                        batch: int) -> MomentumObserver:
     """A GMO of ``batch`` rows whose model terms come from ``model`` (of ``params``)."""
-    gmo = MomentumObserver(params, {**config, "compile": False}, batch=batch)
-    cfg = gmo.config
-    # MomentumObserver takes no terms evaluator; replace the eager one it built (unused)
-    gmo._terms = _ModelObserverTerms(model, cfg.include_friction,  # type: ignore[assignment]
-                                     cfg.include_damping)
-    return gmo
+    cfg = MomentumObserver.validate_config(config)
+    return MomentumObserver(params, cfg, batch=batch, terms=_ModelObserverTerms(
+        model, cfg.include_friction, cfg.include_damping))
 
 
 def _run_estimator(est: Any, q: torch.Tensor, tau: torch.Tensor, t: np.ndarray,

@@ -6,8 +6,11 @@ The observers' steady-state residual is the model's inverse-dynamics deviation a
     r(x) = M q̈ + C q̇ + G + K q + D q̇ + Q_f − J_θᵀ τ        (N·m²)
 
 A constant unmodelled state error ``Δx`` moves it by ``Δr ≈ (∂r/∂x) Δx``. The sensitivity
-``∂r/∂x`` (P, n, 3n) comes from forward-mode autograd, all 3n directions in one batched call;
-with ``|Δx| = fraction·|x| + floor`` per block, the per-coordinate threshold is
+``∂r/∂x`` (P, n, 3n): its ``q̈`` block is ``M`` itself (``r`` is linear in ``q̈``), the ``q`` and
+``q̇`` blocks come from forward-mode autograd, those 2n directions in one batched call (``C q̇``
+in the rigid-body form of :mod:`crguard.segments.rigid_body`: one complex-step direction, where
+the Lagrangian form takes n + 1). With ``|Δx| = fraction·|x| + floor`` per block, the
+per-coordinate threshold is
 
     r_th,i = Σ_j |∂r_i/∂x_j| |Δx_j| + r_noise,i.
 
@@ -35,7 +38,7 @@ from torch.func import jvp
 
 from crguard.segments import SegmentParams
 from crguard.segments import dynamics as dyn
-from crguard.segments.friction import tendon_friction
+from crguard.segments.rigid_body import rigid_body_terms
 
 from .base import EstimatorConfigError
 from .config import ModelUncertainty, ThresholdConfig
@@ -45,40 +48,54 @@ def steady_residual(params: SegmentParams, q: torch.Tensor, qd: torch.Tensor,
                     qdd: torch.Tensor, tau: torch.Tensor, include_friction: bool = True
                     ) -> torch.Tensor:
     """``M q̈ + C q̇ + G + K q + D q̇ + Q_f − J_θᵀτ`` (B, n), N·m²."""
-    kin = dyn.kinematics(params, q)
-    m = dyn.mass_from_kinematics(params, kin)
-    out = (m @ qdd.unsqueeze(-1)).squeeze(-1) + dyn.coriolis_qdot(params, q, qd)
-    out = out + dyn.gravity_from_kinematics(params, kin) + dyn.stiffness_force(params, q)
-    out = out + params.damping.unsqueeze(-1) * qd
+    m, h = _mass_and_bias(params, q, qd, tau, include_friction)
+    return (m @ qdd.unsqueeze(-1)).squeeze(-1) + h
+
+
+def _mass_and_bias(params: SegmentParams, q: torch.Tensor, qd: torch.Tensor,
+                   tau: torch.Tensor, include_friction: bool, derivative: str = "complex"
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``M`` (B, n, n) and the rest of the steady residual, ``C q̇ + G + K q + D q̇ + Q_f −
+    J_θᵀτ`` (B, n), from one kinematics evaluation (the rigid-body form; ``derivative`` as in
+    :func:`~crguard.segments.rigid_body.rigid_body_terms`: "forward" is the one that compiles)."""
+    t = rigid_body_terms(params, q, qd, tau, None, include_friction, derivative)
+    h = t.coriolis + t.gravity + dyn.stiffness_force(params, q)
+    h = h + params.damping.unsqueeze(-1) * qd
     if include_friction:
-        out = out + tendon_friction(params, kin, qd, tau).generalized
+        h = h + t.friction.generalized
     act = (params.capstan_jac.transpose(-1, -2) @ tau.unsqueeze(-1)).squeeze(-1)
-    return out - act
+    return t.mass, h - act
 
 
 def residual_sensitivity(params: SegmentParams, q: torch.Tensor, qd: torch.Tensor,
-                         qdd: torch.Tensor, tau: torch.Tensor, include_friction: bool = True
-                         ) -> torch.Tensor:
-    """``∂r/∂x`` (B, n, 3n) by forward-mode autograd, the 3n tangents batched in one call.
+                         qdd: torch.Tensor, tau: torch.Tensor, include_friction: bool = True,
+                         derivative: str = "complex") -> torch.Tensor:
+    """``∂r/∂x`` (B, n, 3n): the ``q̈`` block is ``M``; the ``q`` and ``q̇`` blocks by
+    forward-mode autograd, their 2n tangents batched in one call.
 
-    ``params`` has P = 1 or P = B rows; B states are evaluated together.
+    ``params`` has P = 1 or P = B rows; B states are evaluated together. ``derivative``: how
+    ``C q̇`` differentiates along ``q̇`` inside (``"complex"`` eager, ``"forward"`` to compile).
     """
     b, n = q.shape
-    nx = 3 * n
-    x = torch.cat([q, qd, qdd], -1)  # (B, 3n)
+    nx = 2 * n
+    x = torch.cat([q, qd], -1)  # (B, 2n)
     xr = x.unsqueeze(0).expand(nx, b, nx).reshape(nx * b, nx).clone()
     tangents = torch.eye(nx, dtype=q.dtype, device=q.device).unsqueeze(1).expand(nx, b, nx)
     tangents = tangents.reshape(nx * b, nx).clone()
     tau_r = tau.unsqueeze(0).expand(nx, b, -1).reshape(nx * b, -1)
+    qdd_r = qdd.unsqueeze(0).expand(nx, b, n).reshape(nx * b, n)
     p_r = params if params.stiffness.shape[0] == 1 else params.select(
         torch.arange(b, device=q.device).repeat(nx))
 
-    def f(xx: torch.Tensor) -> torch.Tensor:
-        return steady_residual(p_r, xx[:, :n], xx[:, n:2 * n], xx[:, 2 * n:], tau_r,
-                               include_friction)
+    def f(xx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        m, h = _mass_and_bias(p_r, xx[:, :n], xx[:, n:], tau_r, include_friction,
+                              derivative)
+        return (m @ qdd_r.unsqueeze(-1)).squeeze(-1) + h, m
 
-    cols = jvp(f, (xr,), (tangents,))[1]  # (3n·B, n): column j of every sample
-    return cols.view(nx, b, n).permute(1, 2, 0)
+    primal, tangent = jvp(f, (xr,), (tangents,))[:2]
+    mass, cols = primal[1], tangent[0]  # cols (2n·B, n): column j of every sample
+    grad_x = cols.view(nx, b, n).permute(1, 2, 0)
+    return torch.cat([grad_x, mass.view(nx, b, n, n)[0]], -1)
 
 
 @dataclass
@@ -159,6 +176,29 @@ class ThresholdDetector:
             self._over_count >= self.config.consecutive)
         count = torch.where(self._detected, self._under_count, self._over_count)
         return Detection(self._detected.clone(), over, ratio.max(-1).values - 1.0, count)
+
+
+    def update_series(self, residual: np.ndarray, threshold: np.ndarray,
+                      valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`update` over a whole series, from the current state: residuals and
+        thresholds (T, P, n), ``valid`` (T, P); returns ``detected`` (T, P) and the margin
+        (T, P). The comparisons in one vectorized pass, the counting per sample."""
+        ratio = np.abs(residual) / threshold
+        over_any = ((ratio > 1.0) & valid[..., None]).any(-1)
+        detected = np.empty(over_any.shape, dtype=bool)
+        det = self._detected.cpu().numpy().copy()
+        over_n = self._over_count.cpu().numpy().copy()
+        under_n = self._under_count.cpu().numpy().copy()
+        consecutive, release = self.config.consecutive, self.config.release
+        for k, hit in enumerate(over_any):
+            over_n = np.where(hit, over_n + 1, 0)
+            under_n = np.where(hit, 0, under_n + 1)
+            det = np.where(det, under_n < release, over_n >= consecutive)
+            detected[k] = det
+        self._detected.copy_(torch.from_numpy(det))
+        self._over_count.copy_(torch.from_numpy(over_n))
+        self._under_count.copy_(torch.from_numpy(under_n))
+        return detected, ratio.max(-1) - 1.0
 
 
 def model_error_threshold(noise: npt.NDArray[np.float64], uncertainty: ModelUncertainty,

@@ -180,6 +180,13 @@ class WrenchSolver:
         """Forget the localization hysteresis (current disk) of every segment."""
         self._current[:] = -1
 
+    def idle(self, calls: int = 1) -> None:
+        """Account for ``calls`` localizations in which no segment was in contact, without
+        solving them: the state :meth:`localize` leaves then (no current disk, and the call
+        count that schedules the full sweeps of a ``track_window``)."""
+        self._current[:] = -1
+        self._calls += calls
+
     # --- Jacobians ------------------------------------------------------------------------
     def jacobians(self, q: torch.Tensor) -> torch.Tensor:
         """Body Jacobians at every candidate disk, (P, D, 6, n), from one kinematics call."""

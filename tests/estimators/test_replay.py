@@ -31,8 +31,9 @@ def test_replay_detects_and_localizes(tmp_path, issue_run, distal, raw) -> None:
     # 0.47 … 0.57 s: the filter settles (20 cycles) before the contact at 0.50 s
     write_log(src, issue_run, slice(20, 91), raw=raw, sensor=distal.sensor)
     cfg = {"gmo": {"gain_per_s": 100.0}, "thresholds": {"residual_noise": 0.05},
-           "threshold_every": 40,
-           "state_estimator": {"noise": {"string_std_m": 1e-5}, "settle_cycles": 20}}
+           "threshold_every": 40}
+    if raw:  # the Kalman velocity on the raw columns (on q columns it does not apply)
+        cfg["state_estimator"] = {"noise": {"string_std_m": 1e-5}, "settle_cycles": 20}
     n = replay(src, ROBOT_FILE, out, ["gmo"], cfg)
     rows = list(csv.DictReader(open(out)))
     assert n == len(rows) == 71
