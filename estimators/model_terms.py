@@ -21,7 +21,7 @@ class ObserverTerms(NamedTuple):
     mass: torch.Tensor  # M (P, n, n)
     beta: torch.Tensor  # β (P, n), N·m²
     momentum: torch.Tensor  # p = M q̇ (P, n), N·m²·s
-    terms: dyn.CycleTerms
+    terms: dyn.CycleTerms | None  # the model call's terms (None: not kept, e.g. played back)
 
 
 #: a source of observer terms: ``(q, q̇, τ) → ObserverTerms`` for a fixed set of rows

@@ -100,7 +100,9 @@ def run_stepped(est: Estimator, inputs: Inputs, progress: Progress | None = None
 
 # --- recording and playing a model function ---------------------------------------------------
 def _map(fn: Callable[[torch.Tensor], torch.Tensor], x: Any) -> Any:
-    """``fn`` on every tensor of a (nested) NamedTuple of tensors."""
+    """``fn`` on every tensor of a (nested) NamedTuple of tensors (None stays None)."""
+    if x is None:
+        return None
     if isinstance(x, torch.Tensor):
         return fn(x)
     return type(x)(*(_map(fn, v) for v in x))
@@ -109,6 +111,8 @@ def _map(fn: Callable[[torch.Tensor], torch.Tensor], x: Any) -> Any:
 def _stack(parts: Sequence[Any], dim: int) -> Any:
     """Stack NamedTuples of tensors field by field (``torch.stack`` along ``dim``)."""
     first = parts[0]
+    if first is None:
+        return None
     if isinstance(first, torch.Tensor):
         return torch.stack(list(parts), dim)
     return type(first)(*(_stack([p[i] for p in parts], dim) for i in range(len(first))))
@@ -116,6 +120,8 @@ def _stack(parts: Sequence[Any], dim: int) -> Any:
 
 def _cat(parts: Sequence[Any]) -> Any:
     first = parts[0]
+    if first is None:
+        return None
     if isinstance(first, torch.Tensor):
         return torch.cat(list(parts))
     return type(first)(*(_cat([p[i] for p in parts]) for i in range(len(first))))
@@ -202,8 +208,9 @@ def _gmo_batched(params: SegmentParams, config: dict[str, Any], names: Sequence[
 
         def terms(q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, ev: Evaluator = ev
                   ) -> Any:
+            # β, p and M only: the observer reads no other term of a played-back call
             return combine_terms(ev.cycle(q, qd, tau), qd, cfg.include_friction,
-                                 cfg.include_damping)
+                                 cfg.include_damping)._replace(terms=None)
 
         evaluators.append(terms)
 
