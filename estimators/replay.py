@@ -50,6 +50,7 @@ from .base import Estimator, EstimatorConfigError
 from .config import StateEstimatorConfig, ThresholdConfig, WrenchConfig
 from .gmo import MomentumObserver
 from .registry import resolve_estimator
+from .signal_noise import white_noise_std
 from .state_estimation import KalmanStateEstimator
 from .thresholds import ThresholdDetector
 from .wrench import WrenchSolver
@@ -279,8 +280,10 @@ class _Clock:
 
 
 #: samples × segments from which a replay compiles its model by default (20 s at 1 kHz of
-#: one segment: the eager model takes ~10 ms a sample, a cold compile minutes, a cached
-#: package seconds to load)
+#: one segment). Measured on one core (docs/performance.md): the eager model costs ~1.8 ms a
+#: sample with a backward difference and ~7 ms with the Kalman filter, the compiled one
+#: 0.3–0.6 ms after 2–3 s of loading its packages from the cache, or 1–1.5 min of building
+#: each when it is not there.
 COMPILE_FROM_ROWS = 20_000
 
 
@@ -325,7 +328,7 @@ def _gmo_velocity(ecfg: dict[str, Any], q: torch.Tensor, have_raw: bool, said: l
         return ecfg
     flat = q.reshape(len(q), -1).numpy()
     flat = flat[np.isfinite(flat).all(-1)]
-    std = float(np.median(q_noise_std(flat))) if len(flat) > 3 else 0.0
+    std = float(np.median(white_noise_std(flat))) if len(flat) > 3 else 0.0
     if not std > 0.0:
         raise EstimatorConfigError(
             f"{name}: the noise on q cannot be estimated from this log (too short or "
@@ -337,15 +340,6 @@ def _gmo_velocity(ecfg: dict[str, Any], q: torch.Tensor, have_raw: bool, said: l
     vel["kalman"] = kal
     ecfg["velocity"] = vel
     return ecfg
-
-
-def q_noise_std(x: np.ndarray) -> np.ndarray:
-    """White-noise σ per column of a record (T, m) from its second differences, robustly:
-    noise of σ gives ``var(Δ²x) = 6σ²``; the median absolute deviation (× 1.4826 for a
-    normal law) ignores the signal's own fast content."""
-    d2 = np.diff(x, n=2, axis=0)
-    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
-    return np.asarray(1.482602218505602 * mad / math.sqrt(6.0))
 
 
 def _stepped_factory(cls: type[Estimator], params: SegmentParams, ecfg: dict[str, Any],

@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
+from crguard.estimators.signal_noise import white_noise_std
+
 from .parameters import Parameter
 
 #: column-scaled condition number of the weighted Jacobian beyond which a fit is refused
@@ -60,14 +62,11 @@ Simulate = Callable[[np.ndarray], np.ndarray]  # ratios (R, p) -> modal coeffici
 
 
 def noise_std(x: np.ndarray, floor: float = 1.0e-9) -> np.ndarray:
-    """Per-coordinate white-noise σ of a record (T, n) from its second differences, robustly:
-    white noise of σ gives ``var(Δ²x) = 6σ²``, and the median absolute deviation (× 1.4826
-    for a normal law) ignores bursts of the signal's own fast content (a PD-driven torque
-    while the chain moves fast: its plain standard deviation reads 6–9× the motor-current
-    noise on the chirp's moving capstans, the MAD the noise of the holding ones)."""
-    d2 = np.diff(x, n=2, axis=0)
-    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
-    return np.maximum(1.482602218505602 * mad / math.sqrt(6.0), floor)
+    """Per-coordinate white-noise σ of a record (T, n) from its second differences, robustly
+    (:func:`crguard.estimators.signal_noise.white_noise_std`: the median absolute deviation
+    reads the holding capstans' motor-current noise where a plain standard deviation of the
+    moving ones' PD-driven torque reads 6–9× that), at least ``floor``."""
+    return np.maximum(white_noise_std(x), floor)
 
 
 def smooth(x: np.ndarray, window: int) -> np.ndarray:

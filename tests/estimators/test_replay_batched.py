@@ -21,7 +21,8 @@ from crguard.estimators import series
 from crguard.estimators.base import EstimatorConfigError
 from crguard.estimators.gmo import MomentumObserver
 from crguard.estimators.jfd import JointForceDeviation
-from crguard.estimators.replay import main, q_noise_std, replay
+from crguard.estimators.replay import main, replay
+from crguard.estimators.signal_noise import white_noise_std
 from crguard.estimators.thresholds import ThresholdDetector
 
 from .conftest import ROBOT_FILE
@@ -183,7 +184,7 @@ def test_the_noise_on_q_is_estimated_from_the_data_and_said(tmp_path: Path) -> N
 def test_q_noise_estimate_ignores_a_smooth_signal() -> None:
     t = np.linspace(0.0, 2.0, 2001)[:, None]
     x = 0.5 * np.sin(2 * np.pi * 1.3 * t) + np.random.default_rng(1).normal(0, 1e-4, (2001, 3))
-    np.testing.assert_allclose(q_noise_std(x), 1e-4, rtol=0.15)
+    np.testing.assert_allclose(white_noise_std(x), 1e-4, rtol=0.15)
 
 
 def test_cli_says_how_it_replayed(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
