@@ -136,14 +136,15 @@ class ThresholdDetector:
                                   device=device).repeat_interleave(n)
         self._floor = torch.tensor(config.state_error_floor, dtype=dtype,
                                    device=device).repeat_interleave(n)
-        self._detected = torch.zeros(p, dtype=torch.bool, device=device)
-        self._over_count = torch.zeros(p, dtype=torch.long, device=device)
-        self._under_count = torch.zeros(p, dtype=torch.long, device=device)
+        # the k-consecutive logic's state per segment (host arrays: a few booleans and counts)
+        self._detected = np.zeros(p, dtype=bool)
+        self._over_count = np.zeros(p, dtype=np.int64)
+        self._under_count = np.zeros(p, dtype=np.int64)
 
     def reset(self) -> None:
-        self._detected.zero_()
-        self._over_count.zero_()
-        self._under_count.zero_()
+        self._detected[:] = False
+        self._over_count[:] = 0
+        self._under_count[:] = 0
 
     def state_error(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
                     ) -> torch.Tensor:
@@ -166,17 +167,10 @@ class ThresholdDetector:
         over = ratio > 1.0
         if valid is not None:
             over &= valid.unsqueeze(-1)
-        any_over = over.any(-1)
-        self._over_count = torch.where(any_over, self._over_count + 1,
-                                       torch.zeros_like(self._over_count))
-        self._under_count = torch.where(any_over, torch.zeros_like(self._under_count),
-                                        self._under_count + 1)
-        self._detected = torch.where(
-            self._detected, self._under_count < self.config.release,
-            self._over_count >= self.config.consecutive)
-        count = torch.where(self._detected, self._under_count, self._over_count)
-        return Detection(self._detected.clone(), over, ratio.max(-1).values - 1.0, count)
-
+        detected, count = self._advance(over.any(-1).cpu().numpy()[None])
+        device = residual.device
+        return Detection(torch.from_numpy(detected[0]).to(device), over,
+                         ratio.max(-1).values - 1.0, torch.from_numpy(count[0]).to(device))
 
     def update_series(self, residual: np.ndarray, threshold: np.ndarray,
                       valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -184,21 +178,25 @@ class ThresholdDetector:
         thresholds (T, P, n), ``valid`` (T, P); returns ``detected`` (T, P) and the margin
         (T, P). The comparisons in one vectorized pass, the counting per sample."""
         ratio = np.abs(residual) / threshold
-        over_any = ((ratio > 1.0) & valid[..., None]).any(-1)
+        detected, _ = self._advance(((ratio > 1.0) & valid[..., None]).any(-1))
+        return detected, ratio.max(-1) - 1.0
+
+    def _advance(self, over_any: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Advance the counts over cycles whose segments had some coordinate over threshold,
+        ``over_any`` (T, P); returns ``detected`` (T, P) and the consecutive cycles over (or
+        under, while detected) after each."""
         detected = np.empty(over_any.shape, dtype=bool)
-        det = self._detected.cpu().numpy().copy()
-        over_n = self._over_count.cpu().numpy().copy()
-        under_n = self._under_count.cpu().numpy().copy()
+        count = np.empty(over_any.shape, dtype=np.int64)
+        det, over_n, under_n = self._detected, self._over_count, self._under_count
         consecutive, release = self.config.consecutive, self.config.release
         for k, hit in enumerate(over_any):
             over_n = np.where(hit, over_n + 1, 0)
             under_n = np.where(hit, 0, under_n + 1)
             det = np.where(det, under_n < release, over_n >= consecutive)
             detected[k] = det
-        self._detected.copy_(torch.from_numpy(det))
-        self._over_count.copy_(torch.from_numpy(over_n))
-        self._under_count.copy_(torch.from_numpy(under_n))
-        return detected, ratio.max(-1) - 1.0
+            count[k] = np.where(det, under_n, over_n)
+        self._detected, self._over_count, self._under_count = det, over_n, under_n
+        return detected, count
 
 
 def model_error_threshold(noise: npt.NDArray[np.float64], uncertainty: ModelUncertainty,

@@ -189,6 +189,16 @@ def format_table(records: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _save(fig: Any, path: Path) -> Path:
+    """Lay out, write (PNG, 110 dpi) and close a figure of :func:`figures`; returns its path."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def figures(out_dir: Path, run: SuiteRun, setting: str) -> list[Path]:
     """Sensitivity per disk, delay histograms, disk confusion, false alarms over time."""
     import matplotlib
@@ -222,10 +232,7 @@ def figures(out_dir: Path, run: SuiteRun, setting: str) -> list[Path]:
         ax.set_xlabel("contact force, N")
     axes[0].set_ylabel("detected")
     axes[1].legend(fontsize=8)
-    fig.tight_layout()
-    files.append(out_dir / f"sensitivity_{setting}.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    files.append(_save(fig, out_dir / f"sensitivity_{setting}.png"))
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     dc = (out.late_contact_t - onset)[detected] * 1e3
@@ -234,10 +241,7 @@ def figures(out_dir: Path, run: SuiteRun, setting: str) -> list[Path]:
         ax.hist(data, bins=30, color="tab:blue")
         ax.set_title(f"{title}, ms ({len(data)} runs)")
         ax.set_xlabel("delay, ms")
-    fig.tight_layout()
-    files.append(out_dir / f"delays_{setting}.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    files.append(_save(fig, out_dir / f"delays_{setting}.png"))
 
     conf = np.zeros((13, 13))  # true chain disk (1…12) × reported (0: none)
     for i, s in enumerate(sc):
@@ -255,20 +259,14 @@ def figures(out_dir: Path, run: SuiteRun, setting: str) -> list[Path]:
     ax.set_ylabel("touched disk")
     ax.set_title(f"disk confusion, ≥ 10 N ({setting})")
     fig.colorbar(im, ax=ax)
-    fig.tight_layout()
-    files.append(out_dir / f"confusion_{setting}.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    files.append(_save(fig, out_dir / f"confusion_{setting}.png"))
 
     fig, ax = plt.subplots(figsize=(8, 3.2))
     t_alarm = out.first_contact_t[(out.early_contacts + out.early_stops) > 0]
     ax.hist(t_alarm, bins=list(np.linspace(0, run.duration_s, 41)), color="tab:red")
     ax.set_title(f"false alarms over run time ({len(t_alarm)} runs of {len(sc)}, {setting})")
     ax.set_xlabel("loop time of the first false alarm, s")
-    fig.tight_layout()
-    files.append(out_dir / f"false_alarms_{setting}.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    files.append(_save(fig, out_dir / f"false_alarms_{setting}.png"))
     return files
 
 
