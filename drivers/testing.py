@@ -32,6 +32,12 @@ THREAD_GRACE_S = 1.0
 """How long threads started by a test may take to finish after it returns."""
 
 
+#: threads a library starts once per process at its first use and keeps for the process's life:
+#: not a test's leak. "tqdm_monitor" is tqdm's progress-bar monitor, started by the first bar
+#: (inductor shows one while it compiles a model package)
+PROCESS_THREADS = frozenset({"tqdm_monitor"})
+
+
 class LeakTracker:
     """Records sockets, python-can buses and threads created between `start()` and `stop()`."""
 
@@ -84,6 +90,8 @@ class LeakTracker:
         self._buses.clear()
         deadline = time.monotonic() + self.thread_grace_s
         for thread in set(threading.enumerate()) - self._threads_before:
+            if thread.name in PROCESS_THREADS:
+                continue
             thread.join(max(0.0, deadline - time.monotonic()))
             if thread.is_alive():
                 leaks.append(f"thread {thread.name!r} still running (daemon={thread.daemon}); "

@@ -12,9 +12,18 @@ Build: :func:`compile_function` traces the function into an aten graph (``make_f
 fused product forms of :mod:`.tensorops` switched on), keys it by the graph's code, its
 constants, the example inputs' layout, the torch version and the inductor options, and loads
 the package for that key from the cache directory, compiling it first when it is missing.
-Changing the model, the parameters, the batch size or torch gives a new key; a cached package
-never runs a graph other than the one just traced. Run: the returned callable takes tensors of
-the example inputs' shapes and allocates only its outputs.
+Changing the model, the parameters, the batch size or torch gives a new key. Run: the returned
+callable takes tensors of the example inputs' shapes and allocates only its outputs.
+
+Tracing costs seconds (about 8 s for the coupled chain's cycle on one core of a 2-core x86
+machine, against 0.6 s to load its package), so each traced package also gets a *source key*:
+a digest of what the trace is a function of — the Python source of the function's packages
+(every ``.py`` file beside its module and beside this one), its code object, the values it
+closes over (tensors byte for byte, dataclasses, scalars, nested functions), its defaults, the
+example layout, torch's version and default dtype and the inductor options. A later build with
+the same source key loads the package the earlier trace named without tracing again. A
+closure holding a value this cannot digest (:func:`source_key` returns None) is traced every
+time, as is everything when ``CRGUARD_AOT_ALWAYS_TRACE=1``.
 
 The cache lives in ``$CRGUARD_CACHE_DIR`` (default ``$XDG_CACHE_HOME/crguard`` or
 ``~/.cache/crguard``), under ``aoti/``. A robot computer compiles once (minutes, at its first
@@ -23,11 +32,16 @@ start-up) and later start-ups load the package in seconds.
 
 from __future__ import annotations
 
+import dataclasses
+import enum
+import functools
 import hashlib
 import logging
 import os
+import sys
 import tempfile
 import time
+import types
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -90,15 +104,108 @@ def _graph_key(gm: torch.fx.GraphModule, examples: Sequence[torch.Tensor],
     return h.hexdigest()[:24]
 
 
+class _NoKey(Exception):
+    """A value in the function's closure that the source key cannot digest."""
+
+
+@functools.cache
+def _package_source(directory: Path) -> bytes:
+    """Digest of every ``.py`` file directly in ``directory`` (names and contents)."""
+    h = hashlib.sha256()
+    for f in sorted(directory.glob("*.py")):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.digest()
+
+
+def _feed(h: Any, obj: Any, dirs: set[Path], depth: int = 0) -> None:
+    """Add ``obj`` to the digest ``h``; the directories of functions met go into ``dirs``."""
+    if depth > 32:
+        raise _NoKey("nested too deeply")
+    h.update(type(obj).__qualname__.encode())
+    if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes, enum.Enum)):
+        h.update(repr(obj).encode())
+    elif isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous()
+        h.update(f"{t.dtype}{tuple(t.shape)}{obj.device.type}{obj.requires_grad}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    elif isinstance(obj, (tuple, list)):
+        h.update(str(len(obj)).encode())
+        for x in obj:
+            _feed(h, x, dirs, depth + 1)
+    elif isinstance(obj, dict):
+        h.update(str(len(obj)).encode())
+        for k in sorted(obj, key=repr):
+            _feed(h, k, dirs, depth + 1)
+            _feed(h, obj[k], dirs, depth + 1)
+    elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        h.update(type(obj).__module__.encode())
+        for f in dataclasses.fields(obj):
+            h.update(f.name.encode())
+            _feed(h, getattr(obj, f.name), dirs, depth + 1)
+    elif isinstance(obj, types.FunctionType):
+        module = sys.modules.get(obj.__module__)
+        file = getattr(module, "__file__", None)
+        if file is None:
+            raise _NoKey(f"function {obj.__qualname__} has no source file")
+        dirs.add(Path(file).resolve().parent)
+        h.update(f"{obj.__module__}.{obj.__qualname__}".encode())
+        _feed_code(h, obj.__code__)
+        _feed(h, obj.__defaults__, dirs, depth + 1)
+        _feed(h, obj.__kwdefaults__, dirs, depth + 1)
+        for cell in obj.__closure__ or ():
+            try:
+                value = cell.cell_contents
+            except ValueError:  # a cell not yet filled
+                raise _NoKey("empty closure cell") from None
+            _feed(h, value, dirs, depth + 1)
+    elif isinstance(obj, types.ModuleType):
+        h.update(obj.__name__.encode())
+    else:
+        raise _NoKey(f"a {type(obj).__qualname__} in the closure")
+
+
+def _feed_code(h: Any, code: types.CodeType) -> None:
+    h.update(code.co_code)
+    h.update(repr(code.co_names).encode())
+    for c in code.co_consts:
+        if isinstance(c, types.CodeType):
+            _feed_code(h, c)
+        else:
+            h.update(repr(c).encode())
+
+
+def source_key(fn: Callable[..., Any], examples: Sequence[torch.Tensor],
+               options: dict[str, Any]) -> str | None:
+    """The digest of what tracing ``fn`` at ``examples`` depends on (module docstring), or
+    None when its closure holds a value that cannot be digested."""
+    h = hashlib.sha256()
+    h.update(f"{torch.__version__}{torch.get_default_dtype()}".encode())
+    h.update(repr(sorted(options.items())).encode())
+    for x in examples:
+        h.update(f"{x.dtype}{tuple(x.shape)}{x.stride()}{x.device.type}".encode())
+    dirs = {Path(__file__).resolve().parent}
+    try:
+        _feed(h, fn, dirs)
+    except _NoKey as exc:
+        log.debug("no source key for %s: %s", getattr(fn, "__qualname__", fn), exc)
+        return None
+    for d in sorted(dirs):
+        h.update(str(d).encode())
+        h.update(_package_source(d))
+    return h.hexdigest()[:24]
+
+
 class CompiledFunction:
     """One AOTInductor package: call it like the traced function (tensors in, tensors out)."""
 
     def __init__(self, path: Path, examples: Sequence[torch.Tensor], single: bool,
-                 seconds: float, cached: bool) -> None:
+                 seconds: float, cached: bool, traced: bool = True) -> None:
         self.path = path
         self.single = single  # the traced function returned one tensor, not a tuple
         self.build_s = seconds
         self.from_cache = cached
+        self.traced = traced  # False: found by its source key, without tracing
         self._layout = [(x.dtype, x.shape, x.device) for x in examples]
         self._run = torch._inductor.aoti_load_package(str(path)).loader.run
 
@@ -129,22 +236,50 @@ def compile_function(fn: Callable[..., Any], examples: Sequence[torch.Tensor], n
     t0 = time.perf_counter()
     examples = [x.contiguous() for x in examples]
     opts = dict(AOT_OPTIONS if options is None else options)
+    root = (cache_dir() if directory is None else directory) / "aoti"
+    src = None if os.environ.get("CRGUARD_AOT_ALWAYS_TRACE") == "1" else source_key(
+        fn, examples, opts)
+    index = None if src is None else root / f"{name}-src-{src}.key"
+    if index is not None and index.is_file():
+        try:
+            key, kind = index.read_text().split()
+            return CompiledFunction(root / f"{name}-{key}.pt2", examples, kind == "single",
+                                    time.perf_counter() - t0, True, traced=False)
+        except Exception as exc:  # no package under that name, a damaged index or package
+            log.info("source key of %s does not lead to a loadable package (%s); tracing",
+                     name, exc)
     with torch.no_grad(), fused_products(), warnings.catch_warnings():
         _quiet_torch_internals()
         gm = make_fx(fn)(*examples)
     single = isinstance(gm.graph.output_node().args[0], torch.fx.Node)
     key = _graph_key(gm, examples, opts)
-    root = (cache_dir() if directory is None else directory) / "aoti"
     path = root / f"{name}-{key}.pt2"
+    compiled = None
     if path.is_file():
         try:
-            return CompiledFunction(path, examples, single, time.perf_counter() - t0, True)
+            compiled = CompiledFunction(path, examples, single, time.perf_counter() - t0, True)
         except Exception as exc:  # a damaged file (disk, copy, kill mid-write elsewhere)
             log.warning("cached model package %s does not load (%s); compiling it again",
                         path, exc)
             path.unlink(missing_ok=True)
-    _build_package(gm, examples, name, opts, root, path)
-    return CompiledFunction(path, examples, single, time.perf_counter() - t0, False)
+    if compiled is None:
+        _build_package(gm, examples, name, opts, root, path)
+        compiled = CompiledFunction(path, examples, single, time.perf_counter() - t0, False)
+    if index is not None:
+        _write_atomic(index, f"{key} {'single' if single else 'tuple'}\n")
+    return compiled
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def _build_package(gm: torch.fx.GraphModule, examples: Sequence[torch.Tensor], name: str,

@@ -103,3 +103,68 @@ def test_aot_chain_evaluator_equals_eager_with_geometry(robot):
         for x, y in zip(geo, _geometry(chain, q), strict=True):
             assert torch.allclose(x, y, rtol=1e-10, atol=1e-12)
     assert math.isfinite(aot.warmup_s)
+
+
+def test_source_key_finds_the_package_without_tracing_and_follows_the_parameters(
+        robot, tmp_path, monkeypatch):
+    """A second build of the same function, closure and inputs loads the package the first
+    trace named, without tracing (tracing is seconds, loading a fraction); other parameters
+    or another input layout are another key; a closure value that cannot be digested, or
+    CRGUARD_AOT_ALWAYS_TRACE=1, traces every time."""
+    from torch.fx.experimental import proxy_tensor
+
+    from crguard.segments import aot
+
+    p = robot.segments["distal"].params
+
+    def stiff(params):
+        def fn(x: torch.Tensor) -> torch.Tensor:
+            return x @ params.stiffness[0]
+
+        return fn
+
+    q, _ = _states(3, 6, seed=1)
+    first = compile_function(stiff(p), [q], "stiff", directory=tmp_path)
+    assert first.traced and not first.from_cache
+    key = aot.source_key(stiff(p), [q], aot.AOT_OPTIONS)
+    assert key is not None and (tmp_path / "aoti" / f"stiff-src-{key}.key").is_file()
+
+    traces = []
+    real = proxy_tensor.make_fx
+
+    def counting(*args, **kwargs):
+        traces.append(args[0])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(proxy_tensor, "make_fx", counting)
+    again = compile_function(stiff(p), [q], "stiff", directory=tmp_path)
+    assert not again.traced and again.from_cache and again.path == first.path
+    assert not traces
+    assert torch.allclose(again(q), q @ p.stiffness[0], rtol=1e-13, atol=1e-15)
+
+    # parameters closed over byte for byte: one ulp in one node mass is another key (the
+    # function never reads it: the key covers the whole closure, not what the graph uses)
+    nudged = p.node_mass.clone()
+    nudged[0, 3] = torch.nextafter(nudged[0, 3], torch.tensor(1.0, dtype=F64))
+    assert aot.source_key(stiff(dataclasses.replace(p, node_mass=nudged)), [q],
+                          aot.AOT_OPTIONS) not in (None, key)
+    q4, _ = _states(4, 6, seed=1)  # another batch is another layout
+    assert aot.source_key(stiff(p), [q4], aot.AOT_OPTIONS) not in (None, key)
+    assert aot.source_key(stiff(p), [q], {"memory_planning": False}) not in (None, key)
+    opaque = object()  # a value the key cannot digest: no key, so traced every time
+
+    def with_opaque(x: torch.Tensor) -> torch.Tensor:
+        assert opaque is not None
+        return x @ p.stiffness[0]
+
+    assert aot.source_key(with_opaque, [q], aot.AOT_OPTIONS) is None
+    monkeypatch.setenv("CRGUARD_AOT_ALWAYS_TRACE", "1")
+    forced = compile_function(stiff(p), [q], "stiff", directory=tmp_path)
+    assert forced.traced and forced.from_cache and forced.path == first.path
+    assert len(traces) == 1
+    monkeypatch.delenv("CRGUARD_AOT_ALWAYS_TRACE")
+    # an index that names a package that is gone: traced and compiled again, not a failure
+    first.path.unlink()
+    rebuilt = compile_function(stiff(p), [q], "stiff", directory=tmp_path)
+    assert rebuilt.traced and not rebuilt.from_cache and rebuilt.path == first.path
+    assert torch.allclose(rebuilt(q), q @ p.stiffness[0], rtol=1e-13, atol=1e-15)

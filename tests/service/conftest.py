@@ -36,11 +36,14 @@ from crguard.supervisor.service import Service
 
 REPO = Path(__file__).resolve().parents[2]
 SIM_CONFIG = REPO / "configs" / "service" / "sim.yaml"
-# A loop rate a loaded 2-core CI machine sustains on the eager model path (no compile wait at
-# every build; ~7 ms a cycle alone, several times that while other jobs share the cores), and
-# an overrun streak only a real stall reaches; the overrun test sets its own streak.
+# The service's own model path (the compiled coupled chain, ~3 ms a cycle here with its
+# Python side; the first build in a fresh cache compiles it, ~2 min, later builds load it by
+# its source key in under a second) at a loop rate a loaded 2-core CI machine sustains with
+# a wide margin, and an overrun streak only a real stall reaches; the overrun test sets its
+# own streak. The eager chain costs ~23 ms a cycle alone and 30-75 ms beside the wire thread
+# and other jobs: at 25 Hz that overran most cycles on a loaded CI machine.
 RIG_LOOP = ("loop.rate_hz=25", "estimators.gmo.gain_per_s=10", "policy.overrun_streak=25",
-            "estimators.gmo.compile=false", "policy.debounce_cycles=2", "policy.release_cycles=5")
+            "estimators.gmo.compile=true", "policy.debounce_cycles=2", "policy.release_cycles=5")
 
 
 def rest_poses(service: Service, torque_at_rest: Any = None,

@@ -1,7 +1,7 @@
 """Faults fail safe to STOP, end to end: real service, real sockets and CAN bus, real policy.
 
-Each test starts the service on configs/service/sim.yaml (its loop rate, 50 Hz here while the
-eager model path costs ~7 ms per cycle) wired to a `WireRobot` at rest, breaks one thing and
+Each test starts the service on configs/service/sim.yaml (at the rig's loop rate and on its
+compiled model path, tests/service/conftest.py) wired to a `WireRobot` at rest, breaks one thing and
 checks the STOP event (durable, with its fault names and cause), the latched state and the
 quick stop on the wire.
 """

@@ -104,9 +104,8 @@ SKIN_FUSION = ("estimators.coupling=per_segment", "segments.distal.estimator=ski
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "timing-dependent on a 2-core VM: the eager rig overruns its 40 ms period, and the "
-    "diagnostic at the STOP instant depends on whether the strings' (UDP) or the skin's (CAN) "
-    "frame of a press arrives first; fails at 3f16522 too (docs/known-issues.md)"))
+    "timing-dependent: the diagnostic at the STOP instant depends on whether the strings' "
+    "(UDP) or the skin's (CAN) frame of a press arrives first (docs/known-issues.md)"))
 @pytest.mark.parametrize("residual", ["agrees", "absent"])
 def test_skin_fusion_runs_in_the_loop(rig_factory: Any, residual: str) -> None:
     """`estimator: skin_fusion` on the distal segment reads the skin frames on the CAN bus
