@@ -22,6 +22,7 @@ import argparse
 import importlib
 import json
 import logging
+import math
 import os
 import signal
 import socket
@@ -35,6 +36,10 @@ from typing import Any
 from crguard.configs import shipped
 
 DEFAULT_SIM_CONFIG = shipped("service", "sim.yaml")
+#: loop rates `crguard sim` steps down to when the configured one cannot be held, Hz; none
+#: below 200: the momentum observer needs the rate well above the segments' modes (up to
+#: 89 Hz, configs/service/sim.yaml), so a machine that cannot hold 200 Hz is refused instead
+SIM_RATES_HZ = (1000.0, 500.0, 250.0, 200.0)
 
 log = logging.getLogger("crguard")
 
@@ -289,9 +294,25 @@ def _summary(service: Any) -> dict[str, Any]:
         "cycle_p50_us": loop.cycle_p50_us if loop else None,
         "cycle_p99_us": loop.cycle_p99_us if loop else None,
         "cycle_max_us": loop.cycle_max_us if loop else None,
+        "build_cycle_us": (round(service.build_cycle_s * 1e6, 1)
+                           if math.isfinite(service.build_cycle_s) else None),
         "last_event_id": service.final_event_id,
         "recording": str(service.recording_path) if service.recording_path else None,
     }
+
+
+def sim_fallback_rate(configured_hz: float, highest_hz: float) -> float | None:
+    """The rate `crguard sim` runs at when ``configured_hz`` cannot be held: the highest of
+    :data:`SIM_RATES_HZ` below it that the measured cycle fits (``highest_hz``), else None."""
+    fits = [r for r in SIM_RATES_HZ if r < configured_hz and r <= highest_hz]
+    return fits[0] if fits else None
+
+
+def _cycle_note(prog: str, service: Any) -> str:
+    """The numeric cycle's cost measured at build against the loop period (the rate check)."""
+    cost, period = service.build_cycle_s, service.period
+    return (f"{prog}: numeric cycle {cost * 1e3:.2f} ms at build, {cost / period:.0%} of the "
+            f"{period * 1e3:.3g} ms period at {service.config.loop.rate_hz:g} Hz")
 
 
 # -- commands ---------------------------------------------------------------------------------
@@ -315,6 +336,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     _print(_building_note(loaded, "crguard run"))
     t0 = time.monotonic()
     service = Service(loaded, token=token)
+    _print(_cycle_note("crguard run", service))
     if args.build_only:
         service.stop()
         _print(f"crguard run: built in {time.monotonic() - t0:.1f} s (--build-only: not started)")
@@ -335,6 +357,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_sim(args: argparse.Namespace) -> int:
     from crguard.drivers.sim_scenario import load_scenario
     from crguard.supervisor.auth import TOKEN_ENV, generate_token
+    from crguard.supervisor.service import RateError
     from crguard.supervisor.simulation import DEFAULT_SCENARIO, SimulatedRun
 
     loaded = _load(args.config, _service_overrides(args), DEFAULT_SIM_CONFIG)
@@ -342,7 +365,20 @@ def cmd_sim(args: argparse.Namespace) -> int:
     load_scenario(args.scenario or loaded.service.sim.scenario or DEFAULT_SCENARIO)  # fail now
     _check_port(loaded.service.api)
     _print(_building_note(loaded, "crguard sim"))
-    run = SimulatedRun(loaded, token=token, scenario=args.scenario)
+    try:
+        run = SimulatedRun(loaded, token=token, scenario=args.scenario)
+    except RateError as exc:
+        configured = loaded.service.loop.rate_hz
+        rate = sim_fallback_rate(configured, exc.highest_rate_hz)
+        if args.rate is not None or rate is None:
+            raise
+        _print(f"crguard sim: {configured:g} Hz cannot be held here (the numeric cycle takes "
+               f"{exc.cycle_s * 1e3:.2f} ms at build); running at {rate:g} Hz, the highest "
+               "standard rate that fits (--rate HZ to choose one)")
+        loaded = _load(args.config, [*_service_overrides(args), f"loop.rate_hz={rate:g}"],
+                       DEFAULT_SIM_CONFIG)
+        run = SimulatedRun(loaded, token=token, scenario=args.scenario)
+    _print(_cycle_note("crguard sim", run.service))
     duration = args.duration if args.duration is not None else loaded.service.sim.duration_s
     with _Signals(run.request_stop):
         run.start()

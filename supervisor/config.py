@@ -165,6 +165,16 @@ class LoopSettings(_Strict):
         le=0.002,
         description="the last stretch before a deadline is waited in short yields, not one sleep",
     )
+    max_cycle_share: float | None = Field(
+        default=0.5,
+        gt=0.0,
+        le=1.0,
+        description="at build the numeric cycle (every estimator group's step and the contact "
+        "stage) is timed over a few cycles after warm-up; a median above this share of the "
+        "period refuses the build, naming the measured cost and the highest rate that fits: "
+        "the other half of the period is for driver I/O, the policy, the recorder and the "
+        "jitter of a shared machine. None: no check (a benchmark that overruns on purpose)",
+    )
 
     @property
     def period_s(self) -> float:

@@ -103,6 +103,9 @@ log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 
+#: cycles timed at build for the rate check (after the warm-up's 3): their median is the
+#: numeric cycle's cost that loop.max_cycle_share compares with the period
+RATE_CHECK_CYCLES = 5
 _STOP = int(SegmentState.STOP)
 _COMPLIANCE = int(SegmentState.COMPLIANCE)
 _T_STOP = int(Transition.STOP)
@@ -126,6 +129,15 @@ DRIVER_COUNTERS = ("received", "accepted", "malformed", "dropped", "sequence_gap
 
 class ServiceError(RuntimeError):
     """The service could not be built or started (the message says what to fix)."""
+
+
+class RateError(ServiceError):
+    """The configured loop rate leaves the numeric cycle less than its share of the period."""
+
+    def __init__(self, message: str, cycle_s: float, highest_rate_hz: float) -> None:
+        super().__init__(message)
+        self.cycle_s = cycle_s  # median numeric cycle measured at build, s
+        self.highest_rate_hz = highest_rate_hz  # the highest rate whose share it fits, Hz
 
 
 @dataclass
@@ -315,6 +327,8 @@ class Service:
         #: objects frozen out of the garbage collector at start (loop.freeze_gc; the freeze is
         #: process-wide: stopping one of several services in a process unfreezes all)
         self.frozen_objects = 0
+        #: median numeric cycle (estimators and contact stage) timed at build, s
+        self.build_cycle_s = math.nan
         try:
             self._build(estimator_classes or {})
         except BaseException:
@@ -633,11 +647,15 @@ class Service:
             cls, chain.chain, est, config, "+".join(names), z, 2 * ns, self.z_chain_t)
         return _Group(est_name, instance, [0, 1], 2, velocity, standalone, chain, ns)
 
-    def _warm_up(self, cycles: int = 3) -> None:
-        """Run the model path a few times at the straight pose so first-call costs (lazy
-        initialisation inside torch) fall in the build, then reset every estimator."""
+    def _warm_up(self, cycles: int = 3, timed: int = RATE_CHECK_CYCLES) -> None:
+        """Run the model path at the straight pose, ``cycles`` times so first-call costs (lazy
+        initialisation inside torch) fall in the build and ``timed`` more for the rate check
+        (:meth:`_check_rate`), then reset every estimator."""
+        clock = self._clock
+        times = []
         with torch.no_grad():
-            for k in range(cycles):
+            for k in range(cycles + timed):
+                start = clock()
                 for g in self.groups:
                     q, tau, z = g.take(self.q_t), g.take(self.tau_t), self._readings(g)
                     qd = None
@@ -645,11 +663,30 @@ class Service:
                         qd = g.standalone.step(z, tau).qd
                     g.estimator.step(k * self.period, q, tau, qd)
                 self.contact.update(self.residual, self.residual_valid, self._observed_force)
+                if k >= cycles:
+                    times.append(clock() - start)
         for g in self.groups:
             g.estimator.reset()
             if g.standalone is not None:
                 g.standalone.restart()
         self.contact.reset()
+        self.build_cycle_s = float(np.median(times)) if times else math.nan
+        self._check_rate()
+
+    def _check_rate(self) -> None:
+        """Refuse a loop rate whose period leaves the numeric cycle less than its share."""
+        share = self.config.loop.max_cycle_share
+        cost = self.build_cycle_s
+        if share is None or not math.isfinite(cost) or cost <= share * self.period:
+            return
+        highest = share / cost
+        raise RateError(
+            f"loop.rate_hz={self.config.loop.rate_hz:g} cannot be held here: the numeric "
+            f"cycle (estimators and contact stage) takes {cost * 1e3:.2f} ms (median of "
+            f"{RATE_CHECK_CYCLES} cycles at build), more than {share:.0%} of the "
+            f"{self.period * 1e3:.3g} ms period (loop.max_cycle_share); the highest rate that "
+            f"fits is {highest:.0f} Hz: set loop.rate_hz at or below it, or make the cycle "
+            "cheaper (estimators.<name>.compile=true)", cost, highest)
 
     def _open(self, endpoint: Any) -> None:
         endpoint.open()

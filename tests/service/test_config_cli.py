@@ -166,8 +166,7 @@ def test_run_build_only_builds_everything_and_exits(capsys: pytest.CaptureFixtur
         capsys, "run", "--config", str(SIM), "--dev", "--build-only",
         "--set", "segments.proximal.strings.bind_port=0",
         "--set", "segments.distal.strings.bind_port=0", "--set", "api.port=0",
-        "--set", f"eventlog.path={log}", "--set", "recording.enabled=false",
-        "--set", "estimators.gmo.compile=false")
+        "--set", f"eventlog.path={log}", "--set", "recording.enabled=false")
     assert code == 0, out
     assert "built in" in out and "not started" in out
     from crguard.supervisor.eventlog import EventLog
