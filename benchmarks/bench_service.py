@@ -17,8 +17,8 @@ turn) from a separate client process. Cycle compute time is the loop's own measu
 
 The last line printed is one JSON object; keys: cycle_p50_us, cycle_p99_us, cycle_max_us,
 missed_deadlines, overruns, cycle_p99_us_under_rest_load, (…_under_rest_load for the others),
-rest_requests, rest_errors, rate_hz, duration_s, stage_mean_us, cpu_count, robot_cpu,
-loop_cpu, malloc_tunables, max_rss_mib (the service process's peak resident memory).
+rest_requests, rest_errors, rate_hz, build_cycle_us, duration_s, stage_mean_us, cpu_count,
+robot_cpu, loop_cpu, malloc_tunables, max_rss_mib (the service process's peak resident memory).
 """
 
 from __future__ import annotations
@@ -143,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
             "recording.enabled=true",
             f"recording.path={Path(tmp) / 'bench.rrd'}",
             "api.port=0",
+            # the loop is measured at the rate asked for, also one the build's rate check
+            # (loop.max_cycle_share) would refuse; its measured cycle is reported
+            "loop.max_cycle_share=null",
             *args.overrides,
         ]
         if args.rate is not None:
@@ -183,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         "rest_rate_hz": args.rest_rate,
         "rate_hz": rate,
         "period_us": round(1e6 / rate, 1),
+        "build_cycle_us": round(run.service.build_cycle_s * 1e6, 1),  # the rate check's figure
         "duration_s": args.duration,
         "stage_mean_us": {k: round(v, 1) for k, v in stages.items()},
         "cpu_count": os.cpu_count(),

@@ -66,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="crguard-stages-") as tmp:
         loaded = load_service_config(CONFIG, [f"eventlog.path={Path(tmp) / 'ev.sqlite3'}",
                                               "recording.enabled=false", "loop.rate_hz=1000",
-                                              *args.overrides])
+                                              # times the stages: no rate check at build
+                                              "loop.max_cycle_share=null", *args.overrides])
         svc = Service(loaded, token=None, serve_api=False)
         try:
             result = _gc_pause()
