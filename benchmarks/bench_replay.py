@@ -44,7 +44,7 @@ from crguard.estimators.scenarios import ramp_torque, simulate_contact
 from crguard.segments import load_robot
 
 DISK4_S = 0.2133333333333333  # the 4th disk of the reference distal segment, m
-STRING_NOISE_M = 1.0e-4  # string-encoder noise, std (ROBOT.md: mean error 0.1 mm)
+STRING_NOISE_M = 1.0e-4  # string-encoder noise, std (docs/robot.md: mean error 0.1 mm)
 
 
 def write_logs(folder: Path, seconds: float, seed: int = 0) -> tuple[Path, Path]:

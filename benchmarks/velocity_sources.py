@@ -3,7 +3,7 @@ with the residual filter, on simulated sensor readings.
 
 One reference segment (distal by default) is simulated (RK4, capstan torques ramping) with a
 [20, −15] N step at its 4th disk at 0.5 s. Its sensors are read every sample as the robot's
-are: the four string encoders with Gaussian noise (σ 0.1 mm, ROBOT.md) and the capstan angles
+are: the four string encoders with Gaussian noise (σ 0.1 mm, docs/robot.md) and the capstan angles
 quantized to motor-encoder counts (4096 per motor turn, 124:1). Shape sensing turns them into
 q. Each observer runs on the same readings:
 

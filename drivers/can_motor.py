@@ -1,10 +1,10 @@
 """CAN motor driver: per-axis encoder counts → capstan angle (rad), current (A) → torque (N·m).
 
 Capstan angle `θ = s (counts − zero) · 2π / (counts_per_motor_rev · R_gh · R_gp)` and capstan
-torque `τ = s · i · k_t · η · R_gh · R_gp` (ROBOT.md "torque": current × torque constant ×
-efficiency × ratios), `s` = ±1 the axis direction. Defaults are ROBOT.md's reference values:
+torque `τ = s · i · k_t · η · R_gh · R_gp` (docs/robot.md "torque": current × torque constant ×
+efficiency × ratios), `s` = ±1 the axis direction. Defaults are docs/robot.md's reference values:
 Maxon DCX22L k_t 0.0192 N·m/A (reference guess), efficiency 0.75 (reference guess), GPX22HP
-gearhead 62:1 (paper), pinion–gear 2:1 (ROBOT.md), 4096 encoder counts per motor revolution
+gearhead 62:1 (paper), pinion–gear 2:1 (docs/robot.md), 4096 encoder counts per motor revolution
 (reference guess). Calibration replaces them. An axis with a different drive train (the elbow)
 gets its own driver instance.
 """

@@ -1,8 +1,8 @@
 """CAN skin driver: per sensory disk contact flag, proximity (m) and normal force (N).
 
 Wire disk ids 0..15 are frames 0x200 + id; `disks` maps them, in order, to the sample's tuples
-(e.g. distal spacer disks 1..6 of ROBOT.md on ids 0..5). Proximity is `inf` when the sensor sees
-nothing in range (0.655 m).
+(e.g. distal spacer disks 1..6 of docs/robot.md on ids 0..5). Proximity is `inf` when the
+sensor sees nothing in range (0.655 m).
 """
 
 from __future__ import annotations

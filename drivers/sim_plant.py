@@ -9,7 +9,7 @@ A *plant stepper* is any callable ``(q, qd, tau, contacts, dt) -> (q, qd)``:
   (B, C, 6) ``[f; m]`` N / N·m) held over the step, or None;
 - ``dt``: step, s.
 
-:class:`ModelPlant` integrates the full nonlinear model (MODEL.md §7) with semi-implicit
+:class:`ModelPlant` integrates the full nonlinear model (docs/model.md §7) with semi-implicit
 Euler (``q̇ ← q̇ + dt q̈(q, q̇); q ← q + dt q̇``, symplectic, one model evaluation per step) or
 classical RK4 (four). Its model evaluation is injectable (``forward=``, any callable with the
 signature of ``crguard.segments.dynamics.forward_dynamics``), so a faster evaluator drops in
@@ -306,7 +306,7 @@ class LinearizedPlant:
 
 
 class CoupledPlant(ChainRows):
-    """A two-segment robot's rows stepped as one coupled chain (MODEL.md §12).
+    """A two-segment robot's rows stepped as one coupled chain (docs/model.md §12).
 
     The simulated robot keeps one row per segment (sensing, motors, contacts, commands); the
     mechanism is one chain: the child's base rides on the parent's end disk, so the parent

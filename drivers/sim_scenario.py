@@ -16,7 +16,7 @@ scenario unfolds in physics time, and so do the stream dropouts and the skin (th
 the state a packet carries, whose timestamp is that physics time).
 
 Profiles are pure functions of time with an analytic rate, so a position reference also gives
-the controller its velocity feed-forward. The chirp is MODEL.md §13's calibration excitation:
+the controller its velocity feed-forward. The chirp is docs/model.md §13's calibration excitation:
 ``θ(t) = A sin(2π (f₁ t + (f₀ − f₁) t² / (2 t_f)) + φ₀)`` for ``0 ≤ t ≤ t_f``, then held.
 """
 
@@ -120,7 +120,7 @@ class SineProfile(_Strict):
 
 
 class ChirpProfile(_Strict):
-    """MODEL.md §13 linear chirp from ``f_start_hz`` to ``f_end_hz`` over ``sweep_s``, then held.
+    """Linear chirp (docs/model.md §13) from ``f_start_hz`` to ``f_end_hz`` over ``sweep_s``, held.
 
     Defaults are the calibration excitation: 0.01 → 0.25 Hz over 6 s, amplitude 360° (under
     ``angle_deg``), phase 90° (so it starts at the peak).
@@ -244,7 +244,7 @@ class SensorNoise(_Strict):
     """Gaussian noise (standard deviations) added before quantization to counts."""
 
     string_encoder_m: NonNegFloat = 1.0e-4
-    """ROBOT.md: mean string-encoder error 0.1 mm."""
+    """docs/robot.md: mean string-encoder error 0.1 mm."""
     motor_encoder_counts: NonNegFloat = 0.0
     motor_current_a: NonNegFloat = 0.002
 
@@ -335,7 +335,7 @@ class Sensors(_Strict):
 
 
 class Physics(_Strict):
-    """How the segment dynamics are integrated (MODEL.md §7)."""
+    """How the segment dynamics are integrated (docs/model.md §7)."""
 
     dt_s: Annotated[float, Field(gt=0.0, le=0.01)] = 0.001
     integrator: Literal["semi_implicit_euler", "rk4"] = "semi_implicit_euler"
@@ -348,7 +348,7 @@ class Physics(_Strict):
     """Physics never runs ahead of ``max_realtime_factor`` × wall time (it may lag)."""
     coupled: bool = True
     """A robot with a ``coupling`` section is one mechanism: simulate it as the coupled chain
-    (the child segment's base rides on the parent's end disk, MODEL.md §12). False: every
+    (the child segment's base rides on the parent's end disk, docs/model.md §12). False: every
     segment on its own fixed base (bench tests of one segment)."""
 
 

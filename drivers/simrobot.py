@@ -51,8 +51,8 @@ driver's default), proximal disks on 6–11.
 config's per-encoder ``metres_per_count`` (the string driver's default); motor counts
 ``round(θ / rad_per_count + noise)`` with ``rad_per_count = 2π / (counts_per_motor_rev · R_gh ·
 R_gp)``; motor current ``τ / (k_t η R_gh R_gp) + noise`` — the actuation values of the robot
-config, i.e. the motor driver's defaults (ROBOT.md). ``Δℓ`` and ``θ`` are the ideal readings
-``A q`` of the segment's shape sensor (MODEL.md §3).
+config, i.e. the motor driver's defaults (docs/robot.md). ``Δℓ`` and ``θ`` are the ideal readings
+``A q`` of the segment's shape sensor (docs/model.md §3).
 
 **Commands.**
 

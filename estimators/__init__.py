@@ -1,4 +1,4 @@
-"""crguard.estimators — contact estimators on the batched segment model (MODEL.md §§8–11).
+"""crguard.estimators — contact estimators on the batched segment model (docs/model.md §§8–11).
 
 Sensed modal coefficients q (1/m) and capstan torques τ (N·m) in; generalized contact forces
 (N·m²), detections, contact forces (N, local disk frame) and disks out. Importing this package

@@ -1,4 +1,4 @@
-"""Abstract estimator: the invariants every contact estimator shares (MODEL.md §§8–9).
+"""Abstract estimator: the invariants every contact estimator shares (docs/model.md §§8–9).
 
 An estimator turns sensed modal coefficients ``q`` (P, n) in 1/m and capstan torques ``tau``
 (P, 2) in N·m, sampled every ``dt_s`` seconds, into an estimate of the generalized contact force
@@ -20,7 +20,7 @@ parameter row (P = 1) — e.g. many simulated conditions of the same segment in 
 **Known generalized forces.** :meth:`step` optionally takes ``known`` (P, n), N·m²: forces on
 the right-hand side of the equations of motion that the segment model alone does not hold but
 the caller knows — the coupling terms of a two-segment robot (the child's motor reactions on
-the parent's end disk, the change of the child's gravity with the parent's pose, MODEL.md
+the parent's end disk, the change of the child's gravity with the parent's pose, docs/model.md
 §12). An estimator that uses them sets ``accepts_known_force = True`` and reads
 :attr:`known` (zeros when none was given); passing ``known`` to one that does not is a
 configuration error, never silently ignored.

@@ -28,7 +28,7 @@ class EstimatorConfig(_Strict):
     #: a sample whose spacing differs from ``dt_s`` by more than this fraction is a timing
     #: fault: the estimator flags it and restarts (its discrete filters assume ``dt_s``)
     timing_tolerance: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.25
-    #: include tendon friction ``Q_f`` and damping ``D q̇`` in the model terms (MODEL.md §§6–8)
+    #: include tendon friction ``Q_f`` and damping ``D q̇`` in the model terms (docs/model.md §§6–8)
     include_friction: bool = True
     include_damping: bool = True
     #: compile the segment model's cycle function at build (torch.compile: tens of seconds
@@ -37,10 +37,10 @@ class EstimatorConfig(_Strict):
 
 
 class WindowConfig(_Strict):
-    """GMO integration window (MODEL.md §8): none, reset every ``n_w`` or sliding over ``n_w``."""
+    """GMO integration window (docs/model.md §8): none, reset every or sliding over ``n_w``."""
 
     kind: Literal["none", "reset", "sliding"] = "none"
-    #: window length in cycles (ROBOT.md starting point: 500 at 1 kHz)
+    #: window length in cycles (docs/robot.md starting point: 500 at 1 kHz)
     n_w: Annotated[int, Field(ge=2)] = 500
 
 
@@ -51,7 +51,7 @@ class SensorNoiseConfig(_Strict):
     string_std_m: PositiveFloat = 1.0e-4
     #: motor-encoder quantization in counts (1 count → uniform, std 1/√12 counts)
     motor_counts: PositiveFloat = 1.0
-    #: counts per motor revolution and gear ratio motor → capstan (ROBOT.md: 4096, 62·2)
+    #: counts per motor revolution and gear ratio motor → capstan (docs/robot.md: 4096, 62·2)
     counts_per_motor_rev: PositiveFloat = 4096.0
     motor_to_capstan_ratio: PositiveFloat = 124.0
     #: optional extra noise injected on the modal coefficients themselves, std in 1/m (for
@@ -60,7 +60,7 @@ class SensorNoiseConfig(_Strict):
 
 
 class StateEstimatorConfig(EstimatorConfig):
-    """Model-based state estimator: extended Kalman filter on ``[q; p; d]`` (MODEL.md §8).
+    """Model-based state estimator: extended Kalman filter on ``[q; p; d]`` (docs/model.md §8).
 
     ``p = M q̇`` is the generalized momentum and ``d`` the unknown generalized force (contact,
     model error), a random walk; the process model is ``ṗ = β(q, q̇, τ) + d``, ``q̇ = M⁻¹ p``.
@@ -124,7 +124,7 @@ class ResidualFilterConfig(_Strict):
 
 
 class GmoConfig(EstimatorConfig):
-    """Generalized momentum observer (MODEL.md §8)."""
+    """Generalized momentum observer (docs/model.md §8)."""
 
     #: diagonal observer gain K_o, 1/s: one value for every coordinate or one per coordinate
     gain_per_s: PositiveFloat | tuple[PositiveFloat, ...] = 20.0
@@ -140,7 +140,7 @@ class GmoConfig(EstimatorConfig):
             raise ValueError(
                 f"GMO gain {worst} 1/s with dt_s = {self.dt_s} s gives K_o·dt = "
                 f"{worst * self.dt_s:.3g} ≥ 1: the discrete observer would overshoot or diverge "
-                f"(MODEL.md §8). Lower gain_per_s below {1.0 / self.dt_s:.4g} or sample faster"
+                f"(docs/model.md §8). Lower gain_per_s below {1.0 / self.dt_s:.4g} or sample faster"
             )
         if self.window.kind != "none" and self.window.n_w * self.dt_s * worst < 1.0:
             raise ValueError(
@@ -152,11 +152,11 @@ class GmoConfig(EstimatorConfig):
 
 
 class FilterConfig(_Strict):
-    """Causal Gaussian FIR over the last ``length_samples`` samples (MODEL.md §9).
+    """Causal Gaussian FIR over the last ``length_samples`` samples (docs/model.md §9).
 
     Weight of lag ``j`` (0 = newest) is ``exp(−½((j − centre)/width)²)``, normalized. The
     default centres the Gaussian in the window (100 samples of delay at length 200), which was
-    ~70× quieter than a half-Gaussian peaked at lag 0 in the same test (MODEL.md §9).
+    ~70× quieter than a half-Gaussian peaked at lag 0 in the same test (docs/model.md §9).
     """
 
     enabled: bool = True
@@ -186,7 +186,7 @@ class FilterConfig(_Strict):
 
 
 class JfdConfig(EstimatorConfig):
-    """Joint force/torque deviation (MODEL.md §9)."""
+    """Joint force/torque deviation (docs/model.md §9)."""
 
     #: ``central``: q̇, q̈ by central differences, output time-aligned to sample k−1 (one sample
     #: of delay, exact to O(dt²)); ``backward``: newest sample, O(dt) error
@@ -200,7 +200,7 @@ class ModelUncertainty(_Strict):
     A contact-free robot whose stiffness, masses and tendon friction differ from the model's
     shows a residual of about ``ΔK q + ΔG + ΔQ_f``; the contact stage's per-coordinate
     threshold adds ``stiffness·|Kq| + gravity·|G| + friction·|Q_f|`` (from the observer's own
-    model call) to the noise floor, so that bias is not read as a contact (MODEL.md §11;
+    model call) to the noise floor, so that bias is not read as a contact (docs/model.md §11;
     the floor is `residual_noise`). 0 (the default) leaves the floor alone.
     """
 
@@ -214,7 +214,7 @@ class ModelUncertainty(_Strict):
 
 
 class ThresholdConfig(_Strict):
-    """Dynamic per-coordinate thresholds and detection logic (MODEL.md §11)."""
+    """Dynamic per-coordinate thresholds and detection logic (docs/model.md §11)."""
 
     #: characterized constant state error as a fraction of |x| for [q, q̇, q̈]
     state_error_fraction: tuple[NonNegFloat, NonNegFloat, NonNegFloat] = (0.05, 0.05, 0.05)
@@ -224,7 +224,7 @@ class ThresholdConfig(_Strict):
     residual_noise: NonNegFloat | tuple[NonNegFloat, ...] = 0.05
     #: relative model-term errors added to the floor (the contact stage's threshold)
     model_uncertainty: ModelUncertainty = ModelUncertainty()
-    #: contact declared after this many consecutive cycles over threshold (ROBOT.md: 3)
+    #: contact declared after this many consecutive cycles over threshold (docs/robot.md: 3)
     consecutive: Annotated[int, Field(ge=1)] = 3
     #: contact released after this many consecutive cycles under threshold; ≥ the GMO
     #: re-convergence time when a reset window is used, so its dips do not end a contact
@@ -232,7 +232,7 @@ class ThresholdConfig(_Strict):
 
 
 class WrenchConfig(_Strict):
-    """Wrench QP of MODEL.md §10 and the localization over candidate disks."""
+    """Wrench QP of docs/model.md §10 and the localization over candidate disks."""
 
     contact: Literal["point", "wrench", "normal"] = "point"
     #: known contact normal in the local disk frame for ``contact = normal`` (unit vector)

@@ -1,4 +1,4 @@
-"""Generalized momentum observer in modal space (MODEL.md §8, paper §6); forces in N·m².
+"""Generalized momentum observer in modal space (docs/model.md §8, paper §6); forces in N·m².
 
 Per cycle ``k`` (period ``dt``), with ``p = M(q) q̇`` and
 ``β = J_θᵀτ + Cᵀq̇ − G − Kq − Dq̇ − Q_f (+ known coupling forces)`` integrated by the

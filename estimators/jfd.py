@@ -1,4 +1,4 @@
-"""Joint force/torque deviation (MODEL.md §9, paper §9); forces in N·m².
+"""Joint force/torque deviation (docs/model.md §9, paper §9); forces in N·m².
 
     κ̂ = M q̈ + C q̇ + G + K q + D q̇ + Q_f − J_θᵀ τ
 

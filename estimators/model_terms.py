@@ -1,4 +1,4 @@
-"""The model terms the observers use, from one batched ``cycle_terms`` call (MODEL.md §§7–8).
+"""The model terms the observers use, from one batched ``cycle_terms`` call (docs/model.md §§7–8).
 
 ``β = J_θᵀτ + Cᵀq̇ − G − Kq − Dq̇ − Q_f`` (N·m²) with damping and friction as configured, and
 the momentum ``p = M q̇`` (N·m²·s).

@@ -1,7 +1,7 @@
 """The real-time loop's localization: :meth:`WrenchSolver.localize` for one row and a point
 contact, into buffers allocated once.
 
-The same problem and the same answer as the solver's general path (MODEL.md §10): at every
+The same problem and the same answer as the solver's general path (docs/model.md §10): at every
 candidate disk the two-variable QP ``min ½‖Aλ − r‖²_W + ½ε‖λ‖²`` over the force box, with
 ``A = J(s)ᵀS``; the disk is the best fit with the solver's hysteresis, and the margin is the
 runner-up's. For a point contact ``Aᵀ`` is the first two rows of the disk's body Jacobian, so

@@ -1,4 +1,4 @@
-"""Batched contact scenarios for tests, studies and benchmarks (MODEL.md §14).
+"""Batched contact scenarios for tests, studies and benchmarks (docs/model.md §14).
 
 A scenario is B simulated runs of one segment model from the straight pose at rest: capstan
 torques ``τ(t)`` (B, 2) N·m and one point contact per run at arc length ``s_c`` (B,) m with a

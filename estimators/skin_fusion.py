@@ -1,7 +1,7 @@
 """Sensory-skin fusion: contact location from the skin, magnitude fused with the residual.
 
 The sensory disks report, per disk, a contact flag and a force magnitude (N). Where the skin
-reports contact, the location is known, so the wrench QP is solved at that disk (MODEL.md §10,
+reports contact, the location is known, so the wrench QP is solved at that disk (docs/model.md §10,
 known-location mode) on the momentum-observer residual; the force magnitude is then the
 inverse-variance weighted least-squares combination of the residual's magnitude ``|λ_r|`` and
 the skin's ``f_s``:

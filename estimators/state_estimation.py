@@ -1,4 +1,4 @@
-"""Model-based state estimation for the observers: an extended Kalman filter (MODEL.md §§3, 8).
+"""Model-based state estimation for the observers: an extended Kalman filter (docs/model.md §§3, 8).
 
 State per segment ``x = [q; p; d]`` (3n): modal coefficients q (1/m), generalized momentum
 ``p = M q̇`` (N·m²·s) and an unknown generalized force d (N·m², contact plus model error) as a

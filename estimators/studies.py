@@ -1,4 +1,4 @@
-"""The paper's studies as batched protocols (MODEL.md §14), behind ``crguard study …``.
+"""The paper's studies as batched protocols (docs/model.md §14), behind ``crguard study …``.
 
 - :func:`uncertainty_study` — Table 5: random tip forces and capstan torques ramped over a
   1 s run; constant state errors of 0 … 20 % applied to what the estimators see; RMSE of the

@@ -1,4 +1,4 @@
-"""Dynamic detection thresholds from state uncertainty, and the detection logic (MODEL.md §11).
+"""Dynamic detection thresholds from state uncertainty, and the detection logic (docs/model.md §11).
 
 The observers' steady-state residual is the model's inverse-dynamics deviation at the state
 ``x = [q; q̇; q̈]`` (1/m, 1/(m·s), 1/(m·s²)):

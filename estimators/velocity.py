@@ -55,7 +55,7 @@ class BackwardDifference(VelocitySource):
     """Plain backward difference ``(q_k − q_{k−1})/dt`` — the comparison baseline.
 
     Noise ``σ_q`` on ``q`` becomes ``√2 σ_q/dt`` on ``q̇``, which the observer multiplies by
-    ``K_o M`` (MODEL.md §8): at 1 kHz this ruins the estimate; prefer a model-based source.
+    ``K_o M`` (docs/model.md §8): at 1 kHz this ruins the estimate; prefer a model-based source.
     """
 
     def __init__(self, n_segments: int, n_coords: int, dt: float, dtype: torch.dtype,

@@ -1,4 +1,4 @@
-"""Contact wrench from a generalized force, and contact localization (MODEL.md §10, paper §7).
+"""Contact wrench from a generalized force, and contact localization (docs/model.md §10, paper §7).
 
 Given ``r ≈ J(s_c)ᵀ w`` (n equations, N·m²) solve the small QP
 
@@ -11,7 +11,7 @@ proxsuite's dense solver: one QP object per (segment, candidate disk), built onc
 construction and warm-started from its previous solution. Contact types:
 
 - ``point`` (default): λ = [f_x, f_y] in the local disk frame, no moment, f_z = 0 (the
-  inextensible segment cannot resist along its tangent, MODEL.md §10);
+  inextensible segment cannot resist along its tangent, docs/model.md §10);
 - ``wrench``: λ = [f; m], the full local wrench (f_z, m_z are unobservable and stay ≈ 0 by ε);
 - ``normal``: a point contact with a known normal n (local frame, the direction of the force
   on the robot): λ = [f_n, f_t] along n and t = e_z × n, with f_n ≥ 0 and the friction cone

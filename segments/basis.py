@@ -1,4 +1,4 @@
-"""Chebyshev modal basis of the curvature (MODEL.md §1) and its closed-form integrals.
+"""Chebyshev modal basis of the curvature (docs/model.md §1) and its closed-form integrals.
 
 ``u_x(s) = ψ(s)ᵀ q_x``, ``u_y(s) = ψ(s)ᵀ q_y`` with ``ψ_k(s) = T_k(2s/L − 1)``. Modal
 coefficients are curvatures in 1/m; arc lengths in m. NumPy only: everything here is evaluated

@@ -1,4 +1,4 @@
-"""Two-segment robots: the per-segment model of the paper and the coupled chain (MODEL.md §12).
+"""Two-segment robots: the per-segment model of the paper and the coupled chain (docs/model.md §12).
 
 **Per-segment** (:func:`per_segment_params`): the proximal segment carries the distal segment,
 its actuation unit and the elbow motor as one rigid body lumped into its end disk, plus the
@@ -319,7 +319,7 @@ def reaction_axes(cfg: RobotConfig, dtype: torch.dtype = torch.float64) -> torch
 
 def reaction_generalized_force(prox: SegmentParams, kin_p: Kinematics, axes: torch.Tensor,
                                tau_child: torch.Tensor, tau_elbow: torch.Tensor) -> torch.Tensor:
-    """``Q_react = J_p(L)ᵀ [0; −(Σ_j τ_d,j a_j + τ_e a_e)]`` (B, n_p) (MODEL.md §12)."""
+    """``Q_react = J_p(L)ᵀ [0; −(Σ_j τ_d,j a_j + τ_e a_e)]`` (B, n_p) (docs/model.md §12)."""
     moment = -(tau_child[:, 0:1] * axes[0] + tau_child[:, 1:2] * axes[1]
                + tau_elbow.view(-1, 1) * axes[2])
     wrench = torch.cat([torch.zeros_like(moment), moment], -1)

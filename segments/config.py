@@ -3,7 +3,7 @@
 A robot file (``configs/robots/*.yaml``) describes the mounting, gravity and each segment
 (backbone, disks, tendons, capstans, actuation chain, string encoders). Loading refuses unsafe
 or inconsistent values with a message that names the field and the fix. Sources of the reference
-numbers are in the YAML comments (MODEL.md, ROBOT.md).
+numbers are in the YAML comments (docs/model.md, docs/robot.md).
 """
 
 from __future__ import annotations
@@ -83,7 +83,7 @@ class Disk(_Strict):
 
 
 class Tendons(_Strict):
-    """Two capstans, each driving one fixed-length wire loop (MODEL.md §3)."""
+    """Two capstans, each driving one fixed-length wire loop (docs/model.md §3)."""
 
     pitch_radius_m: PositiveFloat
     #: angle of side A of each capstan's loop in the cross-section, degrees (side B is +180°)
@@ -103,7 +103,7 @@ class Tendons(_Strict):
 
 
 class Actuation(_Strict):
-    """Per-axis drive train from motor to capstan (MODEL.md §4), inertias at each part's shaft."""
+    """Per-axis drive train, motor to capstan (docs/model.md §4); inertias at each part's shaft."""
 
     motor_rotor_inertia_kgm2: NonNegFloat
     gearhead_inertia_kgm2: NonNegFloat
@@ -185,9 +185,9 @@ class SegmentConfig(_Strict):
 
 
 class Elbow(_Strict):
-    """Motor between proximal end disk and distal base (MODEL.md §12)."""
+    """Motor between proximal end disk and distal base (docs/model.md §12)."""
 
-    #: rotation axis in the proximal end-disk frame (ROBOT.md: its z, a choice)
+    #: rotation axis in the proximal end-disk frame (docs/robot.md: its z, a choice)
     axis: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 1.0)
     actuated: bool = False
     rotor_inertia_kgm2: NonNegFloat = 2.0e-3
@@ -212,7 +212,7 @@ class Coupling(_Strict):
     lumped_child: LumpedBody
     #: the distal actuation unit + elbow motor alone, on the proximal end disk (coupled chain,
     #: where the distal segment itself is modelled); reference values make the lumped totals
-    #: of ROBOT.md (2.6 kg, centre of mass 0.16 m beyond the end disk) come out
+    #: of docs/robot.md (2.6 kg, centre of mass 0.16 m beyond the end disk) come out
     actuation_unit: LumpedBody = LumpedBody(mass_kg=1.142, com_offset_m=(0.0, 0.0, 0.104),
                                             inertia_kgm2=(2.0e-3, 2.0e-3, 2.0e-3))
     #: axes, in the proximal end-disk frame, of the reaction moments of the child's capstan
@@ -221,7 +221,7 @@ class Coupling(_Strict):
         tuple[FiniteFloat, FiniteFloat, FiniteFloat], tuple[FiniteFloat, FiniteFloat, FiniteFloat]
     ] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
     #: whether the per-segment parent model adds those motors' reaction moments at its end
-    #: disk (MODEL.md §12, as the paper did). False for the reference robot: the child's motors
+    #: disk (docs/model.md §12, as the paper did). False for the reference robot: the child's motors
     #: sit in its actuation unit, part of the lumped body, and their capstan angles are
     #: measured against it, so the reaction is internal (the coupled chain, which is exact,
     #: has no such term; a static check against it: 0.0003 N·m² parent residual without the

@@ -1,4 +1,4 @@
-"""Energies, mass matrix, gravity, Coriolis terms and forward dynamics (MODEL.md §§4, 5, 7).
+"""Energies, mass matrix, gravity, Coriolis terms and forward dynamics (docs/model.md §§4, 5, 7).
 
 Pure functions of ``(params, state)`` with a leading batch dimension. Generalized forces are in
 N·m per unit curvature (work conjugate to ``q`` in 1/m), i.e. N·m².

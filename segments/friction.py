@@ -1,4 +1,4 @@
-"""Tendon friction at the disk bushings in closed form (MODEL.md §6, paper §5.3).
+"""Tendon friction at the disk bushings in closed form (docs/model.md §6, paper §5.3).
 
 Per leg and disk, smooth Coulomb friction gives ``T_out = T_in − c·N`` with
 ``N = |T_in t_in − T_out t_out|`` and ``c = μ tanh(v/v_ε)``; its physical root is

@@ -1,4 +1,4 @@
-"""Backbone frames and body Jacobians on a node grid (MODEL.md §§1–2), batched torch.
+"""Backbone frames and body Jacobians on a node grid (docs/model.md §§1–2), batched torch.
 
 Each interval is a constant-curvature arc with the modal curvature at its midpoint, so the
 interval transform is the exact exponential of a constant twist ``[e3; u]``. The body Jacobian is

@@ -111,7 +111,7 @@ def build_params(cfg: SegmentConfig, gravity_world: tuple[float, float, float],
     """Build the constant tensors of one segment (P = 1).
 
     ``extra_end_body`` = (mass kg, com offset m, principal inertia kg·m²) adds a rigid body to
-    the end disk: the lumped child segment of the per-segment two-segment model (MODEL.md §12).
+    the end disk: the lumped child segment of the per-segment two-segment model (docs/model.md §12).
     """
     nodes = _grid(cfg)
     arc = np.diff(nodes)

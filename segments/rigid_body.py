@@ -1,4 +1,4 @@
-"""Rigid-body form of the model terms: ``M, C q̇, Cᵀq̇, G`` from the node Jacobians (MODEL.md §§4–5).
+"""Rigid-body form of the model terms ``M, C q̇, Cᵀq̇, G`` from node Jacobians (docs/model.md §4–5).
 
 Every node is a rigid body with spatial inertia 𝕄_i about its frame and body twist
 ``V_i = J_i q̇``. :func:`rigid_body_terms` evaluates the Euler–Lagrange terms from one

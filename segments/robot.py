@@ -138,7 +138,7 @@ class Robot:
             self.segments[name] = Segment(name, seg, params)
 
     def chain(self) -> ChainParams:
-        """The coupled proximal–distal chain of ``config.coupling`` (MODEL.md §12)."""
+        """The coupled proximal–distal chain of ``config.coupling`` (docs/model.md §12)."""
         return chain_params(self.config, self.dtype, self.device)
 
     def per_segment(self) -> dict[str, SegmentParams]:
@@ -148,7 +148,7 @@ class Robot:
     def observer_params(self, names: list[str] | None = None) -> SegmentParams:
         """Parameters of the per-segment observers, stacked: as :meth:`stacked_params`, except
         that a coupling parent observed together with its child carries the child lumped into
-        its end disk (MODEL.md §12; the coupling forces come from the caller)."""
+        its end disk (docs/model.md §12; the coupling forces come from the caller)."""
         names = list(self.segments) if names is None else names
         cp = self.config.coupling
         if cp is None or cp.parent not in names or cp.child not in names:

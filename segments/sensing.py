@@ -1,4 +1,4 @@
-"""Capstan Jacobian, string-encoder rows and shape sensing (MODEL.md §3).
+"""Capstan Jacobian, string-encoder rows and shape sensing (docs/model.md §3).
 
 Readings are ``[string length changes (m) …, capstan angles (rad) …]``; the solve ``A q = b``
 uses a pseudo-inverse built once (``A`` is constant for a torsion-free, constant-pitch segment).

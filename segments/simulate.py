@@ -1,4 +1,4 @@
-"""Simulators for the segment dynamics (MODEL.md §7).
+"""Simulators for the segment dynamics (docs/model.md §7).
 
 - :func:`simulate_ivp` — one run with ``scipy.integrate.solve_ivp`` (RK45 by default, the
   paper's Dormand–Prince), adaptive steps, dense output at requested times.

@@ -253,7 +253,7 @@ class EstimatorSettings(_Strict):
     coupling: Literal["coupled", "per_segment", "independent"] = Field(
         default="coupled",
         description="two-segment robots (a `coupling` section in the robot file, both segments "
-        "watched; MODEL.md §12): coupled (default) runs one observer on the coupled chain and "
+        "watched; docs/model.md §12): coupled (default) runs one observer on the coupled chain and "
         "localizes over the disks of both segments, naming the touched one; per_segment is the "
         "paper's: the parent's observer with the child lumped into its end disk, the child's "
         "with its base gravity from the parent's pose, a child contact removed from the "

@@ -1,6 +1,6 @@
 """The loop's contact stage: generalized contact force κ̂ → contact disk, force, level, margin.
 
-Per segment and cycle (MODEL.md §10): the estimators' `WrenchSolver` (proxsuite QPs built once,
+Per segment and cycle (docs/model.md §10): the estimators' `WrenchSolver` (proxsuite QPs built once,
 warm-started) solves the configured contact type at every candidate disk and picks the best fit
 with hysteresis, reporting the runner-up margin (a point contact with every candidate solved,
 the default, through the one-row `PointLocalizer` on the solver, its arrays allocated once).
@@ -216,7 +216,7 @@ class ContactStage:
             self._none_row(i)
             self.level[i] = 0.0 if finite else math.nan
             return
-        # A contact exists only where the residual leaves the noise floor (MODEL.md §11);
+        # A contact exists only where the residual leaves the noise floor (docs/model.md §11);
         # below it a weakly detectable disk would turn noise into a large fitted force.
         present = valid and bool((np.abs(r) > self.threshold[i]).any())
         ratio = self.unit == "ratio"

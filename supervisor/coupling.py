@@ -1,4 +1,4 @@
-"""Per-segment observers of a two-segment robot: the coupling terms they are given (MODEL.md §12).
+"""Per-segment observers of a two-segment robot and their coupling terms (docs/model.md §12).
 
 The paper's per-segment model, as the service runs it:
 

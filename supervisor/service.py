@@ -15,12 +15,12 @@ Loop, per cycle `k` (deadline `t0 + k·dt`, absolute, so a late cycle never shif
   coupling forces → estimators (batched over segments) → wrench + contact disk → thresholds →
   policy → commands out (quick stop / compliance / heartbeat) → snapshot publish → recorder
 
-Two-segment robots (`estimators.coupling`, MODEL.md §12): by default one observer on the coupled
-chain ``[q_parent; q_child]`` and localization over the disks of both segments, which names the
-touched segment; or the paper's per-segment observers (supervisor/coupling.py: the parent's
-model carries the child lumped into its end disk, the child's gravity follows the parent's
-pose, a contact on the child is removed from the parent's residual before the parent is
-judged).
+Two-segment robots (`estimators.coupling`, docs/model.md §12): by default one observer on the
+coupled chain ``[q_parent; q_child]`` and localization over the disks of both segments, which
+names the touched segment; or the paper's per-segment observers (supervisor/coupling.py: the
+parent's model carries the child lumped into its end disk, the child's gravity follows the
+parent's pose, a contact on the child is removed from the parent's residual before the parent
+is judged).
 
 Fail-safe: a stale or missing sensor, non-finite state, an estimator exception, an overrun
 streak and a slack tendon all reach the policy as fault bits and latch STOP there. A cycle

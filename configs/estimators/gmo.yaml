@@ -1,8 +1,8 @@
-# Generalized momentum observer (crguard.estimators.gmo:MomentumObserver), MODEL.md §8.
+# Generalized momentum observer (crguard.estimators.gmo:MomentumObserver), docs/model.md §8.
 # Units in the key names: _s seconds, _per_s 1/s. Validated by crguard.estimators.config.GmoConfig.
 dt_s: 0.001                 # sample period (the service replaces it by 1 / loop.rate_hz)
 timing_tolerance: 0.25      # a sample > 25 % off dt_s is a timing fault: flagged, observer restarts
-include_friction: true      # tendon friction Q_f in β (MODEL.md §6)
+include_friction: true      # tendon friction Q_f in β (docs/model.md §6)
 include_damping: true       # D q̇ in β (zero on the reference robot)
 compile: false              # torch.compile the model at build (slow build, fast cycles)
 gain_per_s: 20.0            # K_o, diagonal (one value or one per coordinate); K_o·dt_s < 1 enforced

@@ -1,4 +1,4 @@
-# Wrench QP and localization (crguard.estimators.wrench:WrenchSolver), MODEL.md §10.
+# Wrench QP and localization (crguard.estimators.wrench:WrenchSolver), docs/model.md §10.
 # Validated by crguard.estimators.config.WrenchConfig.
 contact: point              # point (f_x, f_y) | wrench (needs regularization ≳ 1e-4) | normal
 normal: [1.0, 0.0, 0.0]     # known contact normal (local disk frame) for contact: normal

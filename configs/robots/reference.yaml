@@ -1,18 +1,18 @@
-# The reference two-segment continuum robot (shared/docs/ROBOT.md).
+# The reference two-segment continuum robot (docs/robot.md).
 #
 # Units: SI throughout (m, kg, s, N, N·m, rad); angles in degrees where a key says `_deg`.
 # Sources: (paper) = Johnston, Shihora, Simaan, arXiv 2505.03044; (ref) = a physically
 # consistent reference value for a robot of this size, to be replaced by calibration
-# (MODEL.md §13). Validate with `crguard config check configs/robots/reference.yaml`.
+# (docs/model.md §13). Validate with `crguard config check configs/robots/reference.yaml`.
 robot:
   name: reference-two-segment
   gravity_world_m_per_s2: [0.0, 0.0, -9.81]   # world z up (ref)
   dtype: float64
   segments:
     proximal:
-      length_m: 0.320                  # (ref) same layout as distal (ROBOT.md)
+      length_m: 0.320                  # (ref) same layout as distal (docs/robot.md)
       n_modes: 3                       # Chebyshev T0, T1, T2 per direction (paper)
-      n_nodes: 24                      # integration intervals (MODEL.md §1 choice)
+      n_nodes: 24                      # integration intervals (docs/model.md §1 choice)
       damping: 0.0                     # N·m·s, none (paper neglects viscous effects)
       mounting:
         position_m: [0.0, 0.0, 0.0]
@@ -31,7 +31,7 @@ robot:
       tendons:
         pitch_radius_m: 0.030          # r_t (ref)
         loop_angles_deg: [90.0, 180.0] # side A of capstans 1, 2 (ref)
-        legs_per_side: 2               # (ref, MODEL.md §3)
+        legs_per_side: 2               # (ref, docs/model.md §3)
         capstan_radius_m: 0.007        # r_c: 360° capstan ≈ 42° bending (paper, derived)
         pretension_n: 208.0            # f_pl per side (paper)
         friction_mu: [0.10, 0.10]      # per capstan, before calibration (ref)
@@ -101,11 +101,11 @@ robot:
     parent: proximal
     child: distal
     elbow:
-      axis: [0.0, 0.0, 1.0]            # proximal end-disk z (ROBOT.md choice)
+      axis: [0.0, 0.0, 1.0]            # proximal end-disk z (docs/robot.md choice)
       actuated: false                  # locked unless a run commands it
       rotor_inertia_kgm2: 2.0e-3       # reflected elbow inertia (ref)
       offset_m: 0.0
-    lumped_child:                      # distal + actuation unit + elbow motor (ROBOT.md)
+    lumped_child:                      # distal + actuation unit + elbow motor (docs/robot.md)
       mass_kg: 2.6
       com_offset_m: [0.0, 0.0, 0.16]   # 0.16 m beyond the proximal end disk along its z
       inertia_kgm2: [0.0221867, 0.0221867, 0.0]   # slender 0.32 m body: m·l²/12 (ref)

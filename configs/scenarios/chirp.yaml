@@ -1,4 +1,4 @@
-# Calibration chirp (MODEL.md §13): θ(t) = θ_max sin(2π (f₁ t + (f₀ − f₁) t²/(2 t_f)) + φ₀),
+# Calibration chirp (docs/model.md §13): θ(t) = θ_max sin(2π (f₁ t + (f₀ − f₁) t²/(2 t_f)) + φ₀),
 # f₁ = 0.01 Hz → f₀ = 0.25 Hz over t_f = 6 s, θ_max = 360°, φ₀ = 90° (≈ 42° of bending on the
 # paper's robot), on both distal capstans (capstan 2 a quarter period behind: φ₀ = 0°), the
 # proximal segment holding. No contact. Record q(t) and τ(t) to fit EI and friction.

@@ -1,6 +1,6 @@
 # Default scenario of the simulated robot (drivers/simrobot.py; schema: drivers/sim_scenario.py).
 #
-# The paper's multi-segment experiment (ROBOT.md): both segments horizontal under gravity (the
+# The paper's multi-segment experiment (docs/robot.md): both segments horizontal under gravity (the
 # reference robot's default mounting), capstans holding 0°, and a contact on the distal 4th
 # spacer disk from t = 1 s to t = 2.5 s, [20, −15] N (25 N) in the local disk frame: the
 # segment latches STOP, and once the contact is gone the latch can be acknowledged.
@@ -22,7 +22,7 @@ scenario:
   sensors:
     rate_hz: 400.0                 # twice the service's 200 Hz loop (configs/service/sim.yaml)
     noise:
-      string_encoder_m: 1.0e-4     # ROBOT.md: mean string-encoder error 0.1 mm (paper)
+      string_encoder_m: 1.0e-4     # docs/robot.md: mean string-encoder error 0.1 mm (paper)
       motor_encoder_counts: 0.0
       motor_current_a: 0.002
   controller:

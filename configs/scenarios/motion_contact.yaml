@@ -18,7 +18,7 @@ scenario:
   sensors:
     rate_hz: 400.0
     noise:
-      string_encoder_m: 1.0e-4     # ROBOT.md: mean string-encoder error 0.1 mm (paper)
+      string_encoder_m: 1.0e-4     # docs/robot.md: mean string-encoder error 0.1 mm (paper)
       motor_encoder_counts: 0.0
       motor_current_a: 0.002
   controller:

@@ -42,7 +42,7 @@ commands:
 
 estimators:
   gmo:
-    gain_per_s: 20.0                       # K_o, 1/s (ROBOT.md starting point)
+    gain_per_s: 20.0                       # K_o, 1/s (docs/robot.md starting point)
     window: {kind: none}
     velocity: {source: backward}           # q̇ as the backward difference of the sensed q,
     residual_filter:                       # and the residual through two low-pass sections

@@ -1,4 +1,4 @@
-"""The calibration excitation (MODEL.md §13): a linear chirp on both capstans of one segment.
+"""The calibration excitation (docs/model.md §13): a linear chirp on both capstans of one segment.
 
 ``θ(t) = θ_max sin(2π (f₁ t + (f₀ − f₁) t²/(2 t_f)) + φ₀)`` for ``0 ≤ t ≤ t_f``, then held;
 defaults ``f₁ = 0.01 Hz → f₀ = 0.25 Hz`` over ``t_f = 6 s``, ``θ_max = 360°``, ``φ₀ = 90°`` on
@@ -108,7 +108,7 @@ def scenario(spec: ChirpSpec, segment: str, base: Path | None = None) -> Scenari
 
 
 def write_scenario(path: Path, sc: Scenario) -> None:
-    header = ("# Calibration chirp written by `crguard chirp` (MODEL.md §13): run it with\n"
+    header = ("# Calibration chirp written by `crguard chirp` (docs/model.md §13): run it with\n"
               f"# `crguard simrobot --scenario {path.name}` or `crguard sim --scenario "
               f"{path.name}`.\n")
     body = sc.model_dump(mode="json", exclude_defaults=False)

@@ -31,7 +31,7 @@ import numpy as np
 
 from crguard.segments.config import ConfigError, RobotConfig
 
-MU_BOUNDS = (0.001, 0.8)  # a Coulomb μ of PTFE-like bushings is well inside (ROBOT.md: 0.10)
+MU_BOUNDS = (0.001, 0.8)  # a Coulomb μ of PTFE-like bushings is well inside (docs/robot.md: 0.10)
 
 
 @dataclass(frozen=True)

@@ -48,7 +48,7 @@ class PlantStabilityError(ValueError):
 class SensorModel:
     """Sensor noise (standard deviations) of the simulated robot (drivers/sim_scenario.py)."""
 
-    string_std_m: float = 1.0e-4  # ROBOT.md: mean string-encoder error 0.1 mm
+    string_std_m: float = 1.0e-4  # docs/robot.md: mean string-encoder error 0.1 mm
     motor_current_std_a: float = 0.002
     motor_encoder_std_counts: float = 0.0
     #: the torque reading is the mean over the last sample interval (a motor driver's current

@@ -1,4 +1,4 @@
-"""Momentum observer physics on the simulated reference distal segment (MODEL.md §8)."""
+"""Momentum observer physics on the simulated reference distal segment (docs/model.md §8)."""
 
 from __future__ import annotations
 
@@ -127,7 +127,7 @@ def test_gain_validated_against_period() -> None:
 
 
 def test_known_generalized_force_is_not_reported(distal, issue_run, exact_none) -> None:  # type: ignore[no-untyped-def]
-    """A generalized force given as `known` (a coupling term, MODEL.md §12) is part of β: the
+    """A generalized force given as `known` (a coupling term, docs/model.md §12) is part of β: the
     simulated contact passed as known leaves the residual at the numerical floor, while the
     same run without it reports the contact; a non-finite known force is an input fault."""
     est = MomentumObserver(distal.params, {"gain_per_s": 20.0, "velocity": {"source": "given"}})

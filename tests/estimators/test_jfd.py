@@ -1,4 +1,4 @@
-"""Joint force deviation (MODEL.md §9): exactness without noise, time alignment, the filter."""
+"""Joint force deviation (docs/model.md §9): exactness without noise, time alignment, the filter."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Thresholds from state uncertainty (MODEL.md §11) and the detection logic."""
+"""Thresholds from state uncertainty (docs/model.md §11) and the detection logic."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Wrench QP and localization (MODEL.md §10) against closed forms, SLSQP and simulated truth."""
+"""Wrench QP and localization (docs/model.md §10) against closed forms, SLSQP, simulated truth."""
 
 from __future__ import annotations
 

@@ -90,7 +90,7 @@ def test_shape_sensing_round_trip(robot):
 
 
 def test_capstan_jacobian_matches_paper_bending_ratio(robot):
-    """360° of capstan ≈ 42° of bending on the paper's robot (ROBOT.md)."""
+    """360° of capstan ≈ 42° of bending on the paper's robot (docs/robot.md)."""
     seg = robot.segments["distal"]
     jt = seg.params.capstan_jac[0]
     # constant curvature u in x: bending angle uL; capstan 1 angle = J_θ[0, 0]·u

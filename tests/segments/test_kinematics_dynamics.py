@@ -92,7 +92,7 @@ def test_mass_matrix_spd_and_mdot_minus_2c_skew(distal):
     _, m_dot = dyn.mass_matrix_rate(p, q[:3], qd[:3])
     n_skew = m_dot - 2 * c
     assert torch.allclose(n_skew, -n_skew.transpose(-1, -2), atol=1e-12)
-    # and C q̇ from the identity of MODEL.md §5 equals the Christoffel product
+    # and C q̇ from the identity of docs/model.md §5 equals the Christoffel product
     assert torch.allclose(dyn.coriolis_qdot(p, q[:3], qd[:3]),
                           (c @ qd[:3].unsqueeze(-1)).squeeze(-1), atol=1e-12)
 

@@ -1,4 +1,4 @@
-"""Per-segment observers of the two-segment robot against the coupled chain (MODEL.md §12).
+"""Per-segment observers of the two-segment robot against the coupled chain (docs/model.md §12).
 
 Ground truth is the coupled chain (the simulated robot's mechanism): its static equilibrium,
 held by the simulated robot's capstan controller. At rest the observers' generalized-force
