@@ -42,7 +42,7 @@ from crguard.drivers.protocol_udp import (
     encode_command_packet,
     encode_string_packet,
 )
-from crguard.drivers.sim_transport import CanSimPort, UdpStringEmitter
+from crguard.drivers.sim.transport import CanSimPort, UdpStringEmitter
 from crguard.drivers.udp_io import UdpTarget
 from crguard.drivers.udp_strings import UdpStringEncoderConfig, UdpStringEncoderDriver
 

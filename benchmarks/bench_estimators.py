@@ -150,7 +150,7 @@ def main() -> None:
     else:
         import tempfile
 
-        from crguard.estimators.studies import uncertainty_study
+        from crguard.estimators.offline.studies import uncertainty_study
 
         with tempfile.TemporaryDirectory() as tmp:
             res = uncertainty_study(robot, tmp, compile=args.study_compile, progress=False)

@@ -39,8 +39,8 @@ import numpy as np
 import torch
 
 from crguard.configs import shipped
-from crguard.estimators.replay import replay
-from crguard.estimators.scenarios import ramp_torque, simulate_contact
+from crguard.estimators.offline.replay import replay
+from crguard.estimators.offline.scenarios import ramp_torque, simulate_contact
 from crguard.segments import load_robot
 
 DISK4_S = 0.2133333333333333  # the 4th disk of the reference distal segment, m
@@ -101,7 +101,7 @@ def cold_compile_s(folder: Path) -> dict[str, float]:
         cache = Path(tempfile.mkdtemp(prefix="crguard-cold-cache-"))
         code = ("import sys, time, torch; torch.set_num_threads(1)\n"
                 "from crguard.configs import shipped\n"
-                "from crguard.estimators.replay import replay\n"
+                "from crguard.estimators.offline.replay import replay\n"
                 "t0 = time.perf_counter()\n"
                 f"replay({str(short)!r}, shipped('robots', 'reference.yaml'), "
                 f"{str(folder / 'cold_out.csv')!r}, ['gmo'], None, compile=True)\n"

@@ -99,7 +99,7 @@ def _pin(robot_pid: int | None, cpu: int) -> None:
 def _isolate_loop(service: Any, robot_pid: int | None, cpu: int) -> None:
     """The loop thread alone on ``cpu``; every other thread of this process and of the
     robot's (REST, writer, recorder, rerun's, the watchdog) on the other CPUs."""
-    thread = service._thread
+    thread = service.loop.thread
     if thread is None or thread.native_id is None:
         raise SystemExit("--loop-cpu: the loop thread is not running")
     others = set(range(os.cpu_count() or 1)) - {cpu}

@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
                                               "recording.enabled=false", "loop.rate_hz=1000",
                                               # times the stages: no rate check at build
                                               "loop.max_cycle_share=null", *args.overrides])
-        svc = Service(loaded, token=None, serve_api=False)
+        svc = Service(loaded, token=None)  # no REST front end (rest=None)
         try:
             result = _gc_pause()
             result.update(_run(svc, args.cycles, args.rounds))

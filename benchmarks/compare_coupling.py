@@ -1,6 +1,6 @@
 """Two-segment observers compared on the coupled robot: coupled chain vs the paper's per-segment.
 
-The simulated robot's mechanism (drivers/sim_plant.CoupledPlant; `--plant linearized` by
+The simulated robot's mechanism (drivers/sim/plant.CoupledPlant; `--plant linearized` by
 default, `model` for the full nonlinear model, slower) holds both segments under gravity with
 its capstan controller; from 1 s on a step force [20, −15] N (|f| = 25 N) presses on the distal
 4th disk (configs/scenarios/default.yaml). The observers get the true state (noise-free, given
@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from crguard.drivers.sim_scenario import load_scenario
-from crguard.drivers.simrobot import SimRobot, SimWiring
+from crguard.drivers.sim.robot import SimRobot, SimWiring
+from crguard.drivers.sim.scenario import load_scenario
 from crguard.estimators.gmo import MomentumObserver
 from crguard.segments import dynamics as dyn
 from crguard.segments import load_robot

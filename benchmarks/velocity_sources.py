@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
 
     from crguard.estimators.gmo import MomentumObserver
-    from crguard.estimators.scenarios import ramp_torque, simulate_contact
+    from crguard.estimators.offline.scenarios import ramp_torque, simulate_contact
     from crguard.estimators.state_estimation import KalmanStateEstimator
     from crguard.estimators.wrench import WrenchSolver
     from crguard.segments import load_robot

@@ -7,6 +7,6 @@ Modules (nothing is imported or built here; import what you use):
   configs/protocols/udp_strings.md, CAN in configs/can/crguard.dbc).
 - `udp_strings`, `can_motor`, `can_skin`: receive drivers; `commands`: UDP and CAN outputs.
 - `registry`: name → class, merged with the `crguard.drivers` entry-point group.
-- `sim_transport`: the simulated robot's emitters and command receivers.
+- `sim/`: the simulated robot (robot, plant, scenario files, transport), a room of its own.
 - `testing`: the `leak_check` pytest fixture and `wait_for`.
 """

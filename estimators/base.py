@@ -94,13 +94,8 @@ class Estimator(ABC):
     #: whether the constructor takes ``geometry=True`` and :meth:`geometry` then returns the
     #: frames and disk Jacobians its own model evaluation computed (saves the caller one)
     provides_geometry: ClassVar[bool] = False
-    #: whether the estimator reads the sensory skin: the caller hands it the newest skin
-    #: sample with ``set_skin(contact (P, D) bool, force_n (P, D))`` before every step
-    uses_skin: ClassVar[bool] = False
-    #: an estimator that judges its sources against each other keeps a per-segment code in
-    #: ``self.diagnostic`` (numpy ints, (P,)) and names the codes here, code i → name i; the
-    #: service publishes the name in the snapshot, ``GET /v1/contact`` and the events
-    diagnostic_names: ClassVar[tuple[str, ...]] = ()
+    # Other extras (a velocity source, skin input, diagnostics, the residual's own force, model
+    # terms) are declared by inheriting the mixins of `crguard.estimators.capabilities`.
 
     def __init__(self, params: SegmentParams,
                  config: EstimatorConfig | Mapping[str, Any] | None = None,

@@ -38,12 +38,13 @@ from crguard.segments.dynamics import CycleTerms
 from crguard.segments.evaluator import Geometry
 
 from .base import Estimator
+from .capabilities import ProvidesModelTerms, TakesGravity, TakesVelocity
 from .config import GmoConfig
 from .model_terms import TermsEvaluator, TermsFunction, observer_terms_numpy
 from .velocity import BackwardDifference, GivenVelocity, VelocitySource
 
 
-class MomentumObserver(Estimator):
+class MomentumObserver(Estimator, TakesVelocity, ProvidesModelTerms, TakesGravity):
     """Discrete GMO with diagonal gain, configurable window and velocity source."""
 
     name = "gmo"

@@ -29,6 +29,7 @@ from crguard.segments import SegmentParams
 from crguard.segments import dynamics as dyn
 
 from .base import Estimator
+from .capabilities import Diagnoses, ReadsSkin, ReportsResidualForce, TakesVelocity
 from .config import GmoConfig, PositiveFloat, WrenchConfig
 from .gmo import MomentumObserver
 from .velocity import VelocitySource
@@ -53,13 +54,12 @@ class SkinFusionConfig(GmoConfig):
     wrench: WrenchConfig = WrenchConfig()
 
 
-class SkinFusion(Estimator):
+class SkinFusion(Estimator, TakesVelocity, ReadsSkin, Diagnoses, ReportsResidualForce):
     """GMO residual + skin: known-location QP, fused magnitude, disagreement diagnostics."""
 
     name = "skin_fusion"
     config_model = SkinFusionConfig
     accepts_known_force = True
-    uses_skin = True
     diagnostic_names = tuple(DIAGNOSTIC_NAMES[k] for k in sorted(DIAGNOSTIC_NAMES))
     config: SkinFusionConfig
 

@@ -45,8 +45,8 @@ log = logging.getLogger("crguard")
 
 # Commands that hand their arguments to another room's tool: module, function(argv) -> int.
 DELEGATES = {
-    "simrobot": ("crguard.drivers.simrobot", "main"),
-    "replay": ("crguard.estimators.replay", "main"),
+    "simrobot": ("crguard.drivers.sim.robot", "main"),
+    "replay": ("crguard.estimators.offline.replay", "main"),
     # the estimators' studies, with the supervisor's detection suite registered beside them
     "study": ("crguard.supervisor.detection.cli", "study_main"),
     "chirp": ("crguard.supervisor.calibration.cli", "chirp_main"),
@@ -320,7 +320,7 @@ def _cycle_note(prog: str, service: Any) -> str:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from crguard.supervisor.auth import AuthConfigError, load_token
-    from crguard.supervisor.service import Service
+    from crguard.supervisor.composition import build_service
 
     overrides = _service_overrides(args)
     if args.dev:
@@ -335,7 +335,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     _check_port(loaded.service.api)
     _print(_building_note(loaded, "crguard run"))
     t0 = time.monotonic()
-    service = Service(loaded, token=token)
+    service = build_service(loaded, token=token)
     _print(_cycle_note("crguard run", service))
     if args.build_only:
         service.stop()
@@ -355,7 +355,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from crguard.drivers.sim_scenario import load_scenario
+    from crguard.drivers.sim.scenario import load_scenario
     from crguard.supervisor.auth import TOKEN_ENV, generate_token
     from crguard.supervisor.service import RateError
     from crguard.supervisor.simulation import DEFAULT_SCENARIO, SimulatedRun
@@ -410,7 +410,7 @@ def cmd_model(args: argparse.Namespace) -> int:
 
 
 def cmd_config_check(args: argparse.Namespace) -> int:
-    from crguard.drivers.sim_scenario import load_scenario
+    from crguard.drivers.sim.scenario import load_scenario
     from crguard.supervisor.config import config_kind, load_robot_file
 
     kind = config_kind(args.file) if args.kind == "auto" else args.kind
@@ -464,7 +464,7 @@ def cmd_config_schema(args: argparse.Namespace) -> int:
 
         schema = _file_schema(RobotConfig, "robot", "crguard robot file (configs/robots/)")
     elif args.kind == "scenario":
-        from crguard.drivers.sim_scenario import Scenario
+        from crguard.drivers.sim.scenario import Scenario
 
         schema = _file_schema(Scenario, "scenario", "crguard scenario file (configs/scenarios/)")
     else:
@@ -505,7 +505,7 @@ def _config_error() -> type[Exception]:
 
 
 def _scenario_error() -> type[Exception]:
-    from crguard.drivers.sim_scenario import ScenarioError
+    from crguard.drivers.sim.scenario import ScenarioError
 
     return ScenarioError
 

@@ -404,6 +404,15 @@ class ServiceConfig(_Strict):
         self.estimators = est.model_copy(update=updates)
         return self
 
+    def estimator_config(self, name: str) -> EstimatorConfig | Mapping[str, Any]:
+        """The config estimator ``name`` is built with, at the loop's sample period: a
+        built-in's model (re-validated at ``dt_s = 1 / loop.rate_hz`` above), or a plugin's
+        mapping with ``dt_s`` set to it. The one place an estimator's period is bound."""
+        config = self.estimators.config_for(name)
+        if config is None or isinstance(config, Mapping):
+            return {**(config or {}), "dt_s": self.loop.period_s}
+        return config
+
     @property
     def segment_names(self) -> tuple[str, ...]:
         return tuple(self.segments)
@@ -544,9 +553,15 @@ def parse_service_config(
             )
     model_robot = None
     if cfg.model.n_nodes is not None:
-        model_robot = load_robot_config(robot_path, [
-            *robot_overrides, *(f"segments.{name}.n_nodes={cfg.model.n_nodes}"
-                                for name in robot.segments)])
+        # the loaded robot with the model's node count, validated again (not re-read)
+        dump = robot.model_dump()
+        for seg_dump in dump["segments"].values():
+            seg_dump["n_nodes"] = cfg.model.n_nodes
+        try:
+            model_robot = RobotConfig.model_validate(dump)
+        except ValidationError as exc:
+            raise ConfigError(_format(exc, f"{source} (model.n_nodes = {cfg.model.n_nodes})",
+                                      "robot")) from None
     return LoadedConfig(
         service=cfg,
         robot=robot,

@@ -7,23 +7,35 @@ what the offline detection study builds with more rows.
 - :func:`chain_sensing_matrix`: the chain state estimator's measurement matrix, rows
   ``[strings of the parent; strings of the child; capstans of the parent; of the child]``;
 - :func:`build_chain_estimator`: one estimator on the chain ``[q_parent; q_child]`` (4
-  capstans), with its velocity source as configured, over ``batch`` rows (1 in the service).
+  capstans), with its velocity source as configured, over ``batch`` rows (1 in the service);
+- :class:`EstimatorGroup`: one estimator instance in the loop and the segment rows it watches,
+  with the preallocated row selections (:class:`Selection`) that feed it every cycle.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
+from crguard.drivers.can_skin import SkinSample
 from crguard.estimators.base import Estimator
+from crguard.estimators.capabilities import (
+    ReadsSkin,
+    ReportsResidualForce,
+    velocity_constructor,
+)
 from crguard.estimators.state_estimation import KalmanStateEstimator
 from crguard.estimators.velocity import VelocitySource
-from crguard.segments.chain import ChainParams
+from crguard.segments.chain import ChainParams, ChainRows
 from crguard.segments.sensing import ShapeSensor
 from crguard.supervisor.config import EstimatorSettings
+
+FloatArray = npt.NDArray[np.float64]
 
 
 class SensorVelocity(VelocitySource):
@@ -103,13 +115,14 @@ def build_chain_estimator(cls: type[Estimator], params: ChainParams, est: Estima
     source = velocity_source(config)
     velocity: SensorVelocity | None = None
     standalone: KalmanStateEstimator | None = None
-    if est.state_estimator is not None and source == "kalman":
+    with_velocity = velocity_constructor(cls)
+    if est.state_estimator is not None and source == "kalman" and with_velocity is not None:
         kf = KalmanStateEstimator(params, est.state_estimator,  # type: ignore[arg-type]
                                   sensing_matrix=sensing_t, n_strings=n_strings,
                                   batch=batch if batch > 1 else None)
         velocity = SensorVelocity(kf, z, list(range(batch)), batch)
-        instance = cls(params, config, segment_names=labels,  # type: ignore[call-arg, arg-type]
-                       velocity=velocity, **rows, **extra)
+        instance = with_velocity(params, config, segment_names=labels, velocity=velocity,
+                                 **rows, **extra)
     else:
         if est.state_estimator is not None and source == "given":
             standalone = KalmanStateEstimator(params, est.state_estimator,  # type: ignore[arg-type]
@@ -118,3 +131,118 @@ def build_chain_estimator(cls: type[Estimator], params: ChainParams, est: Estima
         instance = cls(params, config, segment_names=labels,  # type: ignore[arg-type]
                        **rows, **extra)
     return instance, velocity, standalone
+
+
+class Selection:
+    """Entries ``idx`` of a flat source tensor gathered into ``out``, every cycle: on the CPU
+    one ``np.take`` on numpy views of both (a torch ``index_select`` costs several times as
+    much on arrays this small), elsewhere ``index_select``."""
+
+    def __init__(self, source: torch.Tensor, idx: torch.Tensor, out: torch.Tensor) -> None:
+        self.idx, self.out = idx, out
+        cpu = source.device.type == "cpu" and out.is_contiguous()
+        self._np = (source.view(-1).numpy(), idx.numpy(), out.view(-1).numpy()) if cpu else None
+        self._ptrs = (source.data_ptr(), out.data_ptr())
+
+    def take(self, source: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """``out`` (default: the one built with) ← ``source.view(-1)[idx]``; the numpy path
+        for the source and output it was built on."""
+        out = self.out if out is None else out
+        if self._np is not None and (source.data_ptr(), out.data_ptr()) == self._ptrs:
+            src, idx, dst = self._np
+            np.take(src, idx, out=dst)
+        else:
+            torch.index_select(source.view(-1), 0, self.idx, out=out.view(-1))
+        return out
+
+
+class EstimatorGroup:
+    """One estimator instance and the segment rows it watches: a stack of segments, or the
+    coupled chain of a two-segment robot (`chain`: one estimator row over both segments)."""
+
+    def __init__(self, name: str, estimator: Estimator, rows: list[int], n_segments: int,
+                 velocity: SensorVelocity | None,
+                 standalone: KalmanStateEstimator | None,
+                 chain: ChainRows | None = None, n_strings: int = 4) -> None:
+        self.name = name
+        self.estimator = estimator
+        #: the estimator's declared extras (crguard.estimators.capabilities); None: absent
+        self.skin_reader = estimator if isinstance(estimator, ReadsSkin) else None
+        self.residual_reporter = (estimator if isinstance(estimator, ReportsResidualForce)
+                                  else None)
+        self.rows = rows
+        self._all_rows = len(rows) == n_segments
+        self.velocity = velocity
+        self.standalone = standalone
+        self.chain = chain
+        self._ns = n_strings
+        # (source tensor) → (flat index, output buffer): built at the first (warm-up) cycle,
+        # then every cycle selects into the same buffer (no allocation on the loop's path)
+        self._selections: dict[tuple[int, tuple[int, ...]], Selection] = {}
+        self._reading_idx: Selection | None = None
+        #: an estimator that reads the skin: each row's disks' slots in the skin sample
+        #: (rows, D), and the contact flags and forces (N) handed to it every cycle
+        self.skin_slots: npt.NDArray[np.int64] | None = None
+        self.skin_contact: npt.NDArray[np.bool_] | None = None
+        self.skin_force: FloatArray | None = None
+
+    def set_skin(self, sample: SkinSample | None) -> None:
+        """The newest skin sample → this group's estimator (no contact before the first one;
+        a disk flagged faulty reports no contact)."""
+        slots, contact, force = self.skin_slots, self.skin_contact, self.skin_force
+        reader = self.skin_reader
+        if slots is None or contact is None or force is None or reader is None:
+            return
+        if sample is None:
+            contact[...] = False
+            force[...] = 0.0
+        else:
+            for i in range(slots.shape[0]):
+                for j in range(slots.shape[1]):
+                    k = int(slots[i, j])
+                    disk = sample.disks[k]
+                    contact[i, j] = bool(sample.contact[k]) and disk is not None and \
+                        not disk.sensor_fault
+                    f = sample.force_n[k]
+                    force[i, j] = f if math.isfinite(f) else 0.0
+        reader.set_skin(contact, force)
+
+    def take(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-segment rows (P, w) → this estimator's input rows: ``x`` itself when the group
+        watches every segment, else the rows (a chain: (1, 2w), parent's first) in a buffer of
+        this group's, rewritten each call. ``x`` is one of the loop's preallocated tensors."""
+        if self._all_rows and self.chain is None:
+            return x
+        key = (x.data_ptr(), tuple(x.shape))
+        sel = self._selections.get(key)
+        if sel is None:
+            w = x.shape[1]
+            rows = self.chain.rows if self.chain is not None else self.rows
+            idx = torch.cat([torch.arange(r * w, (r + 1) * w) for r in rows]).to(x.device)
+            shape = (1, len(rows) * w) if self.chain is not None else (len(rows), w)
+            sel = self._selections[key] = Selection(x, idx, torch.empty(
+                shape, dtype=x.dtype, device=x.device))
+        return sel.take(x)
+
+    def take_readings(self, z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """A chain's sensor readings: per segment (2, w) → the chain state estimator's
+        measurement row [strings of both segments; capstan angles of both], into ``out``."""
+        if self.chain is None:
+            raise TypeError("take_readings maps a coupled chain's readings; use take")
+        if self._reading_idx is None:
+            p, c = self.chain.rows
+            ns, w = self._ns, z.shape[1]
+            parts = [(p, 0, ns), (c, 0, ns), (p, ns, w), (c, ns, w)]
+            idx = torch.cat([torch.arange(r * w + a, r * w + b) for r, a, b in parts])
+            self._reading_idx = Selection(z, idx.to(z.device), out)
+        return self._reading_idx.take(z, out)
+
+    def per_row(self, y: FloatArray, out: FloatArray) -> FloatArray:
+        """This estimator's output rows → one row per watched segment (in `rows` order),
+        written into the caller's buffer ``out`` (2, w) for a chain."""
+        if self.chain is None:
+            return y
+        w = y.shape[1] // 2
+        p, c = self.chain.rows
+        out[p], out[c] = y[0, :w], y[0, w:]
+        return out

@@ -4,12 +4,13 @@ Build (`Service(loaded_config, token=...)`): load the robot model, open every dr
 string-encoder stream per segment, the CAN motor bus, optionally the skin) and command output,
 build the state estimator, the contact estimators (one instance per estimator name, batched over
 the segments that use it), the wrench/localization workspace and the thresholds, the event log
-and its writer, the policy, the snapshot buffer, the rerun recorder and the REST server. The
-loop then reuses preallocated numpy/torch buffers; what still allocates per cycle is CPython's
-float boxing, the drivers' sample records and torch's small intermediate tensors inside the
-model evaluation.
+and its writer, the policy, the snapshot buffer, the rerun recorder and the REST front end that
+the composition root passes (`rest=`, see `crguard.supervisor.composition`; the core never
+imports the REST package). The loop then reuses preallocated numpy/torch buffers; what still
+allocates per cycle is CPython's float boxing, the drivers' sample records and torch's small
+intermediate tensors inside the model evaluation.
 
-Loop, per cycle `k` (deadline `t0 + k·dt`, absolute, so a late cycle never shifts later ones):
+Loop (`supervisor/loop.py`: deadlines `t0 + k·dt`, absolute, and the watchdog), per cycle `k`:
 
   poll drivers → newest samples → staleness → shape sensing `q` → state estimator `q̇` →
   coupling forces → estimators (batched over segments) → wrench + contact disk → thresholds →
@@ -31,15 +32,10 @@ caught up in a burst. Units: SI; loop time `t` in s since the loop started; cycl
 from __future__ import annotations
 
 import gc
-import inspect
 import logging
 import math
-import sys
-import threading
 import time
-import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +47,7 @@ from crguard.drivers.base import CommandOutput, Driver
 from crguard.drivers.can_bus import CanBusConfig
 from crguard.drivers.can_hub import CanBusHub
 from crguard.drivers.can_motor import CanMotorDriver
-from crguard.drivers.can_skin import CanSkinDriver, SkinSample
+from crguard.drivers.can_skin import CanSkinDriver
 from crguard.drivers.command_types import (
     ComplianceMode,
     Heartbeat,
@@ -63,8 +59,15 @@ from crguard.drivers.commands import CanCommandOutput, UdpCommandOutput
 from crguard.drivers.protocol_can import MotorStatus
 from crguard.drivers.udp_strings import UdpStringEncoderDriver
 from crguard.estimators.base import Estimator
+from crguard.estimators.capabilities import (
+    Diagnoses,
+    ProvidesModelTerms,
+    ReadsSkin,
+    velocity_constructor,
+)
 from crguard.estimators.registry import resolve_estimator
 from crguard.estimators.state_estimation import KalmanStateEstimator
+from crguard.segments import SegmentParams
 from crguard.segments import dynamics as dyn
 from crguard.segments.chain import ChainRows
 from crguard.segments.realtime import (
@@ -72,17 +75,14 @@ from crguard.segments.realtime import (
     check_thread_scheduling,
     freeze_objects,
     keep_heap,
-    set_thread_scheduling,
     unfreeze_objects,
 )
 from crguard.segments.robot import Robot
-from crguard.supervisor.api.handle import LocalService
-from crguard.supervisor.api.process import ApiProcess
-from crguard.supervisor.api.server import ApiServer, start_api
 from crguard.supervisor.config import LoadedConfig
 from crguard.supervisor.contact import ContactStage
 from crguard.supervisor.coupling import SegmentCoupling
 from crguard.supervisor.estimation import (
+    EstimatorGroup,
     SensorVelocity,
     build_chain_estimator,
     chain_sensing_matrix,
@@ -90,6 +90,8 @@ from crguard.supervisor.estimation import (
 )
 from crguard.supervisor.eventlog import EventLog, EventWriter
 from crguard.supervisor.events import Fault, SegmentState
+from crguard.supervisor.handle import LocalService, RestEndpoint, RestLauncher
+from crguard.supervisor.loop import FixedRateLoop, LoopCounters
 from crguard.supervisor.policy import Policy, Transition
 from crguard.supervisor.recording import (
     Recorder,
@@ -140,141 +142,22 @@ class RateError(ServiceError):
         self.highest_rate_hz = highest_rate_hz  # the highest rate whose share it fits, Hz
 
 
-@dataclass
-class LoopCounters:
-    """Loop timing totals beyond the compute-time window in the snapshot (all since start)."""
-
-    cycles: int = 0
-    overruns: int = 0  # cycles that ended after the next deadline
-    missed_deadlines: int = 0  # deadlines skipped because a cycle ran past them
-    max_wake_late_us: float = 0.0  # how late the loop woke after a deadline, worst case
-    estimator_exceptions: int = 0
-    commands_sent: int = 0
-    command_errors: int = 0
-    loop_stalls: int = 0  # stalls the watchdog caught (no cycle for loop.stall_limit_s)
-    started_at_t: float = math.nan  # loop time when every sensor had delivered (s)
-
-
 class _SegmentIO:
-    """Preallocated per-segment inputs and the channel wiring of one segment."""
+    """Preallocated per-segment inputs and the channel wiring of one segment. The readings'
+    layout is the robot file's shape sensor: its ``n_strings`` string lengths (m), then the
+    segment's two capstan angles (rad)."""
 
     def __init__(self, name: str, strings: UdpStringEncoderDriver, motor_slots: tuple[int, int],
-                 skin_slots: tuple[int, ...] | None, n_readings: int) -> None:
+                 skin_slots: tuple[int, ...] | None, n_strings: int, n_readings: int) -> None:
+        if n_readings != n_strings + 2:
+            raise ServiceError(f"segment {name!r}: the shape sensor reads {n_readings} values; "
+                               f"the service gives it {n_strings} strings and 2 capstan angles")
         self.name = name
         self.strings = strings
         self.motor_slots = motor_slots
         self.skin_slots = skin_slots
+        self.n_strings = n_strings
         self.readings: FloatArray = np.zeros(n_readings)
-
-
-class _Selection:
-    """Entries ``idx`` of a flat source tensor gathered into ``out``, every cycle: on the CPU
-    one ``np.take`` on numpy views of both (a torch ``index_select`` costs several times as
-    much on arrays this small), elsewhere ``index_select``."""
-
-    def __init__(self, source: torch.Tensor, idx: torch.Tensor, out: torch.Tensor) -> None:
-        self.idx, self.out = idx, out
-        cpu = source.device.type == "cpu" and out.is_contiguous()
-        self._np = (source.view(-1).numpy(), idx.numpy(), out.view(-1).numpy()) if cpu else None
-        self._ptrs = (source.data_ptr(), out.data_ptr())
-
-    def take(self, source: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-        """``out`` (default: the one built with) ← ``source.view(-1)[idx]``; the numpy path
-        for the source and output it was built on."""
-        out = self.out if out is None else out
-        if self._np is not None and (source.data_ptr(), out.data_ptr()) == self._ptrs:
-            src, idx, dst = self._np
-            np.take(src, idx, out=dst)
-        else:
-            torch.index_select(source.view(-1), 0, self.idx, out=out.view(-1))
-        return out
-
-
-class _Group:
-    """One estimator instance and the segment rows it watches: a stack of segments, or the
-    coupled chain of a two-segment robot (`chain`: one estimator row over both segments)."""
-
-    def __init__(self, name: str, estimator: Estimator, rows: list[int], n_segments: int,
-                 velocity: SensorVelocity | None,
-                 standalone: KalmanStateEstimator | None,
-                 chain: ChainRows | None = None, n_strings: int = 4) -> None:
-        self.name = name
-        self.estimator = estimator
-        self.rows = rows
-        self._all_rows = len(rows) == n_segments
-        self.velocity = velocity
-        self.standalone = standalone
-        self.chain = chain
-        self._ns = n_strings
-        # (source tensor) → (flat index, output buffer): built at the first (warm-up) cycle,
-        # then every cycle selects into the same buffer (no allocation on the loop's path)
-        self._selections: dict[tuple[int, tuple[int, ...]], _Selection] = {}
-        self._reading_idx: _Selection | None = None
-        #: an estimator that reads the skin: each row's disks' slots in the skin sample
-        #: (rows, D), and the contact flags and forces (N) handed to it every cycle
-        self.skin_slots: npt.NDArray[np.int64] | None = None
-        self.skin_contact: npt.NDArray[np.bool_] | None = None
-        self.skin_force: FloatArray | None = None
-
-    def set_skin(self, sample: SkinSample | None) -> None:
-        """The newest skin sample → this group's estimator (no contact before the first one;
-        a disk flagged faulty reports no contact)."""
-        slots, contact, force = self.skin_slots, self.skin_contact, self.skin_force
-        if slots is None or contact is None or force is None:
-            return
-        if sample is None:
-            contact[...] = False
-            force[...] = 0.0
-        else:
-            for i in range(slots.shape[0]):
-                for j in range(slots.shape[1]):
-                    k = int(slots[i, j])
-                    disk = sample.disks[k]
-                    contact[i, j] = bool(sample.contact[k]) and disk is not None and \
-                        not disk.sensor_fault
-                    f = sample.force_n[k]
-                    force[i, j] = f if math.isfinite(f) else 0.0
-        self.estimator.set_skin(contact, force)  # type: ignore[attr-defined]
-
-    def take(self, x: torch.Tensor) -> torch.Tensor:
-        """Per-segment rows (P, w) → this estimator's input rows: ``x`` itself when the group
-        watches every segment, else the rows (a chain: (1, 2w), parent's first) in a buffer of
-        this group's, rewritten each call. ``x`` is one of the loop's preallocated tensors."""
-        if self._all_rows and self.chain is None:
-            return x
-        key = (x.data_ptr(), tuple(x.shape))
-        sel = self._selections.get(key)
-        if sel is None:
-            w = x.shape[1]
-            rows = self.chain.rows if self.chain is not None else self.rows
-            idx = torch.cat([torch.arange(r * w, (r + 1) * w) for r in rows]).to(x.device)
-            shape = (1, len(rows) * w) if self.chain is not None else (len(rows), w)
-            sel = self._selections[key] = _Selection(x, idx, torch.empty(
-                shape, dtype=x.dtype, device=x.device))
-        return sel.take(x)
-
-    def take_readings(self, z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-        """A chain's sensor readings: per segment (2, w) → the chain state estimator's
-        measurement row [strings of both segments; capstan angles of both], into ``out``."""
-        if self.chain is None:
-            raise TypeError("take_readings maps a coupled chain's readings; use take")
-        if self._reading_idx is None:
-            p, c = self.chain.rows
-            ns, w = self._ns, z.shape[1]
-            parts = [(p, 0, ns), (c, 0, ns), (p, ns, w), (c, ns, w)]
-            idx = torch.cat([torch.arange(r * w + a, r * w + b) for r, a, b in parts])
-            self._reading_idx = _Selection(z, idx.to(z.device), out)
-        return self._reading_idx.take(z, out)
-
-    def per_row(self, y: FloatArray, out: FloatArray) -> FloatArray:
-        """This estimator's output rows → one row per watched segment (in `rows` order),
-        written into the caller's buffer ``out`` (2, w) for a chain."""
-        if self.chain is None:
-            return y
-        w = y.shape[1] // 2
-        p, c = self.chain.rows
-        out[p], out[c] = y[0, :w], y[0, w:]
-        return out
 
 
 class _Context(Sequence[Mapping[str, Any]]):
@@ -303,7 +186,7 @@ class Service:
         *,
         token: str | None,
         estimator_classes: Mapping[str, type[Estimator]] | None = None,
-        serve_api: bool = True,
+        rest: RestLauncher | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.loaded = loaded
@@ -315,12 +198,12 @@ class Service:
         self.period = cfg.loop.period_s
         self._settle_s = cfg.loop.settle_s
         self.counters = LoopCounters()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        #: timing, deadlines and the watchdog (supervisor/loop.py), stepping this service
+        self.loop = FixedRateLoop(self, cfg.loop, clock, self.counters)
         self._opened: list[Any] = []
-        self.api: ApiServer | ApiProcess | None = None
+        self.api: RestEndpoint | None = None
         self.recorder: Recorder | None = None
-        self._serve_api = serve_api
+        self._rest = rest  # None: no REST front end (benchmarks, tools)
         self.error: BaseException | None = None
         self.final_event_id = 0  # the newest event id when the service stopped
         self._started_noted = False  # "service started" is in the log: "stopped" goes too
@@ -354,10 +237,21 @@ class Service:
         if any(robot.segments[s].n_coords != n for s in names):
             raise ServiceError("every segment needs the same number of modal coordinates")
         self.n_coords = n
-        p = len(names)
         self.params = robot.stacked_params(names)
-        dtype = self.params.stiffness.dtype
+        self._build_drivers(robot, names)
+        self._build_state(robot, names)
+        self._build_estimators(robot, names, estimator_classes)
+        # Contact stage: thresholds, wrench QP and localization, built once.
+        self.contact = ContactStage(robot, names, cfg.estimators, cfg.policy.unit, self.period,
+                                    self.coupling, self.chain_rows)
+        self._build_geometry(robot, names)
+        self._update_geometry()
+        self._warm_up()
+        self._build_events(robot, names)
 
+    def _build_drivers(self, robot: Robot, names: list[str]) -> None:
+        """Open every driver and command output (a port in use fails the build, not a cycle)."""
+        cfg = self.config
         # Drivers: opened now, so a port in use fails the build, not the first cycle. Those on
         # the same CAN bus share one python-can bus (drivers/can_hub.py): each frame is then
         # received and unpacked once, not once per driver and output.
@@ -386,7 +280,8 @@ class Service:
             # The shape sensor's least-squares map as a matrix: solve(I) = pinvᵀ.
             eye = torch.eye(n_readings, dtype=seg.params.stiffness.dtype)
             self._pinv.append(np.ascontiguousarray(seg.sensor.solve(eye).numpy().T))
-            self.segment_io.append(_SegmentIO(name, strings, motor_slots, skin_slots, n_readings))
+            self.segment_io.append(_SegmentIO(name, strings, motor_slots, skin_slots,
+                                              seg.sensor.n_strings, n_readings))
         self.drivers: list[Driver[Any]] = [io.strings for io in self.segment_io]
         self.drivers.append(self.motors)
         if self.skin is not None:
@@ -402,6 +297,10 @@ class Service:
         for o in self.outputs:
             self._open(o)
 
+    def _build_state(self, robot: Robot, names: list[str]) -> None:
+        """The loop's state buffers and the slack-tendon limits."""
+        p, n = len(names), self.n_coords
+        dtype = self.params.stiffness.dtype
         # State buffers (numpy, with torch views on the same memory for the estimators).
         self.q: FloatArray = np.zeros((p, n))
         self.qd: FloatArray = np.zeros((p, n))
@@ -421,6 +320,12 @@ class Service:
         self._slack_sides = np.zeros(self.tau.shape, dtype=bool)
         self._slack_rows = np.zeros(len(names), dtype=bool)
 
+    def _build_estimators(self, robot: Robot, names: list[str],
+                          estimator_classes: Mapping[str, type[Estimator]]) -> None:
+        """The estimator groups (batched per estimator, or one on the coupled chain) and their
+        output buffers."""
+        cfg = self.config
+        p, n = len(names), self.n_coords
         # Estimators: one instance per estimator name, batched over its segments; a GMO with
         # velocity.source kalman gets the state estimator on the raw sensor readings.
         est = cfg.estimators
@@ -454,46 +359,13 @@ class Service:
         except ValueError as exc:
             raise ServiceError(f"estimators.coupling: {exc}; or set estimators.coupling: "
                                "independent") from exc
-        self.groups: list[_Group] = []
+        self.groups: list[EstimatorGroup] = []
         if self.chain_rows is not None:
             self.groups.append(self._chain_group(robot, estimator_classes))
             groups = {}
         for est_name, rows in groups.items():
             cls = estimator_classes.get(est_name) or resolve_estimator(est_name)
-            seg_names = [names[i] for i in rows]
-            if self.coupling is not None and not cls.accepts_known_force:
-                raise ServiceError(
-                    f"estimator {est_name!r} does not take the two-segment coupling forces "
-                    "(accepts_known_force); use gmo, jfd or skin_fusion for these segments, or "
-                    "set estimators.coupling: independent")
-            params = observer_params.select(torch.tensor(rows))
-            config = est.config_for(est_name)
-            if config is None or isinstance(config, Mapping):
-                # A plugin's settings: it runs at the loop's period like the built-ins.
-                config = {**(config or {}), "dt_s": self.period}
-            sensing = torch.from_numpy(
-                np.stack([robot.segments[s].sensor.matrix for s in seg_names])
-            )
-            velocity: SensorVelocity | None = None
-            standalone: KalmanStateEstimator | None = None
-            source = velocity_source(config)
-            # the loop's Kalman filter on the raw sensors, for an estimator that takes a
-            # velocity source (a plugin that does not builds its own from its config)
-            takes_velocity = "velocity" in inspect.signature(cls).parameters
-            if est.state_estimator is not None and source == "kalman" and takes_velocity:
-                kf = KalmanStateEstimator(params, est.state_estimator, sensing_matrix=sensing)
-                velocity = SensorVelocity(kf, self.z_t, rows, len(names))
-                instance = cls(params, config, segment_names=seg_names,  # type: ignore[call-arg]
-                               velocity=velocity)
-            else:
-                if est.state_estimator is not None and source == "given":
-                    standalone = KalmanStateEstimator(params, est.state_estimator,
-                                                      sensing_matrix=sensing)
-                instance = cls(params, config, segment_names=seg_names)
-            group = _Group(est_name, instance, rows, len(names), velocity, standalone)
-            if cls.uses_skin:
-                self._wire_skin(group, est_name)
-            self.groups.append(group)
+            self.groups.append(self._segment_group(robot, cls, est_name, rows, observer_params))
         self.residual: FloatArray = np.zeros((p, n))
         self.residual_valid = np.zeros(p, dtype=bool)
         self._rows_force: FloatArray = np.zeros((p, n))  # a chain's outputs, per segment
@@ -503,19 +375,57 @@ class Service:
         self._terms_g: FloatArray = np.zeros((p, n))
         self._terms_f: FloatArray = np.zeros((p, n))
         #: (group, its estimator's model_terms, its segment rows): bound once, read per cycle
-        getters = [(g, getattr(g.estimator, "model_terms", None)) for g in self.groups]
-        self._terms_sources = [(g, get, np.array(g.rows, dtype=np.int64))
-                               for g, get in getters if get is not None]
+        self._terms_sources = [(g, g.estimator.model_terms, np.array(g.rows, dtype=np.int64))
+                               for g in self.groups
+                               if isinstance(g.estimator, ProvidesModelTerms)]
         self.estimator_error: list[str | None] = [None] * p
         # the child's contact force as its observer residual sees it, for the per-segment
         # coupling (rows of skin-fusing estimators; NaN: the contact stage's own fit)
         self._observed_force: FloatArray = np.full((p, 3), math.nan)
 
-        # Contact stage: thresholds, wrench QP and localization, built once.
-        self.contact = ContactStage(robot, names, est, cfg.policy.unit, self.period,
-                                    self.coupling, self.chain_rows)
+    def _segment_group(self, robot: Robot, cls: type[Estimator], est_name: str, rows: list[int],
+                       observer_params: SegmentParams) -> EstimatorGroup:
+        """The estimator ``est_name`` batched over the segment ``rows``, with the loop's Kalman
+        filter on the raw sensors as its velocity source where its config asks for one."""
+        names = list(self.names)
+        est = self.config.estimators
+        seg_names = [names[i] for i in rows]
+        if self.coupling is not None and not cls.accepts_known_force:
+            raise ServiceError(
+                f"estimator {est_name!r} does not take the two-segment coupling forces "
+                "(accepts_known_force); use gmo, jfd or skin_fusion for these segments, or "
+                "set estimators.coupling: independent")
+        params = observer_params.select(torch.tensor(rows))
+        config = self.config.estimator_config(est_name)  # at the loop's period
+        sensing = torch.from_numpy(
+            np.stack([robot.segments[s].sensor.matrix for s in seg_names])
+        )
+        velocity: SensorVelocity | None = None
+        standalone: KalmanStateEstimator | None = None
+        source = velocity_source(config)
+        # the loop's Kalman filter on the raw sensors, for an estimator that takes a
+        # velocity source (one that does not builds its own from its config)
+        with_velocity = velocity_constructor(cls)
+        if (est.state_estimator is not None and source == "kalman"
+                and with_velocity is not None):
+            kf = KalmanStateEstimator(params, est.state_estimator, sensing_matrix=sensing)
+            velocity = SensorVelocity(kf, self.z_t, rows, len(names))
+            instance = with_velocity(params, config, segment_names=seg_names,
+                                     velocity=velocity)
+        else:
+            if est.state_estimator is not None and source == "given":
+                standalone = KalmanStateEstimator(params, est.state_estimator,
+                                                  sensing_matrix=sensing)
+            instance = cls(params, config, segment_names=seg_names)
+        group = EstimatorGroup(est_name, instance, rows, len(names), velocity, standalone)
+        if issubclass(cls, ReadsSkin):
+            self._wire_skin(group, est_name)
+        return group
 
-        # Geometry for readers and the recording: backbone nodes in the robot base frame.
+    def _build_geometry(self, robot: Robot, names: list[str]) -> None:
+        """Geometry for readers and the recording: backbone nodes in the robot base frame."""
+        cfg = self.config
+        p = len(names)
         self._geometry_every = cfg.geometry_every
         k_nodes = int(self.params.nodes.shape[-1])
         self.disk_nodes = self.params.disk_nodes.numpy()
@@ -530,9 +440,12 @@ class Service:
         if coupling is not None and coupling.parent in names and coupling.child in names:
             # The child is drawn from the parent's end disk (elbow locked at zero).
             self._parent[names.index(coupling.child)] = names.index(coupling.parent)
-        self._update_geometry()
-        self._warm_up()
 
+    def _build_events(self, robot: Robot, names: list[str]) -> None:
+        """Events, policy, snapshot, the API handle and front end, the recorder."""
+        cfg = self.config
+        p, n = len(names), self.n_coords
+        k_nodes = int(self.params.nodes.shape[-1])
         # Events, policy, snapshot, API handle, recorder. One timestamp names this run's
         # recording and, unless eventlog.path is set, its own event log beside it.
         run_recording = default_path(cfg.recording)
@@ -546,12 +459,11 @@ class Service:
                      "commands.sent", "commands.errors", "estimators.exceptions"]
         # (segment row, the estimator's diagnostic codes, its row there) for the estimators
         # that judge their sources (skin fusion), copied into each cycle's snapshot
+        diagnosing = [(g, g.estimator) for g in self.groups
+                      if isinstance(g.estimator, Diagnoses) and self.chain_rows is None]
         self._diagnostics: list[tuple[int, npt.NDArray[np.integer], int]] = [
-            (i, g.estimator.diagnostic, j)  # type: ignore[attr-defined]
-            for g in self.groups if type(g.estimator).diagnostic_names and self.chain_rows is None
-            for j, i in enumerate(g.rows)]
-        diagnostic_names = {i: type(g.estimator).diagnostic_names for g in self.groups
-                            for i in g.rows if self.chain_rows is None}
+            (i, e.diagnostic, j) for g, e in diagnosing for j, i in enumerate(g.rows)]
+        diagnostic_names = {i: e.diagnostic_names for g, e in diagnosing for i in g.rows}
         layout = SnapshotLayout(
             segments=tuple(
                 SegmentLayout(name, cfg.segments[name].estimator, n, n, k_nodes, self.n_disks,
@@ -567,10 +479,10 @@ class Service:
             self.policy, self.event_log, self.writer, self.buffer,
             stale_after_s=max(0.1, 20 * self.period), clock=self._clock,
         )
-        if self._serve_api and cfg.api.process:
-            # launched now, so its imports and its bind overlap the rest of the build: a
-            # started robot does not wait for them (start() only checks that it serves)
-            self.api = ApiProcess(self.handle, cfg.api, self.token).launch()
+        if self._rest is not None:
+            # launched now, so a server process's imports and its bind overlap the rest of the
+            # build: a started robot does not wait for them (start() only checks that it serves)
+            self.api = self._rest(self.handle, cfg.api, self.token)
             self._opened.append(self.api)
         if cfg.recording.enabled:
             root = self._parent.index(None)  # the 3D view frames the robot's straight pose
@@ -585,14 +497,6 @@ class Service:
         self._last_stop_sent = -math.inf
         self._last_heartbeat = -math.inf
         self._compliance_sent: list[bool] = [False] * p
-        self._overrun = False
-        self._sensors_ready = False
-        # watchdog: monotonic end of the newest loop iteration (inf: the loop has not run yet);
-        # a stall it caught, for the loop's next cycle to latch as a fault
-        self._last_cycle_end = math.inf
-        self._stall_pending = False
-        self._watchdog: threading.Thread | None = None
-        self.stall_limit_s = max(cfg.loop.stall_limit_s, 3.0 * self.period)
         self.t = 0.0
         self.cycle = 0
         self.stage_s: FloatArray = np.zeros(len(STAGES))
@@ -605,7 +509,7 @@ class Service:
             # that long unwatched (its scenario clock would eat into `loop.settle_s`).
             gc.collect()
 
-    def _wire_skin(self, group: _Group, est_name: str) -> None:
+    def _wire_skin(self, group: EstimatorGroup, est_name: str) -> None:
         """Map the skin sample's disks to the rows of an estimator that reads the skin."""
         missing = [self.names[i] for i in group.rows if self.segment_io[i].skin_slots is None]
         if self.skin is None or missing:
@@ -619,7 +523,7 @@ class Service:
         group.skin_force = np.zeros(slots.shape)
 
     def _chain_group(self, robot: Robot,
-                     estimator_classes: Mapping[str, type[Estimator]]) -> _Group:
+                     estimator_classes: Mapping[str, type[Estimator]]) -> EstimatorGroup:
         """The one estimator on the coupled chain ``[q_parent; q_child]`` (4 capstans), its
         state estimator measuring both segments' strings and capstan angles."""
         chain = self.chain_rows
@@ -628,13 +532,11 @@ class Service:
         names = list(self.names)
         est_name = self.config.segments[names[0]].estimator
         cls = estimator_classes.get(est_name) or resolve_estimator(est_name)
-        if cls.uses_skin:
+        if issubclass(cls, ReadsSkin):
             raise ServiceError(
                 f"estimator {est_name!r} fuses the skin per segment and does not run on the "
                 "coupled chain: set estimators.coupling: per_segment")
-        config = est.config_for(est_name)
-        if config is None or isinstance(config, Mapping):
-            config = {**(config or {}), "dt_s": self.period}
+        config = self.config.estimator_config(est_name)  # at the loop's period
         p, c = chain.rows
         sp, sc = (robot.segments[names[i]].sensor for i in (p, c))
         ns = sp.n_strings
@@ -645,7 +547,7 @@ class Service:
         self.z_chain_t = torch.zeros(1, z.shape[0], dtype=torch.float64)
         instance, velocity, standalone = build_chain_estimator(
             cls, chain.chain, est, config, "+".join(names), z, 2 * ns, self.z_chain_t)
-        return _Group(est_name, instance, [0, 1], 2, velocity, standalone, chain, ns)
+        return EstimatorGroup(est_name, instance, [0, 1], 2, velocity, standalone, chain, ns)
 
     def _warm_up(self, cycles: int = 3, timed: int = RATE_CHECK_CYCLES) -> None:
         """Run the model path at the straight pose, ``cycles`` times so first-call costs (lazy
@@ -720,15 +622,12 @@ class Service:
 
     def start(self) -> Service:
         """Start the event writer, the API server and the loop thread."""
-        if self._thread is not None:
+        if self.loop.thread is not None:
             raise ServiceError("the service is already started")
         self.writer.start()
-        if self._serve_api:
+        if self.api is not None:
             try:
-                if isinstance(self.api, ApiProcess):
-                    self.api.wait_serving()  # launched at build
-                else:
-                    self.api = start_api(self.handle, self.config.api, self.token)
+                self.api.wait_serving()  # launched at build
             except BaseException:  # no API (a port in use, …): nothing of the service stays,
                 self.stop()        # and its log gets no start or stop of a run that never ran
                 raise
@@ -742,44 +641,12 @@ class Service:
         self._started_noted = True
         if self.config.loop.freeze_gc:  # the start-up heap out of the collector's sight
             self.frozen_objects = freeze_objects(full_collection=False)
-        self._thread = threading.Thread(target=self._run, name="crguard-loop", daemon=True)
-        self._thread.start()
-        self._watchdog = threading.Thread(target=self._watch, name="crguard-watchdog",
-                                          daemon=True)
-        self._watchdog.start()
+        self.loop.start(self.buffer.stats.record)
         return self
-
-    def _watch(self) -> None:
-        """Watchdog thread: a loop that completes no cycle for `stall_limit_s` gets the robot
-        stopped from here (quick stop, FAULT, on every output) and its stack logged, once per
-        stall. It needs the GIL: it acts while the loop waits (I/O, a lock, a native call that
-        releases the GIL), and the robot's own heartbeat watchdog covers a loop that holds it."""
-        limit = self.stall_limit_s
-        stalled_since = math.nan
-        loop_thread = self._thread
-        while not self._stop.wait(limit / 4.0):
-            now = self._clock()
-            quiet = now - self._last_cycle_end
-            if not quiet > limit:
-                if math.isfinite(stalled_since):
-                    log.warning("the loop resumed after a %.3f s stall", now - stalled_since)
-                    stalled_since = math.nan
-                continue
-            if math.isfinite(stalled_since):
-                continue  # this stall is already handled
-            stalled_since = self._last_cycle_end
-            self.counters.loop_stalls += 1
-            self._stall_pending = True
-            self._send_all(QuickStop(StopReason.FAULT))
-            ident = loop_thread.ident if loop_thread is not None else None
-            frame = sys._current_frames().get(ident) if ident is not None else None
-            where = "".join(traceback.format_stack(frame)) if frame is not None else "?"
-            log.error("the loop completed no cycle for %.3f s (limit %.3f s): quick stop sent; "
-                      "the loop is at:\n%s", quiet, limit, where)
 
     @property
     def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+        return self.loop.running
 
     @property
     def url(self) -> str | None:
@@ -791,28 +658,16 @@ class Service:
 
     def request_stop(self) -> None:
         """Ask the loop to end after its current cycle (safe from a signal handler)."""
-        self._stop.set()
+        self.loop.request_stop()
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until the loop ends (True) or `timeout` passes (False)."""
-        thread = self._thread
-        if thread is None:
-            return True
-        thread.join(timeout)
-        return not thread.is_alive()
+        return self.loop.wait(timeout)
 
     def stop(self, timeout: float = 10.0) -> None:
         """Stop the loop, the API, the writer (committing queued events), the recorder and
         close every driver. Idempotent."""
-        self._stop.set()
-        thread, self._thread = self._thread, None
-        if thread is not None:
-            thread.join(timeout)
-            if thread.is_alive():
-                log.error("the loop thread did not stop within %.1f s", timeout)
-        watchdog, self._watchdog = self._watchdog, None
-        if watchdog is not None:
-            watchdog.join(timeout)
+        self.loop.stop(timeout)
         if self.api is not None:
             try:
                 self.api.stop()
@@ -849,72 +704,33 @@ class Service:
 
     # -- the loop ----------------------------------------------------------------------------
 
-    def _run(self) -> None:
-        old_switch = sys.getswitchinterval()
-        sys.setswitchinterval(self.config.loop.switch_interval_s)
-        try:
-            loop = self.config.loop
-            set_thread_scheduling(loop.realtime_priority, loop.cpus)  # checked at build
-            self._loop()
-        except BaseException as exc:  # the loop itself broke: tell the robot, then end
-            self.error = exc
-            log.exception("the supervisor loop failed; sending quick stop")
-            self._send_all(QuickStop(StopReason.FAULT))
-        finally:
-            sys.setswitchinterval(old_switch)
-            self._send_all(Heartbeat(SupervisorState.STOPPED))
+    # The loop's target (supervisor/loop.py, CycleTarget).
 
-    def _loop(self) -> None:
-        clock = self._clock
-        period = self.period
-        spin = self.config.loop.spin_s
-        stats = self.buffer.stats
-        counters = self.counters
-        startup_deadline = self.config.loop.startup_timeout_s
-        t0 = clock()
+    def loop_started(self, t0: float) -> None:
         self.handle.loop_started(t0)
-        k = 0
-        while not self._stop.is_set():
-            deadline = t0 + k * period
-            now = clock()
-            remaining = deadline - now
-            if remaining > spin:
-                self._stop.wait(remaining - spin)
-            while clock() < deadline:
-                time.sleep(0)
-            start = clock()
-            late_us = (start - deadline) * 1e6
-            if late_us > counters.max_wake_late_us:
-                counters.max_wake_late_us = late_us
-            t = k * period
-            if not self._sensors_ready:
-                self._sensors_ready = self._poll_startup(start) or t >= startup_deadline
-                if self._sensors_ready:
-                    counters.started_at_t = t
-                    newest = self.segment_io[0].strings.latest()
-                    self.handle.note("sensors ready" if self._all_sensors_seen() else
-                                     "sensors missing at start-up; failing safe", t=t,
-                                     # the robot's clock then, and when scoring begins
-                                     sensor_time_s=None if newest is None else
-                                     newest.sensor_time_us * 1e-6,
-                                     settle_s=self._settle_s)
-            if self._sensors_ready:
-                self.step(t, start)
-            end = clock()
-            cycle_us = (end - start) * 1e6
-            next_deadline = t0 + (k + 1) * period
-            overrun = end > next_deadline
-            k += 1
-            if overrun:
-                missed = int((end - t0) / period) - k + 1
-                counters.overruns += 1
-                counters.missed_deadlines += missed
-                k += missed
-            self._overrun = overrun
-            self._last_cycle_end = end
-            if self._sensors_ready:
-                stats.record(cycle_us, overrun)
-                counters.cycles += 1
+
+    def poll_startup(self, start: float, t: float) -> bool:
+        ready = self._poll_startup(start) or t >= self.config.loop.startup_timeout_s
+        if ready:
+            newest = self.segment_io[0].strings.latest()
+            self.handle.note("sensors ready" if self._all_sensors_seen() else
+                             "sensors missing at start-up; failing safe", t=t,
+                             # the robot's clock then, and when scoring begins
+                             sensor_time_s=None if newest is None else
+                             newest.sensor_time_us * 1e-6,
+                             settle_s=self._settle_s)
+        return ready
+
+    def on_stall(self) -> None:
+        self._send_all(QuickStop(StopReason.FAULT))
+
+    def on_failure(self, exc: BaseException) -> None:
+        self.error = exc
+        log.exception("the supervisor loop failed; sending quick stop")
+        self._send_all(QuickStop(StopReason.FAULT))
+
+    def on_exit(self) -> None:
+        self._send_all(Heartbeat(SupervisorState.STOPPED))
 
     def _all_sensors_seen(self) -> bool:
         return all(d.latest() is not None for d in self.drivers)
@@ -986,6 +802,8 @@ class Service:
         stage[1] += t2 - t1
         stage[2] += t3 - t2
         stage[3] += t4 - t3
+        loop = self.loop
+        stalled = loop.stall_pending  # the watchdog caught a stall: latched below, cleared
         for i in range(len(levels)):
             levels[i] = float(self.contact.level[i])
             f = 0
@@ -995,14 +813,14 @@ class Service:
                 f |= _F_ESTIMATOR
             if slack[i]:
                 f |= _F_SLACK
-            if self._stall_pending:
+            if stalled:
                 f |= _F_STALL
             faults[i] = f
-        self._stall_pending = False
+        loop.stall_pending = False
         # 8. policy (events queued for the writer thread).
         frame = self.buffer.begin()
         handle = self.handle
-        changed = handle.step_policy(frame, t, levels, faults, age, self._overrun,
+        changed = handle.step_policy(frame, t, levels, faults, age, loop.last_overrun,
                                      self._context)
         # 9. commands out.
         self._commands(now, changed)
@@ -1032,22 +850,21 @@ class Service:
         tau = self.tau
         for i, io in enumerate(self.segment_io):
             r = io.readings
+            ns = io.n_strings
             s = io.strings.latest()
             if s is None or s.fault_flags:
-                r[:4] = nan  # an encoder flagged invalid is not a reading
+                r[:ns] = nan  # an encoder flagged invalid is not a reading
             else:
                 lengths = s.lengths_m
-                r[0] = lengths[0]
-                r[1] = lengths[1]
-                r[2] = lengths[2]
-                r[3] = lengths[3]
+                for k in range(ns):
+                    r[k] = lengths[k]
             a, b = io.motor_slots
             if motor is None:
-                r[4] = r[5] = nan
+                r[ns] = r[ns + 1] = nan
                 tau[i, 0] = tau[i, 1] = nan
             else:
-                r[4] = motor.angle_rad[a]
-                r[5] = motor.angle_rad[b]
+                r[ns] = motor.angle_rad[a]
+                r[ns + 1] = motor.angle_rad[b]
                 tau[i, 0] = motor.torque_nm[a]
                 tau[i, 1] = motor.torque_nm[b]
 
@@ -1090,8 +907,8 @@ class Service:
                 valid = result.valid.numpy()
                 qd = (g.per_row(qd_given.numpy(), self._rows_qd) if qd_given is not None
                       else None)
-                if g.skin_slots is not None:
-                    observed = g.estimator.residual_force_local  # type: ignore[attr-defined]
+                if g.skin_slots is not None and g.residual_reporter is not None:
+                    observed = g.residual_reporter.residual_force_local
                     for j, i in enumerate(g.rows):
                         self._observed_force[i] = observed[j]
                 for j, i in enumerate(g.rows):
@@ -1127,7 +944,7 @@ class Service:
                     out[rows] = y
         self.contact.set_model_terms(k, g_, f)
 
-    def _readings(self, g: _Group) -> torch.Tensor:
+    def _readings(self, g: EstimatorGroup) -> torch.Tensor:
         """The group's sensor readings (a chain's in its own buffer, which its state
         estimator holds)."""
         if g.chain is None:

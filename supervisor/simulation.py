@@ -3,13 +3,13 @@
 The service is built exactly as on the robot (the same drivers, estimators, policy, API and
 recording); only its wires change: the string-encoder receivers bind free loopback ports, the
 UDP command output points at the simulated robot's command port, and the CAN motor bus is a
-loopback bus shared with the simulated robot. The simulated robot (drivers/simrobot.py) sends
+loopback bus shared with the simulated robot. The simulated robot (drivers/sim/robot.py) sends
 to those ports with the hardware encoders and obeys the supervisor's quick stop and
 compliance commands.
 
 Two ways to run the robot (`sim.robot_process`):
 
-- a child process, `python -m crguard.drivers.simrobot` (the default), with CAN over
+- a child process, `python -m crguard.drivers.sim.robot` (the default), with CAN over
   `udp_multicast` on loopback. The robot's 1 kHz physics and sensor threads then run on their
   own interpreter: in-process they contend with the loop for the GIL at every torch operation
   and slow its model evaluation several-fold (measured ~9 ms → ~40-60 ms per cycle on 2 cores).
@@ -38,13 +38,14 @@ from typing import Any
 
 from crguard.configs import shipped
 from crguard.drivers.can_bus import CanBusConfig
-from crguard.drivers.sim_scenario import Scenario, load_scenario
-from crguard.drivers.simrobot import SimRobot, SimWiring
+from crguard.drivers.sim.robot import SimRobot, SimWiring
+from crguard.drivers.sim.scenario import Scenario, load_scenario
 from crguard.drivers.udp_io import UdpTarget
 from crguard.segments.robot import Robot
+from crguard.supervisor.composition import build_service
 from crguard.supervisor.config import LoadedConfig
 from crguard.supervisor.events import EventKind, LoggedEvent
-from crguard.supervisor.service import Service, ServiceError
+from crguard.supervisor.service import ServiceError
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +87,7 @@ def free_udp_ports(count: int, extra: int = 0, host: str = HOST) -> list[int]:
 
 
 class _RobotProcess:
-    """`python -m crguard.drivers.simrobot` as a child, its JSON status lines read on a thread."""
+    """`python -m crguard.drivers.sim.robot` as a child, its JSON status lines read on a thread."""
 
     def __init__(self, argv: list[str]) -> None:
         self.argv = argv
@@ -212,7 +213,7 @@ class SimulatedRun:
         self.loaded = loaded.model_copy(update={"service": service_cfg})
         self._robot: SimRobot | None = None
         self._process: _RobotProcess | None = None
-        self.service = Service(self.loaded, token=token, **service_kwargs)
+        self.service = build_service(self.loaded, token=token, **service_kwargs)
         try:
             if self.in_process:
                 wiring = SimWiring(
@@ -233,7 +234,7 @@ class SimulatedRun:
                     service_cfg.segments, names,
                     {n: len(loaded.robot.segments[n].disks) for n in names})
                 self._process = _RobotProcess([
-                    sys.executable, "-m", "crguard.drivers.simrobot",
+                    sys.executable, "-m", "crguard.drivers.sim.robot",
                     "--scenario", str(self.scenario_path),
                     "--robot", str(service_cfg.robot_file),
                     "--host", HOST,

@@ -1,4 +1,4 @@
-# Default scenario of the simulated robot (drivers/simrobot.py; schema: drivers/sim_scenario.py).
+# Default scenario of the simulated robot (drivers/sim/robot.py; schema: drivers/sim/scenario.py).
 #
 # The paper's multi-segment experiment (docs/robot.md): both segments horizontal under gravity (the
 # reference robot's default mounting), capstans holding 0°, and a contact on the distal 4th

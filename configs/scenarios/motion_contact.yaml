@@ -1,4 +1,4 @@
-# A contact during motion (drivers/simrobot.py; schema: drivers/sim_scenario.py): both segments
+# A contact during motion (drivers/sim/robot.py; schema: drivers/sim/scenario.py): both segments
 # swing on smooth capstan sines while a 25 N contact ([20, -15] N in the local disk frame) acts
 # on the distal 4th disk from t = 2.0 s to 3.5 s. The supervisor should stop the robot at that
 # disk, and report nothing before the contact. Units: SI, angles in degrees where a key says

@@ -1,4 +1,4 @@
-# `crguard sim`: the simulated robot (drivers/simrobot.py) in-process beside the full service,
+# `crguard sim`: the simulated robot (drivers/sim/robot.py) in-process beside the full service,
 # on loopback UDP and an in-process `virtual` CAN bus. Units in the key names (SI).
 # Check with `crguard config check configs/service/sim.yaml`; the schema is
 # `crguard config schema --kind service`.

@@ -14,7 +14,6 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from crguard.supervisor.api.guard import RequestGuard
-from crguard.supervisor.api.handle import AckRefused, ServiceHandle, ThresholdRefused
 from crguard.supervisor.api.remote import RemoteError
 from crguard.supervisor.api.routes import contact, events, health, mode, segments, stream
 from crguard.supervisor.api.routes import thresholds as thresholds_routes
@@ -25,6 +24,7 @@ from crguard.supervisor.eventlog import (
     NotAcknowledgeable,
     UnknownEvent,
 )
+from crguard.supervisor.handle import AckRefused, ServiceHandle, ThresholdRefused
 from crguard.supervisor.settings import ApiSettings
 
 log = logging.getLogger(__name__)

@@ -12,8 +12,8 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from crguard.supervisor.api.handle import ServiceHandle
 from crguard.supervisor.auth import TokenChecker
+from crguard.supervisor.handle import ServiceHandle
 from crguard.supervisor.settings import ApiSettings
 
 _bearer = HTTPBearer(auto_error=False, description="the service token (CRGUARD_TOKEN)")

@@ -13,8 +13,8 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from crguard.supervisor.api.handle import AckOutcome, HealthStatus, Mode, ServiceHealth
 from crguard.supervisor.events import LoggedEvent, SegmentState, fault_names
+from crguard.supervisor.handle import AckOutcome, HealthStatus, Mode, ServiceHealth
 from crguard.supervisor.settings import Reaction, Thresholds
 from crguard.supervisor.snapshot import LoopStatsSnapshot, SegmentSnapshot, Snapshot
 

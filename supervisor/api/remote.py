@@ -21,8 +21,8 @@ from collections.abc import Mapping
 from multiprocessing.connection import Connection
 from typing import Any
 
-from crguard.supervisor.api.handle import Mode, Motion, ServiceHandle, ServiceHealth
 from crguard.supervisor.events import LoggedEvent
+from crguard.supervisor.handle import Mode, Motion, ServiceHandle, ServiceHealth
 from crguard.supervisor.settings import Reaction, Thresholds
 from crguard.supervisor.snapshot import Snapshot
 

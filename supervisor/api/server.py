@@ -17,7 +17,7 @@ import uvicorn
 from fastapi import FastAPI
 
 from crguard.supervisor.api.app import create_app
-from crguard.supervisor.api.handle import ServiceHandle
+from crguard.supervisor.handle import ServiceHandle
 from crguard.supervisor.settings import ApiSettings
 
 log = logging.getLogger(__name__)

@@ -4,7 +4,7 @@
 defaults ``f₁ = 0.01 Hz → f₀ = 0.25 Hz`` over ``t_f = 6 s``, ``θ_max = 360°``, ``φ₀ = 90°`` on
 the first capstan and 0° on the second (a quarter period behind, so the segment bends in both
 planes), every other segment holding at 0°. The curve is the simulated robot's
-:class:`~crguard.drivers.sim_scenario.ChirpProfile`, so the trajectory written for a robot's
+:class:`~crguard.drivers.sim.scenario.ChirpProfile`, so the trajectory written for a robot's
 own motion controller and the scenario written for the simulated robot are the same command.
 """
 
@@ -21,7 +21,7 @@ import numpy as np
 import yaml
 
 from crguard.configs import shipped
-from crguard.drivers.sim_scenario import ChirpProfile, Scenario, parse_scenario
+from crguard.drivers.sim.scenario import ChirpProfile, Scenario, parse_scenario
 
 #: the shipped chirp scenario, whose physics, sensors and controller a written scenario keeps
 CHIRP_SCENARIO = "scenarios/chirp.yaml"

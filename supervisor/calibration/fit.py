@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from crguard.estimators.signal_noise import white_noise_std
+from crguard.estimators.offline.signal_noise import white_noise_std
 
 from .parameters import Parameter
 
@@ -63,7 +63,7 @@ Simulate = Callable[[np.ndarray], np.ndarray]  # ratios (R, p) -> modal coeffici
 
 def noise_std(x: np.ndarray, floor: float = 1.0e-9) -> np.ndarray:
     """Per-coordinate white-noise σ of a record (T, n) from its second differences, robustly
-    (:func:`crguard.estimators.signal_noise.white_noise_std`: the median absolute deviation
+    (:func:`crguard.estimators.offline.signal_noise.white_noise_std`: the median absolute deviation
     reads the holding capstans' motor-current noise where a plain standard deviation of the
     moving ones' PD-driven torque reads 6–9× that), at least ``floor``."""
     return np.maximum(white_noise_std(x), floor)

@@ -3,7 +3,7 @@
 :class:`Recording` holds what a calibration reads: the sample times (s), the chain's modal
 coefficients as sensed (1/m, proximal segment first, then distal) and the four capstan
 torques (N·m, the motors' measured torques). :func:`load_recording` reads them from a replay
-CSV (:mod:`crguard.estimators.replay`'s format: ``t, <seg>.q0…, <seg>.tau0, <seg>.tau1``).
+CSV (:mod:`crguard.estimators.offline.replay`'s format: ``t, <seg>.q0…, <seg>.tau0, <seg>.tau1``).
 
 :class:`ChirpSimulator` integrates the full nonlinear chain (tendon friction included,
 :class:`crguard.segments.draws.ChainDynamics`, semi-implicit Euler in momentum form) from the
@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from crguard.estimators.replay import load_columns
+from crguard.estimators.offline.replay import load_columns
 from crguard.segments import Robot
 from crguard.segments.chain import chain_params
 from crguard.segments.config import RobotConfig

@@ -115,10 +115,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def study_main(argv: Sequence[str] | None = None) -> int:
-    """``crguard study …``: the estimators' studies (:mod:`crguard.estimators.studies`) with
+    """``crguard study …``: the estimators' studies (:mod:`crguard.estimators.offline.studies`) with
     ``detection`` registered in their table (it runs the service's stages, so it lives in the
     supervisor, above the estimators)."""
-    from crguard.estimators import studies
+    from crguard.estimators.offline import studies
 
     studies.STUDY_COMMANDS.setdefault("detection", (
         lambda rest: main(rest),

@@ -46,7 +46,7 @@ class PlantStabilityError(ValueError):
 
 @dataclass(frozen=True)
 class SensorModel:
-    """Sensor noise (standard deviations) of the simulated robot (drivers/sim_scenario.py)."""
+    """Sensor noise (standard deviations) of the simulated robot (drivers/sim/scenario.py)."""
 
     string_std_m: float = 1.0e-4  # docs/robot.md: mean string-encoder error 0.1 mm
     motor_current_std_a: float = 0.002

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from crguard.estimators.capabilities import ProvidesModelTerms, TakesGravity
 from crguard.estimators.registry import resolve_estimator
 from crguard.estimators.thresholds import model_error_threshold
 from crguard.segments.chain import ChainRows
@@ -116,14 +117,13 @@ class Watcher:
         self.n = n
         sensing = chain_sensing_matrix(sp, sc, n)
         self.z = torch.zeros(batch, sensing.shape[0], dtype=torch.float64)
-        config = cfg.estimators.config_for(est_name)
+        config = cfg.estimator_config(est_name)  # at the loop's period
         self.estimator, self.velocity, self.standalone = build_chain_estimator(
             cls, chain, cfg.estimators, config, "+".join(names), sensing,
             sp.n_strings + sc.n_strings, self.z, batch)
         self._kinematics = Evaluator(chain, batch)  # eager estimators' disk Jacobians
-        set_gravity = getattr(self.estimator, "set_gravity", None)
-        if set_gravity is not None:
-            set_gravity(gravity_base)
+        if isinstance(self.estimator, TakesGravity):
+            self.estimator.set_gravity(gravity_base)
         self.contact = [ContactStage(robot, names, cfg.estimators, cfg.policy.unit,
                                      self.period, None, self.chain_rows) for _ in range(batch)]
         self.policy = [Policy(cfg.policy, names) for _ in range(batch)]
@@ -134,8 +134,9 @@ class Watcher:
         self.floor = np.concatenate([self.contact[0].threshold[p], self.contact[0].threshold[c]])
         self._cleared = np.ones(batch, dtype=bool)  # the contact stage holds "no contact"
         self._uncertainty = cfg.estimators.thresholds.model_uncertainty
-        self._model_terms = (getattr(self.estimator, "model_terms", None)
-                             if self.contact[0].uses_model_terms else None)
+        self._model_terms = (self.estimator.model_terms
+                             if self.contact[0].uses_model_terms
+                             and isinstance(self.estimator, ProvidesModelTerms) else None)
         self._thr = np.zeros((batch, 2 * n))
         self._thr_tmp = np.zeros((batch, 2 * n))
         self._residual = np.zeros((2, n))

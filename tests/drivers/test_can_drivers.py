@@ -13,7 +13,7 @@ from crguard.drivers.can_bus import CanBusConfig
 from crguard.drivers.can_motor import CanMotorConfig, CanMotorDriver
 from crguard.drivers.can_skin import CanSkinConfig, CanSkinDriver
 from crguard.drivers.protocol_can import CanProtocol, MotorStatus
-from crguard.drivers.sim_transport import CanSimPort
+from crguard.drivers.sim.transport import CanSimPort
 from crguard.drivers.testing import wait_for
 
 

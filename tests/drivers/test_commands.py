@@ -25,7 +25,7 @@ from crguard.drivers.commands import (
 )
 from crguard.drivers.protocol_can import CanProtocol
 from crguard.drivers.protocol_udp import encode_command_packet
-from crguard.drivers.sim_transport import SimTransport, SimTransportConfig
+from crguard.drivers.sim.transport import SimTransport, SimTransportConfig
 from crguard.drivers.testing import wait_for
 from crguard.drivers.udp_io import UdpTarget
 

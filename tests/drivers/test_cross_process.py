@@ -42,7 +42,7 @@ class Emitter(JsonLinesProcess):
     """The sim_transport demo subprocess."""
 
     def __init__(self, *args: str) -> None:
-        super().__init__([sys.executable, "-m", "crguard.drivers.sim_transport", "--demo", *args],
+        super().__init__([sys.executable, "-m", "crguard.drivers.sim.transport", "--demo", *args],
                          "emitter")
 
     def kill(self) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from crguard.drivers.sim_plant import LinearizedPlant, static_equilibrium
+from crguard.drivers.sim.plant import LinearizedPlant, static_equilibrium
 from crguard.segments import Contacts, load_robot
 from crguard.segments.chain import disk_arc_lengths
 
@@ -66,7 +66,7 @@ def test_frozen_path_friction_is_the_model_friction_at_its_pose() -> None:
     (dyn.friction_terms) for any rates and torques, on stacked segments and on the chain;
     away from it the difference is first order in the pose change. At rest it is zero, so
     the linearized plant's rest state is still its equilibrium."""
-    from crguard.drivers.sim_plant import FrozenPathFriction
+    from crguard.drivers.sim.plant import FrozenPathFriction
     from crguard.segments import dynamics as dyn
 
     robot = load_robot(ROBOT)

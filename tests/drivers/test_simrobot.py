@@ -33,15 +33,15 @@ from crguard.drivers.commands import (
     UdpCommandOutput,
 )
 from crguard.drivers.protocol_can import MotorStatus
-from crguard.drivers.sim_plant import CoupledPlant, EvaluatorForward, ModelPlant
-from crguard.drivers.sim_scenario import (
+from crguard.drivers.sim.plant import CoupledPlant, EvaluatorForward, ModelPlant
+from crguard.drivers.sim.robot import SimRobot, SimWiring, main
+from crguard.drivers.sim.scenario import (
     ChirpProfile,
     Scenario,
     ScenarioError,
     load_scenario,
     parse_scenario,
 )
-from crguard.drivers.simrobot import SimRobot, SimWiring, main
 from crguard.drivers.testing import (
     JsonLinesProcess,
     multicast_bus_config_or_skip,
@@ -494,10 +494,10 @@ def test_skin_faults_disagree_with_the_contact(robot: Robot) -> None:
 
 # -- as its own process ----------------------------------------------------------------------
 class SimProcess(JsonLinesProcess):
-    """``python -m crguard.drivers.simrobot`` as a child process."""
+    """``python -m crguard.drivers.sim.robot`` as a child process."""
 
     def __init__(self, *args: str) -> None:
-        super().__init__([sys.executable, "-m", "crguard.drivers.simrobot", "--robot",
+        super().__init__([sys.executable, "-m", "crguard.drivers.sim.robot", "--robot",
                           str(ROBOT_FILE), "--plant", "linearized", "--status-interval-s", "0.25",
                           *args], "simrobot")
 

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 import torch
 
-from crguard.estimators.scenarios import ContactRun, ramp_torque, simulate_contact
+from crguard.estimators.offline.scenarios import ContactRun, ramp_torque, simulate_contact
 from crguard.segments import load_robot
 
 ROOT = Path(__file__).resolve().parents[2]

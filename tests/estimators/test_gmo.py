@@ -11,7 +11,7 @@ import torch
 from crguard.estimators.base import EstimatorConfigError
 from crguard.estimators.config import GmoConfig
 from crguard.estimators.gmo import MomentumObserver
-from crguard.estimators.scenarios import ContactRun, uniform_noise
+from crguard.estimators.offline.scenarios import ContactRun, uniform_noise
 
 from .conftest import ReplayTerms, backward_velocity
 

@@ -11,7 +11,7 @@ from crguard.estimators.jfd import (
     _terms_tuple,
     gaussian_kernel,
 )
-from crguard.estimators.scenarios import ContactRun
+from crguard.estimators.offline.scenarios import ContactRun
 from crguard.segments.rigid_body import rigid_body_terms
 
 

@@ -7,7 +7,7 @@ import csv
 import pytest
 
 from crguard.estimators.base import EstimatorConfigError
-from crguard.estimators.replay import OUTPUT_COLUMNS, main, replay
+from crguard.estimators.offline.replay import OUTPUT_COLUMNS, main, replay
 
 from .conftest import ROBOT_FILE
 

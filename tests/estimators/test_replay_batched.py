@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import torch
 
-from crguard.estimators import series
 from crguard.estimators.base import EstimatorConfigError
 from crguard.estimators.gmo import MomentumObserver
 from crguard.estimators.jfd import JointForceDeviation
-from crguard.estimators.replay import main, replay
-from crguard.estimators.signal_noise import white_noise_std
+from crguard.estimators.offline import series
+from crguard.estimators.offline.replay import main, replay
+from crguard.estimators.offline.signal_noise import white_noise_std
 from crguard.estimators.thresholds import ThresholdDetector
 
 from .conftest import ROBOT_FILE

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from crguard.estimators.gmo import MomentumObserver
-from crguard.estimators.scenarios import ramp_torque, simulate_contact
+from crguard.estimators.offline.scenarios import ramp_torque, simulate_contact
 from crguard.estimators.skin_fusion import (
     AGREE,
     RESIDUAL_WITHOUT_SKIN,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import csv
 
-from crguard.estimators.studies import localization_study, main, uncertainty_study
+from crguard.estimators.offline.studies import localization_study, main, uncertainty_study
 
 from .conftest import ROBOT_FILE
 
@@ -59,7 +59,7 @@ def test_simulate_batch_matches_lagrangian_rk4(distal) -> None:  # type: ignore[
     trajectory as segments.simulate_rk4 on dynamics.forward_dynamics (Lagrangian form)."""
     import torch
 
-    from crguard.estimators.scenarios import simulate_batch
+    from crguard.estimators.offline.scenarios import simulate_batch
     from crguard.segments import Contacts
     from crguard.segments.simulate import simulate_rk4
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from crguard.estimators.study_multisegment import ReplicaSettings, multisegment_study
+from crguard.estimators.offline.study_multisegment import ReplicaSettings, multisegment_study
 from crguard.segments import load_robot_config
 
 REFERENCE = Path(__file__).resolve().parents[2] / "configs" / "robots" / "reference.yaml"

@@ -2,8 +2,8 @@
 
 `WireRobot` stands in for the robot's sensor hardware on the wire: from a test thread it sends
 string-encoder packets (one UDP stream per segment) and CAN motor frames of the robot at rest
-in its static pose under gravity, with the production encoders (`sim_transport`), and records
-the commands the supervisor sends back. Tests break it on purpose (silence a stream, flag an
+in its static pose under gravity, with the production encoders (`drivers/sim/transport`), and
+records the commands the supervisor sends back. Tests break it on purpose (silence a stream, flag an
 encoder invalid, pull a tendon slack); everything downstream is the real service.
 Every test here runs under the drivers' leak check (sockets, python-can buses, threads).
 """
@@ -25,11 +25,12 @@ import torch
 from crguard.drivers.can_bus import CanBusConfig
 from crguard.drivers.can_motor import CanMotorConfig
 from crguard.drivers.command_types import ReceivedCommand
-from crguard.drivers.sim_plant import CoupledPlant, rest_pose
-from crguard.drivers.sim_transport import SimTransport, SimTransportConfig, UdpStringEmitter
+from crguard.drivers.sim.plant import CoupledPlant, rest_pose
+from crguard.drivers.sim.transport import SimTransport, SimTransportConfig, UdpStringEmitter
 from crguard.drivers.testing import leak_check  # noqa: F401  (autouse fixture)
 from crguard.drivers.udp_io import UdpTarget
 from crguard.segments import Contacts
+from crguard.supervisor.composition import build_service
 from crguard.supervisor.config import LoadedConfig, load_service_config
 from crguard.supervisor.events import LoggedEvent
 from crguard.supervisor.service import Service
@@ -228,7 +229,7 @@ def rig_factory(tmp_path: Path) -> Iterator[Callable[..., Rig]]:
         try:
             loaded = load_sim_config(tmp_path / f"rig{len(made)}", bus, wire.command_port,
                                      *overrides)
-            service = Service(loaded, token="t" * 32, **service_kwargs)
+            service = build_service(loaded, token="t" * 32, **service_kwargs)
         except BaseException:
             wire.close()
             raise

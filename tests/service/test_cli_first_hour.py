@@ -38,7 +38,7 @@ def one_line_refusal(r: subprocess.CompletedProcess[str], *words: str) -> str:
 def test_shipped_configs_are_found_from_anywhere(tmp_path: Path) -> None:
     assert CONFIG_DIR == REPO / "configs"  # the editable install; a wheel ships them inside
     assert shipped("robots", "reference.yaml").is_file()
-    from crguard.estimators import studies
+    from crguard.estimators.offline import studies
 
     assert studies.DEFAULT_ROBOT.is_absolute() and studies.DEFAULT_ROBOT.is_file()
     r = crguard("config", "check", str(shipped("service", "sim.yaml")), cwd=tmp_path)
@@ -163,7 +163,7 @@ def test_interrupt_inside_a_string_exec_still_exits_130(tmp_path: Path) -> None:
 
 
 def test_help_lists_every_study(tmp_path: Path) -> None:
-    from crguard.estimators.studies import OWN_STUDIES, STUDY_COMMANDS
+    from crguard.estimators.offline.studies import OWN_STUDIES, STUDY_COMMANDS
 
     top = crguard("--help", cwd=tmp_path)
     assert top.returncode == 0 and "multisegment" in top.stdout

@@ -23,9 +23,9 @@ from crguard.drivers.command_types import QuickStop, StopReason
 from crguard.estimators.gmo import MomentumObserver
 from crguard.estimators.registry import resolve_estimator
 from crguard.segments.realtime import SchedulingError, check_thread_scheduling
-from crguard.supervisor.api.handle import AckRefused
 from crguard.supervisor.api.server import ServerError
 from crguard.supervisor.events import EventKind, SegmentState
+from crguard.supervisor.handle import AckRefused
 from crguard.supervisor.service import ServiceError
 
 from .conftest import Rig, wait
@@ -177,8 +177,8 @@ def test_a_stalled_loop_is_stopped_by_the_watchdog(rig_factory: Any,
     rig = rig_factory("loop.stall_limit_s=0.15", "policy.overrun_streak=1000",
                       estimator_classes={"gmo": StallingObserver})
     service = rig.service
-    limit = service.stall_limit_s  # 0.15 s, or 3 periods where those are longer
-    caplog.set_level("ERROR", logger="crguard.supervisor.service")
+    limit = service.loop.stall_limit_s  # 0.15 s, or 3 periods where those are longer
+    caplog.set_level("ERROR", logger="crguard.supervisor.loop")
     rig.start(settle_s=0.0)
     est = service.groups[0].estimator
     assert wait(lambda: hasattr(est, "stalled_at"), 10.0)
@@ -190,8 +190,9 @@ def test_a_stalled_loop_is_stopped_by_the_watchdog(rig_factory: Any,
           f"{limit * 1e3:.0f} ms)")
     assert took < 0.6, "the quick stop came only after the loop resumed"
     assert service.counters.loop_stalls == 1
-    assert any("StallingObserver" in r.getMessage() or "_update" in r.getMessage()
-               for r in caplog.records), "the loop's stack is not in the log"
+    # the watchdog sends the quick stop first and then formats and logs the loop's stack
+    assert wait(lambda: any("StallingObserver" in r.getMessage() or "_update" in r.getMessage()
+                            for r in caplog.records), 2.0), "the loop's stack is not in the log"
     assert wait(lambda: bool(_stop_events(rig)), 5.0)
     assert any("LOOP_STALL" in e.data["faults"] for e in _stop_events(rig))
     assert service.running
@@ -276,14 +277,14 @@ def test_the_loop_thread_gets_its_configured_priority_and_cpu(rig_factory: Any) 
         pytest.skip(f"this process may not use SCHED_FIFO here: {exc}")
     before = (os.sched_getscheduler(0), os.sched_getaffinity(0))
     rig = rig_factory("loop.realtime_priority=10", f"loop.cpus=[{cpu}]").start(settle_s=0.0)
-    thread = rig.service._thread
+    thread = rig.service.loop.thread
     assert thread is not None and thread.native_id is not None
     tid = thread.native_id
     assert os.sched_getscheduler(tid) == os.SCHED_FIFO
     assert os.sched_getparam(tid).sched_priority == 10
     assert os.sched_getaffinity(tid) == {cpu}
     assert (os.sched_getscheduler(0), os.sched_getaffinity(0)) == before
-    watchdog = rig.service._watchdog
+    watchdog = rig.service.loop.watchdog
     assert watchdog is not None and watchdog.native_id is not None
     assert os.sched_getscheduler(watchdog.native_id) == os.SCHED_OTHER
     assert wait(lambda: rig.service.counters.cycles > 5, 10.0)

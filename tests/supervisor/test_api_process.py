@@ -53,7 +53,7 @@ def test_calls_after_the_service_stops_answering_get_503(rig: Rig) -> None:
 HOST_SCRIPT = """
 import sys, time
 from pathlib import Path
-from crguard.supervisor.api.handle import LocalService
+from crguard.supervisor.handle import LocalService
 from crguard.supervisor.api.process import ApiProcess
 from crguard.supervisor.eventlog import EventLog, EventWriter
 from crguard.supervisor.policy import Policy

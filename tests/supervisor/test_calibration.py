@@ -15,7 +15,7 @@ import pytest
 import yaml
 
 from crguard.configs import shipped
-from crguard.drivers.sim_scenario import load_scenario
+from crguard.drivers.sim.scenario import load_scenario
 from crguard.segments.config import ConfigError
 from crguard.supervisor.calibration.chirp import ChirpSpec, trajectory
 from crguard.supervisor.calibration.fit import (

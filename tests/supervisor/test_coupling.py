@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from crguard.drivers.sim_scenario import load_scenario
-from crguard.drivers.simrobot import SimRobot, SimWiring
+from crguard.drivers.sim.robot import SimRobot, SimWiring
+from crguard.drivers.sim.scenario import load_scenario
 from crguard.segments import dynamics as dyn
 from crguard.segments import load_robot
 from crguard.supervisor.coupling import SegmentCoupling

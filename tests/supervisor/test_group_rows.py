@@ -1,15 +1,16 @@
-"""The loop's row mapping (`_Group`): segment rows → an estimator's input rows, into buffers
+"""The loop's row mapping (`EstimatorGroup`): segment rows → an estimator's input rows, into buffers
 reused every cycle, with the values the straightforward indexing gives."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from crguard.segments import load_robot
 from crguard.segments.chain import ChainRows
-from crguard.supervisor.service import _Group
+from crguard.supervisor.estimation import EstimatorGroup
 
 ROBOT = Path(__file__).resolve().parents[2] / "configs" / "robots" / "reference.yaml"
 
@@ -17,7 +18,7 @@ ROBOT = Path(__file__).resolve().parents[2] / "configs" / "robots" / "reference.
 def test_subset_and_chain_rows_equal_indexing_and_reuse_their_buffers() -> None:
     x = torch.arange(12, dtype=torch.float64).view(2, 6)
     tau = torch.arange(4, dtype=torch.float64).view(2, 2)
-    sub = _Group("jfd", None, [1], 2, None, None)  # type: ignore[arg-type]
+    sub = EstimatorGroup("jfd", None, [1], 2, None, None)  # type: ignore[arg-type]
     first = sub.take(x)
     assert torch.equal(first, x[[1]])
     x += 100.0  # the next cycle's values, in the same loop buffer
@@ -25,11 +26,11 @@ def test_subset_and_chain_rows_equal_indexing_and_reuse_their_buffers() -> None:
     assert again.data_ptr() == first.data_ptr() and torch.equal(again, x[[1]])
     assert sub.take(tau).shape == (1, 2)  # another source, its own buffer
 
-    everyone = _Group("gmo", None, [0, 1], 2, None, None)  # type: ignore[arg-type]
+    everyone = EstimatorGroup("gmo", None, [0, 1], 2, None, None)  # type: ignore[arg-type]
     assert everyone.take(x) is x
 
     chain = ChainRows(load_robot(ROBOT).chain(), parent_row=1, child_row=0)
-    grp = _Group("gmo", None, [0, 1], 2, None, None, chain, n_strings=4)  # type: ignore[arg-type]
+    grp = EstimatorGroup("gmo", None, [0, 1], 2, None, None, chain, n_strings=4)  # type: ignore[arg-type]
     for _ in range(2):
         assert torch.equal(grp.take(x), chain.to_chain(x))
         assert torch.equal(grp.take(tau), chain.to_chain(tau))
@@ -49,13 +50,14 @@ def test_skin_sample_reaches_the_estimator_rows() -> None:
     import numpy as np
 
     from crguard.drivers.can_skin import SkinDiskState, SkinSample
+    from crguard.estimators.capabilities import ReadsSkin
 
-    class Sink:
-        def set_skin(self, contact: np.ndarray, force: np.ndarray) -> None:
-            self.contact, self.force = contact.copy(), force.copy()
+    class Sink(ReadsSkin):  # the group hands the skin only to an estimator that declares it
+        def set_skin(self, contact: Any, force_n: Any) -> None:
+            self.contact, self.force = np.array(contact), np.array(force_n)
 
     sink = Sink()
-    grp = _Group("skin_fusion", sink, [1], 2, None, None)  # type: ignore[arg-type]
+    grp = EstimatorGroup("skin_fusion", sink, [1], 2, None, None)  # type: ignore[arg-type]
     grp.skin_slots = np.array([[3, 2, 1]])
     grp.skin_contact = np.zeros((1, 3), dtype=bool)
     grp.skin_force = np.zeros((1, 3))

@@ -10,8 +10,8 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect, status
 
-from crguard.supervisor.api.handle import ServiceHandle
 from crguard.supervisor.api.models import ContactListPublic
+from crguard.supervisor.handle import ServiceHandle
 from crguard.supervisor.settings import ApiSettings
 
 router = APIRouter(prefix="/v1/stream", tags=["stream"])

@@ -19,7 +19,7 @@ from crguard.segments import dynamics as dyn
 from crguard.segments.simulate import rk4_advance, simulate_rk4
 from crguard.segments.tensorops import tmv
 
-from .jfd import RigidBodyModel
+from ..jfd import RigidBodyModel
 
 
 @dataclass

@@ -45,15 +45,15 @@ from crguard.segments import Robot, SegmentParams, load_robot
 from crguard.segments.aot import cache_dir
 from crguard.segments.config import ConfigError
 
+from ..base import Estimator, EstimatorConfigError
+from ..config import StateEstimatorConfig, ThresholdConfig, WrenchConfig
+from ..gmo import MomentumObserver
+from ..registry import resolve_estimator
+from ..state_estimation import KalmanStateEstimator
+from ..thresholds import ThresholdDetector
+from ..wrench import WrenchSolver
 from . import series
-from .base import Estimator, EstimatorConfigError
-from .config import StateEstimatorConfig, ThresholdConfig, WrenchConfig
-from .gmo import MomentumObserver
-from .registry import resolve_estimator
 from .signal_noise import white_noise_std
-from .state_estimation import KalmanStateEstimator
-from .thresholds import ThresholdDetector
-from .wrench import WrenchSolver
 
 OUTPUT_COLUMNS = ["t", "segment", "estimator", "detected", "disk", "s_c", "fx", "fy",
                   "residual_norm", "margin", "runner_up", "loc_margin", "fit_residual", "fault"]

@@ -11,7 +11,7 @@ are refused, and a validation error names the field::
     scenario.check_against(robot)                                # segment / disk names exist
 
 **Time base.** Every time in a scenario is *simulation time*: seconds of physics since the run
-started. The simulated robot's physics may run slower than the wall clock (simrobot.py); the
+started. The simulated robot's physics may run slower than the wall clock (robot.py); the
 scenario unfolds in physics time, and so do the stream dropouts and the skin (they describe
 the state a packet carries, whose timestamp is that physics time).
 

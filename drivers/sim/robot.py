@@ -1,7 +1,7 @@
 """The simulated robot: segment dynamics behind the same wire protocols as the hardware.
 
-``SimRobot`` runs a scenario (``sim_scenario``) on the segment model (``crguard.segments``) and
-talks only through ``sim_transport``'s emitters and command receivers, with the hardware
+``SimRobot`` runs a scenario (``scenario``) on the segment model (``crguard.segments``) and
+talks only through ``transport``'s emitters and command receivers, with the hardware
 encoders: one UDP string-encoder stream per segment, CAN motor-state frames per capstan and
 CAN skin frames per disk. It obeys the supervisor's commands, so closed-loop behaviour can be
 watched. Build, then run::
@@ -14,7 +14,7 @@ watched. Build, then run::
         sim.status()                                    # JSON-ready status
         sim.wait_finished(timeout_s=60.0)
 
-or as a process: ``python -m crguard.drivers.simrobot --scenario FILE --robot FILE ...``
+or as a process: ``python -m crguard.drivers.sim.robot --scenario FILE --robot FILE ...``
 (one JSON status line per second; see ``main``).
 
 **Two clocks.** Physics runs in its own thread in fixed steps ``dt`` (scenario
@@ -110,12 +110,13 @@ from crguard.segments.evaluator import Evaluator
 from crguard.segments.realtime import keep_heap
 from crguard.segments.simulate import MomentumPlant
 
-from .base import Clock, DriverConfigError, DriverError
-from .can_bus import CanBusConfig
-from .command_types import ComplianceMode, Heartbeat, QuickStop, ReceivedCommand
-from .protocol_can import CURRENT_LIMIT_A, MAX_AXES, MAX_DISKS, MotorStatus
-from .protocol_udp import STRING_ENCODERS
-from .sim_plant import (
+from ..base import Clock, DriverConfigError, DriverError
+from ..can_bus import CanBusConfig
+from ..command_types import ComplianceMode, Heartbeat, QuickStop, ReceivedCommand
+from ..protocol_can import CURRENT_LIMIT_A, MAX_AXES, MAX_DISKS, MotorStatus
+from ..protocol_udp import STRING_ENCODERS
+from ..udp_io import UdpTarget
+from .plant import (
     CoupledPlant,
     EvaluatorForward,
     ForwardDynamics,
@@ -124,9 +125,8 @@ from .sim_plant import (
     PlantStepper,
     rest_pose,
 )
-from .sim_scenario import Scenario, load_scenario
-from .sim_transport import SimTransport, SimTransportConfig, UdpStringEmitter
-from .udp_io import UdpTarget
+from .scenario import Scenario, load_scenario
+from .transport import SimTransport, SimTransportConfig, UdpStringEmitter
 
 logger = logging.getLogger(__name__)
 
@@ -1026,7 +1026,7 @@ def _strings_ports(text: str) -> int | dict[str, int]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m crguard.drivers.simrobot",
+        prog="python -m crguard.drivers.sim.robot",
         description="Simulated continuum robot: segment dynamics behind the crguard wire "
                     "protocols. Prints one JSON status line per second.",
     )

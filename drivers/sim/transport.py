@@ -1,6 +1,6 @@
 """The simulated robot's wire side: emitters for sensor packets/frames and command receivers.
 
-The simulated robot (drivers/simrobot.py, physics on top of `segments/`) talks to the
+The simulated robot (drivers/sim/robot.py, physics on top of `segments/`) talks to the
 supervisor only through this module, with the same encoders and decoders as the hardware
 (`protocol_udp`, `protocol_can`), so the drivers under test are the production drivers.
 
@@ -24,7 +24,7 @@ Emit methods return False (and count `send_errors`) when the OS or bus refuses a
 invalid values (counts beyond i32, current beyond ±32.767 A) raise ValueError. One CAN bus
 serves emission and command reception, so a `virtual` queue never fills unread.
 
-`python -m crguard.drivers.sim_transport --demo ...` runs a synthetic emitter (sine counts,
+`python -m crguard.drivers.sim.transport --demo ...` runs a synthetic emitter (sine counts,
 optional periodic loss, quick stop latches QUICK_STOP_ACTIVE) and prints one JSON line per
 event; the cross-process tests drive it.
 """
@@ -44,7 +44,7 @@ from types import FrameType
 import can
 from pydantic import BaseModel, ConfigDict, Field
 
-from .base import (
+from ..base import (
     Clock,
     DriverConfigError,
     DriverCounters,
@@ -52,9 +52,9 @@ from .base import (
     Malformation,
     MalformedInput,
 )
-from .can_bus import CanBusConfig
-from .command_types import ComplianceMode, Heartbeat, QuickStop, ReceivedCommand
-from .protocol_can import (
+from ..can_bus import CanBusConfig
+from ..command_types import ComplianceMode, Heartbeat, QuickStop, ReceivedCommand
+from ..protocol_can import (
     COUNTER_MODULUS,
     MAX_AXES,
     MAX_DISKS,
@@ -64,14 +64,14 @@ from .protocol_can import (
     CanProtocol,
     MotorStatus,
 )
-from .protocol_udp import (
+from ..protocol_udp import (
     RECEIVE_BUFFER_SIZE,
     STRING_PACKET_SIZE,
     decode_command_packet,
     encode_string_packet_into,
 )
-from .sequence import SequenceTracker
-from .udp_io import UdpTarget, open_udp_receiver, open_udp_sender
+from ..sequence import SequenceTracker
+from ..udp_io import UdpTarget, open_udp_receiver, open_udp_sender
 
 _NO_COMMANDS: tuple[ReceivedCommand, ...] = ()
 
@@ -467,7 +467,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m crguard.drivers.sim_transport",
+        prog="python -m crguard.drivers.sim.transport",
         description="Synthetic robot-side emitter over the crguard wire protocols.",
     )
     parser.add_argument("--demo", action="store_true", required=True,

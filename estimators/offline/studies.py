@@ -35,11 +35,11 @@ from crguard.segments import Robot, SegmentParams, load_robot
 from crguard.segments import dynamics as dyn
 from crguard.segments.tensorops import tmv
 
-from .gmo import MomentumObserver
-from .jfd import JointForceDeviation, RigidBodyModel
-from .model_terms import ObserverTerms, combine_terms
+from ..gmo import MomentumObserver
+from ..jfd import JointForceDeviation, RigidBodyModel
+from ..model_terms import ObserverTerms, combine_terms
+from ..wrench import WrenchSolver
 from .scenarios import simulate_batch
-from .wrench import WrenchSolver
 
 DEFAULT_ROBOT = shipped("robots", "reference.yaml")
 

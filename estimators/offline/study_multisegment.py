@@ -47,8 +47,8 @@ from crguard.segments.chain import (
 from crguard.segments.kinematics import node_kinematics
 from crguard.segments.simulate import simulate_rk4
 
-from .gmo import MomentumObserver
-from .wrench import WrenchSolver
+from ..gmo import MomentumObserver
+from ..wrench import WrenchSolver
 
 F64 = torch.float64
 

@@ -1,8 +1,12 @@
-"""The API's view of the running service: the `ServiceHandle` ABC and `LocalService`.
+"""The service's state seam: what clients (the REST API) read and command, and how the core
+holds a REST front end without importing it.
 
-`LocalService` is the real in-process implementation, built from the event log, its writer, the
-policy and the snapshot buffer; the real-time loop drives the same objects (`step_policy`,
-`snapshot_buffer.begin/publish`) while REST threads call the handle. Times in s.
+`ServiceHandle` is the ABC; `LocalService` the real in-process implementation, built from the
+event log, its writer, the policy and the snapshot buffer; the real-time loop drives the same
+objects (`step_policy`, `snapshot_buffer.begin/publish`) while REST threads call the handle.
+`RestEndpoint` / `RestLauncher` are the shape of a REST front end as the service builds, starts
+and stops it; `crguard.supervisor.api.hosting.launch_rest` is the implementation the
+composition root (`crguard.supervisor.composition`) passes in. Times in s.
 """
 
 from __future__ import annotations
@@ -14,12 +18,12 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 from crguard.supervisor.eventlog import EventLog, EventLogError, EventWriter, NotAcknowledgeable
 from crguard.supervisor.events import Event, EventKind, LoggedEvent, SegmentState, fault_names
 from crguard.supervisor.policy import AckResult, Policy
-from crguard.supervisor.settings import Reaction, Thresholds, threshold_over_max
+from crguard.supervisor.settings import ApiSettings, Reaction, Thresholds, threshold_over_max
 from crguard.supervisor.snapshot import Frame, Snapshot, SnapshotBuffer
 
 log = logging.getLogger(__name__)
@@ -29,6 +33,28 @@ HealthStatus = Literal["ok", "starting", "stalled", "degraded", "stopped"]
 
 #: health is "degraded" when more than this fraction of the statistics window's cycles overran
 OVERRUN_DEGRADED_FRACTION = 0.05
+
+
+class RestEndpoint(Protocol):
+    """A REST front end as the service holds it: launched at the service's build (a server
+    process may bind meanwhile), serving once `wait_serving` returns, ended by `stop`."""
+
+    @property
+    def url(self) -> str | None: ...
+
+    def wait_serving(self) -> object: ...
+
+    def stop(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class RestLauncher(Protocol):
+    """Builds the REST front end of one service from its handle, settings and token."""
+
+    def __call__(
+        self, handle: ServiceHandle, settings: ApiSettings, token: str | None
+    ) -> RestEndpoint: ...
 
 
 class ThresholdRefused(ValueError):

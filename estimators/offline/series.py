@@ -31,10 +31,10 @@ import torch
 from crguard.segments import SegmentParams
 from crguard.segments.evaluator import Evaluator
 
-from .base import Estimator
-from .gmo import MomentumObserver
-from .jfd import JointForceDeviation, RigidBodyModel
-from .model_terms import combine_terms
+from ..base import Estimator
+from ..gmo import MomentumObserver
+from ..jfd import JointForceDeviation, RigidBodyModel
+from ..model_terms import combine_terms
 
 #: samples per window: the recorded calls and their answers of one window are held at once
 #: (about 1 KB a sample and segment)
