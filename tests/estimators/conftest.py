@@ -30,7 +30,7 @@ def _model_hash(extra: str) -> str:
     for f in sorted((ROOT / "segments").glob("*.py")):
         h.update(f.read_bytes())
     h.update(ROBOT_FILE.read_bytes())
-    h.update((ROOT / "estimators" / "scenarios.py").read_bytes())
+    h.update((ROOT / "estimators" / "offline" / "scenarios.py").read_bytes())
     h.update(extra.encode())
     return h.hexdigest()[:20]
 
