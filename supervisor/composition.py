@@ -2,7 +2,8 @@
 
 The core (`crguard.supervisor.service` and what it uses) holds a REST front end only through
 `crguard.supervisor.handle.RestLauncher` and never imports `crguard.supervisor.api`; the CLI and
-the simulation build their service here. `.importlinter` holds that layering in CI.
+the simulation build their service here. The import-linter contracts in `pyproject.toml`
+([tool.importlinter], run by `.ci/test`) hold that layering.
 """
 
 from __future__ import annotations

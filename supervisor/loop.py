@@ -87,23 +87,18 @@ class FixedRateLoop:
         self._stop = threading.Event()
         # monotonic end of the newest loop iteration (inf: the loop has not run yet)
         self._last_cycle_end = math.inf
-        self._record: Callable[[float, bool], None] = _no_record
 
     @property
     def running(self) -> bool:
         return self.thread is not None and self.thread.is_alive()
-
-    @property
-    def stopping(self) -> bool:
-        return self._stop.is_set()
 
     def start(self, record: Callable[[float, bool], None]) -> None:
         """Start the loop thread and the watchdog. ``record(cycle_us, overrun)`` gets every
         stepped cycle's compute time (the snapshot's statistics window)."""
         if self.thread is not None:
             raise RuntimeError("the loop is already started")
-        self._record = record
-        self.thread = threading.Thread(target=self._run, name="crguard-loop", daemon=True)
+        self.thread = threading.Thread(target=self._run, args=(record,), name="crguard-loop",
+                                       daemon=True)
         self.thread.start()
         self.watchdog = threading.Thread(target=self._watch, name="crguard-watchdog",
                                          daemon=True)
@@ -133,21 +128,21 @@ class FixedRateLoop:
         if watchdog is not None:
             watchdog.join(timeout)
 
-    def _run(self) -> None:
+    def _run(self, record: Callable[[float, bool], None]) -> None:
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(self.settings.switch_interval_s)
         try:
             # checked at the service's build
             set_thread_scheduling(self.settings.realtime_priority, self.settings.cpus)
-            self._cycles()
+            self._cycles(record)
         except BaseException as exc:  # the loop itself broke: the target tells the robot
             self.target.on_failure(exc)
         finally:
             sys.setswitchinterval(old_switch)
             self.target.on_exit()
 
-    def _cycles(self) -> None:
-        clock, target, record = self.clock, self.target, self._record
+    def _cycles(self, record: Callable[[float, bool], None]) -> None:
+        clock, target = self.clock, self.target
         period = self.period
         spin = self.settings.spin_s
         counters = self.counters
@@ -217,7 +212,3 @@ class FixedRateLoop:
             where = "".join(traceback.format_stack(frame)) if frame is not None else "?"
             log.error("the loop completed no cycle for %.3f s (limit %.3f s): quick stop sent; "
                       "the loop is at:\n%s", quiet, limit, where)
-
-
-def _no_record(cycle_us: float, overrun: bool) -> None:
-    """Until :meth:`FixedRateLoop.start` binds the statistics window."""
