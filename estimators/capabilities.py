@@ -11,6 +11,8 @@ estimator, so a plugin states its extras in its class line and the type checker 
   (what another segment's observer sees of the same contact through the coupling);
 - :class:`ProvidesModelTerms`: gives the model terms of its last model call, for thresholds
   that follow the state;
+- :class:`ReportsInertiaResponse`: once asked, tracks the residual its recursion would show if
+  its inertia were off by 100 % (the threshold's inertia term);
 - :class:`TakesGravity`: takes each row's gravity in its base frame (rows watching robots on
   bases mounted differently from the robot file's).
 
@@ -84,6 +86,20 @@ class ProvidesModelTerms(ABC):
     def model_terms(self) -> CycleTerms | None:
         """Stiffness ``Kq``, gravity, friction, … per row (N·m²) of the last step's model call;
         None before the first step or where the estimator did not evaluate the model."""
+
+
+class ReportsInertiaResponse(ABC):
+    """Tracks, once asked, the residual an inertia error would leave in it
+    (:class:`~.thresholds.InertiaResponse`)."""
+
+    @abstractmethod
+    def track_inertia(self) -> None:
+        """Start tracking the inertia response from the next step on (built once, at set-up)."""
+
+    @abstractmethod
+    def inertia_response(self) -> npt.NDArray[np.float64] | None:
+        """The residual (P, n), N·m², that a 100 % error of ``M`` would leave after the last
+        step; None unless :meth:`track_inertia` was called."""
 
 
 class TakesGravity(ABC):

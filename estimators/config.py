@@ -201,16 +201,20 @@ class ModelUncertainty(_Strict):
     shows a residual of about ``ΔK q + ΔG + ΔQ_f``; the contact stage's per-coordinate
     threshold adds ``stiffness·|Kq| + gravity·|G| + friction·|Q_f|`` (from the observer's own
     model call) to the noise floor, so that bias is not read as a contact (docs/model.md §11;
-    the floor is `residual_noise`). 0 (the default) leaves the floor alone.
+    the floor is `residual_noise`). ``inertia`` adds ``inertia·|m|``, where ``m`` is the
+    residual the observer would show if its inertia ``M`` (and so ``C``) were off by 100 %
+    (:class:`~crguard.estimators.thresholds.InertiaResponse`): the ``ΔM q̈ + ΔC q̇`` of a
+    robot that accelerates. 0 (the default) leaves the floor alone.
     """
 
     stiffness: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0
     gravity: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0
     friction: Annotated[float, Field(ge=0.0, le=2.0, allow_inf_nan=False)] = 0.0
+    inertia: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0
 
     @property
     def any(self) -> bool:
-        return bool(self.stiffness or self.gravity or self.friction)
+        return bool(self.stiffness or self.gravity or self.friction or self.inertia)
 
 
 class ThresholdConfig(_Strict):

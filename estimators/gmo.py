@@ -38,13 +38,20 @@ from crguard.segments.dynamics import CycleTerms
 from crguard.segments.evaluator import Geometry
 
 from .base import Estimator
-from .capabilities import ProvidesModelTerms, TakesGravity, TakesVelocity
+from .capabilities import (
+    ProvidesModelTerms,
+    ReportsInertiaResponse,
+    TakesGravity,
+    TakesVelocity,
+)
 from .config import GmoConfig
 from .model_terms import TermsEvaluator, TermsFunction, observer_terms_numpy
+from .thresholds import InertiaResponse
 from .velocity import BackwardDifference, GivenVelocity, VelocitySource
 
 
-class MomentumObserver(Estimator, TakesVelocity, ProvidesModelTerms, TakesGravity):
+class MomentumObserver(Estimator, TakesVelocity, ProvidesModelTerms, ReportsInertiaResponse,
+                       TakesGravity):
     """Discrete GMO with diagonal gain, configurable window and velocity source."""
 
     name = "gmo"
@@ -97,6 +104,8 @@ class MomentumObserver(Estimator, TakesVelocity, ProvidesModelTerms, TakesGravit
             self._terms_override if self._terms_override is not None else TermsEvaluator(
                 self.params, p, cfg.include_friction, cfg.include_damping, cfg.compile,
                 self._want_geometry))
+        #: the inertia error's residual, tracked once asked (track_inertia)
+        self._inertia: InertiaResponse | None = None
         #: the numpy update on the CPU (None: the torch update; set it None to force that)
         self.numpy_update: _NumpyUpdate | None = (
             _NumpyUpdate(self) if self.device.type == "cpu" else None)
@@ -134,6 +143,21 @@ class MomentumObserver(Estimator, TakesVelocity, ProvidesModelTerms, TakesGravit
         with a study's injected evaluator."""
         terms = self._terms
         return terms.last_terms if isinstance(terms, TermsEvaluator) else None
+
+    def track_inertia(self) -> None:
+        if self._inertia is None:
+            filt = self.config.residual_filter
+            self._inertia = InertiaResponse(self.gain.cpu().numpy(), self.dt, self.n_segments,
+                                            filt.order, self._filter_a)
+
+    def inertia_response(self) -> np.ndarray | None:
+        return None if self._inertia is None else self._inertia.response
+
+    def _coriolis_t_qdot(self) -> np.ndarray | None:
+        """``Cᵀq̇`` of the last model call on the host (None: the terms source keeps none)."""
+        terms = self._terms
+        last = terms.last_terms if isinstance(terms, TermsEvaluator) else None
+        return None if last is None else last.coriolis_t_qdot.cpu().numpy()
 
     def set_gravity(self, gravity_base: torch.Tensor) -> None:
         """Gravity in each row's base frame (rows, 3), m/s²: rows watching robots on bases
@@ -189,6 +213,9 @@ class MomentumObserver(Estimator, TakesVelocity, ProvidesModelTerms, TakesGravit
                 stage.masked_fill_(~started.unsqueeze(-1), 0.0)
                 x = stage
             self._force.copy_(x)
+        if self._inertia is not None:
+            cor = None if terms.terms is None else terms.terms.coriolis_t_qdot.cpu().numpy()
+            self._inertia.update(terms.momentum.cpu().numpy(), cor, started.cpu().numpy())
         self._p_prev.copy_(terms.momentum)
         self._beta_prev.copy_(beta)
         self._count.add_(ready.long())
@@ -273,6 +300,8 @@ class _NumpyUpdate:
                 np.copyto(stage, 0.0, where=not_started)
                 x = stage
             np.copyto(self.force, x)
+        if obs._inertia is not None:
+            obs._inertia.update(momentum, obs._coriolis_t_qdot(), started)
         self.p_prev[...] = momentum
         self.beta_prev[...] = beta
         self.count += ready

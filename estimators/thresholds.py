@@ -22,7 +22,8 @@ make ``release`` longer than its re-convergence to the threshold). The margin is
 :func:`model_error_threshold` is the loop's threshold under *parameter* uncertainty: the
 residual of a contact-free robot whose stiffness, masses and friction are off by the given
 fractions is about ``ΔK q + ΔG + ΔQ_f``, bounded per coordinate by
-``f_K |Kq| + f_G |G| + f_F |Q_f|``, which is added to the noise floor.
+``f_K |Kq| + f_G |G| + f_F |Q_f|``, which is added to the noise floor; a robot that accelerates
+adds the inertia error's ``f_M |m|`` (:class:`InertiaResponse`).
 """
 
 from __future__ import annotations
@@ -203,19 +204,95 @@ def model_error_threshold(noise: npt.NDArray[np.float64], uncertainty: ModelUnce
                           stiffness: npt.NDArray[np.float64], gravity: npt.NDArray[np.float64],
                           friction: npt.NDArray[np.float64],
                           out: npt.NDArray[np.float64] | None = None,
-                          scratch: npt.NDArray[np.float64] | None = None
+                          scratch: npt.NDArray[np.float64] | None = None,
+                          inertia: npt.NDArray[np.float64] | None = None
                           ) -> npt.NDArray[np.float64]:
-    """``r_th = noise + f_K|Kq| + f_G|G| + f_F|Q_f|`` (…, n), N·m², from the model's terms at
-    this cycle's state (…, n) and the noise floor (n,) or (…, n); into ``out`` if given, with
+    """``r_th = noise + f_K|Kq| + f_G|G| + f_F|Q_f| + f_M|m|`` (…, n), N·m², from the model's
+    terms at this cycle's state (…, n), the inertia response ``m`` (:class:`InertiaResponse`;
+    None: no inertia term) and the noise floor (n,) or (…, n); into ``out`` if given, with
     ``scratch`` (same shape) as the one temporary (a per-cycle caller allocates nothing)."""
     shape = np.broadcast_shapes(stiffness.shape, np.shape(noise))
     out = np.empty(shape) if out is None else out
     tmp = np.empty(shape) if scratch is None else scratch
     np.abs(stiffness, out=out)
     out *= uncertainty.stiffness
-    for term, fraction in ((gravity, uncertainty.gravity), (friction, uncertainty.friction)):
+    terms = [(gravity, uncertainty.gravity), (friction, uncertainty.friction)]
+    if inertia is not None and uncertainty.inertia:
+        terms.append((inertia, uncertainty.inertia))
+    for term, fraction in terms:
         np.abs(term, out=tmp)
         tmp *= fraction
         out += tmp
     out += noise
     return out
+
+
+class InertiaResponse:
+    """The residual a momentum observer shows when its inertia is off by 100 %, per row.
+
+    A model whose mass matrix is ``M`` where the robot's is ``(1 + f) M`` has ``p`` and the
+    ``Cᵀq̇`` in ``β`` off by ``f p`` and ``f Cᵀq̇`` (both are linear in ``M``). Through the
+    observer's own recursion (:mod:`crguard.estimators.gmo`, the plain window) that error
+    leaves ``−f·m`` in the residual (the model's momentum falls short of the robot's), with
+
+        m_k = m_{k−1} + K_o [(p_k − p_{k−1}) − dt (½(c_k + c_{k−1}) + m_{k−1})],  c = Cᵀq̇
+
+    i.e. ``ṁ = K_o((Mq̈ + Cq̇) − m)``: the lagged ``Mq̈ + Cq̇`` of the moving robot (N·m²).
+    ``m`` goes through the same residual filter sections as the observer's report. Exact for a
+    uniform scale of ``M``; for other inertia errors ``f |m|`` is the first-order estimate the
+    threshold uses (docs/model.md §11). Rows that did not start this cycle hold zero.
+    Preallocated: :meth:`update` allocates nothing.
+    """
+
+    def __init__(self, gain: npt.NDArray[np.float64], dt: float, rows: int,
+                 filter_order: int = 0, filter_a: float = 1.0) -> None:
+        n = int(np.shape(gain)[-1])
+        self.gain = np.array(gain, dtype=float)
+        self.dt = float(dt)
+        self.filter_a = float(filter_a)
+        self.m: npt.NDArray[np.float64] = np.zeros((rows, n))
+        self._stages = np.zeros((filter_order, rows, n))
+        self._p_prev = np.zeros((rows, n))
+        self._c_prev = np.zeros((rows, n))
+        self._tmp = np.zeros((rows, n))
+        self._not_started = np.zeros((rows, 1), dtype=bool)
+        #: the reported response (rows, n), N·m² (the last filter section, or ``m``)
+        self.response = self._stages[-1] if filter_order else self.m
+
+    def reset(self) -> None:
+        for a in (self.m, self._stages, self._p_prev, self._c_prev):
+            a[...] = 0.0
+
+    def update(self, momentum: npt.NDArray[np.float64],
+               coriolis_t_qdot: npt.NDArray[np.float64] | None,
+               started: npt.NDArray[np.bool_]) -> npt.NDArray[np.float64]:
+        """One cycle: this cycle's ``p`` and ``Cᵀq̇`` (rows, n) and which rows the observer
+        counted as started (rows,); returns :attr:`response`."""
+        tmp, m = self._tmp, self.m
+        ns = self._not_started
+        np.logical_not(started[:, None], out=ns)
+        np.subtract(momentum, self._p_prev, out=tmp)  # p_k − p_{k−1}
+        if coriolis_t_qdot is not None:
+            self._c_prev += coriolis_t_qdot
+            self._c_prev *= 0.5
+            self._c_prev += m
+        else:
+            np.copyto(self._c_prev, m)
+        self._c_prev *= self.dt
+        tmp -= self._c_prev
+        tmp *= self.gain
+        m += tmp
+        np.copyto(m, 0.0, where=ns)
+        x = m
+        for stage in self._stages:
+            np.subtract(x, stage, out=tmp)
+            tmp *= self.filter_a
+            stage += tmp
+            np.copyto(stage, 0.0, where=ns)
+            x = stage
+        np.copyto(self._p_prev, momentum)
+        if coriolis_t_qdot is not None:
+            np.copyto(self._c_prev, coriolis_t_qdot)
+        else:
+            self._c_prev[...] = 0.0
+        return self.response

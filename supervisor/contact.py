@@ -137,12 +137,14 @@ class ContactStage:
         self._have_jacobians = True
 
     def set_model_terms(self, stiffness: FloatArray, gravity: FloatArray,
-                        friction: FloatArray) -> None:
+                        friction: FloatArray, inertia: FloatArray | None = None) -> None:
         """This cycle's model terms per segment (P, n), N·m² (``Kq``, ``G``, ``Q_f`` from the
-        observer's model call): the per-coordinate threshold becomes the noise floor plus
-        their configured relative uncertainty (``model_error_threshold``)."""
+        observer's model call, and the observer's inertia response ``m`` where it tracks one):
+        the per-coordinate threshold becomes the noise floor plus their configured relative
+        uncertainty (``model_error_threshold``)."""
         model_error_threshold(self._noise, self.threshold_cfg.model_uncertainty, stiffness,
-                              gravity, friction, out=self.threshold, scratch=self._scratch)
+                              gravity, friction, out=self.threshold, scratch=self._scratch,
+                              inertia=inertia)
 
     def update(self, residual: FloatArray, valid: npt.NDArray[np.bool_],
                observed_force: FloatArray | None = None) -> None:

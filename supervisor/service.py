@@ -63,6 +63,7 @@ from crguard.estimators.capabilities import (
     Diagnoses,
     ProvidesModelTerms,
     ReadsSkin,
+    ReportsInertiaResponse,
     velocity_constructor,
 )
 from crguard.estimators.registry import resolve_estimator
@@ -374,10 +375,19 @@ class Service:
         self._terms_k: FloatArray = np.zeros((p, n))
         self._terms_g: FloatArray = np.zeros((p, n))
         self._terms_f: FloatArray = np.zeros((p, n))
+        self._terms_m: FloatArray = np.zeros((p, n))  # inertia response (rows without: 0)
         #: (group, its estimator's model_terms, its segment rows): bound once, read per cycle
         self._terms_sources = [(g, g.estimator.model_terms, np.array(g.rows, dtype=np.int64))
                                for g in self.groups
                                if isinstance(g.estimator, ProvidesModelTerms)]
+        #: the estimators asked for their inertia response (thresholds.model_uncertainty.inertia)
+        self._inertia_sources: list[tuple[EstimatorGroup, ReportsInertiaResponse, Any]] = []
+        if cfg.estimators.thresholds.model_uncertainty.inertia:
+            for g in self.groups:
+                if isinstance(g.estimator, ReportsInertiaResponse):
+                    g.estimator.track_inertia()
+                    self._inertia_sources.append(
+                        (g, g.estimator, np.array(g.rows, dtype=np.int64)))
         self.estimator_error: list[str | None] = [None] * p
         # the child's contact force as its observer residual sees it, for the per-segment
         # coupling (rows of skin-fusing estimators; NaN: the contact stage's own fit)
@@ -942,7 +952,18 @@ class Service:
                     grp.per_row(y, out)
                 else:
                     out[rows] = y
-        self.contact.set_model_terms(k, g_, f)
+        inertia = None
+        if self._inertia_sources:
+            inertia = self._terms_m
+            for grp, est, rows in self._inertia_sources:
+                m = est.inertia_response()
+                if m is None:
+                    continue
+                if grp.chain is not None:
+                    grp.per_row(m, inertia)
+                else:
+                    inertia[rows] = m
+        self.contact.set_model_terms(k, g_, f, inertia)
 
     def _readings(self, g: EstimatorGroup) -> torch.Tensor:
         """The group's sensor readings (a chain's in its own buffer, which its state

@@ -2,13 +2,15 @@
 
 :func:`run_suite` draws the plant's parameters per scenario, builds the plant
 (:mod:`.plant`) and one :class:`~.watch.Watcher` per estimator setting (a service config with
-``--set`` overrides, validated like the service's), then steps them together at the loop's
+``--set`` overrides, validated like the service's; settings that differ only after the
+observer share one :class:`~.watch.ChainObserver`), then steps them together at the loop's
 rate: references → contact forces → plant → sensors → shape sensing ``q`` (each segment's
 least-squares map, as the service) → every watcher. Each row is one run of the suite.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Sequence
@@ -22,11 +24,11 @@ from tqdm import tqdm
 from crguard.segments.config import RobotConfig
 from crguard.segments.draws import draw_chains
 from crguard.segments.robot import Robot
-from crguard.supervisor.config import load_service_config
+from crguard.supervisor.config import LoadedConfig, load_service_config
 
 from .plant import ChainPlant, SensorModel, gravity_for
 from .suite import Scenario, capstan_reference
-from .watch import Outcome, Watcher
+from .watch import ChainObserver, Outcome, Watcher
 
 #: contact disks and directions are judged this long after the onset, s
 ISOLATION_S = 0.25
@@ -60,6 +62,20 @@ class SuiteRun:
     substeps: int
     wall_s: float
     compile_s: float
+    #: observers stepped per cycle (settings differing only after the observer share one)
+    observers: int = 1
+
+
+def observer_key(loaded: LoadedConfig) -> str:
+    """What a setting's observer depends on: the service's estimator settings other than the
+    thresholds and the contact fit, the segments' estimators, the loop rate, the model and the
+    robot file the service sees. Settings with the same key share one observer."""
+    cfg = loaded.service
+    return json.dumps([
+        cfg.estimators.model_dump(mode="json", exclude={"thresholds", "wrench"}),
+        {name: seg.estimator for name, seg in cfg.segments.items()},
+        cfg.loop.rate_hz, cfg.model.model_dump(mode="json"),
+        loaded.service_robot.model_dump(mode="json")], sort_keys=True, default=str)
 
 
 def _contact_force(plant: ChainPlant, scenarios: Sequence[Scenario], t: float,
@@ -105,8 +121,18 @@ def run_suite(config: str | Path, scenarios: list[Scenario],
                        1.0 / rate_hz, compile=compile, sensors=sensors, seed=seed)
     onset = np.array([s.onset_s for s in scenarios])
     service_robot = Robot(first.service_robot)
-    watchers = [Watcher(s.name, loaded[s.name], service_robot, b, gravity, onset, ISOLATION_S,
-                        shortcuts) for s in settings]
+    observers: dict[str, ChainObserver] = {}
+    watchers = []
+    for s in settings:
+        key = observer_key(loaded[s.name])
+        if key not in observers:
+            inertia = any(observer_key(loaded[o.name]) == key and loaded[
+                o.name].service.estimators.thresholds.model_uncertainty.inertia
+                for o in settings)
+            observers[key] = ChainObserver(loaded[s.name], service_robot, b, gravity, inertia)
+        watchers.append(Watcher(s.name, loaded[s.name], service_robot, b, gravity, onset,
+                                ISOLATION_S, shortcuts, observers[key]))
+    shared = [(obs, [w for w in watchers if w.observer is obs]) for obs in observers.values()]
     # shape sensing per segment, as the service: q = pinv(A) · readings
     pinv = [np.ascontiguousarray(service_robot.segments[n].sensor.solve(
         torch.eye(service_robot.segments[n].sensor.matrix.shape[0], dtype=torch.float64)
@@ -123,12 +149,12 @@ def run_suite(config: str | Path, scenarios: list[Scenario],
     theta0, _ = capstan_reference(scenarios, 0.0)
     t_compile = time.perf_counter()
     plant.start(theta0)
-    for w in watchers:  # the first model calls compile (or load) the estimators' packages
-        w.estimator.step(0.0, torch.zeros(b, 2 * n, dtype=torch.float64),
-                         torch.zeros(b, 4, dtype=torch.float64))
-        w.estimator.reset()
-        if w.standalone is not None:
-            w.standalone.restart()
+    for obs in observers.values():  # the first model calls compile (or load) the packages
+        obs.estimator.step(0.0, torch.zeros(b, 2 * n, dtype=torch.float64),
+                           torch.zeros(b, 4, dtype=torch.float64))
+        obs.estimator.reset()
+        if obs.standalone is not None:
+            obs.standalone.restart()
     compile_s = time.perf_counter() - t_compile
     steps = int(round(duration_s * rate_hz))
     q = torch.zeros(b, 2 * n, dtype=torch.float64)
@@ -145,13 +171,15 @@ def run_suite(config: str | Path, scenarios: list[Scenario],
         for i in range(2):
             qn[:, i * n:(i + 1) * n] = readings[:, i] @ pinv[i].T
         tau_t = torch.from_numpy(tau)
-        for w in watchers:
-            z = w.z.numpy()  # [strings p; strings c; capstans p; capstans c]
+        for obs, judges in shared:
+            z = obs.z.numpy()  # [strings p; strings c; capstans p; capstans c]
             z[:, :ns], z[:, ns:2 * ns] = readings[:, 0, :ns], readings[:, 1, :ns]
             z[:, 2 * ns:2 * ns + 2], z[:, 2 * ns + 2:] = readings[:, 0, ns:], readings[:, 1, ns:]
-            w.step(t, q, tau_t)
+            obs.step(t, q, tau_t)
+            for w in judges:
+                w.judge(t)
         bar.update()
     bar.close()
     return SuiteRun(scenarios, {w.name: w.outcome for w in watchers}, rate_hz, duration_s,
-                    plant.substeps, time.perf_counter() - t_start, compile_s)
+                    plant.substeps, time.perf_counter() - t_start, compile_s, len(observers))
 

@@ -1,12 +1,13 @@
 """One estimator setting of the service, watching every row of the detection study.
 
-:class:`Watcher` builds what the service's loop builds for a coupled two-segment robot — the
-chain estimator with its velocity source (:func:`crguard.supervisor.estimation.
-build_chain_estimator`), the :class:`~crguard.supervisor.contact.ContactStage` and the
-:class:`~crguard.supervisor.policy.Policy` — with the estimator batched over the study's rows
-and one contact stage and policy per row, and steps them in the loop's order: estimator (the
-settle window masks the residual), disk Jacobians from the estimator's own model call, contact
-stage, policy levels and faults.
+:class:`ChainObserver` builds what the service's loop builds for a coupled two-segment robot's
+estimation — the chain estimator with its velocity source (:func:`crguard.supervisor.
+estimation.build_chain_estimator`), batched over the study's rows; a :class:`Watcher` adds
+one :class:`~crguard.supervisor.contact.ContactStage` and :class:`~crguard.supervisor.policy.
+Policy` per row and steps them in the loop's order: estimator (the settle window masks the
+residual), disk Jacobians from the estimator's own model call, contact stage, policy levels
+and faults. Settings that differ only in what follows the observer (thresholds, the contact
+stage, the policy) share one observer: one model call per cycle for all of them.
 
 Two shortcuts keep the suite fast and change no result (both are checked against the plain
 calls in tests/supervisor/test_detection.py): a row whose residual stays inside the noise
@@ -21,13 +22,21 @@ What each row reports is kept in :class:`Outcome` arrays: times s on the loop cl
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
-from crguard.estimators.capabilities import ProvidesModelTerms, TakesGravity
+from crguard.estimators.base import Estimator
+from crguard.estimators.capabilities import (
+    ProvidesModelTerms,
+    ReportsInertiaResponse,
+    TakesGravity,
+)
 from crguard.estimators.registry import resolve_estimator
+from crguard.estimators.state_estimation import KalmanStateEstimator
 from crguard.estimators.thresholds import model_error_threshold
 from crguard.segments.chain import ChainRows
 from crguard.segments.evaluator import Evaluator
@@ -37,6 +46,8 @@ from crguard.supervisor.contact import ContactStage
 from crguard.supervisor.estimation import build_chain_estimator, chain_sensing_matrix
 from crguard.supervisor.events import Fault, SegmentState
 from crguard.supervisor.policy import Policy, Transition
+
+FloatArray = npt.NDArray[np.float64]
 
 _RUN = int(SegmentState.RUN)
 _ONSET = int(Transition.CONTACT_ONSET)
@@ -80,14 +91,19 @@ class Outcome:
         self.iso_force = np.zeros((b, 2))
 
 
-class Watcher:
-    """The service's chain estimator, contact stage and policy over ``batch`` rows."""
+class ChainObserver:
+    """The service's chain estimator with its velocity source over ``batch`` rows: what every
+    setting that differs only after the observer (thresholds, contact stage, policy) shares.
 
-    def __init__(self, name: str, loaded: LoadedConfig, robot: Robot, batch: int,
-                 gravity_base: torch.Tensor, onset_s: np.ndarray, isolation_s: float,
-                 shortcuts: bool = True) -> None:
+    :meth:`step` leaves this cycle's outputs in attributes that the :class:`Watcher` of each
+    such setting reads: ``force`` (B, 2n) N·m², ``valid`` (B,), ``finite`` (B,), the model's
+    terms ``stiffness``/``gravity``/``friction`` (B, 2n) N·m² (None: the estimator gives
+    none), the inertia response ``inertia`` (B, 2n) (None: not tracked) and ``slack`` (B,).
+    """
+
+    def __init__(self, loaded: LoadedConfig, robot: Robot, batch: int,
+                 gravity_base: torch.Tensor, track_inertia: bool = False) -> None:
         cfg = loaded.service
-        self.name = name
         self.batch = batch
         names = list(cfg.segments)
         self.names = names
@@ -107,8 +123,6 @@ class Watcher:
         if not cls.provides_geometry:
             raise ValueError(f"estimator {est_name!r} does not provide the disk Jacobians of "
                              "its model call, which the study's contact stage reads")
-        self.period = cfg.loop.period_s
-        self.settle_s = cfg.loop.settle_s
         chain = robot.chain()
         self.chain_rows = ChainRows(chain, names.index(cp.parent), names.index(cp.child))
         p, c = self.chain_rows.rows
@@ -124,6 +138,81 @@ class Watcher:
         self._kinematics = Evaluator(chain, batch)  # eager estimators' disk Jacobians
         if isinstance(self.estimator, TakesGravity):
             self.estimator.set_gravity(gravity_base)
+        self._model_terms = (self.estimator.model_terms
+                             if isinstance(self.estimator, ProvidesModelTerms) else None)
+        self._inertia: Callable[[], FloatArray | None] | None = None
+        if track_inertia and isinstance(self.estimator, ReportsInertiaResponse):
+            self.estimator.track_inertia()
+            self._inertia = self.estimator.inertia_response
+        pretension = np.array([robot.segments[s].config.tendons.pretension_n for s in names])
+        radius = np.array([robot.segments[s].config.tendons.capstan_radius_m for s in names])
+        self._slack_torque = np.repeat(2.0 * radius * pretension, 2)  # per capstan, N·m
+        z2 = np.zeros((batch, 2 * n))
+        self.force: FloatArray = z2
+        self.valid = np.zeros(batch, dtype=bool)
+        self.finite = np.ones(batch, dtype=bool)
+        self.slack = np.zeros(batch, dtype=bool)
+        self.stiffness: FloatArray | None = None
+        self.gravity: FloatArray | None = None
+        self.friction: FloatArray | None = None
+        self.inertia: FloatArray | None = None
+        self._q = torch.zeros(batch, 2 * n, dtype=torch.float64)
+        self._jac: FloatArray | None = None
+        self._jac_done = False
+
+    def step(self, t: float, q: torch.Tensor, tau: torch.Tensor) -> None:
+        """One loop cycle at loop time ``t`` (s): ``q`` (B, 2n) sensed chain coordinates,
+        ``tau`` (B, 4) measured torques; the readings are already in :attr:`z`."""
+        qd = None if self.standalone is None else self.standalone.step(self.z, tau).qd
+        res = self.estimator.step(t, q, tau, qd)
+        self.force = res.force.numpy()
+        self.valid = res.valid.numpy()
+        self.finite = np.asarray(np.isfinite(self.force).all(-1))
+        terms = self._model_terms() if self._model_terms is not None else None
+        if terms is not None:
+            self.stiffness, self.gravity = terms.stiffness.numpy(), terms.gravity.numpy()
+            self.friction = terms.friction.generalized.numpy()
+        else:
+            self.stiffness = self.gravity = self.friction = None
+        self.inertia = self._inertia() if self._inertia is not None else None
+        self.slack = (np.abs(tau.numpy()) >= self._slack_torque).any(-1)
+        self._q = q
+        self._jac, self._jac_done = None, False
+
+    def disk_jacobians(self) -> FloatArray:
+        """Body Jacobians (B, D, 6, 2n) at every disk this cycle: from the estimator's own
+        model call, or (eager estimators) once per cycle at the sensed state."""
+        if not self._jac_done:
+            geo = self.estimator.geometry()
+            self._jac = (geo.disk_jacobians.numpy() if geo is not None
+                         else self._kinematics.disk_jacobians(self._q).numpy())
+            self._jac_done = True
+        assert self._jac is not None
+        return self._jac
+
+
+class Watcher:
+    """One estimator setting over ``batch`` rows: a :class:`ChainObserver` (its own, or one
+    shared with settings that differ only after it) and one contact stage and policy per row."""
+
+    def __init__(self, name: str, loaded: LoadedConfig, robot: Robot, batch: int,
+                 gravity_base: torch.Tensor, onset_s: np.ndarray, isolation_s: float,
+                 shortcuts: bool = True, observer: ChainObserver | None = None) -> None:
+        cfg = loaded.service
+        self.name = name
+        self.batch = batch
+        self._uncertainty = cfg.estimators.thresholds.model_uncertainty
+        self.observer = observer or ChainObserver(loaded, robot, batch, gravity_base,
+                                                  bool(self._uncertainty.inertia))
+        obs = self.observer
+        names = obs.names
+        self.names = names
+        self.period = cfg.loop.period_s
+        self.settle_s = cfg.loop.settle_s
+        self.chain_rows = obs.chain_rows
+        p, c = self.chain_rows.rows
+        n = obs.n
+        self.n = n
         self.contact = [ContactStage(robot, names, cfg.estimators, cfg.policy.unit,
                                      self.period, None, self.chain_rows) for _ in range(batch)]
         self.policy = [Policy(cfg.policy, names) for _ in range(batch)]
@@ -133,10 +222,7 @@ class Watcher:
         self.shortcuts = shortcuts
         self.floor = np.concatenate([self.contact[0].threshold[p], self.contact[0].threshold[c]])
         self._cleared = np.ones(batch, dtype=bool)  # the contact stage holds "no contact"
-        self._uncertainty = cfg.estimators.thresholds.model_uncertainty
-        self._model_terms = (self.estimator.model_terms
-                             if self.contact[0].uses_model_terms
-                             and isinstance(self.estimator, ProvidesModelTerms) else None)
+        self._uses_terms = self.contact[0].uses_model_terms
         self._thr = np.zeros((batch, 2 * n))
         self._thr_tmp = np.zeros((batch, 2 * n))
         self._residual = np.zeros((2, n))
@@ -145,34 +231,39 @@ class Watcher:
         self.isolation_s = isolation_s
         self._iso_pending = np.isfinite(onset_s)
         self.outcome = Outcome(batch)
-        pretension = np.array([robot.segments[s].config.tendons.pretension_n for s in names])
-        radius = np.array([robot.segments[s].config.tendons.capstan_radius_m for s in names])
-        self._slack_torque = np.repeat(2.0 * radius * pretension, 2)  # per capstan, N·m
+
+    @property
+    def estimator(self) -> Estimator:
+        return self.observer.estimator
+
+    @property
+    def standalone(self) -> KalmanStateEstimator | None:
+        return self.observer.standalone
+
+    @property
+    def z(self) -> torch.Tensor:
+        return self.observer.z
 
     def step(self, t: float, q: torch.Tensor, tau: torch.Tensor) -> None:
-        """One loop cycle at loop time ``t`` (s): ``q`` (B, 2n) sensed chain coordinates,
-        ``tau`` (B, 4) measured torques; the readings are already in :attr:`z`."""
-        qd = None if self.standalone is None else self.standalone.step(self.z, tau).qd
-        res = self.estimator.step(t, q, tau, qd)
-        force = res.force.numpy()
-        valid = res.valid.numpy() & (t >= self.settle_s)
-        finite = np.isfinite(force).all(-1)
+        """One loop cycle of a watcher with its own observer: the observer, then
+        :meth:`judge` (a shared observer is stepped once by its owner, then each watcher
+        judges)."""
+        self.observer.step(t, q, tau)
+        self.judge(t)
+
+    def judge(self, t: float) -> None:
+        """This setting's contact stages and policies on the observer's outputs of cycle ``t``."""
+        obs = self.observer
+        force, finite = obs.force, obs.finite
+        valid = obs.valid & (t >= self.settle_s)
         thr = self.floor
-        terms = self._model_terms() if self._model_terms is not None else None
-        if terms is not None:  # the contact stage's threshold follows the model's terms
-            k, g, fr = (terms.stiffness.numpy(), terms.gravity.numpy(),
-                        terms.friction.generalized.numpy())
+        k, g, fr, m = obs.stiffness, obs.gravity, obs.friction, obs.inertia
+        terms = self._uses_terms and k is not None and g is not None and fr is not None
+        if terms:  # the contact stage's threshold follows the model's terms
+            assert k is not None and g is not None and fr is not None
             thr = model_error_threshold(self.floor, self._uncertainty, k, g, fr,
-                                        out=self._thr, scratch=self._thr_tmp)
+                                        out=self._thr, scratch=self._thr_tmp, inertia=m)
         present = valid & (np.abs(force) > thr).any(-1) & finite
-        geo = self.estimator.geometry()
-        if geo is not None:
-            jac = geo.disk_jacobians.numpy()
-        elif present.any():  # an eager estimator: the Jacobians at the sensed state
-            jac = self._kinematics.disk_jacobians(q).numpy()
-        else:
-            jac = None
-        slack = (np.abs(tau.numpy()) >= self._slack_torque).any(-1)
         p, c = self.chain_rows.rows
         n = self.n
         out = self.outcome
@@ -181,10 +272,12 @@ class Watcher:
             stage = self.contact[b]
             if (present[b] or not self._cleared[b] or not finite[b] or self.unit != "N"
                     or not self.shortcuts):
-                if jac is not None:
+                if present[b] or not self.shortcuts:
+                    jac = obs.disk_jacobians()
                     stage.set_disk_jacobians(jac[b:b + 1])
-                if terms is not None:
-                    rows = (k[b], g[b], fr[b])
+                if terms:
+                    assert k is not None and g is not None and fr is not None
+                    rows = (k[b], g[b], fr[b]) + (() if m is None else (m[b],))
                     stage.set_model_terms(*(np.stack([x[:n], x[n:]] if p == 0 else
                                                      [x[n:], x[:n]]) for x in rows))
                 r = self._residual
@@ -195,7 +288,7 @@ class Watcher:
                 l0, l1 = float(stage.level[0]), float(stage.level[1])
             else:
                 l0 = l1 = 0.0
-            f = (_F_SLACK if slack[b] else 0) | (0 if finite[b] else _F_NON_FINITE)
+            f = (_F_SLACK if obs.slack[b] else 0) | (0 if finite[b] else _F_NON_FINITE)
             pol = self.policy[b]
             if f or l0 or l1 or not self.shortcuts or not _quiet(pol):
                 pol.step([l0, l1], [f, f])

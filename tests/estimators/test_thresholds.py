@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -91,3 +93,89 @@ def test_detection_copes_with_reset_dips(distal, issue_run) -> None:  # type: ig
     assert not any(hold_seq[:onset])
     assert all(hold_seq[onset + 30:])  # detected within 30 ms and held through resets
     assert not all(naive_seq[onset + 30:])  # the dips would have ended the contact
+
+
+def _heavier(params, factor: float):  # type: ignore[no-untyped-def]
+    """The same segment with every mass and inertia scaled by ``factor`` (M and C scale with
+    it; stiffness, damping and actuation do not)."""
+    import dataclasses
+
+    return dataclasses.replace(
+        params, node_inertia=params.node_inertia * factor, node_mass=params.node_mass * factor,
+        node_mass_com=params.node_mass_com * factor,
+        actuator_mass=params.actuator_mass * factor)
+
+
+def test_inertia_response_predicts_the_residual_of_a_heavier_moving_robot(distal) -> None:  # type: ignore[no-untyped-def]
+    """A plant 10 % heavier than its model (no gravity, no friction, so inertia is the only
+    error), driven through a 1.5 Hz capstan swing of ±1 N·m: the observer's contact-free residual is
+    −0.1 times the inertia response to within 1 % (the plant's RK4 against the observer's
+    trapezoid), and the
+    threshold with ``inertia: 0.1`` covers it where the floor alone does not."""
+    import dataclasses
+
+    import numpy as np
+
+    from crguard.estimators.config import ModelUncertainty
+    from crguard.estimators.thresholds import model_error_threshold
+    from crguard.segments.simulate import simulate_rk4
+
+    f, dt, steps = 0.1, 1e-3, 1200
+    model = dataclasses.replace(distal.params,
+                                gravity_base=torch.zeros_like(distal.params.gravity_base))
+    plant = _heavier(model, 1.0 + f)
+    n = model.n_coords
+    amp = torch.tensor([[1.0, -1.0]], dtype=torch.float64)
+
+    def torque(t: float) -> torch.Tensor:
+        return amp * math.sin(2 * math.pi * 1.5 * t)
+
+    zero = torch.zeros(1, n, dtype=torch.float64)
+    traj = simulate_rk4(plant, zero, zero, dt, steps, torque=torque, with_friction=False)
+    est = MomentumObserver(model, {"gain_per_s": 20.0, "velocity": {"source": "given"},
+                                   "include_friction": False, "dt_s": dt,
+                                   "residual_filter": {"order": 2, "time_constant_s": 0.015}})
+    torch_path = MomentumObserver(model, est.config)
+    torch_path.numpy_update = None  # the torch update, which CUDA runs
+    r = np.zeros((steps, n))
+    m = np.zeros((steps, n))
+    m_torch = np.zeros((steps, n))
+    for obs in (est, torch_path):
+        obs.track_inertia()
+    for k in range(steps):
+        t = k * dt
+        r[k] = est.step(t, traj.q[k], torque(t), qd=traj.qd[k]).force[0].numpy()
+        torch_path.step(t, traj.q[k], torque(t), qd=traj.qd[k])
+        resp, resp_t = est.inertia_response(), torch_path.inertia_response()
+        assert resp is not None and resp_t is not None
+        m[k], m_torch[k] = resp[0], resp_t[0]
+    np.testing.assert_allclose(m_torch, m, rtol=1e-9, atol=1e-12)
+    late = slice(200, None)  # after the observer's settling (1/K_o = 50 ms)
+    scale = np.abs(r[late]).max()
+    assert scale > 0.2  # the inertia error alone leaves well over the 0.1 N·m² floor
+    # a robot heavier than its model leaves −f·m (the model's p falls short of the robot's)
+    assert np.abs(r[late] + f * m[late]).max() < 0.01 * scale
+    floor = np.full(n, 0.1)
+    zeros = np.zeros((steps, n))
+    unc = ModelUncertainty(inertia=f)
+    without = model_error_threshold(floor, ModelUncertainty(), zeros, zeros, zeros)
+    with_term = model_error_threshold(floor, unc, zeros, zeros, zeros, inertia=m)
+    assert (np.abs(r[late]) > without[late]).any()
+    assert (np.abs(r[late]) <= with_term[late] + 0.02 * scale).all()
+
+
+def test_inertia_response_of_a_resting_robot_is_zero(distal) -> None:  # type: ignore[no-untyped-def]
+    """Holding still (q̇ = 0), ``p`` and ``Cᵀq̇`` are zero: no inertia term, and rows the
+    observer has not started hold zero."""
+    import numpy as np
+
+    from crguard.estimators.thresholds import InertiaResponse
+
+    resp = InertiaResponse(np.full(3, 20.0), 1e-3, 2, filter_order=2, filter_a=0.06)
+    zero = np.zeros((2, 3))
+    for _ in range(5):
+        out = resp.update(zero, zero, np.array([True, True]))
+    assert not out.any()
+    p = np.ones((2, 3))
+    resp.update(p, zero, np.array([True, False]))
+    assert resp.m[0].any() and not resp.m[1].any() and not resp.response[1].any()

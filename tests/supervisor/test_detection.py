@@ -27,7 +27,7 @@ from crguard.segments.evaluator import Evaluator
 from crguard.segments.robot import Robot
 from crguard.supervisor.detection.plant import ChainPlant, PlantStabilityError, gravity_for
 from crguard.supervisor.detection.report import metrics
-from crguard.supervisor.detection.run import SuiteRun, run_suite
+from crguard.supervisor.detection.run import Setting, SuiteRun, run_suite
 from crguard.supervisor.detection.suite import Scenario, SuiteSpec, build_suite
 from crguard.supervisor.detection.watch import Outcome
 
@@ -164,6 +164,27 @@ def test_watcher_shortcuts_change_no_outcome(small_run):
                       "late_contact_t", "late_stop_t", "iso_row", "iso_disk"):
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
         np.testing.assert_allclose(a.iso_force, b.iso_force, rtol=1e-12, atol=1e-12)
+
+
+def test_settings_that_differ_after_the_observer_share_it(small_run):
+    """A second setting with other thresholds and policy levels rides on the shipped
+    setting's observer (one model call per cycle for both) and reports exactly what it
+    reports with an observer of its own."""
+    tight = Setting("tight", ("policy.default_thresholds.low=3", "policy.debounce_cycles=2",
+                              "estimators.thresholds.model_uncertainty.inertia=0.1"))
+    both = run_suite(SIM, _scenarios(), 1.0, rate_hz=200.0, overrides=EAGER, compile=False,
+                     progress=False, settings=[Setting("shipped"), tight])
+    alone = run_suite(SIM, _scenarios(), 1.0, rate_hz=200.0, overrides=EAGER, compile=False,
+                      progress=False, settings=[tight])
+    assert both.observers == 1 and small_run.observers == 2  # shipped and gmo_kalman
+    for name, ref in (("shipped", small_run.outcomes["shipped"]),
+                      ("tight", alone.outcomes["tight"])):
+        got = both.outcomes[name]
+        for field in ("first_contact_t", "first_stop_t", "early_contacts", "early_stops",
+                      "late_contact_t", "late_stop_t", "iso_row", "iso_disk"):
+            np.testing.assert_array_equal(getattr(got, field), getattr(ref, field),
+                                          err_msg=f"{name}.{field}")
+        np.testing.assert_allclose(got.iso_force, ref.iso_force, rtol=1e-9, atol=1e-9)
 
 
 def test_metrics_follow_their_definitions():
