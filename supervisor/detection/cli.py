@@ -14,14 +14,16 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from crguard.configs import shipped
 
 from .report import figures, format_table, jsonable, metrics, read_runs, write_runs_csv
-from .run import DEFAULT_SETTINGS, SETTINGS, run_suite
+from .run import DEFAULT_SETTINGS, SETTINGS, Setting, run_suite
 from .suite import SuiteSpec, build_suite
+from .tune import GRID, candidates, choose, parse_grid
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,6 +50,16 @@ def build_parser() -> argparse.ArgumentParser:
                          "core; then --combine their --out folders")
     ap.add_argument("--combine", type=Path, nargs="+", default=None, metavar="DIR",
                     help="no simulation: the record over the runs.csv of these shard folders")
+    ap.add_argument("--tune", action="store_true",
+                    help="choose thresholds on the suite of --seed (training) and report them "
+                         "on the suite of --holdout-seed beside the config as given")
+    ap.add_argument("--holdout-seed", type=int, default=None,
+                    help="with --tune: the held-out suite's seed (default: --seed + 1)")
+    ap.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2",
+                    help="with --tune: the values tried for a config key (repeatable; "
+                         "default grid: " + "; ".join(
+                             f"{k}={','.join(str(v) for v in vs)}" for k, vs in GRID.items())
+                         + ")")
     return ap
 
 
@@ -79,6 +91,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.no_compile:
         overrides.append("estimators.gmo.compile=false")
     t0 = time.perf_counter()
+    if args.tune:
+        if args.combine or args.shard:
+            print("crguard study detection: --tune runs whole suites; leave out --shard and "
+                  "--combine", file=sys.stderr)
+            return 2
+        try:
+            grid = parse_grid(args.grid)
+        except ValueError as exc:
+            print(f"crguard study detection: {exc}", file=sys.stderr)
+            return 2
+        return _tune(args, config, overrides, grid, t0)
     if args.combine:
         run = read_runs(list(args.combine))
         chosen = [c for c in chosen if c in run.outcomes] or list(run.outcomes)
@@ -112,6 +135,60 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("wrote " + ", ".join(str(f) for f in files))
     print(json.dumps(jsonable(summary)))
     return 0
+
+
+def _tune(args: argparse.Namespace, config: Path, overrides: list[str],
+          grid: dict[str, tuple[float, ...]], t0: float) -> int:
+    """``--tune``: the grid on the training seed, the pick on the held-out seed."""
+    from crguard.supervisor.config import load_service_config
+
+    settle = load_service_config(config, overrides).service.loop.settle_s
+    spec = SuiteSpec(contact_free=args.contact_free, with_contact=args.with_contact,
+                     duration_s=args.duration)
+    cands = candidates(grid)
+    given = Setting("shipped")
+    train = run_suite(config, build_suite(spec, args.seed), args.duration, args.rate,
+                      [given, *(s for s, _ in cands)], overrides, compile=not args.no_compile,
+                      progress=not args.quiet, seed=args.seed)
+    train_records = {name: metrics(train, name, settle) for name in train.outcomes}
+    choice = choose(train_records, cands)
+    held_seed = args.seed + 1 if args.holdout_seed is None else args.holdout_seed
+    tuned = Setting("tuned", choice.setting.overrides)
+    held = run_suite(config, build_suite(spec, held_seed), args.duration, args.rate,
+                     [given, tuned], overrides, compile=not args.no_compile,
+                     progress=not args.quiet, seed=held_seed)
+    held_records = {name: metrics(held, name, settle) for name in held.outcomes}
+    args.out.mkdir(parents=True, exist_ok=True)
+    files = [write_runs_csv(args.out / "runs.csv", held)]
+    if not args.no_figures:
+        files += figures(args.out, held, "tuned")
+    keys = ("false_stop_per_hour", "false_contact_per_hour", "detect_rate_10n",
+            "right_disk_rate", "stop_delay_p50_ms_25n")
+    summary = {**held_records["tuned"], "setting": "tuned",
+               "tuned_overrides": list(tuned.overrides), "tuned_values": choice.values,
+               "feasible_on_training": choice.feasible, "choice": choice.reason,
+               "train_seed": args.seed, "holdout_seed": held_seed, "rate_hz": held.rate_hz,
+               "duration_s": held.duration_s, "grid": {k: list(v) for k, v in grid.items()},
+               "training": {name: {k: r[k] for k in keys} for name, r in train_records.items()},
+               "as_given": held_records["shipped"],
+               "wall_s": time.perf_counter() - t0}
+    files.append(args.out / "tune.json")
+    files[-1].write_text(json.dumps(jsonable(summary), indent=2) + "\n")
+    print(f"training seed {args.seed}, {len(cands)} candidates:")
+    for (s, v) in cands:
+        r = train_records[s.name]
+        print(f"  {s.name}: " + ", ".join(f"{k.rsplit('.', 1)[-1]}={v[k]:g}" for k in v)
+              + " → " + ", ".join(f"{k} {_fmt(r[k])}" for k in keys))
+    print(f"chosen: {', '.join(tuned.overrides)} ({choice.reason})")
+    print(f"held-out seed {held_seed}:")
+    print(format_table(held_records))
+    print("wrote " + ", ".join(str(f) for f in files))
+    print(json.dumps(jsonable(summary)))
+    return 0
+
+
+def _fmt(x: Any) -> str:
+    return f"{x:.3g}" if isinstance(x, float) else str(x)
 
 
 def study_main(argv: Sequence[str] | None = None) -> int:
