@@ -40,6 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=1, help="scenario seed (held-out: 2)")
     ap.add_argument("--settings", default=",".join(DEFAULT_SETTINGS),
                     help="estimator settings to compare: " + ", ".join(s.name for s in SETTINGS))
+    ap.add_argument("--setting", dest="custom", action="append", default=[],
+                    metavar="NAME:KEY=VALUE,…",
+                    help="one more setting to compare: the config with these overrides "
+                         "(repeatable), e.g. low4:policy.default_thresholds.low=4")
     ap.add_argument("--no-compile", action="store_true",
                     help="evaluate the models eagerly (small suites; no compile)")
     ap.add_argument("--no-figures", action="store_true")
@@ -81,6 +85,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(1)  # small tensors: a second intra-op thread only contends
     known = {s.name: s for s in SETTINGS}
     chosen = [x.strip() for x in args.settings.split(",") if x.strip()]
+    for item in args.custom:
+        name, sep, text = item.partition(":")
+        pairs = [x.strip() for x in text.split(",") if x.strip()]
+        if not sep or not name.strip() or not pairs or any("=" not in x for x in pairs) \
+                or name.strip() in known:
+            print(f"crguard study detection: --setting {item!r}: give NAME:KEY=VALUE,… with a "
+                  f"new name (not {', '.join(known)})", file=sys.stderr)
+            return 2
+        known[name.strip()] = Setting(name.strip(), tuple(pairs))
+        chosen.append(name.strip())
     unknown = [x for x in chosen if x not in known]
     if unknown or not chosen:
         print(f"crguard study detection: unknown settings {unknown}; choose from "
