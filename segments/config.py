@@ -16,6 +16,8 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from crguard.configs import YAML_ERRORS, yaml_error_line
+
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -316,11 +318,14 @@ def parse_robot_config(data: dict[str, Any], source: str = "") -> RobotConfig:
 def load_robot_config(path: str | Path, overrides: list[str] | None = None) -> RobotConfig:
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"robot configuration {path} does not exist") from None
-    except yaml.YAMLError as err:
-        raise ConfigError(f"robot configuration {path} is not valid YAML: {err}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        reason = err.strerror if isinstance(err, OSError) else "not UTF-8 text"
+        raise ConfigError(f"robot configuration {path} cannot be read: {reason}") from None
+    except YAML_ERRORS as err:
+        raise ConfigError(f"robot configuration {path} is {yaml_error_line(err)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"robot configuration {path}: expected a mapping at the top level")
     data = data.get("robot", data)

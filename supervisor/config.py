@@ -25,7 +25,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from crguard.configs import yaml_error_line
+from crguard.configs import YAML_ERRORS, yaml_error_line
 from crguard.drivers.can_motor import CanMotorConfig
 from crguard.drivers.can_skin import CanSkinConfig
 from crguard.drivers.commands import CanCommandConfig, UdpCommandConfig
@@ -474,8 +474,8 @@ def check_overrides(overrides: Sequence[str] | None) -> None:
             raise ConfigError(f"--set {item!r}: expected dotted.key=value")
         try:
             yaml.safe_load(raw)
-        except yaml.YAMLError as err:
-            problem = str(getattr(err, "problem", None) or "not valid YAML")
+        except YAML_ERRORS as err:
+            problem = str(getattr(err, "problem", None) or err or "not valid YAML")
             raise ConfigError(f"--set {item!r}: the value is not valid YAML ({problem}); "
                               "quote it or fix its brackets") from None
 
@@ -581,7 +581,7 @@ def _read_yaml(path: Path, what: str) -> dict[str, Any]:
     except (OSError, UnicodeDecodeError) as err:
         reason = err.strerror if isinstance(err, OSError) else "not UTF-8 text"
         raise ConfigError(f"{what} {path} cannot be read: {reason}") from None
-    except yaml.YAMLError as err:
+    except YAML_ERRORS as err:
         raise ConfigError(f"{what} {path} is {yaml_error_line(err)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{what} {path}: expected a mapping at the top level")

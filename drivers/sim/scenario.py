@@ -31,7 +31,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from typing_extensions import Self
 
-from crguard.configs import yaml_error_line
+from crguard.configs import YAML_ERRORS, yaml_error_line
 
 if TYPE_CHECKING:
     from crguard.segments import Robot
@@ -433,9 +433,12 @@ def load_scenario(path: str | Path) -> Scenario:
     """Load and validate a scenario YAML file; `ScenarioError` names the file and field."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ScenarioError(f"scenario file {path} does not exist") from None
-    except yaml.YAMLError as err:
+    except (OSError, UnicodeDecodeError) as err:
+        reason = err.strerror if isinstance(err, OSError) else "not UTF-8 text"
+        raise ScenarioError(f"scenario file {path} cannot be read: {reason}") from None
+    except YAML_ERRORS as err:
         raise ScenarioError(f"scenario file {path} is {yaml_error_line(err)}") from None
     return parse_scenario(data, str(path))

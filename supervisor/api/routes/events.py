@@ -4,18 +4,22 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Query
+from fastapi import APIRouter, Body, Path, Query
 
 from crguard.supervisor.api.deps import Authorized, ServiceDep
 from crguard.supervisor.api.models import AckPublic, AckUpdate, EventListPublic
 
 router = APIRouter(prefix="/v1/events", tags=["events"])
 
+EVENT_ID_MAX = 2**63 - 1
+"""Largest event id SQLite's INTEGER holds; a larger one is a 422, not a 500 from sqlite."""
+
 
 @router.get("", operation_id="list_events", response_model=EventListPublic)
 def list_events(
     service: ServiceDep,
-    since: Annotated[int, Query(ge=0, description="return events with id > since")] = 0,
+    since: Annotated[int, Query(ge=0, le=EVENT_ID_MAX,
+                                description="return events with id > since")] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> EventListPublic:
     log = service.event_log
@@ -35,7 +39,8 @@ def list_events(
     },
 )
 def ack_event(
-    event_id: int, service: ServiceDep, body: Annotated[AckUpdate | None, Body()] = None
+    event_id: Annotated[int, Path(le=EVENT_ID_MAX)], service: ServiceDep,
+    body: Annotated[AckUpdate | None, Body()] = None
 ) -> AckPublic:
     """Acknowledge an event. A latching event's segment returns to RUN only when its contact
     and faults are gone; otherwise 409, the refusal is logged and the latch stays."""
