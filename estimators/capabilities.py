@@ -13,6 +13,8 @@ estimator, so a plugin states its extras in its class line and the type checker 
   that follow the state;
 - :class:`ReportsInertiaResponse`: once asked, tracks the residual its recursion would show if
   its inertia were off by 100 % (the threshold's inertia term);
+- :class:`LagsResidual`: its residual follows a generalized-force error through a known linear
+  lag, which the threshold's bound then follows too;
 - :class:`TakesGravity`: takes each row's gravity in its base frame (rows watching robots on
   bases mounted differently from the robot file's).
 
@@ -33,6 +35,7 @@ import torch
 from crguard.segments.dynamics import CycleTerms
 
 from .base import Estimator
+from .thresholds import ResidualLag
 from .velocity import VelocitySource
 
 
@@ -100,6 +103,16 @@ class ReportsInertiaResponse(ABC):
     def inertia_response(self) -> npt.NDArray[np.float64] | None:
         """The residual (P, n), N·m², that a 100 % error of ``M`` would leave after the last
         step; None unless :meth:`track_inertia` was called."""
+
+
+class LagsResidual(ABC):
+    """Its residual follows a generalized-force error through a linear lag with a nonnegative
+    impulse response (:class:`~.thresholds.ResidualLag`)."""
+
+    @abstractmethod
+    def residual_lag(self) -> ResidualLag:
+        """A new lag for bounds of this estimator's rows and coordinates (its own gain, period
+        and residual filter)."""
 
 
 class TakesGravity(ABC):

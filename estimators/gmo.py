@@ -39,6 +39,7 @@ from crguard.segments.evaluator import Geometry
 
 from .base import Estimator
 from .capabilities import (
+    LagsResidual,
     ProvidesModelTerms,
     ReportsInertiaResponse,
     TakesGravity,
@@ -46,12 +47,12 @@ from .capabilities import (
 )
 from .config import GmoConfig
 from .model_terms import TermsEvaluator, TermsFunction, observer_terms_numpy
-from .thresholds import InertiaResponse
+from .thresholds import InertiaResponse, ResidualLag
 from .velocity import BackwardDifference, GivenVelocity, VelocitySource
 
 
 class MomentumObserver(Estimator, TakesVelocity, ProvidesModelTerms, ReportsInertiaResponse,
-                       TakesGravity):
+                       LagsResidual, TakesGravity):
     """Discrete GMO with diagonal gain, configurable window and velocity source."""
 
     name = "gmo"
@@ -152,6 +153,13 @@ class MomentumObserver(Estimator, TakesVelocity, ProvidesModelTerms, ReportsIner
 
     def inertia_response(self) -> np.ndarray | None:
         return None if self._inertia is None else self._inertia.response
+
+    def residual_lag(self) -> ResidualLag:
+        """The plain recursion's lag ``1/K_o`` and the residual filter (a window's dips and
+        sliding sums are not modelled: the lag bounds the plain observer)."""
+        filt = self.config.residual_filter
+        return ResidualLag(self.gain.cpu().numpy(), self.dt, self.n_segments, filt.order,
+                           self._filter_a)
 
     def _coriolis_t_qdot(self) -> np.ndarray | None:
         """``Cᵀq̇`` of the last model call on the host (None: the terms source keeps none)."""

@@ -227,6 +227,60 @@ def model_error_threshold(noise: npt.NDArray[np.float64], uncertainty: ModelUnce
     return out
 
 
+class ResidualLag:
+    """The momentum observer's response to a generalized force, applied to a bound.
+
+    The observer's residual follows an error ``e`` of the generalized forces (N·m²) through
+    ``H``: the first-order lag ``ṙ = K_o(e − r)`` (discretized as the observer does, the
+    trapezoidal rule) and its residual filter sections. ``H``'s impulse response is
+    nonnegative with unit DC gain, so for any error with ``|e| ≤ b`` per coordinate
+    ``|H{e}| ≤ H{|e|} ≤ H{b}``: a bound on the model's terms passed through ``H`` bounds the
+    residual they leave, also when the terms change faster than the observer (a move that
+    stops: the terms fall at once, the residual only with ``1/K_o`` and the filter). Apply it
+    to each nonnegative term (``|Kq|``, ``|G|``, ``|Q_f|``); ``H`` is linear, so the
+    threshold's fractions may be applied after it. The first update starts every row at its
+    input. Preallocated: :meth:`update` allocates nothing.
+    """
+
+    def __init__(self, gain: npt.NDArray[np.float64], dt: float, rows: int,
+                 filter_order: int = 0, filter_a: float = 1.0) -> None:
+        n = int(np.shape(gain)[-1])
+        self.kdt = np.array(gain, dtype=float) * float(dt)
+        self.filter_a = float(filter_a)
+        self._y = np.zeros((rows, n))
+        self._stages = np.zeros((filter_order, rows, n))
+        self._prev = np.zeros((rows, n))
+        self._tmp = np.zeros((rows, n))
+        self._started = False
+        #: the lagged bound (rows, n), N·m²
+        self.out = self._stages[-1] if filter_order else self._y
+
+    def reset(self) -> None:
+        self._started = False
+
+    def update(self, x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """One cycle's nonnegative term (rows, n); returns :attr:`out`."""
+        if not self._started:
+            for a in (self._y, *self._stages, self._prev):
+                np.copyto(a, x)
+            self._started = True
+            return self.out
+        tmp, y = self._tmp, self._y
+        np.add(x, self._prev, out=tmp)  # y += K dt (½(x_k + x_{k−1}) − y)
+        tmp *= 0.5
+        tmp -= y
+        tmp *= self.kdt
+        y += tmp
+        prev = y
+        for stage in self._stages:
+            np.subtract(prev, stage, out=tmp)
+            tmp *= self.filter_a
+            stage += tmp
+            prev = stage
+        np.copyto(self._prev, x)
+        return self.out
+
+
 class InertiaResponse:
     """The residual a momentum observer shows when its inertia is off by 100 %, per row.
 

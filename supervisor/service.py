@@ -61,6 +61,7 @@ from crguard.drivers.udp_strings import UdpStringEncoderDriver
 from crguard.estimators.base import Estimator
 from crguard.estimators.capabilities import (
     Diagnoses,
+    LagsResidual,
     ProvidesModelTerms,
     ReadsSkin,
     ReportsInertiaResponse,
@@ -376,10 +377,15 @@ class Service:
         self._terms_g: FloatArray = np.zeros((p, n))
         self._terms_f: FloatArray = np.zeros((p, n))
         self._terms_m: FloatArray = np.zeros((p, n))  # inertia response (rows without: 0)
-        #: (group, its estimator's model_terms, its segment rows): bound once, read per cycle
-        self._terms_sources = [(g, g.estimator.model_terms, np.array(g.rows, dtype=np.int64))
-                               for g in self.groups
-                               if isinstance(g.estimator, ProvidesModelTerms)]
+        #: (group, its estimator's model_terms, its segment rows, the lags of |Kq|, |G|, |Q_f|
+        #: where the estimator reports its residual's lag): bound once, read per cycle
+        self._terms_sources = [
+            (g, g.estimator.model_terms, np.array(g.rows, dtype=np.int64),
+             [g.estimator.residual_lag() for _ in range(3)]
+             if isinstance(g.estimator, LagsResidual) else None)
+            for g in self.groups if isinstance(g.estimator, ProvidesModelTerms)]
+        self._terms_abs = [np.zeros((g.estimator.n_segments, g.estimator.n_coords))
+                           for g in self.groups if isinstance(g.estimator, ProvidesModelTerms)]
         #: the estimators asked for their inertia response (thresholds.model_uncertainty.inertia)
         self._inertia_sources: list[tuple[EstimatorGroup, ReportsInertiaResponse, Any]] = []
         if cfg.estimators.thresholds.model_uncertainty.inertia:
@@ -939,14 +945,20 @@ class Service:
 
     def _model_terms_to_contact(self) -> None:
         """The estimators' model terms (Kq, G, Q_f) per segment row → the contact stage's
-        thresholds (`thresholds.model_uncertainty`); rows without them keep the floor."""
+        thresholds (`thresholds.model_uncertainty`); rows without them keep the floor. Their
+        magnitudes go through the estimator's own residual lag where it reports one (the
+        residual follows a model error with that lag, so its bound must too)."""
         k, g_, f = self._terms_k, self._terms_g, self._terms_f
-        for grp, get, rows in self._terms_sources:
+        for (grp, get, rows, lags), scratch in zip(self._terms_sources, self._terms_abs,
+                                                   strict=True):
             terms = get()
             if terms is None:
                 continue
-            parts = (terms.stiffness.numpy(), terms.gravity.numpy(),
-                     terms.friction.generalized.numpy())
+            parts: tuple[FloatArray, ...] = (terms.stiffness.numpy(), terms.gravity.numpy(),
+                                             terms.friction.generalized.numpy())
+            if lags is not None:  # the bounds as the residual follows them
+                parts = tuple(lag.update(np.abs(y, out=scratch))
+                              for lag, y in zip(lags, parts, strict=True))
             for y, out in zip(parts, (k, g_, f), strict=True):
                 if grp.chain is not None:
                     grp.per_row(y, out)

@@ -73,6 +73,8 @@ estimators:
       stiffness: 0.12                      # robot is calibrated (EI ±10 %, masses ±5 %,
       gravity: 0.06                        # friction μ ±50 % and pretension ±10 %); lower
       friction: 1.0                        # them to what calibration leaves (docs/model.md §11)
+      inertia: 0.1                         # the disks' and the actuation unit's ±5 % while
+                                           # the robot accelerates
   coupling: coupled                        # two segments: one observer on the coupled chain,
                                            # localization over both segments' disks (names the
                                            # touched one); per_segment: the paper's lumped model

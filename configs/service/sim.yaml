@@ -66,10 +66,13 @@ estimators:
     model_uncertainty:                     # relative error of the model's terms left by
       stiffness: 0.12                      # calibration (EI ±10 %), masses (±5 %) and tendon
       gravity: 0.06                        # friction (μ ±50 %, pretension ±10 %): each
-      friction: 1.0                        # coordinate's threshold adds f·|term| to the floor
-                                           # so a robot that differs from its file this much
-                                           # is not read as touched (docs/model.md §11;
-                                           # the record: docs/validation.md)
+      friction: 1.0                        # coordinate's threshold adds f·|term| (through the
+      inertia: 0.1                         # observer's own lag) to the floor so a robot that
+                                           # differs from its file this much is not read as
+                                           # touched; inertia: the disks' and the distal
+                                           # unit's ±5 % while the robot accelerates
+                                           # (docs/model.md §11; the record:
+                                           # docs/validation.md)
     residual_noise: 0.1                    # N·m² per coordinate, the floor a contact must
                                            # leave. Measured at rest in this simulation:
                                            # σ 0.010 (median coordinate) to 0.06 (largest),
@@ -78,7 +81,8 @@ estimators:
 
 policy:
   unit: N                                  # thresholds on the estimated contact force
-  default_thresholds: {low: 5.0, high: 12.0}
+  default_thresholds: {low: 4.0, high: 12.0}   # N: CONTACT and STOP levels (low chosen by
+                                           # `crguard study detection --tune`)
   reaction: stop
   debounce_cycles: 3                       # at 200 Hz: 15 ms over a threshold
   release_cycles: 40                       # 0.2 s below the release level

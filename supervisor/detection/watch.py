@@ -31,6 +31,7 @@ import torch
 
 from crguard.estimators.base import Estimator
 from crguard.estimators.capabilities import (
+    LagsResidual,
     ProvidesModelTerms,
     ReportsInertiaResponse,
     TakesGravity,
@@ -98,7 +99,9 @@ class ChainObserver:
     :meth:`step` leaves this cycle's outputs in attributes that the :class:`Watcher` of each
     such setting reads: ``force`` (B, 2n) N·m², ``valid`` (B,), ``finite`` (B,), the model's
     terms ``stiffness``/``gravity``/``friction`` (B, 2n) N·m² (None: the estimator gives
-    none), the inertia response ``inertia`` (B, 2n) (None: not tracked) and ``slack`` (B,).
+    none; as the service's loop does, their magnitudes through the observer's own lag where
+    it reports one, :class:`~crguard.estimators.thresholds.ResidualLag`), the inertia
+    response ``inertia`` (B, 2n) (None: not tracked) and ``slack`` (B,).
     """
 
     def __init__(self, loaded: LoadedConfig, robot: Robot, batch: int,
@@ -140,6 +143,10 @@ class ChainObserver:
             self.estimator.set_gravity(gravity_base)
         self._model_terms = (self.estimator.model_terms
                              if isinstance(self.estimator, ProvidesModelTerms) else None)
+        #: the observer's lag applied to |Kq|, |G|, |Q_f| (estimators that report one)
+        self._lags = ([self.estimator.residual_lag() for _ in range(3)]
+                      if isinstance(self.estimator, LagsResidual) else None)
+        self._abs = np.zeros((batch, 2 * n))
         self._inertia: Callable[[], FloatArray | None] | None = None
         if track_inertia and isinstance(self.estimator, ReportsInertiaResponse):
             self.estimator.track_inertia()
@@ -172,6 +179,10 @@ class ChainObserver:
         if terms is not None:
             self.stiffness, self.gravity = terms.stiffness.numpy(), terms.gravity.numpy()
             self.friction = terms.friction.generalized.numpy()
+            if self._lags is not None:  # the bounds as the residual follows them
+                self.stiffness, self.gravity, self.friction = (
+                    lag.update(np.abs(x, out=self._abs)) for lag, x in zip(
+                        self._lags, (self.stiffness, self.gravity, self.friction), strict=True))
         else:
             self.stiffness = self.gravity = self.friction = None
         self.inertia = self._inertia() if self._inertia is not None else None

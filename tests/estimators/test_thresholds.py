@@ -179,3 +179,50 @@ def test_inertia_response_of_a_resting_robot_is_zero(distal) -> None:  # type: i
     p = np.ones((2, 3))
     resp.update(p, zero, np.array([True, False]))
     assert resp.m[0].any() and not resp.m[1].any() and not resp.response[1].any()
+
+
+def test_a_lagged_stiffness_bound_holds_the_residual_of_a_released_stiffer_robot(distal) -> None:  # type: ignore[no-untyped-def]
+    """A plant 10 % stiffer than its model (no gravity, no friction: the stiffness is the only
+    error), bent by a capstan torque and released at 0.4 s: it swings back through straight
+    while the observer's residual lags the error ``ΔK q``. The bound ``0.1 |Kq|`` taken at
+    each instant is crossed at the swing's zero crossings; the same bound through the
+    observer's own lag (``ResidualLag``) holds the residual throughout."""
+    import dataclasses
+
+    import numpy as np
+
+    from crguard.segments.simulate import simulate_rk4
+
+    f, dt, steps = 0.1, 1e-3, 900
+    model = dataclasses.replace(distal.params,
+                                gravity_base=torch.zeros_like(distal.params.gravity_base))
+    plant = dataclasses.replace(model, stiffness=model.stiffness * (1.0 + f))
+    n = model.n_coords
+    hold = torch.tensor([[0.8, -0.8]], dtype=torch.float64)
+
+    def torque(t: float) -> torch.Tensor:
+        return hold * min(t / 0.2, 1.0) if t < 0.4 else hold * 0.0
+
+    zero = torch.zeros(1, n, dtype=torch.float64)
+    traj = simulate_rk4(plant, zero, zero, dt, steps, torque=torque, with_friction=False)
+    est = MomentumObserver(model, {"gain_per_s": 20.0, "velocity": {"source": "given"},
+                                   "include_friction": False, "dt_s": dt, "compile": False,
+                                   "residual_filter": {"order": 2, "time_constant_s": 0.015}})
+    lag = est.residual_lag()
+    r = np.zeros((steps, n))
+    now = np.zeros((steps, n))
+    lagged = np.zeros((steps, n))
+    for k in range(steps):
+        t = k * dt
+        r[k] = est.step(t, traj.q[k], torque(t), qd=traj.qd[k]).force[0].numpy()
+        terms = est.model_terms()
+        assert terms is not None
+        kq = np.abs(terms.stiffness.numpy())
+        now[k] = f * kq[0]
+        lagged[k] = f * lag.update(kq)[0]
+    scale = np.abs(r).max()
+    assert scale > 0.1  # the error leaves a residual the size of a contact's
+    # the instantaneous bound is crossed after the release, by a good part of the residual
+    assert (np.abs(r) - now).max() > 0.2 * scale
+    # the lagged one holds (to the difference of the plant's RK4 from the observer's trapezoid)
+    assert (np.abs(r) - lagged).max() < 0.02 * scale
