@@ -47,7 +47,7 @@ from .capabilities import (
 )
 from .config import GmoConfig
 from .model_terms import TermsEvaluator, TermsFunction, observer_terms_numpy
-from .thresholds import InertiaResponse, ResidualLag
+from .thresholds import InertiaResponse, ResidualLag, filter_sections
 from .velocity import BackwardDifference, GivenVelocity, VelocitySource
 
 
@@ -300,14 +300,8 @@ class _NumpyUpdate:
                 r[hit] = 0.0
         np.copyto(r, 0.0, where=not_started)
         if self.stages is not None:
-            x = r
-            for stage in self.stages:
-                np.subtract(x, stage, out=tmp)
-                tmp *= self.filter_a
-                stage += tmp
-                np.copyto(stage, 0.0, where=not_started)
-                x = stage
-            np.copyto(self.force, x)
+            np.copyto(self.force, filter_sections(r, self.stages, self.filter_a, tmp,
+                                                  not_started))
         if obs._inertia is not None:
             obs._inertia.update(momentum, obs._coriolis_t_qdot(), started)
         self.p_prev[...] = momentum

@@ -227,6 +227,23 @@ def model_error_threshold(noise: npt.NDArray[np.float64], uncertainty: ModelUnce
     return out
 
 
+def filter_sections(x: npt.NDArray[np.float64], stages: npt.NDArray[np.float64],
+                    a: float, tmp: npt.NDArray[np.float64],
+                    zero_where: npt.NDArray[np.bool_] | None = None
+                    ) -> npt.NDArray[np.float64]:
+    """The GMO's residual filter in place: ``x`` through the first-order sections ``stages``
+    (order, rows, n), ``y += a (x − y)`` each (rows in ``zero_where``, (rows, 1), restart at
+    0); returns the last section (``x`` itself with no section). ``tmp``: (rows, n) scratch."""
+    for stage in stages:
+        np.subtract(x, stage, out=tmp)
+        tmp *= a
+        stage += tmp
+        if zero_where is not None:
+            np.copyto(stage, 0.0, where=zero_where)
+        x = stage
+    return x
+
+
 class ResidualLag:
     """The momentum observer's response to a generalized force, applied to a bound.
 
@@ -271,12 +288,7 @@ class ResidualLag:
         tmp -= y
         tmp *= self.kdt
         y += tmp
-        prev = y
-        for stage in self._stages:
-            np.subtract(prev, stage, out=tmp)
-            tmp *= self.filter_a
-            stage += tmp
-            prev = stage
+        filter_sections(y, self._stages, self.filter_a, tmp)
         np.copyto(self._prev, x)
         return self.out
 
@@ -337,13 +349,7 @@ class InertiaResponse:
         tmp *= self.gain
         m += tmp
         np.copyto(m, 0.0, where=ns)
-        x = m
-        for stage in self._stages:
-            np.subtract(x, stage, out=tmp)
-            tmp *= self.filter_a
-            stage += tmp
-            np.copyto(stage, 0.0, where=ns)
-            x = stage
+        filter_sections(m, self._stages, self.filter_a, tmp, ns)
         np.copyto(self._p_prev, momentum)
         if coriolis_t_qdot is not None:
             np.copyto(self._c_prev, coriolis_t_qdot)
