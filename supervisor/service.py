@@ -379,13 +379,13 @@ class Service:
         self._terms_m: FloatArray = np.zeros((p, n))  # inertia response (rows without: 0)
         #: (group, its estimator's model_terms, its segment rows, the lags of |Kq|, |G|, |Q_f|
         #: where the estimator reports its residual's lag): bound once, read per cycle
+        #: and a scratch buffer in the estimator's own layout for the magnitudes
         self._terms_sources = [
             (g, g.estimator.model_terms, np.array(g.rows, dtype=np.int64),
              [g.estimator.residual_lag() for _ in range(3)]
-             if isinstance(g.estimator, LagsResidual) else None)
+             if isinstance(g.estimator, LagsResidual) else None,
+             np.zeros((g.estimator.n_segments, g.estimator.n_coords)))
             for g in self.groups if isinstance(g.estimator, ProvidesModelTerms)]
-        self._terms_abs = [np.zeros((g.estimator.n_segments, g.estimator.n_coords))
-                           for g in self.groups if isinstance(g.estimator, ProvidesModelTerms)]
         #: the estimators asked for their inertia response (thresholds.model_uncertainty.inertia)
         self._inertia_sources: list[tuple[EstimatorGroup, ReportsInertiaResponse, Any]] = []
         if cfg.estimators.thresholds.model_uncertainty.inertia:
@@ -949,8 +949,7 @@ class Service:
         magnitudes go through the estimator's own residual lag where it reports one (the
         residual follows a model error with that lag, so its bound must too)."""
         k, g_, f = self._terms_k, self._terms_g, self._terms_f
-        for (grp, get, rows, lags), scratch in zip(self._terms_sources, self._terms_abs,
-                                                   strict=True):
+        for grp, get, rows, lags, scratch in self._terms_sources:
             terms = get()
             if terms is None:
                 continue

@@ -121,17 +121,20 @@ def run_suite(config: str | Path, scenarios: list[Scenario],
                        1.0 / rate_hz, compile=compile, sensors=sensors, seed=seed)
     onset = np.array([s.onset_s for s in scenarios])
     service_robot = Robot(first.service_robot)
+    groups: dict[str, list[Setting]] = {}
+    for s in settings:
+        groups.setdefault(observer_key(loaded[s.name]), []).append(s)
     observers: dict[str, ChainObserver] = {}
     watchers = []
+    for key, members in groups.items():
+        inertia = any(loaded[o.name].service.estimators.thresholds.model_uncertainty.inertia
+                      for o in members)  # tracked when one of its settings uses it
+        observers[key] = ChainObserver(loaded[members[0].name], service_robot, b, gravity,
+                                       inertia)
     for s in settings:
-        key = observer_key(loaded[s.name])
-        if key not in observers:
-            inertia = any(observer_key(loaded[o.name]) == key and loaded[
-                o.name].service.estimators.thresholds.model_uncertainty.inertia
-                for o in settings)
-            observers[key] = ChainObserver(loaded[s.name], service_robot, b, gravity, inertia)
         watchers.append(Watcher(s.name, loaded[s.name], service_robot, b, gravity, onset,
-                                ISOLATION_S, shortcuts, observers[key]))
+                                ISOLATION_S, shortcuts,
+                                observers[observer_key(loaded[s.name])]))
     shared = [(obs, [w for w in watchers if w.observer is obs]) for obs in observers.values()]
     # shape sensing per segment, as the service: q = pinv(A) · readings
     pinv = [np.ascontiguousarray(service_robot.segments[n].sensor.solve(

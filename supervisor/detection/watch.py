@@ -29,7 +29,6 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from crguard.estimators.base import Estimator
 from crguard.estimators.capabilities import (
     LagsResidual,
     ProvidesModelTerms,
@@ -37,7 +36,6 @@ from crguard.estimators.capabilities import (
     TakesGravity,
 )
 from crguard.estimators.registry import resolve_estimator
-from crguard.estimators.state_estimation import KalmanStateEstimator
 from crguard.estimators.thresholds import model_error_threshold
 from crguard.segments.chain import ChainRows
 from crguard.segments.evaluator import Evaluator
@@ -154,8 +152,7 @@ class ChainObserver:
         pretension = np.array([robot.segments[s].config.tendons.pretension_n for s in names])
         radius = np.array([robot.segments[s].config.tendons.capstan_radius_m for s in names])
         self._slack_torque = np.repeat(2.0 * radius * pretension, 2)  # per capstan, N·m
-        z2 = np.zeros((batch, 2 * n))
-        self.force: FloatArray = z2
+        self.force: FloatArray = np.zeros((batch, 2 * n))
         self.valid = np.zeros(batch, dtype=bool)
         self.finite = np.ones(batch, dtype=bool)
         self.slack = np.zeros(batch, dtype=bool)
@@ -242,18 +239,6 @@ class Watcher:
         self.isolation_s = isolation_s
         self._iso_pending = np.isfinite(onset_s)
         self.outcome = Outcome(batch)
-
-    @property
-    def estimator(self) -> Estimator:
-        return self.observer.estimator
-
-    @property
-    def standalone(self) -> KalmanStateEstimator | None:
-        return self.observer.standalone
-
-    @property
-    def z(self) -> torch.Tensor:
-        return self.observer.z
 
     def step(self, t: float, q: torch.Tensor, tau: torch.Tensor) -> None:
         """One loop cycle of a watcher with its own observer: the observer, then
