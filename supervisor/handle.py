@@ -280,7 +280,22 @@ class LocalService(ServiceHandle):
 
     def ack(self, event_id: int, by: str) -> AckOutcome:
         with self._ack_lock:
-            return self._ack(event_id, by)
+            outcome = self._ack(event_id, by)
+        if outcome.released:
+            self._await_frame_after(self.snapshot_buffer.published)
+        return outcome
+
+    def _await_frame_after(self, seq: int) -> None:
+        """Return once the loop published a frame begun after frame `seq` was published, so a
+        snapshot read after a release shows it (read-your-writes for REST clients). Frame
+        seq + 1 may have been begun before the release; seq + 2 was not. Bounded by
+        `stale_after_s`: a loop that does not cycle is reported by `health`, not waited for."""
+        published_at = self.snapshot_buffer.latest_wall_time
+        if published_at is None or time.time() - published_at > self.stale_after_s:
+            return  # no loop cycling: nothing to wait for
+        deadline = time.monotonic() + self.stale_after_s  # wall time: `_clock` may be a test's
+        while self.snapshot_buffer.published < seq + 2 and time.monotonic() < deadline:
+            time.sleep(0.0005)
 
     def _ack(self, event_id: int, by: str) -> AckOutcome:
         target = self._log.check_ackable(event_id)

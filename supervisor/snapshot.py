@@ -359,6 +359,12 @@ class SnapshotBuffer:
         seq = self._published
         return None if seq == 0 else float(self._frames[(seq - 1) % 2].t)
 
+    @property
+    def latest_wall_time(self) -> float | None:
+        """Wall time (s, `time.time`) the newest frame was published; None before the first."""
+        seq = self._published
+        return None if seq == 0 else float(self._frames[(seq - 1) % 2].wall_time)
+
     def read(self, *, retries: int = 50) -> Snapshot | None:
         """A consistent copy of the newest frame; None before the first publish."""
         for _ in range(retries):

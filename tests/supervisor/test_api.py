@@ -257,6 +257,22 @@ def test_concurrent_acks_release_once(rig: Rig, api: Api) -> None:
     assert [e.kind.value for e in rig.log.since(stop.id)].count("ack") == 1
 
 
+def test_contact_read_after_a_release_shows_it(rig: Rig, api: Api) -> None:
+    """An ack that answers `released` is visible in the next GET /v1/contact, even when the
+    loop publishes slowly (25 ms a cycle here): the ack returns once a frame begun after the
+    release is published."""
+    drive_to_stop(rig)
+    rig.levels[1] = 0.0
+    rig.cycle(10)
+    assert rig.writer.flush(5.0)
+    (stop,) = [e for e in rig.log.since(0) if e.kind.value == "stop"]
+    with rig.running(rate_hz=40.0):
+        r = api.client.post(f"/v1/events/{stop.id}/ack", headers=api.auth)
+        assert r.status_code == 200 and r.json()["released"] == ["distal"]
+        distal = api.client.get("/v1/contact").json()["segments"][1]
+    assert distal["segment"] == "distal" and distal["state"] == "RUN", distal
+
+
 def test_stream_ends_when_the_server_stops(rig: Rig) -> None:
     rig.cycle()
     server = start_api(rig.service, ApiSettings(port=0), generate_token())
