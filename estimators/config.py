@@ -250,6 +250,12 @@ class WrenchConfig(_Strict):
     regularization: NonNegFloat = 1e-9
     #: residual weights W, one per generalized coordinate (default identity)
     weights: tuple[PositiveFloat, ...] | None = None
+    #: how the loop's contact stage weighs the fit each cycle (docs/model.md §10):
+    #: ``identity``: W as given; ``threshold``: W · (floor_i / threshold_i)², a coordinate whose
+    #: threshold the model-uncertainty terms raise weighs less; ``model_error``: the
+    #: generalized least-squares fit with the model error's covariance (stiffness and mass
+    #: errors as directions of unknown size, estimators.error_covariance), W must be unset
+    weighting: Literal["identity", "threshold", "model_error"] = "identity"
     #: disks (1-based) allowed as candidates; default all
     candidate_disks: tuple[Annotated[int, Field(ge=1)], ...] | None = None
     #: switch to another disk only when its fit residual is below the current one's by this
@@ -264,6 +270,13 @@ class WrenchConfig(_Strict):
     full_sweep_every: Annotated[int, Field(ge=1)] = 10
     eps_abs: PositiveFloat = 1e-12
     max_iter: Annotated[int, Field(ge=1)] = 200
+
+    @model_validator(mode="after")
+    def _weighting_alone(self) -> WrenchConfig:
+        if self.weighting == "model_error" and self.weights is not None:
+            raise ValueError("weighting: model_error sets the fit's weights from the model "
+                             "error's covariance; remove `weights` or use weighting: identity")
+        return self
 
     @model_validator(mode="after")
     def _unit_normal(self) -> WrenchConfig:

@@ -30,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from crguard.estimators.config import ThresholdConfig, WrenchConfig
+from crguard.estimators.error_covariance import ModelErrorWhitening
 from crguard.estimators.point_localizer import PointLocalizer
 from crguard.estimators.thresholds import model_error_threshold
 from crguard.estimators.wrench import WrenchSolver
@@ -115,6 +116,47 @@ class ContactStage:
         self.residual: FloatArray = np.zeros((p, n))  # what each segment was judged on
         self._ratio = RatioLevel(n)
         self._detect = np.ones(1, dtype=bool)
+        self._set_up_weighting(robot, n, p, noise_vec)
+
+    def _set_up_weighting(self, robot: Robot, n: int, p: int, noise: FloatArray) -> None:
+        """Buffers of `estimators.wrench.weighting` (docs/model.md §10): the solvers' own
+        weight arrays (the fast path holds the same arrays) rescaled per fit (``threshold``),
+        or the model error's covariance whitening each fit (``model_error``)."""
+        self.weighting = self.wrench_cfg.weighting
+        self._base_weights = [s.weights.copy() for s in self.solvers]
+        if self.chain is not None:
+            self._chain_base_weights = self.chain_solver.weights.copy()
+            self._chain_noise: FloatArray = np.concatenate([noise, noise])
+        #: the signed, lagged model terms the covariance is built from (set_model_directions)
+        self.uses_model_directions = self.weighting == "model_error"
+        if not self.uses_model_directions:
+            return
+        mu = self.threshold_cfg.model_uncertainty
+        if not mu.any:
+            raise ValueError("estimators.wrench.weighting: model_error scales the model error "
+                             "by estimators.thresholds.model_uncertainty; set its fractions or "
+                             "use weighting: identity")
+        modes = {robot.segments[s].config.n_modes for s in self.names}
+        m = next(iter(modes))
+        if len(modes) != 1 or 2 * m != n:
+            raise ValueError("weighting: model_error needs every segment's coordinates as "
+                             "[x modes; y modes] of one n_modes")
+        axes = [np.arange(m), np.arange(m, n)]
+        fractions = (mu.stiffness, mu.gravity, mu.friction, mu.inertia)
+        self._whiten = ModelErrorWhitening(noise, axes, [np.arange(n)], *fractions)
+        self._dir_k: FloatArray = np.zeros((p, n))  # signed lagged K q per row, N·m²
+        self._dir_g: FloatArray = np.zeros((p, n))  # signed lagged G per row, N·m²
+        self._bound_f: FloatArray = np.zeros((p, n))  # lagged |Q_f| per row, N·m²
+        self._bound_m: FloatArray = np.zeros((p, n))  # |m| per row (0: not tracked)
+        self._white_r: FloatArray = np.zeros(n)
+        self._white_jac: FloatArray = np.zeros(self._jac.shape[1:])
+        if self.chain is not None:
+            two = [np.arange(2 * n)[:n], np.arange(2 * n)[n:]]
+            self._chain_whiten = ModelErrorWhitening(
+                self._chain_noise, [a + k * n for k in (0, 1) for a in axes], two, *fractions)
+            self._chain_white_r: FloatArray = np.zeros(2 * n)
+            self._chain_white_jac: FloatArray = np.zeros(self._chain_jac.shape[1:])
+            self._chain_terms: FloatArray = np.zeros((4, 2 * n))
 
     def set_jacobians(self, node_jacobians: FloatArray, disk_nodes: npt.NDArray[np.int64]
                       ) -> None:
@@ -145,6 +187,18 @@ class ContactStage:
         model_error_threshold(self._noise, self.threshold_cfg.model_uncertainty, stiffness,
                               gravity, friction, out=self.threshold, scratch=self._scratch,
                               inertia=inertia)
+        if self.uses_model_directions:
+            np.copyto(self._bound_f, friction)
+            if inertia is not None:
+                np.copyto(self._bound_m, inertia)
+
+    def set_model_directions(self, stiffness: FloatArray, gravity: FloatArray) -> None:
+        """This cycle's signed ``K q`` and ``G`` per segment (P, n), N·m², through the
+        observer's lag as the bounds of :meth:`set_model_terms` (``H`` is linear: a
+        stiffness off by δ leaves δ·H{Kq}): the directions of the model error's covariance
+        (``weighting: model_error``)."""
+        np.copyto(self._dir_k, stiffness)
+        np.copyto(self._dir_g, gravity)
 
     def update(self, residual: FloatArray, valid: npt.NDArray[np.bool_],
                observed_force: FloatArray | None = None) -> None:
@@ -191,13 +245,26 @@ class ContactStage:
         if not present:
             self.chain_solver.reset()
             return
+        jac = self._chain_jac[0]
+        r0 = r[0]
+        if self.weighting == "threshold":
+            _threshold_weights(self.chain_solver.weights, self._chain_base_weights,
+                               self._chain_noise, self._chain_thr)
+        elif self.weighting == "model_error":
+            terms = self._chain_terms
+            for k, x in enumerate((self._dir_k, self._dir_g, self._bound_f, self._bound_m)):
+                terms[k, :n], terms[k, n:] = x[p], x[c]
+            sigma = self._chain_whiten.covariance(*terms)
+            if self._chain_whiten.whiten(sigma, r0, jac, self._chain_white_r,
+                                         self._chain_white_jac):
+                r0, jac = self._chain_white_r, self._chain_white_jac
         fast = self._chain_fast
         if fast is not None:
-            fast.localize(r[0], self._chain_jac[0])
+            fast.localize(r0, jac)
             chain_disk, s_c, fx, fy = fast.disk, fast.s_c, fast.force[0], fast.force[1]
             fit, margin = fast.residual, fast.margin
         else:
-            loc = self.chain_solver.localize(r, self._chain_jac, detect=self._detect)
+            loc = self.chain_solver.localize(r0[None], jac[None], detect=self._detect)
             chain_disk, s_c = int(loc.disk[0]), float(loc.s_c[0])
             fx, fy = loc.wrench[0, 0], loc.wrench[0, 1]
             fit, margin = float(loc.residual[0]), float(loc.margin[0])
@@ -230,13 +297,23 @@ class ContactStage:
             return
         fast = self._fast[i]
         self.detected[i] = True
+        jac = self._jac[i]
+        fit_r = r
+        if self.weighting == "threshold":
+            _threshold_weights(self.solvers[i].weights, self._base_weights[i], self._noise,
+                               self.threshold[i])
+        elif self.weighting == "model_error":
+            sigma = self._whiten.covariance(self._dir_k[i], self._dir_g[i], self._bound_f[i],
+                                            self._bound_m[i])
+            if self._whiten.whiten(sigma, r, jac, self._white_r, self._white_jac):
+                fit_r, jac = self._white_r, self._white_jac
         if fast is not None:
-            fast.localize(r, self._jac[i])
+            fast.localize(fit_r, jac)
             self.disk[i], self.s_c[i] = fast.disk, fast.s_c
             self.force_local[i, :2], self.force_local[i, 2] = fast.force, 0.0
             self.fit_residual[i], self.margin[i] = fast.residual, fast.margin
         else:
-            loc = self.solvers[i].localize(r[None], self._jac[i:i + 1], detect=self._detect)
+            loc = self.solvers[i].localize(fit_r[None], jac[None], detect=self._detect)
             self.disk[i], self.s_c[i] = int(loc.disk[0]), float(loc.s_c[0])
             self.force_local[i] = loc.wrench[0, :3]
             self.fit_residual[i], self.margin[i] = float(loc.residual[0]), float(loc.margin[0])
@@ -264,6 +341,14 @@ class ContactStage:
         self.force_local[i] = 0.0
         self.fit_residual[i] = math.nan
         self.margin[i] = math.nan
+
+
+def _threshold_weights(out: FloatArray, base: FloatArray, floor: FloatArray,
+                       threshold: FloatArray) -> None:
+    """``out = base · (floor / threshold)²`` in place (no allocation)."""
+    np.divide(floor, threshold, out=out)
+    np.square(out, out=out)
+    np.multiply(out, base, out=out)
 
 
 def _point_localizer(solver: WrenchSolver) -> PointLocalizer | None:

@@ -377,14 +377,21 @@ class Service:
         self._terms_g: FloatArray = np.zeros((p, n))
         self._terms_f: FloatArray = np.zeros((p, n))
         self._terms_m: FloatArray = np.zeros((p, n))  # inertia response (rows without: 0)
+        # signed lagged Kq and G per row, for a contact fit weighted by the model error's
+        # covariance (estimators.wrench.weighting: model_error)
+        self._dirs_k: FloatArray = np.zeros((p, n))
+        self._dirs_g: FloatArray = np.zeros((p, n))
         #: (group, its estimator's model_terms, its segment rows, the lags of |Kq|, |G|, |Q_f|
         #: where the estimator reports its residual's lag): bound once, read per cycle
-        #: and a scratch buffer in the estimator's own layout for the magnitudes
+        #: and a scratch buffer in the estimator's own layout for the magnitudes, and the lags
+        #: of the signed Kq and G (the directions of weighting: model_error)
         self._terms_sources = [
             (g, g.estimator.model_terms, np.array(g.rows, dtype=np.int64),
              [g.estimator.residual_lag() for _ in range(3)]
              if isinstance(g.estimator, LagsResidual) else None,
-             np.zeros((g.estimator.n_segments, g.estimator.n_coords)))
+             np.zeros((g.estimator.n_segments, g.estimator.n_coords)),
+             [g.estimator.residual_lag() for _ in range(2)]
+             if isinstance(g.estimator, LagsResidual) else None)
             for g in self.groups if isinstance(g.estimator, ProvidesModelTerms)]
         #: the estimators asked for their inertia response (thresholds.model_uncertainty.inertia)
         self._inertia_sources: list[tuple[EstimatorGroup, ReportsInertiaResponse, Any]] = []
@@ -949,12 +956,21 @@ class Service:
         magnitudes go through the estimator's own residual lag where it reports one (the
         residual follows a model error with that lag, so its bound must too)."""
         k, g_, f = self._terms_k, self._terms_g, self._terms_f
-        for grp, get, rows, lags, scratch in self._terms_sources:
+        directions = self.contact.uses_model_directions
+        for grp, get, rows, lags, scratch, signed_lags in self._terms_sources:
             terms = get()
             if terms is None:
                 continue
             parts: tuple[FloatArray, ...] = (terms.stiffness.numpy(), terms.gravity.numpy(),
                                              terms.friction.generalized.numpy())
+            if directions:  # signed, through the same lag (linear): δ·H{Kq}, δ_G·H{G}
+                signed = parts[:2] if signed_lags is None else tuple(
+                    lag.update(y) for lag, y in zip(signed_lags, parts[:2], strict=True))
+                for y, out in zip(signed, (self._dirs_k, self._dirs_g), strict=True):
+                    if grp.chain is not None:
+                        grp.per_row(y, out)
+                    else:
+                        out[rows] = y
             if lags is not None:  # the bounds as the residual follows them
                 parts = tuple(lag.update(np.abs(y, out=scratch))
                               for lag, y in zip(lags, parts, strict=True))
@@ -975,6 +991,8 @@ class Service:
                 else:
                     inertia[rows] = m
         self.contact.set_model_terms(k, g_, f, inertia)
+        if directions:
+            self.contact.set_model_directions(self._dirs_k, self._dirs_g)
 
     def _readings(self, g: EstimatorGroup) -> torch.Tensor:
         """The group's sensor readings (a chain's in its own buffer, which its state

@@ -7,6 +7,9 @@ force_bound_n: 200.0        # |f_i| ≤ bound, N
 moment_bound_nm: 50.0       # |m_i| ≤ bound, N·m (full wrench)
 regularization: 1.0e-9      # ε of ½ε‖λ‖²
 weights: null               # residual weights per coordinate (null: identity)
+weighting: identity         # identity | threshold | model_error: the fit weighted by the model
+                            # error's covariance (docs/model.md §10; needs
+                            # thresholds.model_uncertainty)
 candidate_disks: null       # 1-based disks to localize over (null: all)
 hysteresis: 0.1             # switch disk only if its fit is 10 % better
 eps_abs: 1.0e-12            # proxsuite absolute tolerance

@@ -144,6 +144,10 @@ class ChainObserver:
         #: the observer's lag applied to |Kq|, |G|, |Q_f| (estimators that report one)
         self._lags = ([self.estimator.residual_lag() for _ in range(3)]
                       if isinstance(self.estimator, LagsResidual) else None)
+        #: the same lag applied to the signed Kq and G: the directions of a contact fit
+        #: weighted by the model error's covariance (estimators.wrench.weighting)
+        self._signed_lags = ([self.estimator.residual_lag() for _ in range(2)]
+                             if isinstance(self.estimator, LagsResidual) else None)
         self._abs = np.zeros((batch, 2 * n))
         self._inertia: Callable[[], FloatArray | None] | None = None
         if track_inertia and isinstance(self.estimator, ReportsInertiaResponse):
@@ -160,6 +164,8 @@ class ChainObserver:
         self.gravity: FloatArray | None = None
         self.friction: FloatArray | None = None
         self.inertia: FloatArray | None = None
+        self.stiffness_signed: FloatArray | None = None
+        self.gravity_signed: FloatArray | None = None
         self._q = torch.zeros(batch, 2 * n, dtype=torch.float64)
         self._jac: FloatArray | None = None
         self._jac_done = False
@@ -176,12 +182,18 @@ class ChainObserver:
         if terms is not None:
             self.stiffness, self.gravity = terms.stiffness.numpy(), terms.gravity.numpy()
             self.friction = terms.friction.generalized.numpy()
+            self.stiffness_signed, self.gravity_signed = self.stiffness, self.gravity
+            if self._signed_lags is not None:
+                self.stiffness_signed, self.gravity_signed = (
+                    lag.update(x) for lag, x in zip(
+                        self._signed_lags, (self.stiffness, self.gravity), strict=True))
             if self._lags is not None:  # the bounds as the residual follows them
                 self.stiffness, self.gravity, self.friction = (
                     lag.update(np.abs(x, out=self._abs)) for lag, x in zip(
                         self._lags, (self.stiffness, self.gravity, self.friction), strict=True))
         else:
             self.stiffness = self.gravity = self.friction = None
+            self.stiffness_signed = self.gravity_signed = None
         self.inertia = self._inertia() if self._inertia is not None else None
         self.slack = (np.abs(tau.numpy()) >= self._slack_torque).any(-1)
         self._q = q
@@ -276,6 +288,11 @@ class Watcher:
                     rows = (k[b], g[b], fr[b]) + (() if m is None else (m[b],))
                     stage.set_model_terms(*(np.stack([x[:n], x[n:]] if p == 0 else
                                                      [x[n:], x[:n]]) for x in rows))
+                    ks, gs = obs.stiffness_signed, obs.gravity_signed
+                    if stage.uses_model_directions and ks is not None and gs is not None:
+                        stage.set_model_directions(*(np.stack([x[b, :n], x[b, n:]] if p == 0
+                                                              else [x[b, n:], x[b, :n]])
+                                                     for x in (ks, gs)))
                 r = self._residual
                 r[p], r[c] = force[b, :n], force[b, n:]
                 self._valid2[:] = valid[b]

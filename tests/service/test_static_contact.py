@@ -45,15 +45,19 @@ def _poses(rig: Rig, force: tuple[float, float]) -> tuple[list[torch.Tensor], li
     return [q[i:i + 1] for i in range(2)], [tau[i] for i in range(2)]
 
 
-@pytest.mark.parametrize(("reaction", "coupling"), [
-    ("stop", "coupled"), ("compliance", "coupled"), ("stop", "per_segment")])
+@pytest.mark.parametrize(("reaction", "coupling", "weighting"), [
+    ("stop", "coupled", "identity"), ("compliance", "coupled", "identity"),
+    ("stop", "per_segment", "identity"), ("stop", "coupled", "model_error"),
+    ("stop", "per_segment", "model_error")])
 def test_static_contact_found_at_the_fourth_disk(rig_factory: Any, reaction: str,
-                                                 coupling: str) -> None:
+                                                 coupling: str, weighting: str) -> None:
     """On the coupled robot (the wire presents the mechanism's equilibria), both two-segment
     modes find the distal contact and leave the proximal segment running: the coupled chain
     by localizing over both segments' disks, the per-segment observers by removing the
-    distal contact's load from the proximal residual."""
-    rig = rig_factory(f"policy.reaction={reaction}", f"estimators.coupling={coupling}")
+    distal contact's load from the proximal residual. ``model_error``: the fit weighted by
+    the model error's covariance, from the loop's signed lagged model terms."""
+    rig = rig_factory(f"policy.reaction={reaction}", f"estimators.coupling={coupling}",
+                      f"estimators.wrench.weighting={weighting}")
     poses, torques = _poses(rig, (0.0, 0.0))
     rig.wire.set_pose(poses, torques)
     rig.start(settle_s=1.0)
@@ -73,6 +77,9 @@ def test_static_contact_found_at_the_fourth_disk(rig_factory: Any, reaction: str
     assert np.allclose(force_local, FORCE_N, rtol=0.1, atol=1.0), force_local
     assert abs(distal.level - float(np.hypot(*FORCE_N))) < 2.5
     assert snap.segment("proximal").state is SegmentState.RUN, "phantom proximal contact"
+    if weighting == "model_error":  # the fit was whitened by nonzero directions
+        contact = rig.service.contact
+        assert contact.uses_model_directions and np.abs(contact._dir_g).max() > 0.1
     first = rig.events(latched, "distal")[0]
     assert first.data["disk"] == DISK
     if reaction == "stop":
