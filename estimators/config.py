@@ -256,6 +256,14 @@ class WrenchConfig(_Strict):
     #: generalized least-squares fit with the model error's covariance (stiffness and mass
     #: errors as directions of unknown size, estimators.error_covariance), W must be unset
     weighting: Literal["identity", "threshold", "model_error"] = "identity"
+    #: the fit whose force magnitude is the policy's level (unit N): ``identity``: the
+    #: unweighted fit's (a second localization on contact cycles), so a weighting changes
+    #: where the contact is placed and the force reported, never when the robot is stopped;
+    #: ``weighted``: the weighted fit's. A weighting that discounts the model error's
+    #: directions reads a residual outside them (an error the model does not describe) as a
+    #: larger force: beside the simulated robot's linearized plant a move raised a false
+    #: STOP at 13 N before the contact of configs/scenarios/motion_contact.yaml
+    level_fit: Literal["identity", "weighted"] = "identity"
     #: disks (1-based) allowed as candidates; default all
     candidate_disks: tuple[Annotated[int, Field(ge=1)], ...] | None = None
     #: switch to another disk only when its fit residual is below the current one's by this

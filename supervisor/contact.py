@@ -71,6 +71,15 @@ class ContactStage:
         self.solvers = [WrenchSolver(robot.segments[name].params, disks[i], self.wrench_cfg)
                         for i, name in enumerate(self.names)]
         self._fast = [_point_localizer(s) for s in self.solvers]
+        #: estimators.wrench.level_fit identity under a weighting: the unweighted fit, on
+        #: solvers of its own (their own hysteresis), gives the policy's level
+        self.weighting = self.wrench_cfg.weighting
+        self.level_from_plain = (self.weighting != "identity"
+                                 and self.wrench_cfg.level_fit == "identity")
+        plain_cfg = self.wrench_cfg.model_copy(update={"weighting": "identity"})
+        self._plain = ([WrenchSolver(robot.segments[name].params, disks[i], plain_cfg)
+                        for i, name in enumerate(self.names)] if self.level_from_plain else [])
+        self._plain_fast = [_point_localizer(s) for s in self._plain]
         self.coupling = coupling
         self._order = list(range(p))
         if coupling is not None:  # the child first: its contact loads the parent
@@ -85,6 +94,12 @@ class ContactStage:
             self.chain_solver = WrenchSolver(chain.chain,  # type: ignore[arg-type]
                                              chain.chain.disk_positions.numpy(), cfg)
             self._chain_fast = _point_localizer(self.chain_solver)
+            self._chain_plain = (WrenchSolver(chain.chain,  # type: ignore[arg-type]
+                                              chain.chain.disk_positions.numpy(),
+                                              cfg.model_copy(update={"weighting": "identity"}))
+                                 if self.level_from_plain else None)
+            self._chain_plain_fast = (None if self._chain_plain is None
+                                      else _point_localizer(self._chain_plain))
             self._chain_cand = cand
             self._chain_jac: FloatArray = np.zeros((1, len(cand), 6, 2 * n))
             self._chain_r: FloatArray = np.zeros((1, 2 * n))
@@ -122,7 +137,6 @@ class ContactStage:
         """Buffers of `estimators.wrench.weighting` (docs/model.md §10): the solvers' own
         weight arrays (the fast path holds the same arrays) rescaled per fit (``threshold``),
         or the model error's covariance whitening each fit (``model_error``)."""
-        self.weighting = self.wrench_cfg.weighting
         self._base_weights = [s.weights.copy() for s in self.solvers]
         if self.chain is not None:
             self._chain_base_weights = self.chain_solver.weights.copy()
@@ -244,6 +258,8 @@ class ContactStage:
                    and bool((np.abs(r[0]) > self._chain_thr).any()))
         if not present:
             self.chain_solver.reset()
+            if self._chain_plain is not None:
+                self._chain_plain.reset()
             return
         jac = self._chain_jac[0]
         r0 = r[0]
@@ -271,7 +287,10 @@ class ContactStage:
         row, disk = chain.segment_disk(chain_disk)
         self.detected[row] = True
         if self.unit != "ratio":
-            self.level[row] = float(math.hypot(fx, fy))
+            plain = self._chain_plain
+            self.level[row] = (float(math.hypot(fx, fy)) if plain is None else
+                               self._plain_level(plain, self._chain_plain_fast, self._chain_r[0],
+                                                 self._chain_jac[0]))
         self.disk[row] = disk
         self.s_c[row] = s_c - chain.parent_length if row == c else s_c
         self.force_local[row, 0], self.force_local[row, 1] = fx, fy  # f_z = 0 (point)
@@ -282,6 +301,8 @@ class ContactStage:
         finite = bool(np.isfinite(r).all())
         if not finite or not self._have_jacobians:
             self.solvers[i].reset()
+            if self._plain:
+                self._plain[i].reset()
             self._none_row(i)
             self.level[i] = 0.0 if finite else math.nan
             return
@@ -292,6 +313,8 @@ class ContactStage:
         if not present:
             # Nothing over the noise floor: no QP to solve this cycle (most cycles).
             self.solvers[i].reset()
+            if self._plain:
+                self._plain[i].reset()
             self._none_row(i)
             self.level[i] = self._ratio(r, self.threshold[i]) if ratio and valid else 0.0
             return
@@ -318,15 +341,33 @@ class ContactStage:
             self.force_local[i] = loc.wrench[0, :3]
             self.fit_residual[i], self.margin[i] = float(loc.residual[0]), float(loc.margin[0])
         force = self.force_local[i]
-        self.level[i] = (self._ratio(r, self.threshold[i]) if ratio
-                         else float(math.hypot(force[0], force[1])))
+        if ratio:
+            self.level[i] = self._ratio(r, self.threshold[i])
+        elif self.level_from_plain:  # the policy's level from the unweighted fit
+            self.level[i] = self._plain_level(self._plain[i], self._plain_fast[i], r,
+                                              self._jac[i])
+        else:
+            self.level[i] = float(math.hypot(force[0], force[1]))
+
+    def _plain_level(self, solver: WrenchSolver, fast: PointLocalizer | None, r: FloatArray,
+                     jac: FloatArray) -> float:
+        """The force magnitude (N) of the unweighted fit at its own best disk
+        (`level_fit: identity`): the level the policy compares, on the segment the weighted
+        fit names."""
+        if fast is not None:
+            fast.localize(r, jac)
+            return float(math.hypot(fast.force[0], fast.force[1]))
+        loc = solver.localize(r[None], jac[None], detect=self._detect)
+        return float(math.hypot(loc.wrench[0, 0], loc.wrench[0, 1]))
 
     def reset(self) -> None:
         """Forget the chosen disk (hysteresis state) and every output."""
-        for solver in self.solvers:
+        for solver in (*self.solvers, *self._plain):
             solver.reset()
         if self.chain is not None:
             self.chain_solver.reset()
+            if self._chain_plain is not None:
+                self._chain_plain.reset()
         self._none(np.ones(len(self.names), dtype=bool))
         self.level[:] = 0.0
 

@@ -75,6 +75,13 @@ estimators:
       friction: 1.0                        # them to what calibration leaves (docs/model.md §11)
       inertia: 0.1                         # the disks' and the actuation unit's ±5 % while
                                            # the robot accelerates
+  wrench:
+    weighting: model_error                 # the contact fit weighted by the model error's
+                                           # covariance (the model_uncertainty fractions on
+                                           # the lagged Kq and G directions, docs/model.md
+                                           # §10): the touched disk and force read through a
+                                           # stiffness or mass error (the record:
+                                           # docs/validation.md)
   coupling: coupled                        # two segments: one observer on the coupled chain,
                                            # localization over both segments' disks (names the
                                            # touched one); per_segment: the paper's lumped model

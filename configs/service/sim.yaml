@@ -59,6 +59,13 @@ estimators:
                                            # instead of ~8 ms eager (bench_dynamics.py)
   state_estimator:                         # for estimators with velocity.source kalman
     noise: {string_std_m: 1.0e-4}          # AM4096-based string encoders (paper)
+  wrench:
+    weighting: model_error                 # the contact fit weighted by the model error's
+                                           # covariance (the model_uncertainty fractions on
+                                           # the lagged Kq and G directions, docs/model.md
+                                           # §10): the touched disk and force read through a
+                                           # stiffness or mass error (the record:
+                                           # docs/validation.md)
   coupling: coupled                        # two segments: one observer on the coupled chain,
                                            # localization over both segments' disks (names the
                                            # touched one); per_segment: the paper's lumped model

@@ -27,21 +27,24 @@ FORCE_N = 15.0
 TRIALS = 120
 
 
-def _stage(weighting: str, stiffness: float = 0.12) -> tuple[ContactStage, ChainRows, list[str]]:
+def _stage(weighting: str, stiffness: float = 0.12, level_fit: str = "identity"
+           ) -> tuple[ContactStage, ChainRows, list[str]]:
     robot = load_robot(ROOT / "configs" / "robots" / "reference.yaml")
     names = list(robot.segments)
     rows = ChainRows(robot.chain(), names.index("proximal"), names.index("distal"))
     est = EstimatorSettings.model_validate({
         "thresholds": {"residual_noise": 0.1, "model_uncertainty": {"stiffness": stiffness}},
-        "wrench": {"weighting": weighting}})
+        "wrench": {"weighting": weighting, "level_fit": level_fit}})
     return ContactStage(robot, names, est, "N", 1e-3, None, rows), rows, names
 
 
-def _isolation(weighting: str, curvature: float, seed: int = 0) -> tuple[float, float]:
-    """Right-disk rate and median force error over TRIALS random poses (modal coefficients
-    within ±``curvature`` 1/m), disks (distal 2–6, proximal 5–6: the detectable ones),
-    force directions and stiffness errors."""
-    stage, rows, names = _stage(weighting)
+def _isolation(weighting: str, curvature: float, seed: int = 0, level_fit: str = "identity"
+               ) -> tuple[float, float, list[float]]:
+    """Right-disk rate and median error of the reported force over TRIALS random poses (modal
+    coefficients within ±``curvature`` 1/m), disks (distal 2–6, proximal 5–6: the detectable
+    ones), force directions and stiffness errors; and the policy's level of every trial."""
+    stage, rows, names = _stage(weighting, level_fit=level_fit)
+    levels = []
     k_chain = rows.chain.stiffness[0].numpy()
     rng = np.random.default_rng(seed)
     right, errors = 0, []
@@ -67,10 +70,12 @@ def _isolation(weighting: str, curvature: float, seed: int = 0) -> tuple[float, 
         stage.update(rows.from_chain(torch.as_tensor(kappa).unsqueeze(0)).numpy(),
                      np.ones(2, dtype=bool))
         touched = names.index(segment)
+        levels.append(float(stage.level.max()))
         if stage.detected[touched] and stage.disk[touched] == disk:
             right += 1
-            errors.append(abs(stage.level[touched] - FORCE_N) / FORCE_N)
-    return right / TRIALS, float(np.median(errors))
+            reported = float(np.hypot(*stage.force_local[touched, :2]))
+            errors.append(abs(reported - FORCE_N) / FORCE_N)
+    return right / TRIALS, float(np.median(errors)), levels
 
 
 @pytest.mark.parametrize("curvature", [1.0, 3.0])
@@ -78,9 +83,9 @@ def test_model_error_weighting_names_the_disk_a_stiffness_error_hides(curvature:
     """Measured (120 trials, seed 0): right disk at ±1 1/m 44 % (identity), 64 % (threshold),
     76 % (model_error), median force error 5.7 % → 1.9 %; at ±3 1/m, where the stiffness
     error outgrows the contact, 18 %, 33 %, 56 % and 21 % → 0.7 %."""
-    plain, plain_err = _isolation("identity", curvature)
-    diag, _ = _isolation("threshold", curvature)
-    cov, cov_err = _isolation("model_error", curvature)
+    plain, plain_err, _ = _isolation("identity", curvature)
+    diag, _, _ = _isolation("threshold", curvature)
+    cov, cov_err, _ = _isolation("model_error", curvature)
     print(f"±{curvature} 1/m: right disk identity {plain:.2f}, threshold {diag:.2f}, "
           f"model_error {cov:.2f}; force error {plain_err:.3f} → {cov_err:.3f}")
     assert cov >= plain + 0.2 and cov >= diag + 0.1
@@ -150,3 +155,13 @@ def test_non_finite_model_terms_fall_back_to_the_plain_fit() -> None:
     distal = names.index("distal")
     assert stage.detected[distal] and stage.disk[distal] == 5
     np.testing.assert_allclose(stage.force_local[distal, :2], [10.0, 5.0], atol=1e-6)
+
+
+def test_the_policy_level_comes_from_the_fit_level_fit_names() -> None:
+    """``level_fit: identity`` (the default): under a weighting the policy's level is the
+    unweighted fit's force magnitude, trial for trial; ``weighted``: the weighted fit's."""
+    _, _, plain = _isolation("identity", 1.0)
+    _, _, kept = _isolation("model_error", 1.0)
+    _, _, weighted = _isolation("model_error", 1.0, level_fit="weighted")
+    np.testing.assert_allclose(kept, plain, rtol=0, atol=1e-9)
+    assert np.abs(np.subtract(weighted, plain)).max() > 0.5  # N: the fits do differ
