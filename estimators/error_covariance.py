@@ -22,8 +22,8 @@ weighted fit into the identity-weighted one the localizers solve, for the force 
 unchanged. ``c`` is the smallest floor, so a robot at rest (Σ = diag(floor²)) with a uniform
 floor fits exactly as unweighted, and fit residuals stay in N·m².
 
-Allocation: the Cholesky factor and triangular solves allocate small arrays (n ≤ 2·6·2
-coordinates); they run only on cycles where a contact is present.
+Allocation: the Cholesky factor and the triangular solve for ``L⁻¹`` allocate small arrays
+(n ≤ 2·6·2 coordinates); they run only on cycles where a contact is present.
 """
 
 from __future__ import annotations
@@ -58,6 +58,7 @@ class ModelErrorWhitening:
         k = (len(self.axes) if stiffness else 0) + (len(self.segments) if gravity else 0)
         self._dirs = np.zeros((k, n))  # the scaled directions, one per row
         self._sigma = np.zeros((n, n))
+        self._eye = np.eye(n)
 
     def covariance(self, stiffness: FloatArray, gravity: FloatArray,
                    friction_bound: FloatArray, inertia_bound: FloatArray | None = None
@@ -85,20 +86,19 @@ class ModelErrorWhitening:
         return sigma
 
     def whiten(self, sigma: FloatArray, r: FloatArray, jac: FloatArray,
-               r_out: FloatArray, jac_out: FloatArray) -> bool:
-        """``r_out = c L⁻¹ r`` (n,) and ``jac_out = c · jac · L⁻ᵀ`` (D, 6, n) for Σ = L Lᵀ
-        (the body Jacobians' rows are the design's columns). False, and nothing written,
-        where Σ is not finite (non-finite model terms): the caller fits unweighted. (A finite
-        Σ is positive definite: a positive floor on the diagonal plus Gram matrices.)"""
+               r_out: FloatArray, jac_out: FloatArray, rows: int = 6) -> bool:
+        """``r_out = c L⁻¹ r`` (n,) and ``jac_out[:, :rows] = c · jac[:, :rows] · L⁻ᵀ``
+        (D, 6, n) for Σ = L Lᵀ (the body Jacobians' rows are the design's columns; a point
+        contact's design reads the first two). False, and nothing written, where Σ is not
+        finite (non-finite model terms): the caller fits unweighted. (A finite Σ is positive
+        definite: a positive floor on the diagonal plus Gram matrices.)"""
         if not np.isfinite(sigma).all():
             return False
-        chol = np.linalg.cholesky(sigma)
-        c = self.scale
-        r_out[:] = c * scipy.linalg.solve_triangular(chol, r, lower=True,
-                                                     check_finite=False)
-        rows = jac.reshape(-1, self.n)
-        jac_out.reshape(-1, self.n)[:] = c * scipy.linalg.solve_triangular(
-            chol, rows.T, lower=True, check_finite=False).T
+        inv = scipy.linalg.solve_triangular(np.linalg.cholesky(sigma), self._eye, lower=True,
+                                            check_finite=False)
+        inv *= self.scale  # c L⁻¹
+        np.matmul(inv, r, out=r_out)
+        np.matmul(jac[:, :rows, :], inv.T, out=jac_out[:, :rows, :])
         return True
 
 

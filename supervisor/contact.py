@@ -156,6 +156,8 @@ class ContactStage:
             raise ValueError("weighting: model_error needs every segment's coordinates as "
                              "[x modes; y modes] of one n_modes")
         axes = [np.arange(m), np.arange(m, n)]
+        #: the Jacobian rows the contact type's design reads (a point contact: f_x, f_y)
+        self._design_rows = 2 if self.wrench_cfg.contact == "point" else 6
         fractions = (mu.stiffness, mu.gravity, mu.friction, mu.inertia)
         self._whiten = ModelErrorWhitening(noise, axes, [np.arange(n)], *fractions)
         self._dir_k: FloatArray = np.zeros((p, n))  # signed lagged K q per row, N·m²
@@ -272,7 +274,7 @@ class ContactStage:
                 terms[k, :n], terms[k, n:] = x[p], x[c]
             sigma = self._chain_whiten.covariance(*terms)
             if self._chain_whiten.whiten(sigma, r0, jac, self._chain_white_r,
-                                         self._chain_white_jac):
+                                         self._chain_white_jac, self._design_rows):
                 r0, jac = self._chain_white_r, self._chain_white_jac
         fast = self._chain_fast
         if fast is not None:
@@ -328,7 +330,8 @@ class ContactStage:
         elif self.weighting == "model_error":
             sigma = self._whiten.covariance(self._dir_k[i], self._dir_g[i], self._bound_f[i],
                                             self._bound_m[i])
-            if self._whiten.whiten(sigma, r, jac, self._white_r, self._white_jac):
+            if self._whiten.whiten(sigma, r, jac, self._white_r, self._white_jac,
+                                   self._design_rows):
                 fit_r, jac = self._white_r, self._white_jac
         if fast is not None:
             fast.localize(fit_r, jac)

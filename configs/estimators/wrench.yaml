@@ -10,6 +10,8 @@ weights: null               # residual weights per coordinate (null: identity)
 weighting: identity         # identity | threshold | model_error: the fit weighted by the model
                             # error's covariance (docs/model.md §10; needs
                             # thresholds.model_uncertainty)
+level_fit: identity         # the fit whose |f| is the policy's level under a weighting:
+                            # identity (the unweighted fit) | weighted
 candidate_disks: null       # 1-based disks to localize over (null: all)
 hysteresis: 0.1             # switch disk only if its fit is 10 % better
 eps_abs: 1.0e-12            # proxsuite absolute tolerance
