@@ -260,9 +260,9 @@ class WrenchConfig(_Strict):
     #: unweighted fit's (a second localization on contact cycles), so a weighting changes
     #: where the contact is placed and the force reported, never when the robot is stopped;
     #: ``weighted``: the weighted fit's. A weighting that discounts the model error's
-    #: directions reads a residual outside them (an error the model does not describe) as a
-    #: larger force: beside the simulated robot's linearized plant a move raised a false
-    #: STOP at 13 N before the contact of configs/scenarios/motion_contact.yaml
+    #: directions reads a residual outside them (an error of a shape the model does not
+    #: describe) as a larger force, so its level can stop a robot nothing touched
+    #: (docs/validation.md, detection record)
     level_fit: Literal["identity", "weighted"] = "identity"
     #: disks (1-based) allowed as candidates; default all
     candidate_disks: tuple[Annotated[int, Field(ge=1)], ...] | None = None

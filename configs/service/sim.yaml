@@ -60,12 +60,13 @@ estimators:
   state_estimator:                         # for estimators with velocity.source kalman
     noise: {string_std_m: 1.0e-4}          # AM4096-based string encoders (paper)
   wrench:
-    weighting: model_error                 # the contact fit weighted by the model error's
-                                           # covariance (the model_uncertainty fractions on
-                                           # the lagged Kq and G directions, docs/model.md
-                                           # §10): the touched disk and force read through a
-                                           # stiffness or mass error (the record:
-                                           # docs/validation.md)
+    weighting: identity                    # the contact fit unweighted. model_error weighs it
+                                           # by the model error's covariance (docs/model.md
+                                           # §10): the right disk and force through a
+                                           # stiffness or mass error, but a model error of
+                                           # another shape (the simulated robot's linearized
+                                           # plant) can move the disk to a neighbour
+                                           # (docs/validation.md, docs/known-issues.md)
   coupling: coupled                        # two segments: one observer on the coupled chain,
                                            # localization over both segments' disks (names the
                                            # touched one); per_segment: the paper's lumped model
