@@ -293,7 +293,7 @@ class LocalService(ServiceHandle):
         published_at = self.snapshot_buffer.latest_wall_time
         if published_at is None or time.time() - published_at > self.stale_after_s:
             return  # no loop cycling: nothing to wait for
-        deadline = time.monotonic() + self.stale_after_s  # wall time: `_clock` may be a test's
+        deadline = time.monotonic() + self.stale_after_s  # real time: `_clock` may be a test's
         while self.snapshot_buffer.published < seq + 2 and time.monotonic() < deadline:
             time.sleep(0.0005)
 
