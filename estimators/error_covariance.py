@@ -56,7 +56,10 @@ class ModelErrorWhitening:
         self.segments = [np.asarray(s, dtype=np.int64) for s in segments]
         self.scale = float(self.floor.min())
         k = (len(self.axes) if stiffness else 0) + (len(self.segments) if gravity else 0)
-        self._dirs = np.zeros((k, n))  # the scaled directions, one per row
+        self._dirs = np.zeros((k, n))  # the scaled directions, one per row (each row writes
+        # only its own coordinates; the others stay 0)
+        self._floor2 = self.floor ** 2
+        self._diag = np.zeros(n)
         self._sigma = np.zeros((n, n))
         self._eye = np.eye(n)
 
@@ -67,7 +70,6 @@ class ModelErrorWhitening:
         nonnegative lagged ``|Q_f|`` (and inertia response ``|m|``) bounds (n,)."""
         f_k, f_g, f_f, f_m = self.fractions
         dirs = self._dirs
-        dirs[:] = 0.0
         row = 0
         if f_k:
             for idx in self.axes:
@@ -79,10 +81,13 @@ class ModelErrorWhitening:
                 row += 1
         sigma = self._sigma
         np.matmul(dirs.T, dirs, out=sigma)
-        diag = self.floor ** 2 + (f_f * friction_bound) ** 2
+        diag = self._diag
+        np.multiply(friction_bound, f_f, out=diag)
+        np.square(diag, out=diag)
+        diag += self._floor2
         if inertia_bound is not None and f_m:
             diag += (f_m * inertia_bound) ** 2
-        sigma[np.diag_indices(self.n)] += diag
+        sigma.flat[::self.n + 1] += diag
         return sigma
 
     def whiten(self, sigma: FloatArray, r: FloatArray, jac: FloatArray,
