@@ -112,8 +112,8 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
 
     def cycle(k: int, in_contact: bool, times_e: list[float], times_c: list[float]) -> None:
         svc.z[:] = readings + rng.normal(0.0, 1e-4, readings.shape)
-        for i, io in enumerate(svc.segment_io):
-            np.matmul(svc._pinv[i], io.readings, out=svc.q[i])
+        for i, pinv in enumerate(svc._pinv):
+            np.matmul(pinv, svc.z[i], out=svc.q[i])
         t0 = time.perf_counter()
         svc._estimate(k * svc.period)
         t1 = time.perf_counter()

@@ -1,4 +1,5 @@
-"""Driver registry: name → "module:Class", built-ins merged with entry points `crguard.drivers`.
+"""Driver and robot I/O registries: name → "module:Class", built-ins merged with entry points
+(`crguard.drivers`, `crguard.robot_io`).
 
 Like python-can's interface table: nothing is imported until a name is resolved, entry points
 (from any installed package) override built-ins of the same name, and failures raise typed
@@ -15,6 +16,7 @@ from typing import Any
 from pydantic import BaseModel
 
 from .base import DriverError, Endpoint
+from .robot_io import RobotIO
 
 ENTRY_POINT_GROUP = "crguard.drivers"
 
@@ -52,21 +54,7 @@ def resolve_driver(name: str) -> type[Endpoint]:
             f"no driver named {name!r}; known: {', '.join(sorted(table))}. Register one under "
             f"the entry-point group {ENTRY_POINT_GROUP!r} in your package's pyproject.toml"
         )
-    module_name, _, class_name = target.partition(":")
-    if not class_name:
-        raise DriverImportError(f"driver {name!r} target {target!r} is not 'module:Class'")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise DriverImportError(
-            f"driver {name!r}: cannot import module {module_name!r} ({exc}); is the package "
-            f"that provides it installed?"
-        ) from exc
-    cls = getattr(module, class_name, None)
-    if cls is None:
-        raise DriverImportError(
-            f"driver {name!r}: module {module_name!r} has no class {class_name!r}"
-        )
+    cls = _import_target("driver", name, target)
     if not (isinstance(cls, type) and issubclass(cls, Endpoint)):
         raise DriverImportError(
             f"driver {name!r}: {target} is not a crguard.drivers.base.Endpoint subclass"
@@ -85,3 +73,76 @@ def create_driver(name: str, config: BaseModel | Mapping[str, Any] | None = None
         config = model.model_validate(dict(config))
     factory: Callable[..., Endpoint] = cls
     return factory(config, **kwargs)
+
+
+# -- robot I/O plugins (crguard.drivers.robot_io) --------------------------------------------
+
+ROBOT_IO_ENTRY_POINT_GROUP = "crguard.robot_io"
+
+BUILTIN_ROBOT_IO: Mapping[str, str] = {
+    "can_udp": "crguard.drivers.can_udp_io:CanUdpRobotIO",
+}
+
+#: plugins registered in this process (`register_robot_io`), over entry points and built-ins
+_registered_robot_io: dict[str, type[RobotIO]] = {}
+
+
+def available_robot_io() -> dict[str, str]:
+    """Every robot I/O name → "module:Class" (built-ins, entry points, then this process's)."""
+    table = dict(BUILTIN_ROBOT_IO)
+    for ep in entry_points(group=ROBOT_IO_ENTRY_POINT_GROUP):
+        table[ep.name] = ep.value
+    for name, cls in _registered_robot_io.items():
+        table[name] = f"{cls.__module__}:{cls.__qualname__}"
+    return table
+
+
+def register_robot_io(name: str, cls: type[RobotIO]) -> None:
+    """Register ``cls`` as robot I/O ``name`` in this process (a package registers its plugin
+    under the entry-point group ``crguard.robot_io`` instead)."""
+    if not (isinstance(cls, type) and issubclass(cls, RobotIO)):
+        raise DriverImportError(f"robot I/O {name!r}: {cls!r} is not a RobotIO subclass")
+    _registered_robot_io[name] = cls
+
+
+def unregister_robot_io(name: str) -> None:
+    """Forget a plugin `register_robot_io` registered (no error when it is not there)."""
+    _registered_robot_io.pop(name, None)
+
+
+def resolve_robot_io(name: str) -> type[RobotIO]:
+    """Import and return the robot I/O class registered as ``name``."""
+    cls = _registered_robot_io.get(name)
+    if cls is not None:
+        return cls
+    table = available_robot_io()
+    target = table.get(name)
+    if target is None:
+        raise DriverNotFoundError(
+            f"robot_io.plugin: no robot I/O named {name!r}; known: {', '.join(sorted(table))}. "
+            f"Register one under the entry-point group {ROBOT_IO_ENTRY_POINT_GROUP!r} in your "
+            "package's pyproject.toml")
+    found = _import_target("robot I/O", name, target)
+    if not (isinstance(found, type) and issubclass(found, RobotIO)):
+        raise DriverImportError(
+            f"robot I/O {name!r}: {target} is not a crguard.drivers.robot_io.RobotIO subclass")
+    return found
+
+
+def _import_target(kind: str, name: str, target: str) -> Any:
+    """The object a "module:Class" target names (typed errors that say what is missing)."""
+    module_name, _, class_name = target.partition(":")
+    if not class_name:
+        raise DriverImportError(f"{kind} {name!r} target {target!r} is not 'module:Class'")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise DriverImportError(
+            f"{kind} {name!r}: cannot import module {module_name!r} ({exc}); is the package "
+            f"that provides it installed?"
+        ) from exc
+    found = getattr(module, class_name, None)
+    if found is None:
+        raise DriverImportError(f"{kind} {name!r}: module {module_name!r} has no class "
+                                f"{class_name!r}")
+    return found

@@ -185,15 +185,32 @@ class SegmentWiring(_Strict):
     """Where one segment's sensors come from and which estimator watches it."""
 
     estimator: str = Field(default="gmo", description="estimator registry name")
-    strings: UdpStringEncoderConfig = Field(description="this segment's string-encoder stream")
-    capstan_axes: tuple[int, int] = Field(
-        description="wire axis ids (in sensors.motors.axes) of capstan 1 and capstan 2"
+    strings: UdpStringEncoderConfig | None = Field(
+        default=None,
+        description="this segment's string-encoder stream (robot_io.plugin can_udp: required)")
+    capstan_axes: tuple[int, int] | None = Field(
+        default=None,
+        description="wire axis ids (in sensors.motors.axes) of capstan 1 and capstan 2 "
+        "(robot_io.plugin can_udp: required)",
     )
     skin_disks: tuple[int, ...] | None = Field(
         default=None,
         description="wire disk ids (in sensors.skin.disks) of this segment's disks 1..n, "
         "base to tip; None: no skin on this segment",
     )
+
+
+class RobotIOSettings(_Strict):
+    """Which hardware interface plugin talks to the robot (crguard.drivers.robot_io)."""
+
+    plugin: str = Field(
+        default="can_udp",
+        description="robot I/O registry name (entry-point group crguard.robot_io); can_udp: "
+        "the reference robot's UDP string encoders and CAN motor bus and skin")
+    options: dict[str, Any] = Field(
+        default_factory=dict,
+        description="the plugin's own settings, validated by the plugin (can_udp takes none: "
+        "it reads segments.<name>, sensors and commands)")
 
 
 class SensorSettings(_Strict):
@@ -326,6 +343,7 @@ class ServiceConfig(_Strict):
     segments: dict[str, SegmentWiring] = Field(
         min_length=1, description="one entry per robot segment, in evaluation order"
     )
+    robot_io: RobotIOSettings = Field(default_factory=RobotIOSettings)
     sensors: SensorSettings = Field(default_factory=SensorSettings)
     commands: CommandSettings = Field(default_factory=CommandSettings)
     estimators: EstimatorSettings = Field(default_factory=EstimatorSettings)
@@ -341,7 +359,15 @@ class ServiceConfig(_Strict):
         axes = self.sensors.motors.axes
         used: dict[int, str] = {}
         ports: dict[tuple[str, int], str] = {}
+        can_udp = self.robot_io.plugin == "can_udp"
         for name, seg in self.segments.items():
+            if seg.strings is None or seg.capstan_axes is None:
+                if can_udp:
+                    raise ValueError(
+                        f"segments.{name}: robot_io.plugin can_udp reads this segment's "
+                        "strings from segments.<name>.strings and its capstans from "
+                        "segments.<name>.capstan_axes; set both")
+                continue
             for a in seg.capstan_axes:
                 if a not in axes:
                     raise ValueError(
@@ -540,7 +566,7 @@ def parse_service_config(
             )
     for name, seg in robot.segments.items():
         n_strings = len(seg.string_encoders)
-        if n_strings != 4:
+        if n_strings != 4 and cfg.robot_io.plugin == "can_udp":
             raise ConfigError(
                 f"invalid service configuration {source}:\n  segments.{name}.strings: the UDP "
                 f"string packet carries 4 encoders but the robot segment has {n_strings}"

@@ -14,7 +14,6 @@ what the offline detection study builds with more rows.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -22,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from crguard.drivers.can_skin import SkinSample
+from crguard.drivers.robot_io import RobotIO
 from crguard.estimators.base import Estimator
 from crguard.estimators.capabilities import (
     ReadsSkin,
@@ -180,31 +179,19 @@ class EstimatorGroup:
         # then every cycle selects into the same buffer (no allocation on the loop's path)
         self._selections: dict[tuple[int, tuple[int, ...]], Selection] = {}
         self._reading_idx: Selection | None = None
-        #: an estimator that reads the skin: each row's disks' slots in the skin sample
-        #: (rows, D), and the contact flags and forces (N) handed to it every cycle
-        self.skin_slots: npt.NDArray[np.int64] | None = None
+        #: an estimator that reads the skin: the contact flags and forces (N) of each row's
+        #: disks (rows, D), handed to it every cycle
         self.skin_contact: npt.NDArray[np.bool_] | None = None
         self.skin_force: FloatArray | None = None
 
-    def set_skin(self, sample: SkinSample | None) -> None:
-        """The newest skin sample → this group's estimator (no contact before the first one;
-        a disk flagged faulty reports no contact)."""
-        slots, contact, force = self.skin_slots, self.skin_contact, self.skin_force
+    def read_skin(self, io: RobotIO) -> None:
+        """The robot I/O's newest skin state of this group's rows → its estimator."""
+        contact, force = self.skin_contact, self.skin_force
         reader = self.skin_reader
-        if slots is None or contact is None or force is None or reader is None:
+        if contact is None or force is None or reader is None:
             return
-        if sample is None:
-            contact[...] = False
-            force[...] = 0.0
-        else:
-            for i in range(slots.shape[0]):
-                for j in range(slots.shape[1]):
-                    k = int(slots[i, j])
-                    disk = sample.disks[k]
-                    contact[i, j] = bool(sample.contact[k]) and disk is not None and \
-                        not disk.sensor_fault
-                    f = sample.force_n[k]
-                    force[i, j] = f if math.isfinite(f) else 0.0
+        for j, i in enumerate(self.rows):
+            io.read_skin(i, contact[j], force[j])
         reader.set_skin(contact, force)
 
     def take(self, x: torch.Tensor) -> torch.Tensor:

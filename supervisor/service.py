@@ -1,18 +1,19 @@
 """The supervisor service: build everything once, then run the fixed-rate safety loop.
 
-Build (`Service(loaded_config, token=...)`): load the robot model, open every driver (one
-string-encoder stream per segment, the CAN motor bus, optionally the skin) and command output,
-build the state estimator, the contact estimators (one instance per estimator name, batched over
+Build (`Service(loaded_config, token=...)`): load the robot model, open the robot I/O plugin
+the config names (`robot_io.plugin`, `crguard.drivers.robot_io`: the reference robot's
+`can_udp` opens one string-encoder stream per segment, the CAN motor bus, optionally the skin,
+and the command outputs), build the state estimator, the contact estimators (one instance per estimator name, batched over
 the segments that use it), the wrench/localization workspace and the thresholds, the event log
 and its writer, the policy, the snapshot buffer, the rerun recorder and the REST front end that
 the composition root passes (`rest=`, see `crguard.supervisor.composition`; the core never
 imports the REST package). The loop then reuses preallocated numpy/torch buffers; what still
-allocates per cycle is CPython's float boxing, the drivers' sample records and torch's small
+allocates per cycle is CPython's float boxing, the robot I/O's sample records and torch's small
 intermediate tensors inside the model evaluation.
 
 Loop (`supervisor/loop.py`: deadlines `t0 + k·dt`, absolute, and the watchdog), per cycle `k`:
 
-  poll drivers → newest samples → staleness → shape sensing `q` → state estimator `q̇` →
+  poll robot I/O → newest samples → staleness → shape sensing `q` → state estimator `q̇` →
   coupling forces → estimators (batched over segments) → wrench + contact disk → thresholds →
   policy → commands out (quick stop / compliance / heartbeat) → snapshot publish → recorder
 
@@ -43,11 +44,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from crguard.drivers.base import CommandOutput, Driver
-from crguard.drivers.can_bus import CanBusConfig
-from crguard.drivers.can_hub import CanBusHub
-from crguard.drivers.can_motor import CanMotorDriver
-from crguard.drivers.can_skin import CanSkinDriver
+from crguard.drivers.base import DriverError
 from crguard.drivers.command_types import (
     ComplianceMode,
     Heartbeat,
@@ -55,9 +52,8 @@ from crguard.drivers.command_types import (
     StopReason,
     SupervisorState,
 )
-from crguard.drivers.commands import CanCommandOutput, UdpCommandOutput
-from crguard.drivers.protocol_can import MotorStatus
-from crguard.drivers.udp_strings import UdpStringEncoderDriver
+from crguard.drivers.registry import resolve_robot_io
+from crguard.drivers.robot_io import SOURCE_COUNTERS, RobotIO, SegmentChannels
 from crguard.estimators.base import Estimator
 from crguard.estimators.capabilities import (
     Diagnoses,
@@ -122,13 +118,9 @@ _F_ESTIMATOR = int(Fault.ESTIMATOR_EXCEPTION)
 _F_SLACK = int(Fault.TENDON_SLACK)
 _F_STALL = int(Fault.LOOP_STALL)
 _F_OVERRUN = int(Fault.OVERRUN_STREAK)
-_QUICK_STOP_ACTIVE = int(MotorStatus.QUICK_STOP_ACTIVE)
-#: the decoded status words (4 bits) with the quick-stop bit: a set lookup per axis and cycle
-#: costs a fraction of an IntFlag ``&``, which builds a new flag member
-_QUICK_STOP_STATUSES = frozenset(b for b in range(16) if b & _QUICK_STOP_ACTIVE)
 
 STAGES = ("poll", "sensing", "estimators", "contact", "publish")
-DRIVER_COUNTERS = ("received", "accepted", "malformed", "dropped", "sequence_gaps", "io_errors")
+DRIVER_COUNTERS = SOURCE_COUNTERS  # per robot I/O source, in the snapshot's order
 
 
 class ServiceError(RuntimeError):
@@ -142,24 +134,6 @@ class RateError(ServiceError):
         super().__init__(message)
         self.cycle_s = cycle_s  # median numeric cycle measured at build, s
         self.highest_rate_hz = highest_rate_hz  # the highest rate whose share it fits, Hz
-
-
-class _SegmentIO:
-    """Preallocated per-segment inputs and the channel wiring of one segment. The readings'
-    layout is the robot file's shape sensor: its ``n_strings`` string lengths (m), then the
-    segment's two capstan angles (rad)."""
-
-    def __init__(self, name: str, strings: UdpStringEncoderDriver, motor_slots: tuple[int, int],
-                 skin_slots: tuple[int, ...] | None, n_strings: int, n_readings: int) -> None:
-        if n_readings != n_strings + 2:
-            raise ServiceError(f"segment {name!r}: the shape sensor reads {n_readings} values; "
-                               f"the service gives it {n_strings} strings and 2 capstan angles")
-        self.name = name
-        self.strings = strings
-        self.motor_slots = motor_slots
-        self.skin_slots = skin_slots
-        self.n_strings = n_strings
-        self.readings: FloatArray = np.zeros(n_readings)
 
 
 class _Context(Sequence[Mapping[str, Any]]):
@@ -240,7 +214,7 @@ class Service:
             raise ServiceError("every segment needs the same number of modal coordinates")
         self.n_coords = n
         self.params = robot.stacked_params(names)
-        self._build_drivers(robot, names)
+        self._build_robot_io(robot, names)
         self._build_state(robot, names)
         self._build_estimators(robot, names, estimator_classes)
         # Contact stage: thresholds, wrench QP and localization, built once.
@@ -251,53 +225,33 @@ class Service:
         self._warm_up()
         self._build_events(robot, names)
 
-    def _build_drivers(self, robot: Robot, names: list[str]) -> None:
-        """Open every driver and command output (a port in use fails the build, not a cycle)."""
+    def _build_robot_io(self, robot: Robot, names: list[str]) -> None:
+        """The robot I/O plugin the config names (robot_io.plugin), opened now so that a port
+        in use fails the build, not the first cycle; the shape sensor's least-squares maps."""
         cfg = self.config
-        # Drivers: opened now, so a port in use fails the build, not the first cycle. Those on
-        # the same CAN bus share one python-can bus (drivers/can_hub.py): each frame is then
-        # received and unpacked once, not once per driver and output.
-        self._hubs: dict[str, CanBusHub] = {}
-        self.motors = CanMotorDriver(cfg.sensors.motors, clock=self._clock,
-                                     hub=self._hub_for(cfg.sensors.motors.bus))
-        self.skin = (
-            CanSkinDriver(cfg.sensors.skin, clock=self._clock,
-                          hub=self._hub_for(cfg.sensors.skin.bus)) if cfg.sensors.skin else None
-        )
-        axes = cfg.sensors.motors.axes
-        skin_ids = cfg.sensors.skin.disks if cfg.sensors.skin else ()
-        self.segment_io: list[_SegmentIO] = []
+        channels = []
         self._pinv: list[FloatArray] = []
         for name in names:
-            wiring = cfg.segments[name]
             seg = robot.segments[name]
-            strings = UdpStringEncoderDriver(wiring.strings, clock=self._clock)
-            motor_slots = (axes.index(wiring.capstan_axes[0]), axes.index(wiring.capstan_axes[1]))
-            skin_slots = (
-                tuple(skin_ids.index(d) for d in wiring.skin_disks)
-                if wiring.skin_disks is not None
-                else None
-            )
             n_readings = seg.sensor.matrix.shape[0]
+            if n_readings != seg.sensor.n_strings + 2:
+                raise ServiceError(
+                    f"segment {name!r}: the shape sensor reads {n_readings} values; the robot "
+                    f"I/O gives it {seg.sensor.n_strings} strings and 2 capstan angles")
+            channels.append(SegmentChannels(name, seg.sensor.n_strings, len(seg.config.disks)))
             # The shape sensor's least-squares map as a matrix: solve(I) = pinvᵀ.
             eye = torch.eye(n_readings, dtype=seg.params.stiffness.dtype)
             self._pinv.append(np.ascontiguousarray(seg.sensor.solve(eye).numpy().T))
-            self.segment_io.append(_SegmentIO(name, strings, motor_slots, skin_slots,
-                                              seg.sensor.n_strings, n_readings))
-        self.drivers: list[Driver[Any]] = [io.strings for io in self.segment_io]
-        self.drivers.append(self.motors)
-        if self.skin is not None:
-            self.drivers.append(self.skin)
-        for d in self.drivers:
-            self._open(d)
-        self.outputs: list[CommandOutput] = []
-        if cfg.commands.udp is not None:
-            self.outputs.append(UdpCommandOutput(cfg.commands.udp, clock=self._clock))
-        if cfg.commands.can is not None:
-            self.outputs.append(CanCommandOutput(cfg.commands.can, clock=self._clock,
-                                                 hub=self._hub_for(cfg.commands.can.bus)))
-        for o in self.outputs:
-            self._open(o)
+        if len({c.n_readings for c in channels}) != 1:
+            raise ServiceError("every segment needs the same sensor layout")
+        self.channels = tuple(channels)
+        try:
+            cls = resolve_robot_io(cfg.robot_io.plugin)
+            io: RobotIO = cls(cfg, self.channels, clock=self._clock)
+        except DriverError as exc:
+            raise ServiceError(str(exc)) from exc
+        self._open(io)
+        self.robot_io = io
 
     def _build_state(self, robot: Robot, names: list[str]) -> None:
         """The loop's state buffers and the slack-tendon limits."""
@@ -331,11 +285,8 @@ class Service:
         # Estimators: one instance per estimator name, batched over its segments; a GMO with
         # velocity.source kalman gets the state estimator on the raw sensor readings.
         est = cfg.estimators
-        self.z: FloatArray = np.zeros((p, self.segment_io[0].readings.shape[0]))
-        for i, io in enumerate(self.segment_io):
-            if io.readings.shape != self.z[i].shape:
-                raise ServiceError("every segment needs the same sensor layout")
-            io.readings = self.z[i]  # a view: the drivers' readings land in z directly
+        #: the readings, one row per segment: [string lengths (m) …, capstan angles (rad)]
+        self.z: FloatArray = np.zeros((p, self.channels[0].n_readings))
         self.z_t = torch.from_numpy(self.z)
         groups: dict[str, list[int]] = {}
         for i, name in enumerate(names):
@@ -477,7 +428,7 @@ class Service:
         self._opened.append(self.event_log)
         self.writer = EventWriter(self.event_log)
         self.policy = Policy(cfg.policy, names)
-        counters = [f"{d}.{c}" for d in self._driver_names() for c in DRIVER_COUNTERS]
+        counters = [f"{d}.{c}" for d in self.robot_io.source_names for c in DRIVER_COUNTERS]
         counters += ["motors.quick_stop_active", "loop.missed_deadlines", "loop.overruns",
                      "commands.sent", "commands.errors", "estimators.exceptions"]
         # (segment row, the estimator's diagnostic codes, its row there) for the estimators
@@ -523,7 +474,7 @@ class Service:
         self.t = 0.0
         self.cycle = 0
         self.stage_s: FloatArray = np.zeros(len(STAGES))
-        self._ages: FloatArray = np.full(len(self.drivers), math.inf)
+        self._ages: FloatArray = np.full(len(self.robot_io.source_names), math.inf)
         self._stale_limit = cfg.policy.stale_limit_s
         self._stop_repeat = cfg.commands.stop_repeat_s
         if cfg.loop.freeze_gc:
@@ -534,16 +485,14 @@ class Service:
 
     def _wire_skin(self, group: EstimatorGroup, est_name: str) -> None:
         """Map the skin sample's disks to the rows of an estimator that reads the skin."""
-        missing = [self.names[i] for i in group.rows if self.segment_io[i].skin_slots is None]
-        if self.skin is None or missing:
+        missing = [self.names[i] for i in group.rows if not self.robot_io.has_skin(i)]
+        if missing:
             raise ServiceError(
                 f"estimator {est_name!r} reads the sensory skin: configure sensors.skin and "
-                f"segments.<name>.skin_disks for {missing or [self.names[i] for i in group.rows]}"
-                " (or use gmo or jfd there)")
-        slots = np.array([self.segment_io[i].skin_slots for i in group.rows], dtype=np.int64)
-        group.skin_slots = slots
-        group.skin_contact = np.zeros(slots.shape, dtype=bool)
-        group.skin_force = np.zeros(slots.shape)
+                f"segments.<name>.skin_disks for {missing} (or use gmo or jfd there)")
+        shape = (len(group.rows), self.channels[group.rows[0]].n_disks)
+        group.skin_contact = np.zeros(shape, dtype=bool)
+        group.skin_force = np.zeros(shape)
 
     def _chain_group(self, robot: Robot,
                      estimator_classes: Mapping[str, type[Estimator]]) -> EstimatorGroup:
@@ -616,30 +565,6 @@ class Service:
     def _open(self, endpoint: Any) -> None:
         endpoint.open()
         self._opened.append(endpoint)
-
-    def _hub_for(self, bus: CanBusConfig) -> CanBusHub | None:
-        """The shared bus for ``bus`` when more than one of the service's CAN users names it
-        (opened now, closed after them), else None (the user opens its own)."""
-        cfg = self.config
-        users = [cfg.sensors.motors.bus]
-        if cfg.sensors.skin is not None:
-            users.append(cfg.sensors.skin.bus)
-        if cfg.commands.can is not None:
-            users.append(cfg.commands.can.bus)
-        if sum(u == bus for u in users) < 2:
-            return None
-        key = bus.model_dump_json()
-        hub = self._hubs.get(key)
-        if hub is None:
-            hub = self._hubs[key] = CanBusHub(bus)
-            self._open(hub)
-        return hub
-
-    def _driver_names(self) -> list[str]:
-        out = [f"strings.{io.name}" for io in self.segment_io] + ["motors"]
-        if self.skin is not None:
-            out.append("skin")
-        return out
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -735,12 +660,11 @@ class Service:
     def poll_startup(self, start: float, t: float) -> bool:
         ready = self._poll_startup(start) or t >= self.config.loop.startup_timeout_s
         if ready:
-            newest = self.segment_io[0].strings.latest()
-            self.handle.note("sensors ready" if self._all_sensors_seen() else
+            newest = self.robot_io.sensor_time_s(0)
+            self.handle.note("sensors ready" if self.robot_io.all_seen() else
                              "sensors missing at start-up; failing safe", t=t,
                              # the robot's clock then, and when scoring begins
-                             sensor_time_s=None if newest is None else
-                             newest.sensor_time_us * 1e-6,
+                             sensor_time_s=newest if math.isfinite(newest) else None,
                              settle_s=self._settle_s)
         return ready
 
@@ -755,18 +679,12 @@ class Service:
     def on_exit(self) -> None:
         self._send_all(Heartbeat(SupervisorState.STOPPED))
 
-    def _all_sensors_seen(self) -> bool:
-        return all(d.latest() is not None for d in self.drivers)
-
     def _poll_startup(self, now: float) -> bool:
-        for d in self.drivers:
-            d.poll(now)
-        for o in self.outputs:
-            o.poll(now)
+        self.robot_io.poll(now)
         if now - self._last_heartbeat >= self.config.commands.heartbeat_period_s:
             self._last_heartbeat = now
             self._send_all(Heartbeat(SupervisorState.STARTING))
-        return self._all_sensors_seen()
+        return self.robot_io.all_seen()
 
     def step(self, t: float, now: float) -> None:
         """One loop cycle at loop time `t` (s), monotonic time `now` (s)."""
@@ -776,30 +694,22 @@ class Service:
             faults[i] = 0
         clock = self._clock
         stage = self.stage_s
-        # 1. poll drivers; 2. newest samples; 3. staleness.
-        for d in self.drivers:
-            d.poll(now)
-        for o in self.outputs:
-            o.poll(now)
+        # 1. poll the robot I/O; 2. newest samples; 3. staleness.
+        io = self.robot_io
+        io.poll(now)
         t1 = clock()
         stage[0] += t1 - now
-        age = 0.0
-        ages = self._ages
-        for j, d in enumerate(self.drivers):
-            a = d.age_s(now)
-            ages[j] = a
-            if not a <= age:  # NaN/inf propagate as missing
-                age = a
+        age = io.ages(now, self._ages)
         if not age <= self._stale_limit and now - self._last_stop_sent >= self._stop_repeat:
             # Fast path: a stale or missing sensor stops the robot before this cycle's model
             # evaluation; the policy latches the STOP below in the same cycle.
             self._last_stop_sent = now
             self._send_all(QuickStop(StopReason.SENSOR_STALE))
-        self._read_samples()
+        io.read(self.z, self.tau)
         # 4. shape sensing: q per segment.
-        q = self.q
-        for i, io in enumerate(self.segment_io):
-            np.matmul(self._pinv[i], io.readings, out=q[i])
+        q, z = self.q, self.z
+        for i, pinv in enumerate(self._pinv):
+            np.matmul(pinv, z[i], out=q[i])
         slack = self._slack()
         # 5. filtered q̇; 6. estimators, batched.
         finite_q: npt.NDArray[np.bool_] = np.asarray(np.isfinite(q).all(axis=1))
@@ -866,31 +776,6 @@ class Service:
 
     # -- cycle stages ------------------------------------------------------------------------
 
-    def _read_samples(self) -> None:
-        """Newest samples → per-segment readings [strings (m) …, capstan angles (rad)] and τ."""
-        motor = self.motors.latest()
-        nan = math.nan
-        tau = self.tau
-        for i, io in enumerate(self.segment_io):
-            r = io.readings
-            ns = io.n_strings
-            s = io.strings.latest()
-            if s is None or s.fault_flags:
-                r[:ns] = nan  # an encoder flagged invalid is not a reading
-            else:
-                lengths = s.lengths_m
-                for k in range(ns):
-                    r[k] = lengths[k]
-            a, b = io.motor_slots
-            if motor is None:
-                r[ns] = r[ns + 1] = nan
-                tau[i, 0] = tau[i, 1] = nan
-            else:
-                r[ns] = motor.angle_rad[a]
-                r[ns + 1] = motor.angle_rad[b]
-                tau[i, 0] = motor.torque_nm[a]
-                tau[i, 1] = motor.torque_nm[b]
-
     def _slack(self) -> npt.NDArray[np.bool_]:
         """A released tendon goes slack when its side's tension at the capstan,
         pretension ∓ τ/(2 r_c), reaches zero (the test of segments/friction.py): where
@@ -921,8 +806,8 @@ class Service:
                 qd_given = None
                 if g.standalone is not None:
                     qd_given = g.standalone.step(z, tau).qd
-                if g.skin_slots is not None and self.skin is not None:
-                    g.set_skin(self.skin.latest())
+                if g.skin_contact is not None:
+                    g.read_skin(self.robot_io)
                 result = g.estimator.step(t, q, tau, qd_given, known)
                 if g.velocity is not None and g.velocity.last_qd is not None:
                     qd_given = g.velocity.last_qd
@@ -930,7 +815,7 @@ class Service:
                 valid = result.valid.numpy()
                 qd = (g.per_row(qd_given.numpy(), self._rows_qd) if qd_given is not None
                       else None)
-                if g.skin_slots is not None and g.residual_reporter is not None:
+                if g.skin_contact is not None and g.residual_reporter is not None:
                     observed = g.residual_reporter.residual_force_local
                     for j, i in enumerate(g.rows):
                         self._observed_force[i] = observed[j]
@@ -1080,13 +965,9 @@ class Service:
         )
 
     def _send_all(self, command: Any) -> None:
-        for o in self.outputs:
-            if not o.is_open:
-                continue
-            if o.send(command):
-                self.counters.commands_sent += 1
-            else:
-                self.counters.command_errors += 1
+        sent, failed = self.robot_io.send(command)
+        self.counters.commands_sent += sent
+        self.counters.command_errors += failed
 
     # -- geometry and the snapshot -----------------------------------------------------------
 
@@ -1151,8 +1032,7 @@ class Service:
 
     def _fill_frame(self, frame: Any, t: float) -> None:
         frame.t = t
-        newest = self.segment_io[0].strings.latest()
-        frame.sensor_time = newest.sensor_time_us * 1e-6 if newest is not None else math.nan
+        frame.sensor_time = self.robot_io.sensor_time_s(0)
         frame.cycle = self.cycle
         frame.cycle_us = self.buffer.stats.last_us
         contact = self.contact
@@ -1182,8 +1062,7 @@ class Service:
             segments[i].diagnostic = int(codes[j])
         dc = frame.driver_counters
         j = 0
-        for d in self.drivers:
-            c = d.counters
+        for c in self.robot_io.source_counters():
             dc[j] = c.received
             dc[j + 1] = c.accepted
             dc[j + 2] = c.malformed
@@ -1191,13 +1070,7 @@ class Service:
             dc[j + 4] = c.sequence_gaps
             dc[j + 5] = c.io_errors
             j += 6
-        motor = self.motors.latest()
-        stopped_axes = 0
-        if motor is not None:
-            for status in motor.status:
-                if status in _QUICK_STOP_STATUSES:
-                    stopped_axes += 1
-        dc[j] = stopped_axes  # axes whose controller reports its quick stop active
+        dc[j] = self.robot_io.quick_stop_active_axes()  # controllers reporting their quick stop
         counters = self.counters
         dc[j + 1] = counters.missed_deadlines
         dc[j + 2] = counters.overruns
@@ -1219,12 +1092,13 @@ class Service:
                 next((int(codes[j]) for row, codes, j in self._diagnostics if row == i), -1)),
             # ages when this cycle polled (what the staleness check saw)
             "sensor_age_s": {
-                name: float(a) for name, a in zip(self._driver_names(), self._ages, strict=True)
+                name: float(a)
+                for name, a in zip(self.robot_io.source_names, self._ages, strict=True)
             },
         }
-        sample = self.segment_io[i].strings.latest()
         # The robot's clock (physics time in the simulation) of the sample this cycle used.
-        data["sensor_time_s"] = sample.sensor_time_us * 1e-6 if sample is not None else None
+        sensor_time = self.robot_io.sensor_time_s(i)
+        data["sensor_time_s"] = sensor_time if math.isfinite(sensor_time) else None
         if self.estimator_error[i] is not None:
             data["estimator_error"] = self.estimator_error[i]
         return data

@@ -164,6 +164,12 @@ class _RobotProcess:
                 stream.close()
 
 
+def _strings(wiring: Any) -> Any:
+    """A segment's string stream (the can_udp config validation made sure it is set)."""
+    assert wiring.strings is not None
+    return wiring.strings
+
+
 class SimulatedRun:
     """The simulated robot plus the service, started and stopped together."""
 
@@ -177,6 +183,10 @@ class SimulatedRun:
         **service_kwargs: Any,
     ) -> None:
         cfg = loaded.service
+        if cfg.robot_io.plugin != "can_udp":
+            raise ServiceError(
+                f"robot_io.plugin is {cfg.robot_io.plugin!r}: the simulated robot speaks the "
+                "reference robot's wires; run it with robot_io.plugin can_udp")
         self.scenario_path = Path(scenario or cfg.sim.scenario or DEFAULT_SCENARIO)
         scen: Scenario = load_scenario(self.scenario_path)  # fail here, not in the child
         self.scenario = scen.model_copy(update={"duration_s": 0.0})  # the CLI bounds the run
@@ -191,7 +201,7 @@ class SimulatedRun:
             bus = CanBusConfig(interface="udp_multicast", channel=cfg.sim.can_multicast_group,
                                bus_kwargs={"port": can_port}, multicast_interface=HOST)
         segments = {
-            name: w.model_copy(update={"strings": w.strings.model_copy(
+            name: w.model_copy(update={"strings": _strings(w).model_copy(
                 update={"bind_host": HOST, "bind_port": string_ports[k]})})
             for k, (name, w) in enumerate(cfg.segments.items())
         }
@@ -219,7 +229,8 @@ class SimulatedRun:
                 wiring = SimWiring(
                     strings={n: UdpTarget(host=HOST, port=string_ports[k])
                              for k, n in enumerate(names)},
-                    motor_axes={n: w.capstan_axes for n, w in service_cfg.segments.items()},
+                    motor_axes={n: w.capstan_axes for n, w in service_cfg.segments.items()
+                                if w.capstan_axes is not None},
                     skin_disks={n: w.skin_disks for n, w in service_cfg.segments.items()
                                 if w.skin_disks is not None and service_cfg.sensors.skin},
                     can=bus,

@@ -24,6 +24,7 @@ import torch
 
 from crguard.drivers.can_bus import CanBusConfig
 from crguard.drivers.can_motor import CanMotorConfig
+from crguard.drivers.can_udp_io import CanUdpRobotIO
 from crguard.drivers.command_types import ReceivedCommand
 from crguard.drivers.sim.plant import CoupledPlant, rest_pose
 from crguard.drivers.sim.transport import SimTransport, SimTransportConfig, UdpStringEmitter
@@ -96,9 +97,11 @@ class WireRobot:
     def wire_to(self, service: Service) -> None:
         """Aim the string streams at the service's receivers; pose = static equilibrium."""
         self._service = service
-        for io in service.segment_io:
+        io = service.robot_io
+        assert isinstance(io, CanUdpRobotIO), "the rig speaks the can_udp wires"
+        for wires in io.wires:
             emitter = UdpStringEmitter(UdpTarget(host="127.0.0.1",
-                                                 port=io.strings.bound_address[1]))
+                                                 port=wires.strings.bound_address[1]))
             emitter.open()
             self.string_emitters.append(emitter)
             self.string_counts.append([0, 0, 0, 0])
@@ -111,12 +114,14 @@ class WireRobot:
         service = self._service
         assert service is not None, "wire_to(service) first"
         cfg = CanMotorConfig()
-        for k, (io, q) in enumerate(zip(service.segment_io, poses, strict=True)):
-            seg = service.robot.segments[io.name]
+        for k, (name, q) in enumerate(zip(service.names, poses, strict=True)):
+            seg = service.robot.segments[name]
             readings = seg.sensor_readings(q)[0].numpy()
             mpc = np.array([e.metres_per_count for e in seg.config.string_encoders])
             self.string_counts[k] = [int(round(x)) for x in readings[:4] / mpc]
-            for j, axis in enumerate(service.config.segments[io.name].capstan_axes):
+            axes = service.config.segments[name].capstan_axes
+            assert axes is not None
+            for j, axis in enumerate(axes):
                 self.motor_counts[axis] = int(round(float(readings[4 + j]) / cfg.rad_per_count))
                 tau = 0.0 if torques is None else float(torques[k][j])
                 self.motor_current_a[axis] = tau / cfg.nm_per_a

@@ -42,25 +42,17 @@ def test_subset_and_chain_rows_equal_indexing_and_reuse_their_buffers() -> None:
 
 
 def test_skin_sample_reaches_the_estimator_rows() -> None:
-    """Each row's disks take their slots of the skin sample; a disk flagged faulty or never
-    heard from reports no contact, a non-finite force reads 0 N, and no sample at all is no
-    contact anywhere."""
+    """The can_udp robot I/O maps each segment's disks to their slots of the skin sample: a
+    disk flagged faulty or never heard from reports no contact, a non-finite force reads 0 N,
+    and no sample at all is no contact anywhere; the group hands each row's disks to the
+    estimator that reads the skin, in its rows' order."""
     import math
 
     import numpy as np
 
     from crguard.drivers.can_skin import SkinDiskState, SkinSample
+    from crguard.drivers.can_udp_io import skin_disk_states
     from crguard.estimators.capabilities import ReadsSkin
-
-    class Sink(ReadsSkin):  # the group hands the skin only to an estimator that declares it
-        def set_skin(self, contact: Any, force_n: Any) -> None:
-            self.contact, self.force = np.array(contact), np.array(force_n)
-
-    sink = Sink()
-    grp = EstimatorGroup("skin_fusion", sink, [1], 2, None, None)  # type: ignore[arg-type]
-    grp.skin_slots = np.array([[3, 2, 1]])
-    grp.skin_contact = np.zeros((1, 3), dtype=bool)
-    grp.skin_force = np.zeros((1, 3))
 
     def disk(i: int, contact: bool, fault: bool, force: float) -> SkinDiskState:
         return SkinDiskState(i, 0, 0, 0.0, contact, fault, 0.0, force)
@@ -69,8 +61,27 @@ def test_skin_sample_reaches_the_estimator_rows() -> None:
               disk(3, True, False, 4.0))
     sample = SkinSample(1, 0, 0.0, tuple(bool(s and s.contact) for s in states),
                         (0.0,) * 4, tuple(s.force_n if s else math.nan for s in states), states)
-    grp.set_skin(sample)
-    assert sink.contact.tolist() == [[True, True, False]]  # slot 1 is faulty
-    assert sink.force.tolist() == [[4.0, 0.0, 9.0]]
-    grp.set_skin(None)
-    assert not sink.contact.any() and not sink.force.any()
+    contact, force = np.ones(3, dtype=bool), np.ones(3)
+    skin_disk_states(sample, (3, 2, 1), contact, force)
+    assert contact.tolist() == [True, True, False]  # slot 1 is faulty
+    assert force.tolist() == [4.0, 0.0, 9.0]
+    skin_disk_states(None, (3, 2, 1), contact, force)
+    assert not contact.any() and not force.any()
+
+    class Sink(ReadsSkin):  # the group hands the skin only to an estimator that declares it
+        def set_skin(self, contact: Any, force_n: Any) -> None:
+            self.contact, self.force = np.array(contact), np.array(force_n)
+
+    class Io:  # segment i's disk j: contact where i + j is even, force 10 i + j (N)
+        def read_skin(self, i: int, contact: Any, force_n: Any) -> None:
+            for j in range(contact.shape[0]):
+                contact[j] = (i + j) % 2 == 0
+                force_n[j] = 10.0 * i + j
+
+    sink = Sink()
+    grp = EstimatorGroup("skin_fusion", sink, [2, 0], 3, None, None)  # type: ignore[arg-type]
+    grp.skin_contact = np.zeros((2, 3), dtype=bool)
+    grp.skin_force = np.zeros((2, 3))
+    grp.read_skin(Io())  # type: ignore[arg-type]
+    assert sink.contact.tolist() == [[True, False, True], [True, False, True]]
+    assert sink.force.tolist() == [[20.0, 21.0, 22.0], [0.0, 1.0, 2.0]]
