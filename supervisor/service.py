@@ -1,15 +1,17 @@
 """The supervisor service: build everything once, then run the fixed-rate safety loop.
 
-Build (`Service(loaded_config, token=...)`): load the robot model, open the robot I/O plugin
+Build (`Service(loaded_config, token=...)`): load the robot model; open the robot I/O plugin
 the config names (`robot_io.plugin`, `crguard.drivers.robot_io`: the reference robot's
 `can_udp` opens one string-encoder stream per segment, the CAN motor bus, optionally the skin,
-and the command outputs), build the state estimator, the contact estimators (one instance per estimator name, batched over
-the segments that use it), the wrench/localization workspace and the thresholds, the event log
-and its writer, the policy, the snapshot buffer, the rerun recorder and the REST front end that
+and the command outputs); build the state estimator, the contact estimators (one instance per
+estimator name, batched over the segments that use it), the contact stage (wrench,
+localization, thresholds; supervisor/contact.py), the geometry stage (supervisor/geometry.py),
+the event log and its writer, the policy, the reaction stage (commands out;
+supervisor/reaction.py), the snapshot buffer, the rerun recorder and the REST front end that
 the composition root passes (`rest=`, see `crguard.supervisor.composition`; the core never
 imports the REST package). The loop then reuses preallocated numpy/torch buffers; what still
-allocates per cycle is CPython's float boxing, the robot I/O's sample records and torch's small
-intermediate tensors inside the model evaluation.
+allocates per cycle is CPython's float boxing, the robot I/O's sample records and torch's
+small intermediate tensors inside the model evaluation.
 
 Loop (`supervisor/loop.py`: deadlines `t0 + k·dt`, absolute, and the watchdog), per cycle `k`:
 
@@ -46,7 +48,6 @@ import torch
 
 from crguard.drivers.base import DriverError
 from crguard.drivers.command_types import (
-    ComplianceMode,
     Heartbeat,
     QuickStop,
     StopReason,
@@ -66,7 +67,6 @@ from crguard.estimators.capabilities import (
 from crguard.estimators.registry import resolve_estimator
 from crguard.estimators.state_estimation import KalmanStateEstimator
 from crguard.segments import SegmentParams
-from crguard.segments import dynamics as dyn
 from crguard.segments.chain import ChainRows
 from crguard.segments.realtime import (
     SchedulingError,
@@ -87,10 +87,12 @@ from crguard.supervisor.estimation import (
     velocity_source,
 )
 from crguard.supervisor.eventlog import EventLog, EventWriter
-from crguard.supervisor.events import Fault, SegmentState
+from crguard.supervisor.events import Fault
+from crguard.supervisor.geometry import GeometryStage
 from crguard.supervisor.handle import LocalService, RestEndpoint, RestLauncher
 from crguard.supervisor.loop import FixedRateLoop, LoopCounters
-from crguard.supervisor.policy import Policy, Transition
+from crguard.supervisor.policy import Policy
+from crguard.supervisor.reaction import ReactionStage
 from crguard.supervisor.recording import (
     Recorder,
     default_path,
@@ -106,21 +108,18 @@ FloatArray = npt.NDArray[np.float64]
 #: cycles timed at build for the rate check (after the warm-up's 3): their median is the
 #: numeric cycle's cost that loop.max_cycle_share compares with the period
 RATE_CHECK_CYCLES = 5
-_STOP = int(SegmentState.STOP)
-_COMPLIANCE = int(SegmentState.COMPLIANCE)
-_T_STOP = int(Transition.STOP)
-_T_FAULT = int(Transition.FAULT)
-_T_COMPLIANCE = int(Transition.COMPLIANCE)
-_F_STALE = int(Fault.SENSOR_STALE)
-_F_MISSING = int(Fault.SENSOR_MISSING)
 _F_NON_FINITE = int(Fault.NON_FINITE_STATE)
 _F_ESTIMATOR = int(Fault.ESTIMATOR_EXCEPTION)
 _F_SLACK = int(Fault.TENDON_SLACK)
 _F_STALL = int(Fault.LOOP_STALL)
-_F_OVERRUN = int(Fault.OVERRUN_STREAK)
 
 STAGES = ("poll", "sensing", "estimators", "contact", "publish")
 DRIVER_COUNTERS = SOURCE_COUNTERS  # per robot I/O source, in the snapshot's order
+
+
+def _no_geometry() -> None:
+    """No observer geometry (the per-segment path evaluates its own kinematics)."""
+    return None
 
 
 class ServiceError(RuntimeError):
@@ -220,8 +219,15 @@ class Service:
         # Contact stage: thresholds, wrench QP and localization, built once.
         self.contact = ContactStage(robot, names, cfg.estimators, cfg.policy.unit, self.period,
                                     self.coupling, self.chain_rows)
-        self._build_geometry(robot, names)
-        self._update_geometry()
+        chain_geometry = (self.groups[0].estimator.geometry if self.chain_rows is not None
+                          else _no_geometry)
+        self.geometry = GeometryStage(robot, names, self.params, self.contact, self.coupling,
+                                      self.chain_rows, chain_geometry)
+        # the stage's arrays, read by the snapshot fill (the same memory, never rebound)
+        self.backbone, self.node_rotation = self.geometry.backbone, self.geometry.node_rotation
+        self.disk_nodes, self.n_disks = self.geometry.disk_nodes, self.geometry.n_disks
+        self._geometry_every = cfg.geometry_every
+        self.geometry.update(self.q, self.q_t)
         self._warm_up()
         self._build_events(robot, names)
 
@@ -396,25 +402,6 @@ class Service:
             self._wire_skin(group, est_name)
         return group
 
-    def _build_geometry(self, robot: Robot, names: list[str]) -> None:
-        """Geometry for readers and the recording: backbone nodes in the robot base frame."""
-        cfg = self.config
-        p = len(names)
-        self._geometry_every = cfg.geometry_every
-        k_nodes = int(self.params.nodes.shape[-1])
-        self.disk_nodes = self.params.disk_nodes.numpy()
-        self.n_disks = int(self.disk_nodes.shape[-1])
-        self.backbone: FloatArray = np.zeros((p, k_nodes, 3))
-        self.node_rotation: FloatArray = np.zeros((p, k_nodes, 3, 3))
-        self._mount_r = np.stack([robot.segments[s].config.mounting.rotation_matrix()
-                                  for s in names])
-        self._mount_p = np.array([robot.segments[s].config.mounting.position_m for s in names])
-        coupling = robot.config.coupling
-        self._parent: list[int | None] = [None] * p
-        if coupling is not None and coupling.parent in names and coupling.child in names:
-            # The child is drawn from the parent's end disk (elbow locked at zero).
-            self._parent[names.index(coupling.child)] = names.index(coupling.parent)
-
     def _build_events(self, robot: Robot, names: list[str]) -> None:
         """Events, policy, snapshot, the API handle and front end, the recorder."""
         cfg = self.config
@@ -459,8 +446,8 @@ class Service:
             self.api = self._rest(self.handle, cfg.api, self.token)
             self._opened.append(self.api)
         if cfg.recording.enabled:
-            root = self._parent.index(None)  # the 3D view frames the robot's straight pose
-            camera = side_camera(self._mount_p[root], self._mount_r[root][:, 2],
+            root = self.geometry.parent.index(None)  # the view frames the straight pose
+            camera = side_camera(self.geometry.mount_p[root], self.geometry.mount_r[root][:, 2],
                                  sum(robot.segments[s].length for s in names))
             self.recorder = Recorder(recording, layout, camera=camera)
             self._opened.append(self.recorder)
@@ -468,15 +455,14 @@ class Service:
         self._levels = [0.0] * p
         self._faults = [0] * p
         self._context = _Context(self)
-        self._last_stop_sent = -math.inf
-        self._last_heartbeat = -math.inf
-        self._compliance_sent: list[bool] = [False] * p
+        #: commands out (quick stop, compliance, heartbeat) through the robot I/O
+        self.reaction = ReactionStage(self.robot_io, self.policy, cfg.commands, self.counters,
+                                      self.contact_force_base, self._contact_disk)
         self.t = 0.0
         self.cycle = 0
         self.stage_s: FloatArray = np.zeros(len(STAGES))
         self._ages: FloatArray = np.full(len(self.robot_io.source_names), math.inf)
         self._stale_limit = cfg.policy.stale_limit_s
-        self._stop_repeat = cfg.commands.stop_repeat_s
         if cfg.loop.freeze_gc:
             # The build's full collection (0.15–0.46 s on a 2-core machine), here: `start` then
             # freezes in 0.04 s, and a robot started before it (`crguard sim`'s) does not run
@@ -669,21 +655,19 @@ class Service:
         return ready
 
     def on_stall(self) -> None:
-        self._send_all(QuickStop(StopReason.FAULT))
+        self.reaction.send(QuickStop(StopReason.FAULT))
 
     def on_failure(self, exc: BaseException) -> None:
         self.error = exc
         log.exception("the supervisor loop failed; sending quick stop")
-        self._send_all(QuickStop(StopReason.FAULT))
+        self.reaction.send(QuickStop(StopReason.FAULT))
 
     def on_exit(self) -> None:
-        self._send_all(Heartbeat(SupervisorState.STOPPED))
+        self.reaction.send(Heartbeat(SupervisorState.STOPPED))
 
     def _poll_startup(self, now: float) -> bool:
         self.robot_io.poll(now)
-        if now - self._last_heartbeat >= self.config.commands.heartbeat_period_s:
-            self._last_heartbeat = now
-            self._send_all(Heartbeat(SupervisorState.STARTING))
+        self.reaction.heartbeat_due(now, SupervisorState.STARTING)
         return self.robot_io.all_seen()
 
     def step(self, t: float, now: float) -> None:
@@ -700,11 +684,10 @@ class Service:
         t1 = clock()
         stage[0] += t1 - now
         age = io.ages(now, self._ages)
-        if not age <= self._stale_limit and now - self._last_stop_sent >= self._stop_repeat:
+        if not age <= self._stale_limit:
             # Fast path: a stale or missing sensor stops the robot before this cycle's model
             # evaluation; the policy latches the STOP below in the same cycle.
-            self._last_stop_sent = now
-            self._send_all(QuickStop(StopReason.SENSOR_STALE))
+            self.reaction.stale_stop(now)
         io.read(self.z, self.tau)
         # 4. shape sensing: q per segment.
         q, z = self.q, self.z
@@ -756,10 +739,10 @@ class Service:
         changed = handle.step_policy(frame, t, levels, faults, age, loop.last_overrun,
                                      self._context)
         # 9. commands out.
-        self._commands(now, changed)
+        self.reaction.step(now, changed, handle.hold)
         # 10. snapshot.
         if self.cycle % self._geometry_every == 0:
-            self._update_geometry()
+            self.geometry.update(self.q, self.q_t)
         self._fill_frame(frame, t)
         self.buffer.publish()
         # 11. recording.
@@ -886,149 +869,15 @@ class Service:
             return g.take(self.z_t)
         return g.take_readings(self.z_t, self.z_chain_t)
 
-    def _commands(self, now: float, changed: int) -> None:
-        """Quick stop on a STOP transition and repeated while stopped; compliance on a
-        COMPLIANCE transition; heartbeat with the supervisor state."""
-        cfg = self.config.commands
-        policy = self.policy
-        stop_reason = -1
-        any_stop = False
-        any_compliance = False
-        any_fault = False
-        for i, seg in enumerate(policy.segments):
-            state = seg.state
-            code = policy.transitions[i] if changed else 0
-            if state == _STOP:
-                any_stop = True
-                if code == _T_STOP or code == _T_FAULT:
-                    stop_reason = self._stop_reason(seg.latched_faults)
-            elif state == _COMPLIANCE:
-                any_compliance = True
-                if code == _T_COMPLIANCE or not self._compliance_sent[i]:
-                    self._send_compliance(i)
-            if state != _COMPLIANCE and self._compliance_sent[i]:
-                self._compliance_sent[i] = False
-                self._send_all(ComplianceMode(enable=False, segment=min(i + 1, 15)))
-            if seg.active_faults or seg.latched_faults:
-                any_fault = True
-        if self.handle.hold:
-            any_stop = True
-            if stop_reason < 0 and now - self._last_stop_sent >= cfg.stop_repeat_s:
-                stop_reason = int(StopReason.OPERATOR)
-        if stop_reason >= 0 or (any_stop and now - self._last_stop_sent >= cfg.stop_repeat_s):
-            if stop_reason < 0:
-                stop_reason = self._stop_reason(
-                    max((s.latched_faults for s in policy.segments), default=0)
-                )
-            self._last_stop_sent = now
-            self._send_all(QuickStop(stop_reason))
-        if now - self._last_heartbeat >= cfg.heartbeat_period_s:
-            self._last_heartbeat = now
-            if any_stop:
-                state_code = SupervisorState.FAULT if any_fault else SupervisorState.STOPPED
-            elif any_compliance:
-                state_code = SupervisorState.COMPLIANT
-            else:
-                state_code = SupervisorState.MONITORING
-            self._send_all(Heartbeat(state_code))
-
-    @staticmethod
-    def _stop_reason(faults: int) -> int:
-        if faults & (_F_STALE | _F_MISSING):
-            return int(StopReason.SENSOR_STALE)
-        if faults:
-            return int(StopReason.FAULT)
-        return int(StopReason.FORCE_LIMIT)
-
-    def _send_compliance(self, i: int) -> None:
-        """Admittance along the estimated force (robot base frame) at the contact disk."""
-        c = self.config.commands.compliance
-        force = self.contact_force_base(i)
-        norm = float(np.linalg.norm(force))
-        if not (math.isfinite(norm) and norm > 1e-9):
-            # No usable direction: stopping is the safe reading of "comply".
-            self._send_all(QuickStop(StopReason.FORCE_LIMIT))
-            return
-        direction = (float(force[0] / norm), float(force[1] / norm), float(force[2] / norm))
-        disk = int(self.contact.disk[i])
-        self._compliance_sent[i] = True
-        self._send_all(
-            ComplianceMode(
-                enable=True,
-                virtual_mass_kg=c.virtual_mass_kg,
-                damping_ns_per_m=c.damping_ns_per_m,
-                stiffness_n_per_m=c.stiffness_n_per_m,
-                direction=direction,
-                segment=min(i + 1, 15),
-                disk=min(max(disk, 0), 15),
-            )
-        )
-
-    def _send_all(self, command: Any) -> None:
-        sent, failed = self.robot_io.send(command)
-        self.counters.commands_sent += sent
-        self.counters.command_errors += failed
-
     # -- geometry and the snapshot -----------------------------------------------------------
-
-    def _update_geometry(self) -> None:
-        """Backbone node positions and frames of every segment, in the robot base frame."""
-        q = self.q_t  # a view of self.q; tested in numpy: 1.0 µs, torch's three ops 5.1 µs
-        if not np.isfinite(self.q).all():
-            return  # keep the last finite shape for readers
-        chain = self.chain_rows
-        if chain is not None:  # the chain's kinematics: frames of both segments, chain Jacobians
-            geo = self.groups[0].estimator.geometry()  # from the observer's own model call
-            if geo is not None:  # its disk Jacobians reach the contact stage every cycle
-                rot_t, pos_t = geo.rotation, geo.position
-            else:
-                with torch.no_grad():
-                    ck = chain.chain.kinematics(chain.to_chain(q))
-                rot_t, pos_t = ck.rotation, ck.position
-                self.contact.set_disk_jacobians(
-                    ck.jacobian[:, chain.chain.disk_nodes[0]].numpy())
-            k = self.backbone.shape[1]
-            p, c = chain.rows
-            rot_c, pos_c = rot_t.numpy()[0], pos_t.numpy()[0]
-            for i, nodes in ((p, slice(0, k)), (c, slice(k, 2 * k))):
-                np.matmul(self._mount_r[p], rot_c[nodes], out=self.node_rotation[i])
-                np.matmul(pos_c[nodes], self._mount_r[p].T, out=self.backbone[i])
-                self.backbone[i] += self._mount_p[p]
-            return
-        with torch.no_grad():
-            kin = dyn.kinematics(self.params, q)
-        rot = kin.rotation.numpy()
-        pos = kin.position.numpy()
-        self.contact.set_jacobians(kin.jacobian.numpy(), self.disk_nodes)
-        if self.coupling is not None:
-            self.coupling.update_pose(kin)
-        for i in range(len(self.names)):
-            parent = self._parent[i]
-            if parent is None:
-                r_base = self._mount_r[i]
-                p_base = self._mount_p[i]
-            else:
-                r_base = self.node_rotation[parent, -1]
-                p_base = self.backbone[parent, -1]
-            np.matmul(r_base, rot[i], out=self.node_rotation[i])
-            np.matmul(pos[i], r_base.T, out=self.backbone[i])
-            self.backbone[i] += p_base
-
-    def contact_point_base(self, i: int) -> FloatArray:
-        """Centre of segment i's contact disk in the robot base frame (NaN when none)."""
-        disk = int(self.contact.disk[i])
-        if disk < 1:
-            return np.full(3, math.nan)
-        return self.backbone[i, int(self.disk_nodes[i,
-                                                    disk - 1])]
 
     def contact_force_base(self, i: int) -> FloatArray:
         """Estimated contact force on segment i in the robot base frame, N."""
-        disk = int(self.contact.disk[i])
-        if disk < 1:
-            return np.zeros(3)
-        node = int(self.disk_nodes[i, disk - 1])
-        return self.node_rotation[i, node] @ self.contact.force_local[i]
+        return self.geometry.to_base(i, self._contact_disk(i), self.contact.force_local[i])
+
+    def _contact_disk(self, i: int) -> int:
+        """Segment i's contact disk (1…; 0: none)."""
+        return int(self.contact.disk[i])
 
     def _fill_frame(self, frame: Any, t: float) -> None:
         frame.t = t
