@@ -38,7 +38,7 @@ import gc
 import logging
 import math
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +78,7 @@ from crguard.supervisor.geometry import GeometryStage
 from crguard.supervisor.handle import LocalService, RestEndpoint, RestLauncher
 from crguard.supervisor.loop import FixedRateLoop, LoopCounters
 from crguard.supervisor.policy import Policy
+from crguard.supervisor.publish import PublishStage
 from crguard.supervisor.reaction import ReactionStage
 from crguard.supervisor.recording import (
     Recorder,
@@ -106,22 +107,6 @@ DRIVER_COUNTERS = SOURCE_COUNTERS  # per robot I/O source, in the snapshot's ord
 def _no_geometry() -> None:
     """No observer geometry (the per-segment path evaluates its own kinematics)."""
     return None
-
-
-class _Context(Sequence[Mapping[str, Any]]):
-    """Event context per segment, built only when the policy asks (on a transition)."""
-
-    def __init__(self, service: Service) -> None:
-        self._s = service
-
-    def __len__(self) -> int:
-        return len(self._s.names)
-
-    def __getitem__(self, i: int) -> Mapping[str, Any]:  # type: ignore[override]
-        return self._s.event_context(i)
-
-    def __iter__(self) -> Iterator[Mapping[str, Any]]:
-        return (self[i] for i in range(len(self)))
 
 
 class Service:
@@ -204,9 +189,6 @@ class Service:
                           else _no_geometry)
         self.geometry = GeometryStage(robot, names, self.params, self.contact, self.coupling,
                                       self.chain_rows, chain_geometry)
-        # the stage's arrays, read by the snapshot fill (the same memory, never rebound)
-        self.backbone, self.node_rotation = self.geometry.backbone, self.geometry.node_rotation
-        self.disk_nodes, self.n_disks = self.geometry.disk_nodes, self.geometry.n_disks
         self._geometry_every = cfg.geometry_every
         self.geometry.update(self.q, self.q_t)
         self._warm_up()
@@ -288,7 +270,8 @@ class Service:
         diagnostic_names = {i: e.diagnostic_names for g, e in diagnosing for i in g.rows}
         layout = SnapshotLayout(
             segments=tuple(
-                SegmentLayout(name, cfg.segments[name].estimator, n, n, k_nodes, self.n_disks,
+                SegmentLayout(name, cfg.segments[name].estimator, n, n, k_nodes,
+                              self.geometry.n_disks,
                               diagnostic_names.get(i, ()))
                 for i, name in enumerate(names)
             ),
@@ -315,7 +298,6 @@ class Service:
             self.writer.add_listener(self.recorder.log_events)
         self._levels = [0.0] * p
         self._faults = [0] * p
-        self._context = _Context(self)
         #: commands out (quick stop, compliance, heartbeat) through the robot I/O
         self.reaction = ReactionStage(self.robot_io, self.policy, cfg.commands, self.counters,
                                       self.contact_force_base, self._contact_disk)
@@ -323,6 +305,12 @@ class Service:
         self.cycle = 0
         self.stage_s: FloatArray = np.zeros(len(STAGES))
         self._ages: FloatArray = np.full(len(self.robot_io.source_names), math.inf)
+        #: the snapshot frame and the events' context, from the stages' buffers
+        self.publish = PublishStage(
+            layout, self.buffer, self.robot_io, self.contact, self.geometry, self.q, self.qd,
+            self.counters, self._diagnostics, [cfg.segments[s].estimator for s in names],
+            self.estimator_error, self._ages)
+        self._context = self.publish.contexts()
         self._stale_limit = cfg.policy.stale_limit_s
         if cfg.loop.freeze_gc:
             # The build's full collection (0.15–0.46 s on a 2-core machine), here: `start` then
@@ -567,7 +555,7 @@ class Service:
         # 10. snapshot.
         if self.cycle % self._geometry_every == 0:
             self.geometry.update(self.q, self.q_t)
-        self._fill_frame(frame, t)
+        self.publish.fill(frame, t, self.cycle)
         self.buffer.publish()
         # 11. recording.
         if self.recorder is not None:
@@ -604,76 +592,3 @@ class Service:
     def _contact_disk(self, i: int) -> int:
         """Segment i's contact disk (1…; 0: none)."""
         return int(self.contact.disk[i])
-
-    def _fill_frame(self, frame: Any, t: float) -> None:
-        frame.t = t
-        frame.sensor_time = self.robot_io.sensor_time_s(0)
-        frame.cycle = self.cycle
-        frame.cycle_us = self.buffer.stats.last_us
-        contact = self.contact
-        for i, out in enumerate(frame.segments):
-            detected = bool(contact.detected[i])
-            disk = int(contact.disk[i])
-            out.detected = detected and disk > 0
-            out.disk = disk
-            out.s_c = float(contact.s_c[i]) if detected else math.nan
-            if out.detected:
-                node = int(self.disk_nodes[i, disk - 1])
-                rot = self.node_rotation[i, node]
-                np.matmul(rot, contact.force_local[i], out=out.wrench[:3])
-                out.wrench[3:] = 0.0
-                out.contact_point[:] = self.backbone[i, node]
-            else:
-                out.wrench[:] = 0.0
-                out.contact_point[:] = math.nan
-            out.residual[:] = contact.residual[i]  # as judged (child load removed)
-            out.residual_threshold[:] = contact.threshold[i]
-            out.q[:] = self.q[i]
-            out.qdot[:] = self.qd[i]
-            out.backbone[:] = self.backbone[i]
-            np.take(self.backbone[i], self.disk_nodes[i], axis=0, out=out.disks)
-        segments = frame.segments
-        for i, codes, j in self._diagnostics:
-            segments[i].diagnostic = int(codes[j])
-        dc = frame.driver_counters
-        j = 0
-        for c in self.robot_io.source_counters():
-            dc[j] = c.received
-            dc[j + 1] = c.accepted
-            dc[j + 2] = c.malformed
-            dc[j + 3] = c.dropped
-            dc[j + 4] = c.sequence_gaps
-            dc[j + 5] = c.io_errors
-            j += 6
-        dc[j] = self.robot_io.quick_stop_active_axes()  # controllers reporting their quick stop
-        counters = self.counters
-        dc[j + 1] = counters.missed_deadlines
-        dc[j + 2] = counters.overruns
-        dc[j + 3] = counters.commands_sent
-        dc[j + 4] = counters.command_errors
-        dc[j + 5] = counters.estimator_exceptions
-
-    def event_context(self, i: int) -> dict[str, Any]:
-        """Extra data of segment i's events: contact estimate, sensor ages, faults' causes."""
-        contact = self.contact
-        data: dict[str, Any] = {
-            "estimator": self.config.segments[self.names[i]].estimator,
-            "detected": bool(contact.detected[i]),
-            "disk": int(contact.disk[i]) or None,
-            "s_c": float(contact.s_c[i]) if contact.detected[i] else None,
-            "force_local_n": [float(v) for v in contact.force_local[i]],
-            "margin": float(contact.margin[i]),
-            "diagnostic": self.layout.segments[i].diagnostic_name(
-                next((int(codes[j]) for row, codes, j in self._diagnostics if row == i), -1)),
-            # ages when this cycle polled (what the staleness check saw)
-            "sensor_age_s": {
-                name: float(a)
-                for name, a in zip(self.robot_io.source_names, self._ages, strict=True)
-            },
-        }
-        # The robot's clock (physics time in the simulation) of the sample this cycle used.
-        sensor_time = self.robot_io.sensor_time_s(i)
-        data["sensor_time_s"] = sensor_time if math.isfinite(sensor_time) else None
-        if self.estimator_error[i] is not None:
-            data["estimator_error"] = self.estimator_error[i]
-        return data
