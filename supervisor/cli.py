@@ -45,7 +45,7 @@ log = logging.getLogger("crguard")
 
 # Commands that hand their arguments to another room's tool: module, function(argv) -> int.
 DELEGATES = {
-    "simrobot": ("crguard.drivers.sim.robot", "main"),
+    "simrobot": ("crguard.drivers.sim.cli", "main"),
     "replay": ("crguard.estimators.offline.replay", "main"),
     # the estimators' studies, with the supervisor's detection suite registered beside them
     "study": ("crguard.supervisor.detection.cli", "study_main"),

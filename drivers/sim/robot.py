@@ -82,40 +82,31 @@ config, i.e. the motor driver's defaults (docs/robot.md). ``Δℓ`` and ``θ`` a
 
 from __future__ import annotations
 
-import argparse
 import bisect
 import collections
-import json
 import logging
 import math
-import signal
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from types import FrameType, TracebackType
+from types import TracebackType
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 from typing_extensions import Self
 
-from crguard.configs import shipped
-from crguard.segments import Contacts, Robot, load_robot
+from crguard.segments import Contacts, Robot
 from crguard.segments.chain import disk_arc_lengths
 from crguard.segments.dynamics import Model
 from crguard.segments.evaluator import Evaluator
-from crguard.segments.realtime import keep_heap
 from crguard.segments.simulate import MomentumPlant
 
 from ..base import Clock, DriverConfigError, DriverError
-from ..can_bus import CanBusConfig
 from ..command_types import ComplianceMode, Heartbeat, QuickStop, ReceivedCommand
-from ..protocol_can import CURRENT_LIMIT_A, MAX_AXES, MAX_DISKS, MotorStatus
+from ..protocol_can import CURRENT_LIMIT_A, MotorStatus
 from ..protocol_udp import STRING_ENCODERS
-from ..udp_io import UdpTarget
 from .plant import (
     CoupledPlant,
     EvaluatorForward,
@@ -125,8 +116,12 @@ from .plant import (
     PlantStepper,
     rest_pose,
 )
-from .scenario import Scenario, load_scenario
+from .scenario import Scenario
 from .transport import SimTransport, SimTransportConfig, UdpStringEmitter
+from .truth import ContactTruth, PastState, SimTruth
+from .wiring import SimWiring
+
+__all__ = ["ContactTruth", "PastState", "SimRobot", "SimRobotError", "SimTruth", "SimWiring"]
 
 logger = logging.getLogger(__name__)
 
@@ -137,123 +132,6 @@ HISTORY_STEPS = 8192
 
 class SimRobotError(DriverError):
     """The simulated robot could not be built or its physics failed (the message says why)."""
-
-
-# -- wiring ----------------------------------------------------------------------------------
-class SimWiring(BaseModel):
-    """Which wires carry which segment's sensors, and where commands come in."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    strings: dict[str, UdpTarget] = Field(default_factory=dict)
-    """Segment name → UDP target of its string-encoder packets (a segment left out sends none)."""
-    motor_axes: dict[str, tuple[int, int]] = Field(default_factory=dict)
-    """Segment name → CAN motor axis ids of its capstans 1, 2."""
-    skin_disks: dict[str, tuple[int, ...]] = Field(default_factory=dict)
-    """Segment name → CAN skin disk ids of its disks 1…D (base to tip)."""
-    can: CanBusConfig | None = None
-    command_bind_host: str = "127.0.0.1"
-    command_bind_port: int | None = Field(default=None, ge=0, le=65535)
-
-    @model_validator(mode="after")
-    def _distinct_ids(self) -> Self:
-        axes = [a for pair in self.motor_axes.values() for a in pair]
-        if len(set(axes)) != len(axes) or not all(0 <= a < MAX_AXES for a in axes):
-            raise ValueError(f"motor_axes: ids must be distinct, in 0..{MAX_AXES - 1}: {axes}")
-        disks = [d for ids in self.skin_disks.values() for d in ids]
-        if len(set(disks)) != len(disks) or not all(0 <= d < MAX_DISKS for d in disks):
-            raise ValueError(f"skin_disks: ids must be distinct, in 0..{MAX_DISKS - 1}: {disks}")
-        if (self.motor_axes or self.skin_disks) and self.can is None:
-            raise ValueError("motor_axes / skin_disks need a CAN bus: set `can`")
-        return self
-
-    @classmethod
-    def default_for(
-        cls,
-        robot: Robot,
-        strings_port: int | Mapping[str, int] | None = None,
-        can: CanBusConfig | None = None,
-        command_bind_port: int | None = None,
-        host: str = "127.0.0.1",
-    ) -> SimWiring:
-        """Reference wiring.
-
-        Strings: ``strings_port`` maps segment names to ports, or is one port ``N``: the last
-        segment (the tip, whose stream the string driver's default port 47801 expects) sends
-        to ``N``, the others, in config order, to ``N + 10``, ``N + 20``, … (clear of the
-        default command port 47802); None or 0: no string packets. CAN (none when ``can`` is
-        None): capstans of segment k on axes 2k, 2k+1; disks of the last segment on skin ids
-        0…, then the other segments' disks.
-        """
-        names = list(robot.segments)
-        if isinstance(strings_port, Mapping):
-            ports = dict(strings_port)
-        elif strings_port:
-            ports = {names[-1]: strings_port}
-            ports.update({n: strings_port + 10 * (k + 1) for k, n in enumerate(names[:-1])})
-        else:
-            ports = {}
-        strings = {n: UdpTarget(host=host, port=port) for n, port in ports.items()}
-        axes: dict[str, tuple[int, int]] = {}
-        disks: dict[str, tuple[int, ...]] = {}
-        if can is not None:
-            axes = {n: (2 * k, 2 * k + 1) for k, n in enumerate(names) if 2 * k + 1 < MAX_AXES}
-            next_id = 0
-            for n in [names[-1], *names[:-1]]:
-                count = len(robot.segments[n].config.disks)
-                if next_id + count > MAX_DISKS:
-                    break
-                disks[n] = tuple(range(next_id, next_id + count))
-                next_id += count
-        return cls(strings=strings, motor_axes=axes, skin_disks=disks, can=can,
-                   command_bind_host=host, command_bind_port=command_bind_port)
-
-
-# -- ground truth ----------------------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class ContactTruth:
-    """One active scripted contact: force in the local disk frame, N."""
-
-    segment: str
-    disk: int
-    s_m: float
-    force_local_n: tuple[float, float]
-
-    @property
-    def wrench_local(self) -> tuple[float, float, float, float, float, float]:
-        """``[f; m]`` in the local disk frame, N and N·m (what the dynamics applied)."""
-        return (self.force_local_n[0], self.force_local_n[1], 0.0, 0.0, 0.0, 0.0)
-
-
-@dataclass(frozen=True)
-class SimTruth:
-    """The simulated robot's true state at physics time ``t_s`` (arrays per segment name)."""
-
-    step: int
-    t_s: float
-    q: dict[str, np.ndarray]
-    """Modal coefficients (n,), 1/m."""
-    qd: dict[str, np.ndarray]
-    """Modal rates (n,), 1/(m·s)."""
-    tau_nm: dict[str, np.ndarray]
-    """Capstan torques applied over the step that led here (2,), N·m."""
-    capstan_angle_rad: dict[str, np.ndarray]
-    capstan_rate_rad_per_s: dict[str, np.ndarray]
-    contacts: tuple[ContactTruth, ...]
-    stopped: bool
-    stop_cause: str
-    compliant: bool
-    finished: bool
-
-
-class PastState(NamedTuple):
-    """A kept physics state: time s, q (1/m), q̇ (1/(m·s)) and the torques (N·m) that led
-    there, per segment name."""
-
-    t_s: float
-    q: dict[str, np.ndarray]
-    qd: dict[str, np.ndarray]
-    tau_nm: dict[str, np.ndarray]
 
 
 class _State(NamedTuple):
@@ -997,147 +875,7 @@ class SimRobot:
 
 
 # -- process entry point ---------------------------------------------------------------------
-DEFAULT_ROBOT = shipped("robots", "reference.yaml")
+if __name__ == "__main__":  # python -m crguard.drivers.sim.robot (the CLI: drivers/sim/cli.py)
+    from crguard.drivers.sim.cli import main
 
-
-def _print(obj: dict[str, Any]) -> None:
-    sys.stdout.write(json.dumps(obj) + "\n")
-    sys.stdout.flush()
-
-
-def _strings_ports(text: str) -> int | dict[str, int]:
-    """``N`` or ``name=port,name=port`` (argparse type of ``--strings-port``)."""
-    text = text.strip()
-    try:
-        if "=" not in text:
-            port = int(text)
-            if not 0 <= port <= 65535:
-                raise ValueError
-            return port
-        out: dict[str, int] = {}
-        for item in text.split(","):
-            name, port_text = item.split("=", 1)
-            out[name.strip()] = int(port_text)
-        return out
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected a port or name=port,name=port, got {text!r}") from None
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m crguard.drivers.sim.robot",
-        description="Simulated continuum robot: segment dynamics behind the crguard wire "
-                    "protocols. Prints one JSON status line per second.",
-    )
-    parser.add_argument("--scenario", required=True, help="scenario YAML (configs/scenarios/)")
-    parser.add_argument("--robot", default=str(DEFAULT_ROBOT), help="robot YAML")
-    parser.add_argument("--host", default="127.0.0.1", help="address of the supervisor side")
-    parser.add_argument("--strings-port", default="47801", type=_strings_ports,
-                        help="UDP port(s) of the string packets: N (the last segment sends to "
-                             "N, the others to N+10, N+20, ...), or name=port,name=port; "
-                             "0: none (default 47801)")
-    parser.add_argument("--command-port", type=int, default=47802,
-                        help="UDP port to receive commands on (0: any free port, printed in "
-                             "the ready line; -1: no UDP commands; default 47802)")
-    parser.add_argument("--can-interface", default="",
-                        help="python-can interface, e.g. udp_multicast or socketcan (empty: "
-                             "no CAN)")
-    parser.add_argument("--can-channel", default="crguard")
-    parser.add_argument("--can-bus-kwargs", default="{}", help="JSON object for can.Bus(...)")
-    parser.add_argument("--can-multicast-interface", default=None,
-                        help="udp_multicast: IPv4 address of the interface to use (127.0.0.1 "
-                             "keeps the frames on this host)")
-    parser.add_argument("--no-skin", action="store_true",
-                        help="emit no skin frames (for a supervisor that reads no skin)")
-    parser.add_argument("--plant", choices=["model", "compiled", "momentum", "momentum_compiled",
-                                            "linearized"], default="model",
-                        help="full nonlinear model (eager torch), the same compiled with "
-                             "torch.compile (minutes to build, ~20x faster steps), or "
-                             "linearized about the start pose (fast, small deflections)")
-    parser.add_argument("--duration-s", type=float, default=None,
-                        help="override the scenario's duration (0: until SIGTERM/SIGINT)")
-    parser.add_argument("--torch-threads", type=int, default=1,
-                        help="torch intra-op threads for the physics (1 leaves a core for "
-                             "the sensor thread)")
-    parser.add_argument("--gil-switch-interval-s", type=float, default=5e-4,
-                        help="sys.setswitchinterval for this process: short, so the 1 kHz "
-                             "sensor thread gets the GIL back promptly from the physics thread")
-    parser.add_argument("--status-interval-s", type=float, default=1.0)
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run a scenario as its own process; returns the exit status (0 done, 1 failed, 2 usage).
-
-    Lines on stdout: ``{"event": "ready", ...}`` (ports), ``{"event": "status", ...}`` every
-    ``--status-interval-s`` (``SimRobot.status()``), ``{"event": "done", ...}`` at the end.
-    """
-    parser = build_parser()
-    args = parser.parse_args(list(argv) if argv is not None else None)
-    if args.status_interval_s <= 0:
-        parser.error("--status-interval-s must be positive")
-    try:
-        robot = load_robot(args.robot)
-        scenario = load_scenario(args.scenario)
-        if args.duration_s is not None:
-            if args.duration_s < 0:
-                parser.error("--duration-s must be >= 0")
-            scenario = scenario.model_copy(update={"duration_s": args.duration_s})
-        can_config = None
-        if args.can_interface:
-            can_config = CanBusConfig(interface=args.can_interface, channel=args.can_channel,
-                                      bus_kwargs=json.loads(args.can_bus_kwargs),
-                                      multicast_interface=args.can_multicast_interface)
-        command_port = None if args.command_port < 0 else args.command_port
-        wiring = SimWiring.default_for(robot, args.strings_port, can_config, command_port,
-                                       args.host)
-        if args.no_skin:
-            wiring = wiring.model_copy(update={"skin_disks": {}})
-        unknown = set(wiring.strings) - set(robot.segments)
-        if unknown:
-            parser.error(f"--strings-port names no segment {sorted(unknown)}; the robot has "
-                         f"{list(robot.segments)}")
-        if command_port and command_port in {t.port for t in wiring.strings.values()}:
-            parser.error(f"--command-port {command_port} is also a string-packet port")
-        torch.set_num_threads(max(1, args.torch_threads))
-        keep_heap()  # as the service does: compiled plant steps without page faults
-        if not args.gil_switch_interval_s > 0:
-            parser.error("--gil-switch-interval-s must be positive")
-        sys.setswitchinterval(args.gil_switch_interval_s)
-        sim = SimRobot(robot, scenario, wiring, plant=args.plant)
-    except (ValueError, DriverError, OSError) as exc:
-        sys.stderr.write(f"simrobot: {exc}\n")
-        return 2
-    quit_requested = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        quit_requested.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    try:
-        sim.start()
-    except (DriverError, OSError) as exc:
-        sys.stderr.write(f"simrobot: {exc}\n")
-        return 2
-    try:
-        _print({"event": "ready", "scenario": scenario.name, "command_port": sim.command_port,
-                "strings": {k: v.port for k, v in wiring.strings.items()},
-                "motor_axes": wiring.motor_axes, "skin_disks": wiring.skin_disks})
-        while not quit_requested.is_set() and sim.error is None:
-            try:
-                if sim.wait_finished(args.status_interval_s):
-                    break
-            except SimRobotError:
-                break
-            _print({"event": "status", **sim.status()})
-    finally:
-        sim.stop()
-    final = sim.status()
-    _print({"event": "done", **final})
-    return 1 if sim.error is not None else 0
-
-
-if __name__ == "__main__":
     raise SystemExit(main())

@@ -33,8 +33,9 @@ from crguard.drivers.commands import (
     UdpCommandOutput,
 )
 from crguard.drivers.protocol_can import MotorStatus
+from crguard.drivers.sim.cli import main
 from crguard.drivers.sim.plant import CoupledPlant, EvaluatorForward, ModelPlant
-from crguard.drivers.sim.robot import SimRobot, SimWiring, main
+from crguard.drivers.sim.robot import SimRobot, SimWiring
 from crguard.drivers.sim.scenario import (
     ChirpProfile,
     Scenario,
