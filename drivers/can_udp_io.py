@@ -174,6 +174,8 @@ class CanUdpRobotIO(RobotIO):
         if self.skin is not None:
             names.append("skin")
         self._names = tuple(names)
+        #: the sources' counters, bound once (a driver never rebinds its counters object)
+        self._counters = tuple(d.counters for d in self.drivers)
         self._opened: list[_Opens] = []
 
     def _hub_for(self, bus: CanBusConfig) -> CanBusHub | None:
@@ -262,7 +264,7 @@ class CanUdpRobotIO(RobotIO):
         return newest.sensor_time_us * 1e-6 if newest is not None else math.nan
 
     def source_counters(self) -> Sequence[DriverCounters]:
-        return [d.counters for d in self.drivers]
+        return self._counters
 
     def has_skin(self, segment: int) -> bool:
         return self.skin is not None and self.wires[segment].skin_slots is not None

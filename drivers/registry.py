@@ -37,12 +37,17 @@ class DriverImportError(DriverError, ImportError):
     """A registered driver's module or class could not be loaded."""
 
 
-def available_drivers() -> dict[str, str]:
-    """Every registered name → "module:Class" (built-ins, then entry points over them)."""
-    table = dict(BUILTIN_DRIVERS)
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
+def _merged(builtins: Mapping[str, str], group: str) -> dict[str, str]:
+    """Built-ins, then the entry points of ``group`` over them: name → "module:Class"."""
+    table = dict(builtins)
+    for ep in entry_points(group=group):
         table[ep.name] = ep.value
     return table
+
+
+def available_drivers() -> dict[str, str]:
+    """Every registered name → "module:Class" (built-ins, then entry points over them)."""
+    return _merged(BUILTIN_DRIVERS, ENTRY_POINT_GROUP)
 
 
 def resolve_driver(name: str) -> type[Endpoint]:
@@ -89,9 +94,7 @@ _registered_robot_io: dict[str, type[RobotIO]] = {}
 
 def available_robot_io() -> dict[str, str]:
     """Every robot I/O name → "module:Class" (built-ins, entry points, then this process's)."""
-    table = dict(BUILTIN_ROBOT_IO)
-    for ep in entry_points(group=ROBOT_IO_ENTRY_POINT_GROUP):
-        table[ep.name] = ep.value
+    table = _merged(BUILTIN_ROBOT_IO, ROBOT_IO_ENTRY_POINT_GROUP)
     for name, cls in _registered_robot_io.items():
         table[name] = f"{cls.__module__}:{cls.__qualname__}"
     return table

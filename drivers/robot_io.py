@@ -50,9 +50,6 @@ from typing_extensions import Self
 from .base import Clock, DriverConfigError, DriverCounters
 from .command_types import Command
 
-STATE_INTERFACES = ("string_lengths", "capstan_angles", "capstan_torques", "skin_contact",
-                    "skin_force")
-COMMAND_INTERFACES = ("quick_stop", "compliance", "heartbeat")
 #: the counters every source reports, in the snapshot's order (see `DriverCounters`)
 SOURCE_COUNTERS = ("received", "accepted", "malformed", "dropped", "sequence_gaps", "io_errors")
 
@@ -155,7 +152,8 @@ class RobotIO(ABC):
 
     @abstractmethod
     def source_counters(self) -> Sequence[DriverCounters]:
-        """Each source's counters, in `source_names`' order."""
+        """Each source's counters, in `source_names`' order (read every cycle: return a
+        sequence built once, not a new one per call)."""
 
     def has_skin(self, segment: int) -> bool:
         """Segment ``segment`` (its index in ``segments``) has the skin interfaces."""

@@ -86,17 +86,16 @@ class EstimationStage:
         self.counters = counters
         names = list(self.names)
         self.n_coords = state.q.shape[1]
-        cfg = config
         p, n = len(names), self.n_coords
         # Estimators: one instance per estimator name, batched over its segments; a GMO with
         # velocity.source kalman gets the state estimator on the raw sensor readings.
-        est = cfg.estimators
+        est = config.estimators
         #: the readings, one row per segment: [string lengths (m) …, capstan angles (rad)]
         self.z: FloatArray = np.zeros((p, self.channels[0].n_readings))
         self.z_t = torch.from_numpy(self.z)
         groups: dict[str, list[int]] = {}
         for i, name in enumerate(names):
-            groups.setdefault(cfg.segments[name].estimator, []).append(i)
+            groups.setdefault(config.segments[name].estimator, []).append(i)
         # Two-segment robots: one observer on the coupled chain (default), or per-segment
         # observers with the coupling terms (supervisor/coupling.py).
         cp = robot.config.coupling
@@ -152,7 +151,7 @@ class EstimationStage:
             for g in self.groups if isinstance(g.estimator, ProvidesModelTerms)]
         #: the estimators asked for their inertia response (thresholds.model_uncertainty.inertia)
         self._inertia_sources: list[tuple[EstimatorGroup, ReportsInertiaResponse, Any]] = []
-        if cfg.estimators.thresholds.model_uncertainty.inertia:
+        if config.estimators.thresholds.model_uncertainty.inertia:
             for g in self.groups:
                 if isinstance(g.estimator, ReportsInertiaResponse):
                     g.estimator.track_inertia()

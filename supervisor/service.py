@@ -101,7 +101,6 @@ _F_SLACK = int(Fault.TENDON_SLACK)
 _F_STALL = int(Fault.LOOP_STALL)
 
 STAGES = ("poll", "sensing", "estimators", "contact", "publish")
-DRIVER_COUNTERS = SOURCE_COUNTERS  # per robot I/O source, in the snapshot's order
 
 
 def _no_geometry() -> None:
@@ -258,7 +257,7 @@ class Service:
         self._opened.append(self.event_log)
         self.writer = EventWriter(self.event_log)
         self.policy = Policy(cfg.policy, names)
-        counters = [f"{d}.{c}" for d in self.robot_io.source_names for c in DRIVER_COUNTERS]
+        counters = [f"{d}.{c}" for d in self.robot_io.source_names for c in SOURCE_COUNTERS]
         counters += ["motors.quick_stop_active", "loop.missed_deadlines", "loop.overruns",
                      "commands.sent", "commands.errors", "estimators.exceptions"]
         # (segment row, the estimator's diagnostic codes, its row there) for the estimators
