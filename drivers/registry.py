@@ -1,19 +1,18 @@
 """Driver and robot I/O registries: name → "module:Class", built-ins merged with entry points
 (`crguard.drivers`, `crguard.robot_io`).
 
-Like python-can's interface table: nothing is imported until a name is resolved, entry points
-(from any installed package) override built-ins of the same name, and failures raise typed
-errors that say what is missing and how to fix it.
+The table and the lazy import are the ground floor's (`crguard.configs.plugins`, shared with
+the estimator registry); failures raise this room's typed errors.
 """
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable, Mapping
-from importlib.metadata import entry_points
 from typing import Any
 
 from pydantic import BaseModel
+
+from crguard.configs.plugins import import_target, plugin_table
 
 from .base import DriverError, Endpoint
 from .robot_io import RobotIO
@@ -37,17 +36,9 @@ class DriverImportError(DriverError, ImportError):
     """A registered driver's module or class could not be loaded."""
 
 
-def _merged(builtins: Mapping[str, str], group: str) -> dict[str, str]:
-    """Built-ins, then the entry points of ``group`` over them: name → "module:Class"."""
-    table = dict(builtins)
-    for ep in entry_points(group=group):
-        table[ep.name] = ep.value
-    return table
-
-
 def available_drivers() -> dict[str, str]:
     """Every registered name → "module:Class" (built-ins, then entry points over them)."""
-    return _merged(BUILTIN_DRIVERS, ENTRY_POINT_GROUP)
+    return plugin_table(BUILTIN_DRIVERS, ENTRY_POINT_GROUP)
 
 
 def resolve_driver(name: str) -> type[Endpoint]:
@@ -59,7 +50,7 @@ def resolve_driver(name: str) -> type[Endpoint]:
             f"no driver named {name!r}; known: {', '.join(sorted(table))}. Register one under "
             f"the entry-point group {ENTRY_POINT_GROUP!r} in your package's pyproject.toml"
         )
-    cls = _import_target("driver", name, target)
+    cls = import_target("driver", name, target, DriverImportError)
     if not (isinstance(cls, type) and issubclass(cls, Endpoint)):
         raise DriverImportError(
             f"driver {name!r}: {target} is not a crguard.drivers.base.Endpoint subclass"
@@ -94,7 +85,7 @@ _registered_robot_io: dict[str, type[RobotIO]] = {}
 
 def available_robot_io() -> dict[str, str]:
     """Every robot I/O name → "module:Class" (built-ins, entry points, then this process's)."""
-    table = _merged(BUILTIN_ROBOT_IO, ROBOT_IO_ENTRY_POINT_GROUP)
+    table = plugin_table(BUILTIN_ROBOT_IO, ROBOT_IO_ENTRY_POINT_GROUP)
     for name, cls in _registered_robot_io.items():
         table[name] = f"{cls.__module__}:{cls.__qualname__}"
     return table
@@ -125,27 +116,8 @@ def resolve_robot_io(name: str) -> type[RobotIO]:
             f"robot_io.plugin: no robot I/O named {name!r}; known: {', '.join(sorted(table))}. "
             f"Register one under the entry-point group {ROBOT_IO_ENTRY_POINT_GROUP!r} in your "
             "package's pyproject.toml")
-    found = _import_target("robot I/O", name, target)
+    found = import_target("robot I/O", name, target, DriverImportError)
     if not (isinstance(found, type) and issubclass(found, RobotIO)):
         raise DriverImportError(
             f"robot I/O {name!r}: {target} is not a crguard.drivers.robot_io.RobotIO subclass")
-    return found
-
-
-def _import_target(kind: str, name: str, target: str) -> Any:
-    """The object a "module:Class" target names (typed errors that say what is missing)."""
-    module_name, _, class_name = target.partition(":")
-    if not class_name:
-        raise DriverImportError(f"{kind} {name!r} target {target!r} is not 'module:Class'")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise DriverImportError(
-            f"{kind} {name!r}: cannot import module {module_name!r} ({exc}); is the package "
-            f"that provides it installed?"
-        ) from exc
-    found = getattr(module, class_name, None)
-    if found is None:
-        raise DriverImportError(f"{kind} {name!r}: module {module_name!r} has no class "
-                                f"{class_name!r}")
     return found

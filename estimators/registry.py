@@ -1,16 +1,16 @@
 """Estimator registry: name → "module:Class", built-ins merged with entry points.
 
 Entry-point group ``crguard.estimators`` (any installed package) overrides built-ins of the same
-name. Nothing is imported until a name is resolved; failures raise typed errors that name the
-missing module or class and say how to fix it.
+name. The table and the lazy import are the ground floor's (`crguard.configs.plugins`, shared
+with the driver registry); failures raise typed errors that name the missing module or class.
 """
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Mapping, Sequence
-from importlib.metadata import entry_points
 from typing import Any
+
+from crguard.configs.plugins import import_target, plugin_table
 
 from .base import Estimator, EstimatorError
 
@@ -19,6 +19,7 @@ ENTRY_POINT_GROUP = "crguard.estimators"
 BUILTIN_ESTIMATORS: Mapping[str, str] = {
     "gmo": "crguard.estimators.gmo:MomentumObserver",
     "jfd": "crguard.estimators.jfd:JointForceDeviation",
+    "skin_fusion": "crguard.estimators.skin_fusion:SkinFusion",
 }
 
 
@@ -32,10 +33,7 @@ class EstimatorImportError(EstimatorError, ImportError):
 
 def available_estimators() -> dict[str, str]:
     """Every registered name → "module:Class" (built-ins, then entry points over them)."""
-    table = dict(BUILTIN_ESTIMATORS)
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        table[ep.name] = ep.value
-    return table
+    return plugin_table(BUILTIN_ESTIMATORS, ENTRY_POINT_GROUP)
 
 
 def resolve_estimator(name: str) -> type[Estimator]:
@@ -47,20 +45,7 @@ def resolve_estimator(name: str) -> type[Estimator]:
             f"no estimator named {name!r}; known: {', '.join(sorted(table))}. Register one "
             f"under the entry-point group {ENTRY_POINT_GROUP!r} in your package's pyproject.toml"
         )
-    module_name, _, class_name = target.partition(":")
-    if not class_name:
-        raise EstimatorImportError(f"estimator {name!r}: target {target!r} is not 'module:Class'")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise EstimatorImportError(
-            f"estimator {name!r}: cannot import module {module_name!r} ({exc}); is the package "
-            "that provides it installed, or is the entry point stale?"
-        ) from exc
-    cls = getattr(module, class_name, None)
-    if cls is None:
-        raise EstimatorImportError(
-            f"estimator {name!r}: module {module_name!r} has no class {class_name!r}")
+    cls = import_target("estimator", name, target, EstimatorImportError)
     if not (isinstance(cls, type) and issubclass(cls, Estimator)):
         raise EstimatorImportError(
             f"estimator {name!r}: {target} is not a crguard.estimators.base.Estimator subclass")

@@ -13,10 +13,15 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
-from crguard.configs import YAML_ERRORS, yaml_error_line
+from crguard.configs import (
+    ConfigError,
+    StrictFrozen,
+    format_validation_error,
+    read_yaml_mapping,
+)
+from crguard.configs.overrides import apply_overrides
 
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
@@ -27,15 +32,7 @@ FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 MAX_SENSING_CONDITION = 1.0e4
 
 
-class ConfigError(ValueError):
-    """A robot or service configuration is invalid; the message names the field and the fix."""
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class Mounting(_Strict):
+class Mounting(StrictFrozen):
     """Pose of a segment base in the world frame."""
 
     position_m: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)
@@ -54,7 +51,7 @@ class Mounting(_Strict):
         return rz @ ry @ rx
 
 
-class Backbone(_Strict):
+class Backbone(StrictFrozen):
     """Central NiTi rod (plus bellows stiffness)."""
 
     bending_stiffness_nm2: tuple[PositiveFloat, PositiveFloat] = Field(
@@ -66,7 +63,7 @@ class Backbone(_Strict):
     diameter_m: PositiveFloat = 0.006
 
 
-class Disk(_Strict):
+class Disk(StrictFrozen):
     """A spacer disk or the end disk, rigidly attached to the backbone at ``s_m``."""
 
     s_m: PositiveFloat
@@ -84,7 +81,7 @@ class Disk(_Strict):
         return (ixy, ixy, 2.0 * ixy)
 
 
-class Tendons(_Strict):
+class Tendons(StrictFrozen):
     """Two capstans, each driving one fixed-length wire loop (docs/model.md §3)."""
 
     pitch_radius_m: PositiveFloat
@@ -104,7 +101,7 @@ class Tendons(_Strict):
         return v
 
 
-class Actuation(_Strict):
+class Actuation(StrictFrozen):
     """Per-axis drive train, motor to capstan (docs/model.md §4); inertias at each part's shaft."""
 
     motor_rotor_inertia_kgm2: NonNegFloat
@@ -130,7 +127,7 @@ class Actuation(_Strict):
         )
 
 
-class StringEncoder(_Strict):
+class StringEncoder(StrictFrozen):
     """A string from a spacer disk to the end disk at (angle, radius) of the cross-section."""
 
     from_disk: Annotated[int, Field(ge=1)] = Field(description="disk number, 1 = nearest the base")
@@ -139,7 +136,7 @@ class StringEncoder(_Strict):
     metres_per_count: PositiveFloat = 2.0 * math.pi * 0.005 / 4096
 
 
-class SegmentConfig(_Strict):
+class SegmentConfig(StrictFrozen):
     """One continuum segment."""
 
     length_m: PositiveFloat
@@ -186,7 +183,7 @@ class SegmentConfig(_Strict):
         return self
 
 
-class Elbow(_Strict):
+class Elbow(StrictFrozen):
     """Motor between proximal end disk and distal base (docs/model.md §12)."""
 
     #: rotation axis in the proximal end-disk frame (docs/robot.md: its z, a choice)
@@ -197,7 +194,7 @@ class Elbow(_Strict):
     offset_m: NonNegFloat = 0.0
 
 
-class LumpedBody(_Strict):
+class LumpedBody(StrictFrozen):
     """The distal segment + its actuation unit + elbow motor lumped into the proximal end disk."""
 
     mass_kg: NonNegFloat
@@ -205,7 +202,7 @@ class LumpedBody(_Strict):
     inertia_kgm2: tuple[NonNegFloat, NonNegFloat, NonNegFloat]
 
 
-class Coupling(_Strict):
+class Coupling(StrictFrozen):
     """How the distal segment sits on the proximal one."""
 
     parent: str = "proximal"
@@ -231,7 +228,7 @@ class Coupling(_Strict):
     motor_reaction_on_parent: bool = False
 
 
-class RobotConfig(_Strict):
+class RobotConfig(StrictFrozen):
     name: str = "robot"
     gravity_world_m_per_s2: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, -9.81)
     segments: dict[str, SegmentConfig]
@@ -251,46 +248,12 @@ class RobotConfig(_Strict):
         return self
 
 
-def _format_validation_error(err: ValidationError, source: str) -> str:
-    lines = [f"invalid robot configuration {source}:"]
-    for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "<root>"
-        msg = e["msg"]
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key; remove it or check its spelling against `crguard config schema`"
-        elif e["type"] == "greater_than":
-            msg = f"{msg} (got {e.get('input')!r}); physical quantities here must be positive"
-        lines.append(f"  {loc}: {msg}")
-    return "\n".join(lines)
-
-
-def apply_overrides(data: dict[str, Any], overrides: list[str] | None) -> dict[str, Any]:
-    """Apply ``dotted.key=value`` overrides (values parsed as YAML) to a nested dict in place."""
-    for item in overrides or []:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected dotted.key=value")
-        key, raw = item.split("=", 1)
-        parts = key.strip().split(".")
-        node: Any = data
-        for p in parts[:-1]:
-            if isinstance(node, list):
-                node = node[int(p)]
-            else:
-                node = node.setdefault(p, {})
-        value = yaml.safe_load(raw)
-        if isinstance(node, list):
-            node[int(parts[-1])] = value
-        else:
-            node[parts[-1]] = value
-    return data
-
-
 def parse_robot_config(data: dict[str, Any], source: str = "") -> RobotConfig:
     """Validate a robot description, including the shape-sensing rank/conditioning check."""
     try:
         cfg = RobotConfig.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format_validation_error(err, source)) from None
+        raise ConfigError(format_validation_error(err, source, "robot")) from None
     from .sensing import sensing_matrix  # local: sensing imports this module's types
 
     for name, seg in cfg.segments.items():
@@ -316,18 +279,8 @@ def parse_robot_config(data: dict[str, Any], source: str = "") -> RobotConfig:
 
 
 def load_robot_config(path: str | Path, overrides: list[str] | None = None) -> RobotConfig:
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"robot configuration {path} does not exist") from None
-    except (OSError, UnicodeDecodeError) as err:
-        reason = err.strerror if isinstance(err, OSError) else "not UTF-8 text"
-        raise ConfigError(f"robot configuration {path} cannot be read: {reason}") from None
-    except YAML_ERRORS as err:
-        raise ConfigError(f"robot configuration {path} is {yaml_error_line(err)}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"robot configuration {path}: expected a mapping at the top level")
+    """Read, override and validate robot file ``path`` (``robot:`` at the top is optional)."""
+    data = read_yaml_mapping(path, "robot configuration")
     data = data.get("robot", data)
     apply_overrides(data, overrides)
     return parse_robot_config(data, str(path))

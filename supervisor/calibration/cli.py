@@ -26,7 +26,7 @@ import numpy as np
 import yaml
 from pydantic import ValidationError
 
-from crguard.segments.config import ConfigError
+from crguard.configs import ConfigError
 
 from .simulate import CalibrationError
 

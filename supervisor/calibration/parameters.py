@@ -29,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from crguard.segments.config import ConfigError, RobotConfig
+from crguard.configs import ConfigError
+from crguard.segments.config import RobotConfig
 
 MU_BOUNDS = (0.001, 0.8)  # a Coulomb μ of PTFE-like bushings is well inside (docs/robot.md: 0.10)
 

@@ -8,6 +8,7 @@ from importlib.metadata import EntryPoint
 
 import pytest
 
+from crguard.configs import plugins
 from crguard.estimators import registry
 from crguard.estimators.gmo import MomentumObserver
 from crguard.estimators.registry import (
@@ -39,7 +40,7 @@ def test_unknown_name() -> None:
 def test_missing_module_named(monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """A registered plugin whose module is absent (e.g. skin_fusion before it ships) fails
     with an error naming the module."""
-    monkeypatch.setattr(registry, "entry_points", lambda group: [EntryPoint(
+    monkeypatch.setattr(plugins, "entry_points", lambda group: [EntryPoint(
         "ghost", "crguard.estimators.no_such_module:Ghost", group)])
     with pytest.raises(EstimatorImportError, match="crguard.estimators.no_such_module"):
         resolve_estimator("ghost")
@@ -58,7 +59,7 @@ def test_skin_fusion_entry_point_reports_clearly() -> None:
 
 
 def test_not_an_estimator(monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    monkeypatch.setattr(registry, "entry_points", lambda group: [EntryPoint(
+    monkeypatch.setattr(plugins, "entry_points", lambda group: [EntryPoint(
         "bad", "crguard.estimators.config:GmoConfig", group)])
     with pytest.raises(EstimatorImportError, match="not a crguard.estimators.base.Estimator"):
         resolve_estimator("bad")

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from crguard.configs import ConfigError
 from crguard.drivers.sim.scenario import ScenarioError, load_scenario
-from crguard.segments.config import ConfigError
 from crguard.supervisor.config import check_overrides, load_robot_file, load_service_config
 from crguard.supervisor.reliability.fuzz import FuzzTarget, decoder_targets, fuzz
 

@@ -14,9 +14,8 @@ import numpy as np
 import pytest
 import yaml
 
-from crguard.configs import shipped
+from crguard.configs import ConfigError, shipped
 from crguard.drivers.sim.scenario import load_scenario
-from crguard.segments.config import ConfigError
 from crguard.supervisor.calibration.chirp import ChirpSpec, trajectory
 from crguard.supervisor.calibration.fit import (
     fit,
