@@ -9,18 +9,16 @@ from __future__ import annotations
 
 from typing import Annotated, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from crguard.configs import StrictFrozen
 
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class EstimatorConfig(_Strict):
+class EstimatorConfig(StrictFrozen):
     """Settings every estimator has: its sample period and the timing tolerance."""
 
     #: sample period, s (1 kHz default, the service's target rate)
@@ -36,7 +34,7 @@ class EstimatorConfig(_Strict):
     compile: bool = False
 
 
-class WindowConfig(_Strict):
+class WindowConfig(StrictFrozen):
     """GMO integration window (docs/model.md §8): none, reset every or sliding over ``n_w``."""
 
     kind: Literal["none", "reset", "sliding"] = "none"
@@ -44,7 +42,7 @@ class WindowConfig(_Strict):
     n_w: Annotated[int, Field(ge=2)] = 500
 
 
-class SensorNoiseConfig(_Strict):
+class SensorNoiseConfig(StrictFrozen):
     """Measurement noise at the sensors (not on ``q``) for the state estimator."""
 
     #: string-encoder noise, standard deviation in m (AM4096-based: mean error 0.1 mm, paper)
@@ -77,7 +75,7 @@ class StateEstimatorConfig(EstimatorConfig):
     initial_std: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (1e-2, 1e-2, 1.0)
 
 
-class VelocityConfig(_Strict):
+class VelocityConfig(StrictFrozen):
     """Where the GMO's ``q̇`` comes from.
 
     ``given``: the caller passes ``qd`` (e.g. from :class:`~crguard.estimators.state_estimation.
@@ -91,7 +89,7 @@ class VelocityConfig(_Strict):
     kalman: StateEstimatorConfig | None = None
 
 
-class ResidualFilterConfig(_Strict):
+class ResidualFilterConfig(StrictFrozen):
     """Low-pass filter on the GMO's reported residual, outside the observer's recursion.
 
     ``order`` first-order sections ``T ẏ = x − y`` in cascade, each discretized exactly for a
@@ -151,7 +149,7 @@ class GmoConfig(EstimatorConfig):
         return self
 
 
-class FilterConfig(_Strict):
+class FilterConfig(StrictFrozen):
     """Causal Gaussian FIR over the last ``length_samples`` samples (docs/model.md §9).
 
     Weight of lag ``j`` (0 = newest) is ``exp(−½((j − centre)/width)²)``, normalized. The
@@ -194,7 +192,7 @@ class JfdConfig(EstimatorConfig):
     filter: FilterConfig = FilterConfig()
 
 
-class ModelUncertainty(_Strict):
+class ModelUncertainty(StrictFrozen):
     """Relative error of the model's terms that the robot's calibration leaves (fractions).
 
     A contact-free robot whose stiffness, masses and tendon friction differ from the model's
@@ -217,7 +215,7 @@ class ModelUncertainty(_Strict):
         return bool(self.stiffness or self.gravity or self.friction or self.inertia)
 
 
-class ThresholdConfig(_Strict):
+class ThresholdConfig(StrictFrozen):
     """Dynamic per-coordinate thresholds and detection logic (docs/model.md §11)."""
 
     #: characterized constant state error as a fraction of |x| for [q, q̇, q̈]
@@ -235,7 +233,7 @@ class ThresholdConfig(_Strict):
     release: Annotated[int, Field(ge=1)] = 3
 
 
-class WrenchConfig(_Strict):
+class WrenchConfig(StrictFrozen):
     """Wrench QP of docs/model.md §10 and the localization over candidate disks."""
 
     contact: Literal["point", "wrench", "normal"] = "point"
@@ -292,3 +290,15 @@ class WrenchConfig(_Strict):
         if self.contact == "normal" and abs(nn - 1.0) > 1e-6:
             raise ValueError(f"contact normal {self.normal} must be a unit vector (|n| = {nn})")
         return self
+
+
+class SkinFusionConfig(GmoConfig):
+    """GMO settings plus the fusion's noise levels and contact levels."""
+
+    #: standard deviation of the skin's force magnitude, N
+    skin_force_std_n: PositiveFloat = 2.0
+    #: standard deviation of the residual-derived force magnitude (noise + model error), N
+    residual_force_std_n: PositiveFloat = 3.0
+    #: residual force magnitude above which the residual alone says "contact", N
+    residual_contact_n: PositiveFloat = 5.0
+    wrench: WrenchConfig = WrenchConfig()

@@ -30,7 +30,7 @@ from crguard.segments import dynamics as dyn
 
 from .base import Estimator
 from .capabilities import Diagnoses, ReadsSkin, ReportsResidualForce, TakesVelocity
-from .config import GmoConfig, PositiveFloat, WrenchConfig
+from .config import GmoConfig, SkinFusionConfig
 from .gmo import MomentumObserver
 from .velocity import VelocitySource
 from .wrench import WrenchSolver
@@ -40,18 +40,6 @@ SKIN_WITHOUT_RESIDUAL = 1
 RESIDUAL_WITHOUT_SKIN = 2
 DIAGNOSTIC_NAMES = {AGREE: "agree", SKIN_WITHOUT_RESIDUAL: "skin_without_residual",
                     RESIDUAL_WITHOUT_SKIN: "residual_without_skin"}
-
-
-class SkinFusionConfig(GmoConfig):
-    """GMO settings plus the fusion's noise levels and contact levels."""
-
-    #: standard deviation of the skin's force magnitude, N
-    skin_force_std_n: PositiveFloat = 2.0
-    #: standard deviation of the residual-derived force magnitude (noise + model error), N
-    residual_force_std_n: PositiveFloat = 3.0
-    #: residual force magnitude above which the residual alone says "contact", N
-    residual_contact_n: PositiveFloat = 5.0
-    wrench: WrenchConfig = WrenchConfig()
 
 
 class SkinFusion(Estimator, TakesVelocity, ReadsSkin, Diagnoses, ReportsResidualForce):

@@ -106,7 +106,7 @@ def test_coupled_chain_needs_one_estimator(rig_factory: Any) -> None:
 
 SKIN_FUSION = ("estimators.coupling=per_segment", "segments.distal.estimator=skin_fusion",
                "segments.distal.skin_disks=[0, 1, 2, 3, 4, 5]",
-               "estimators.plugins.skin_fusion={gain_per_s: 10.0, compile: false, "
+               "estimators.skin_fusion={gain_per_s: 10.0, compile: false, "
                "velocity: {source: kalman}}")
 
 
