@@ -8,7 +8,7 @@ velocity): what differs is the model. Both localize with the service's own conta
 (supervisor/contact.py) every cycle at 1 kHz, Jacobians refreshed every 5 cycles.
 
 - coupled: one GMO on the chain, localization over the 12 disks of both segments;
-- per_segment: the paper's (supervisor/coupling.py): the distal side lumped into the proximal
+- per_segment: the paper's (segments/coupling.py): the distal side lumped into the proximal
   end disk, distal gravity from the proximal pose, the distal contact removed from the
   proximal residual.
 
@@ -35,9 +35,9 @@ from crguard.estimators.gmo import MomentumObserver
 from crguard.segments import dynamics as dyn
 from crguard.segments import load_robot
 from crguard.segments.chain import ChainRows
+from crguard.segments.coupling import SegmentCoupling
 from crguard.supervisor.config import EstimatorSettings
 from crguard.supervisor.contact import ContactStage
-from crguard.supervisor.coupling import SegmentCoupling
 
 REPO = Path(__file__).resolve().parents[1]
 DT = 1e-3

@@ -14,7 +14,7 @@ differs from its model shows is not read as a contact.
 
 Two-segment robots: with the coupled chain (`chain`), one localization over the disks of both
 segments on the chain residual `[κ̂_parent; κ̂_child]` names the touched segment and disk (one
-point contact at a time). With per-segment observers (supervisor/coupling.py) the child segment
+point contact at a time). With per-segment observers (segments/coupling.py) the child segment
 is solved first, and its contact's load on the parent's end disk is removed from the parent's
 residual before the parent is solved (`residual` holds what each segment was judged on).
 
@@ -35,9 +35,9 @@ from crguard.estimators.point_localizer import PointLocalizer
 from crguard.estimators.thresholds import model_error_threshold
 from crguard.estimators.wrench import WrenchSolver
 from crguard.segments.chain import ChainRows
+from crguard.segments.coupling import SegmentCoupling
 from crguard.segments.robot import Robot
 from crguard.supervisor.config import EstimatorSettings
-from crguard.supervisor.coupling import SegmentCoupling
 from crguard.supervisor.policy import RatioLevel
 
 FloatArray = npt.NDArray[np.float64]
@@ -87,23 +87,7 @@ class ContactStage:
             self._order.insert(0, coupling.child)
         self.chain = chain
         if chain is not None:
-            # the candidates of both segments, numbered along the chain (parent's first)
-            cand = np.concatenate([self.candidates, self.candidates + chain.parent_disks])
-            cfg = self.wrench_cfg.model_copy(
-                update={"candidate_disks": tuple(int(c) for c in cand)})
-            self.chain_solver = WrenchSolver(chain.chain,  # type: ignore[arg-type]
-                                             chain.chain.disk_positions.numpy(), cfg)
-            self._chain_fast = _point_localizer(self.chain_solver)
-            self._chain_plain = (WrenchSolver(chain.chain,  # type: ignore[arg-type]
-                                              chain.chain.disk_positions.numpy(),
-                                              cfg.model_copy(update={"weighting": "identity"}))
-                                 if self.level_from_plain else None)
-            self._chain_plain_fast = (None if self._chain_plain is None
-                                      else _point_localizer(self._chain_plain))
-            self._chain_cand = cand
-            self._chain_jac: FloatArray = np.zeros((1, len(cand), 6, 2 * n))
-            self._chain_r: FloatArray = np.zeros((1, 2 * n))
-            self._chain_thr: FloatArray = np.zeros(2 * n)
+            self._build_chain(chain, n)
         self._jac: FloatArray = np.zeros((p, len(self.candidates), 6, n))
         self._have_jacobians = False
         noise = self.threshold_cfg.residual_noise
@@ -132,6 +116,26 @@ class ContactStage:
         self._ratio = RatioLevel(n)
         self._detect = np.ones(1, dtype=bool)
         self._set_up_weighting(robot, n, p, noise_vec)
+
+    def _build_chain(self, chain: ChainRows, n: int) -> None:
+        """The coupled chain's solver over the candidates of both segments (numbered along the
+        chain, the parent's first) and its buffers."""
+        cand = np.concatenate([self.candidates, self.candidates + chain.parent_disks])
+        cfg = self.wrench_cfg.model_copy(
+            update={"candidate_disks": tuple(int(c) for c in cand)})
+        self.chain_solver = WrenchSolver(chain.chain,  # type: ignore[arg-type]
+                                         chain.chain.disk_positions.numpy(), cfg)
+        self._chain_fast = _point_localizer(self.chain_solver)
+        self._chain_plain = (WrenchSolver(chain.chain,  # type: ignore[arg-type]
+                                          chain.chain.disk_positions.numpy(),
+                                          cfg.model_copy(update={"weighting": "identity"}))
+                             if self.level_from_plain else None)
+        self._chain_plain_fast = (None if self._chain_plain is None
+                                  else _point_localizer(self._chain_plain))
+        self._chain_cand = cand
+        self._chain_jac: FloatArray = np.zeros((1, len(cand), 6, 2 * n))
+        self._chain_r: FloatArray = np.zeros((1, 2 * n))
+        self._chain_thr: FloatArray = np.zeros(2 * n)
 
     def _set_up_weighting(self, robot: Robot, n: int, p: int, noise: FloatArray) -> None:
         """Buffers of `estimators.wrench.weighting` (docs/model.md §10): the solvers' own

@@ -3,7 +3,7 @@
 Built once from the service config: one estimator instance per estimator name, batched over
 the segments (rows) that use it, or one observer on the coupled chain ``[q_parent; q_child]``
 (``estimators.coupling: coupled``, docs/model.md §12), or per-segment observers with the
-coupling terms (``per_segment``, supervisor/coupling.py); a GMO whose ``velocity.source`` is
+coupling terms (``per_segment``, segments/coupling.py); a GMO whose ``velocity.source`` is
 ``kalman`` gets the loop's Kalman filter on the raw readings. Per cycle `EstimationStage.step`
 writes q̇ (backward difference or the state estimator's) and every row's residual (N·m² per
 modal coordinate) and validity into preallocated buffers; an estimator that raises marks only
@@ -37,10 +37,10 @@ from crguard.estimators.registry import resolve_estimator
 from crguard.estimators.state_estimation import KalmanStateEstimator
 from crguard.segments import SegmentParams
 from crguard.segments.chain import ChainRows
+from crguard.segments.coupling import SegmentCoupling
 from crguard.segments.robot import Robot
 from crguard.supervisor.config import ServiceConfig
 from crguard.supervisor.contact import ContactStage
-from crguard.supervisor.coupling import SegmentCoupling
 from crguard.supervisor.errors import ServiceError
 from crguard.supervisor.estimation import (
     EstimatorGroup,
@@ -87,36 +87,15 @@ class EstimationStage:
         names = list(self.names)
         self.n_coords = state.q.shape[1]
         p, n = len(names), self.n_coords
-        # Estimators: one instance per estimator name, batched over its segments; a GMO with
-        # velocity.source kalman gets the state estimator on the raw sensor readings.
-        est = config.estimators
         #: the readings, one row per segment: [string lengths (m) …, capstan angles (rad)]
         self.z: FloatArray = np.zeros((p, self.channels[0].n_readings))
         self.z_t = torch.from_numpy(self.z)
+        # Estimators: one instance per estimator name, batched over its segments; a GMO with
+        # velocity.source kalman gets the state estimator on the raw sensor readings.
         groups: dict[str, list[int]] = {}
         for i, name in enumerate(names):
             groups.setdefault(config.segments[name].estimator, []).append(i)
-        # Two-segment robots: one observer on the coupled chain (default), or per-segment
-        # observers with the coupling terms (supervisor/coupling.py).
-        cp = robot.config.coupling
-        self.coupling: SegmentCoupling | None = None
-        self.chain_rows: ChainRows | None = None
-        observer_params = self.params
-        two_segment = cp is not None and cp.parent in names and cp.child in names
-        try:
-            if two_segment and est.coupling == "per_segment":
-                self.coupling = SegmentCoupling(robot, names)
-                observer_params = robot.observer_params(names)
-            elif two_segment and est.coupling == "coupled":
-                if len(names) != 2 or len(groups) != 1:
-                    raise ValueError("the coupled chain is watched by one estimator: give both "
-                                     "segments the same `estimator`")
-                assert cp is not None
-                self.chain_rows = ChainRows(robot.chain(), names.index(cp.parent),
-                                            names.index(cp.child))
-        except ValueError as exc:
-            raise ServiceError(f"estimators.coupling: {exc}; or set estimators.coupling: "
-                               "independent") from exc
+        observer_params = self._wire_coupling(robot, names, groups)
         self.groups: list[EstimatorGroup] = []
         if self.chain_rows is not None:
             self.groups.append(self._chain_group(robot, estimator_classes))
@@ -128,7 +107,40 @@ class EstimationStage:
         self.residual_valid = np.zeros(p, dtype=bool)
         self._rows_force: FloatArray = np.zeros((p, n))  # a chain's outputs, per segment
         self._rows_qd: FloatArray = np.zeros((p, n))
-        # the estimators' model terms per segment row, for thresholds that follow the state
+        self._bind_model_terms(p, n)
+        self.estimator_error: list[str | None] = [None] * p
+        # the child's contact force as its observer residual sees it, for the per-segment
+        # coupling (rows of skin-fusing estimators; NaN: the contact stage's own fit)
+        self.observed_force: FloatArray = np.full((p, 3), math.nan)
+
+    def _wire_coupling(self, robot: Robot, names: list[str], groups: dict[str, list[int]]
+                       ) -> SegmentParams:
+        """Two-segment robots: one observer on the coupled chain (default), or per-segment
+        observers with the coupling terms (segments/coupling.py). The observers' params."""
+        cp = robot.config.coupling
+        est = self.config.estimators
+        self.coupling: SegmentCoupling | None = None
+        self.chain_rows: ChainRows | None = None
+        two_segment = cp is not None and cp.parent in names and cp.child in names
+        try:
+            if two_segment and est.coupling == "per_segment":
+                self.coupling = SegmentCoupling(robot, names)
+                return robot.observer_params(names)
+            if two_segment and est.coupling == "coupled":
+                if len(names) != 2 or len(groups) != 1:
+                    raise ValueError("the coupled chain is watched by one estimator: give both "
+                                     "segments the same `estimator`")
+                assert cp is not None
+                self.chain_rows = ChainRows(robot.chain(), names.index(cp.parent),
+                                            names.index(cp.child))
+        except ValueError as exc:
+            raise ServiceError(f"estimators.coupling: {exc}; or set estimators.coupling: "
+                               "independent") from exc
+        return self.params
+
+    def _bind_model_terms(self, p: int, n: int) -> None:
+        """The buffers and sources of the estimators' model terms per segment row, for
+        thresholds that follow the state and the contact fit's model-error weighting."""
         self._terms_k: FloatArray = np.zeros((p, n))
         self._terms_g: FloatArray = np.zeros((p, n))
         self._terms_f: FloatArray = np.zeros((p, n))
@@ -151,17 +163,12 @@ class EstimationStage:
             for g in self.groups if isinstance(g.estimator, ProvidesModelTerms)]
         #: the estimators asked for their inertia response (thresholds.model_uncertainty.inertia)
         self._inertia_sources: list[tuple[EstimatorGroup, ReportsInertiaResponse, Any]] = []
-        if config.estimators.thresholds.model_uncertainty.inertia:
+        if self.config.estimators.thresholds.model_uncertainty.inertia:
             for g in self.groups:
                 if isinstance(g.estimator, ReportsInertiaResponse):
                     g.estimator.track_inertia()
                     self._inertia_sources.append(
                         (g, g.estimator, np.array(g.rows, dtype=np.int64)))
-        self.estimator_error: list[str | None] = [None] * p
-        # the child's contact force as its observer residual sees it, for the per-segment
-        # coupling (rows of skin-fusing estimators; NaN: the contact stage's own fit)
-        self.observed_force: FloatArray = np.full((p, 3), math.nan)
-
 
     def _segment_group(self, robot: Robot, cls: type[Estimator], est_name: str, rows: list[int],
                        observer_params: SegmentParams) -> EstimatorGroup:

@@ -20,10 +20,10 @@ import torch
 from crguard.segments import SegmentParams
 from crguard.segments import dynamics as dyn
 from crguard.segments.chain import ChainRows
+from crguard.segments.coupling import SegmentCoupling
 from crguard.segments.evaluator import Geometry
 from crguard.segments.robot import Robot
 from crguard.supervisor.contact import ContactStage
-from crguard.supervisor.coupling import SegmentCoupling
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -17,11 +17,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from crguard.drivers.robot_io import RobotIO
+from crguard.drivers.robot_io import SOURCE_COUNTERS, RobotIO
+from crguard.estimators.capabilities import Diagnoses
+from crguard.supervisor.config import ServiceConfig
 from crguard.supervisor.contact import ContactStage
+from crguard.supervisor.estimation import EstimatorGroup
 from crguard.supervisor.geometry import GeometryStage
 from crguard.supervisor.loop import LoopCounters
-from crguard.supervisor.snapshot import SnapshotBuffer, SnapshotLayout
+from crguard.supervisor.snapshot import SegmentLayout, SnapshotBuffer, SnapshotLayout
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -144,3 +147,27 @@ class EventContexts(Sequence[Mapping[str, Any]]):
 
     def __iter__(self) -> Iterator[Mapping[str, Any]]:
         return (self[i] for i in range(len(self)))
+
+
+def snapshot_layout(config: ServiceConfig, names: Sequence[str], groups: Sequence[EstimatorGroup],
+                    io: RobotIO, n_coords: int, k_nodes: int, n_disks: int
+                    ) -> tuple[SnapshotLayout, list[tuple[int, npt.NDArray[np.integer], int]]]:
+    """The snapshot's layout (per segment: its estimator, sizes and diagnostic names; the
+    robot I/O's per-source counters, then the loop's) and the diagnostics to copy into each
+    frame: (segment row, the estimator's diagnostic codes, its row there) for the estimators
+    among ``groups`` that judge their sources (skin fusion)."""
+    counters = [f"{d}.{c}" for d in io.source_names for c in SOURCE_COUNTERS]
+    counters += ["motors.quick_stop_active", "loop.missed_deadlines", "loop.overruns",
+                 "commands.sent", "commands.errors", "estimators.exceptions"]
+    diagnosing = [(g, g.estimator) for g in groups if isinstance(g.estimator, Diagnoses)]
+    diagnostics = [(i, e.diagnostic, j) for g, e in diagnosing for j, i in enumerate(g.rows)]
+    diagnostic_names = {i: e.diagnostic_names for g, e in diagnosing for i in g.rows}
+    layout = SnapshotLayout(
+        segments=tuple(
+            SegmentLayout(name, config.segments[name].estimator, n_coords, n_coords, k_nodes,
+                          n_disks, diagnostic_names.get(i, ()))
+            for i, name in enumerate(names)),
+        driver_counters=tuple(counters),
+        unit=config.policy.unit,
+    )
+    return layout, diagnostics

@@ -21,7 +21,7 @@ Loop (`supervisor/loop.py`: deadlines `t0 + k·dt`, absolute, and the watchdog),
 
 Two-segment robots (`estimators.coupling`, docs/model.md §12): by default one observer on the
 coupled chain ``[q_parent; q_child]`` and localization over the disks of both segments, which
-names the touched segment; or the paper's per-segment observers (supervisor/coupling.py: the
+names the touched segment; or the paper's per-segment observers (segments/coupling.py: the
 parent's model carries the child lumped into its end disk, the child's gravity follows the
 parent's pose, a contact on the child is removed from the parent's residual before the parent
 is judged).
@@ -54,11 +54,8 @@ from crguard.drivers.command_types import (
     SupervisorState,
 )
 from crguard.drivers.registry import resolve_robot_io
-from crguard.drivers.robot_io import SOURCE_COUNTERS, RobotIO, SegmentChannels
+from crguard.drivers.robot_io import RobotIO
 from crguard.estimators.base import Estimator
-from crguard.estimators.capabilities import (
-    Diagnoses,
-)
 from crguard.segments.realtime import (
     SchedulingError,
     check_thread_scheduling,
@@ -78,7 +75,8 @@ from crguard.supervisor.geometry import GeometryStage
 from crguard.supervisor.handle import LocalService, RestEndpoint, RestLauncher
 from crguard.supervisor.loop import FixedRateLoop, LoopCounters
 from crguard.supervisor.policy import Policy
-from crguard.supervisor.publish import PublishStage
+from crguard.supervisor.publish import PublishStage, snapshot_layout
+from crguard.supervisor.rate_check import check_rate, time_numeric_cycle
 from crguard.supervisor.reaction import ReactionStage
 from crguard.supervisor.recording import (
     Recorder,
@@ -86,15 +84,13 @@ from crguard.supervisor.recording import (
     events_path_beside,
     side_camera,
 )
-from crguard.supervisor.snapshot import SegmentLayout, SnapshotBuffer, SnapshotLayout
+from crguard.supervisor.sensing_stage import SensingStage
+from crguard.supervisor.snapshot import SnapshotBuffer
 
 log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 
-#: cycles timed at build for the rate check (after the warm-up's 3): their median is the
-#: numeric cycle's cost that loop.max_cycle_share compares with the period
-RATE_CHECK_CYCLES = 5
 _F_NON_FINITE = int(Fault.NON_FINITE_STATE)
 _F_ESTIMATOR = int(Fault.ESTIMATOR_EXCEPTION)
 _F_SLACK = int(Fault.TENDON_SLACK)
@@ -142,8 +138,7 @@ class Service:
         #: objects frozen out of the garbage collector at start (loop.freeze_gc; the freeze is
         #: process-wide: stopping one of several services in a process unfreezes all)
         self.frozen_objects = 0
-        #: median numeric cycle (estimators and contact stage) timed at build, s
-        self.build_cycle_s = math.nan
+        self.build_cycle_s = math.nan  # until the build has timed it
         try:
             self._build(estimator_classes or {})
         except BaseException:
@@ -190,29 +185,19 @@ class Service:
                                       self.chain_rows, chain_geometry)
         self._geometry_every = cfg.geometry_every
         self.geometry.update(self.q, self.q_t)
-        self._warm_up()
+        #: median numeric cycle (estimators and contact stage) timed at build, s
+        self.build_cycle_s = time_numeric_cycle(self.estimation, self.contact, self.period,
+                                                self._clock)
+        check_rate(cfg.loop, self.build_cycle_s)
         self._build_events(robot, names)
 
     def _build_robot_io(self, robot: Robot, names: list[str]) -> None:
         """The robot I/O plugin the config names (robot_io.plugin), opened now so that a port
-        in use fails the build, not the first cycle; the shape sensor's least-squares maps."""
+        in use fails the build, not the first cycle; the shape sensing it reads for."""
         cfg = self.config
-        channels = []
-        self._pinv: list[FloatArray] = []
-        for name in names:
-            seg = robot.segments[name]
-            n_readings = seg.sensor.matrix.shape[0]
-            if n_readings != seg.sensor.n_strings + 2:
-                raise ServiceError(
-                    f"segment {name!r}: the shape sensor reads {n_readings} values; the robot "
-                    f"I/O gives it {seg.sensor.n_strings} strings and 2 capstan angles")
-            channels.append(SegmentChannels(name, seg.sensor.n_strings, len(seg.config.disks)))
-            # The shape sensor's least-squares map as a matrix: solve(I) = pinvᵀ.
-            eye = torch.eye(n_readings, dtype=seg.params.stiffness.dtype)
-            self._pinv.append(np.ascontiguousarray(seg.sensor.solve(eye).numpy().T))
-        if len({c.n_readings for c in channels}) != 1:
-            raise ServiceError("every segment needs the same sensor layout")
-        self.channels = tuple(channels)
+        #: shape sensing and the slack test (supervisor/sensing_stage.py)
+        self.sensing = SensingStage(robot, names)
+        self.channels = self.sensing.channels
         try:
             cls = resolve_robot_io(cfg.robot_io.plugin)
             io: RobotIO = cls(cfg, self.channels, clock=self._clock)
@@ -222,7 +207,7 @@ class Service:
         self.robot_io = io
 
     def _build_state(self, robot: Robot, names: list[str]) -> None:
-        """The loop's state buffers and the slack-tendon limits."""
+        """The loop's state buffers."""
         p, n = len(names), self.n_coords
         dtype = self.params.stiffness.dtype
         # State buffers (numpy, with torch views on the same memory for the estimators).
@@ -235,14 +220,6 @@ class Service:
         self.tau_t = torch.from_numpy(self.tau)
         if dtype != torch.float64:
             raise ServiceError("the service runs the model in float64 (robot dtype float64)")
-        pretension = np.array([robot.segments[s].config.tendons.pretension_n for s in names])
-        capstan_radius = np.array(
-            [robot.segments[s].config.tendons.capstan_radius_m for s in names])
-        #: capstan torque (N·m) at which a released tendon goes slack, per segment (P, 1)
-        self._slack_torque = (2.0 * capstan_radius * pretension)[:, None]
-        self._abs_tau = np.zeros_like(self.tau)
-        self._slack_sides = np.zeros(self.tau.shape, dtype=bool)
-        self._slack_rows = np.zeros(len(names), dtype=bool)
 
     def _build_events(self, robot: Robot, names: list[str]) -> None:
         """Events, policy, snapshot, the API handle and front end, the recorder."""
@@ -257,26 +234,9 @@ class Service:
         self._opened.append(self.event_log)
         self.writer = EventWriter(self.event_log)
         self.policy = Policy(cfg.policy, names)
-        counters = [f"{d}.{c}" for d in self.robot_io.source_names for c in SOURCE_COUNTERS]
-        counters += ["motors.quick_stop_active", "loop.missed_deadlines", "loop.overruns",
-                     "commands.sent", "commands.errors", "estimators.exceptions"]
-        # (segment row, the estimator's diagnostic codes, its row there) for the estimators
-        # that judge their sources (skin fusion), copied into each cycle's snapshot
-        diagnosing = [(g, g.estimator) for g in self.groups
-                      if isinstance(g.estimator, Diagnoses) and self.chain_rows is None]
-        self._diagnostics: list[tuple[int, npt.NDArray[np.integer], int]] = [
-            (i, e.diagnostic, j) for g, e in diagnosing for j, i in enumerate(g.rows)]
-        diagnostic_names = {i: e.diagnostic_names for g, e in diagnosing for i in g.rows}
-        layout = SnapshotLayout(
-            segments=tuple(
-                SegmentLayout(name, cfg.segments[name].estimator, n, n, k_nodes,
-                              self.geometry.n_disks,
-                              diagnostic_names.get(i, ()))
-                for i, name in enumerate(names)
-            ),
-            driver_counters=tuple(counters),
-            unit=cfg.policy.unit,
-        )
+        layout, self._diagnostics = snapshot_layout(
+            cfg, names, self.groups if self.chain_rows is None else [], self.robot_io, n,
+            k_nodes, self.geometry.n_disks)
         self.layout = layout
         self.buffer = SnapshotBuffer(layout, stats_window=cfg.loop.stats_window)
         self.handle = LocalService(
@@ -316,48 +276,6 @@ class Service:
             # freezes in 0.04 s, and a robot started before it (`crguard sim`'s) does not run
             # that long unwatched (its scenario clock would eat into `loop.settle_s`).
             gc.collect()
-
-    def _warm_up(self, cycles: int = 3, timed: int = RATE_CHECK_CYCLES) -> None:
-        """Run the model path at the straight pose, ``cycles`` times so first-call costs (lazy
-        initialisation inside torch) fall in the build and ``timed`` more for the rate check
-        (:meth:`_check_rate`), then reset every estimator."""
-        clock = self._clock
-        times = []
-        est = self.estimation
-        with torch.no_grad():
-            for k in range(cycles + timed):
-                start = clock()
-                for g in self.groups:
-                    q, tau, z = g.take(self.q_t), g.take(self.tau_t), est.readings(g)
-                    qd = None
-                    if g.standalone is not None:
-                        qd = g.standalone.step(z, tau).qd
-                    g.estimator.step(k * self.period, q, tau, qd)
-                self.contact.update(self.residual, self.residual_valid, self._observed_force)
-                if k >= cycles:
-                    times.append(clock() - start)
-        for g in self.groups:
-            g.estimator.reset()
-            if g.standalone is not None:
-                g.standalone.restart()
-        self.contact.reset()
-        self.build_cycle_s = float(np.median(times)) if times else math.nan
-        self._check_rate()
-
-    def _check_rate(self) -> None:
-        """Refuse a loop rate whose period leaves the numeric cycle less than its share."""
-        share = self.config.loop.max_cycle_share
-        cost = self.build_cycle_s
-        if share is None or not math.isfinite(cost) or cost <= share * self.period:
-            return
-        highest = share / cost
-        raise RateError(
-            f"loop.rate_hz={self.config.loop.rate_hz:g} cannot be held here: the numeric "
-            f"cycle (estimators and contact stage) takes {cost * 1e3:.2f} ms (median of "
-            f"{RATE_CHECK_CYCLES} cycles at build), more than {share:.0%} of the "
-            f"{self.period * 1e3:.3g} ms period (loop.max_cycle_share); the highest rate that "
-            f"fits is {highest:.0f} Hz: set loop.rate_hz at or below it, or make the cycle "
-            "cheaper (estimators.<name>.compile=true)", cost, highest)
 
     def _open(self, endpoint: Any) -> None:
         endpoint.open()
@@ -501,10 +419,9 @@ class Service:
             self.reaction.stale_stop(now)
         io.read(self.z, self.tau)
         # 4. shape sensing: q per segment.
-        q, z = self.q, self.z
-        for i, pinv in enumerate(self._pinv):
-            np.matmul(pinv, z[i], out=q[i])
-        slack = self._slack()
+        q = self.q
+        self.sensing.shape(self.z, q)
+        slack = self.sensing.slack(self.tau)
         # 5. filtered q̇; 6. estimators, batched.
         finite_q: npt.NDArray[np.bool_] = np.asarray(np.isfinite(q).all(axis=1))
         t2 = clock()
@@ -569,16 +486,6 @@ class Service:
         return {name: float(v) / n * 1e6 for name, v in zip(STAGES, self.stage_s, strict=True)}
 
     # -- cycle stages ------------------------------------------------------------------------
-
-    def _slack(self) -> npt.NDArray[np.bool_]:
-        """A released tendon goes slack when its side's tension at the capstan,
-        pretension ∓ τ/(2 r_c), reaches zero (the test of segments/friction.py): where
-        |τ| ≥ 2 r_c · pretension (NaN τ: not slack; a missing sensor faults on its own)."""
-        torque = self._abs_tau
-        np.abs(self.tau, out=torque)
-        np.greater_equal(torque, self._slack_torque, out=self._slack_sides)
-        return np.logical_or(self._slack_sides[:, 0], self._slack_sides[:, 1],
-                             out=self._slack_rows)
 
     def _estimate(self, t: float) -> None:
         """q̇ and every estimator once (the estimation stage; benchmarks time it alone)."""

@@ -16,7 +16,8 @@ from typing import Any
 import pytest
 
 from crguard.supervisor import cli
-from crguard.supervisor.service import RATE_CHECK_CYCLES, RateError
+from crguard.supervisor.errors import RateError
+from crguard.supervisor.rate_check import RATE_CHECK_CYCLES
 
 EAGER_1KHZ = ("loop.rate_hz=1000", "estimators.gmo.compile=false")
 

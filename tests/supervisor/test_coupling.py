@@ -18,7 +18,7 @@ from crguard.drivers.sim.robot import SimRobot, SimWiring
 from crguard.drivers.sim.scenario import load_scenario
 from crguard.segments import dynamics as dyn
 from crguard.segments import load_robot
-from crguard.supervisor.coupling import SegmentCoupling
+from crguard.segments.coupling import SegmentCoupling
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -1,0 +1,68 @@
+"""The loop's sensing stage: shape sensing (the readings → modal coefficients ``q``) and the
+slack-tendon test on the capstan torques.
+
+Each segment's shape sensor is a least-squares map from its readings (string lengths in m,
+capstan angles in rad) to ``q`` (modal curvature coefficients, 1/m); it is linear, so it is
+held as one matrix per segment and applied in place. A released tendon goes slack when its
+side's tension at the capstan, pretension ∓ τ/(2 r_c), reaches zero (the test of
+segments/friction.py): where |τ| ≥ 2 r_c · pretension. Nothing here allocates per cycle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from crguard.drivers.robot_io import SegmentChannels
+from crguard.segments.robot import Robot
+from crguard.supervisor.errors import ServiceError
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class SensingStage:
+    """Shape sensing and the slack test for the service's segments, built once."""
+
+    def __init__(self, robot: Robot, names: list[str]) -> None:
+        channels = []
+        #: per segment, the shape sensor's least-squares map as a matrix (n, readings)
+        self.pinv: list[FloatArray] = []
+        for name in names:
+            seg = robot.segments[name]
+            n_readings = seg.sensor.matrix.shape[0]
+            if n_readings != seg.sensor.n_strings + 2:
+                raise ServiceError(
+                    f"segment {name!r}: the shape sensor reads {n_readings} values; the robot "
+                    f"I/O gives it {seg.sensor.n_strings} strings and 2 capstan angles")
+            channels.append(SegmentChannels(name, seg.sensor.n_strings, len(seg.config.disks)))
+            # solve(I) = pinvᵀ: the least-squares map applied to every unit reading
+            eye = torch.eye(n_readings, dtype=seg.params.stiffness.dtype)
+            self.pinv.append(np.ascontiguousarray(seg.sensor.solve(eye).numpy().T))
+        if len({c.n_readings for c in channels}) != 1:
+            raise ServiceError("every segment needs the same sensor layout")
+        #: what the robot I/O reads per segment (strings, capstans, skin disks)
+        self.channels = tuple(channels)
+        pretension = np.array([robot.segments[s].config.tendons.pretension_n for s in names])
+        capstan_radius = np.array(
+            [robot.segments[s].config.tendons.capstan_radius_m for s in names])
+        #: capstan torque (N·m) at which a released tendon goes slack, per segment (P, 1)
+        self.slack_torque = (2.0 * capstan_radius * pretension)[:, None]
+        p = len(names)
+        self._abs_tau = np.zeros((p, 2))
+        self._slack_sides = np.zeros((p, 2), dtype=bool)
+        self._slack_rows = np.zeros(p, dtype=bool)
+
+    def shape(self, z: FloatArray, q: FloatArray) -> None:
+        """``q`` (P, n) from the readings ``z`` (P, m), in place."""
+        for i, pinv in enumerate(self.pinv):
+            np.matmul(pinv, z[i], out=q[i])
+
+    def slack(self, tau: FloatArray) -> npt.NDArray[np.bool_]:
+        """(P,) whether a tendon of the segment is slack at capstan torques ``tau`` (P, 2),
+        N·m (NaN τ: not slack; a missing sensor faults on its own). A view, reused."""
+        torque = self._abs_tau
+        np.abs(tau, out=torque)
+        np.greater_equal(torque, self.slack_torque, out=self._slack_sides)
+        return np.logical_or(self._slack_sides[:, 0], self._slack_sides[:, 1],
+                             out=self._slack_rows)
