@@ -3,19 +3,14 @@
 Units: positions m (robot base frame), forces N (drawn at `force_scale` m per N), residuals in
 the estimator's units, cycle times µs; the `loop_time` timeline is the loop's time in s.
 
-Build, then run: `Recorder(...)` starts a writer process that opens an explicit
-`rr.RecordingStream` (never the global one) with its sinks (an .rrd file per run by default;
-optionally a spawned or connected viewer), sends the blueprint and logs static data once.
-`log_cycle` is called by the loop every cycle; it keeps every `decimation`-th cycle by copying
-floats into a preallocated column block, and a forwarding thread writes each full block to the
-writer process with one pipe write; the writer sends it with `send_columns`. Events go to a text
-log the same way (`log_events`, from the event writer's thread). The loop's process never calls
-into rerun after the build.
-
-Why a process: rerun's Python side spends ~4 ms of interpreter time per block (37 entity
-columns, measured). On a thread of the loop's process it held the GIL in 0.5 ms slices while
-the loop waited for it: at 1 kHz the loop's p99 cycle was 2.3-2.4 ms with the sends and
-1.4 ms with them replaced by a sleep (benchmarks/bench_service.py, README).
+Build, then run: `Recorder(...)` starts a writer process (:mod:`.recording_writer`) that opens
+an explicit `rr.RecordingStream` (never the global one) with its sinks (an .rrd file per run by
+default; optionally a spawned or connected viewer), sends the blueprint and logs static data
+once. `log_cycle` is called by the loop every cycle; it keeps every `decimation`-th cycle by
+copying floats into a preallocated column block (:mod:`.recording_layout`), and a forwarding
+thread writes each full block to the writer process with one pipe write; the writer sends it
+with `send_columns`. Events go to a text log the same way (`log_events`, from the event
+writer's thread). The loop's process never calls into rerun after the build.
 """
 
 from __future__ import annotations
@@ -31,43 +26,48 @@ import threading
 import time
 import uuid
 from collections.abc import Sequence
-from dataclasses import dataclass
 from datetime import datetime, timezone
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
-import rerun as rr
-import rerun.blueprint as rrb
 
 from crguard.supervisor.events import EventKind, LoggedEvent
-from crguard.supervisor.process_env import become_helper_process
+from crguard.supervisor.recording_layout import (
+    BACKBONE,
+    CONTACT_FORCE,
+    CYCLE_US,
+    DISKS,
+    EVENTS,
+    FORCE,
+    FORCE_HIGH,
+    FORCE_LEVEL,
+    FORCE_LOW,
+    RESIDUAL,
+    RESIDUALS,
+    ROBOT,
+    THRESHOLD,
+    TIMELINE,
+    Block,
+    Camera,
+    RecordingError,
+    blueprint,
+    side_camera,
+)
+from crguard.supervisor.recording_writer import WriterSpec
 from crguard.supervisor.settings import RecordingSettings
-from crguard.supervisor.snapshot import FloatArray, Frame, SnapshotLayout
+from crguard.supervisor.snapshot import Frame, SnapshotLayout
+
+__all__ = [
+    "BACKBONE", "CONTACT_FORCE", "CYCLE_US", "DISKS", "EVENTS", "FORCE", "FORCE_HIGH",
+    "FORCE_LEVEL", "FORCE_LOW", "RESIDUAL", "RESIDUALS", "ROBOT", "THRESHOLD", "TIMELINE",
+    "Camera", "Recorder", "RecordingError", "blueprint", "default_path", "events_path_beside",
+    "side_camera",
+]
 
 log = logging.getLogger(__name__)
 
-TIMELINE = "loop_time"
-
-# Entity paths ("{segment}", "{i}" filled per segment / residual coordinate).
-ROBOT = "robot"
-BACKBONE = "robot/{segment}/backbone"
-DISKS = "robot/{segment}/disks"
-CONTACT_FORCE = "robot/{segment}/contact/force"
-RESIDUALS = "residuals/{segment}"
-RESIDUAL = "residuals/{segment}/r{i}"
-THRESHOLD = "residuals/{segment}/threshold{i}"
-FORCE = "force/{segment}"
-FORCE_LEVEL = "force/{segment}/level"
-FORCE_LOW = "force/{segment}/low"
-FORCE_HIGH = "force/{segment}/high"
-EVENTS = "events"
-CYCLE_US = "loop/cycle_us"
-
-_SEGMENT_COLOURS = ((66, 135, 245), (245, 166, 35), (80, 200, 120), (200, 80, 200))
-_CONTACT_COLOUR = (230, 40, 40)
 _EVENT_LEVEL = {
     EventKind.STOP: "ERROR",
     EventKind.FAULT: "ERROR",
@@ -75,10 +75,6 @@ _EVENT_LEVEL = {
     EventKind.CONTACT_ONSET: "WARN",
     EventKind.ACK_REFUSED: "WARN",
 }
-
-
-class RecordingError(RuntimeError):
-    """The recording could not be set up."""
 
 
 def default_path(settings: RecordingSettings, now: datetime | None = None) -> Path:
@@ -100,299 +96,6 @@ def events_path_beside(recording: Path) -> Path:
         k += 1
     return path
 
-
-@dataclass(frozen=True)
-class Camera:
-    """Where the 3D view's eye starts: its position and look target, m, robot base frame."""
-
-    position: tuple[float, float, float]
-    look_target: tuple[float, float, float]
-
-
-def side_camera(base_m: Sequence[float], axis: Sequence[float], length_m: float) -> Camera:
-    """An eye beside and a little above a robot that leaves ``base_m`` along the unit
-    ``axis`` for ``length_m`` (its straight pose), framing the whole length (+z is up)."""
-    base = np.asarray(base_m, dtype=float)
-    ax = np.asarray(axis, dtype=float)
-    ax = ax / np.linalg.norm(ax)
-    up = np.array([0.0, 0.0, 1.0])
-    side = np.cross(up, ax)
-    if np.linalg.norm(side) < 1e-6:  # a vertical robot: look from −y
-        side = np.array([0.0, 1.0, 0.0])
-    side /= np.linalg.norm(side)
-    target = base + 0.5 * length_m * ax - 0.1 * length_m * up
-    eye = target - 1.6 * length_m * side + 0.5 * length_m * up  # fits a tall, narrow view
-    return Camera(tuple(map(float, eye)), tuple(map(float, target)))  # type: ignore[arg-type]
-
-
-def blueprint(layout: SnapshotLayout, camera: Camera | None = None) -> rrb.Blueprint:
-    """Default layout: 3D robot | residuals beside thresholds, force level, loop timing | events.
-    ``camera``: the 3D view's starting eye (None: the viewer's own choice)."""
-    series: list[Any] = [
-        rrb.TimeSeriesView(origin=RESIDUALS.format(segment=s), name=f"{s} residuals")
-        for s in layout.names
-    ]
-    series.append(rrb.TimeSeriesView(origin="force", name=f"force level ({layout.unit})"))
-    series.append(rrb.TimeSeriesView(origin="loop", name="loop cycle (µs)"))
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(origin=ROBOT, name="robot", eye_controls=None if camera is None
-                              else rrb.EyeControls3D(position=camera.position,
-                                                     look_target=camera.look_target,
-                                                     eye_up=(0.0, 0.0, 1.0))),
-            rrb.Vertical(*series),
-            rrb.TextLogView(origin=EVENTS, name="events"),
-            column_shares=[3, 3, 2],
-        ),
-        collapse_panels=True,
-    )
-
-
-def _block_fields(layout: SnapshotLayout, n: int) -> list[tuple[str, tuple[int, ...], Any]]:
-    """(name, shape, dtype) of every column of an ``n``-sample block, in buffer order."""
-    fields: list[tuple[str, tuple[int, ...], Any]] = [("t", (n,), np.float64),
-                                                      ("cycle_us", (n,), np.float64)]
-    for s in layout.segments:
-        fields += [("backbone", (n, s.n_points, 3), np.float64),
-                   ("disks", (n, s.n_disks, 3), np.float64),
-                   ("origin", (n, 3), np.float64),
-                   ("vector", (n, 3), np.float64),
-                   ("detected", (n,), np.int64),
-                   ("residual", (n, s.n_residual), np.float64),
-                   ("threshold", (n, s.n_residual), np.float64),
-                   ("level", (n, 3), np.float64)]  # level, low, high
-    return fields
-
-
-class _Block:
-    """Columns for ``size`` decimated samples of every entity, all views into one contiguous
-    byte buffer: the loop's process writes it to the writer process with one pipe write, and
-    the writer receives it into a block of the same layout."""
-
-    def __init__(self, layout: SnapshotLayout, size: int) -> None:
-        self.n = 0
-        fields = _block_fields(layout, size)
-        self.buffer = np.zeros(sum(int(np.prod(shape)) * 8 for _, shape, _ in fields),
-                               dtype=np.uint8)  # every dtype is 8 bytes: views stay aligned
-        views: dict[str, list[Any]] = {}
-        offset = 0
-        for name, shape, dtype in fields:
-            view = np.ndarray(shape, dtype=dtype, buffer=self.buffer, offset=offset)
-            offset += view.nbytes
-            views.setdefault(name, []).append(view)
-        self.t: FloatArray = views["t"][0]
-        self.cycle_us: FloatArray = views["cycle_us"][0]
-        self.backbone: list[FloatArray] = views.get("backbone", [])
-        self.disks: list[FloatArray] = views.get("disks", [])
-        self.origin: list[FloatArray] = views.get("origin", [])
-        self.vector: list[FloatArray] = views.get("vector", [])
-        self.detected: list[npt.NDArray[np.int64]] = views.get("detected", [])
-        self.residual: list[FloatArray] = views.get("residual", [])
-        self.threshold: list[FloatArray] = views.get("threshold", [])
-        self.level: list[FloatArray] = views.get("level", [])
-
-
-@dataclass(frozen=True)
-class _WriterSpec:
-    """What the writer process needs to open the recording (pickled to it at start)."""
-
-    settings: RecordingSettings
-    layout: SnapshotLayout
-    path: Path | None
-    recording_id: str
-    camera: Camera | None
-    block_samples: int
-
-
-class _Writer:
-    """The rerun side, in the writer process: the stream, its sinks, blueprint and static
-    data; then blocks of samples and event texts as they come."""
-
-    def __init__(self, spec: _WriterSpec) -> None:
-        self.spec = spec
-        self.rec = rr.RecordingStream(spec.settings.application_id,
-                                      recording_id=spec.recording_id)
-        self._blueprint = blueprint(spec.layout, spec.camera)
-        self._open_sinks()
-        self._log_static()
-
-    def _open_sinks(self) -> None:
-        sinks: list[Any] = []
-        if self.spec.path is not None:
-            self.spec.path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(self.spec.path)))
-        url = self.spec.settings.connect
-        if self.spec.settings.spawn:
-            port = self.spec.settings.spawn_port
-            self.rec.spawn(port=port, connect=False)
-            url = url or f"rerun+http://127.0.0.1:{port}/proxy"
-        if url:
-            sinks.append(rr.GrpcSink(url))
-        if not sinks:
-            raise RecordingError("no recording sink: enable save, spawn or connect")
-        try:
-            self.rec.set_sinks(*sinks, default_blueprint=self._blueprint)
-        except Exception as exc:
-            raise RecordingError(f"cannot open the recording sinks: {exc}") from exc
-
-    def _log_static(self) -> None:
-        rec = self.rec
-        rec.log(ROBOT, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        for k, seg in enumerate(self.spec.layout.segments):
-            colour = _SEGMENT_COLOURS[k % len(_SEGMENT_COLOURS)]
-            name = seg.name
-            for i in range(seg.n_residual):
-                rec.log(
-                    RESIDUAL.format(segment=name, i=i),
-                    rr.SeriesLines(colors=[colour], names=[f"r{i}"], widths=[1.5]),
-                    static=True,
-                )
-                rec.log(
-                    THRESHOLD.format(segment=name, i=i),
-                    rr.SeriesLines(colors=[(150, 150, 150)], names=[f"threshold{i}"], widths=[1.0]),
-                    static=True,
-                )
-            rec.log(
-                FORCE_LEVEL.format(segment=name),
-                rr.SeriesLines(colors=[colour], names=[f"{name} level"]),
-                static=True,
-            )
-            rec.log(
-                FORCE_LOW.format(segment=name),
-                rr.SeriesLines(colors=[(240, 200, 0)], names=[f"{name} low"]),
-                static=True,
-            )
-            rec.log(
-                FORCE_HIGH.format(segment=name),
-                rr.SeriesLines(colors=[_CONTACT_COLOUR], names=[f"{name} high"]),
-                static=True,
-            )
-            # Colours and radii are static; the geometry itself is sent per sample.
-            rec.log(
-                BACKBONE.format(segment=name),
-                rr.LineStrips3D.from_fields(colors=[colour], radii=[0.004]),
-                static=True,
-            )
-            rec.log(
-                DISKS.format(segment=name),
-                rr.Points3D.from_fields(colors=[colour], radii=[0.012]),
-                static=True,
-            )
-            rec.log(
-                CONTACT_FORCE.format(segment=name),
-                rr.Arrows3D.from_fields(colors=[_CONTACT_COLOUR], radii=[0.003]),
-                static=True,
-            )
-        rec.log(CYCLE_US, rr.SeriesLines(names=["cycle compute (µs)"]), static=True)
-        # Not static: a static text would shadow every later event on the same entity.
-        rec.set_time(TIMELINE, duration=0.0)
-        rec.log(EVENTS, rr.TextLog(f"recording {self.spec.recording_id} started", level="INFO"))
-
-    def log_events(self, events: Sequence[tuple[float, str, str]]) -> None:
-        """``(loop time s, text, level)`` of committed events, as a text log."""
-        for t, text, level in events:
-            self.rec.set_time(TIMELINE, duration=t)
-            self.rec.log(EVENTS, rr.TextLog(text, level=level))
-
-    def send(self, b: _Block, n: int) -> None:
-        """Send the first ``n`` samples of ``b`` with one ``send_columns`` per entity."""
-        if n == 0:
-            return
-        rec = self.rec
-        times = [rr.TimeColumn(TIMELINE, duration=b.t[:n].copy())]
-        rec.send_columns(
-            CYCLE_US, indexes=times, columns=rr.Scalars.columns(scalars=b.cycle_us[:n])
-        )
-        for k, seg in enumerate(self.spec.layout.segments):
-            name = seg.name
-            rec.send_columns(
-                BACKBONE.format(segment=name),
-                indexes=times,
-                columns=rr.LineStrips3D.columns(strips=list(b.backbone[k][:n])).partition(
-                    np.ones(n, dtype=np.int64)
-                ),
-            )
-            rec.send_columns(
-                DISKS.format(segment=name),
-                indexes=times,
-                columns=rr.Points3D.columns(
-                    positions=b.disks[k][:n].reshape(n * seg.n_disks, 3)
-                ).partition(np.full(n, seg.n_disks, dtype=np.int64)),
-            )
-            mask = b.detected[k][:n].astype(bool)
-            rec.send_columns(
-                CONTACT_FORCE.format(segment=name),
-                indexes=times,
-                columns=rr.Arrows3D.columns(
-                    origins=b.origin[k][:n][mask],
-                    vectors=b.vector[k][:n][mask],
-                ).partition(b.detected[k][:n]),
-            )
-            for i in range(seg.n_residual):
-                rec.send_columns(
-                    RESIDUAL.format(segment=name, i=i),
-                    indexes=times,
-                    columns=rr.Scalars.columns(scalars=b.residual[k][:n, i]),
-                )
-                rec.send_columns(
-                    THRESHOLD.format(segment=name, i=i),
-                    indexes=times,
-                    columns=rr.Scalars.columns(scalars=b.threshold[k][:n, i]),
-                )
-            lv = b.level[k][:n]
-            for path, col in ((FORCE_LEVEL, 0), (FORCE_LOW, 1), (FORCE_HIGH, 2)):
-                rec.send_columns(
-                    path.format(segment=name),
-                    indexes=times,
-                    columns=rr.Scalars.columns(scalars=lv[:, col]),
-                )
-
-    def close(self) -> None:
-        """Flush every sink and finish the .rrd (its footer)."""
-        self.rec.flush(timeout_sec=10.0)
-        self.rec.disconnect()
-
-
-def _writer_main(fd: int) -> None:
-    """The writer process on socket ``fd``: read the spec, open the recording, report ready
-    (or why not), then log what the loop's process sends until it says stop or goes away (its
-    end of the socket closes)."""
-    # signals ignored: it ends when its parent closes the recording, so the file is finished
-    become_helper_process("crguard-recorder")
-    conn = Connection(fd)
-    try:
-        spec: _WriterSpec = conn.recv()
-        writer = _Writer(spec)
-    except Exception as exc:  # the reason goes to the build, which raises RecordingError
-        with contextlib.suppress(OSError):
-            conn.send(("error", f"{type(exc).__name__}: {exc}"))
-        return
-    conn.send(("ready", None))
-    block = _Block(spec.layout, spec.block_samples)
-    blocks = 0
-    try:
-        while True:
-            try:
-                kind, arg = conn.recv()
-                if kind == "block":
-                    conn.recv_bytes_into(block.buffer)
-            except (EOFError, OSError):
-                log.error("the supervisor's process went away; finishing the recording")
-                break
-            if kind == "stop":
-                break
-            try:
-                if kind == "block":
-                    writer.send(block, arg)
-                    blocks += 1
-                elif kind == "events":
-                    writer.log_events(arg)
-            except Exception:
-                log.exception("writing to the recording failed")
-    finally:
-        writer.close()
-        with contextlib.suppress(OSError):
-            conn.send(("closed", blocks))
 
 
 _STOP = object()
@@ -425,7 +128,7 @@ class Recorder:
         self.path: Path | None = default_path(settings) if settings.save else None
         self.recording_id = recording_id or str(uuid.uuid4())
         size = settings.block_samples
-        self._blocks = [_Block(layout, size), _Block(layout, size)]
+        self._blocks = [Block(layout, size), Block(layout, size)]
         self._active = 0
         #: the forwarder's message for each full block, built once (the loop allocates nothing)
         self._block_items = (("block", 0), ("block", 1))
@@ -453,7 +156,7 @@ class Recorder:
         finally:
             theirs.close()
         self._conn = Connection(ours.detach())
-        self._conn.send(_WriterSpec(settings, layout, self.path, self.recording_id, camera,
+        self._conn.send(WriterSpec(settings, layout, self.path, self.recording_id, camera,
                                     size))
         self._await_ready(start_timeout_s)
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
@@ -619,8 +322,8 @@ class Recorder:
 
 
 if __name__ == "__main__":
-    # the writer process (started by Recorder): its classes come from the package module, so
-    # the pickled spec and this code agree
-    from crguard.supervisor.recording import _writer_main as main
+    # the writer process (started by Recorder): its code and the pickled spec's class come
+    # from the package module crguard.supervisor.recording_writer
+    from crguard.supervisor.recording_writer import writer_main
 
-    main(int(sys.argv[1]))
+    writer_main(int(sys.argv[1]))
