@@ -42,7 +42,8 @@ def format_validation_error(err: ValidationError, source: str, what: str = "serv
     example; a refused value is shown (shortened) beside the reason; a positive-only physical
     quantity says so.
     """
-    lines = [f"invalid {what} configuration {source}:"]
+    lines = [f"invalid {what} configuration {source}:" if source
+             else f"invalid {what} configuration:"]
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "<root>"
         kind, msg = e["type"], e["msg"].replace("Value error, ", "")

@@ -27,11 +27,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 from typing_extensions import Self
 
-from crguard.configs import YAML_ERRORS, yaml_error_line
+from crguard.configs import StrictFrozen, format_validation_error, read_yaml_mapping
 
 if TYPE_CHECKING:
     from crguard.segments import Robot
@@ -49,12 +48,8 @@ class ScenarioError(ValueError):
     """A scenario is invalid; the message names the field and what to change."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
 # -- time profiles ---------------------------------------------------------------------------
-class ConstantProfile(_Strict):
+class ConstantProfile(StrictFrozen):
     """``value`` for all time (unit: the parent key's, e.g. degrees under ``angle_deg``)."""
 
     kind: Literal["constant"]
@@ -67,7 +62,7 @@ class ConstantProfile(_Strict):
         return 0.0
 
 
-class RampProfile(_Strict):
+class RampProfile(StrictFrozen):
     """``start_value`` until ``start_s``, linear to ``end_value`` at ``end_s``, then held."""
 
     kind: Literal["ramp"]
@@ -96,7 +91,7 @@ class RampProfile(_Strict):
         return 0.0
 
 
-class SineProfile(_Strict):
+class SineProfile(StrictFrozen):
     """``offset + amplitude · sin(2π f (t − start_s) + phase)`` from ``start_s`` on."""
 
     kind: Literal["sine"]
@@ -119,7 +114,7 @@ class SineProfile(_Strict):
         return self.amplitude * w * math.cos(arg)
 
 
-class ChirpProfile(_Strict):
+class ChirpProfile(StrictFrozen):
     """Linear chirp (docs/model.md §13) from ``f_start_hz`` to ``f_end_hz`` over ``sweep_s``, held.
 
     Defaults are the calibration excitation: 0.01 → 0.25 Hz over 6 s, amplitude 360° (under
@@ -159,7 +154,7 @@ Profile = Annotated[
 
 
 # -- capstans --------------------------------------------------------------------------------
-class CapstanCommand(_Strict):
+class CapstanCommand(StrictFrozen):
     """What one capstan does: a position reference (degrees, tracked by the robot's PD capstan
     controller) or a torque (N·m, applied directly, clipped to the axis' torque limit)."""
 
@@ -181,7 +176,7 @@ def _hold_zero() -> CapstanCommand:
     return CapstanCommand(angle_deg=ConstantProfile(kind="constant", value=0.0))
 
 
-class Controller(_Strict):
+class Controller(StrictFrozen):
     """The robot's capstan controller: PD on capstan angle, saturated at the torque limit.
 
     ``τ = clip(kp (θ_ref − θ) + kd (θ̇_ref − θ̇), ±torque_limit)``. Quick stop latches the
@@ -196,7 +191,7 @@ class Controller(_Strict):
 
 
 # -- contacts --------------------------------------------------------------------------------
-class Contact(_Strict):
+class Contact(StrictFrozen):
     """A force on one disk, ``[fx, fy]`` N in the local disk frame (no moment, no fz).
 
     kind: ``step`` jumps to the force at ``start_s`` and off at ``end_s``; ``ramp`` rises
@@ -240,7 +235,7 @@ class Contact(_Strict):
 
 
 # -- sensors, streams, skin ------------------------------------------------------------------
-class SensorNoise(_Strict):
+class SensorNoise(StrictFrozen):
     """Gaussian noise (standard deviations) added before quantization to counts."""
 
     string_encoder_m: NonNegFloat = 1.0e-4
@@ -249,7 +244,7 @@ class SensorNoise(_Strict):
     motor_current_a: NonNegFloat = 0.002
 
 
-class Window(_Strict):
+class Window(StrictFrozen):
     """A time interval ``[start_s, end_s)``; ``end_s`` left out means until the run ends."""
 
     start_s: NonNegFloat
@@ -265,7 +260,7 @@ class Window(_Strict):
         return t_s >= self.start_s and (self.end_s is None or t_s < self.end_s)
 
 
-class StreamFaults(_Strict):
+class StreamFaults(StrictFrozen):
     """Loss on one stream: each packet/frame lost with ``loss_probability``; nothing sent during
     a dropout. Lost packets still consume a sequence number (the sensor sampled, the wire lost
     it), so receivers count sequence gaps."""
@@ -277,13 +272,13 @@ class StreamFaults(_Strict):
         return any(w.contains(t_s) for w in self.dropouts)
 
 
-class Streams(_Strict):
+class Streams(StrictFrozen):
     strings: StreamFaults = StreamFaults()
     motor: StreamFaults = StreamFaults()
     skin: StreamFaults = StreamFaults()
 
 
-class SkinFault(_Strict):
+class SkinFault(StrictFrozen):
     """A misbehaving skin disk: ``stuck_off`` never reports contact, ``stuck_on`` always reports
     contact with ``stuck_force_n``, ``sensor_fault`` sets the frame's fault bit."""
 
@@ -304,7 +299,7 @@ class SkinFault(_Strict):
         return t_s >= self.start_s and (self.end_s is None or t_s < self.end_s)
 
 
-class Skin(_Strict):
+class Skin(StrictFrozen):
     """The sensory skin on every disk: contact flag, proximity and normal force per disk.
 
     The skin sees the scripted contact force ``latency_s`` late; its force reading is the
@@ -328,13 +323,13 @@ class Skin(_Strict):
     faults: list[SkinFault] = Field(default_factory=list)
 
 
-class Sensors(_Strict):
+class Sensors(StrictFrozen):
     rate_hz: Annotated[float, Field(gt=0.0, le=10000.0)] = 1000.0
     """Wall-clock rate of string packets and motor frames."""
     noise: SensorNoise = SensorNoise()
 
 
-class Physics(_Strict):
+class Physics(StrictFrozen):
     """How the segment dynamics are integrated (docs/model.md §7)."""
 
     dt_s: Annotated[float, Field(gt=0.0, le=0.01)] = 0.001
@@ -352,7 +347,7 @@ class Physics(_Strict):
     segment on its own fixed base (bench tests of one segment)."""
 
 
-class Scenario(_Strict):
+class Scenario(StrictFrozen):
     name: str = "scenario"
     description: str = ""
     duration_s: NonNegFloat = 10.0
@@ -406,17 +401,6 @@ class Scenario(_Strict):
                                 f"{robot.config.name!r}:\n  " + "\n  ".join(problems))
 
 
-def _format(err: ValidationError, source: str) -> str:
-    lines = [f"invalid scenario {source}:" if source else "invalid scenario:"]
-    for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "<root>"
-        msg = e["msg"]
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key; remove it or check its spelling (fields name their units)"
-        lines.append(f"  {loc}: {msg}")
-    return "\n".join(lines)
-
-
 def parse_scenario(data: Any, source: str = "") -> Scenario:
     """Validate a scenario mapping (with or without the top-level ``scenario:`` key)."""
     if isinstance(data, dict) and set(data) == {"scenario"}:
@@ -426,19 +410,9 @@ def parse_scenario(data: Any, source: str = "") -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as err:
-        raise ScenarioError(_format(err, source)) from None
+        raise ScenarioError(format_validation_error(err, source, "scenario")) from None
 
 
 def load_scenario(path: str | Path) -> Scenario:
     """Load and validate a scenario YAML file; `ScenarioError` names the file and field."""
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ScenarioError(f"scenario file {path} does not exist") from None
-    except (OSError, UnicodeDecodeError) as err:
-        reason = err.strerror if isinstance(err, OSError) else "not UTF-8 text"
-        raise ScenarioError(f"scenario file {path} cannot be read: {reason}") from None
-    except YAML_ERRORS as err:
-        raise ScenarioError(f"scenario file {path} is {yaml_error_line(err)}") from None
-    return parse_scenario(data, str(path))
+    return parse_scenario(read_yaml_mapping(path, "scenario file", ScenarioError), str(path))

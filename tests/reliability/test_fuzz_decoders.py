@@ -57,5 +57,5 @@ def test_unreadable_scenario_is_a_scenario_error(tmp_path: Path) -> None:
     path.write_bytes(b"scenario:\n  name: \xff\xfe\n")
     with pytest.raises(ScenarioError, match="not UTF-8"):
         load_scenario(path)
-    with pytest.raises(ScenarioError, match="cannot be read"):
+    with pytest.raises(ScenarioError, match="is a directory; give a YAML file"):
         load_scenario(tmp_path)
