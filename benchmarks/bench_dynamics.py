@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from crguard.segments import load_robot
+from crguard.segments import Robot, load_robot
 from crguard.segments.evaluator import Evaluator
 from crguard.segments.realtime import keep_heap
 
@@ -51,7 +51,8 @@ def _states(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torc
     return q, qd, tau
 
 
-def main() -> None:
+def _args() -> argparse.Namespace:
+    """The command line."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--calls", type=int, default=5000)
     ap.add_argument("--batches", default="1,64,1024,4096")
@@ -62,22 +63,20 @@ def main() -> None:
     ap.add_argument("--default-malloc", action="store_true",
                     help="leave glibc's heap trimming on (the service turns it off: "
                          "loop.keep_heap, crguard.segments.realtime)")
-    args = ap.parse_args()
-    torch.set_num_threads(1)
-    kept = False if args.default_malloc else keep_heap()
-    compile_ = not args.eager
-    robot = load_robot(REFERENCE)
-    result: dict[str, object] = {"compiled": compile_, "threads": 1,
-                                 "machine": platform.processor() or platform.machine(),
-                                 "torch": torch.__version__, "keep_heap": kept}
+    return ap.parse_args()
 
+
+def _two_segments(robot: Robot, compile_: bool, dynamo: bool, calls: int) -> dict[str, object]:
+    """The two-segment cycle: compile time, s, and per-call µs of the default backend, eager
+    and (``dynamo``) torch.compile, the compiled backends in interleaved rounds."""
+    result: dict[str, object] = {}
     stacked = robot.stacked_params(["proximal", "distal"])
     ev = Evaluator(stacked, batch=2, compile=compile_)
     result["compile_s_two_segments"] = round(ev.warm_up(), 1)
     q, qd, tau = _states(2)
     runners: dict[str, Callable[[], object]] = {"main": lambda: ev.cycle(q, qd, tau)}
     eager = Evaluator(stacked, batch=2, compile=False)
-    if compile_ and not args.no_dynamo:
+    if compile_ and dynamo:
         dyn_ev = Evaluator(stacked, batch=2, compile=True, backend="dynamo")
         result["compile_s_two_segments_dynamo"] = round(dyn_ev.warm_up(), 1)
         runners["dynamo"] = lambda: dyn_ev.cycle(q, qd, tau)
@@ -85,9 +84,9 @@ def main() -> None:
     times: dict[str, list[np.ndarray]] = {k: [] for k in runners}
     for _ in range(3):
         for key, fn in runners.items():
-            times[key].append(_time_calls(fn, max(1, args.calls // 3)))
+            times[key].append(_time_calls(fn, max(1, calls // 3)))
     t = np.concatenate(times["main"])
-    t_eager = _time_calls(lambda: eager.cycle(q, qd, tau), max(200, args.calls // 25))
+    t_eager = _time_calls(lambda: eager.cycle(q, qd, tau), max(200, calls // 25))
     result.update(
         backend=ev.backend,
         cycle_eval_two_segments_p50_us=round(float(np.median(t)), 1),
@@ -105,24 +104,32 @@ def main() -> None:
         result["cycle_eval_two_segments_dynamo_p99_us"] = round(float(np.percentile(td, 99)), 1)
         result["dynamo_over_aot_p50"] = round(float(np.median(td) / np.median(t)), 2)
         print(f"  torch.compile (dynamo), same rounds: p50 {np.median(td):.1f} µs", flush=True)
+    return result
 
-    if not args.no_chain:
-        chain = robot.chain()
-        ev_c = Evaluator(chain, batch=1, compile=compile_, geometry=compile_)
-        result["compile_s_chain"] = round(ev_c.warm_up(), 1)
-        g = torch.Generator().manual_seed(3)
-        qc = 2 * torch.rand(1, chain.n_coords, generator=g, dtype=torch.float64) - 1
-        qdc = 2 * torch.rand(1, chain.n_coords, generator=g, dtype=torch.float64) - 1
-        tauc = torch.zeros(1, int(chain.capstan_jac.shape[-2]), dtype=torch.float64)
-        tc = _time_calls(lambda: ev_c.cycle(qc, qdc, tauc), max(200, args.calls // 2))
-        result["cycle_eval_chain_p50_us"] = round(float(np.median(tc)), 1)
-        result["cycle_eval_chain_p99_us"] = round(float(np.percentile(tc, 99)), 1)
-        print(f"coupled chain cycle with geometry (batch 1): p50 {np.median(tc):.1f} µs, "
-              f"p99 {np.percentile(tc, 99):.1f} µs", flush=True)
 
+def _chain_cycle(robot: Robot, compile_: bool, calls: int) -> dict[str, object]:
+    """The service's model call: the coupled chain with its geometry, batch 1; compile time,
+    s, and per-call µs."""
+    chain = robot.chain()
+    ev_c = Evaluator(chain, batch=1, compile=compile_, geometry=compile_)
+    result: dict[str, object] = {"compile_s_chain": round(ev_c.warm_up(), 1)}
+    g = torch.Generator().manual_seed(3)
+    qc = 2 * torch.rand(1, chain.n_coords, generator=g, dtype=torch.float64) - 1
+    qdc = 2 * torch.rand(1, chain.n_coords, generator=g, dtype=torch.float64) - 1
+    tauc = torch.zeros(1, int(chain.capstan_jac.shape[-2]), dtype=torch.float64)
+    tc = _time_calls(lambda: ev_c.cycle(qc, qdc, tauc), max(200, calls // 2))
+    result["cycle_eval_chain_p50_us"] = round(float(np.median(tc)), 1)
+    result["cycle_eval_chain_p99_us"] = round(float(np.percentile(tc, 99)), 1)
+    print(f"coupled chain cycle with geometry (batch 1): p50 {np.median(tc):.1f} µs, "
+          f"p99 {np.percentile(tc, 99):.1f} µs", flush=True)
+    return result
+
+
+def _per_state(robot: Robot, compile_: bool, batches: list[int]) -> dict[str, float]:
+    """Median µs per state of the distal segment's batched cycle, by batch size."""
     per_state: dict[str, float] = {}
     distal = robot.segments["distal"].params
-    for b in [int(x) for x in args.batches.split(",")]:
+    for b in batches:
         evb = Evaluator(distal, batch=b, compile=compile_)
         evb.warm_up()
         qb, qdb, taub = _states(b, seed=b)
@@ -131,6 +138,23 @@ def main() -> None:
         per_state[str(b)] = float(np.median(tb)) / b
         print(f"batch {b}: {np.median(tb):.1f} µs per call, {per_state[str(b)]:.2f} µs per state",
               flush=True)
+    return per_state
+
+
+def main() -> None:
+    args = _args()
+    torch.set_num_threads(1)
+    kept = False if args.default_malloc else keep_heap()
+    compile_ = not args.eager
+    robot = load_robot(REFERENCE)
+    result: dict[str, object] = {"compiled": compile_, "threads": 1,
+                                 "machine": platform.processor() or platform.machine(),
+                                 "torch": torch.__version__, "keep_heap": kept}
+    result.update(_two_segments(robot, compile_, not args.no_dynamo, args.calls))
+    if not args.no_chain:
+        result.update(_chain_cycle(robot, compile_, args.calls))
+
+    per_state = _per_state(robot, compile_, [int(x) for x in args.batches.split(",")])
     result["per_state_us"] = {k: round(v, 3) for k, v in per_state.items()}
     if "1024" in per_state:
         result["per_state_us_b1024"] = round(per_state["1024"], 3)

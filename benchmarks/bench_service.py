@@ -112,7 +112,8 @@ def _isolate_loop(service: Any, robot_pid: int | None, cpu: int) -> None:
             os.sched_setaffinity(int(tid), {cpu} if int(tid) == thread.native_id else others)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _args(argv: list[str] | None) -> argparse.Namespace:
+    """The command line."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
     parser.add_argument("--rate", type=float, default=None, help="loop rate, Hz")
@@ -127,7 +128,50 @@ def main(argv: list[str] | None = None) -> int:
                         "service's helpers, the simulated robot, the REST client) on the "
                         "others (Linux)")
     parser.add_argument("--rest-load", metavar="URL", help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
+
+
+def _overrides(tmp: Path, args: argparse.Namespace) -> list[str]:
+    """The config overrides of the benchmarked service: event log and recording in ``tmp``,
+    any free API port, no rate check, then the command line's."""
+    overrides = [
+        f"eventlog.path={tmp / 'events.sqlite3'}",
+        "recording.enabled=true",
+        f"recording.path={tmp / 'bench.rrd'}",
+        "api.port=0",
+        # the loop is measured at the rate asked for, also one the build's rate check
+        # (loop.max_cycle_share) would refuse; its measured cycle is reported
+        "loop.max_cycle_share=null",
+        *args.overrides,
+    ]
+    if args.rate is not None:
+        overrides.append(f"loop.rate_hz={args.rate}")
+    return overrides
+
+
+def _measure(run: Any, args: argparse.Namespace
+             ) -> tuple[dict[str, float], dict[str, float], dict[str, int], dict[str, float]]:
+    """The two phases on the started run: the loop alone, then under REST load from a client
+    process; returns both summaries, the client's counts and the stages' mean times, µs."""
+    deadline = time.monotonic() + 30.0
+    while run.service.counters.cycles < 10 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)  # settle: first contact of the scenario, caches
+    alone = _phase(run.service, args.duration)
+    load = subprocess.Popen(
+        [sys.executable, __file__, "--rest-load", str(run.service.url),
+         "--rest-rate", str(args.rest_rate), "--duration", str(args.duration + 2.0)],
+        stdout=subprocess.PIPE, text=True,
+    )
+    time.sleep(1.0)  # the client process is up and requesting
+    loaded_phase = _phase(run.service, args.duration)
+    out, _ = load.communicate(timeout=args.duration + 60.0)
+    rest = json.loads(out.strip().splitlines()[-1])
+    return alone, loaded_phase, rest, run.service.stage_means_us()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _args(argv)
     if args.rest_load:
         return rest_load(args.rest_load, args.rest_rate, args.duration)
     if args.pin_robot is not None and args.loop_cpu is not None:
@@ -138,18 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     from crguard.supervisor.simulation import SimulatedRun
 
     with tempfile.TemporaryDirectory(prefix="crguard-bench-") as tmp:
-        overrides = [
-            f"eventlog.path={Path(tmp) / 'events.sqlite3'}",
-            "recording.enabled=true",
-            f"recording.path={Path(tmp) / 'bench.rrd'}",
-            "api.port=0",
-            # the loop is measured at the rate asked for, also one the build's rate check
-            # (loop.max_cycle_share) would refuse; its measured cycle is reported
-            "loop.max_cycle_share=null",
-            *args.overrides,
-        ]
-        if args.rate is not None:
-            overrides.append(f"loop.rate_hz={args.rate}")
+        overrides = _overrides(Path(tmp), args)
         loaded = load_service_config(args.config, overrides)
         rate = loaded.service.loop.rate_hz
         window = int(args.duration * rate * 1.2) + 100
@@ -161,21 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.loop_cpu is not None:
             _isolate_loop(run.service, run.robot_pid, args.loop_cpu)
         try:
-            deadline = time.monotonic() + 30.0
-            while run.service.counters.cycles < 10 and time.monotonic() < deadline:
-                time.sleep(0.05)
-            time.sleep(1.0)  # settle: first contact of the scenario, caches
-            alone = _phase(run.service, args.duration)
-            load = subprocess.Popen(
-                [sys.executable, __file__, "--rest-load", str(run.service.url),
-                 "--rest-rate", str(args.rest_rate), "--duration", str(args.duration + 2.0)],
-                stdout=subprocess.PIPE, text=True,
-            )
-            time.sleep(1.0)  # the client process is up and requesting
-            loaded_phase = _phase(run.service, args.duration)
-            out, _ = load.communicate(timeout=args.duration + 60.0)
-            rest = json.loads(out.strip().splitlines()[-1])
-            stages = run.service.stage_means_us()
+            alone, loaded_phase, rest, stages = _measure(run, args)
         finally:
             run.stop()
     result: dict[str, Any] = {

@@ -96,15 +96,14 @@ def _gc_pause(repeats: int = 3) -> dict[str, Any]:
 
 
 def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
+    """The estimator and contact stages in rotating rounds, then where the estimator stage's
+    time goes (:func:`_model_share`)."""
     rng = np.random.default_rng(0)
     observer = svc.groups[0].estimator
     assert isinstance(observer, MomentumObserver), "the benchmark needs the GMO (sim.yaml)"
-    fast_update = observer.numpy_update
     readings = np.stack([svc.robot.segments[n].sensor_readings(
         torch.zeros((1, svc.n_coords), dtype=torch.float64))[0].numpy() for n in svc.names])
-    # the chain residual of the force at the distal disk, from the contact stage's design
     contact = svc.contact
-    n = svc.n_coords
     chain = contact.chain
     assert chain is not None, "the benchmark needs the coupled chain (configs/service/sim.yaml)"
     point = contact._chain_fast
@@ -112,7 +111,7 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
 
     def cycle(k: int, in_contact: bool, times_e: list[float], times_c: list[float]) -> None:
         svc.z[:] = readings + rng.normal(0.0, 1e-4, readings.shape)
-        for i, pinv in enumerate(svc._pinv):
+        for i, pinv in enumerate(svc.sensing.pinv):
             np.matmul(pinv, svc.z[i], out=svc.q[i])
         t0 = time.perf_counter()
         svc._estimate(k * svc.period)
@@ -132,6 +131,20 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     warm_e: list[float] = []
     for k in range(200):  # the filters settle; the disk Jacobians exist
         cycle(k, False, warm_e, [])
+    kappa = _chain_residual(svc)
+    est, loc, loc_general, k = _rounds(svc, cycle, point, 200, cycles, rounds)
+    out = _summary(svc, est, loc, loc_general, cycles, rounds)
+    out.update(_model_share(svc, cycle, k, cycles))
+    return out
+
+
+def _chain_residual(svc: Service) -> np.ndarray:
+    """The chain residual (the service's residual layout) of the force ``FORCE_N`` at the
+    distal ``DISTAL_DISK``, from the contact stage's design (its disk Jacobians must exist)."""
+    contact = svc.contact
+    chain = contact.chain
+    assert chain is not None
+    n = svc.n_coords
     design = contact.chain_solver.design(contact._chain_jac)[0]  # (D, 2n, 2)
     numbers = list(contact.chain_solver.disk_numbers)  # chain disk numbers, parent's first
     candidate = numbers.index(chain.parent_disks + DISTAL_DISK)
@@ -139,13 +152,24 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     kappa = np.zeros_like(svc.residual)
     p_row, c_row = chain.rows
     kappa[p_row], kappa[c_row] = kappa_chain[:n], kappa_chain[n:]
+    return kappa
 
+
+def _rounds(svc: Service, cycle: Any, point: Any, k: int, cycles: int, rounds: int
+            ) -> tuple[dict[str, list[float]], list[float], list[float], int]:
+    """Rotating rounds of in-contact cycles from cycle number ``k``: the estimator stage's
+    times per variant, the contact stage's through the point localizer and through the
+    general ``localize``, s, and the next cycle number. Restores the observer and the
+    contact stage's ``point`` localizer as built."""
+    observer = svc.groups[0].estimator
+    assert isinstance(observer, MomentumObserver)
+    contact = svc.contact
+    fast_update = observer.numpy_update
     variants = ("numpy_update", "torch_update", "torch_checks")
     est: dict[str, list[float]] = {key: [] for key in variants}
     loc: list[float] = []
     loc_general: list[float] = []
     flags, views = observer._flags, getattr(observer.velocity, "_views", None)
-    k = 200
     for r in range(rounds):
         for key in variants[r % 3:] + variants[:r % 3]:
             observer.numpy_update = None if key == "torch_update" else fast_update
@@ -163,7 +187,15 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     contact._chain_fast = point
     if views is not None:
         observer.velocity._views = views  # type: ignore[attr-defined]
-    disk = int(contact.disk[c_row])
+    return est, loc, loc_general, k
+
+
+def _summary(svc: Service, est: dict[str, list[float]], loc: list[float],
+             loc_general: list[float], cycles: int, rounds: int) -> dict[str, Any]:
+    """Percentiles (µs) and ratios of the rounds' stage times, and the contact stage's state."""
+    contact = svc.contact
+    assert contact.chain is not None
+    disk = int(contact.disk[contact.chain.rows[1]])
     out: dict[str, Any] = {
         "estimators_p50_us": _p(est["numpy_update"], 50),
         "estimators_p99_us": _p(est["numpy_update"], 99),
@@ -186,7 +218,6 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
         statistics.median(loc_general) / statistics.median(loc), 2)
     out["torch_checks_over_numpy_checks"] = round(
         statistics.median(est["torch_checks"]) / statistics.median(est["numpy_update"]), 2)
-    out.update(_model_share(svc, cycle, k, cycles))
     return out
 
 

@@ -187,10 +187,7 @@ class Estimator(ABC):
         qd_t = None if qd is None else self._as_input(qd, self.n_coords, "qd")
         if known is not None:
             if not self.accepts_known_force:
-                raise EstimatorConfigError(
-                    f"{type(self).__name__} does not take known generalized forces (the "
-                    "coupling terms of a two-segment robot); use an estimator that does "
-                    "(gmo, jfd, skin_fusion) or run the segments uncoupled")
+                raise self._known_refused()
             self.known.copy_(self._as_input(known, self.n_coords, "known"))
             self._known_set = True
         elif self._known_set:
@@ -219,21 +216,7 @@ class Estimator(ABC):
             if self._known_set:
                 total += float(self.known.sum())
         if not math.isfinite(total):
-            bad = ~(torch.isfinite(q).all(-1) & torch.isfinite(tau).all(-1))
-            if qd_t is not None:
-                bad |= ~torch.isfinite(qd_t).all(-1)
-            if self._known_set:
-                bad |= ~torch.isfinite(self.known).all(-1)
-            code[bad] |= FAULT_INPUT
-            self.reset(bad)
-            good = ~bad
-            # keep the batched model call finite: faulted rows see a neutral state
-            q = torch.where(good.unsqueeze(-1), q, torch.zeros_like(q))
-            tau = torch.where(good.unsqueeze(-1), tau, torch.zeros_like(tau))
-            if qd_t is not None:
-                qd_t = torch.where(good.unsqueeze(-1), qd_t, torch.zeros_like(qd_t))
-            if self._known_set:
-                self.known.masked_fill_(bad.unsqueeze(-1), 0.0)
+            q, tau, qd_t = self._input_fault(q, tau, qd_t)
         ok = self._ok
         if flags is not None:
             np.equal(flags.code, 0, out=flags.ok)
@@ -244,9 +227,7 @@ class Estimator(ABC):
         # the same sum test on the output; the per-row mask only when it fails
         out_total = float(flags.force.sum()) if flags is not None else float(self._force.sum())
         if not math.isfinite(out_total):
-            out_bad = ~torch.isfinite(self._force).all(-1)
-            code[out_bad] |= FAULT_OUTPUT
-            self.reset(out_bad)
+            self._output_fault()
         if flags is not None:
             np.not_equal(flags.code, 0, out=flags.fault)
             np.greater(flags.valid, flags.fault, out=flags.valid)  # valid ∧ ¬fault
@@ -256,6 +237,39 @@ class Estimator(ABC):
         self._t_prev = float(t) if math.isfinite(t) else None
         return EstimatorResult(float(t), self._t_estimate, self._force, self._valid,
                                self._fault, self._code)
+
+    def _known_refused(self) -> EstimatorConfigError:
+        """The error of :meth:`step` given known forces by an estimator that takes none."""
+        return EstimatorConfigError(
+            f"{type(self).__name__} does not take known generalized forces (the "
+            "coupling terms of a two-segment robot); use an estimator that does "
+            "(gmo, jfd, skin_fusion) or run the segments uncoupled")
+
+    def _input_fault(self, q: torch.Tensor, tau: torch.Tensor, qd: torch.Tensor | None
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Flag and restart the rows of :meth:`step` whose inputs are not finite; return the
+        inputs with those rows neutral (zeros), so the batched model call stays finite."""
+        bad = ~(torch.isfinite(q).all(-1) & torch.isfinite(tau).all(-1))
+        if qd is not None:
+            bad |= ~torch.isfinite(qd).all(-1)
+        if self._known_set:
+            bad |= ~torch.isfinite(self.known).all(-1)
+        self._code[bad] |= FAULT_INPUT
+        self.reset(bad)
+        good = ~bad
+        q = torch.where(good.unsqueeze(-1), q, torch.zeros_like(q))
+        tau = torch.where(good.unsqueeze(-1), tau, torch.zeros_like(tau))
+        if qd is not None:
+            qd = torch.where(good.unsqueeze(-1), qd, torch.zeros_like(qd))
+        if self._known_set:
+            self.known.masked_fill_(bad.unsqueeze(-1), 0.0)
+        return q, tau, qd
+
+    def _output_fault(self) -> None:
+        """Flag and restart the rows of :meth:`step` whose estimate is not finite."""
+        out_bad = ~torch.isfinite(self._force).all(-1)
+        self._code[out_bad] |= FAULT_OUTPUT
+        self.reset(out_bad)
 
     def _as_input(self, x: torch.Tensor, width: int, what: str) -> torch.Tensor:
         x = torch.as_tensor(x, dtype=self.dtype, device=self.device)

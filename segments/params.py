@@ -104,6 +104,61 @@ def _spatial_inertia(mass: float, com: np.ndarray, inertia_c: np.ndarray) -> np.
     return out
 
 
+def _lumped_backbone(cfg: SegmentConfig, arc: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The backbone lumped at the nodes by trapezoid weights: spatial inertia (K, 6, 6), mass
+    (K,) kg and mass × centre-of-mass offset (K, 3) kg·m (zero: the rod is centred). ρI defaults
+    to the solid rod, ρA·d²/16."""
+    bb = cfg.backbone
+    k_nodes = len(arc) + 1
+    w = np.zeros(k_nodes)
+    w[:-1] += 0.5 * arc
+    w[1:] += 0.5 * arc
+    rho_a = bb.mass_per_length_kg_per_m
+    rho_i = bb.rotational_inertia_per_length_kg_m
+    if rho_i is None:
+        rho_i = rho_a * bb.diameter_m**2 / 16.0
+    inertia = np.zeros((k_nodes, 6, 6))
+    inertia[:] = np.diag([rho_a, rho_a, rho_a, rho_i, rho_i, 2 * rho_i])[None] * w[:, None, None]
+    mass = rho_a * w
+    mass_com = np.zeros((k_nodes, 3))
+    return inertia, mass, mass_com
+
+
+def _add_bodies(cfg: SegmentConfig, nodes: np.ndarray, inertia: np.ndarray, mass: np.ndarray,
+                mass_com: np.ndarray,
+                extra_end_body: tuple[float, np.ndarray, np.ndarray] | None) -> list[int]:
+    """Add the disks (and ``extra_end_body`` at the end) to the nearest nodes' inertia, mass
+    and mass × offset, in place; return the node index of each disk (base to tip)."""
+    bodies = [(d.s_m, d.mass_kg, np.array(d.com_offset_m), np.diag(d.principal_inertia()))
+              for d in cfg.disks]
+    if extra_end_body is not None:
+        m_e, c_e, i_e = extra_end_body
+        bodies.append((cfg.length_m, m_e, np.asarray(c_e, float), np.diag(i_e)))
+    for s, m, c, ic in bodies:
+        k = int(np.argmin(np.abs(nodes - s)))
+        inertia[k] += _spatial_inertia(m, c, ic)
+        mass[k] += m
+        mass_com[k] += m * c
+    return [int(np.argmin(np.abs(nodes - d.s_m))) for d in cfg.disks]
+
+
+def _bending_stiffness(cfg: SegmentConfig, psi_mid: np.ndarray, arc: np.ndarray) -> np.ndarray:
+    """Stiffness K (n, n) of the discrete model's bending energy, N·m per unit curvature²·m.
+
+    Each arc bends with its midpoint curvature, so V_B = ½ Σ_arcs h EI |u_mid|² — the same
+    quadrature as the kinematics. (The exact Gram ∫ψψᵀ differs by O(h²) and would make a pure
+    end moment bend the arcs non-uniformly.)
+    """
+    gram = (psi_mid * arc[:, None]).T @ psi_mid
+    ei_x, ei_y = cfg.backbone.bending_stiffness_nm2
+    m_ = cfg.n_modes
+    stiff = np.zeros((2 * m_, 2 * m_))
+    stiff[:m_, :m_] = ei_x * gram
+    stiff[m_:, m_:] = ei_y * gram
+    return stiff
+
+
 def build_params(cfg: SegmentConfig, gravity_world: tuple[float, float, float],
                  dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu",
                  extra_end_body: tuple[float, np.ndarray, np.ndarray] | None = None
@@ -117,44 +172,9 @@ def build_params(cfg: SegmentConfig, gravity_world: tuple[float, float, float],
     arc = np.diff(nodes)
     mids = 0.5 * (nodes[:-1] + nodes[1:])
     psi_mid = psi(mids, cfg.length_m, cfg.n_modes)
-    k_nodes = len(nodes)
-
-    # Backbone: trapezoid weights on the nodes. ρI defaults to the solid rod, ρA·d²/16.
-    bb = cfg.backbone
-    w = np.zeros(k_nodes)
-    w[:-1] += 0.5 * arc
-    w[1:] += 0.5 * arc
-    rho_a = bb.mass_per_length_kg_per_m
-    rho_i = bb.rotational_inertia_per_length_kg_m
-    if rho_i is None:
-        rho_i = rho_a * bb.diameter_m**2 / 16.0
-    inertia = np.zeros((k_nodes, 6, 6))
-    inertia[:] = np.diag([rho_a, rho_a, rho_a, rho_i, rho_i, 2 * rho_i])[None] * w[:, None, None]
-    mass = rho_a * w
-    mass_com = np.zeros((k_nodes, 3))
-
-    disk_nodes = []
-    bodies = [(d.s_m, d.mass_kg, np.array(d.com_offset_m), np.diag(d.principal_inertia()))
-              for d in cfg.disks]
-    if extra_end_body is not None:
-        m_e, c_e, i_e = extra_end_body
-        bodies.append((cfg.length_m, m_e, np.asarray(c_e, float), np.diag(i_e)))
-    for s, m, c, ic in bodies:
-        k = int(np.argmin(np.abs(nodes - s)))
-        inertia[k] += _spatial_inertia(m, c, ic)
-        mass[k] += m
-        mass_com[k] += m * c
-    disk_nodes = [int(np.argmin(np.abs(nodes - d.s_m))) for d in cfg.disks]
-
-    # Bending energy of the discrete model: each arc bends with its midpoint curvature, so
-    # V_B = ½ Σ_arcs h EI |u_mid|² — the same quadrature as the kinematics. (The exact Gram
-    # ∫ψψᵀ differs by O(h²) and would make a pure end moment bend the arcs non-uniformly.)
-    gram = (psi_mid * arc[:, None]).T @ psi_mid
-    ei_x, ei_y = bb.bending_stiffness_nm2
-    m_ = cfg.n_modes
-    stiff = np.zeros((2 * m_, 2 * m_))
-    stiff[:m_, :m_] = ei_x * gram
-    stiff[m_:, m_:] = ei_y * gram
+    inertia, mass, mass_com = _lumped_backbone(cfg, arc)
+    disk_nodes = _add_bodies(cfg, nodes, inertia, mass, mass_com, extra_end_body)
+    stiff = _bending_stiffness(cfg, psi_mid, arc)
 
     jt = capstan_jacobian(cfg)
     j_a = cfg.actuation.capstan_inertia()
