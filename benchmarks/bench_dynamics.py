@@ -6,7 +6,7 @@ The compiled evaluator's default backend (AOTInductor packages, ``segments/aot.p
 beside ``torch.compile`` (dynamo) in the same process, and the service's model call (the coupled
 chain with its frames and disk Jacobians, batch 1) after them. Prints progress lines, then one
 JSON object as the last line. Like the service, it keeps freed heap memory in the process
-(``segments/realtime.py``; ``--default-malloc`` to compare).
+(``configs/realtime.py``; ``--default-malloc`` to compare).
 
     python benchmarks/bench_dynamics.py [--calls 5000] [--batches 1,64,1024,4096] [--eager]
                                         [--no-dynamo] [--no-chain] [--default-malloc]
@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from crguard.configs.realtime import keep_heap
 from crguard.segments import Robot, load_robot
 from crguard.segments.evaluator import Evaluator
-from crguard.segments.realtime import keep_heap
 
 REFERENCE = Path(__file__).resolve().parents[1] / "configs" / "robots" / "reference.yaml"
 
@@ -62,7 +62,7 @@ def _args() -> argparse.Namespace:
     ap.add_argument("--no-chain", action="store_true", help="skip the coupled-chain cycle")
     ap.add_argument("--default-malloc", action="store_true",
                     help="leave glibc's heap trimming on (the service turns it off: "
-                         "loop.keep_heap, crguard.segments.realtime)")
+                         "loop.keep_heap, crguard.configs.realtime)")
     return ap.parse_args()
 
 
@@ -167,8 +167,8 @@ def main() -> None:
 
 if __name__ == "__main__":
     # as the `crguard` command does: glibc's malloc tunable, set by re-executing this script
-    # once (crguard.supervisor.process_env; CRGUARD_MALLOC_TUNABLES=off runs without it)
-    from crguard.supervisor.process_env import reexec_with_malloc_tunables
+    # once (crguard.configs.process_env; CRGUARD_MALLOC_TUNABLES=off runs without it)
+    from crguard.configs.process_env import reexec_with_malloc_tunables
 
     reexec_with_malloc_tunables()
     main()

@@ -221,8 +221,8 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     # as the `crguard` command does: glibc's malloc tunable, set by re-executing this script
-    # once (crguard.supervisor.process_env; CRGUARD_MALLOC_TUNABLES=off runs without it)
-    from crguard.supervisor.process_env import reexec_with_malloc_tunables
+    # once (crguard.configs.process_env; CRGUARD_MALLOC_TUNABLES=off runs without it)
+    from crguard.configs.process_env import reexec_with_malloc_tunables
 
     reexec_with_malloc_tunables()
     raise SystemExit(main())

@@ -13,7 +13,7 @@ sensor readings of the robot's straight pose plus encoder-size noise:
   alternate calls through the loop's point localizer (``estimators/point_localizer.py``)
   and through the wrench solver's general ``localize``;
 - a full garbage collection of the built service, before and after its start-up objects are
-  frozen out of the collector (``loop.freeze_gc``, ``crguard.segments.realtime``), ms;
+  frozen out of the collector (``loop.freeze_gc``, ``crguard.configs.realtime``), ms;
 - where the estimator stage's time goes: the compiled model call alone in a loop, the same
   with 4 MB of memory written between calls (how much it depends on the caches), and the
   stage with that call answered from a cache (its output at the stage's first call): what
@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from crguard.configs.realtime import freeze_objects, keep_heap, unfreeze_objects
 from crguard.estimators.gmo import MomentumObserver
-from crguard.segments.realtime import freeze_objects, keep_heap, unfreeze_objects
 from crguard.supervisor.config import load_service_config
 from crguard.supervisor.service import Service
 
@@ -264,8 +264,8 @@ def _model_share(svc: Service, cycle: Any, k: int, cycles: int) -> dict[str, flo
 
 if __name__ == "__main__":
     # as the `crguard` command does: glibc's malloc tunable, set by re-executing this script
-    # once (crguard.supervisor.process_env; CRGUARD_MALLOC_TUNABLES=off runs without it)
-    from crguard.supervisor.process_env import reexec_with_malloc_tunables
+    # once (crguard.configs.process_env; CRGUARD_MALLOC_TUNABLES=off runs without it)
+    from crguard.configs.process_env import reexec_with_malloc_tunables
 
     reexec_with_malloc_tunables()
     raise SystemExit(main())

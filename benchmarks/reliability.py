@@ -288,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     # as bench_service.py and the `crguard` command: glibc's malloc tunable first
-    from crguard.supervisor.process_env import reexec_with_malloc_tunables
+    from crguard.configs.process_env import reexec_with_malloc_tunables
 
     reexec_with_malloc_tunables()
     raise SystemExit(main())

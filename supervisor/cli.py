@@ -44,9 +44,9 @@ __all__ = [
 
 def entry() -> int:
     """The ``crguard`` command: the process's malloc tunables first (they can only be set at
-    start-up: :mod:`crguard.supervisor.process_env` re-executes the process once), then
+    start-up: :mod:`crguard.configs.process_env` re-executes the process once), then
     :func:`main`. Tests call :func:`main` in their own process."""
-    from crguard.supervisor.process_env import reexec_with_malloc_tunables
+    from crguard.configs.process_env import reexec_with_malloc_tunables
 
     try:
         reexec_with_malloc_tunables()

@@ -105,20 +105,20 @@ class LoopSettings(Strict):
         "stalled: a watchdog thread sends quick stop (FAULT) on every command output and logs "
         "where the loop is; its next cycle latches STOP with the fault LOOP_STALL. Slow "
         "cycles are the overrun streak's business; this catches a stuck loop, well above the "
-        "worst cycle a loaded machine shows (17 ms measured at 200 Hz under REST load)",
+        "worst cycle a loaded machine shows (docs/performance.md)",
     )
     freeze_gc: bool = Field(
         default=True,
         description="after start-up, freeze every live object out of the cyclic garbage "
-        "collector (gc.freeze; crguard.segments.realtime): a full collection of the built "
-        "service's ~640 000 objects takes 0.15-0.46 s, long enough for the watchdog to stop the "
-        "robot for a stalled loop; frozen, it visits only objects made since",
+        "collector (gc.freeze; crguard.configs.realtime): a full collection of the built "
+        "service's heap takes long enough for the watchdog to stop the robot for a stalled "
+        "loop; frozen, it visits only objects made since",
     )
     keep_heap: bool = Field(
         default=True,
         description="keep freed heap memory in the process (glibc mallopt: no trimming, no "
         "mmap): the compiled model's per-call pool then never faults its pages in again "
-        "(crguard.segments.realtime)",
+        "(crguard.configs.realtime)",
     )
     startup_timeout_s: float = Field(
         default=5.0,

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from crguard.segments.realtime import set_thread_scheduling
+from crguard.configs.realtime import set_thread_scheduling
 from crguard.supervisor.config import LoopSettings
 
 log = logging.getLogger(__name__)

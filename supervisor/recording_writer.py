@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from crguard.supervisor.process_env import become_helper_process
+from crguard.configs.process_env import become_helper_process
 from crguard.supervisor.recording_layout import (
     BACKBONE,
     CONTACT_COLOUR,

@@ -46,6 +46,13 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from crguard.configs.realtime import (
+    SchedulingError,
+    check_thread_scheduling,
+    freeze_objects,
+    keep_heap,
+    unfreeze_objects,
+)
 from crguard.drivers.base import DriverError
 from crguard.drivers.command_types import (
     Heartbeat,
@@ -56,13 +63,6 @@ from crguard.drivers.command_types import (
 from crguard.drivers.registry import resolve_robot_io
 from crguard.drivers.robot_io import RobotIO
 from crguard.estimators.base import Estimator
-from crguard.segments.realtime import (
-    SchedulingError,
-    check_thread_scheduling,
-    freeze_objects,
-    keep_heap,
-    unfreeze_objects,
-)
 from crguard.segments.robot import Robot
 from crguard.supervisor.config import LoadedConfig
 from crguard.supervisor.contact import ContactStage

@@ -18,8 +18,8 @@ from typing import Any
 import torch
 
 from crguard.configs import shipped
+from crguard.configs.realtime import keep_heap
 from crguard.segments import load_robot
-from crguard.segments.realtime import keep_heap
 
 from ..base import DriverError
 from ..can_bus import CanBusConfig

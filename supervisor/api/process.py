@@ -24,10 +24,10 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
+from crguard.configs.process_env import become_helper_process
 from crguard.supervisor.api.remote import HandleBridge
 from crguard.supervisor.api.server import ServerError, http_url
 from crguard.supervisor.handle import ServiceHandle
-from crguard.supervisor.process_env import become_helper_process
 from crguard.supervisor.settings import ApiSettings
 
 log = logging.getLogger(__name__)

@@ -147,7 +147,7 @@ def test_console_script_is_declared() -> None:
     import tomllib
 
     data: dict[str, Any] = tomllib.loads((REPO / "pyproject.toml").read_text())
-    # `entry`: the malloc tunable (a re-exec, crguard.supervisor.process_env), then `main`
+    # `entry`: the malloc tunable (a re-exec, crguard.configs.process_env), then `main`
     assert data["project"]["scripts"]["crguard"] == "crguard.supervisor.cli:entry"
     from importlib.metadata import entry_points
 

@@ -19,10 +19,10 @@ from typing import Any
 import pytest
 import torch
 
+from crguard.configs.realtime import SchedulingError, check_thread_scheduling
 from crguard.drivers.command_types import QuickStop, StopReason
 from crguard.estimators.gmo import MomentumObserver
 from crguard.estimators.registry import resolve_estimator
-from crguard.segments.realtime import SchedulingError, check_thread_scheduling
 from crguard.supervisor.api.server import ServerError
 from crguard.supervisor.events import EventKind, SegmentState
 from crguard.supervisor.handle import AckRefused
@@ -297,7 +297,7 @@ def test_a_cpu_the_process_may_not_use_fails_the_build(rig_factory: Any) -> None
 
 REFUSED_FIFO = """
 import os, resource
-from crguard.segments.realtime import SchedulingError, check_thread_scheduling
+from crguard.configs.realtime import SchedulingError, check_thread_scheduling
 resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
 os.setgid(65534); os.setuid(65534)  # nobody: no CAP_SYS_NICE left
 try:

@@ -15,10 +15,10 @@ from pathlib import Path
 import httpx
 import pytest
 
+from crguard.configs.process_env import HELPER_PROCESS_NICE
 from crguard.supervisor.api.process import ApiProcess
 from crguard.supervisor.api.server import ServerError
 from crguard.supervisor.auth import generate_token
-from crguard.supervisor.process_env import HELPER_PROCESS_NICE
 from crguard.supervisor.settings import ApiSettings
 
 from .conftest import Rig

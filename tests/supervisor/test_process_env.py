@@ -14,14 +14,14 @@ import sys
 
 import pytest
 
-from crguard.supervisor.process_env import MARK_ENV, OPT_OUT_ENV, TUNABLE, tunables_env
+from crguard.configs.process_env import MARK_ENV, OPT_OUT_ENV, TUNABLE, tunables_env
 
 GLIBC = sys.platform.startswith("linux") and bool(
     getattr(os, "confstr", lambda _: None)("CS_GNU_LIBC_VERSION"))
 
 CHILD = r"""
 import ctypes, json, os, sys
-from crguard.supervisor.process_env import reexec_with_malloc_tunables
+from crguard.configs.process_env import reexec_with_malloc_tunables
 reexec_with_malloc_tunables()
 
 class MallInfo2(ctypes.Structure):

@@ -14,8 +14,8 @@ import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 
+from crguard.configs.process_env import HELPER_PROCESS_NICE
 from crguard.supervisor import recording as rec_mod
-from crguard.supervisor.process_env import HELPER_PROCESS_NICE
 from crguard.supervisor.recording import (
     Recorder,
     RecordingError,
@@ -121,7 +121,7 @@ def test_the_loop_process_never_calls_rerun_after_the_build(
     recorder = Recorder(RecordingSettings(path=path, decimation=1, block_samples=10,
                                           drop_when_behind=False), rig.layout)
     assert recorder.process.pid != os.getpid() and recorder.process.poll() is None
-    # below the loop under the normal scheduler (crguard.supervisor.process_env)
+    # below the loop under the normal scheduler (crguard.configs.process_env)
     assert (os.getpriority(os.PRIO_PROCESS, recorder.process.pid)
             == min(19, os.getpriority(os.PRIO_PROCESS, 0) + HELPER_PROCESS_NICE))
 
@@ -154,7 +154,7 @@ def test_an_unopenable_sink_fails_the_build_with_the_reason(rig: Rig, tmp_path: 
 WRITER_SCRIPT = """
 import os, signal, sys, time
 from crguard.supervisor.recording import Recorder
-from crguard.supervisor.process_env import HELPER_PROCESS_NICE
+from crguard.configs.process_env import HELPER_PROCESS_NICE
 from crguard.supervisor.settings import RecordingSettings
 from crguard.supervisor.snapshot import SnapshotBuffer, layout_for
 

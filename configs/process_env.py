@@ -3,10 +3,10 @@
 glibc keeps a per-thread cache of freed small blocks ("tcache"), 7 per size class by default.
 Each compiled model call (an AOTInductor package, :mod:`crguard.segments.aot`) creates and
 frees ~540 tensor handles, two or three small blocks each, so most of its frees overflow that
-cache into the shared bins, and the next call's mallocs sort and consolidate them again: in a
-profile of the coupled chain's cycle package, malloc and free took about a third of the call.
-With a cache of :data:`TCACHE_COUNT` blocks per size class the call went from 188–195 µs to
-143–160 µs on one core of the 2-core test machine (batch 1; 1024 to 8192 measured alike).
+cache into the shared bins, and the next call's mallocs sort and consolidate them again (a
+large share of the call in a profile of the coupled chain's cycle package). A cache of
+:data:`TCACHE_COUNT` blocks per size class keeps them in the thread (docs/performance.md has
+the figures).
 
 The cache size is a glibc *tunable*: it is read from ``GLIBC_TUNABLES`` when the process
 starts, and no call changes it later. :func:`reexec_with_malloc_tunables` therefore replaces
@@ -15,10 +15,9 @@ once, before anything heavy is imported. The ``crguard`` command and the service
 call it first; the simulated robot's child process inherits the setting.
 
 Cost: a thread keeps up to that many freed blocks per size class for its own reuse instead of
-returning them to the shared bins, so a thread that once freed many blocks holds on to them.
-The service's peak resident memory beside the simulated robot (``bench_service.py``,
-``max_rss_mib``) was 539–541 MiB without the tunable, 571 MiB at 1024 and 639–646 MiB at 4096;
-the model call measured the same at 1024 and 4096 (143–145 µs alone, ``bench_stages.py``).
+returning them to the shared bins, so a thread that once freed many blocks holds on to them:
+the service's peak resident memory grows with the count (``bench_service.py``,
+``max_rss_mib``; docs/performance.md).
 
 It does nothing where the C library is not glibc, where ``GLIBC_TUNABLES`` already sets
 ``glibc.malloc.tcache_count`` (the operator's own choice stays), or with
