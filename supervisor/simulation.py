@@ -43,7 +43,7 @@ from crguard.drivers.sim.scenario import Scenario, load_scenario
 from crguard.drivers.udp_io import UdpTarget
 from crguard.segments.robot import Robot
 from crguard.supervisor.composition import build_service
-from crguard.supervisor.config import LoadedConfig
+from crguard.supervisor.config import LoadedConfig, ServiceConfig
 from crguard.supervisor.events import EventKind, LoggedEvent
 from crguard.supervisor.service import ServiceError
 
@@ -170,6 +170,85 @@ def _strings(wiring: Any) -> Any:
     return wiring.strings
 
 
+def _loopback_bus(cfg: ServiceConfig, can_port: int) -> CanBusConfig:
+    """The CAN bus a child-process robot shares with the service: multicast on loopback only,
+    so the frames never reach the network (or a VM's virtual NIC)."""
+    return CanBusConfig(interface="udp_multicast", channel=cfg.sim.can_multicast_group,
+                        bus_kwargs={"port": can_port}, multicast_interface=HOST)
+
+
+def _loopback_service(cfg: ServiceConfig, bus: CanBusConfig, string_ports: list[int],
+                      command_port: int) -> ServiceConfig:
+    """``cfg`` rewired to the simulated robot: the string receivers on loopback
+    ``string_ports`` (one per segment, in order), the UDP commands to ``command_port``, the
+    CAN commands and sensors on ``bus``."""
+    segments = {
+        name: w.model_copy(update={"strings": _strings(w).model_copy(
+            update={"bind_host": HOST, "bind_port": string_ports[k]})})
+        for k, (name, w) in enumerate(cfg.segments.items())
+    }
+    commands = cfg.commands
+    if commands.udp is not None:
+        commands = commands.model_copy(update={"udp": commands.udp.model_copy(
+            update={"target": UdpTarget(host=HOST, port=command_port)})})
+    if commands.can is not None:
+        commands = commands.model_copy(update={"can": commands.can.model_copy(
+            update={"bus": bus})})
+    sensors = cfg.sensors.model_copy(update={
+        "motors": cfg.sensors.motors.model_copy(update={"bus": bus}),
+        "skin": (cfg.sensors.skin.model_copy(update={"bus": bus})
+                 if cfg.sensors.skin is not None else None),
+    })
+    return cfg.model_copy(
+        update={"commands": commands, "segments": segments, "sensors": sensors}
+    )
+
+
+def _in_process_robot(loaded: LoadedConfig, service_cfg: ServiceConfig, bus: CanBusConfig,
+                      string_ports: list[int], command_port: int,
+                      scenario: Scenario) -> SimRobot:
+    """The simulated robot as threads of this process, wired to the rewired ``service_cfg``."""
+    names = list(service_cfg.segments)
+    wiring = SimWiring(
+        strings={n: UdpTarget(host=HOST, port=string_ports[k])
+                 for k, n in enumerate(names)},
+        motor_axes={n: w.capstan_axes for n, w in service_cfg.segments.items()
+                    if w.capstan_axes is not None},
+        skin_disks={n: w.skin_disks for n, w in service_cfg.segments.items()
+                    if w.skin_disks is not None and service_cfg.sensors.skin},
+        can=bus,
+        command_bind_host=HOST,
+        command_bind_port=command_port if service_cfg.commands.udp is not None else None,
+    )
+    return SimRobot(Robot(loaded.robot), scenario, wiring, plant=service_cfg.sim.plant)
+
+
+def _robot_argv(service_cfg: ServiceConfig, bus: CanBusConfig, string_ports: list[int],
+                command_port: int, scenario_path: Path) -> list[str]:
+    """The command line of the child-process simulated robot, wired to the rewired
+    ``service_cfg`` (its default wiring otherwise: :meth:`SimulatedRun._check_default_wiring`)."""
+    names = list(service_cfg.segments)
+    return [
+        sys.executable, "-m", "crguard.drivers.sim.robot",
+        "--scenario", str(scenario_path),
+        "--robot", str(service_cfg.robot_file),
+        "--host", HOST,
+        "--strings-port",
+        ",".join(f"{n}={string_ports[k]}" for k, n in enumerate(names)),
+        "--command-port", str(command_port if service_cfg.commands.udp is not None else -1),
+        "--can-interface", bus.interface,
+        "--can-channel", bus.channel,
+        "--can-bus-kwargs", json.dumps(bus.bus_kwargs),
+        *(["--can-multicast-interface", bus.multicast_interface]
+          if bus.multicast_interface else []),
+        # the robot sends the sensors the supervisor reads: no skin frames to a
+        # service without a skin driver (they would only be drained and dropped)
+        *(["--no-skin"] if service_cfg.sensors.skin is None else []),
+        "--plant", service_cfg.sim.plant,
+        "--duration-s", "0",
+    ]
+
+
 class SimulatedRun:
     """The simulated robot plus the service, started and stopped together."""
 
@@ -194,75 +273,23 @@ class SimulatedRun:
         names = list(cfg.segments)
         ports = free_udp_ports(len(names), extra=2)
         string_ports, command_port, can_port = ports[: len(names)], ports[-2], ports[-1]
-        if self.in_process:
-            bus = cfg.sensors.motors.bus
-        else:
-            # on loopback only: the frames never reach the network (or a VM's virtual NIC)
-            bus = CanBusConfig(interface="udp_multicast", channel=cfg.sim.can_multicast_group,
-                               bus_kwargs={"port": can_port}, multicast_interface=HOST)
-        segments = {
-            name: w.model_copy(update={"strings": _strings(w).model_copy(
-                update={"bind_host": HOST, "bind_port": string_ports[k]})})
-            for k, (name, w) in enumerate(cfg.segments.items())
-        }
-        commands = cfg.commands
-        if commands.udp is not None:
-            commands = commands.model_copy(update={"udp": commands.udp.model_copy(
-                update={"target": UdpTarget(host=HOST, port=command_port)})})
-        if commands.can is not None:
-            commands = commands.model_copy(update={"can": commands.can.model_copy(
-                update={"bus": bus})})
-        sensors = cfg.sensors.model_copy(update={
-            "motors": cfg.sensors.motors.model_copy(update={"bus": bus}),
-            "skin": (cfg.sensors.skin.model_copy(update={"bus": bus})
-                     if cfg.sensors.skin is not None else None),
-        })
-        service_cfg = cfg.model_copy(
-            update={"commands": commands, "segments": segments, "sensors": sensors}
-        )
+        bus = cfg.sensors.motors.bus if self.in_process else _loopback_bus(cfg, can_port)
+        service_cfg = _loopback_service(cfg, bus, string_ports, command_port)
         self.loaded = loaded.model_copy(update={"service": service_cfg})
         self._robot: SimRobot | None = None
         self._process: _RobotProcess | None = None
         self.service = build_service(self.loaded, token=token, **service_kwargs)
         try:
             if self.in_process:
-                wiring = SimWiring(
-                    strings={n: UdpTarget(host=HOST, port=string_ports[k])
-                             for k, n in enumerate(names)},
-                    motor_axes={n: w.capstan_axes for n, w in service_cfg.segments.items()
-                                if w.capstan_axes is not None},
-                    skin_disks={n: w.skin_disks for n, w in service_cfg.segments.items()
-                                if w.skin_disks is not None and service_cfg.sensors.skin},
-                    can=bus,
-                    command_bind_host=HOST,
-                    command_bind_port=command_port if commands.udp is not None else None,
-                )
-                self._robot = SimRobot(Robot(loaded.robot), self.scenario, wiring,
-                                       plant=service_cfg.sim.plant)
+                self._robot = _in_process_robot(loaded, service_cfg, bus, string_ports,
+                                                command_port, self.scenario)
                 self.service.writer.add_listener(self._on_events)
             else:
                 self._check_default_wiring(
                     service_cfg.segments, names,
                     {n: len(loaded.robot.segments[n].disks) for n in names})
-                self._process = _RobotProcess([
-                    sys.executable, "-m", "crguard.drivers.sim.robot",
-                    "--scenario", str(self.scenario_path),
-                    "--robot", str(service_cfg.robot_file),
-                    "--host", HOST,
-                    "--strings-port",
-                    ",".join(f"{n}={string_ports[k]}" for k, n in enumerate(names)),
-                    "--command-port", str(command_port if commands.udp is not None else -1),
-                    "--can-interface", bus.interface,
-                    "--can-channel", bus.channel,
-                    "--can-bus-kwargs", json.dumps(bus.bus_kwargs),
-                    *(["--can-multicast-interface", bus.multicast_interface]
-                      if bus.multicast_interface else []),
-                    # the robot sends the sensors the supervisor reads: no skin frames to a
-                    # service without a skin driver (they would only be drained and dropped)
-                    *(["--no-skin"] if service_cfg.sensors.skin is None else []),
-                    "--plant", service_cfg.sim.plant,
-                    "--duration-s", "0",
-                ])
+                self._process = _RobotProcess(_robot_argv(service_cfg, bus, string_ports,
+                                                          command_port, self.scenario_path))
         except BaseException:
             self.service.stop()
             raise

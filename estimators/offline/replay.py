@@ -26,11 +26,10 @@ says how many rows held one.
 from __future__ import annotations
 
 import argparse
-import csv
-import math
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,105 +49,13 @@ from ..config import StateEstimatorConfig, ThresholdConfig, WrenchConfig
 from ..gmo import MomentumObserver
 from ..registry import resolve_estimator
 from ..state_estimation import KalmanStateEstimator
-from ..thresholds import ThresholdDetector
-from ..wrench import WrenchSolver
 from . import series
+from .replay_input import ReplayInputError, _check_values, _columns, _read_csv, load_columns
+from .replay_output import OUTPUT_COLUMNS, _threshold_series, _write
 from .signal_noise import white_noise_std
 
-OUTPUT_COLUMNS = ["t", "segment", "estimator", "detected", "disk", "s_c", "fx", "fy",
-                  "residual_norm", "margin", "runner_up", "loc_margin", "fit_residual", "fault"]
-
-
-class ReplayInputError(EstimatorConfigError):
-    """The input CSV cannot be replayed; the message names the file, row and column."""
-
-
-def _float(v: str) -> float:
-    try:
-        return float(v)
-    except ValueError:
-        return math.nan
-
-
-def _read_csv(path: Path) -> tuple[list[str], list[list[str]], np.ndarray, list[int]]:
-    """Header, the raw rows (strings, for carried columns), all values as floats (NaN where
-    a cell is not a number) and each row's line in the file."""
-    try:
-        with open(path, newline="") as fh:
-            reader = csv.reader(fh)
-            header = next(reader, None)
-            if header is None:
-                raise ReplayInputError(f"{path}: the file is empty; expected a header row "
-                                       "(t, <segment>.q0…, <segment>.tau0, …)")
-            raw: list[list[str]] = []
-            lines: list[int] = []
-            for row in reader:
-                if not row:
-                    continue
-                if len(row) != len(header):
-                    raise ReplayInputError(
-                        f"{path}: row {reader.line_num} has {len(row)} fields, the header "
-                        f"has {len(header)}")
-                raw.append(row)
-                lines.append(reader.line_num)
-    except FileNotFoundError:
-        raise ReplayInputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise ReplayInputError(f"{path}: cannot be read as CSV: {exc}") from None
-    if not raw:
-        raise ReplayInputError(f"{path}: a header but no data rows")
-    values = np.asarray([[_float(v) for v in row] for row in raw], dtype=float)
-    return header, raw, values.reshape(len(raw), len(header)), lines
-
-
-def _check_values(path: Path, header: list[str], raw: list[list[str]], values: np.ndarray,
-                  lines: list[int], used: Sequence[int], t_col: int) -> list[int]:
-    """Refuse text in the used columns and time that is not finite or not increasing; return
-    the lines of rows with a NaN/infinite sample (which the estimators fault on)."""
-    cols = sorted(used)
-    for k, row in enumerate(raw):
-        for c in cols:
-            if math.isnan(values[k, c]) and row[c].strip().lower() not in ("nan", "+nan", "-nan"):
-                raise ReplayInputError(
-                    f"{path}: row {lines[k]}, column {header[c]}: {row[c][:40]!r} is not a number")
-    t = values[:, t_col]
-    for k in range(len(t)):
-        if not math.isfinite(t[k]):
-            raise ReplayInputError(
-                f"{path}: row {lines[k]}, column t: time {raw[k][t_col]!r} is not finite")
-        if k and not t[k] > t[k - 1]:
-            how = "repeats" if t[k] == t[k - 1] else "goes back from"
-            raise ReplayInputError(
-                f"{path}: row {lines[k]}, column t: time {raw[k][t_col]} {how} the previous "
-                f"row's {raw[k - 1][t_col]}; time must increase strictly")
-    bad = ~np.isfinite(values[:, cols]).all(axis=1)
-    return [lines[k] for k in np.flatnonzero(bad).tolist()]
-
-
-def load_columns(path: str | Path, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    """Sample times (T,) and the named columns (T, len(names)) of a log in this module's CSV
-    format, with its checks (numbers, strictly increasing time); a missing column is a
-    :class:`ReplayInputError` naming it and the columns the file has."""
-    path = Path(path)
-    header, raw, values, lines = _read_csv(path)
-    missing = [c for c in ("t", *names) if c not in header]
-    if missing:
-        raise ReplayInputError(f"{path}: no column {', '.join(missing)} (the file has "
-                               f"{', '.join(header[:12])}{', …' if len(header) > 12 else ''})")
-    cols = [header.index(c) for c in names]
-    t_col = header.index("t")
-    bad = _check_values(path, header, raw, values, lines, cols, t_col)
-    if bad:
-        raise ReplayInputError(f"{path}: rows {bad[:5]} hold a NaN or infinite value in "
-                               f"{', '.join(names[:4])}…")
-    return values[:, t_col].copy(), values[:, cols].copy()
-
-
-def _columns(header: list[str], names: Sequence[str]) -> list[int] | None:
-    try:
-        return [header.index(c) for c in names]
-    except ValueError:
-        return None
+__all__ = ["COMPILE_FROM_ROWS", "OUTPUT_COLUMNS", "ReplayInputError", "load_columns", "main",
+           "replay"]
 
 
 def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
@@ -174,6 +81,76 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
     clock = _Clock(timings)
     cfg = _load_config(config)
     rb = robot if isinstance(robot, Robot) else load_robot(robot)
+    log = _read_log(data_csv, rb, segments, faulted_rows)
+    t, names = log.t, log.names
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1e-3
+    params = rb.stacked_params(names)
+    if not estimators:
+        raise EstimatorConfigError("no estimators to replay")
+    _check_applies(cfg, estimators, log.have_raw)
+    said = notes if notes is not None else []
+    if compile is None:
+        compile = len(t) * len(names) >= COMPILE_FROM_ROWS
+    said.append("model: compiled packages (cache: " + str(cache_dir() / "aoti") + ")"
+                if compile else "model: eager (short log; --compile to use the compiled path)")
+    inputs = series.Inputs(t, log.q, log.tau)
+    clock.lap("read")
+    bar = tqdm(total=len(t) * (len(estimators) + 1), desc="replay", unit="sample",
+               disable=not progress, leave=False, delay=2.0)
+    results, building, running = _run_estimators(estimators, cfg, log, params, dt, compile,
+                                                 inputs, bar, said)
+    clock.lap("estimators")
+    if timings is not None:  # the estimators' phase split: models built, then run
+        timings["build"], timings["estimators"] = building, running
+    th_cfg = ThresholdConfig.model_validate(cfg.get("thresholds", {}) or {})
+    every = int(cfg.get("threshold_every", 10))
+    thr = _threshold_series(params, th_cfg, log.q, log.tau, dt, every, bar)
+    bar.close()
+    clock.lap("thresholds")
+    wr_cfg = WrenchConfig.model_validate(cfg.get("wrench", {}) or {})
+    disk_positions = rb.segments[names[0]].disk_positions
+    rows = _write(out_csv, log.header, log.raw_rows, log.carried, t, names, results, thr, params,
+                  th_cfg, wr_cfg, disk_positions, log.q)
+    clock.lap("write")
+    return rows
+
+
+@dataclass
+class _Log:
+    """A logged CSV read and checked for a replay: its header and raw rows, the columns
+    carried through to the output, the replayed segments, the sample times (s), the modal
+    coefficients ``q`` (T, P, n; 1/m) as logged or from the raw sensor columns, the capstan
+    torques (T, P, 2; N·m), the segments' sensing matrices and whether the raw sensor columns
+    are there for every segment."""
+
+    header: list[str]
+    raw_rows: list[list[str]]
+    carried: list[int]
+    names: list[str]
+    t: np.ndarray
+    q: torch.Tensor
+    tau: torch.Tensor
+    sensing: torch.Tensor
+    have_raw: bool
+
+
+@dataclass
+class _SegmentColumns:
+    """Per replayed segment the column indices of ``q``, the torques and the raw sensors
+    (None: absent), and every column an estimator reads (time included)."""
+
+    q: list[list[int] | None]
+    tau: list[list[int]]
+    raw: list[list[int] | None]
+    used: set[int]
+
+
+def _read_log(data_csv: str | Path, rb: Robot, segments: Sequence[str] | None,
+              faulted_rows: list[int] | None) -> _Log:
+    """Read and check ``data_csv`` for the replay of ``segments`` (default: every segment of
+    ``rb`` with torque columns); ``faulted_rows`` receives the lines of rows with a
+    NaN/infinite sample. ``q`` comes from the raw sensor columns when a segment has no ``q``
+    columns."""
     header, raw_rows, data, lines = _read_csv(Path(data_csv))
     if "t" not in header:
         raise EstimatorConfigError(f"{data_csv}: no 't' column")
@@ -182,9 +159,31 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
     if not names:
         raise EstimatorConfigError(f"{data_csv}: no '<segment>.tau0' column for any of "
                                    f"{list(rb.segments)}")
+    cols = _segment_columns(data_csv, header, rb, names)
+    carried = [i for i in range(len(header)) if i not in cols.used]
+    faulted = _check_values(Path(data_csv), header, raw_rows, data, lines, sorted(cols.used),
+                            header.index("t"))
+    if faulted_rows is not None:
+        faulted_rows[:] = faulted
+    t = data[:, header.index("t")]
+    tau = torch.from_numpy(np.stack([data[:, c] for c in cols.tau], 1))  # (T, P, 2)
+    have_raw = all(c is not None for c in cols.raw)
+    sensing = torch.from_numpy(np.stack([rb.segments[s].sensor.matrix for s in names]))
+    if all(c is not None for c in cols.q):
+        q = torch.from_numpy(np.stack([data[:, c] for c in cols.q], 1))
+    else:
+        z_all = np.stack([data[:, c] for c in cols.raw], 1)
+        q = torch.from_numpy(np.stack([rb.segments[s].sensor.solve(
+            torch.from_numpy(z_all[:, i])).numpy() for i, s in enumerate(names)], 1))
+    return _Log(header, raw_rows, carried, names, t, q, tau, sensing, have_raw)
+
+
+def _segment_columns(data_csv: str | Path, header: list[str], rb: Robot,
+                     names: Sequence[str]) -> _SegmentColumns:
+    """The columns of each segment in ``names``: the torques, and ``q`` or the raw sensor
+    columns (an error names what a segment lacks)."""
     n = rb.segments[names[0]].n_coords
-    used: set[int] = {header.index("t")}
-    q_cols, tau_cols, raw_cols = [], [], []
+    cols = _SegmentColumns([], [], [], {header.index("t")})
     for s in names:
         seg = rb.segments[s]
         qc = _columns(header, [f"{s}.q{i}" for i in range(n)])
@@ -198,41 +197,21 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
             raise EstimatorConfigError(
                 f"{data_csv}: segment {s} has neither {s}.q0…q{n - 1} nor raw sensor columns "
                 f"{s}.string0…{ns - 1}, {s}.theta0/1")
-        q_cols.append(qc)
-        tau_cols.append(tc)
-        raw_cols.append(rc)
-        used.update(qc or [])
-        used.update(tc)
-        used.update(rc or [])
-    carried = [i for i in range(len(header)) if i not in used]
-    faulted = _check_values(Path(data_csv), header, raw_rows, data, lines, sorted(used),
-                            header.index("t"))
-    if faulted_rows is not None:
-        faulted_rows[:] = faulted
-    t = data[:, header.index("t")]
-    tau = torch.from_numpy(np.stack([data[:, c] for c in tau_cols], 1))  # (T, P, 2)
-    have_raw = all(c is not None for c in raw_cols)
-    sensing = torch.from_numpy(np.stack([rb.segments[s].sensor.matrix for s in names]))
-    if all(c is not None for c in q_cols):
-        q = torch.from_numpy(np.stack([data[:, c] for c in q_cols], 1))
-    else:
-        z_all = np.stack([data[:, c] for c in raw_cols], 1)
-        q = torch.from_numpy(np.stack([rb.segments[s].sensor.solve(
-            torch.from_numpy(z_all[:, i])).numpy() for i, s in enumerate(names)], 1))
-    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1e-3
-    params = rb.stacked_params(names)
-    if not estimators:
-        raise EstimatorConfigError("no estimators to replay")
-    _check_applies(cfg, estimators, have_raw)
-    said = notes if notes is not None else []
-    if compile is None:
-        compile = len(t) * len(names) >= COMPILE_FROM_ROWS
-    said.append("model: compiled packages (cache: " + str(cache_dir() / "aoti") + ")"
-                if compile else "model: eager (short log; --compile to use the compiled path)")
-    inputs = series.Inputs(t, q, tau)
-    clock.lap("read")
-    bar = tqdm(total=len(t) * (len(estimators) + 1), desc="replay", unit="sample",
-               disable=not progress, leave=False, delay=2.0)
+        cols.q.append(qc)
+        cols.tau.append(tc)
+        cols.raw.append(rc)
+        cols.used.update(qc or [])
+        cols.used.update(tc)
+        cols.used.update(rc or [])
+    return cols
+
+
+def _run_estimators(estimators: Sequence[str], cfg: Mapping[str, Any], log: _Log,
+                    params: SegmentParams, dt: float, compile: bool, inputs: series.Inputs,
+                    bar: tqdm, said: list[str]
+                    ) -> tuple[dict[str, series.Estimates], float, float]:
+    """Build and run each estimator over ``inputs`` in turn (how each ran into ``said``);
+    return their estimates and the wall seconds spent building and running them."""
     results: dict[str, series.Estimates] = {}
     building = running = 0.0
     for name in estimators:
@@ -241,28 +220,16 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
         ecfg = dict(cfg.get(name, {}) or {})
         ecfg["dt_s"] = dt
         if cls is MomentumObserver:
-            ecfg = _gmo_velocity(ecfg, q, have_raw, said, name)
-        make = _stepped_factory(cls, params, ecfg, names, cfg, dt, have_raw, sensing, compile)
-        how = series.plan(cls, params, ecfg, names, compile, make)
+            ecfg = _gmo_velocity(ecfg, log.q, log.have_raw, said, name)
+        make = _stepped_factory(cls, params, ecfg, log.names, cfg, dt, log.have_raw,
+                                log.sensing, compile)
+        how = series.plan(cls, params, ecfg, log.names, compile, make)
         t_run = time.perf_counter()
         results[name], _ = series.run(how, inputs, bar)
         running += time.perf_counter() - t_run
         building += t_run - t_build
         said.append(f"{name}: {how.how}")
-    clock.lap("estimators")
-    if timings is not None:  # the estimators' phase split: models built, then run
-        timings["build"], timings["estimators"] = building, running
-    th_cfg = ThresholdConfig.model_validate(cfg.get("thresholds", {}) or {})
-    every = int(cfg.get("threshold_every", 10))
-    thr = _threshold_series(params, th_cfg, q, tau, dt, every, bar)
-    bar.close()
-    clock.lap("thresholds")
-    wr_cfg = WrenchConfig.model_validate(cfg.get("wrench", {}) or {})
-    disk_positions = rb.segments[names[0]].disk_positions
-    rows = _write(out_csv, header, raw_rows, carried, t, names, results, thr, params, th_cfg,
-                  wr_cfg, disk_positions, q)
-    clock.lap("write")
-    return rows
+    return results, building, running
 
 
 class _Clock:
@@ -360,122 +327,6 @@ def _stepped_factory(cls: type[Estimator], params: SegmentParams, ecfg: dict[str
         return cls(params, conf, segment_names=names)
 
     return make
-
-
-def _threshold_series(params: SegmentParams, th_cfg: ThresholdConfig, q: torch.Tensor,
-                      tau: torch.Tensor, dt: float, every: int, bar: tqdm) -> np.ndarray:
-    """Thresholds (T, P, n) at every ``every``-th sample, held in between: at each, from the
-    state ``q`` and its finite differences (zero for the first two samples) where they are
-    finite, else the last thresholds (∞ before the first)."""
-    t_len, p, n = q.shape
-    at = np.arange(0, t_len, every)
-    qd = torch.zeros_like(q)
-    qdd = torch.zeros_like(q)
-    qd[2:] = (q[2:] - q[1:-1]) / dt
-    qdd[2:] = (q[2:] - 2 * q[1:-1] + q[:-2]) / dt**2
-    ok = (torch.isfinite(q).all(-1) & torch.isfinite(qd).all(-1)).all(-1).numpy()[at]
-    rows = at[ok]
-    thr_at = np.full((len(at), p, n), math.inf)
-    for i in range(p):
-        det = ThresholdDetector(params.select(torch.tensor([i])), th_cfg)
-        for lo in range(0, len(rows), THRESHOLD_BATCH):
-            k = torch.from_numpy(rows[lo:lo + THRESHOLD_BATCH])
-            thr_at[np.flatnonzero(ok)[lo:lo + THRESHOLD_BATCH], i] = det.thresholds(
-                q[k, i], qd[k, i], qdd[k, i], tau[k, i]).numpy()
-            if i == p - 1:
-                bar.update(len(k) * every)
-    # hold the last finite evaluation
-    have = np.where(ok, np.arange(len(at)), -1)
-    last = np.maximum.accumulate(have)
-    held = np.where((last >= 0)[:, None, None], thr_at[np.maximum(last, 0)], math.inf)
-    bar.update(max(0, t_len - len(rows) * every))
-    return np.repeat(held, every, axis=0)[:t_len]
-
-
-#: threshold states per batched sensitivity call
-THRESHOLD_BATCH = 64
-
-
-def _write(out_csv: str | Path, header: list[str], raw_rows: list[list[str]],
-           carried: list[int], t: np.ndarray, names: Sequence[str],
-           results: Mapping[str, series.Estimates], thr: np.ndarray, params: SegmentParams,
-           th_cfg: ThresholdConfig, wr_cfg: WrenchConfig, disk_positions: Any,
-           q: torch.Tensor) -> int:
-    """Detection, localization at the detected samples, and the output rows."""
-    fields: dict[str, list[list[str]]] = {}
-    for name, est in results.items():
-        detector = ThresholdDetector(params, th_cfg)
-        detected, margin = detector.update_series(est.force, thr, est.valid)
-        solver = WrenchSolver(params, disk_positions, wr_cfg)
-        hits = np.flatnonzero(detected.any(-1))
-        jac = _disk_jacobians(params, disk_positions, wr_cfg,
-                              torch.nan_to_num(q[torch.from_numpy(hits)]))
-        norm = np.sqrt((est.force ** 2).sum(-1))
-        cols: list[list[str]] = []
-        hit_index = {int(k): j for j, k in enumerate(hits)}
-        idle = 0
-        for k in range(len(t)):
-            j = hit_index.get(k)
-            loc = None
-            if j is None:
-                idle += 1
-            else:
-                if idle:
-                    solver.idle(idle)
-                    idle = 0
-                loc = solver.localize(est.force[k], jac[j], detected[k])
-            for i in range(len(names)):
-                hit = bool(detected[k, i])
-                if hit and loc is not None:
-                    cols.append([f"{int(loc.disk[i])}", f"{loc.s_c[i]:.6f}",
-                                 f"{loc.wrench[i, 0]:.4f}", f"{loc.wrench[i, 1]:.4f}",
-                                 f"{float(norm[k, i]):.6g}", f"{float(margin[k, i]):.4f}",
-                                 f"{int(loc.runner_up[i])}", f"{loc.margin[i]:.4f}",
-                                 f"{loc.residual[i]:.6g}"])
-                else:
-                    cols.append(["0", "", "", "", f"{float(norm[k, i]):.6g}",
-                                 f"{float(margin[k, i]):.4f}", "0", "", ""])
-        fields[name] = cols
-    out_rows = 0
-    with open(out_csv, "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(OUTPUT_COLUMNS + [header[i] for i in carried])
-        p = len(names)
-        for k in range(len(t)):
-            extra = [raw_rows[k][i] for i in carried]
-            stamp = f"{t[k]:.6f}"
-            for name, est in results.items():
-                rows = fields[name]
-                for i, s in enumerate(names):
-                    f = rows[k * p + i]
-                    writer.writerow([stamp, s, name, "1" if f[0] != "0" else "0", *f,
-                                     str(int(est.code[k, i]))] + extra)
-                    out_rows += 1
-    return out_rows
-
-
-def _disk_jacobians(params: SegmentParams, disk_positions: Any, wr_cfg: WrenchConfig,
-                    q: torch.Tensor) -> np.ndarray:
-    """Body Jacobians at every candidate disk (K, P, D, 6, n) for states ``q`` (K, P, n),
-    per segment in batched calls."""
-    k, p, _ = q.shape
-    if k == 0:
-        return np.zeros((0,))
-    out = []
-    for i in range(p):
-        parts = []
-        for lo in range(0, k, EAGER_JACOBIAN_BATCH):
-            rows = q[lo:lo + EAGER_JACOBIAN_BATCH, i]
-            # the solver's Jacobians are per parameter row: one row per state
-            solver = WrenchSolver(params.select(torch.full((len(rows),), i)), disk_positions,
-                                  wr_cfg)
-            parts.append(solver.jacobians(rows))
-        out.append(torch.cat(parts).numpy())
-    return np.stack(out, 1)
-
-
-#: states per batched Jacobian call
-EAGER_JACOBIAN_BATCH = 256
 
 
 def _load_config(config: Mapping[str, Any] | str | Path | None) -> dict[str, Any]:

@@ -1,8 +1,9 @@
 """The paper's studies as batched protocols (docs/model.md §14), behind ``crguard study …``.
 
-- :func:`uncertainty_study` — Table 5: random tip forces and capstan torques ramped over a
-  1 s run; constant state errors of 0 … 20 % applied to what the estimators see; RMSE of the
-  force components, norm and direction, GMO beside JFD; polar scatter like Figure 6.
+- :func:`uncertainty_study` (:mod:`.study_uncertainty`) — Table 5: random tip forces and
+  capstan torques ramped over a 1 s run; constant state errors of 0 … 20 % applied to what the
+  estimators see; RMSE of the force components, norm and direction, GMO beside JFD; polar
+  scatter like Figure 6.
 - :func:`noise_study` — Table 6: 2 s runs with a contact in the second second and uniform
   noise on the modal coefficients; GMO with backward differences and with the Kalman state
   estimator, JFD with a centred and a half Gaussian; time series like Figure 7.
@@ -10,279 +11,35 @@
   the state used for the Jacobians; confusion matrix and accuracy per disk.
 
 Each simulates every condition in one batch (no Python loop over conditions), shows a tqdm
-progress bar, writes CSV and PNG files into ``out_dir`` and returns a :class:`StudyResult`.
+progress bar, writes CSV and PNG files into ``out_dir`` and returns a :class:`StudyResult`
+(:mod:`.study_common`: what the studies share).
 Forces in N (local disk frame), angles in degrees, times in s.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from crguard.configs import shipped
-from crguard.segments import Robot, SegmentParams, load_robot
-from crguard.segments import dynamics as dyn
-from crguard.segments.tensorops import tmv
+from crguard.segments import Robot
 
 from ..gmo import MomentumObserver
 from ..jfd import JointForceDeviation, RigidBodyModel
-from ..model_terms import ObserverTerms, combine_terms
 from ..wrench import WrenchSolver
 from .scenarios import simulate_batch
+from .study_common import DEFAULT_ROBOT, StudyResult, _bar, _robot, _run_estimator, _write_csv
+from .study_uncertainty import uncertainty_study
 
-DEFAULT_ROBOT = shipped("robots", "reference.yaml")
-
-
-@dataclass
-class StudyResult:
-    """A study's summary rows, the files it wrote and its wall time."""
-
-    name: str
-    rows: list[dict[str, Any]]
-    files: list[Path] = field(default_factory=list)
-    elapsed_s: float = 0.0
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def format_table(self) -> str:
-        if not self.rows:
-            return "(no rows)"
-        keys = list(self.rows[0])
-        cells = [[_fmt(r[k]) for k in keys] for r in self.rows]
-        widths = [max(len(k), *(len(c[i]) for c in cells)) for i, k in enumerate(keys)]
-        line = "  ".join(k.rjust(w) for k, w in zip(keys, widths, strict=True))
-        body = ["  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True)) for row in cells]
-        return "\n".join([line, *body])
-
-
-def _fmt(v: Any) -> str:
-    return f"{v:.3f}" if isinstance(v, float) else str(v)
-
-
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    return path
-
-
-def _robot(robot: Robot | str | Path | None) -> Robot:
-    if isinstance(robot, Robot):
-        return robot
-    return load_robot(DEFAULT_ROBOT if robot is None else robot)
-
-
-def _bar(total: int, desc: str, progress: bool) -> tqdm:
-    return tqdm(total=total, desc=desc, disable=not progress, leave=False)
-
-
-class _ModelObserverTerms:
-    """The GMO's model terms (``model_terms.TermsEvaluator``'s call) from a shared
-    :class:`~.jfd.RigidBodyModel`, so the study's simulation, JFD and GMO evaluate the model
-    through one (compiled or eager) function."""
-
-    def __init__(self, model: RigidBodyModel, include_friction: bool,
-                 include_damping: bool) -> None:
-        self.model = model
-        self.include_friction = include_friction
-        self.include_damping = include_damping
-
-    def __call__(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor) -> ObserverTerms:
-        p = self.model.params
-        t = self.model(q, qd, tau)
-        ct = dyn.CycleTerms(t.mass, t.coriolis_t, t.gravity, dyn.stiffness_force(p, q),
-                            p.damping.unsqueeze(-1) * qd, t.friction, tmv(p.capstan_jac, tau))
-        return combine_terms(ct, qd, self.include_friction, self.include_damping)
-
-
-def _momentum_observer(params: SegmentParams, model: RigidBodyModel, config: dict[str, Any],
-                       batch: int) -> MomentumObserver:
-    """A GMO of ``batch`` rows whose model terms come from ``model`` (of ``params``)."""
-    cfg = MomentumObserver.validate_config(config)
-    return MomentumObserver(params, cfg, batch=batch, terms=_ModelObserverTerms(
-        model, cfg.include_friction, cfg.include_damping))
-
-
-def _run_estimator(est: Any, q: torch.Tensor, tau: torch.Tensor, t: np.ndarray,
-                   qd: torch.Tensor | None, bar: tqdm) -> tuple[torch.Tensor, np.ndarray]:
-    """Step an estimator over (T, R, n) inputs; return estimates (T, R, n) and a (T,) mask of
-    the samples where every row's estimate is valid (warmed up, no fault)."""
-    out = torch.empty_like(q)
-    valid = np.empty(len(t), dtype=bool)
-    for k in range(len(t)):
-        res = est.step(float(t[k]), q[k], tau[k], qd=None if qd is None else qd[k])
-        out[k] = res.force
-        valid[k] = bool(res.valid.all())
-        bar.update(1)
-    return out, valid
-
-
-def _direction_deg(est: np.ndarray, true: np.ndarray) -> np.ndarray:
-    a = np.arctan2(est[..., 1], est[..., 0]) - np.arctan2(true[..., 1], true[..., 0])
-    return np.degrees(np.abs((a + np.pi) % (2 * np.pi) - np.pi))
-
-
-# --- Table 5 --------------------------------------------------------------------------------
-def uncertainty_study(robot: Robot | str | Path | None = None, out_dir: str | Path = ".",
-                      segment: str = "distal", n_wrenches: int = 21,
-                      error_levels: Sequence[float] | None = None, duration_s: float = 1.0,
-                      dt: float = 1e-3, seed: int = 0, gain_per_s: float = 20.0,
-                      jfd_filter: dict[str, Any] | None = None, qp_every: int = 10,
-                      compile: bool = False, progress: bool = True) -> StudyResult:
-    """Table 5 protocol: ``n_wrenches`` random tip forces f_x, f_y ∈ [−50, 50] N and capstan
-    torques ∈ [−2, 2] N·m ramped from zero over ``duration_s``; constant state errors
-    ``error_levels`` (fractions, default 0 … 0.2 in 10 steps) scale q, q̇ (and so q̈) seen by
-    the estimators. Force RMSE per run over time (QP at the known end disk every
-    ``qp_every`` samples), then mean and max over runs per estimator and level.
-
-    The simulation, the GMO and the JFD evaluate the model through one
-    :class:`~.jfd.RigidBodyModel` (eager by default; ``compile``: one graph of
-    ``n_wrenches`` rows, which pays once the inductor cache holds it). ``extra["phases_s"]``
-    gives the seconds spent compiling, simulating, in each estimator and in the QPs."""
-    t0 = time.perf_counter()
-    rb = _robot(robot)
-    seg = rb.segments[segment]
-    params = seg.params
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    levels = np.linspace(0.0, 0.2, 10) if error_levels is None else np.asarray(error_levels)
-    gen = torch.Generator().manual_seed(seed)
-    fxy = (torch.rand(n_wrenches, 2, generator=gen, dtype=torch.float64) - 0.5) * 100.0
-    tq = (torch.rand(n_wrenches, 2, generator=gen, dtype=torch.float64) - 0.5) * 4.0
-    f3 = torch.cat([fxy, torch.zeros(n_wrenches, 1, dtype=torch.float64)], 1)
-    steps = int(round(duration_s / dt))
-    s_c = torch.full((n_wrenches,), seg.length, dtype=torch.float64)
-    # one model for the simulation (n_wrenches runs) and both estimators (multiples of it,
-    # in chunks of n_wrenches rows): compiled, a single graph
-    model = RigidBodyModel(params, n_wrenches, compile=compile)
-    phases = {"compile": model.warm_up() if compile else 0.0}
-    tp = time.perf_counter()
-    bar = _bar(steps, "uncertainty: simulate", progress)
-    run = simulate_batch(params, dt, steps, lambda t: tq * (t / duration_s),
-                         lambda t: f3 * (t / duration_s), s_c, model=model,
-                         progress=lambda k: bar.update(1))
-    bar.close()
-    phases["simulate"] = time.perf_counter() - tp
-    n_l, n_w = len(levels), n_wrenches
-    rows_total = n_l * n_w
-    scale = torch.as_tensor(1.0 + levels, dtype=torch.float64).repeat_interleave(n_w)
-    q = run.q.repeat(1, n_l, 1) * scale.view(1, -1, 1)
-    qd = run.qd.repeat(1, n_l, 1) * scale.view(1, -1, 1)
-    tau = run.tau.repeat(1, n_l, 1)
-    cfg_common = {"dt_s": dt}
-    gmo = _momentum_observer(params, model, {**cfg_common, "gain_per_s": gain_per_s,
-                                     "velocity": {"source": "given"}}, rows_total)
-    jfd = JointForceDeviation(params, {**cfg_common, "filter": jfd_filter or {}},
-                              batch=rows_total, model=model)
-    bar = _bar(2 * len(run.t), "uncertainty: estimate", progress)
-    tp = time.perf_counter()
-    r_gmo, v_gmo = _run_estimator(gmo, q, tau, run.t, qd, bar)
-    phases["gmo"] = time.perf_counter() - tp
-    r_jfd, v_jfd = _run_estimator(jfd, q, tau, run.t, None, bar)
-    phases["jfd"] = time.perf_counter() - tp - phases["gmo"]
-    bar.close()
-    tp = time.perf_counter()
-    # JFD estimates refer to t_{k−1}: shift by one sample so both compare at the same time
-    r_jfd = torch.cat([r_jfd[1:], r_jfd[-1:]], 0)
-    v_jfd = np.concatenate([v_jfd[1:], v_jfd[-1:]])
-    solver = WrenchSolver(params, seg.disk_positions, batch=rows_total)
-    idx = list(range(0, len(run.t), qp_every))
-    end_disk = len(seg.disk_positions)
-    f_true = run.force[idx, :, :2].repeat(1, n_l, 1).numpy()
-    results: dict[str, np.ndarray] = {"GMO": np.empty((len(idx), rows_total, 2)),
-                                      "JFD": np.empty((len(idx), rows_total, 2))}
-    bar = _bar(len(idx), "uncertainty: wrench QP", progress)
-    for i, k in enumerate(idx):
-        jac = solver.jacobians(q[k])[:, end_disk - 1]  # at the erroneous state
-        results["GMO"][i] = solver.solve_at(r_gmo[k], jac).wrench[:, :2]
-        results["JFD"][i] = solver.solve_at(r_jfd[k], jac).wrench[:, :2]
-        bar.update(1)
-    bar.close()
-    phases["qp"] = time.perf_counter() - tp
-    # compare where both estimators are warmed up (the JFD's filter needs its window)
-    keep = (v_gmo & v_jfd)[idx]
-    if not keep.any():
-        raise ValueError(f"the run ({duration_s} s) is shorter than the estimators' warm-up; "
-                         "lengthen duration_s or shorten the JFD filter")
-    f_true = f_true[keep]
-    results = {k: v[keep] for k, v in results.items()}
-    mask = np.linalg.norm(f_true, axis=-1) > 2.0
-    rows: list[dict[str, Any]] = []
-    per_cond: list[dict[str, Any]] = []
-    for name, est in results.items():
-        err = est - f_true
-        rmse_xy = np.sqrt((err**2).mean(0))  # (R, 2)
-        rmse_norm = np.sqrt(((np.linalg.norm(est, axis=-1) - np.linalg.norm(f_true, axis=-1))
-                             ** 2).mean(0))
-        dirs = _direction_deg(est, f_true)
-        rmse_dir = np.sqrt((np.where(mask, dirs, 0.0) ** 2).sum(0) / np.maximum(mask.sum(0), 1))
-        for li, lev in enumerate(levels):
-            sl = slice(li * n_w, (li + 1) * n_w)
-            rows.append({"estimator": name, "error_pct": round(100 * float(lev), 2),
-                         "rmse_fx_mean": float(rmse_xy[sl, 0].mean()),
-                         "rmse_fx_max": float(rmse_xy[sl, 0].max()),
-                         "rmse_fy_mean": float(rmse_xy[sl, 1].mean()),
-                         "rmse_fy_max": float(rmse_xy[sl, 1].max()),
-                         "rmse_norm_mean": float(rmse_norm[sl].mean()),
-                         "rmse_dir_deg_mean": float(rmse_dir[sl].mean())})
-        for j in range(rows_total):
-            per_cond.append({"estimator": name, "error_pct": round(100 * float(levels[j // n_w]),
-                             2), "run": j % n_w, "fx": float(f_true[-1, j, 0]),
-                             "fy": float(f_true[-1, j, 1]), "fx_est": float(est[-1, j, 0]),
-                             "fy_est": float(est[-1, j, 1]), "rmse_fx": float(rmse_xy[j, 0]),
-                             "rmse_fy": float(rmse_xy[j, 1])})
-    summary = []
-    for name, est in results.items():
-        rmse_xy = np.sqrt(((est - f_true) ** 2).mean(0))
-        summary.append({"estimator": name, "error_pct": "all",
-                        "rmse_fx_mean": float(rmse_xy[:, 0].mean()),
-                        "rmse_fx_max": float(rmse_xy[:, 0].max()),
-                        "rmse_fy_mean": float(rmse_xy[:, 1].mean()),
-                        "rmse_fy_max": float(rmse_xy[:, 1].max()),
-                        "rmse_norm_mean": float("nan"), "rmse_dir_deg_mean": float("nan")})
-    rows = summary + rows
-    files = [_write_csv(out / "uncertainty_table.csv", rows),
-             _write_csv(out / "uncertainty_conditions.csv", per_cond)]
-    files.append(_polar_plot(out / "uncertainty_polar.png", results, f_true, levels, n_w))
-    return StudyResult("uncertainty", rows, files, time.perf_counter() - t0,
-                       {"conditions": rows_total, "phases_s": phases})
-
-
-def _polar_plot(path: Path, results: dict[str, np.ndarray], f_true: np.ndarray,
-                levels: np.ndarray, n_w: int) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(results), subplot_kw={"projection": "polar"},
-                             figsize=(5 * len(results), 5))
-    for ax, (name, est) in zip(np.atleast_1d(axes), results.items(), strict=True):
-        tr = f_true[-1]
-        ax.scatter(np.arctan2(tr[:n_w, 1], tr[:n_w, 0]), np.linalg.norm(tr[:n_w], axis=-1),
-                   marker="x", c="k", label="true")
-        for li in (0, len(levels) - 1):
-            sl = slice(li * n_w, (li + 1) * n_w)
-            e = est[-1, sl]
-            ax.scatter(np.arctan2(e[:, 1], e[:, 0]), np.linalg.norm(e, axis=-1), s=12,
-                       label=f"{name} {100 * levels[li]:.0f} % state error")
-        ax.set_title(f"{name}: final force, N")
-        ax.legend(loc="lower left", fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+__all__ = ["DEFAULT_ROBOT", "OWN_STUDIES", "STUDY_COMMANDS", "StudyResult", "localization_study",
+           "main", "noise_study", "uncertainty_study"]
 
 
 # --- Table 6 --------------------------------------------------------------------------------

@@ -156,13 +156,47 @@ def multisegment_study(cfg: RobotConfig, out_dir: str | Path | None = None,
     chain = chain_params(cfg)  # elbow as configured (locked in the reference robot)
     if chain.elbow_actuated:
         raise ValueError("the replica assumes a locked elbow; set coupling.elbow.actuated=false")
-    per = per_segment_params(cfg)
-    prox_p, dist_p = per[cfg.coupling.parent], per[cfg.coupling.child]
-    axes = reaction_axes(cfg)
     disks = chain.disk_positions  # (12,) chain arc lengths
     n_p = chain.n_prox
+    s_c, force_dir = _contacts(s, disks)
+    t, q, qd, scale = _simulate(chain, s, s_c, force_dir, lambda tt: _force_profile(tt, s),
+                                progress)
+    b = s_c.shape[0]
+    tau = torch.stack([_torques(float(x), b) for x in t])
+    tr = _estimate(cfg, chain, s, t, q, qd, tau, progress)
 
-    # --- runs: the replica (distal disk 4) + identification trials at every disk --------
+    true_norm = (scale[:, None] * force_dir.norm(dim=-1)[None, :]).numpy()  # (T, B)
+    active = scale.numpy() > 0.2  # score while the contact carries load
+    # replica (run 0): RMSE of the force magnitude
+    rep = 0
+    rmse_coupled = float(np.sqrt(np.mean((tr.coupled[active, rep] - true_norm[active, rep])**2)))
+    rmse_per = float(np.sqrt(np.mean((tr.distal[active, rep] - true_norm[active, rep])**2)))
+    phantom_max = float(tr.phantom[active, rep].max())
+    identified, per_disk = _identification(chain, s_c, tr.segment, active)
+    umax_p, beta_p = curvature_stats(q[:, rep, :n_p], chain.proximal.psi_mid)
+    umax_d, beta_d = curvature_stats(q[:, rep, chain.distal_slice], chain.distal.psi_mid)
+    summary: dict[str, Any] = {
+        "per_segment_rmse_n": rmse_per,
+        "coupled_rmse_n": rmse_coupled,
+        "segment_identified_fraction": identified,
+        "proximal_phantom_force_max_n": phantom_max,
+        "peak_force_n": float(torch.tensor(s.peak_force_n).norm()),
+        "identified_fraction_per_disk": per_disk,
+        "max_curvature_per_m": {"proximal": float(umax_p.max()), "distal": float(umax_d.max())},
+    }
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        _write_replica(out / "multisegment_replica.csv", t, true_norm[:, rep], tr, rep,
+                       umax_p, umax_d, beta_p, beta_d)
+        _plots(out, t, true_norm[:, rep], tr.coupled[:, rep], tr.distal[:, rep],
+               tr.phantom[:, rep], umax_p, umax_d, beta_p, beta_d)
+    return summary
+
+
+def _contacts(s: ReplicaSettings, disks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The runs' contact arc lengths (B,) m and peak forces (B, 3) N: the replica (distal disk
+    4) first, then ``s.trial_directions`` identification trials at every disk."""
     s_list, dirs = [float(disks[6 + 3])], [torch.tensor([*s.peak_force_n, 0.0], dtype=F64)]
     for d in range(len(disks)):
         for k in range(s.trial_directions):
@@ -170,13 +204,32 @@ def multisegment_study(cfg: RobotConfig, out_dir: str | Path | None = None,
             s_list.append(float(disks[d]))
             dirs.append(torch.tensor([s.trial_force_n * math.cos(ang),
                                       s.trial_force_n * math.sin(ang), 0.0], dtype=F64))
-    s_c = torch.tensor(s_list, dtype=F64)
-    force_dir = torch.stack(dirs)
-    t, q, qd, scale = _simulate(chain, s, s_c, force_dir, lambda tt: _force_profile(tt, s),
-                                progress)
-    b = s_c.shape[0]
-    tau = torch.stack([_torques(float(x), b) for x in t])
+    return torch.tensor(s_list, dtype=F64), torch.stack(dirs)
 
+
+@dataclass
+class _Traces:
+    """Per sample and run (T, B): the force magnitudes (N) the coupled GMO, the per-segment
+    distal GMO and the per-segment proximal GMO (a phantom: the contact is distal) localize,
+    and the segment the coupled localization names (0 proximal, 1 distal)."""
+
+    coupled: np.ndarray
+    distal: np.ndarray
+    phantom: np.ndarray
+    segment: np.ndarray
+
+
+def _estimate(cfg: RobotConfig, chain: ChainParams, s: ReplicaSettings, t: np.ndarray,
+              q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, progress: bool) -> _Traces:
+    """Step the coupled chain GMO and the per-segment GMOs over the runs (true states) and
+    localize each one's residual at every sample."""
+    assert cfg.coupling is not None
+    b = q.shape[1]
+    per = per_segment_params(cfg)
+    prox_p, dist_p = per[cfg.coupling.parent], per[cfg.coupling.child]
+    axes = reaction_axes(cfg)
+    disks = chain.disk_positions
+    n_p = chain.n_prox
     # --- coupled chain estimator ---------------------------------------------------------
     gmo_cfg = {"dt_s": s.dt_s, "gain_per_s": s.gain_per_s, "velocity": {"source": "given"}}
     coupled = MomentumObserver(chain, gmo_cfg, batch=b)  # type: ignore[arg-type]
@@ -192,10 +245,8 @@ def multisegment_study(cfg: RobotConfig, out_dir: str | Path | None = None,
     g_fixed = dist_p.gravity_base.expand(b, 3)
 
     n_t = len(t)
-    est_coupled = np.zeros((n_t, b))
-    est_dist = np.zeros((n_t, b))
-    phantom_prox = np.zeros((n_t, b))
-    seg_named = np.zeros((n_t, b), dtype=int)  # 0 proximal, 1 distal
+    tr = _Traces(np.zeros((n_t, b)), np.zeros((n_t, b)), np.zeros((n_t, b)),
+                 np.zeros((n_t, b), dtype=int))
     iterator = tqdm(range(n_t), desc="estimating", disable=not progress, leave=False)
     for k in iterator:
         tk = float(t[k])
@@ -206,15 +257,15 @@ def multisegment_study(cfg: RobotConfig, out_dir: str | Path | None = None,
         rc = coupled.step(tk, qk, tk_tau, qdk).force
         kin_c = chain.kinematics(qk)
         loc_c = solver_c.localize(rc, kin_c.jacobian[:, chain.disk_nodes[0]])
-        est_coupled[k] = np.linalg.norm(loc_c.wrench[:, :3], axis=-1)
-        seg_named[k] = (loc_c.disk > 6).astype(int)
+        tr.coupled[k] = np.linalg.norm(loc_c.wrench[:, :3], axis=-1)
+        tr.segment[k] = (loc_c.disk > 6).astype(int)
         # per-segment proximal: reaction wrench of the distal motors as a known input
         kin_p = node_kinematics(qp, prox_p.psi_mid, prox_p.arc_len, prox_p.gauss)
         q_react = reaction_generalized_force(prox_p, kin_p, axes, tk_tau[:, 2:4],
                                              torch.zeros(b, dtype=F64))
         rp = gmo_p.step(tk, qp, tk_tau[:, 0:2], vp).force - react_f.step(q_react)
         jp = kin_p.jacobian[:, prox_p.disk_nodes[0]]
-        phantom_prox[k] = np.linalg.norm(solver_p.localize(rp, jp).wrench[:, :3], axis=-1)
+        tr.phantom[k] = np.linalg.norm(solver_p.localize(rp, jp).wrench[:, :3], axis=-1)
         # per-segment distal: base gravity from the sensed proximal pose
         g_act = distal_gravity_base(cfg, kin_p, torch.zeros(b, dtype=F64),
                                     prox_p.gravity_base.expand(b, 3))
@@ -223,16 +274,17 @@ def multisegment_study(cfg: RobotConfig, out_dir: str | Path | None = None,
         d_g = dyn.gravity_from_kinematics(dist_p, kin_d, g_act - g_fixed)
         rd = gmo_d.step(tk, qdist, tk_tau[:, 2:4], vd).force - grav_f.step(-d_g)
         jd = kin_d.jacobian[:, dist_p.disk_nodes[0]]
-        est_dist[k] = np.linalg.norm(solver_d.localize(rd, jd).wrench[:, :3], axis=-1)
+        tr.distal[k] = np.linalg.norm(solver_d.localize(rd, jd).wrench[:, :3], axis=-1)
+    return tr
 
-    true_norm = (scale[:, None] * force_dir.norm(dim=-1)[None, :]).numpy()  # (T, B)
-    active = scale.numpy() > 0.2  # score while the contact carries load
-    # replica (run 0): RMSE of the force magnitude
-    rep = 0
-    rmse_coupled = float(np.sqrt(np.mean((est_coupled[active, rep] - true_norm[active, rep])**2)))
-    rmse_per = float(np.sqrt(np.mean((est_dist[active, rep] - true_norm[active, rep])**2)))
-    phantom_max = float(phantom_prox[active, rep].max())
-    # identification trials (runs 1…): fraction of loaded samples naming the right segment
+
+def _identification(chain: ChainParams, s_c: torch.Tensor, seg_named: np.ndarray,
+                    active: np.ndarray) -> tuple[float, dict[str, float]]:
+    """The identification trials' (runs 1…) fraction of loaded samples where the coupled
+    localization names the touched segment, over all trials and per disk (NaN and none
+    without trials)."""
+    b = s_c.shape[0]
+    disks = chain.disk_positions
     trial_seg = (s_c[1:] > chain.proximal.length[0]).numpy().astype(int)
     named = seg_named[:, 1:][active]
     identified = float((named == trial_seg[None, :]).mean()) if b > 1 else math.nan
@@ -241,35 +293,23 @@ def multisegment_study(cfg: RobotConfig, out_dir: str | Path | None = None,
         cols = [i for i in range(len(trial_seg)) if abs(float(s_c[1 + i]) - float(disks[d])) < 1e-9]
         per_disk[f"{'proximal' if d < 6 else 'distal'}_{d % 6 + 1}"] = float(
             (seg_named[:, 1:][active][:, cols] == trial_seg[cols][None, :]).mean())
+    return identified, per_disk
 
-    umax_p, beta_p = curvature_stats(q[:, rep, :n_p], chain.proximal.psi_mid)
-    umax_d, beta_d = curvature_stats(q[:, rep, chain.distal_slice], chain.distal.psi_mid)
-    summary: dict[str, Any] = {
-        "per_segment_rmse_n": rmse_per,
-        "coupled_rmse_n": rmse_coupled,
-        "segment_identified_fraction": identified,
-        "proximal_phantom_force_max_n": phantom_max,
-        "peak_force_n": float(torch.tensor(s.peak_force_n).norm()),
-        "identified_fraction_per_disk": per_disk,
-        "max_curvature_per_m": {"proximal": float(umax_p.max()), "distal": float(umax_d.max())},
-    }
-    if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        with (out / "multisegment_replica.csv").open("w", newline="") as fh:
-            wr = csv.writer(fh)
-            wr.writerow(["t", "true_force_n", "coupled_force_n", "per_segment_distal_force_n",
-                         "per_segment_proximal_phantom_n", "coupled_segment",
-                         "proximal_max_curvature_per_m", "distal_max_curvature_per_m",
-                         "proximal_noncircularity", "distal_noncircularity"])
-            for k in range(n_t):
-                wr.writerow([f"{t[k]:.4f}", true_norm[k, rep], est_coupled[k, rep],
-                             est_dist[k, rep], phantom_prox[k, rep],
-                             "distal" if seg_named[k, rep] else "proximal",
-                             umax_p[k], umax_d[k], beta_p[k], beta_d[k]])
-        _plots(out, t, true_norm[:, rep], est_coupled[:, rep], est_dist[:, rep],
-               phantom_prox[:, rep], umax_p, umax_d, beta_p, beta_d)
-    return summary
+
+def _write_replica(path: Path, t: np.ndarray, truth: np.ndarray, tr: _Traces, rep: int,
+                   umax_p: np.ndarray, umax_d: np.ndarray, beta_p: np.ndarray,
+                   beta_d: np.ndarray) -> None:
+    """The replica run's time series (run ``rep``) as a CSV at ``path``."""
+    with path.open("w", newline="") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(["t", "true_force_n", "coupled_force_n", "per_segment_distal_force_n",
+                     "per_segment_proximal_phantom_n", "coupled_segment",
+                     "proximal_max_curvature_per_m", "distal_max_curvature_per_m",
+                     "proximal_noncircularity", "distal_noncircularity"])
+        for k in range(len(t)):
+            wr.writerow([f"{t[k]:.4f}", truth[k], tr.coupled[k, rep], tr.distal[k, rep],
+                         tr.phantom[k, rep], "distal" if tr.segment[k, rep] else "proximal",
+                         umax_p[k], umax_d[k], beta_p[k], beta_d[k]])
 
 
 def _plots(out: Path, t: np.ndarray, truth: np.ndarray, coupled: np.ndarray, per: np.ndarray,

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -121,6 +121,20 @@ def run_suite(config: str | Path, scenarios: list[Scenario],
                        1.0 / rate_hz, compile=compile, sensors=sensors, seed=seed)
     onset = np.array([s.onset_s for s in scenarios])
     service_robot = Robot(first.service_robot)
+    observers, watchers = _watchers(settings, loaded, service_robot, b, gravity, onset,
+                                    shortcuts)
+    loop = _SuiteLoop(plant, scenarios, names, service_robot, rate_hz)
+    compile_s = loop.start(observers.values())
+    loop.run(observers.values(), watchers, int(round(duration_s * rate_hz)), progress)
+    return SuiteRun(scenarios, {w.name: w.outcome for w in watchers}, rate_hz, duration_s,
+                    plant.substeps, time.perf_counter() - t_start, compile_s, len(observers))
+
+
+def _watchers(settings: Sequence[Setting], loaded: dict[str, LoadedConfig],
+              service_robot: Robot, b: int, gravity: torch.Tensor, onset: np.ndarray,
+              shortcuts: bool) -> tuple[dict[str, ChainObserver], list[Watcher]]:
+    """One observer per :func:`observer_key` of the settings (keyed by it) and one watcher
+    per setting, on its key's observer."""
     groups: dict[str, list[Setting]] = {}
     for s in settings:
         groups.setdefault(observer_key(loaded[s.name]), []).append(s)
@@ -135,54 +149,78 @@ def run_suite(config: str | Path, scenarios: list[Scenario],
         watchers.append(Watcher(s.name, loaded[s.name], service_robot, b, gravity, onset,
                                 ISOLATION_S, shortcuts,
                                 observers[observer_key(loaded[s.name])]))
-    shared = [(obs, [w for w in watchers if w.observer is obs]) for obs in observers.values()]
-    # shape sensing per segment, as the service: q = pinv(A) · readings
-    pinv = [np.ascontiguousarray(service_robot.segments[n].sensor.solve(
-        torch.eye(service_robot.segments[n].sensor.matrix.shape[0], dtype=torch.float64)
-    ).numpy().T) for n in names]
-    n = service_robot.segments[names[0]].n_coords
-    n_disks = plant.n_disks
-    active = np.array([s.has_contact for s in scenarios])
-    chain_disk = np.array([(names.index(s.segment) * n_disks if s.segment else 0)
-                           + max(s.disk, 1) - 1 for s in scenarios], dtype=np.int64)
-    local = np.array([[s.force_n * math.cos(s.direction_rad), s.force_n * math.sin(s.direction_rad)]
-                      for s in scenarios])
-    kappa = torch.zeros(b, 2 * n, dtype=torch.float64)
-    period = 1.0 / rate_hz
-    theta0, _ = capstan_reference(scenarios, 0.0)
-    t_compile = time.perf_counter()
-    plant.start(theta0)
-    for obs in observers.values():  # the first model calls compile (or load) the packages
-        obs.estimator.step(0.0, torch.zeros(b, 2 * n, dtype=torch.float64),
-                           torch.zeros(b, 4, dtype=torch.float64))
-        obs.estimator.reset()
-        if obs.standalone is not None:
-            obs.standalone.restart()
-    compile_s = time.perf_counter() - t_compile
-    steps = int(round(duration_s * rate_hz))
-    q = torch.zeros(b, 2 * n, dtype=torch.float64)
-    qn = q.numpy()
-    ns = service_robot.segments[names[0]].sensor.n_strings
-    bar = tqdm(total=steps, desc="detection suite", unit="cycle", disable=not progress,
-               leave=False)
-    for k in range(steps):
-        t = k * period
-        ref, rate = capstan_reference(scenarios, t)
-        _contact_force(plant, scenarios, t, chain_disk, local, active, kappa)
-        plant.step(ref, rate, kappa)
-        readings, tau = plant.sense()
-        for i in range(2):
-            qn[:, i * n:(i + 1) * n] = readings[:, i] @ pinv[i].T
-        tau_t = torch.from_numpy(tau)
-        for obs, judges in shared:
-            z = obs.z.numpy()  # [strings p; strings c; capstans p; capstans c]
-            z[:, :ns], z[:, ns:2 * ns] = readings[:, 0, :ns], readings[:, 1, :ns]
-            z[:, 2 * ns:2 * ns + 2], z[:, 2 * ns + 2:] = readings[:, 0, ns:], readings[:, 1, ns:]
-            obs.step(t, q, tau_t)
-            for w in judges:
-                w.judge(t)
-        bar.update()
-    bar.close()
-    return SuiteRun(scenarios, {w.name: w.outcome for w in watchers}, rate_hz, duration_s,
-                    plant.substeps, time.perf_counter() - t_start, compile_s, len(observers))
+    return observers, watchers
 
+
+class _SuiteLoop:
+    """The suite's loop at ``rate_hz``: references → contact forces → plant → sensors → shape
+    sensing ``q`` (each segment's least-squares map, as the service) → every observer and its
+    watchers."""
+
+    def __init__(self, plant: ChainPlant, scenarios: list[Scenario], names: list[str],
+                 service_robot: Robot, rate_hz: float) -> None:
+        self.plant = plant
+        self.scenarios = scenarios
+        # shape sensing per segment, as the service: q = pinv(A) · readings
+        self.pinv = [np.ascontiguousarray(service_robot.segments[n].sensor.solve(
+            torch.eye(service_robot.segments[n].sensor.matrix.shape[0], dtype=torch.float64)
+        ).numpy().T) for n in names]
+        self.n = service_robot.segments[names[0]].n_coords
+        self.ns = service_robot.segments[names[0]].sensor.n_strings
+        n_disks = plant.n_disks
+        self.active = np.array([s.has_contact for s in scenarios])
+        self.chain_disk = np.array([(names.index(s.segment) * n_disks if s.segment else 0)
+                                    + max(s.disk, 1) - 1 for s in scenarios], dtype=np.int64)
+        self.local = np.array([[s.force_n * math.cos(s.direction_rad),
+                                s.force_n * math.sin(s.direction_rad)] for s in scenarios])
+        self.kappa = torch.zeros(len(scenarios), 2 * self.n, dtype=torch.float64)
+        self.period = 1.0 / rate_hz
+
+    def start(self, observers: Iterable[ChainObserver]) -> float:
+        """Start the plant at the references of t = 0 and make each observer's first model
+        call (which compiles or loads its packages), then reset it; returns the seconds."""
+        b, n = len(self.scenarios), self.n
+        theta0, _ = capstan_reference(self.scenarios, 0.0)
+        t_compile = time.perf_counter()
+        self.plant.start(theta0)
+        for obs in observers:  # the first model calls compile (or load) the packages
+            obs.estimator.step(0.0, torch.zeros(b, 2 * n, dtype=torch.float64),
+                               torch.zeros(b, 4, dtype=torch.float64))
+            obs.estimator.reset()
+            if obs.standalone is not None:
+                obs.standalone.restart()
+        return time.perf_counter() - t_compile
+
+    def run(self, observers: Iterable[ChainObserver], watchers: list[Watcher], steps: int,
+            progress: bool) -> None:
+        """Step the loop ``steps`` cycles; each observer's watchers judge every cycle."""
+        plant, scenarios, pinv, n, ns = self.plant, self.scenarios, self.pinv, self.n, self.ns
+        shared = [(obs, [w for w in watchers if w.observer is obs]) for obs in observers]
+        q = torch.zeros(len(scenarios), 2 * n, dtype=torch.float64)
+        qn = q.numpy()
+        bar = tqdm(total=steps, desc="detection suite", unit="cycle", disable=not progress,
+                   leave=False)
+        for k in range(steps):
+            t = k * self.period
+            ref, rate = capstan_reference(scenarios, t)
+            _contact_force(plant, scenarios, t, self.chain_disk, self.local, self.active,
+                           self.kappa)
+            plant.step(ref, rate, self.kappa)
+            readings, tau = plant.sense()
+            for i in range(2):
+                qn[:, i * n:(i + 1) * n] = readings[:, i] @ pinv[i].T
+            tau_t = torch.from_numpy(tau)
+            for obs, judges in shared:
+                _raw_sensors(obs.z.numpy(), readings, ns)
+                obs.step(t, q, tau_t)
+                for w in judges:
+                    w.judge(t)
+            bar.update()
+        bar.close()
+
+
+def _raw_sensors(z: np.ndarray, readings: np.ndarray, ns: int) -> None:
+    """An observer's raw sensor vector ``z`` (B, ·) from the plant's readings (B, 2, ns + 2),
+    in place: [strings p; strings c; capstans p; capstans c]."""
+    z[:, :ns], z[:, ns:2 * ns] = readings[:, 0, :ns], readings[:, 1, :ns]
+    z[:, 2 * ns:2 * ns + 2], z[:, 2 * ns + 2:] = readings[:, 0, ns:], readings[:, 1, ns:]
