@@ -2,10 +2,10 @@
 
 Each python-can bus object receives, and python-can unpacks, every frame on the bus: a motor
 driver, a skin driver and a command output each on their own bus pay for every frame three
-times (about 11 µs a frame on `udp_multicast`, here). A :class:`CanBusHub` opens the bus once;
-its subscribers (the receive drivers) each get every received frame in their own bounded queue,
-so each still sees the whole bus as separate SocketCAN sockets do, and counts what it counts
-without one; outputs send on :attr:`CanBusHub.bus` and read nothing.
+times (docs/performance.md, "Drivers", has the per-frame cost). A :class:`CanBusHub` opens the
+bus once; its subscribers (the receive drivers) each get every received frame in their own
+bounded queue, so each still sees the whole bus as separate SocketCAN sockets do, and counts
+what it counts without one; outputs send on :attr:`CanBusHub.bus` and read nothing.
 
 Build, then run: :meth:`subscribe` at open, :meth:`pump` from each subscriber's poll (the first
 poll in a cycle moves what has arrived; later ones what arrived since), :meth:`close` after

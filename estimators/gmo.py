@@ -20,8 +20,9 @@ direction localization reads (a velocity filter whose lag differs per direction 
 
 On the CPU the update after the model call (``β``, ``p``, the recursion and its masks) runs in
 numpy on views of the same buffers (:class:`_NumpyUpdate`): the same operations in the same
-order, so the two paths agree to rounding, at a few µs instead of ~20 small torch calls of
-~5 µs each — a real-time budget item at 1 kHz.
+order, so the two paths agree to rounding, at a fraction of the cost of the ~20 small torch
+calls it replaces, whose dispatch overhead is a real-time budget item at 1 kHz
+(docs/performance.md has the figures).
 """
 
 from __future__ import annotations

@@ -57,12 +57,13 @@ class RigidBodyModel:
     """:func:`rigid_body_terms` for any number of rows (states), eager or compiled.
 
     Eager (default): the complex step, all rows in one call. ``compile=True``: forward mode in
-    one graph of ``batch`` rows with ``n_contacts`` contacts per row (static shapes, then
-    ~50 µs per row on one CPU thread); more rows are evaluated in chunks of ``batch`` (the
-    last one zero-padded), so one graph serves a simulation of ``batch`` runs and estimators
-    over any multiple of them. ``backend``: ``"dynamo"`` is ``torch.compile`` (tens of
-    seconds to build in every process), ``"aot"`` an AOTInductor package from the disk cache
-    the service's evaluator uses (minutes to build once, seconds to load after).
+    one graph of ``batch`` rows with ``n_contacts`` contacts per row (static shapes, then far
+    cheaper per row than eager; docs/performance.md has the figures); more rows are evaluated
+    in chunks of ``batch`` (the last one zero-padded), so one graph serves a simulation of
+    ``batch`` runs and estimators over any multiple of them. ``backend``: ``"dynamo"`` is
+    ``torch.compile`` (tens of seconds to build in every process), ``"aot"`` an AOTInductor
+    package from the disk cache the service's evaluator uses (minutes to build once, seconds
+    to load after).
     """
 
     def __init__(self, params: dyn.Model, batch: int, compile: bool = False,

@@ -19,8 +19,8 @@ the filter reuses the observer's own call, so GMO + filter still cost one model 
 
 Two implementations of one update, chosen at build (``backend``): on the CPU the filter runs
 the same sequence of operations in numpy on views of its torch buffers (the matrices are tiny,
-18 × 18 for the reference segments, where a torch call costs 5–20 µs of dispatch and a numpy
-call about 1–3 µs; LAPACK ``gesv`` per segment for the gain, as ``torch.linalg.solve`` does),
+18 × 18 for the reference segments, where a torch call's dispatch costs several times a numpy
+call's; LAPACK ``gesv`` per segment for the gain, as ``torch.linalg.solve`` does),
 with the constant blocks of ``F`` and ``Hᵀ`` built once; elsewhere (or with
 ``backend="torch"``) the batched torch path. Both give the same estimates to rounding. No
 ``torch.compile`` is involved: ``config.compile`` concerns the model terms of ``step`` only.

@@ -1,10 +1,9 @@
 """Ahead-of-time compiled model functions: trace, export, AOTInductor package, disk cache.
 
 ``torch.compile`` runs a compiled graph behind dynamo's guards and AOTAutograd's Python
-wrappers. At the sizes of one real-time cycle that overhead is a large part of the call:
-about 120 µs of the ~320 µs two-segment cycle on one core of a 2-core x86 machine (198 µs as a
-package; both timed in interleaved rounds by ``benchmarks/bench_dynamics.py``). An
-AOTInductor package runs the same
+wrappers. At the sizes of one real-time cycle that overhead is a large part of the call
+(``benchmarks/bench_dynamics.py`` times both forms; docs/performance.md, "Model evaluation",
+has the figures). An AOTInductor package runs the same
 inductor kernel from C++ with the model parameters embedded as constants, so the Python side
 of a call is one ``loader.run``.
 
@@ -15,8 +14,8 @@ the package for that key from the cache directory, compiling it first when it is
 Changing the model, the parameters, the batch size or torch gives a new key. Run: the returned
 callable takes tensors of the example inputs' shapes and allocates only its outputs.
 
-Tracing costs seconds (about 8 s for the coupled chain's cycle on one core of a 2-core x86
-machine, against 0.6 s to load its package), so each traced package also gets a *source key*:
+Tracing costs seconds, many times what loading the package costs (docs/performance.md,
+"Start-up and pauses"), so each traced package also gets a *source key*:
 a digest of what the trace is a function of — the Python source of the function's packages
 (every ``.py`` file beside its module and beside this one), its code object, the values it
 closes over (tensors byte for byte, dataclasses, scalars, nested functions), its defaults, the
@@ -57,9 +56,8 @@ log = logging.getLogger(__name__)
 AOT_OPTIONS: dict[str, Any] = {"memory_planning": True, "realize_acc_reads_threshold": 64}
 
 #: up to this batch the intermediates go into one planned pool per call; above it the pool
-#: outgrows what malloc recycles and each call pays fresh pages. Measured on the distal cycle,
-#: one core, per state: batch 2 → 91 µs planned, 117 µs unplanned; batch 128 → 19 µs planned
-#: (21 µs with outliers), 17 µs unplanned.
+#: outgrows what malloc recycles and each call pays fresh pages: on the distal cycle planning
+#: is clearly cheaper at small batches and slightly dearer at large ones.
 PLANNED_MAX_BATCH = 16
 
 

@@ -99,11 +99,11 @@ def _mass_bl(p: Model, jac: torch.Tensor) -> torch.Tensor:
 
     Eager, and compiled at small batches: one GEMM per state, ``(n × 6K)·(6K × n)``. As a fused
     multiply-and-sum, inductor inlines ``𝕄J`` into the reduction and recomputes it for every
-    ``(i, j)`` (six times the multiplies, in a scalar loop at batch 1): the chain's cycle
-    package (n = 12, batch 1) took 238 µs a call fused, 190 µs with the GEMM. Above
+    ``(i, j)`` (six times the multiplies, in a scalar loop at batch 1), so the GEMM is the
+    cheaper form for the chain's cycle package (n = 12, batch 1). Above
     :data:`GEMM_MASS_MAX_BATCH` the fused form vectorizes over the states (batch-last) and
-    needs no transposed copy of ``J``: per state 16.6–17.1 µs against 18.3–18.8 µs at batch
-    128 on the distal segment (one core, the same process)."""
+    needs no transposed copy of ``J``, and is slightly the cheaper per state at large batches
+    (docs/performance.md, "Model evaluation", has the figures)."""
     weighted = mm_bl(batch_last(p.node_inertia, 2), jac)  # (6, n, K, B)
     six, n, k = jac.shape[:3]
     batch = math.prod(jac.shape[3:])

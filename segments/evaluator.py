@@ -9,8 +9,9 @@ take tensors of the built batch size and allocate nothing on the Python side bey
 itself.
 
 On CPU torch spends microseconds per operator call, and the model has a few hundred small
-operators per state, so eager evaluation is bound by call overhead (about 6 ms per two-segment
-cycle); the compiled graph runs the same arithmetic in a handful of fused loops (about 0.25 ms).
+operators per state, so eager evaluation is bound by call overhead; the compiled graph runs the
+same arithmetic in a handful of fused loops, an order of magnitude cheaper a cycle
+(docs/performance.md, "Model evaluation", has the figures).
 ``compile=False`` keeps the eager path (tests, one-off scripts, devices without a compiler).
 """
 
@@ -28,10 +29,10 @@ from .dynamics import CycleTerms
 from .friction import FrictionResult
 from .tensorops import mv, tmv
 
-#: inductor options: C++ wrapper; one planned arena instead of ~80 allocations per call;
+#: inductor options: C++ wrapper; one planned arena instead of an allocation per buffer a call;
 #: inline pointwise producers with up to 64 reads into their consumers (the default is 12 on
 #: CPU; chosen when the mass matrix was a fused reduction, whose 6×n×n×K products 12 stored as a
-#: buffer; since it is one GEMM, 12 and 64 measured the same on the chain's cycle package)
+#: buffer; since it is one GEMM, 12 and 64 perform alike on the chain's cycle package)
 _COMPILE_OPTIONS: dict[str, str | int | bool | Callable[..., Any]] = {
     "cpp_wrapper": True, "memory_planning": True, "realize_acc_reads_threshold": 64}
 
@@ -41,7 +42,8 @@ _COMPILE_OPTIONS: dict[str, str | int | bool | Callable[..., Any]] = {
 BACKENDS = ("aot", "dynamo")
 
 #: compiled evaluators run large batches in chunks of at most this many states: the batch-last
-#: intermediates of a chunk stay in cache (per-state cost rises ~3× from 128 to 1024 states)
+#: intermediates of a chunk stay in cache (the per-state cost rises well above it in larger
+#: chunks)
 CHUNK = 128
 
 

@@ -59,7 +59,7 @@ class GeometryStage:
     def update(self, q: FloatArray, q_t: torch.Tensor) -> None:
         """Nodes and frames at ``q`` (P, n); ``q_t`` is a torch view of the same memory. A
         non-finite ``q`` keeps the last finite shape for readers."""
-        if not np.isfinite(q).all():  # tested in numpy: 1.0 µs, torch's three ops 5.1 µs
+        if not np.isfinite(q).all():  # in numpy: one call, cheaper than torch's three ops
             return
         chain = self.chain_rows
         if chain is not None:

@@ -104,7 +104,7 @@ _STOP = object()
 class Recorder:
     """The service's rerun recording: build once, then `log_cycle` from the loop.
 
-    Building starts the writer process (``python -m crguard.supervisor.recording``, ~0.6 s) and
+    Building starts the writer process (``python -m crguard.supervisor.recording``) and
     waits until it has opened the sinks; a sink that cannot open is a :class:`RecordingError`
     here, at build. ``start_timeout_s`` bounds that wait (a spawned viewer can be slow).
     """
@@ -247,7 +247,7 @@ class Recorder:
     def _forward(self) -> None:
         """This process's side of the pipe: full blocks and event texts to the writer, in
         order. Python work here is a pickled tuple and one buffer write per block; the
-        rerun calls (``send_columns``, ~4 ms of Python a block) run in the writer process,
+        rerun calls (``send_columns``, Python-heavy, one per column) run in the writer process,
         so they never hold this process's GIL while the loop waits for it."""
         conn = self._conn
         gone = False

@@ -3,10 +3,11 @@
 data once, then sends each block of samples the loop's process writes to it with
 `send_columns`, and event texts as a text log.
 
-Why a process: rerun's Python side spends ~4 ms of interpreter time per block (37 entity
-columns, measured). On a thread of the loop's process it held the GIL in 0.5 ms slices while
-the loop waited for it: at 1 kHz the loop's p99 cycle was 2.3-2.4 ms with the sends and
-1.4 ms with them replaced by a sleep (benchmarks/bench_service.py, README).
+Why a process: rerun's Python side spends several cycles' worth of interpreter time per block
+(one `send_columns` per entity column). On a thread of the loop's process it held the GIL while
+the loop waited for it, and the loop's p99 cycle time grew well past that of a run with the
+sends replaced by a sleep (benchmarks/bench_service.py; docs/performance.md, "The service
+loop", has the figures).
 """
 
 from __future__ import annotations

@@ -212,10 +212,10 @@ class LoopStats:
         totals, the maximum and the last cycle are current.
 
         The percentiles of the previous call are reused while they are at most ``max_age_s``
-        old and less than 1 % of the window has been recorded since: a pass over a
-        10 000-cycle window takes ~260 µs (36 000: ~640 µs), and every REST read of the
-        snapshot paid it in the loop's process (at 1 kHz, 200 requests/s now cost 10 passes
-        a second)."""
+        old and less than 1 % of the window has been recorded since: a pass over a window of
+        thousands of cycles is a sort, costly beside a cycle's budget, and every REST read of
+        the snapshot paid it in the loop's process (with the default ``max_age_s`` of 0.1 s,
+        any request rate now costs at most about 10 passes a second)."""
         now = time.monotonic()
         with self._lock:
             n = self._n

@@ -53,19 +53,21 @@ estimators:
     window: {kind: none}
     velocity: {source: kalman}             # At 1 kHz on one segment with the robot's
                                            # encoder noise, it names the 4th disk of a step
-                                           # contact 17-35 ms sooner than a backward
-                                           # difference with residual_filter {order: 2,
+                                           # contact sooner than a backward difference with
+                                           # residual_filter {order: 2,
                                            # time_constant_s: 0.015}
-                                           # (benchmarks/velocity_sources.py). The
-                                           # simulation config (200 Hz, coupled chain) runs
-                                           # the latter: there the Kalman's lag bent the
-                                           # first 25 ms toward the 5th disk
-                                           # (benchmarks/first_detection.py). Compare both on
-                                           # the robot's own logs (`crguard replay --config`)
+                                           # (benchmarks/velocity_sources.py; figures in
+                                           # docs/validation.md). The simulation config
+                                           # (200 Hz, coupled chain) runs the latter: there
+                                           # the Kalman's lag bends the first cycles toward
+                                           # the 5th disk (benchmarks/first_detection.py).
+                                           # Compare both on the robot's own logs
+                                           # (`crguard replay --config`)
     compile: true                          # compile the model at start-up (AOTInductor;
-                                           # ~2 min the first time, cached after; or at
-                                           # install: `crguard run --build-only`): ~0.25 ms
-                                           # a cycle on the coupled chain, ~8 ms eager
+                                           # minutes the first time, cached after; or at
+                                           # install: `crguard run --build-only`): a cycle on
+                                           # the coupled chain then costs an order of
+                                           # magnitude less than eager (docs/performance.md)
   state_estimator:
     noise: {string_std_m: 1.0e-4, motor_counts: 1.0}
   thresholds:

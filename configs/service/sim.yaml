@@ -4,17 +4,17 @@
 # `crguard config schema --kind service`.
 robot_file: ../robots/reference.yaml      # relative to this file
 # model: {n_nodes: 12}                    # the service's own model resolution (the simulated
-                                           # robot keeps the robot file's 24): a third less per
-                                           # model call, within 2.6e-3 N·m² of gravity; not the
-                                           # default: the per-segment skin-fusion rig test
-                                           # failed in 4 of 22 runs with it, 0 of 6 without
-                                           # (README, "The service's model resolution")
+                                           # robot keeps the robot file's 24): cheaper per model
+                                           # call, close to the full resolution's gravity; not
+                                           # the default: the per-segment skin-fusion rig test
+                                           # fails more often with it (docs/validation.md, "The
+                                           # service's model resolution"; docs/known-issues.md)
 
 loop:
   # The estimators run at this rate (dt = 1/rate_hz). The GMO needs it well above the
   # segments' modes (distal 8.5 and 49 Hz, proximal 15 and 89 Hz: `crguard model`): at 50 Hz
   # the 49 Hz mode aliases into the residual and the contact disk wanders. 1 kHz is the
-  # robot's target (robot.yaml); 200 Hz keeps up beside the simulated robot on two cores
+  # robot's target (robot.yaml); 200 Hz keeps up with the simulated robot sharing the CPUs,
   # with the compiled model path (estimators.gmo.compile below).
   rate_hz: 200.0
   startup_timeout_s: 5.0
@@ -46,17 +46,19 @@ estimators:
     window: {kind: none}
     velocity: {source: backward}           # q̇ as the backward difference of the sensed q,
     residual_filter:                       # and the residual through two low-pass sections
-      order: 2                             # of 15 ms (~30 ms delay). Measured beside the
-      time_constant_s: 0.015               # simulated robot (benchmarks/first_detection.py):
-                                           # quieter at rest than the Kalman velocity, and
-                                           # the step contact's direction kept from its first
-                                           # cycles (the Kalman's lag bends it toward the
-                                           # 5th disk for ~25 ms). The Kalman filter:
+      order: 2                             # of 15 ms (~30 ms delay). Beside the simulated
+      time_constant_s: 0.015               # robot (benchmarks/first_detection.py): quieter
+                                           # at rest than the Kalman velocity, and the step
+                                           # contact's direction kept from its first cycles
+                                           # (the Kalman's lag bends it toward the 5th disk
+                                           # at first; docs/validation.md, "First detections
+                                           # beside the simulated robot"). The Kalman filter:
                                            # velocity: {source: kalman}
     compile: true                          # compile the model at start-up (AOTInductor):
-                                           # the first run takes ~2 min (cached afterwards),
-                                           # then ~0.25 ms a cycle on the coupled chain
-                                           # instead of ~8 ms eager (bench_dynamics.py)
+                                           # the first run takes minutes (cached afterwards),
+                                           # then a cycle on the coupled chain costs an order
+                                           # of magnitude less than eager (bench_dynamics.py;
+                                           # docs/performance.md, "Model evaluation")
   state_estimator:                         # for estimators with velocity.source kalman
     noise: {string_std_m: 1.0e-4}          # AM4096-based string encoders (paper)
   wrench:
@@ -82,10 +84,10 @@ estimators:
                                            # (docs/model.md §11; the record:
                                            # docs/validation.md)
     residual_noise: 0.1                    # N·m² per coordinate, the floor a contact must
-                                           # leave. Measured at rest in this simulation:
-                                           # σ 0.010 (median coordinate) to 0.06 (largest),
-                                           # |r| up to 0.19–0.21 (the Kalman velocity:
-                                           # σ 0.015 to 0.065, |r| up to 0.17)
+                                           # leave: above the residual's noise at rest in
+                                           # this simulation with either velocity source
+                                           # (docs/validation.md, "First detections beside
+                                           # the simulated robot", has the figures)
 
 policy:
   unit: N                                  # thresholds on the estimated contact force

@@ -28,17 +28,18 @@ when physics is slower than real time consecutive packets repeat a state and its
 (zero-order hold), so a receiver differentiating must use the timestamps. The scenario
 unfolds in physics time (contacts, trajectories, dropouts, skin faults).
 
-**Plants.** ``"model"``: the full nonlinear dynamics, eager torch — tens of milliseconds per
-two-segment step on a small CPU, so physics runs at a few percent of real time; ``"compiled"``:
-the same model through the segments' compiled ``Evaluator`` (minutes of ``torch.compile`` at
-build, then about twenty times faster); ``"momentum"`` / ``"momentum_compiled"``: the full
-model in momentum form with one evaluation of the observers' own cycle terms per step
-(``crguard.segments.simulate.MomentumPlant``; compiled: about 0.3 ms a step after a compile at
-build, so real time at 1 kHz); ``"linearized"``: the model linearized about the start
-pose, tens of microseconds per step, real time (wire, timing and command work, small
-deflections only); or any ``PlantStepper``. Physics is deterministic for a scenario (fixed
-steps, scripted inputs); the sensor noise and loss generators are seeded by ``seed``, but which
-packet a loss hits depends on wall timing, so loss patterns repeat statistically, not exactly.
+**Plants.** ``"model"``: the full nonlinear dynamics, eager torch — bound by operator-call
+overhead, so physics runs far slower than real time; ``"compiled"``: the same model through the
+segments' compiled ``Evaluator`` (minutes of ``torch.compile`` at build, then an order of
+magnitude faster); ``"momentum"`` / ``"momentum_compiled"``: the full model in momentum form
+with one evaluation of the observers' own cycle terms per step
+(``crguard.segments.simulate.MomentumPlant``; compiled: fast enough for real time at 1 kHz
+after a compile at build); ``"linearized"``: the model linearized about the start pose, cheap
+enough per step for real time (wire, timing and command work, small deflections only;
+docs/performance.md, "Simulated robot", has the figures); or any ``PlantStepper``. Physics is
+deterministic for a scenario (fixed steps, scripted inputs); the sensor noise and loss
+generators are seeded by ``seed``, but which packet a loss hits depends on wall timing, so loss
+patterns repeat statistically, not exactly.
 
 **Wiring** (``SimWiring``): each segment sends its four string counts to its own UDP target;
 capstan ``j`` of a segment is a CAN motor axis; disk ``i`` of a segment is a CAN skin disk id.
@@ -119,9 +120,9 @@ class SimRobot:
     robot: the built segment model; scenario: what happens; wiring: which wires; plant:
     ``"model"`` (full nonlinear dynamics, eager torch, default), ``"compiled"`` (the same
     through ``crguard.segments.evaluator.Evaluator`` compiled with ``torch.compile``: minutes
-    to build, then about 20× faster per step), ``"linearized"`` (about the start pose, fast)
-    or any ``PlantStepper``; forward: a ``forward_dynamics``-compatible evaluator for the
-    ``"model"`` plant; clock: monotonic seconds; gil_switch_interval_s: when set,
+    to build, then an order of magnitude faster per step), ``"linearized"`` (about the start
+    pose, fast) or any ``PlantStepper``; forward: a ``forward_dynamics``-compatible evaluator
+    for the ``"model"`` plant; clock: monotonic seconds; gil_switch_interval_s: when set,
     ``sys.setswitchinterval`` while running (restored by ``stop()``). The physics thread is
     Python-heavy (torch dispatch): with CPython's default 5 ms switch interval the 1 kHz sensor
     thread, which gives the GIL up at every socket send, may wait up to 5 ms to get it back.

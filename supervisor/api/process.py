@@ -6,10 +6,10 @@ answers with the port it bound (or why it could not) and later stops on ``stop``
 service's end closes (the service died); on the call pair its app's `RemoteService` calls the
 service's `LocalService` through a `HandleBridge` thread.
 
-Why: uvicorn, FastAPI and pydantic spend about a millisecond of interpreter time a request.
-On a thread of the service's process that time holds the GIL the real-time loop needs (measured
-with 200 requests/s at 1 kHz: README, "Speed"). In a process of its own the service's part of a
-request is the bridge's snapshot copy and two pickles.
+Why: uvicorn, FastAPI and pydantic spend a large share of a 1 kHz cycle's budget in interpreter
+time on every request. On a thread of the service's process that time holds the GIL the
+real-time loop needs (docs/performance.md, "The service loop", has the figures). In a process of
+its own the service's part of a request is the bridge's snapshot copy and two pickles.
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ class ApiProcess:
 
     def launch(self) -> ApiProcess:
         """Start the server process and its bridge; returns at once (the process imports its
-        web stack and binds meanwhile: ~0.5 s, measured)."""
+        web stack and binds meanwhile)."""
         if self.process is not None:
             raise ServerError("the server is already started")
         control, control_child = socket.socketpair()

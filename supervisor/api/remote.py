@@ -5,8 +5,9 @@
 one at a time, with the local handle's methods (a whitelist, `CALLS`). `RemoteService` is the
 handle the API process's app is built on: each method is one round trip (a pickled call out,
 the pickled value or exception back). The service's process then spends a snapshot copy and
-two small pickles per REST read, ~0.1 ms of its interpreter, instead of the whole HTTP, routing,
-validation and JSON work of the request (~1 ms) on a thread beside the loop.
+two small pickles per REST read, a small part of the interpreter time the whole HTTP, routing,
+validation and JSON work of the request would take on a thread beside the loop
+(docs/performance.md, "The service loop").
 """
 
 from __future__ import annotations

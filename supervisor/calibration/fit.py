@@ -10,10 +10,10 @@ size weigh alike.
 Why averaged: the chain's fast modes (the smooth-Coulomb tendon friction chatters near zero
 sliding speed, tens of Hz, in the robot as in the model) respond to every parameter so
 sensitively that a sample-by-sample cost is rough: its local derivatives point away from the
-minimum (on a 3 s chirp, a Gauss–Newton step from 4 % off predicted a cost rise where the cost
-fell by half, and the fit crawled). The chirp's quasi-static response (≤ 0.25 Hz), which holds
-the stiffness and friction, passes the 40 ms average unchanged; with it, Gauss–Newton reached
-the truth within 0.2 % in 3 steps on the same data.
+minimum (a Gauss–Newton step from a start a few percent off can predict a cost rise where the
+cost in fact falls, and the fit crawls). The chirp's quasi-static response (≤ 0.25 Hz), which
+holds the stiffness and friction, passes the 40 ms average unchanged; with it, Gauss–Newton
+converges in a few steps.
 scipy's ``least_squares`` (trust-region reflective, within the bounds) is given a
 forward-difference Jacobian computed in the same batched simulation as the residual: one call
 simulates ``x`` and the ``p`` perturbed sets together.
@@ -64,8 +64,8 @@ Simulate = Callable[[np.ndarray], np.ndarray]  # ratios (R, p) -> modal coeffici
 def noise_std(x: np.ndarray, floor: float = 1.0e-9) -> np.ndarray:
     """Per-coordinate white-noise σ of a record (T, n) from its second differences, robustly
     (:func:`crguard.estimators.offline.signal_noise.white_noise_std`: the median absolute deviation
-    reads the holding capstans' motor-current noise where a plain standard deviation of the
-    moving ones' PD-driven torque reads 6–9× that), at least ``floor``."""
+    reads the holding capstans' motor-current noise where a plain standard deviation reads the
+    moving ones' PD-driven torque, several times larger), at least ``floor``."""
     return np.maximum(white_noise_std(x), floor)
 
 
@@ -244,7 +244,8 @@ def with_input_noise(result: FitResult, renoised: np.ndarray) -> FitResult:
     The fit drives the model with the *measured* torques and starts it from the *measured*
     first sample, both noisy; the chain filters that noise into slow trajectory errors that
     move the estimate, and the residual statistics (:func:`hac_covariance`) do not resolve
-    them (on the simulated robot's chirp they give intervals 3–10× narrower than the errors).
+    them (on the simulated robot's chirp their intervals are several times narrower than the
+    errors; docs/validation.md, "Calibration from a chirp").
     ``renoised`` (M, T, n) are simulations at the fit with fresh noise of the same size added
     to those inputs (``ChirpSimulator.run(noise_seed=…)``). Each draw moves the least-squares
     solution by ``Δx_m = −J⁺ w·(smooth(q_m) − smooth(q_fit))`` (linearized at the fit): the
