@@ -22,7 +22,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Generic, Literal
 
 import can
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from crguard.configs import StrictFrozen
 
 from .base import (
     Clock,
@@ -49,10 +51,8 @@ _OPEN_HINTS = {
 }
 
 
-class CanBusConfig(BaseModel):
+class CanBusConfig(StrictFrozen):
     """Which CAN bus to open. Extra python-can arguments go in `bus_kwargs`."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     interface: str = "virtual"
     channel: str = "crguard"

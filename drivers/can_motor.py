@@ -15,8 +15,10 @@ import math
 import time
 from dataclasses import dataclass
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 from typing_extensions import Self
+
+from crguard.configs import StrictFrozen
 
 from .base import Clock, DriverConfigError
 from .can_bus import CanBusConfig, CanDriver
@@ -25,10 +27,8 @@ from .protocol_can import COUNTER_MODULUS, MAX_AXES, MOTOR_STATE_BASE_ID, MotorF
 from .sequence import SequenceTracker
 
 
-class CanMotorConfig(BaseModel):
+class CanMotorConfig(StrictFrozen):
     """Motor driver configuration, SI units in the field names."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     bus: CanBusConfig = Field(default_factory=CanBusConfig)
     axes: tuple[int, ...] = Field(default=(0, 1, 2, 3), min_length=1)

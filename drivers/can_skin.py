@@ -11,7 +11,9 @@ import math
 import time
 from dataclasses import dataclass
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
+
+from crguard.configs import StrictFrozen
 
 from .base import Clock
 from .can_bus import CanBusConfig, CanDriver
@@ -20,10 +22,8 @@ from .protocol_can import COUNTER_MODULUS, MAX_DISKS, SKIN_DISK_BASE_ID, SkinFra
 from .sequence import SequenceTracker
 
 
-class CanSkinConfig(BaseModel):
+class CanSkinConfig(StrictFrozen):
     """Skin driver configuration."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     bus: CanBusConfig = Field(default_factory=CanBusConfig)
     disks: tuple[int, ...] = Field(default=(0, 1, 2, 3, 4, 5), min_length=1)

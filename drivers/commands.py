@@ -12,7 +12,9 @@ import socket
 import time
 
 import can
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from crguard.configs import StrictFrozen
 
 from .base import Clock, CommandOutput, DriverConfigError
 from .can_bus import CanBusConfig
@@ -23,18 +25,14 @@ from .protocol_udp import COMMAND_PACKET_SIZE, encode_command_packet_into
 from .udp_io import UdpTarget, open_udp_sender
 
 
-class UdpCommandConfig(BaseModel):
+class UdpCommandConfig(StrictFrozen):
     """Where UDP command packets go."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     target: UdpTarget = Field(default_factory=lambda: UdpTarget(port=47802))
 
 
-class CanCommandConfig(BaseModel):
+class CanCommandConfig(StrictFrozen):
     """Which CAN bus commands go on."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     bus: CanBusConfig = Field(default_factory=CanBusConfig)
     max_discard_per_poll: int = Field(default=4096, ge=1)

@@ -9,15 +9,15 @@ from __future__ import annotations
 
 import socket
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from crguard.configs import StrictFrozen
 
 DEFAULT_RECEIVE_BUFFER_BYTES = 1 << 20
 
 
-class UdpTarget(BaseModel):
+class UdpTarget(StrictFrozen):
     """Where a sender sends to."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     host: str = "127.0.0.1"
     port: int = Field(ge=1, le=65535)

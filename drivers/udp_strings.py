@@ -12,7 +12,9 @@ import socket
 import time
 from dataclasses import dataclass
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
+
+from crguard.configs import StrictFrozen
 
 from .base import Clock, Driver, MalformedInput
 from .protocol_udp import RECEIVE_BUFFER_SIZE, STRING_ENCODERS, decode_string_packet
@@ -23,10 +25,8 @@ AM4096_5MM_DRUM_M_PER_COUNT = 2.0 * math.pi * 0.005 / 4096
 SEQUENCE_MODULUS = 2**32
 
 
-class UdpStringEncoderConfig(BaseModel):
+class UdpStringEncoderConfig(StrictFrozen):
     """String-encoder driver configuration (SI units in field names)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     bind_host: str = "127.0.0.1"
     bind_port: int = Field(default=47801, ge=0, le=65535)

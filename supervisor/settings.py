@@ -12,16 +12,16 @@ import ipaddress
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, model_validator
+
+from crguard.configs import Strict, StrictFrozen
 
 Reaction = Literal["stop", "compliance"]
 MIN_TOKEN_LENGTH = 16
 
 
-class Thresholds(BaseModel):
+class Thresholds(StrictFrozen):
     """Contact thresholds of one segment on the estimated force level (Franka-style pair)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     low: float = Field(gt=0.0, allow_inf_nan=False, description="CONTACT above this (N or ratio)")
     high: float = Field(gt=0.0, allow_inf_nan=False, description="STOP/COMPLIANCE above this")
@@ -44,10 +44,8 @@ def threshold_over_max(th: Thresholds, cap: Thresholds) -> str | None:
     return None
 
 
-class PolicySettings(BaseModel):
+class PolicySettings(Strict):
     """Event policy: thresholds, debounce, hysteresis, reaction and fault limits."""
-
-    model_config = ConfigDict(extra="forbid")
 
     unit: Literal["N", "ratio"] = "N"
     default_thresholds: Thresholds = Thresholds(low=5.0, high=15.0)
@@ -89,10 +87,8 @@ class PolicySettings(BaseModel):
         return self.thresholds.get(segment, self.default_thresholds)
 
 
-class EventLogSettings(BaseModel):
+class EventLogSettings(Strict):
     """Where the durable event log lives."""
-
-    model_config = ConfigDict(extra="forbid")
 
     path: Path | None = Field(
         default=None,
@@ -112,10 +108,8 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
-class ApiSettings(BaseModel):
+class ApiSettings(Strict):
     """REST/WebSocket server: bind address, bearer token source, stream rate."""
-
-    model_config = ConfigDict(extra="forbid")
 
     host: str = "127.0.0.1"
     port: int = Field(default=8080, ge=0, le=65535, description="0 picks a free port")
@@ -136,8 +130,8 @@ class ApiSettings(BaseModel):
         default=True,
         description="serve REST from a process of its own (crguard.supervisor.api.process), "
         "calling the service over a socket: the HTTP, routing and JSON work of a request "
-        "(~1 ms of interpreter time) then never holds the real-time loop's GIL. false: a "
-        "thread of the service's process",
+        "(a large share of a 1 kHz cycle's budget) then never holds the real-time loop's GIL. "
+        "false: a thread of the service's process",
     )
 
     @model_validator(mode="after")
@@ -160,10 +154,8 @@ class ApiSettings(BaseModel):
         return self
 
 
-class RecordingSettings(BaseModel):
+class RecordingSettings(Strict):
     """rerun recording: sinks (file by default, spawn/connect optional) and decimation."""
-
-    model_config = ConfigDict(extra="forbid")
 
     enabled: bool = True
     path: Path | None = Field(

@@ -42,7 +42,9 @@ from collections.abc import Sequence
 from types import FrameType
 
 import can
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from crguard.configs import StrictFrozen
 
 from ..base import (
     Clock,
@@ -76,10 +78,8 @@ from ..udp_io import UdpTarget, open_udp_receiver, open_udp_sender
 _NO_COMMANDS: tuple[ReceivedCommand, ...] = ()
 
 
-class SimTransportConfig(BaseModel):
+class SimTransportConfig(StrictFrozen):
     """Which wires the simulated robot uses; leave one out (None) to run without it."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     strings: UdpTarget | None = None
     can: CanBusConfig | None = None

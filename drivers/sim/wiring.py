@@ -8,9 +8,10 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 from typing_extensions import Self
 
+from crguard.configs import StrictFrozen
 from crguard.segments import Robot
 
 from ..can_bus import CanBusConfig
@@ -18,10 +19,8 @@ from ..protocol_can import MAX_AXES, MAX_DISKS
 from ..udp_io import UdpTarget
 
 
-class SimWiring(BaseModel):
+class SimWiring(StrictFrozen):
     """Which wires carry which segment's sensors, and where commands come in."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     strings: dict[str, UdpTarget] = Field(default_factory=dict)
     """Segment name → UDP target of its string-encoder packets (a segment left out sends none)."""

@@ -39,7 +39,7 @@ import yaml
 from pydantic import ValidationError
 from tqdm import tqdm
 
-from crguard.configs import shipped
+from crguard.configs import read_yaml_mapping, shipped
 from crguard.segments import Robot, SegmentParams, load_robot
 from crguard.segments.aot import cache_dir
 from crguard.segments.config import ConfigError
@@ -335,8 +335,7 @@ def _load_config(config: Mapping[str, Any] | str | Path | None) -> dict[str, Any
     if isinstance(config, Mapping):
         data = dict(config)
     else:
-        with open(config) as fh:
-            data = yaml.safe_load(fh) or {}
+        data = read_yaml_mapping(config, "replay configuration")
     if "estimators" in data and isinstance(data["estimators"], Mapping):
         data = dict(data["estimators"])
     return data
@@ -369,9 +368,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         robot_path = args.robot
         if robot_path is None and args.config is not None:
-            with open(args.config) as fh:
-                raw = yaml.safe_load(fh) or {}
-            if isinstance(raw, Mapping) and "robot_file" in raw:
+            raw = read_yaml_mapping(args.config, "replay configuration")
+            if "robot_file" in raw:
                 robot_path = (args.config.parent / raw["robot_file"]).resolve()
         if robot_path is None:
             robot_path = shipped("robots", "reference.yaml")

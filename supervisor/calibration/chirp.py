@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from crguard.configs import shipped
-from crguard.drivers.sim.scenario import ChirpProfile, Scenario, parse_scenario
+from crguard.configs import read_yaml_mapping, shipped
+from crguard.drivers.sim.scenario import ChirpProfile, Scenario, ScenarioError, parse_scenario
 
 #: the shipped chirp scenario, whose physics, sensors and controller a written scenario keeps
 CHIRP_SCENARIO = "scenarios/chirp.yaml"
@@ -95,7 +95,7 @@ def write_csv(path: Path, t: np.ndarray, cols: dict[str, np.ndarray]) -> None:
 def scenario(spec: ChirpSpec, segment: str, base: Path | None = None) -> Scenario:
     """The chirp on ``segment`` as a scenario for the simulated robot: the shipped chirp
     scenario's physics, sensors and controller (or ``base``'s), its capstans replaced."""
-    data = yaml.safe_load((base or shipped(CHIRP_SCENARIO)).read_text())
+    data = read_yaml_mapping(base or shipped(CHIRP_SCENARIO), "scenario file", ScenarioError)
     body: dict[str, Any] = data.get("scenario", data)
     body["name"] = f"chirp-{segment}"
     body["description"] = (f"{segment} calibration chirp {spec.f_start_hz:g} -> "
