@@ -37,6 +37,19 @@ def _paths(node: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
     return out
 
 
+def _leaf_settings(tree: Any) -> list[str]:
+    """Every scalar of a parsed YAML tree as a ``--set dotted.key=value`` with its own value."""
+    out = []
+    for path in _paths(tree):
+        node = tree
+        for part in path:
+            node = node[part]
+        if path and not isinstance(node, dict | list):
+            text = yaml.safe_dump(node, default_flow_style=True).strip().removesuffix("\n...")
+            out.append(".".join(map(str, path)) + "=" + text)
+    return out
+
+
 yaml_values: st.SearchStrategy[Any] = st.recursive(
     st.none() | st.booleans() | st.integers() | st.integers(-10, 10)
     | st.sampled_from((10**400, -(10**400), 2**63, 0, -1)) | st.floats()
@@ -131,8 +144,10 @@ def config_targets(scratch: _Scratch) -> list[FuzzTarget]:
     key = st.sampled_from(keys + robot_keys) | st.text(max_size=20)
     value = yaml_values.map(lambda v: yaml.safe_dump(v, default_flow_style=True).strip()
                             .removesuffix("\n...")) | st.text(max_size=20)
+    # the seed's own settings (each valid as it stands) beside the mutated ones, so that
+    # both outcomes, refused and accepted, are reached whatever the random draws
     item = st.builds(lambda k, sep, v: f"{k}{sep}{v}", key, st.sampled_from(("=", "=", "")),
-                     value)
+                     value) | st.sampled_from(_leaf_settings(yaml.safe_load(sim.read_text())))
 
     def overrides(items: list[str]) -> None:
         load_service_config(sim, items)
