@@ -34,6 +34,7 @@ from crguard.estimators.config import EstimatorConfig
 from crguard.estimators.registry import available_estimators
 from crguard.segments.config import RobotConfig, load_robot_config, parse_robot_config
 from crguard.supervisor.config_sections import (
+    BUILT_IN_ESTIMATOR_SECTIONS,
     CommandSettings,
     ComplianceSettings,
     EstimatorSettings,
@@ -73,7 +74,7 @@ __all__ = [
 ]
 
 #: The typed estimator sections; those in use are validated at the loop's period at load.
-BUILT_IN_SECTIONS = ("gmo", "jfd", "skin_fusion", "state_estimator")
+BUILT_IN_SECTIONS = (*BUILT_IN_ESTIMATOR_SECTIONS, "state_estimator")
 
 
 class ServiceConfig(Strict):
@@ -165,13 +166,16 @@ class ServiceConfig(Strict):
         return self
 
     def _at_loop_period(self, config: EstimatorConfig | Mapping[str, Any] | None, where: str
-                        ) -> Any:
+                        ) -> EstimatorConfig | dict[str, Any]:
         """``config`` with ``dt_s = 1 / loop.rate_hz``: a model re-validated at that period (a
-        gain too high for the rate is refused naming the section), a plugin's mapping with
-        ``dt_s`` set (its own model validates it at build). The one place a period is bound."""
+        gain too high for the rate is refused naming the section; one already at it is
+        returned as it is), a plugin's mapping with ``dt_s`` set (its own model validates it
+        at build). The one place a period is bound."""
         dt = self.loop.period_s
         if config is None or isinstance(config, Mapping):
             return {**(config or {}), "dt_s": dt}
+        if config.dt_s == dt:
+            return config
         try:
             return type(config).model_validate({**config.model_dump(), "dt_s": dt})
         except ValidationError as exc:
@@ -181,9 +185,7 @@ class ServiceConfig(Strict):
 
     def estimator_config(self, name: str) -> EstimatorConfig | Mapping[str, Any]:
         """The config estimator ``name`` is built with, at the loop's sample period."""
-        config: EstimatorConfig | Mapping[str, Any] = self._at_loop_period(
-            self.estimators.config_for(name), f"estimators.{name}")
-        return config
+        return self._at_loop_period(self.estimators.config_for(name), f"estimators.{name}")
 
     @property
     def segment_names(self) -> tuple[str, ...]:

@@ -220,6 +220,8 @@ class CommandSettings(Strict):
 
 #: Keys of `estimators:` that are shared settings, not one estimator's section.
 SHARED_ESTIMATOR_SECTIONS = ("state_estimator", "thresholds", "wrench", "coupling")
+#: The built-in estimators' sections, typed in `EstimatorSettings`.
+BUILT_IN_ESTIMATOR_SECTIONS = ("gmo", "jfd", "skin_fusion")
 
 
 class EstimatorSettings(Strict):
@@ -281,8 +283,10 @@ class EstimatorSettings(Strict):
     def config_for(self, name: str) -> EstimatorConfig | Mapping[str, Any] | None:
         """The section estimator `name` is built with: a built-in's model, a plugin's mapping
         (validated by the plugin), or None (the plugin's defaults)."""
-        builtin = {"gmo": self.gmo, "jfd": self.jfd, "skin_fusion": self.skin_fusion}.get(name)
-        return builtin if builtin is not None else (self.model_extra or {}).get(name)
+        if name in BUILT_IN_ESTIMATOR_SECTIONS:
+            section: EstimatorConfig = getattr(self, name)
+            return section
+        return (self.model_extra or {}).get(name)
 
 
 class ModelSettings(Strict):

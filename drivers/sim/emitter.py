@@ -28,7 +28,7 @@ import numpy as np
 from crguard.segments import Robot
 
 from ..base import Clock, DriverConfigError
-from ..command_types import ComplianceMode, Heartbeat, QuickStop, ReceivedCommand
+from ..command_types import ComplianceMode, QuickStop, ReceivedCommand
 from ..protocol_can import CURRENT_LIMIT_A, MotorStatus
 from ..protocol_udp import STRING_ENCODERS
 from .scenario import Scenario
@@ -232,13 +232,12 @@ class SensorEmitter:
     def handle(self, received: ReceivedCommand) -> None:
         """Count a received command and pass it on to the physics thread."""
         cmd = received.command
+        # counted, and a heartbeat's arrival is what the watchdog watches: nothing else to do
         self.counters.commands[type(cmd).__name__] += 1
         if isinstance(cmd, QuickStop):
             self._inbox.request_stop(f"quick_stop:{int(cmd.reason)}")
         elif isinstance(cmd, ComplianceMode):
             self._inbox.queue.append(("compliance", cmd))
-        elif isinstance(cmd, Heartbeat):
-            pass  # its arrival is what the watchdog watches
 
     def emit(self, s: PhysicsState, cycle: int) -> None:
         """One sensor cycle of ``s``: string packets, motor frames, and skin frames when

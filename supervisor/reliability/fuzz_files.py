@@ -18,7 +18,7 @@ from crguard.configs import shipped
 from crguard.drivers.sim.scenario import ScenarioError, load_scenario
 from crguard.estimators.offline.replay import ReplayInputError, load_columns
 from crguard.segments.config import ConfigError
-from crguard.supervisor.config import load_robot_file, load_service_config
+from crguard.supervisor.config import load_robot_file, load_service_config, overlay_settings
 
 from .fuzz_runner import FuzzTarget
 from .fuzz_wire import mutated_bytes
@@ -34,19 +34,6 @@ def _paths(node: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
     elif isinstance(node, list):
         for i, v in enumerate(node):
             out += _paths(v, (*prefix, i))
-    return out
-
-
-def _leaf_settings(tree: Any) -> list[str]:
-    """Every scalar of a parsed YAML tree as a ``--set dotted.key=value`` with its own value."""
-    out = []
-    for path in _paths(tree):
-        node = tree
-        for part in path:
-            node = node[part]
-        if path and not isinstance(node, dict | list):
-            text = yaml.safe_dump(node, default_flow_style=True).strip().removesuffix("\n...")
-            out.append(".".join(map(str, path)) + "=" + text)
     return out
 
 
@@ -138,7 +125,8 @@ def config_targets(scratch: _Scratch) -> list[FuzzTarget]:
         load_scenario(scratch.write("scenario.yaml", data))
 
     sim = shipped("service", "sim.yaml")
-    keys = sorted({".".join(map(str, p)) for p in _paths(yaml.safe_load(sim.read_text())) if p})
+    sim_tree = yaml.safe_load(sim.read_text())
+    keys = sorted({".".join(map(str, p)) for p in _paths(sim_tree) if p})
     robot_keys = sorted("robot." + ".".join(map(str, p))
                         for p in _paths(yaml.safe_load(robot_seed).get("robot", {})) if p)
     key = st.sampled_from(keys + robot_keys) | st.text(max_size=20)
@@ -147,7 +135,7 @@ def config_targets(scratch: _Scratch) -> list[FuzzTarget]:
     # the seed's own settings (each valid as it stands) beside the mutated ones, so that
     # both outcomes, refused and accepted, are reached whatever the random draws
     item = st.builds(lambda k, sep, v: f"{k}{sep}{v}", key, st.sampled_from(("=", "=", "")),
-                     value) | st.sampled_from(_leaf_settings(yaml.safe_load(sim.read_text())))
+                     value) | st.sampled_from(overlay_settings({"service": sim_tree}))
 
     def overrides(items: list[str]) -> None:
         load_service_config(sim, items)
