@@ -19,15 +19,19 @@ returning them to the shared bins, so a thread that once freed many blocks holds
 the service's peak resident memory grows with the count (``bench_service.py``,
 ``max_rss_mib``; docs/performance.md).
 
-It does nothing where the C library is not glibc, where ``GLIBC_TUNABLES`` already sets
-``glibc.malloc.tcache_count`` (the operator's own choice stays), or with
-``CRGUARD_MALLOC_TUNABLES=off``.
+The native thread pools' sizes (:func:`default_native_threads`) are the same kind of setting:
+read from the environment when each library loads.
+
+The malloc re-execution does nothing where the C library is not glibc, where
+``GLIBC_TUNABLES`` already sets ``glibc.malloc.tcache_count`` (the operator's own choice
+stays), or with ``CRGUARD_MALLOC_TUNABLES=off``.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+from collections.abc import MutableMapping
 
 #: freed blocks a thread keeps per size class (glibc's default is 7; its maximum 65535)
 TCACHE_COUNT = 1024
@@ -70,6 +74,26 @@ def reexec_with_malloc_tunables() -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os.execve(sys.executable, [sys.executable, *argv[1:]], env)
+
+
+#: the native thread pools a process's numeric libraries start (libgomp, MKL, OpenBLAS): each
+#: reads its size from the environment once, when it loads, and otherwise makes it the number
+#: of CPUs. torch.set_num_threads only reaches the thread that calls it, so a pool sized from
+#: the CPU count appears in any other thread that runs a torch or BLAS call (the loop thread,
+#: the simulated robot's physics thread), and its workers spin on the CPUs the loop needs.
+NATIVE_THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def default_native_threads(environ: MutableMapping[str, str] | None = None,
+                           count: int = 1) -> list[str]:
+    """Set each of :data:`NATIVE_THREAD_ENV` to ``count`` where it is unset (an operator's own
+    value stays), in ``environ`` (default: this process's, so its children inherit it). Takes
+    effect for a library loaded after the call. Returns the names it set."""
+    env = os.environ if environ is None else environ
+    missing = [name for name in NATIVE_THREAD_ENV if not env.get(name, "").strip()]
+    for name in missing:
+        env[name] = str(count)
+    return missing
 
 
 #: niceness the service's helper processes (the REST server, the recording writer) give

@@ -43,12 +43,14 @@ __all__ = [
 
 
 def entry() -> int:
-    """The ``crguard`` command: the process's malloc tunables first (they can only be set at
-    start-up: :mod:`crguard.configs.process_env` re-executes the process once), then
-    :func:`main`. Tests call :func:`main` in their own process."""
-    from crguard.configs.process_env import reexec_with_malloc_tunables
+    """The ``crguard`` command: the native thread pools' sizes and the process's malloc
+    tunables first (both can only be set before the libraries load:
+    :mod:`crguard.configs.process_env` re-executes the process once), then :func:`main`. Tests
+    call :func:`main` in their own process."""
+    from crguard.configs.process_env import default_native_threads, reexec_with_malloc_tunables
 
     try:
+        default_native_threads()  # before torch loads; the helper processes inherit it
         reexec_with_malloc_tunables()
         return main()
     except KeyboardInterrupt:

@@ -370,6 +370,10 @@ class Service:
     # The loop's target (supervisor/loop.py, CycleTarget).
 
     def loop_started(self, t0: float) -> None:
+        # In the loop's own thread: OpenMP's thread count is a per-thread setting, so the
+        # build's set_num_threads (main thread) does not reach it, and a compiled call here
+        # would otherwise fork a spinning worker pool the size of the machine.
+        torch.set_num_threads(self.config.loop.torch_threads)
         self.handle.loop_started(t0)
 
     def poll_startup(self, start: float, t: float) -> bool:

@@ -219,6 +219,9 @@ class SimRobot:
         self._stop_event = threading.Event()
         self._finished = threading.Event()
         self._threads: list[threading.Thread] = []
+        # torch's intra-op thread count as the builder set it: OpenMP keeps it per thread, so
+        # the physics thread sets it again for itself (_physics_loop)
+        self._torch_threads = torch.get_num_threads()
         self._error: BaseException | None = None
         self._inbox.clear_stop()
         self._hold_control.reset()
@@ -427,6 +430,7 @@ class SimRobot:
 
     # -- physics thread ------------------------------------------------------------------------
     def _physics_loop(self) -> None:
+        torch.set_num_threads(self._torch_threads)
         sc = self.scenario
         dt = sc.physics.dt_s
         rtf = sc.physics.max_realtime_factor

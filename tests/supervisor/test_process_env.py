@@ -14,7 +14,14 @@ import sys
 
 import pytest
 
-from crguard.configs.process_env import MARK_ENV, OPT_OUT_ENV, TUNABLE, tunables_env
+from crguard.configs.process_env import (
+    MARK_ENV,
+    NATIVE_THREAD_ENV,
+    OPT_OUT_ENV,
+    TUNABLE,
+    default_native_threads,
+    tunables_env,
+)
 
 GLIBC = sys.platform.startswith("linux") and bool(
     getattr(os, "confstr", lambda _: None)("CS_GNU_LIBC_VERSION"))
@@ -82,3 +89,46 @@ def test_the_process_reexecutes_itself_and_glibc_caches_the_freed_blocks() -> No
     assert int(plain["fastbin_blocks"]) >= 900, plain  # type: ignore[call-overload]
     assert int(tuned["fastbin_blocks"]) <= 10, tuned  # type: ignore[call-overload]
 
+
+
+def test_native_thread_pools_default_to_one_thread_and_keep_the_operators_choice() -> None:
+    env = {"PATH": "/bin", "MKL_NUM_THREADS": "4", "OPENBLAS_NUM_THREADS": " "}
+    assert default_native_threads(env) == ["OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"]
+    assert env["OMP_NUM_THREADS"] == "1" and env["OPENBLAS_NUM_THREADS"] == "1"
+    assert env["MKL_NUM_THREADS"] == "4"  # set by the operator: kept
+    assert default_native_threads(env) == []  # idempotent
+
+
+THREADS_CHILD = r"""
+import json, os, sys, threading
+from crguard.configs.process_env import default_native_threads
+if sys.argv[1] == "default":
+    default_native_threads()
+import torch
+torch.set_num_threads(1)  # in the main thread, as a service's build does
+seen = {}
+def work():
+    before = len(os.listdir("/proc/self/task"))
+    a = torch.rand(256, 256, dtype=torch.float64)
+    for _ in range(5):
+        a @ a
+    seen.update(new_threads=len(os.listdir("/proc/self/task")) - before)
+worker = threading.Thread(target=work)
+worker.start(); worker.join()
+print(json.dumps(seen))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or (os.cpu_count() or 1) < 2,
+                    reason="counts threads in /proc; one CPU: every pool is one thread")
+def test_a_thread_that_did_not_set_the_count_starts_no_native_worker_pool() -> None:
+    """The main thread's set_num_threads(1) does not reach a new thread: without the
+    environment default a matrix product there starts a BLAS/OpenMP worker thread."""
+    env = {k: v for k, v in os.environ.items() if k not in NATIVE_THREAD_ENV}
+    new_threads = {}
+    for mode in ("default", "bare"):
+        out = subprocess.run([sys.executable, "-c", THREADS_CHILD, mode], env=env,
+                             capture_output=True, text=True, timeout=120, check=True).stdout
+        new_threads[mode] = json.loads(out.strip().splitlines()[-1])["new_threads"]
+    assert new_threads["default"] == 0, new_threads
+    assert new_threads["bare"] > 0, new_threads  # what the default prevents
