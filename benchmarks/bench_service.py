@@ -18,7 +18,9 @@ turn) from a separate client process. Cycle compute time is the loop's own measu
 The last line printed is one JSON object; keys: cycle_p50_us, cycle_p99_us, cycle_max_us,
 missed_deadlines, overruns, cycle_p99_us_under_rest_load, (…_under_rest_load for the others),
 rest_requests, rest_errors, rate_hz, build_cycle_us, duration_s, stage_mean_us, cpu_count,
-robot_cpu, loop_cpu, malloc_tunables, max_rss_mib (the service process's peak resident memory).
+robot_cpu, loop_cpu, malloc_tunables, max_rss_mib (the service process's peak resident memory),
+thread_cpu_percent (per process and kernel thread name: the CPU each thread of the service and
+of the processes it started used, % of one CPU; Linux).
 """
 
 from __future__ import annotations
@@ -65,14 +67,79 @@ def rest_load(url: str, rate_hz: float, duration_s: float) -> int:
     return 0
 
 
-def _phase(service: Any, duration_s: float) -> dict[str, float]:
-    """Reset the loop statistics, run duration_s, summarize."""
+def _process_tree(root: int) -> list[int]:
+    """``root`` and its descendants (Linux /proc; the service's helpers and the robot)."""
+    out, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        out.append(pid)
+        try:
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                with open(f"/proc/{pid}/task/{tid}/children") as f:
+                    todo.extend(int(c) for c in f.read().split())
+        except OSError:
+            continue
+    return out
+
+
+def _process_label(pid: int) -> str:
+    """"service" for this process, else the module a child runs (``-m crguard.x.y`` → ``x.y``)."""
+    if pid == os.getpid():
+        return "service"
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            argv = f.read().decode(errors="replace").split("\0")
+    except OSError:
+        return str(pid)
+    if "-m" in argv[:-1]:
+        return ".".join(argv[argv.index("-m") + 1].split(".")[-2:])
+    scripts = [a for a in argv[1:2] if a.endswith(".py")]  # python SCRIPT …: the script
+    return os.path.basename((scripts or argv)[0]) or str(pid)
+
+
+def _thread_ticks() -> dict[str, int]:
+    """CPU time (clock ticks, user + system) per process and kernel thread name, summed over
+    threads of one name: the service's threads and those of every process it started."""
+    ticks: dict[str, int] = {}
+    for pid in _process_tree(os.getpid()):
+        label = _process_label(pid)
+        try:
+            tids = os.listdir(f"/proc/{pid}/task")
+        except OSError:
+            continue
+        for tid in tids:
+            try:
+                with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                    stat = f.read()
+            except OSError:
+                continue
+            name = stat[stat.index("(") + 1:stat.rindex(")")]
+            fields = stat[stat.rindex(")") + 2:].split()
+            key = f"{label}/{name}"
+            ticks[key] = ticks.get(key, 0) + int(fields[11]) + int(fields[12])
+    return ticks
+
+
+def _cpu_percent(before: dict[str, int], after: dict[str, int], wall_s: float
+                 ) -> dict[str, float]:
+    """Per-thread CPU use between two :func:`_thread_ticks`, % of one CPU (≥ 0.5 % only)."""
+    hz = os.sysconf("SC_CLK_TCK")
+    use = {k: 100.0 * (v - before.get(k, 0)) / hz / wall_s for k, v in after.items()}
+    return dict(sorted(((k, round(v, 1)) for k, v in use.items() if v >= 0.5),
+                       key=lambda kv: -kv[1]))
+
+
+def _phase(service: Any, duration_s: float) -> dict[str, Any]:
+    """Reset the loop statistics, run duration_s, summarize (with every thread's CPU use)."""
     c = service.counters
     missed0, overruns0, cycles0 = c.missed_deadlines, c.overruns, c.cycles
     service.buffer.stats.reset()
+    ticks0, t0 = _thread_ticks(), time.monotonic()
     time.sleep(duration_s)
+    cpu = _cpu_percent(ticks0, _thread_ticks(), time.monotonic() - t0)
     s = service.buffer.stats.summary(max_age_s=0.0)
     return {
+        "thread_cpu_percent": cpu,
         "cycle_p50_us": round(s.cycle_p50_us, 1),
         "cycle_p99_us": round(s.cycle_p99_us, 1),
         "cycle_max_us": round(s.cycle_max_us, 1),
@@ -150,7 +217,7 @@ def _overrides(tmp: Path, args: argparse.Namespace) -> list[str]:
 
 
 def _measure(run: Any, args: argparse.Namespace
-             ) -> tuple[dict[str, float], dict[str, float], dict[str, int], dict[str, float]]:
+             ) -> tuple[dict[str, Any], dict[str, Any], dict[str, int], dict[str, float]]:
     """The two phases on the started run: the loop alone, then under REST load from a client
     process; returns both summaries, the client's counts and the stages' mean times, µs."""
     deadline = time.monotonic() + 30.0

@@ -14,6 +14,9 @@ sensor readings of the robot's straight pose plus encoder-size noise:
   and through the wrench solver's general ``localize``;
 - a full garbage collection of the built service, before and after its start-up objects are
   frozen out of the collector (``loop.freeze_gc``, ``crguard.configs.realtime``), ms;
+- the whole numeric cycle (the sensing solve, the estimator and contact stages, in contact)
+  against the compiled model call alone, call by call in one run (``cycle_numeric_p50_us``,
+  ``model_call_p50_us``, ``cycle_over_model``);
 - where the estimator stage's time goes: the compiled model call alone in a loop, the same
   with 4 MB of memory written between calls (how much it depends on the caches), and the
   stage with that call answered from a cache (its output at the stage's first call): what
@@ -109,8 +112,10 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     point = contact._chain_fast
     assert point is not None, "the benchmark needs a point contact without a track_window"
 
-    def cycle(k: int, in_contact: bool, times_e: list[float], times_c: list[float]) -> None:
+    def cycle(k: int, in_contact: bool, times_e: list[float], times_c: list[float],
+              times_numeric: list[float] | None = None) -> None:
         svc.z[:] = readings + rng.normal(0.0, 1e-4, readings.shape)
+        ts = time.perf_counter()
         for i, pinv in enumerate(svc.sensing.pinv):
             np.matmul(pinv, svc.z[i], out=svc.q[i])
         t0 = time.perf_counter()
@@ -119,7 +124,8 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
         if in_contact:
             svc.residual[:] = kappa + rng.normal(0.0, 0.02, kappa.shape)
             svc.residual_valid[:] = True
-            contact._chain_fast = point if k % 2 == 0 else None
+            # the rounds alternate the two localizers; the numeric cycle runs the loop's own
+            contact._chain_fast = point if k % 2 == 0 or times_numeric is not None else None
         geo = observer.geometry()
         if geo is not None:
             contact.set_disk_jacobians(geo.disk_jacobians.numpy())
@@ -127,6 +133,8 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
         t2 = time.perf_counter()
         times_e.append(t1 - t0)
         times_c.append(t2 - t1)
+        if times_numeric is not None:
+            times_numeric.append(t2 - ts)
 
     warm_e: list[float] = []
     for k in range(200):  # the filters settle; the disk Jacobians exist
@@ -135,7 +143,34 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     est, loc, loc_general, k = _rounds(svc, cycle, point, 200, cycles, rounds)
     out = _summary(svc, est, loc, loc_general, cycles, rounds)
     out.update(_model_share(svc, cycle, k, cycles))
+    out.update(_numeric_cycle(svc, cycle, k + cycles, cycles))
     return out
+
+
+def _numeric_cycle(svc: Service, cycle: Any, k: int, cycles: int) -> dict[str, float]:
+    """The whole numeric cycle in contact (the sensing solve, the estimator stage, the contact
+    stage through the point localizer) and the compiled model call alone, alternating call by
+    call, so both see the same machine: their p50s, µs, and the ratio."""
+    observer = svc.groups[0].estimator
+    assert isinstance(observer, MomentumObserver)
+    ev = observer._terms._ev
+    model = ev._cycle
+    q = torch.zeros(1, svc.n_coords * len(svc.names), dtype=torch.float64)
+    args = (q, q.clone(), torch.zeros(1, 2 * len(svc.names), dtype=torch.float64),
+            ev._gravity)
+    numeric: list[float] = []
+    alone: list[float] = []
+    for _ in range(cycles):
+        cycle(k, True, [], [], numeric)
+        k += 1
+        with torch.no_grad():
+            t0 = time.perf_counter()
+            model(*args)
+            alone.append(time.perf_counter() - t0)
+    return {"cycle_numeric_p50_us": _p(numeric, 50),
+            "cycle_numeric_p99_us": _p(numeric, 99),
+            "model_call_p50_us": _p(alone, 50),
+            "cycle_over_model": round(statistics.median(numeric) / statistics.median(alone), 2)}
 
 
 def _chain_residual(svc: Service) -> np.ndarray:

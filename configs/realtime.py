@@ -66,6 +66,22 @@ def keep_heap() -> bool:
     return _applied
 
 
+#: prctl option that names the calling thread (linux/prctl.h); the kernel keeps 15 bytes
+_PR_SET_NAME = 15
+
+
+def name_os_thread(name: str) -> bool:
+    """Give the calling thread ``name`` (its first 15 bytes) in the kernel, where ``top -H``,
+    ``ps -L`` and ``/proc/<pid>/task/<tid>/comm`` show it; True where it applied (Linux)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return int(libc.prctl(_PR_SET_NAME, name.encode()[:15], 0, 0, 0)) == 0
+    except (OSError, AttributeError):
+        return False
+
+
 def freeze_objects(full_collection: bool = True) -> int:
     """Collect, then move every object alive into the collector's permanent generation;
     returns how many are frozen. Call after start-up, before the real-time loop runs.

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from crguard.configs.realtime import set_thread_scheduling
+from crguard.configs.realtime import name_os_thread, set_thread_scheduling
 from crguard.supervisor.config import LoopSettings
 
 log = logging.getLogger(__name__)
@@ -132,6 +132,7 @@ class FixedRateLoop:
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(self.settings.switch_interval_s)
         try:
+            name_os_thread("crguard-loop")  # what top -H and per-thread CPU counters show
             # checked at the service's build
             set_thread_scheduling(self.settings.realtime_priority, self.settings.cpus)
             self._cycles(record)
@@ -190,6 +191,7 @@ class FixedRateLoop:
         ``on_stall`` (the robot stopped from here) and its stack logged, once per stall. It
         needs the GIL: it acts while the loop waits (I/O, a lock, a native call that releases
         the GIL), and the robot's own heartbeat watchdog covers a loop that holds it."""
+        name_os_thread("crguard-watch")
         limit = self.stall_limit_s
         stalled_since = math.nan
         loop_thread = self.thread

@@ -90,6 +90,7 @@ import numpy as np
 import torch
 from typing_extensions import Self
 
+from crguard.configs.realtime import name_os_thread
 from crguard.segments import Contacts, Robot
 from crguard.segments.dynamics import Model
 
@@ -294,6 +295,7 @@ class SimRobot:
         return self._error
 
     def _guard(self, loop: Any) -> None:
+        name_os_thread(threading.current_thread().name)  # top -H, per-thread CPU counters
         try:
             loop()
         except BaseException as exc:  # a dead thread must not look like a quiet robot
