@@ -244,6 +244,8 @@ def _robot_argv(service_cfg: ServiceConfig, bus: CanBusConfig, string_ports: lis
         # the robot sends the sensors the supervisor reads: no skin frames to a
         # service without a skin driver (they would only be drained and dropped)
         *(["--no-skin"] if service_cfg.sensors.skin is None else []),
+        # nor does it drain the CAN bus for commands a supervisor never sends there
+        *(["--no-can-commands"] if service_cfg.commands.can is None else []),
         "--plant", service_cfg.sim.plant,
         "--duration-s", "0",
     ]

@@ -80,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "keeps the frames on this host)")
     parser.add_argument("--no-skin", action="store_true",
                         help="emit no skin frames (for a supervisor that reads no skin)")
+    parser.add_argument("--no-can-commands", action="store_true",
+                        help="read no commands from the CAN bus (for a supervisor that sends "
+                             "its commands by UDP only)")
     parser.add_argument("--plant", choices=["model", "compiled", "momentum", "momentum_compiled",
                                             "linearized"], default="model",
                         help="full nonlinear model (eager torch), the same compiled with "
@@ -124,6 +127,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                        args.host)
         if args.no_skin:
             wiring = wiring.model_copy(update={"skin_disks": {}})
+        if args.no_can_commands:
+            wiring = wiring.model_copy(update={"can_commands": False})
         unknown = set(wiring.strings) - set(robot.segments)
         if unknown:
             parser.error(f"--strings-port names no segment {sorted(unknown)}; the robot has "

@@ -169,7 +169,7 @@ class SensorEmitter:
         w = self.wiring
         transport = SimTransport(SimTransportConfig(
             strings=None, can=w.can, command_bind_host=w.command_bind_host,
-            command_bind_port=w.command_bind_port), self._clock)
+            command_bind_port=w.command_bind_port, can_commands=w.can_commands), self._clock)
         emitters = {self.names.index(n): UdpStringEmitter(t, self._clock)
                     for n, t in w.strings.items()}
         opened: list[Any] = []

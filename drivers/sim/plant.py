@@ -343,9 +343,30 @@ class CoupledPlant(ChainRows):
                  contacts: Contacts | None, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
         if self.inner is None:
             raise RuntimeError("CoupledPlant: no chain plant set (inner)")
+        if q.device.type == "cpu" and not (q.requires_grad or qd.requires_grad
+                                           or tau.requires_grad):
+            # the same maps through numpy views: each small torch op costs several µs, and
+            # the simulated robot steps this at its physics rate beside the supervisor
+            qc, qdc = self.inner(self._to_chain_np(q), self._to_chain_np(qd),
+                                 self._to_chain_np(tau), self.contacts(contacts), dt)
+            return self._from_chain_np(qc), self._from_chain_np(qdc)
         qc, qdc = self.inner(self.to_chain(q), self.to_chain(qd), self.to_chain(tau),
                              self.contacts(contacts), dt)
         return self.from_chain(qc), self.from_chain(qdc)
+
+    def _to_chain_np(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`to_chain` of a CPU tensor without autograd, through numpy."""
+        a = x.numpy()
+        return torch.from_numpy(np.concatenate((a[self.rows[0]], a[self.rows[1]]))[None])
+
+    def _from_chain_np(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`from_chain` of a CPU tensor without autograd, through numpy."""
+        a = x.detach().numpy()
+        w = a.shape[1] // 2
+        out = np.empty((2, w), dtype=a.dtype)
+        out[self.rows[0]] = a[0, :w]
+        out[self.rows[1]] = a[0, w:]
+        return torch.from_numpy(out)
 
 
 TorqueAtRest = Callable[[np.ndarray, np.ndarray], np.ndarray]

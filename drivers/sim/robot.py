@@ -467,12 +467,12 @@ class SimRobot:
             contacts = self._contact_tensors if self._wrench_np.any() else None
             tau_t = torch.from_numpy(tau).to(dtype=dtype, device=device)
             q, qd = self.plant(q, qd, tau_t, contacts, dt)
-            if not (bool(torch.isfinite(q).all()) and bool(torch.isfinite(qd).all())):
+            qn = q.detach().cpu().numpy().copy()
+            qdn = qd.detach().cpu().numpy().copy()
+            if not (np.isfinite(qn).all() and np.isfinite(qdn).all()):
                 raise SimRobotError(f"physics diverged at t = {t + dt:.4f} s (non-finite "
                                     f"state); reduce physics.dt_s or use rk4")
             step += 1
-            qn = q.cpu().numpy().copy()
-            qdn = qd.cpu().numpy().copy()
             t_new = step * dt
             state = PhysicsState(step, t_new, qn, qdn, tau, np.einsum("pij,pj->pi", jt, qn),
                                  np.einsum("pij,pj->pi", jt, qdn), saturated,

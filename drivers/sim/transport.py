@@ -86,6 +86,9 @@ class SimTransportConfig(StrictFrozen):
     command_bind_host: str = "127.0.0.1"
     command_bind_port: int | None = Field(default=None, ge=0, le=65535)
     max_commands_per_poll: int = Field(default=256, ge=1)
+    can_commands: bool = True
+    """Read commands from the CAN bus too; False for a supervisor that sends none there (on a
+    `udp_multicast` bus every frame the robot sends comes back to it, to be drained)."""
 
 
 class UdpStringEmitter(Endpoint):
@@ -367,7 +370,7 @@ class SimTransport(Endpoint):
         budget = self.config.max_commands_per_poll
         if self.udp_commands is not None:
             self.udp_commands.poll_commands(now, budget, pending)
-        if self.can is not None:
+        if self.can is not None and self.config.can_commands:
             self.can.poll_commands(now, budget, pending)
         if not pending:
             return _NO_COMMANDS

@@ -31,6 +31,9 @@ class SimWiring(StrictFrozen):
     can: CanBusConfig | None = None
     command_bind_host: str = "127.0.0.1"
     command_bind_port: int | None = Field(default=None, ge=0, le=65535)
+    can_commands: bool = True
+    """Whether commands are read from the CAN bus (False: the supervisor sends them by UDP
+    only, and the robot does not drain the bus's echo of its own frames)."""
 
     @model_validator(mode="after")
     def _distinct_ids(self) -> Self:

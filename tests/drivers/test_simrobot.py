@@ -219,6 +219,32 @@ def test_start_pose_is_a_static_equilibrium(robot: Robot, coupled: bool) -> None
     assert float(q[1].abs().max()) > 0.01  # the distal segment does bend under the contact
 
 
+def test_coupled_plant_maps_rows_the_same_through_numpy_and_torch(robot: Robot) -> None:
+    """The coupled plant's row ↔ chain maps take numpy views for plain CPU tensors (the
+    simulated robot's step) and torch operators under autograd: 50 linearized steps with a
+    contact, both ways, agree to rounding, and the chain did move."""
+    scenario = _scenario("default", contacts=[
+        {"segment": "distal", "disk": 4, "force_n": [20.0, -15.0], "kind": "constant"}])
+    sim = SimRobot(robot, scenario, SimWiring(), plant="linearized")
+    plant = sim.plant
+    assert isinstance(plant, CoupledPlant)
+    sim._update_contacts(0.5)
+    contacts = sim._contact_tensors
+    theta = np.einsum("pij,pj->pi", sim._capstan_jac, sim.q0.numpy())
+    tau = torch.as_tensor(sim._torque_at_rest(theta, np.arange(2))) + 0.05
+    states = {}
+    for grad in (False, True):
+        q, qd = sim.q0.clone(), torch.zeros_like(sim.q0)
+        for _ in range(50):
+            if grad:  # autograd: the torch maps (and the plant's torch step)
+                q, qd = q.detach().requires_grad_(), qd.detach().requires_grad_()
+            q, qd = plant(q, qd, tau, contacts, 0.0025)
+        states[grad] = (q.detach().numpy(), qd.detach().numpy())
+    for fast, slow in zip(states[False], states[True], strict=True):
+        np.testing.assert_allclose(fast, slow, rtol=1e-9, atol=1e-12)
+    assert np.abs(states[False][0] - sim.q0.numpy()).max() > 1e-4
+
+
 def test_coupled_proximal_carries_the_distal_segment(robot: Robot) -> None:
     """Coupled (the default), the proximal segment holds the distal one up: at rest under
     gravity it bends several times more than on its own, the distal shape barely changes."""
