@@ -81,6 +81,10 @@ def _add_service_commands(sub: _Commands) -> None:
                         "alone, for an overlay on top (crguard calibrate)")
     p.add_argument("--scenario", type=Path, default=None,
                    help="simulated-robot scenario YAML (default: the config's sim.scenario)")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="keep the loop thread under the normal scheduler (by default it runs "
+                        "under SCHED_FIFO where this process may, unless "
+                        "loop.realtime_priority is set)")
     _add_service_options(p)
     p.set_defaults(func=cmd_sim)
 

@@ -27,6 +27,11 @@ from crguard.supervisor.cli_common import (
 #: 89 Hz, configs/service/sim.yaml), so a machine that cannot hold 200 Hz is refused instead
 SIM_RATES_HZ = (1000.0, 500.0, 250.0, 200.0)
 
+#: SCHED_FIFO priority `crguard sim` gives its loop thread where the process may: above every
+#: normal thread (the simulated robot's, the helpers', other programs'), below the kernel's
+#: threaded interrupt handlers (50), which deliver the loop's own UDP packets
+SIM_FIFO_PRIORITY = 40
+
 
 def _service_overrides(args: argparse.Namespace) -> list[str]:
     """--set plus the dedicated flags, as dotted overrides (flags win, they come last)."""
@@ -185,6 +190,29 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 1 if service.error is not None else 0
 
 
+def _sim_realtime(args: argparse.Namespace, loop: Any) -> tuple[str | None, str]:
+    """The override that puts `crguard sim`'s loop thread under SCHED_FIFO
+    (:data:`SIM_FIFO_PRIORITY`) where this process may and nothing chose otherwise (a
+    configured ``loop.realtime_priority``, ``--no-realtime``), and the line that says which
+    scheduler the loop gets and why."""
+    from crguard.configs.realtime import SchedulingError, check_thread_scheduling
+
+    if loop.realtime_priority is not None:
+        return None, (f"crguard sim: loop thread under SCHED_FIFO at priority "
+                      f"{loop.realtime_priority} (loop.realtime_priority)")
+    if args.no_realtime or any(o.split("=", 1)[0].strip() == "loop.realtime_priority"
+                               for o in args.overrides):
+        return None, "crguard sim: loop thread under the normal scheduler (as asked)"
+    try:
+        check_thread_scheduling(SIM_FIFO_PRIORITY, loop.cpus)
+    except SchedulingError as exc:
+        return None, (f"crguard sim: loop thread under the normal scheduler (SCHED_FIFO not "
+                      f"permitted here: {exc})")
+    return f"loop.realtime_priority={SIM_FIFO_PRIORITY}", (
+        f"crguard sim: loop thread under SCHED_FIFO at priority {SIM_FIFO_PRIORITY} (this "
+        "process may; --no-realtime keeps the normal scheduler)")
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     """`crguard sim`: a simulated robot in-process and the full service beside it, at a lower
     standard rate when the configured one cannot be held; 1 when it failed."""
@@ -193,11 +221,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from crguard.supervisor.service import RateError
     from crguard.supervisor.simulation import DEFAULT_SCENARIO, SimulatedRun
 
-    loaded = load_config(args.config, _service_overrides(args), DEFAULT_SIM_CONFIG)
+    overrides = _service_overrides(args)
+    loaded = load_config(args.config, overrides, DEFAULT_SIM_CONFIG)
+    realtime, note = _sim_realtime(args, loaded.service.loop)
+    if realtime:
+        overrides.append(realtime)
+        loaded = load_config(args.config, overrides, DEFAULT_SIM_CONFIG)
     token = os.environ.get(TOKEN_ENV, "").strip() or generate_token()
     load_scenario(args.scenario or loaded.service.sim.scenario or DEFAULT_SCENARIO)  # fail now
     _check_port(loaded.service.api)
     print_line(_building_note(loaded, "crguard sim"))
+    print_line(note)
     try:
         run = SimulatedRun(loaded, token=token, scenario=args.scenario)
     except RateError as exc:
@@ -208,7 +242,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         print_line(f"crguard sim: {configured:g} Hz cannot be held here (the numeric cycle "
                    f"takes {exc.cycle_s * 1e3:.2f} ms at build); running at {rate:g} Hz, the "
                    "highest standard rate that fits (--rate HZ to choose one)")
-        loaded = load_config(args.config, [*_service_overrides(args), f"loop.rate_hz={rate:g}"],
+        loaded = load_config(args.config, [*overrides, f"loop.rate_hz={rate:g}"],
                              DEFAULT_SIM_CONFIG)
         run = SimulatedRun(loaded, token=token, scenario=args.scenario)
     print_line(_cycle_note("crguard sim", run.service))

@@ -15,7 +15,11 @@ from typing import Any
 
 import pytest
 
+from crguard.configs.realtime import SchedulingError, check_thread_scheduling
 from crguard.supervisor import cli
+from crguard.supervisor.cli_parser import build_parser
+from crguard.supervisor.cli_service import SIM_FIFO_PRIORITY, _sim_realtime
+from crguard.supervisor.config_sections import LoopSettings
 from crguard.supervisor.errors import RateError
 from crguard.supervisor.rate_check import RATE_CHECK_CYCLES
 
@@ -77,3 +81,26 @@ def test_sim_steps_down_to_a_standard_rate_never_below_200_hz() -> None:
     assert cli.sim_fallback_rate(250.0, 240.0) == 200.0
     assert cli.sim_fallback_rate(200.0, 190.0) is None  # the modes need ≥ 200 Hz: refused
     assert cli.sim_fallback_rate(1000.0, 150.0) is None
+
+
+def test_sim_runs_its_loop_under_sched_fifo_where_the_process_may() -> None:
+    """`crguard sim` asks for SCHED_FIFO where this process may (checked on this machine,
+    either way), and keeps a configured priority, `--no-realtime` or an explicit
+    `--set loop.realtime_priority=…`; the line it prints says which and why."""
+    try:
+        check_thread_scheduling(SIM_FIFO_PRIORITY)
+        permitted = True
+    except SchedulingError:
+        permitted = False
+    parse = build_parser().parse_args
+    override, note = _sim_realtime(parse(["sim"]), LoopSettings())
+    if permitted:
+        assert override == f"loop.realtime_priority={SIM_FIFO_PRIORITY}"
+        assert f"SCHED_FIFO at priority {SIM_FIFO_PRIORITY}" in note and "--no-realtime" in note
+    else:
+        assert override is None and "not permitted here" in note, note
+    for argv in (["sim", "--no-realtime"], ["sim", "--set", "loop.realtime_priority=null"]):
+        override, note = _sim_realtime(parse(argv), LoopSettings())
+        assert override is None and "normal scheduler (as asked)" in note, argv
+    override, note = _sim_realtime(parse(["sim"]), LoopSettings(realtime_priority=30))
+    assert override is None and "priority 30 (loop.realtime_priority)" in note
