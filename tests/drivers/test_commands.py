@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import time
 import uuid
 
 import can
@@ -112,6 +113,19 @@ def test_can_commands_reach_the_robot_and_pair_compliance() -> None:
         assert [r.seq for r in got] == [0, 1, 2, 3]
         assert robot.can.counters.sequence_gaps == 0
         assert out.poll() >= 0
+
+
+def test_a_robot_that_reads_no_can_commands_leaves_the_bus_undrained() -> None:
+    """`can_commands: false` (a supervisor that sends its commands by UDP only): the robot
+    still sends on the bus but receives nothing from it, so a CAN quick stop is not seen."""
+    bus = CanBusConfig(channel=f"cmd-{uuid.uuid4().hex}")
+    with SimTransport(SimTransportConfig(can=bus, can_commands=False)) as robot, \
+            CanCommandOutput(CanCommandConfig(bus=bus)) as out:
+        assert out.send_quick_stop(StopReason.CONTACT_DETECTED)
+        assert robot.emit_motor(0, 1, 0.0)
+        time.sleep(0.05)
+        assert robot.poll_commands() == ()
+        assert robot.can.counters.received == 0
 
 
 def test_can_compliance_mode_without_wrench_is_incomplete() -> None:
