@@ -12,7 +12,7 @@ import socket
 import time
 from collections.abc import Callable
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from crguard.supervisor.cli_common import (
     DEFAULT_SIM_CONFIG,
@@ -21,6 +21,9 @@ from crguard.supervisor.cli_common import (
     log,
     print_line,
 )
+
+if TYPE_CHECKING:
+    from crguard.supervisor.config_sections import LoopSettings
 
 #: loop rates `crguard sim` steps down to when the configured one cannot be held, Hz; none
 #: below 200: the momentum observer needs the rate well above the segments' modes (up to
@@ -190,7 +193,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 1 if service.error is not None else 0
 
 
-def _sim_realtime(args: argparse.Namespace, loop: Any) -> tuple[str | None, str]:
+def _sim_realtime(args: argparse.Namespace, loop: LoopSettings) -> tuple[str | None, str]:
     """The override that puts `crguard sim`'s loop thread under SCHED_FIFO
     (:data:`SIM_FIFO_PRIORITY`) where this process may and nothing chose otherwise (a
     configured ``loop.realtime_priority``, ``--no-realtime``), and the line that says which

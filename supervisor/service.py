@@ -10,8 +10,7 @@ the event log and its writer, the policy, the reaction stage (commands out;
 supervisor/reaction.py), the snapshot buffer, the rerun recorder and the REST front end that
 the composition root passes (`rest=`, see `crguard.supervisor.composition`; the core never
 imports the REST package). The loop then reuses preallocated numpy/torch buffers; what still
-allocates per cycle is CPython's float boxing, the robot I/O's sample records and torch's
-small intermediate tensors inside the model evaluation.
+allocates per cycle is float boxing, the robot I/O's samples and the model's small tensors.
 
 Loop (`supervisor/loop.py`: deadlines `t0 + k·dt`, absolute, and the watchdog), per cycle `k`:
 
@@ -365,14 +364,11 @@ class Service:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    # -- the loop ----------------------------------------------------------------------------
-
-    # The loop's target (supervisor/loop.py, CycleTarget).
+    # -- the loop: its target (supervisor/loop.py, CycleTarget) -------------------------------
 
     def loop_started(self, t0: float) -> None:
-        # In the loop's own thread: OpenMP's thread count is a per-thread setting, so the
-        # build's set_num_threads (main thread) does not reach it, and a compiled call here
-        # would otherwise fork a spinning worker pool the size of the machine.
+        # here, in the loop's thread: the intra-op count is kept per thread, and a pool sized
+        # from the CPU count would spin beside the loop (tests/service/test_loop_threads.py)
         torch.set_num_threads(self.config.loop.torch_threads)
         self.handle.loop_started(t0)
 
