@@ -6,14 +6,17 @@ Each run is the real command in its own process and temporary directory (its own
 no recording, any free REST port). A run *passes* when its first STOP is the distal segment's,
 from force (no fault names on it), at the 4th disk, after the contact's onset, and the run
 logged no fault event at all. The event log is the record: the command's own SQLite file,
-read after it exited.
+read after it exited. Events carry loop time and the scenario runs on the robot's physics
+clock, which started a little earlier; the "sensors ready" event holds both (the newest
+sample's robot time at that loop time), so times are moved onto the robot's clock (to within
+a sensor period and the wire's latency) before they are compared with the onset.
 
     python benchmarks/sim_contact_stop.py [--runs 10] [--duration 3] [--set KEY=VALUE …]
 
 The last line printed is one JSON object; keys: runs, contact_stops (runs that passed),
 first_stop_causes (count per cause: contact, fault names, none), fault_events, stop_delay_ms
-(first STOP after the onset, per passing run), cycle_p50_us / cycle_p99_us / missed_deadlines
-(per run, the command's own summary), wall_s.
+(first STOP after the onset on the robot's clock, per passing run), cycle_p50_us /
+cycle_p99_us / missed_deadlines (per run, the command's own summary), wall_s.
 """
 
 from __future__ import annotations
@@ -51,6 +54,14 @@ def _first_stop_cause(events: list[dict[str, Any]]) -> tuple[str, dict[str, Any]
     return "none", None
 
 
+def _robot_clock_offset_s(events: list[dict[str, Any]]) -> float:
+    """Robot (physics) time minus loop time, from the "sensors ready" event."""
+    for e in events:
+        if e["kind"] == "service" and "sensor_time_s" in e["data"]:
+            return float(e["data"]["sensor_time_s"]) - float(e["t"])
+    raise SystemExit("the run logged no 'sensors ready' event with the robot's time")
+
+
 def one_run(duration_s: float, overrides: list[str]) -> dict[str, Any]:
     """One `crguard sim` run; its summary, first STOP cause and delay."""
     with tempfile.TemporaryDirectory(prefix="crguard-simstop-") as tmp:
@@ -66,15 +77,19 @@ def one_run(duration_s: float, overrides: list[str]) -> dict[str, Any]:
         summary = json.loads(last.split("crguard sim: ", 1)[1])  # the command's own summary
         events = _events(db)
     cause, stop = _first_stop_cause(events)
+    offset = _robot_clock_offset_s(events)
+    delay_s = stop["t"] + offset - ONSET_S if stop else None  # on the robot's clock
     faults = sum(1 for e in events if e["kind"] == "fault" or e["faults"])
-    passed = (cause == "contact" and stop is not None and stop["segment"] == SEGMENT
-              and stop["data"].get("disk") == DISK and stop["t"] >= ONSET_S and faults == 0)
+    passed = (cause == "contact" and stop is not None and delay_s is not None and delay_s >= 0.0
+              and stop["segment"] == SEGMENT and stop["data"].get("disk") == DISK
+              and faults == 0)
     return {
         "passed": passed,
         "cause": cause,
         "segment": stop["segment"] if stop else None,
         "disk": stop["data"].get("disk") if stop else None,
-        "stop_delay_ms": round((stop["t"] - ONSET_S) * 1e3, 1) if stop else None,
+        "stop_delay_ms": round(delay_s * 1e3, 1) if delay_s is not None else None,
+        "robot_clock_offset_ms": round(offset * 1e3, 1),
         "fault_events": faults,
         "cycle_p50_us": round(summary["cycle_p50_us"], 1),
         "cycle_p99_us": round(summary["cycle_p99_us"], 1),

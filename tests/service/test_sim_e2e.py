@@ -209,6 +209,8 @@ def _story(sim: SimProcess, c: httpx.Client) -> None:
     assert stops, "contact over the high threshold did not STOP"
     stop = stops[0]
     assert stop["state"] == "STOP" and stop["latch_id"]
+    # the STOP is the contact's own, at the touched disk, not a fault's
+    assert not stop["data"].get("faults") and stop["data"]["disk"] == 4, stop["data"]
     assert not [e for e in sim.events(c) if e["kind"] == "stop" and e["segment"] == "proximal"], (
         "phantom STOP on the proximal segment")
 
