@@ -147,17 +147,23 @@ def _run(svc: Service, cycles: int, rounds: int) -> dict[str, Any]:
     return out
 
 
+def _model_call(svc: Service) -> tuple[Any, Any, tuple[torch.Tensor, ...]]:
+    """The observer's evaluator, its compiled cycle function and arguments at the straight
+    pose (zero rates and torques)."""
+    observer = svc.groups[0].estimator
+    assert isinstance(observer, MomentumObserver)
+    ev = observer._terms._ev
+    q = torch.zeros(1, svc.n_coords * len(svc.names), dtype=torch.float64)
+    args = (q, q.clone(), torch.zeros(1, 2 * len(svc.names), dtype=torch.float64),
+            ev._gravity)
+    return ev, ev._cycle, args
+
+
 def _numeric_cycle(svc: Service, cycle: Any, k: int, cycles: int) -> dict[str, float]:
     """The whole numeric cycle in contact (the sensing solve, the estimator stage, the contact
     stage through the point localizer) and the compiled model call alone, alternating call by
     call, so both see the same machine: their p50s, µs, and the ratio."""
-    observer = svc.groups[0].estimator
-    assert isinstance(observer, MomentumObserver)
-    ev = observer._terms._ev
-    model = ev._cycle
-    q = torch.zeros(1, svc.n_coords * len(svc.names), dtype=torch.float64)
-    args = (q, q.clone(), torch.zeros(1, 2 * len(svc.names), dtype=torch.float64),
-            ev._gravity)
+    _, model, args = _model_call(svc)
     numeric: list[float] = []
     alone: list[float] = []
     for _ in range(cycles):
@@ -258,13 +264,7 @@ def _summary(svc: Service, est: dict[str, list[float]], loc: list[float],
 
 def _model_share(svc: Service, cycle: Any, k: int, cycles: int) -> dict[str, float]:
     """The model call alone, and the estimator stage with the model answered from a cache."""
-    observer = svc.groups[0].estimator
-    assert isinstance(observer, MomentumObserver)
-    ev = observer._terms._ev
-    model = ev._cycle
-    q = torch.zeros(1, svc.n_coords * len(svc.names), dtype=torch.float64)
-    args = (q, q.clone(), torch.zeros(1, 2 * len(svc.names), dtype=torch.float64),
-            ev._gravity)
+    ev, model, args = _model_call(svc)
     alone: list[float] = []
     flushed: list[float] = []
     l2 = np.ones(L2_FLUSH_BYTES // 8)
