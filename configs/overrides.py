@@ -15,9 +15,15 @@ import yaml
 from .loading import YAML_ERRORS
 from .strict import ConfigError
 
-__all__ = ["ROBOT_OVERRIDE_PREFIX", "apply_overrides", "check_overrides", "split_overrides"]
+__all__ = ["ROBOT_OVERRIDE_PREFIX", "apply_overrides", "check_overrides", "override_key",
+           "split_overrides"]
 
 ROBOT_OVERRIDE_PREFIX = "robot."
+
+
+def override_key(item: str) -> str:
+    """The dotted key of a ``dotted.key=value`` override."""
+    return item.partition("=")[0].strip()
 
 
 def check_overrides(overrides: Sequence[str] | None) -> None:
@@ -52,8 +58,8 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[str] | None) -> di
     for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected dotted.key=value")
-        key, raw = item.split("=", 1)
-        parts = key.strip().split(".")
+        raw = item.split("=", 1)[1]
+        parts = override_key(item).split(".")
         node: Any = data
         for p in parts[:-1]:
             if isinstance(node, list):

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import gc
 import os
 import sys
@@ -46,6 +47,12 @@ TRIM_THRESHOLD_BYTES = 256 << 20
 _applied = False
 
 
+@functools.cache
+def _libc() -> ctypes.CDLL:
+    """The C library, loaded once (OSError where there is none to load)."""
+    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+
+
 def keep_heap() -> bool:
     """Stop glibc from returning freed memory to the OS; True where it applied (idempotent)."""
     global _applied
@@ -53,10 +60,8 @@ def keep_heap() -> bool:
         return True
     if not sys.platform.startswith("linux"):
         return False
-    name = ctypes.util.find_library("c") or "libc.so.6"
     try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
+        mallopt = _libc().mallopt
     except (OSError, AttributeError):  # musl and others: no mallopt
         return False
     mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
@@ -76,8 +81,7 @@ def name_os_thread(name: str) -> bool:
     if not sys.platform.startswith("linux"):
         return False
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        return int(libc.prctl(_PR_SET_NAME, name.encode()[:15], 0, 0, 0)) == 0
+        return int(_libc().prctl(_PR_SET_NAME, name.encode()[:15], 0, 0, 0)) == 0
     except (OSError, AttributeError):
         return False
 

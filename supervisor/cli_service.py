@@ -198,12 +198,13 @@ def _sim_realtime(args: argparse.Namespace, loop: LoopSettings) -> tuple[str | N
     (:data:`SIM_FIFO_PRIORITY`) where this process may and nothing chose otherwise (a
     configured ``loop.realtime_priority``, ``--no-realtime``), and the line that says which
     scheduler the loop gets and why."""
+    from crguard.configs.overrides import override_key
     from crguard.configs.realtime import SchedulingError, check_thread_scheduling
 
     if loop.realtime_priority is not None:
         return None, (f"crguard sim: loop thread under SCHED_FIFO at priority "
                       f"{loop.realtime_priority} (loop.realtime_priority)")
-    if args.no_realtime or any(o.split("=", 1)[0].strip() == "loop.realtime_priority"
+    if args.no_realtime or any(override_key(o) == "loop.realtime_priority"
                                for o in args.overrides):
         return None, "crguard sim: loop thread under the normal scheduler (as asked)"
     try:
