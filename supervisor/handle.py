@@ -25,6 +25,7 @@ from crguard.supervisor.events import Event, EventKind, LoggedEvent, SegmentStat
 from crguard.supervisor.policy import AckResult, Policy
 from crguard.supervisor.settings import ApiSettings, Reaction, Thresholds, threshold_over_max
 from crguard.supervisor.snapshot import Frame, Snapshot, SnapshotBuffer
+from crguard.supervisor.thread_cpu import ThreadCpu, ThreadCpuWatch
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +114,9 @@ class ServiceHealth:
     event_log_error: str | None
     details: dict[str, Any] = field(default_factory=dict)
     reasons: tuple[str, ...] = ()
+    #: the loop thread's CPU and run-queue time since the previous health read (None: the
+    #: loop has not started, or the counters are not readable here)
+    loop_thread: ThreadCpu | None = None
 
 
 class ServiceHandle(ABC):
@@ -182,6 +186,7 @@ class LocalService(ServiceHandle):
         #: the first event id of this run: older rows of a shared log are an earlier run's
         self.first_event_id = event_log.last_id() + 1
         self._loop_t0: float | None = None
+        self._loop_cpu: ThreadCpuWatch | None = None
         self.hold = False  # read by the loop every cycle: True commands a hold
         self._mode_lock = threading.Lock()
         # Acks are serialised: a release and its record must not interleave with another ack
@@ -238,14 +243,17 @@ class LocalService(ServiceHandle):
         writer_ok = self.writer.running and not self.writer.failing
         reasons: list[str] = []
         stopped = False
+        cpu = None if self._loop_cpu is None else self._loop_cpu.sample()
         if not writer_ok:
             reasons.append("event log not committing: " + (self.writer.last_error or "writer "
                                                             "stopped"))
         if snap is not None:
             loop = snap.loop
             if loop.window and loop.window_overruns > OVERRUN_DEGRADED_FRACTION * loop.window:
+                cause = "" if cpu is None else cpu.overrun_cause()
                 reasons.append(f"{loop.window_overruns} of the last {loop.window} cycles "
-                               f"overran ({100.0 * loop.window_overruns / loop.window:.0f} %)")
+                               f"overran ({100.0 * loop.window_overruns / loop.window:.0f} %)"
+                               + (f": {cause}" if cause else ""))
             for seg in snap.segments:
                 if SegmentState(seg.state).latched:
                     stopped = True
@@ -276,6 +284,7 @@ class LocalService(ServiceHandle):
             event_log_error=self.writer.last_error,
             details={"writer_running": self.writer.running},
             reasons=tuple(reasons),
+            loop_thread=cpu,
         )
 
     def ack(self, event_id: int, by: str) -> AckOutcome:
@@ -429,6 +438,7 @@ class LocalService(ServiceHandle):
         """The loop's time zero (this handle's clock, s): events before its first published
         cycle are stamped with loop time from here, and with 0 before the loop runs."""
         self._loop_t0 = t0
+        self._loop_cpu = ThreadCpuWatch.of_current_thread()  # called in the loop's thread
 
     def _now(self) -> float:
         """Loop time (s) for an event: the newest published cycle's, else the time since the

@@ -17,6 +17,7 @@ from crguard.supervisor.events import LoggedEvent, SegmentState, fault_names
 from crguard.supervisor.handle import AckOutcome, HealthStatus, Mode, ServiceHealth
 from crguard.supervisor.settings import Reaction, Thresholds
 from crguard.supervisor.snapshot import LoopStatsSnapshot, SegmentSnapshot, Snapshot
+from crguard.supervisor.thread_cpu import ThreadCpu
 
 StateName = Literal["RUN", "CONTACT", "STOP", "COMPLIANCE"]
 _STATE_NAMES: dict[SegmentState, StateName] = {
@@ -82,6 +83,21 @@ class ModePublic(_Public):
         return cls(motion=m.motion, reaction=m.reaction)
 
 
+class LoopThreadPublic(_Public):
+    run_fraction: float = Field(description="of the interval, the loop thread ran on a CPU")
+    wait_fraction: float = Field(
+        description="of the interval, the loop thread was runnable but waited for a CPU "
+        "(other programs on its cores)")
+    interval_s: float = Field(description="wall time these fractions cover, s")
+    scheduler: str = Field(description="its scheduling policy, e.g. SCHED_OTHER, SCHED_FIFO")
+    priority: int = Field(description="its real-time priority (0 under SCHED_OTHER)")
+
+    @classmethod
+    def of(cls, c: ThreadCpu) -> LoopThreadPublic:
+        return cls(run_fraction=c.run_fraction, wait_fraction=c.wait_fraction,
+                   interval_s=c.interval_s, scheduler=c.scheduler, priority=c.priority)
+
+
 class HealthPublic(_Public):
     status: HealthStatus = Field(
         description="ok; starting (no cycle yet); stalled (no cycle lately, 503); stopped (a "
@@ -98,6 +114,9 @@ class HealthPublic(_Public):
     event_log_failures: int
     event_log_error: str | None
     mode: ModePublic
+    loop_thread: LoopThreadPublic | None = Field(
+        default=None, description="where the loop thread's time went since the previous "
+        "health read (Linux; null before the loop starts)")
 
     @classmethod
     def of(cls, h: ServiceHealth, snap: Snapshot | None, mode: Mode) -> HealthPublic:
@@ -115,6 +134,7 @@ class HealthPublic(_Public):
             event_log_failures=h.event_log_failures,
             event_log_error=h.event_log_error,
             mode=ModePublic.of(mode),
+            loop_thread=None if h.loop_thread is None else LoopThreadPublic.of(h.loop_thread),
         )
 
 
