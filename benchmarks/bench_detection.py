@@ -6,6 +6,7 @@ plus every estimator setting's stages, and the time a full suite would take at t
 
 Prints the settings' headline record and, as its last line, one JSON object: `wall_s`,
 `compile_s` (loading or compiling the model packages; a cold cache compiles for minutes),
+`preroll_s` (settling the plant's rows before t = 0, inside the rate below),
 `row_cycles_per_s` (runs × loop cycles simulated and watched per second of wall time),
 `full_suite_s` (the shipped suite's 1050 runs of 4 s at this rate) and the record's keys.
 Runs on one torch thread; rows are batched in chunks of 128 (use multiples of 128 to reuse
@@ -58,7 +59,8 @@ def main() -> None:
     record = metrics(run, chosen[0].name, settle)
     out = {"runs": len(scenarios), "duration_s": args.duration, "rate_hz": args.rate,
            "settings": [s.name for s in chosen], "plant_substeps": run.substeps,
-           "wall_s": wall, "compile_s": run.compile_s, "row_cycles_per_s": rate,
+           "wall_s": wall, "compile_s": run.compile_s, "preroll_s": run.preroll_s,
+           "row_cycles_per_s": rate,
            "full_suite_s": FULL_RUNS * FULL_DURATION_S * args.rate / rate,
            "torch_threads": torch.get_num_threads(),
            **{k: record[k] for k in ("false_stop_per_hour", "false_contact_per_hour",

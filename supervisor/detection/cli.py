@@ -9,7 +9,9 @@ and, as its last line, one JSON object with the shipped setting's record and eve
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -19,6 +21,7 @@ from typing import Any
 import torch
 
 from crguard.configs import shipped
+from crguard.segments.draws import FACTORS, ModelError
 
 from .report import figures, format_table, jsonable, metrics, read_runs, write_runs_csv
 from .run import DEFAULT_SETTINGS, SETTINGS, Setting, run_suite
@@ -44,6 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
                     metavar="NAME:KEY=VALUE,…",
                     help="one more setting to compare: the config with these overrides "
                          "(repeatable), e.g. low4:policy.default_thresholds.low=4")
+    ap.add_argument("--model-error", default="", metavar="FACTOR=HALF_WIDTH,…",
+                    help="the plant's parameter draws, relative half-widths replacing the "
+                         "defaults (" + ", ".join(f"{k}={getattr(ModelError(), k):g}"
+                                                  for k in FACTORS)
+                         + "), e.g. a calibrated robot: bending_stiffness=0.01,friction_mu=0.05")
     ap.add_argument("--no-compile", action="store_true",
                     help="evaluate the models eagerly (small suites; no compile)")
     ap.add_argument("--no-figures", action="store_true")
@@ -65,6 +73,29 @@ def build_parser() -> argparse.ArgumentParser:
                              f"{k}={','.join(str(v) for v in vs)}" for k, vs in GRID.items())
                          + ")")
     return ap
+
+
+def parse_model_error(text: str) -> ModelError:
+    """``FACTOR=HALF_WIDTH,…`` over the defaults of :class:`ModelError`; a bad item is a
+    ``ValueError`` that names the factors and the range."""
+    values: dict[str, float] = {}
+    for item in (x.strip() for x in text.split(",")):
+        if not item:
+            continue
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in FACTORS:
+            raise ValueError(f"--model-error {item!r}: give FACTOR=HALF_WIDTH with FACTOR one "
+                             f"of {', '.join(FACTORS)}")
+        try:
+            width = float(value)
+        except ValueError:
+            width = math.nan
+        if not 0.0 <= width < 1.0:
+            raise ValueError(f"--model-error {item!r}: the half-width is a fraction in "
+                             "[0, 1), e.g. 0.1 for ±10 %")
+        values[name] = width
+    return dataclasses.replace(ModelError(), **values)
 
 
 def _shard(text: str | None) -> tuple[int, int]:
@@ -100,6 +131,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"crguard study detection: unknown settings {unknown}; choose from "
               f"{', '.join(known)}", file=sys.stderr)
         return 2
+    try:
+        model_error = parse_model_error(args.model_error)
+    except ValueError as exc:
+        print(f"crguard study detection: {exc}", file=sys.stderr)
+        return 2
     config = args.config or shipped("service", "sim.yaml")
     overrides = list(args.overrides)
     if args.no_compile:
@@ -115,13 +151,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ValueError as exc:
             print(f"crguard study detection: {exc}", file=sys.stderr)
             return 2
-        return _tune(args, config, overrides, grid, t0)
+        return _tune(args, config, overrides, grid, model_error, t0)
     if args.combine:
         run = read_runs(list(args.combine))
         chosen = [c for c in chosen if c in run.outcomes] or list(run.outcomes)
     else:
         spec = SuiteSpec(contact_free=args.contact_free, with_contact=args.with_contact,
-                         duration_s=args.duration)
+                         duration_s=args.duration, model_error=model_error)
         k, n = _shard(args.shard)
         scenarios = [s for s in build_suite(spec, args.seed) if s.index % n == k]
         run = run_suite(config, scenarios, args.duration, args.rate,
@@ -141,6 +177,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                "duration_s": run.duration_s, "seed": args.seed, "shard": args.shard,
                "combined": [str(p) for p in args.combine] if args.combine else None,
                "plant_substeps": run.substeps, "compile_s": run.compile_s,
+               "preroll_s": run.preroll_s,
+               "model_error": None if args.combine else dataclasses.asdict(model_error),
                "wall_s": (run.wall_s if args.combine else time.perf_counter() - t0),
                "by_setting": records}
     files.append(args.out / "summary.json")
@@ -152,13 +190,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _tune(args: argparse.Namespace, config: Path, overrides: list[str],
-          grid: dict[str, tuple[float, ...]], t0: float) -> int:
+          grid: dict[str, tuple[float, ...]], model_error: ModelError, t0: float) -> int:
     """``--tune``: the grid on the training seed, the pick on the held-out seed."""
     from crguard.supervisor.config import load_service_config
 
     settle = load_service_config(config, overrides).service.loop.settle_s
     spec = SuiteSpec(contact_free=args.contact_free, with_contact=args.with_contact,
-                     duration_s=args.duration)
+                     duration_s=args.duration, model_error=model_error)
     cands = candidates(grid)
     given = Setting("shipped")
     train = run_suite(config, build_suite(spec, args.seed), args.duration, args.rate,
@@ -183,6 +221,7 @@ def _tune(args: argparse.Namespace, config: Path, overrides: list[str],
                "feasible_on_training": choice.feasible, "choice": choice.reason,
                "train_seed": args.seed, "holdout_seed": held_seed, "rate_hz": held.rate_hz,
                "duration_s": held.duration_s, "grid": {k: list(v) for k, v in grid.items()},
+               "model_error": dataclasses.asdict(model_error),
                "training": {name: {k: r[k] for k in keys} for name, r in train_records.items()},
                "as_given": held_records["shipped"],
                "wall_s": time.perf_counter() - t0}

@@ -130,8 +130,19 @@ class ChainPlant:
                 "period or integrate with a stiff solver")
         zero = np.zeros_like(theta_ref)
         kappa = torch.zeros_like(self.q)
-        for _ in range(int(round(PREROLL_S / self.period))):
+        for _ in range(self.preroll_steps):
             self.step(theta_ref, zero, kappa, decay=PREROLL_DECAY)
+
+    @property
+    def preroll_steps(self) -> int:
+        """Loop periods :meth:`start` steps to settle the rows (:data:`PREROLL_S`)."""
+        return int(round(PREROLL_S / self.period))
+
+    def warm_up(self) -> None:
+        """Make the first model calls (they compile or load the packages)."""
+        tau = torch.zeros(self.batch, 4, dtype=self.q.dtype)
+        self.dynamics.terms(self.q, self.qd, tau, self.gravity)
+        self._geometry.disk_jacobians(self.q)
 
     # --- run ------------------------------------------------------------------------------
     def disk_jacobians(self) -> torch.Tensor:
@@ -155,8 +166,9 @@ class ChainPlant:
             self.q.copy_(q_new)
             self.qd.copy_(qd_new)
             if decay != 1.0:
+                # the next step's momentum is M(q)·q̇ from the kept M(q) of this state, so the
+                # decayed q̇ needs no second model call for it
                 self.qd *= decay
-                self.dynamics.restart()  # the momentum no longer follows from the last step
 
     def sense(self) -> tuple[np.ndarray, np.ndarray]:
         """Sensor readings (B, 2, n_strings + 2) [string lengths m; capstan angles rad] per

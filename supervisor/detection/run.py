@@ -64,6 +64,8 @@ class SuiteRun:
     compile_s: float
     #: observers stepped per cycle (settings differing only after the observer share one)
     observers: int = 1
+    #: seconds settling the plant's rows before t = 0 (not in ``compile_s``)
+    preroll_s: float = 0.0
 
 
 def observer_key(loaded: LoadedConfig) -> str:
@@ -124,10 +126,11 @@ def run_suite(config: str | Path, scenarios: list[Scenario],
     observers, watchers = _watchers(settings, loaded, service_robot, b, gravity, onset,
                                     shortcuts)
     loop = _SuiteLoop(plant, scenarios, names, service_robot, rate_hz)
-    compile_s = loop.start(observers.values())
+    compile_s, preroll_s = loop.start(observers.values())
     loop.run(observers.values(), watchers, int(round(duration_s * rate_hz)), progress)
     return SuiteRun(scenarios, {w.name: w.outcome for w in watchers}, rate_hz, duration_s,
-                    plant.substeps, time.perf_counter() - t_start, compile_s, len(observers))
+                    plant.substeps, time.perf_counter() - t_start, compile_s, len(observers),
+                    preroll_s)
 
 
 def _watchers(settings: Sequence[Setting], loaded: dict[str, LoadedConfig],
@@ -176,20 +179,23 @@ class _SuiteLoop:
         self.kappa = torch.zeros(len(scenarios), 2 * self.n, dtype=torch.float64)
         self.period = 1.0 / rate_hz
 
-    def start(self, observers: Iterable[ChainObserver]) -> float:
-        """Start the plant at the references of t = 0 and make each observer's first model
-        call (which compiles or loads its packages), then reset it; returns the seconds."""
+    def start(self, observers: Iterable[ChainObserver]) -> tuple[float, float]:
+        """Make the plant's and each observer's first model calls (which compile or load
+        their packages; the observers are reset after), then settle the plant at the
+        references of t = 0; returns the seconds of each part."""
         b, n = len(self.scenarios), self.n
         theta0, _ = capstan_reference(self.scenarios, 0.0)
         t_compile = time.perf_counter()
-        self.plant.start(theta0)
-        for obs in observers:  # the first model calls compile (or load) the packages
+        self.plant.warm_up()
+        for obs in observers:
             obs.estimator.step(0.0, torch.zeros(b, 2 * n, dtype=torch.float64),
                                torch.zeros(b, 4, dtype=torch.float64))
             obs.estimator.reset()
             if obs.standalone is not None:
                 obs.standalone.restart()
-        return time.perf_counter() - t_compile
+        t_preroll = time.perf_counter()
+        self.plant.start(theta0)
+        return t_preroll - t_compile, time.perf_counter() - t_preroll
 
     def run(self, observers: Iterable[ChainObserver], watchers: list[Watcher], steps: int,
             progress: bool) -> None:

@@ -3,6 +3,7 @@ and the command (eager, small batches; the compiled suite runs in benchmarks/)."
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import subprocess
@@ -25,6 +26,7 @@ from crguard.segments.draws import (
 )
 from crguard.segments.evaluator import Evaluator
 from crguard.segments.robot import Robot
+from crguard.supervisor.detection.cli import parse_model_error
 from crguard.supervisor.detection.plant import ChainPlant, PlantStabilityError, gravity_for
 from crguard.supervisor.detection.report import metrics
 from crguard.supervisor.detection.run import Setting, SuiteRun, run_suite
@@ -226,10 +228,18 @@ def test_study_detection_command_prints_the_record_as_its_last_line(tmp_path: Pa
     proc = subprocess.run(
         [sys.executable, "-m", "crguard.supervisor.cli", "study", "detection", "--no-compile",
          "--contact-free", "1", "--with-contact", "1", "--duration", "0.8", "--rate", "200",
-         "--settings", "shipped", "--out", str(tmp_path), "--quiet"],
+         "--settings", "shipped", "--out", str(tmp_path), "--quiet",
+         "--model-error", "bending_stiffness=0.01,friction_mu=0.05"],
         capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr
     record = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert record["model_error"]["bending_stiffness"] == 0.01
+    assert record["model_error"]["disk_mass"] == 0.05  # the default where not given
+    with (tmp_path / "runs.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:  # the plant's draws within the half-widths asked for
+        assert abs(float(r["factor_bending_stiffness"]) - 1.0) <= 0.01 + 1e-4
+        assert abs(float(r["factor_friction_mu"]) - 1.0) <= 0.05 + 1e-4
     for key in ("runs", "contact_free_minutes", "false_stop_per_hour", "false_contact_per_hour",
                 "detect_rate_10n", "min_detectable_n", "stop_delay_p95_ms_25n",
                 "right_segment_rate", "right_disk_rate", "force_error_median_pct", "wall_s"):
@@ -237,6 +247,18 @@ def test_study_detection_command_prints_the_record_as_its_last_line(tmp_path: Pa
     assert record["runs"] == 2
     assert (tmp_path / "runs.csv").is_file() and (tmp_path / "summary.json").is_file()
     assert (tmp_path / "sensitivity_shipped.png").stat().st_size > 10_000
+
+
+def test_model_error_option_replaces_half_widths_and_refuses_bad_items():
+    me = parse_model_error("bending_stiffness=0.01, friction_mu=0.05")
+    assert me.bending_stiffness == 0.01 and me.friction_mu == 0.05
+    assert me.disk_mass == ModelError().disk_mass
+    assert parse_model_error("") == ModelError()
+    with pytest.raises(ValueError, match="FACTOR one of bending_stiffness"):
+        parse_model_error("stiffness=0.01")
+    for bad in ("disk_mass=1.0", "disk_mass=-0.1", "disk_mass=abc", "disk_mass=nan"):
+        with pytest.raises(ValueError, match=r"half-width is a fraction in \[0, 1\)"):
+            parse_model_error(bad)
 
 
 def test_model_uncertainty_threshold_covers_a_miscalibrated_robot_at_rest(cfg):
