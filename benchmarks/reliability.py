@@ -13,15 +13,18 @@ Sections, in this order (each can be skipped with --skip NAME):
 - soak: resident memory (MB) of a `crguard sim` process over --soak-s at the sim rate.
 - load: the loop's cycle p99 (µs, its own statistics) in-process beside the simulated robot,
   idle, under REST load (--rest-rate GETs/s + --ws-clients WebSocket streams) and beside one
-  CPU-bound process per core (bench_service.py's phase and REST load machinery).
+  CPU-bound process per core (bench_service.py's phase and REST load machinery); the last
+  again with `loop.realtime_priority` where the process may have it; each phase with the
+  service's health read (status, reasons, the loop thread's CPU and run-queue fractions).
 
     python benchmarks/reliability.py --quick             # a smoke run, a few minutes
     python benchmarks/reliability.py                     # 100,000 fuzz inputs, 600 s soak
 
 The last line printed is one JSON object: fuzz_inputs, fuzz_uncaught, schemathesis_5xx,
 unauthorized_mutations_accepted, kill9_events_lost, soak_rss_growth_mb, cycle_p99_us,
-cycle_p99_us_under_load, cycle_p99_us_cpu_contention (null where not measured, with the
-reason in notes), and the detail of each section under "detail".
+cycle_p99_us_under_load, cycle_p99_us_cpu_contention, cycle_p99_us_cpu_contention_realtime
+(null where not measured, with the reason in notes), and the detail of each section under
+"detail".
 """
 
 from __future__ import annotations
@@ -44,6 +47,9 @@ from bench_service import _phase
 REPO = Path(__file__).resolve().parent.parent
 SIM_CONFIG = REPO / "configs" / "service" / "sim.yaml"
 SECTIONS = ("fuzz", "rest", "kill9", "soak", "load")
+#: the loop's SCHED_FIFO priority in the real-time contention phase (crguard sim's: below the
+#: kernel's interrupt threads at 50, which deliver the loop's UDP packets)
+REALTIME_PRIORITY = 40
 
 #: share of --fuzz-inputs per decoder target (the file loaders cost ~10-25 ms an input,
 #: the wire decoders ~1 ms)
@@ -163,9 +169,56 @@ def _last_json(out: str) -> dict[str, Any]:
     return json.loads(lines[-1]) if lines else {}
 
 
+def _health(service: Any) -> dict[str, Any]:
+    """The service's own health read (what `/v1/health` answers): status, reasons and the
+    loop thread's CPU and run-queue fractions since the previous read."""
+    h = service.handle.health()
+    cpu = h.loop_thread
+    return {"status": h.status, "reasons": list(h.reasons),
+            "loop_thread": None if cpu is None else dataclasses.asdict(cpu)}
+
+
+def _watched_phase(service: Any, load_s: float) -> dict[str, Any]:
+    """One `_phase` with a health read at its start and end (the end's covers the phase, or
+    its last part when REST clients read health meanwhile)."""
+    service.handle.health()
+    out = _phase(service, load_s)
+    out["health"] = _health(service)
+    return out
+
+
+def _contended(config: Any, load_s: float) -> dict[str, Any]:
+    """A service of its own beside the simulated robot and one CPU-bound process per core."""
+    from crguard.supervisor.auth import generate_token
+    from crguard.supervisor.simulation import SimulatedRun
+
+    run = SimulatedRun(config, token=generate_token())
+    run.start()
+    hogs: list[subprocess.Popen[bytes]] = []
+    try:
+        _await_cycles(run.service)
+        hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+                for _ in range(os.cpu_count() or 1)]
+        time.sleep(1.0)
+        return {**_watched_phase(run.service, load_s), "cpu_hogs": len(hogs)}
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+        run.stop()
+
+
+def _await_cycles(service: Any) -> None:
+    deadline = time.monotonic() + 30.0
+    while service.counters.cycles < 10 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)
+
+
 def run_load(tmp: Path, load_s: float, rest_rate: float, ws_clients: int) -> dict[str, Any]:
     """Three phases of `load_s` on one in-process service beside the simulated robot: idle,
-    REST + WebSocket load (client processes), one CPU-bound process per core."""
+    REST + WebSocket load (client processes), one CPU-bound process per core; then the last
+    again on a service whose loop runs under `loop.realtime_priority` (where permitted)."""
     from crguard.supervisor.auth import generate_token
     from crguard.supervisor.config import load_service_config
     from crguard.supervisor.simulation import SimulatedRun
@@ -180,11 +233,8 @@ def run_load(tmp: Path, load_s: float, rest_rate: float, ws_clients: int) -> dic
     run.start()
     hogs: list[subprocess.Popen[bytes]] = []
     try:
-        deadline = time.monotonic() + 30.0
-        while run.service.counters.cycles < 10 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(1.0)
-        idle = _phase(run.service, load_s)
+        _await_cycles(run.service)
+        idle = _watched_phase(run.service, load_s)
         url = str(run.service.url)
         clients = [
             subprocess.Popen([sys.executable, bench, "--rest-load", url, "--rest-rate",
@@ -195,19 +245,26 @@ def run_load(tmp: Path, load_s: float, rest_rate: float, ws_clients: int) -> dic
                              stdout=subprocess.PIPE, text=True),
         ]
         time.sleep(1.0)
-        loaded = _phase(run.service, load_s)
+        loaded = _watched_phase(run.service, load_s)
         rest, ws = (_last_json(c.communicate(timeout=load_s + 60.0)[0]) for c in clients)
         hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
                 for _ in range(os.cpu_count() or 1)]
         time.sleep(1.0)
-        contended = _phase(run.service, load_s)
+        contended = _watched_phase(run.service, load_s)
     finally:
         for hog in hogs:
             hog.kill()
             hog.wait()
         run.stop()
+    realtime: dict[str, Any]
+    try:
+        realtime = _contended(load_service_config(
+            SIM_CONFIG, [*overrides, f"loop.realtime_priority={REALTIME_PRIORITY}"]), load_s)
+    except Exception as exc:  # not permitted here: the figure is absent, with the reason
+        realtime = {"skipped": f"{type(exc).__name__}: {exc}"}
     return {"rate_hz": rate, "period_us": round(1e6 / rate, 1), "phase_s": load_s,
             "idle": idle, "under_load": loaded, "cpu_contention": contended,
+            "cpu_contention_realtime": realtime,
             "rest_rate_hz": rest_rate, "rest": rest, "ws_clients": ws_clients, "ws": ws,
             "cpu_hogs": len(hogs)}
 
@@ -229,7 +286,11 @@ def summarize(detail: dict[str, Any], notes: dict[str, str]) -> dict[str, Any]:
         "cycle_p99_us": load["idle"]["cycle_p99_us"] if load else None,
         "cycle_p99_us_under_load": load["under_load"]["cycle_p99_us"] if load else None,
         "cycle_p99_us_cpu_contention": load["cpu_contention"]["cycle_p99_us"] if load else None,
+        "cycle_p99_us_cpu_contention_realtime":
+            load["cpu_contention_realtime"].get("cycle_p99_us") if load else None,
     }
+    if load and "skipped" in load["cpu_contention_realtime"]:
+        notes["cpu_contention_realtime"] = load["cpu_contention_realtime"]["skipped"]
     if kill9 and kill9.get("seen", 0) == 0:
         out["kill9_events_lost"] = None
         notes["kill9"] = "the client saw no event before the kill"

@@ -152,7 +152,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"crguard study detection: {exc}", file=sys.stderr)
             return 2
         return _tune(args, config, overrides, grid, model_error, t0)
+    drawn: dict[str, float] | None = dataclasses.asdict(model_error)
     if args.combine:
+        widths = {json.dumps(json.loads((d / "summary.json").read_text()).get("model_error"))
+                  for d in args.combine}
+        if len(widths) != 1:
+            print("crguard study detection: the shards were drawn with different "
+                  "--model-error; combine shards of one suite", file=sys.stderr)
+            return 2
+        drawn = json.loads(widths.pop())
         run = read_runs(list(args.combine))
         chosen = [c for c in chosen if c in run.outcomes] or list(run.outcomes)
     else:
@@ -178,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                "combined": [str(p) for p in args.combine] if args.combine else None,
                "plant_substeps": run.substeps, "compile_s": run.compile_s,
                "preroll_s": run.preroll_s,
-               "model_error": None if args.combine else dataclasses.asdict(model_error),
+               "model_error": drawn,
                "wall_s": (run.wall_s if args.combine else time.perf_counter() - t0),
                "by_setting": records}
     files.append(args.out / "summary.json")

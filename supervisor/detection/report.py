@@ -312,8 +312,9 @@ def read_runs(paths: list[Path]) -> SuiteRun:
     m = meta[0]
     return SuiteRun([scenarios[k] for k in keys], outcomes, float(m["rate_hz"]),
                     float(m["duration_s"]), int(m["plant_substeps"]),
-                    sum(float(x["wall_s"]) for x in meta), sum(float(x["compile_s"])
-                                                               for x in meta))
+                    sum(float(x["wall_s"]) for x in meta),
+                    sum(float(x["compile_s"]) for x in meta),
+                    preroll_s=sum(float(x.get("preroll_s") or 0.0) for x in meta))
 
 
 def _f(text: str) -> float:

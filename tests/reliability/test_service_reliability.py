@@ -60,10 +60,16 @@ def test_kill9_during_a_contact_loses_no_seen_event(tmp_path: Path) -> None:
 
 
 def test_an_event_id_beyond_sqlite_integers_is_a_422(sim: SimProcess) -> None:
-    """Found by schemathesis: ``since`` above 2**63 - 1 made sqlite raise (a 500)."""
+    """Found by schemathesis: ``since`` above 2**63 - 1, and an ack's id outside SQLite's
+    INTEGER, made sqlite raise (a 500)."""
     with httpx.Client(base_url=sim.url, timeout=5.0) as client:
         assert client.get("/v1/events", params={"since": 2**63}).status_code == 422
         assert client.get("/v1/events", params={"since": 2**63 - 1}).status_code == 200
         r = client.post(f"/v1/events/{2**63}/ack",
                         headers={"Authorization": f"Bearer {sim.token}"})
         assert r.status_code == 422
+        # found by schemathesis at full size: an id below −2**63 was a 500 the same way
+        for below in (-17479098048362352740233379840, -(2**63) - 1, -1, 0):
+            r = client.post(f"/v1/events/{below}/ack", json={"by": "0"},
+                            headers={"Authorization": f"Bearer {sim.token}"})
+            assert r.status_code == 422, (below, r.status_code, r.text)

@@ -261,6 +261,20 @@ def test_model_error_option_replaces_half_widths_and_refuses_bad_items():
             parse_model_error(bad)
 
 
+def test_combining_shards_drawn_with_different_model_errors_is_refused(tmp_path: Path, capsys):
+    from crguard.supervisor.detection.cli import main
+
+    for name, width in (("a", 0.1), ("b", 0.01)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "summary.json").write_text(json.dumps(
+            {"model_error": {"bending_stiffness": width}, "rate_hz": 1000.0,
+             "duration_s": 1.0}))
+        (tmp_path / name / "runs.csv").write_text("")
+    assert main(["--combine", str(tmp_path / "a"), str(tmp_path / "b"), "--out",
+                 str(tmp_path / "out")]) == 2
+    assert "different --model-error" in capsys.readouterr().err
+
+
 def test_model_uncertainty_threshold_covers_a_miscalibrated_robot_at_rest(cfg):
     """A robot 10 % stiffer and 5 % heavier than its model, at rest under gravity: the
     residual the model reads there (−β at q̇ = 0: J_θᵀτ − G − Kq) is the calibration bias. It
@@ -292,8 +306,10 @@ def test_runs_csv_round_trip_gives_the_same_record(small_run, tmp_path: Path):
     write_runs_csv(tmp_path / "runs.csv", small_run)
     (tmp_path / "summary.json").write_text(json.dumps(
         {"rate_hz": small_run.rate_hz, "duration_s": small_run.duration_s,
-         "plant_substeps": small_run.substeps, "wall_s": 1.0, "compile_s": 0.0}))
+         "plant_substeps": small_run.substeps, "wall_s": 1.0, "compile_s": 0.0,
+         "preroll_s": 2.5}))
     back = read_runs([tmp_path])
+    assert back.preroll_s == 2.5
     for name in small_run.outcomes:
         a, b = metrics(small_run, name, 0.5), metrics(back, name, 0.5)
         for key, value in a.items():

@@ -12,7 +12,8 @@ from crguard.supervisor.api.models import AckPublic, AckUpdate, EventListPublic
 router = APIRouter(prefix="/v1/events", tags=["events"])
 
 EVENT_ID_MAX = 2**63 - 1
-"""Largest event id SQLite's INTEGER holds; a larger one is a 422, not a 500 from sqlite."""
+"""Largest event id SQLite's INTEGER holds; a larger one (or one below 1, which no event has,
+and below −2**63 sqlite cannot bind) is a 422, not a 500 from sqlite."""
 
 
 @router.get("", operation_id="list_events", response_model=EventListPublic)
@@ -39,7 +40,9 @@ def list_events(
     },
 )
 def ack_event(
-    event_id: Annotated[int, Path(le=EVENT_ID_MAX)], service: ServiceDep,
+    event_id: Annotated[int, Path(ge=1, le=EVENT_ID_MAX,
+                                  description="an event's id (ids start at 1)")],
+    service: ServiceDep,
     body: Annotated[AckUpdate | None, Body()] = None
 ) -> AckPublic:
     """Acknowledge an event. A latching event's segment returns to RUN only when its contact
