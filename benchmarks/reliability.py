@@ -103,11 +103,17 @@ def run_soak(tmp: Path, soak_s: float, sample_s: float = 1.0) -> dict[str, Any]:
     """RSS (MB) of a `crguard sim` process and its helpers over `soak_s`; growth is the
     median of the last 10 samples minus the median of the first 10 after a warm-up of
     max(10 s, 10 %)."""
-    from crguard.supervisor.reliability.sim_process import SimProcess, rss_mb, session_pids
+    from crguard.supervisor.reliability.sim_process import (
+        SimProcess,
+        process_label,
+        rss_mb,
+        session_pids,
+    )
 
     sim = SimProcess(tmp, ["--duration", str(soak_s + 120.0)]).start()
     service: list[float] = []
     helpers: list[float] = []
+    each: dict[str, list[float]] = {}  # per helper, labelled by its command line
     try:
         warmup = max(10.0, 0.1 * soak_s)
         time.sleep(warmup)
@@ -116,8 +122,13 @@ def run_soak(tmp: Path, soak_s: float, sample_s: float = 1.0) -> dict[str, Any]:
             mine = rss_mb(sim.pid)
             if mine is not None:
                 service.append(mine)
-                others = [rss_mb(p) for p in session_pids(sim.pid) if p != sim.pid]
-                helpers.append(sum(r for r in others if r is not None))
+                total = 0.0
+                for p in session_pids(sim.pid):
+                    r = rss_mb(p) if p != sim.pid else None
+                    if r is not None:
+                        total += r
+                        each.setdefault(f"{process_label(p)} ({p})", []).append(r)
+                helpers.append(total)
             time.sleep(sample_s)
         alive = sim.proc.poll() is None
     finally:
@@ -132,7 +143,9 @@ def run_soak(tmp: Path, soak_s: float, sample_s: float = 1.0) -> dict[str, Any]:
     return {"soak_s": soak_s, "warmup_s": warmup, "samples": len(service),
             "alive_at_end": alive, "service_rss_mb_start": service[0] if service else None,
             "service_rss_mb_end": service[-1] if service else None,
-            "service_rss_growth_mb": growth(service), "helpers_rss_growth_mb": growth(helpers)}
+            "service_rss_growth_mb": growth(service), "helpers_rss_growth_mb": growth(helpers),
+            "helper_rss_growth_mb": {name: growth(series) for name, series in each.items()},
+            "helper_rss_mb_end": {name: series[-1] for name, series in each.items()}}
 
 
 def ws_load(url: str, clients: int, duration_s: float) -> int:

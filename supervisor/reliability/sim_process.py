@@ -44,6 +44,23 @@ def rss_mb(pid: int) -> float | None:
     return None
 
 
+def process_label(pid: int) -> str:
+    """A short name for process `pid` from its command line (`crguard.drivers.sim`,
+    `…recording_writer`, …): its `-m` module or script, else its executable."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            args = [a.decode(errors="replace") for a in fh.read().split(b"\0") if a]
+    except (FileNotFoundError, ProcessLookupError):
+        return f"pid {pid}"
+    if "-m" in args[:-1]:
+        return args[args.index("-m") + 1]
+    if "-c" in args[:-1]:  # multiprocessing children: python -c 'from multiprocessing…'
+        code = (args[args.index("-c") + 1].strip().splitlines() or [""])[0]
+        return "python -c " + code.split(";")[0][:60]
+    scripts = [a for a in args[1:] if not a.startswith("-")]
+    return os.path.basename(scripts[0] if scripts else args[0]) if args else f"pid {pid}"
+
+
 def session_pids(sid: int) -> list[int]:
     """Living processes of session `sid` (the child and the helpers it started)."""
     out = []

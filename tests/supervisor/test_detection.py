@@ -113,7 +113,19 @@ def test_plant_settles_at_the_static_equilibrium_and_senses_it(cfg):
     """The momentum stepper at rest under gravity: zero acceleration where it settled, and the
     sensors read the pose to their quantization."""
     plant = _plant(cfg, 0.002)
+    calls = 0
+    model = plant.dynamics._run
+
+    def counted(*args: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        nonlocal calls
+        calls += 1
+        return model(*args)
+
+    plant.dynamics._run = counted
     plant.start(np.zeros((1, 4)))
+    # one model call per substep, and one for the first mass matrix: the decay of the
+    # velocity keeps the mass matrix of the state valid
+    assert calls == plant.preroll_steps * plant.substeps + 1
     q, qd = plant.q.clone(), plant.qd.clone()
     assert float(qd.abs().max()) < 5e-3  # at rest (1/(m·s))
     mass, force = plant.dynamics.terms(q, torch.zeros_like(qd),
