@@ -45,8 +45,9 @@ def rss_mb(pid: int) -> float | None:
 
 
 def process_label(pid: int) -> str:
-    """A short name for process `pid` from its command line (`crguard.drivers.sim`,
-    `…recording_writer`, …): its `-m` module or script, else its executable."""
+    """A short name for process `pid` from its command line (`crguard.supervisor.recording`,
+    `crguard.drivers.sim.robot`, …): its `-m` module, a `-c` program's first statement, its
+    script, else its executable (`pid N` once it is gone)."""
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as fh:
             args = [a.decode(errors="replace") for a in fh.read().split(b"\0") if a]
