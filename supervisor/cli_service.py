@@ -91,6 +91,35 @@ class _Signals:
             signal.signal(sig, old)
 
 
+class _BuildInterrupt:
+    """SIGINT during the build: KeyboardInterrupt at once, as Python's own handler, and
+    remembered, so an interrupt that the build's code swallowed (a finalizer or a library's
+    broad ``except`` runs where it lands) still ends the command before the loop starts
+    (:meth:`interrupted`); the previous handler comes back on exit."""
+
+    def __init__(self) -> None:
+        self.received = False
+        self._old: Any = None
+
+    def __enter__(self) -> _BuildInterrupt:
+        self._old = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        self.received = True
+        raise KeyboardInterrupt
+
+    def __exit__(self, *exc: object) -> None:
+        signal.signal(signal.SIGINT, self._old)
+
+    def interrupted(self, built: Any) -> None:
+        """Stop ``built`` (the service or run, not started) and raise KeyboardInterrupt if a
+        SIGINT came during the build."""
+        if self.received:
+            built.stop()
+            raise KeyboardInterrupt
+
+
 def _wait(service: Any, duration: float | None, extra_alive: Callable[[], bool] | None = None
           ) -> None:
     """Block until ``service`` stops, ``duration`` s (None: no limit) pass, or
@@ -173,7 +202,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     _check_port(loaded.service.api)
     print_line(_building_note(loaded, "crguard run"))
     t0 = time.monotonic()
-    service = build_service(loaded, token=token)
+    with _BuildInterrupt() as build:
+        service = build_service(loaded, token=token)
+        build.interrupted(service)
     print_line(_cycle_note("crguard run", service))
     if args.build_only:
         service.stop()
@@ -236,19 +267,22 @@ def cmd_sim(args: argparse.Namespace) -> int:
     _check_port(loaded.service.api)
     print_line(_building_note(loaded, "crguard sim"))
     print_line(note)
-    try:
-        run = SimulatedRun(loaded, token=token, scenario=args.scenario)
-    except RateError as exc:
-        configured = loaded.service.loop.rate_hz
-        rate = sim_fallback_rate(configured, exc.highest_rate_hz)
-        if args.rate is not None or rate is None:
-            raise
-        print_line(f"crguard sim: {configured:g} Hz cannot be held here (the numeric cycle "
-                   f"takes {exc.cycle_s * 1e3:.2f} ms at build); running at {rate:g} Hz, the "
-                   "highest standard rate that fits (--rate HZ to choose one)")
-        loaded = load_config(args.config, [*overrides, f"loop.rate_hz={rate:g}"],
-                             DEFAULT_SIM_CONFIG)
-        run = SimulatedRun(loaded, token=token, scenario=args.scenario)
+    with _BuildInterrupt() as build:
+        try:
+            run = SimulatedRun(loaded, token=token, scenario=args.scenario)
+        except RateError as exc:
+            configured = loaded.service.loop.rate_hz
+            rate = sim_fallback_rate(configured, exc.highest_rate_hz)
+            if args.rate is not None or rate is None:
+                raise
+            print_line(f"crguard sim: {configured:g} Hz cannot be held here (the numeric "
+                       f"cycle takes {exc.cycle_s * 1e3:.2f} ms at build); running at "
+                       f"{rate:g} Hz, the highest standard rate that fits (--rate HZ to "
+                       "choose one)")
+            loaded = load_config(args.config, [*overrides, f"loop.rate_hz={rate:g}"],
+                                 DEFAULT_SIM_CONFIG)
+            run = SimulatedRun(loaded, token=token, scenario=args.scenario)
+        build.interrupted(run)
     print_line(_cycle_note("crguard sim", run.service))
     duration = args.duration if args.duration is not None else loaded.service.sim.duration_s
     with _Signals(run.request_stop):

@@ -27,6 +27,18 @@ FORCE_N = (20.0, -15.0)
 DISK = 4
 
 
+def _between_cycles(force_local: np.ndarray, row: int) -> np.ndarray:
+    """The loop's live (P, 3) contact force, row ``row``, in-plane part, read between cycles:
+    each cycle clears a row before its fit refills it, so a read from this thread can land in
+    between (zeros); a fit that stays zero still reads as zeros after 0.2 s."""
+    f = force_local[row, :2].copy()
+    deadline = time.monotonic() + 0.2
+    while not f.any() and time.monotonic() < deadline:
+        time.sleep(0.001)
+        f = force_local[row, :2].copy()
+    return f
+
+
 def _poses(rig: Rig, force: tuple[float, float]) -> tuple[list[torch.Tensor], list[Any]]:
     """Static equilibrium of the robot (distal force at DISK) and the holding torques."""
     service = rig.service
@@ -73,7 +85,8 @@ def test_static_contact_found_at_the_fourth_disk(rig_factory: Any, reaction: str
     distal = snap.segment("distal")
     assert distal.state is (SegmentState.STOP if reaction == "stop" else SegmentState.COMPLIANCE)
     assert distal.detected and distal.disk == DISK, (distal.disk, distal.level)
-    force_local = rig.service.contact.force_local[rig.service.names.index("distal"), :2]
+    force_local = _between_cycles(rig.service.contact.force_local,
+                                  rig.service.names.index("distal"))
     assert np.allclose(force_local, FORCE_N, rtol=0.1, atol=1.0), force_local
     assert abs(distal.level - float(np.hypot(*FORCE_N))) < 2.5
     assert snap.segment("proximal").state is SegmentState.RUN, "phantom proximal contact"
