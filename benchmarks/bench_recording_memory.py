@@ -42,11 +42,11 @@ def main() -> None:
     ap.add_argument("--batcher", choices=("default", "never"), default="default")
     ap.add_argument("--sink", choices=("file_sink", "save"), default="file_sink")
     args = ap.parse_args()
-    kwargs = {"batcher_config": rr.ChunkBatcherConfig.NEVER()} if args.batcher == "never" else {}
+    batcher = rr.ChunkBatcherConfig.NEVER() if args.batcher == "never" else None  # None: default
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "memory.rrd"
-        rec = rr.RecordingStream("crguard-recording-memory", **kwargs)  # type: ignore[arg-type]
+        rec = rr.RecordingStream("crguard-recording-memory", batcher_config=batcher)
         if args.sink == "save":
             rec.save(str(path))
         else:

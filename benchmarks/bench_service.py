@@ -83,18 +83,14 @@ def _process_tree(root: int) -> list[int]:
 
 
 def _process_label(pid: int) -> str:
-    """"service" for this process, else the module a child runs (``-m crguard.x.y`` → ``x.y``)."""
+    """"service" for this process, else the child's label (`sim_process.process_label`), a
+    module shortened to its last two parts (``crguard.drivers.sim.robot`` → ``sim.robot``)."""
+    from crguard.supervisor.reliability.sim_process import process_label
+
     if pid == os.getpid():
         return "service"
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            argv = f.read().decode(errors="replace").split("\0")
-    except OSError:
-        return str(pid)
-    if "-m" in argv[:-1]:
-        return ".".join(argv[argv.index("-m") + 1].split(".")[-2:])
-    scripts = [a for a in argv[1:2] if a.endswith(".py")]  # python SCRIPT …: the script
-    return os.path.basename((scripts or argv)[0]) or str(pid)
+    label = process_label(pid)
+    return label if " " in label else ".".join(label.split(".")[-2:])
 
 
 def _thread_ticks() -> dict[str, int]:

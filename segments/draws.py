@@ -199,10 +199,6 @@ class ChainDynamics:
         with torch.no_grad():
             return self._run(q, qd, tau, g, *self._leaves)
 
-    def restart(self) -> None:
-        """Forget the mass matrix of the last step (the state was set from outside)."""
-        self._mass = None
-
     def set_params(self, params: ChainParams) -> None:
         """Run later steps with ``params`` (the same number of rows): the varying parameters
         are the compiled function's inputs, so new values need no new compile."""
