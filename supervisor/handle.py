@@ -16,7 +16,7 @@ import math
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
@@ -44,6 +44,10 @@ class RestEndpoint(Protocol):
     def url(self) -> str | None: ...
 
     def wait_serving(self) -> object: ...
+
+    def health_reason(self) -> str | None:
+        """Why it is not serving now (None: it is); shown by ``/v1/health``."""
+        ...
 
     def stop(self) -> None: ...
 
@@ -187,6 +191,9 @@ class LocalService(ServiceHandle):
         self.first_event_id = event_log.last_id() + 1
         self._loop_t0: float | None = None
         self._loop_cpu: ThreadCpuWatch | None = None
+        #: the service's parts that can degrade without stopping the robot (the REST front
+        #: end, the recording): each answers why it is degraded, or None
+        self._health_checks: list[Callable[[], str | None]] = []
         self.hold = False  # read by the loop every cycle: True commands a hold
         self._mode_lock = threading.Lock()
         # Acks are serialised: a release and its record must not interleave with another ack
@@ -237,6 +244,10 @@ class LocalService(ServiceHandle):
     def snapshot(self) -> Snapshot | None:
         return self.snapshot_buffer.read()
 
+    def add_health_check(self, check: Callable[[], str | None]) -> None:
+        """Have ``/v1/health`` show ``check()``'s answer as a reason while it is not None."""
+        self._health_checks.append(check)
+
     def health(self) -> ServiceHealth:
         snap = self.snapshot_buffer.read()
         age = None if snap is None else max(0.0, time.time() - snap.wall_time)
@@ -247,6 +258,13 @@ class LocalService(ServiceHandle):
         if not writer_ok:
             reasons.append("event log not committing: " + (self.writer.last_error or "writer "
                                                             "stopped"))
+        for check in self._health_checks:
+            try:
+                reason = check()
+            except Exception as exc:  # a broken check must not break the health answer
+                reason = f"health check {check!r} failed: {exc!r}"
+            if reason:
+                reasons.append(reason)
         if snap is not None:
             loop = snap.loop
             if loop.window and loop.window_overruns > OVERRUN_DEGRADED_FRACTION * loop.window:

@@ -279,6 +279,17 @@ class Recorder:
                         self._busy[arg] = False
                         self._free.notify_all()
 
+    def health_reason(self) -> str | None:
+        """Why the recording is not being written (None: it is, or it was closed): the
+        writer process has exited before :meth:`close`."""
+        if self._closed:
+            return None
+        code = self.process.poll()
+        if code is None:
+            return None
+        return (f"the recording writer process has exited (code {code}): the rest of this run "
+                f"is not recorded ({self.lost_messages} blocks and event batches lost so far)")
+
     # -- lifecycle ---------------------------------------------------------------------------
 
     def close(self, timeout: float = 10.0) -> None:

@@ -93,6 +93,7 @@ FloatArray = npt.NDArray[np.float64]
 _F_NON_FINITE = int(Fault.NON_FINITE_STATE)
 _F_ESTIMATOR = int(Fault.ESTIMATOR_EXCEPTION)
 _F_SLACK = int(Fault.TENDON_SLACK)
+_F_IMPLAUSIBLE = int(Fault.SENSOR_IMPLAUSIBLE)
 _F_STALL = int(Fault.LOOP_STALL)
 
 STAGES = ("poll", "sensing", "estimators", "contact", "publish")
@@ -247,6 +248,7 @@ class Service:
             # build: a started robot does not wait for them (start() only checks that it serves)
             self.api = self._rest(self.handle, cfg.api, self.token)
             self._opened.append(self.api)
+            self.handle.add_health_check(self.api.health_reason)
         if cfg.recording.enabled:
             root = self.geometry.parent.index(None)  # the view frames the straight pose
             camera = side_camera(self.geometry.mount_p[root], self.geometry.mount_r[root][:, 2],
@@ -254,6 +256,7 @@ class Service:
             self.recorder = Recorder(recording, layout, camera=camera)
             self._opened.append(self.recorder)
             self.writer.add_listener(self.recorder.log_events)
+            self.handle.add_health_check(self.recorder.health_reason)
         self._levels = [0.0] * p
         self._faults = [0] * p
         #: commands out (quick stop, compliance, heartbeat) through the robot I/O
@@ -422,6 +425,7 @@ class Service:
         q = self.q
         self.sensing.shape(self.z, q)
         slack = self.sensing.slack(self.tau)
+        implausible = self.sensing.implausible(q)
         # 5. filtered q̇; 6. estimators, batched.
         finite_q: npt.NDArray[np.bool_] = np.asarray(np.isfinite(q).all(axis=1))
         t2 = clock()
@@ -457,6 +461,8 @@ class Service:
                 f |= _F_ESTIMATOR
             if slack[i]:
                 f |= _F_SLACK
+            if implausible[i]:
+                f |= _F_IMPLAUSIBLE
             if stalled:
                 f |= _F_STALL
             faults[i] = f

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from crguard.supervisor.api.process import ApiProcess
 from crguard.supervisor.api.server import ApiServer, start_api
-from crguard.supervisor.handle import RestEndpoint, ServiceHandle
+from crguard.supervisor.handle import LocalService, RestEndpoint, ServiceHandle
 from crguard.supervisor.settings import ApiSettings
 
 
@@ -28,6 +28,12 @@ class InThreadRest:
             self.server = start_api(self._handle, self._settings, self._token)
         return self
 
+    def health_reason(self) -> str | None:
+        """Why the server thread is not serving (None: it is, or it is not started yet)."""
+        if self.server is None or self.server.running:
+            return None
+        return "the REST server thread has ended"
+
     def stop(self) -> None:
         server, self.server = self.server, None
         if server is not None:
@@ -42,5 +48,6 @@ def launch_rest(handle: ServiceHandle, settings: ApiSettings, token: str | None)
     imports and bind overlap the rest of the build) or a thread started at the service's start.
     A `crguard.supervisor.handle.RestLauncher`."""
     if settings.process:
-        return ApiProcess(handle, settings, token).launch()
+        note = handle.note if isinstance(handle, LocalService) else None
+        return ApiProcess(handle, settings, token, note=note).launch()
     return InThreadRest(handle, settings, token)

@@ -40,7 +40,7 @@ def test_calls_after_the_service_stops_answering_get_503(rig: Rig) -> None:
     with ApiProcess(rig.service, ApiSettings(port=0), generate_token()) as server:
         with httpx.Client(base_url=server.url, timeout=5.0) as client:
             assert client.get("/v1/contact").status_code == 200
-            bridge = server._bridge
+            bridge = server.bridge
             assert bridge is not None and bridge.calls >= 1
             assert server.process is not None  # below the loop under the normal scheduler
             assert (os.getpriority(os.PRIO_PROCESS, server.process.pid)
