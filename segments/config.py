@@ -61,6 +61,11 @@ class Backbone(StrictFrozen):
     #: ρI (density × area moment), kg·m; defaults to the solid-rod value from ρA and diameter.
     rotational_inertia_per_length_kg_m: NonNegFloat | None = None
     diameter_m: PositiveFloat = 0.006
+    max_strain: float = Field(
+        default=0.08, gt=0.0, le=0.2,
+        description="largest bending strain the rod takes without lasting damage (superelastic "
+        "NiTi recovers 6-8 %): a shape reading whose curvature anywhere means more strain, "
+        "|κ| > 2·max_strain/diameter_m, is a faulty sensor, not a bend (SENSOR_IMPLAUSIBLE)")
 
 
 class Disk(StrictFrozen):

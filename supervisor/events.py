@@ -36,6 +36,7 @@ class Fault(enum.IntFlag):
     OVERRUN_STREAK = 16  # too many consecutive loop deadline overruns
     TENDON_SLACK = 32  # a released tendon went slack (tension below its floor)
     LOOP_STALL = 64  # the loop completed no cycle for loop.stall_limit_s (watchdog thread)
+    SENSOR_IMPLAUSIBLE = 128  # a shape reading the backbone cannot take (backbone.max_strain)
 
 
 def fault_names(flags: int) -> list[str]:

@@ -5,7 +5,10 @@ Each segment's shape sensor is a least-squares map from its readings (string len
 capstan angles in rad) to ``q`` (modal curvature coefficients, 1/m); it is linear, so it is
 held as one matrix per segment and applied in place. A released tendon goes slack when its
 side's tension at the capstan, pretension ∓ τ/(2 r_c), reaches zero (the test of
-segments/friction.py): where |τ| ≥ 2 r_c · pretension. Nothing here allocates per cycle.
+segments/friction.py): where |τ| ≥ 2 r_c · pretension. A shape whose curvature somewhere
+along the segment would strain the backbone past ``backbone.max_strain`` (|κ| > 2 ε_max/d) is
+implausible: a faulty or mis-wired encoder, not a bend (kilometres of string from a corrupted
+count are finite and would otherwise pass as a pose). Nothing here allocates per cycle.
 """
 
 from __future__ import annotations
@@ -15,10 +18,15 @@ import numpy.typing as npt
 import torch
 
 from crguard.drivers.robot_io import SegmentChannels
+from crguard.segments.basis import psi
 from crguard.segments.robot import Robot
 from crguard.supervisor.errors import ServiceError
 
 FloatArray = npt.NDArray[np.float64]
+
+#: arc-length points per segment (ends included) at which the curvature is checked: the
+#: basis is a few Chebyshev modes, smooth between them
+CURVATURE_POINTS = 17
 
 
 class SensingStage:
@@ -49,6 +57,18 @@ class SensingStage:
         #: capstan torque (N·m) at which a released tendon goes slack, per segment (P, 1)
         self.slack_torque = (2.0 * capstan_radius * pretension)[:, None]
         p = len(names)
+        #: per segment, the basis at the checked points (S, n/2): κ_x = ψ q_x, κ_y = ψ q_y
+        self.psi = [np.ascontiguousarray(psi(np.linspace(0.0, robot.segments[s].length,
+                                                         CURVATURE_POINTS),
+                                             robot.segments[s].length,
+                                             robot.segments[s].n_coords // 2)) for s in names]
+        #: the largest plausible curvature² per segment, (1/m)²
+        self.max_curvature_sq = np.array([
+            (2.0 * robot.segments[s].config.backbone.max_strain
+             / robot.segments[s].config.backbone.diameter_m) ** 2 for s in names])
+        self._kx = np.zeros(CURVATURE_POINTS)
+        self._ky = np.zeros(CURVATURE_POINTS)
+        self._implausible = np.zeros(p, dtype=bool)
         self._abs_tau = np.zeros((p, 2))
         self._slack_sides = np.zeros((p, 2), dtype=bool)
         self._slack_rows = np.zeros(p, dtype=bool)
@@ -66,3 +86,18 @@ class SensingStage:
         np.greater_equal(torque, self.slack_torque, out=self._slack_sides)
         return np.logical_or(self._slack_sides[:, 0], self._slack_sides[:, 1],
                              out=self._slack_rows)
+
+    def implausible(self, q: FloatArray) -> npt.NDArray[np.bool_]:
+        """(P,) whether the shape ``q`` (P, n), 1/m, bends the backbone past its strain limit
+        anywhere along the segment (NaN q: not implausible; it faults as non-finite). A view,
+        reused."""
+        kx, ky, out = self._kx, self._ky, self._implausible
+        for i, basis in enumerate(self.psi):
+            h = basis.shape[1]
+            np.matmul(basis, q[i, :h], out=kx)
+            np.matmul(basis, q[i, h:2 * h], out=ky)
+            np.multiply(kx, kx, out=kx)
+            np.multiply(ky, ky, out=ky)
+            np.add(kx, ky, out=kx)
+            out[i] = kx.max() > self.max_curvature_sq[i]
+        return out
