@@ -1,6 +1,6 @@
 """Reliability and security figures of the service in one command (issue 22).
 
-Sections, in this order (each can be skipped with --skip NAME):
+Sections, in this order (each can be skipped with --skip NAME, or picked with --only NAME):
 
 - fuzz: hypothesis-generated and mutated inputs for every decoder (UDP string and command
   packets, CAN frames, the CAN and UDP receive drivers on real buses/sockets, service and robot
@@ -10,6 +10,9 @@ Sections, in this order (each can be skipped with --skip NAME):
   token (5xx counted).
 - kill9: `crguard sim` killed with SIGKILL during the default scenario's contact; events a
   polling client saw that the log lacks after a restart; the .rrd read back.
+- faults: the fault-injection suite, `pytest -m fault_injection` (faults on the wires of a
+  running service, estimator and loop faults, the REST process, the recording writer and the
+  service killed, the event log's disk full): each test's outcome, time and printed figures.
 - soak: resident memory (MB) of a `crguard sim` process over --soak-s at the sim rate.
 - load: the loop's cycle p99 (µs, its own statistics) in-process beside the simulated robot,
   idle, under REST load (--rest-rate GETs/s + --ws-clients WebSocket streams) and beside one
@@ -21,7 +24,8 @@ Sections, in this order (each can be skipped with --skip NAME):
     python benchmarks/reliability.py                     # 100,000 fuzz inputs, 600 s soak
 
 The last line printed is one JSON object: fuzz_inputs, fuzz_uncaught, schemathesis_5xx,
-unauthorized_mutations_accepted, kill9_events_lost, soak_rss_growth_mb, cycle_p99_us,
+unauthorized_mutations_accepted, kill9_events_lost, faults_injected, faults_failed,
+soak_rss_growth_mb, cycle_p99_us,
 cycle_p99_us_under_load, cycle_p99_us_cpu_contention, cycle_p99_us_cpu_contention_realtime
 (null where not measured, with the reason in notes), and the detail of each section under
 "detail".
@@ -39,6 +43,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +51,7 @@ from bench_service import _phase
 
 REPO = Path(__file__).resolve().parent.parent
 SIM_CONFIG = REPO / "configs" / "service" / "sim.yaml"
-SECTIONS = ("fuzz", "rest", "kill9", "soak", "load")
+SECTIONS = ("fuzz", "rest", "kill9", "faults", "soak", "load")
 #: the loop's SCHED_FIFO priority in the real-time contention phase (crguard sim's: below the
 #: kernel's interrupt threads at 50, which deliver the loop's UDP packets)
 REALTIME_PRIORITY = 40
@@ -97,6 +102,32 @@ def run_kill9(tmp: Path) -> dict[str, Any]:
     from crguard.supervisor.reliability.sim_process import kill9_during_contact
 
     return dataclasses.asdict(kill9_during_contact(tmp))
+
+
+def run_faults(tmp: Path) -> dict[str, Any]:
+    """The tests marked ``fault_injection``, through pytest with a JUnit report: per test its
+    outcome (passed, failed, skipped with the reason), seconds and what it printed."""
+    report = tmp / "faults.xml"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-m", "fault_injection", "-p", "no:cacheprovider",
+         f"--junitxml={report}", "-o", "junit_logging=system-out", "-o", "junit_family=xunit2"],
+        cwd=REPO, capture_output=True, text=True, timeout=3600)
+    tests: dict[str, dict[str, Any]] = {}
+    for case in ET.parse(report).getroot().iter("testcase"):
+        name = f"{case.get('classname', '')}::{case.get('name', '')}"
+        outcome, why = "passed", None
+        for tag in ("failure", "error", "skipped"):
+            node = case.find(tag)
+            if node is not None:
+                outcome = "failed" if tag != "skipped" else "skipped"
+                why = (node.get("message") or "")[:300]
+        out = case.find("system-out")
+        printed = [line for line in (out.text or "").splitlines()
+                   if line.strip() and not line.startswith("-")] if out is not None else []
+        tests[name] = {"outcome": outcome, "seconds": round(float(case.get("time", 0.0)), 2),
+                       "reason": why, "printed": printed[-6:]}
+    return {"pytest_exit_code": proc.returncode, "tests": tests,
+            "summary": (proc.stdout.strip().splitlines() or [""])[-1]}
 
 
 def run_soak(tmp: Path, soak_s: float, sample_s: float = 1.0) -> dict[str, Any]:
@@ -286,6 +317,7 @@ def summarize(detail: dict[str, Any], notes: dict[str, str]) -> dict[str, Any]:
     """The issue's keys from the sections' detail (None where a section did not run)."""
     fuzz, rest = detail.get("fuzz"), detail.get("rest")
     kill9, soak, load = detail.get("kill9"), detail.get("soak"), detail.get("load")
+    faults = detail.get("faults")
     out: dict[str, Any] = {
         "fuzz_inputs": sum(t["inputs"] for t in fuzz.values()) if fuzz else None,
         "fuzz_uncaught": sum(t["uncaught"] + t["miscounted"] for t in fuzz.values())
@@ -295,6 +327,9 @@ def summarize(detail: dict[str, Any], notes: dict[str, str]) -> dict[str, Any]:
         "unauthorized_mutations_accepted": rest["unauthorized"]["accepted"]
         + rest["unauthorized_after_fuzz"]["accepted"] if rest else None,
         "kill9_events_lost": kill9["lost"] if kill9 else None,
+        "faults_injected": len(faults["tests"]) if faults else None,
+        "faults_failed": sum(t["outcome"] == "failed" for t in faults["tests"].values())
+        if faults else None,
         "soak_rss_growth_mb": soak["service_rss_growth_mb"] if soak else None,
         "cycle_p99_us": load["idle"]["cycle_p99_us"] if load else None,
         "cycle_p99_us_under_load": load["under_load"]["cycle_p99_us"] if load else None,
@@ -321,6 +356,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rest-rate", type=float, default=200.0, help="REST GETs/s")
     parser.add_argument("--ws-clients", type=int, default=10)
     parser.add_argument("--skip", action="append", default=[], choices=SECTIONS)
+    parser.add_argument("--only", action="append", default=[], choices=SECTIONS,
+                        help="run only this section (repeatable)")
     parser.add_argument("--ws-load", metavar="URL", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.ws_load:
@@ -336,12 +373,15 @@ def main(argv: list[str] | None = None) -> int:
                                         "rest_rate": args.rest_rate,
                                         "ws_clients": args.ws_clients},
                               "cpu_count": os.cpu_count()}
+    if args.only:
+        args.skip = [name for name in SECTIONS if name not in args.only]
     notes: dict[str, str] = {name: "skipped (--skip)" for name in args.skip}
     with tempfile.TemporaryDirectory(prefix="crguard-reliability-") as tmp:
         root = Path(tmp)
         steps = {"fuzz": lambda: run_fuzz(fuzz_inputs),
                  "rest": lambda: run_rest(root / "rest", examples),
                  "kill9": lambda: run_kill9(root / "kill9"),
+                 "faults": lambda: run_faults(root / "faults"),
                  "soak": lambda: run_soak(root / "soak", soak_s),
                  "load": lambda: run_load(root / "load", load_s, args.rest_rate,
                                           args.ws_clients)}

@@ -17,6 +17,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -86,18 +87,32 @@ class SimProcess:
                  ) -> None:
         self.cwd = cwd
         argv = [sys.executable, "-m", "crguard.supervisor", "sim", "--port", "0", *extra]
-        # its output goes to a file, not a pipe: a pipe nobody drains fills with the service's
-        # log lines and then blocks the service's threads on their next write
+        # its output goes to a pipe that a thread here copies into a file: the child never
+        # writes a file of its own for it (a file-size limit injected into the child, see
+        # process_faults, leaves its output alone), and the pipe never fills
         self.log_path = cwd / "crguard-sim.log"
-        self._out = open(self.log_path, "w")  # closed in stop()
+        self._out = open(self.log_path, "wb")  # closed in stop()
         self._in = open(self.log_path)
-        self.proc = subprocess.Popen(argv, cwd=cwd, stdout=self._out, stderr=subprocess.STDOUT,
-                                     text=True, start_new_session=True, env=env)
+        self.proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, start_new_session=True, env=env)
+        self._drain = threading.Thread(target=self._copy_output, name="crguard-sim-output",
+                                       daemon=True)
+        self._drain.start()
         self.lines: list[str] = []
         self._partial = ""
         self.url = self.token = ""
         self.event_log: Path | None = None
         self.recording: Path | None = None
+
+    def _copy_output(self) -> None:
+        """Its output into the log file, as it comes, until every writer of the pipe (the
+        child and its helpers) has closed it."""
+        pipe = self.proc.stdout
+        assert pipe is not None
+        with pipe:
+            while chunk := os.read(pipe.fileno(), 65536):
+                self._out.write(chunk)
+                self._out.flush()
 
     def _read_line(self, timeout_s: float) -> str | None:
         """The next complete line of its output ("" once it has exited), None on timeout."""
@@ -170,6 +185,7 @@ class SimProcess:
         self.proc.wait(timeout=10)
         for pid in session_pids(self.proc.pid):
             os.kill(pid, signal.SIGKILL)
+        self._drain.join(10.0)
         self.output()
         self._in.close()
         self._out.close()
@@ -200,13 +216,20 @@ def _key(event: dict[str, Any]) -> tuple[Any, ...]:
 
 
 def read_recording(path: Path) -> tuple[int, float | None]:
-    """(chunks, newest loop time in s) of an .rrd read with rerun's own reader."""
+    """(chunks, newest loop time in s) of an .rrd read with rerun's own reader, chunk by
+    chunk from the start: a file whose writer was killed has no footer (rerun warns of a
+    legacy format, expected here) and is read up to its last whole chunk."""
+    import warnings
+
     import pyarrow as pa
     from rerun.chunk import RrdReader
 
     chunks = 0
     newest: float | None = None
-    for chunk in RrdReader(path).store().stream():
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        reader = RrdReader(path)
+    for chunk in reader.stream():
         chunks += 1
         batch = chunk.to_record_batch()
         if "loop_time" in batch.schema.names:

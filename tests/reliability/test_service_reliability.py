@@ -50,6 +50,7 @@ def test_schemathesis_finds_no_server_error(sim: SimProcess) -> None:
     assert result.server_errors == 0, result.examples
 
 
+@pytest.mark.fault_injection
 def test_kill9_during_a_contact_loses_no_seen_event(tmp_path: Path) -> None:
     result = kill9_during_contact(tmp_path)
     assert result.killed_at_t is not None and 1.0 <= result.killed_at_t <= 2.5

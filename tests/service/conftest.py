@@ -74,6 +74,11 @@ class WireRobot:
         self.motor_current_a: list[float] = [0.0, 0.0, 0.0, 0.0]
         self.strings_on = threading.Event()
         self.strings_on.set()
+        self.motors_on = threading.Event()  # cleared: the motor bus goes silent (bus-off)
+        self.motors_on.set()
+        #: added to the string microcontroller's clock (µs): a test jumps the robot's clock
+        self.clock_offset_us = 0
+        self.seq = 0  # the sequence number of the string packets sent next
         self.fault_flags = 0
         self.last_string_send = math.nan  # monotonic time of the newest string packet
         #: skin frames to send every cycle, wire disk id → (contact, force N); empty: none
@@ -132,20 +137,21 @@ class WireRobot:
         return self
 
     def _run(self) -> None:
-        seq = 0
         t0 = time.monotonic()
         k = 0
         while not self._stop.is_set():
             now = time.monotonic()
             if self.strings_on.is_set():
+                t_us = int((now - t0) * 1e6) + self.clock_offset_us
                 for emitter, counts in zip(self.string_emitters, self.string_counts,
                                            strict=True):
-                    emitter.emit(seq, int((now - t0) * 1e6), counts, self.fault_flags)
+                    emitter.emit(self.seq, t_us, counts, self.fault_flags)
                 self.last_string_send = now
-            seq = (seq + 1) & 0xFFFF_FFFF
-            for axis in range(4):
-                self.transport.emit_motor(axis, self.motor_counts[axis],
-                                          self.motor_current_a[axis])
+            self.seq = (self.seq + 1) & 0xFFFF_FFFF
+            if self.motors_on.is_set():
+                for axis in range(4):
+                    self.transport.emit_motor(axis, self.motor_counts[axis],
+                                              self.motor_current_a[axis])
             for disk, (contact, force) in list(self.skin.items()):
                 self.transport.emit_skin(disk, contact, 0.0 if contact else math.inf, force)
             received = self.transport.poll_commands()

@@ -53,6 +53,7 @@ def test_quiet_robot_stays_in_run(rig_factory: Any) -> None:
     assert times == sorted(times), times
 
 
+@pytest.mark.fault_injection
 @pytest.mark.parametrize("rate", ["rig", pytest.param("sim", marks=pytest.mark.slow)])
 def test_killing_the_encoder_stream_stops_within_the_staleness_limit(rig_factory: Any,
                                                                      rate: str) -> None:
@@ -95,6 +96,7 @@ def test_killing_the_encoder_stream_stops_within_the_staleness_limit(rig_factory
           "last sample's age passed the limit (includes that cycle's compute)")
 
 
+@pytest.mark.fault_injection
 def test_an_invalid_sample_is_non_finite_state_and_stops(rig_factory: Any) -> None:
     """The string microcontroller flags an encoder invalid: its reading is NaN → STOP."""
     rig = rig_factory().start()
@@ -117,6 +119,7 @@ class RaisingObserver(MomentumObserver):
         return super()._update(t, q, tau, qd, ok)
 
 
+@pytest.mark.fault_injection
 def test_an_estimator_that_raises_stops_and_logs_the_fault(rig_factory: Any) -> None:
     assert resolve_estimator("gmo") is MomentumObserver
     rig = rig_factory(estimator_classes={"gmo": RaisingObserver}).start(settle_s=0.0)
@@ -142,6 +145,7 @@ class SlowObserver(MomentumObserver):
         return super()._update(t, q, tau, qd, ok)
 
 
+@pytest.mark.fault_injection
 def test_an_overrun_streak_stops_and_deadlines_do_not_drift(rig_factory: Any) -> None:
     rig = rig_factory("policy.overrun_streak=3",
                       estimator_classes={"gmo": SlowObserver}).start(settle_s=0.0)
@@ -170,6 +174,7 @@ class StallingObserver(MomentumObserver):
         return super()._update(t, q, tau, qd, ok)
 
 
+@pytest.mark.fault_injection
 def test_a_stalled_loop_is_stopped_by_the_watchdog(rig_factory: Any,
                                                    caplog: pytest.LogCaptureFixture) -> None:
     """While the loop is stuck, the watchdog thread sends quick stop (FAULT) within the stall
@@ -198,6 +203,7 @@ def test_a_stalled_loop_is_stopped_by_the_watchdog(rig_factory: Any,
     assert service.running
 
 
+@pytest.mark.fault_injection
 def test_a_slack_tendon_stops(rig_factory: Any) -> None:
     """2 A on a distal capstan ≈ 3.6 N·m: one side's tension 208 N − τ/(2 r_c) < 0."""
     rig = rig_factory().start()
@@ -207,6 +213,7 @@ def test_a_slack_tendon_stops(rig_factory: Any) -> None:
     assert "TENDON_SLACK" in e.data["faults"]
 
 
+@pytest.mark.fault_injection
 def test_missing_sensors_at_start_up_fail_safe(rig_factory: Any) -> None:
     rig = rig_factory("loop.startup_timeout_s=0.3")
     rig.wire.strings_on.clear()
@@ -217,6 +224,7 @@ def test_missing_sensors_at_start_up_fail_safe(rig_factory: Any) -> None:
     assert any("SENSOR_MISSING" in e.data["faults"] for e in _stop_events(rig))
 
 
+@pytest.mark.fault_injection
 def test_ack_is_refused_while_the_fault_persists_then_releases(rig_factory: Any) -> None:
     rig = rig_factory("policy.release_cycles=5").start()
     rig.wire.strings_on.clear()

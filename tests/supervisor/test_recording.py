@@ -174,6 +174,7 @@ os._exit(0)  # no close(), no atexit: the writer must notice by itself
 """
 
 
+@pytest.mark.fault_injection
 def test_the_writer_outlives_signals_and_finishes_the_file_when_the_loop_dies(
         tmp_path: Path) -> None:
     path = tmp_path / "orphan.rrd"
