@@ -21,12 +21,15 @@ from crguard.drivers.robot_io import SegmentChannels
 from crguard.segments.basis import psi
 from crguard.segments.robot import Robot
 from crguard.supervisor.errors import ServiceError
+from crguard.supervisor.events import Fault
 
 FloatArray = npt.NDArray[np.float64]
 
 #: arc-length points per segment (ends included) at which the curvature is checked: the
 #: basis is a few Chebyshev modes, smooth between them
 CURVATURE_POINTS = 17
+_SLACK = int(Fault.TENDON_SLACK)
+_IMPLAUSIBLE = int(Fault.SENSOR_IMPLAUSIBLE)
 
 
 class SensingStage:
@@ -69,6 +72,8 @@ class SensingStage:
         self._kx = np.zeros(CURVATURE_POINTS)
         self._ky = np.zeros(CURVATURE_POINTS)
         self._implausible = np.zeros(p, dtype=bool)
+        self._faults = np.zeros(p, dtype=np.int64)
+        self._fault_scratch = np.zeros(p, dtype=np.int64)
         self._abs_tau = np.zeros((p, 2))
         self._slack_sides = np.zeros((p, 2), dtype=bool)
         self._slack_rows = np.zeros(p, dtype=bool)
@@ -100,4 +105,13 @@ class SensingStage:
             np.multiply(ky, ky, out=ky)
             np.add(kx, ky, out=kx)
             out[i] = kx.max() > self.max_curvature_sq[i]
+        return out
+
+    def faults(self, q: FloatArray, tau: FloatArray) -> npt.NDArray[np.int64]:
+        """(P,) the sensing faults per segment: TENDON_SLACK at capstan torques ``tau``,
+        SENSOR_IMPLAUSIBLE for the shape ``q``. A view, reused."""
+        out, scratch = self._faults, self._fault_scratch
+        np.multiply(self.slack(tau), _SLACK, out=out)
+        np.multiply(self.implausible(q), _IMPLAUSIBLE, out=scratch)
+        np.bitwise_or(out, scratch, out=out)
         return out

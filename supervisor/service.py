@@ -25,8 +25,9 @@ parent's model carries the child lumped into its end disk, the child's gravity f
 parent's pose, a contact on the child is removed from the parent's residual before the parent
 is judged).
 
-Fail-safe: a stale or missing sensor, non-finite state, an estimator exception, an overrun
-streak and a slack tendon all reach the policy as fault bits and latch STOP there. A cycle
+Fail-safe: a stale or missing sensor, non-finite state, an implausible shape, an estimator
+exception, an overrun streak and a slack tendon all reach the policy as fault bits and latch
+STOP there. A cycle
 that ends after the next deadline is an overrun; missed deadlines are skipped and counted, never
 caught up in a burst. Units: SI; loop time `t` in s since the loop started; cycle times in µs.
 """
@@ -92,8 +93,6 @@ FloatArray = npt.NDArray[np.float64]
 
 _F_NON_FINITE = int(Fault.NON_FINITE_STATE)
 _F_ESTIMATOR = int(Fault.ESTIMATOR_EXCEPTION)
-_F_SLACK = int(Fault.TENDON_SLACK)
-_F_IMPLAUSIBLE = int(Fault.SENSOR_IMPLAUSIBLE)
 _F_STALL = int(Fault.LOOP_STALL)
 
 STAGES = ("poll", "sensing", "estimators", "contact", "publish")
@@ -195,7 +194,7 @@ class Service:
         """The robot I/O plugin the config names (robot_io.plugin), opened now so that a port
         in use fails the build, not the first cycle; the shape sensing it reads for."""
         cfg = self.config
-        #: shape sensing and the slack test (supervisor/sensing_stage.py)
+        #: shape sensing and its faults (supervisor/sensing_stage.py)
         self.sensing = SensingStage(robot, names)
         self.channels = self.sensing.channels
         try:
@@ -424,8 +423,7 @@ class Service:
         # 4. shape sensing: q per segment.
         q = self.q
         self.sensing.shape(self.z, q)
-        slack = self.sensing.slack(self.tau)
-        implausible = self.sensing.implausible(q)
+        sensor_faults = self.sensing.faults(q, self.tau)  # slack tendon, implausible shape
         # 5. filtered q̇; 6. estimators, batched.
         finite_q: npt.NDArray[np.bool_] = np.asarray(np.isfinite(q).all(axis=1))
         t2 = clock()
@@ -454,15 +452,11 @@ class Service:
         stalled = loop.stall_pending  # the watchdog caught a stall: latched below, cleared
         for i in range(len(levels)):
             levels[i] = float(self.contact.level[i])
-            f = 0
+            f = int(sensor_faults[i])
             if not finite_q[i] or not math.isfinite(float(self.qd[i].sum())):
                 f |= _F_NON_FINITE
             if self.estimator_error[i] is not None:
                 f |= _F_ESTIMATOR
-            if slack[i]:
-                f |= _F_SLACK
-            if implausible[i]:
-                f |= _F_IMPLAUSIBLE
             if stalled:
                 f |= _F_STALL
             faults[i] = f

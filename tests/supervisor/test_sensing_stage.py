@@ -11,6 +11,7 @@ import torch
 
 from crguard.configs import shipped
 from crguard.segments import load_robot
+from crguard.supervisor.events import Fault
 from crguard.supervisor.sensing_stage import SensingStage
 
 
@@ -58,3 +59,16 @@ def test_a_bend_past_the_backbones_strain_limit_is_implausible(stage_and_robot: 
     assert stage.implausible(working).tolist() == [False, False]
     nan = np.full((2, 6), math.nan)
     assert stage.implausible(nan).tolist() == [False, False]  # non-finite faults on its own
+
+
+def test_the_fault_bits_are_the_slack_and_the_shape_tests(stage_and_robot: tuple) -> None:
+    stage, _ = stage_and_robot
+    slack_tau = float(stage.slack_torque[0, 0]) * 1.01  # just past the slack torque, N·m
+    q = np.stack([_arc(0.5, 0.0), _arc(100.0, 0.0)])
+    tau = np.array([[slack_tau, 0.0], [0.0, 0.0]])
+    faults = stage.faults(q, tau)
+    assert faults.tolist() == [int(Fault.TENDON_SLACK), int(Fault.SENSOR_IMPLAUSIBLE)]
+    tau[1, 1] = -slack_tau
+    assert stage.faults(q, tau).tolist() == [
+        int(Fault.TENDON_SLACK), int(Fault.TENDON_SLACK | Fault.SENSOR_IMPLAUSIBLE)]
+    assert stage.faults(np.zeros((2, 6)), np.zeros((2, 2))).tolist() == [0, 0]
