@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import dataclasses
 import json
 import os
@@ -133,7 +134,11 @@ def run_faults(tmp: Path) -> dict[str, Any]:
 def run_soak(tmp: Path, soak_s: float, sample_s: float = 1.0) -> dict[str, Any]:
     """RSS (MB) of a `crguard sim` process and its helpers over `soak_s`; growth is the
     median of the last 10 samples minus the median of the first 10 after a warm-up of
-    max(10 s, 10 %)."""
+    max(10 s, 10 %). The depth of the loop's hand-off queues (`/v1/health`'s ``queues``)
+    at every sample, their largest over the first and the last third, and the service's own
+    high-water marks (``queue_peaks``) after the warm-up and at the end."""
+    import httpx
+
     from crguard.supervisor.reliability.sim_process import (
         SimProcess,
         process_label,
@@ -145,11 +150,24 @@ def run_soak(tmp: Path, soak_s: float, sample_s: float = 1.0) -> dict[str, Any]:
     service: list[float] = []
     helpers: list[float] = []
     each: dict[str, list[float]] = {}  # per helper, labelled by its command line
+    queues: dict[str, list[int]] = {}
+    peaks: dict[str, int] = {}  # the service's high-water marks, as last read
+    peaks_after_warmup: dict[str, int] = {}
+    client = httpx.Client(base_url=sim.url, timeout=2.0)
     try:
         warmup = max(10.0, 0.1 * soak_s)
         time.sleep(warmup)
+        with contextlib.suppress(httpx.HTTPError, ValueError, KeyError):
+            peaks_after_warmup = client.get("/v1/health").json()["queue_peaks"]
         t0 = time.monotonic()
         while time.monotonic() - t0 < soak_s and sim.proc.poll() is None:
+            try:
+                health = client.get("/v1/health").json()
+                for name, depth in health["queues"].items():
+                    queues.setdefault(name, []).append(int(depth))
+                peaks = health["queue_peaks"]
+            except (httpx.HTTPError, ValueError, KeyError):
+                queues.setdefault("unread", []).append(1)
             mine = rss_mb(sim.pid)
             if mine is not None:
                 service.append(mine)
@@ -163,8 +181,14 @@ def run_soak(tmp: Path, soak_s: float, sample_s: float = 1.0) -> dict[str, Any]:
             time.sleep(sample_s)
         alive = sim.proc.poll() is None
     finally:
+        client.close()
         sim.stop()
     k = min(10, max(1, len(service) // 4))
+
+    def thirds(series: list[int]) -> dict[str, int]:
+        third = max(1, len(series) // 3)
+        return {"max": max(series), "max_first_third": max(series[:third]),
+                "max_last_third": max(series[-third:]), "samples": len(series)}
 
     def growth(series: list[float]) -> float | None:
         if len(series) < 2:
@@ -176,7 +200,9 @@ def run_soak(tmp: Path, soak_s: float, sample_s: float = 1.0) -> dict[str, Any]:
             "service_rss_mb_end": service[-1] if service else None,
             "service_rss_growth_mb": growth(service), "helpers_rss_growth_mb": growth(helpers),
             "helper_rss_growth_mb": {name: growth(series) for name, series in each.items()},
-            "helper_rss_mb_end": {name: series[-1] for name, series in each.items()}}
+            "helper_rss_mb_end": {name: series[-1] for name, series in each.items()},
+            "queue_depth": {name: thirds(series) for name, series in queues.items()},
+            "queue_peak_after_warmup": peaks_after_warmup, "queue_peak_at_end": peaks}
 
 
 def ws_load(url: str, clients: int, duration_s: float) -> int:

@@ -353,6 +353,8 @@ class EventWriter:
         self.failures = 0  # failed commit attempts since start
         self.failing = False  # the latest commit attempt failed
         self.last_error: str | None = None
+        #: the most items the queue held at once (after a submit), since start
+        self.peak = 0
 
     def add_listener(self, listener: Callable[[list[LoggedEvent]], None]) -> None:
         """Register a callback for committed batches (from then on)."""
@@ -368,6 +370,9 @@ class EventWriter:
     def submit(self, event: Event) -> None:
         """Queue `event` for commit; returns at once (safe from the real-time loop)."""
         self._queue.put(event)
+        depth = self._queue.qsize()
+        if depth > self.peak:
+            self.peak = depth
 
     def flush(self, timeout: float = 5.0) -> bool:
         """Wait until everything submitted before this call is committed; False on timeout."""
@@ -394,6 +399,10 @@ class EventWriter:
     @property
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
+
+    def queued(self) -> int:
+        """Items submitted and not yet taken by the writer thread (approximate)."""
+        return self._queue.qsize()
 
     def publish(self, logged: list[LoggedEvent]) -> None:
         """Hand rows committed elsewhere (acks, operator changes) to the listeners."""

@@ -118,6 +118,10 @@ class ServiceHealth:
     event_log_error: str | None
     details: dict[str, Any] = field(default_factory=dict)
     reasons: tuple[str, ...] = ()
+    #: items waiting in each hand-off queue off the loop (``events``: to the event writer,
+    #: ``recording``: to the recording writer process), and the most each held at once
+    queues: dict[str, int] = field(default_factory=dict)
+    queue_peaks: dict[str, int] = field(default_factory=dict)
     #: the loop thread's CPU and run-queue time since the previous health read (None: the
     #: loop has not started, or the counters are not readable here)
     loop_thread: ThreadCpu | None = None
@@ -194,6 +198,9 @@ class LocalService(ServiceHandle):
         #: the service's parts that can degrade without stopping the robot (the REST front
         #: end, the recording): each answers why it is degraded, or None
         self._health_checks: list[Callable[[], str | None]] = []
+        #: the loop's hand-off queues by name: callables giving the depth and the peak depth
+        self._queues: dict[str, tuple[Callable[[], int], Callable[[], int]]] = {
+            "events": (writer.queued, lambda: writer.peak)}
         self.hold = False  # read by the loop every cycle: True commands a hold
         self._mode_lock = threading.Lock()
         # Acks are serialised: a release and its record must not interleave with another ack
@@ -247,6 +254,11 @@ class LocalService(ServiceHandle):
     def add_health_check(self, check: Callable[[], str | None]) -> None:
         """Have ``/v1/health`` show ``check()``'s answer as a reason while it is not None."""
         self._health_checks.append(check)
+
+    def add_queue(self, name: str, depth: Callable[[], int], peak: Callable[[], int]) -> None:
+        """Have ``/v1/health`` report ``depth()`` under ``queues[name]`` and ``peak()``
+        under ``queue_peaks[name]``."""
+        self._queues[name] = (depth, peak)
 
     def health(self) -> ServiceHealth:
         snap = self.snapshot_buffer.read()
@@ -303,6 +315,8 @@ class LocalService(ServiceHandle):
             details={"writer_running": self.writer.running},
             reasons=tuple(reasons),
             loop_thread=cpu,
+            queues={name: depth() for name, (depth, _) in self._queues.items()},
+            queue_peaks={name: peak() for name, (_, peak) in self._queues.items()},
         )
 
     def ack(self, event_id: int, by: str) -> AckOutcome:

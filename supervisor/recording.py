@@ -139,6 +139,8 @@ class Recorder:
         self.dropped_blocks = 0
         #: blocks or event batches the writer process could not be sent (it had gone)
         self.lost_messages = 0
+        #: the most items the hand-off queue held at once (after a block's hand-over)
+        self.peak = 0
         #: blocks the writer process reported written, once closed (None before)
         self.written_blocks: int | None = None
         self._closed = False
@@ -235,6 +237,9 @@ class Recorder:
         self._busy[full] = True
         self._queue.put(self._block_items[full])
         self._active = other
+        depth = self._queue.qsize()
+        if depth > self.peak:
+            self.peak = depth
 
     def log_events(self, events: Sequence[LoggedEvent]) -> None:
         """Text-log committed events at their loop time (an EventWriter listener)."""
@@ -278,6 +283,14 @@ class Recorder:
                     with self._free:
                         self._busy[arg] = False
                         self._free.notify_all()
+
+    def queued(self) -> int:
+        """Blocks and event batches handed over and not yet sent to the writer process."""
+        return self._queue.qsize()
+
+    def peak_depth(self) -> int:
+        """The most items the hand-off queue held at once."""
+        return self.peak
 
     def health_reason(self) -> str | None:
         """Why the recording is not being written (None: it is, or it was closed): the

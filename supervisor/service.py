@@ -238,10 +238,8 @@ class Service:
             k_nodes, self.geometry.n_disks)
         self.layout = layout
         self.buffer = SnapshotBuffer(layout, stats_window=cfg.loop.stats_window)
-        self.handle = LocalService(
-            self.policy, self.event_log, self.writer, self.buffer,
-            stale_after_s=max(0.1, 20 * self.period), clock=self._clock,
-        )
+        self.handle = LocalService(self.policy, self.event_log, self.writer, self.buffer,
+                                   stale_after_s=max(0.1, 20 * self.period), clock=self._clock)
         if self._rest is not None:
             # launched now, so a server process's imports and its bind overlap the rest of the
             # build: a started robot does not wait for them (start() only checks that it serves)
@@ -256,6 +254,7 @@ class Service:
             self._opened.append(self.recorder)
             self.writer.add_listener(self.recorder.log_events)
             self.handle.add_health_check(self.recorder.health_reason)
+            self.handle.add_queue("recording", self.recorder.queued, self.recorder.peak_depth)
         self._levels = [0.0] * p
         self._faults = [0] * p
         #: commands out (quick stop, compliance, heartbeat) through the robot I/O

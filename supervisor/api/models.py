@@ -117,6 +117,12 @@ class HealthPublic(_Public):
     loop_thread: LoopThreadPublic | None = Field(
         default=None, description="where the loop thread's time went since the previous "
         "health read (Linux; null before the loop starts)")
+    queues: dict[str, int] = Field(
+        default_factory=dict, description="items waiting in each hand-off queue off the loop: "
+        "events (to the event log's writer), recording (to the recording writer process)")
+    queue_peaks: dict[str, int] = Field(
+        default_factory=dict, description="the most items each of those queues held at once "
+        "since the start")
 
     @classmethod
     def of(cls, h: ServiceHealth, snap: Snapshot | None, mode: Mode) -> HealthPublic:
@@ -135,6 +141,8 @@ class HealthPublic(_Public):
             event_log_error=h.event_log_error,
             mode=ModePublic.of(mode),
             loop_thread=None if h.loop_thread is None else LoopThreadPublic.of(h.loop_thread),
+            queues=dict(h.queues),
+            queue_peaks=dict(h.queue_peaks),
         )
 
 

@@ -46,6 +46,8 @@ def test_health_contact_segments(rig: Rig, api: Api) -> None:
         assert h["loop"]["cycles"] > 0 and h["loop"]["cycle_p99_us"] >= 120.0
         assert set(h["driver_counters"]) == {"rx", "tx"}
         assert h["mode"] == {"motion": "run", "reaction": "stop"}
+        assert set(h["queues"]) == {"events"} and 0 <= h["queues"]["events"] < 10
+        assert set(h["queue_peaks"]) == {"events"}
     contact = c.get("/v1/contact").json()
     assert [s["segment"] for s in contact["segments"]] == list(SEGMENTS)
     d = contact["segments"][1]

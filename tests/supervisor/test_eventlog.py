@@ -186,6 +186,21 @@ def test_writer_persists_before_publishing(tmp_path: Path) -> None:
         assert not writer.running
 
 
+def test_writer_reports_its_queue_depth(tmp_path: Path) -> None:
+    """What `/v1/health` shows under ``queues.events``: submitted, not yet taken."""
+    with EventLog(tmp_path / "e.db") as log:
+        writer = EventWriter(log)
+        for i in range(7):
+            writer.submit(stop(t=i))
+        assert writer.queued() == 7 and writer.peak == 7  # no thread yet: all waiting
+        writer.start()
+        try:
+            assert writer.flush(5.0)
+            assert writer.queued() == 0 and writer.committed == 7 and writer.peak == 7
+        finally:
+            writer.close()
+
+
 def test_writer_close_commits_the_queue(tmp_path: Path) -> None:
     with EventLog(tmp_path / "e.db") as log:
         writer = EventWriter(log).start()
