@@ -19,16 +19,18 @@ Sections, in this order (each can be skipped with --skip NAME, or picked with --
   CPU-bound process per core (bench_service.py's phase and REST load machinery); the last
   again with `loop.realtime_priority` where the process may have it; each phase with the
   service's health read (status, reasons, the loop thread's CPU and run-queue fractions).
+  The simulated robot is touched throughout (25 N at the distal 4th disk for 1 s every 4 s,
+  `contact_record.py`) and every latch acknowledged once it may be: per phase, the contacts
+  that did and did not stop it and the delay from onset to STOP on the robot's clock.
 
     python benchmarks/reliability.py --quick             # a smoke run, a few minutes
     python benchmarks/reliability.py                     # 100,000 fuzz inputs, 600 s soak
 
 The last line printed is one JSON object: fuzz_inputs, fuzz_uncaught, schemathesis_5xx,
 unauthorized_mutations_accepted, kill9_events_lost, faults_injected, faults_failed,
-soak_rss_growth_mb, cycle_p99_us,
-cycle_p99_us_under_load, cycle_p99_us_cpu_contention, cycle_p99_us_cpu_contention_realtime
-(null where not measured, with the reason in notes), and the detail of each section under
-"detail".
+soak_rss_growth_mb, cycle_p99_us, cycle_p99_us_under_load, cycle_p99_us_cpu_contention,
+cycle_p99_us_cpu_contention_realtime, contact_stops_missed (null where not measured, with the
+reason in notes), and the detail of each section under "detail".
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from pathlib import Path
 from typing import Any
 
 from bench_service import _phase
+from contact_record import Acker, Contact, contact_scenario, robot_time, stop_record
 
 REPO = Path(__file__).resolve().parent.parent
 SIM_CONFIG = REPO / "configs" / "service" / "sim.yaml"
@@ -56,6 +59,8 @@ SECTIONS = ("fuzz", "rest", "kill9", "faults", "soak", "load")
 #: the loop's SCHED_FIFO priority in the real-time contention phase (crguard sim's: below the
 #: kernel's interrupt threads at 50, which deliver the loop's UDP packets)
 REALTIME_PRIORITY = 40
+#: the load section's phases, in the order they run
+LOAD_PHASES = ("idle", "under_load", "cpu_contention", "cpu_contention_realtime")
 
 #: share of --fuzz-inputs per decoder target (the file loaders cost ~10-25 ms an input,
 #: the wire decoders ~1 ms)
@@ -248,33 +253,38 @@ def _health(service: Any) -> dict[str, Any]:
             "loop_thread": None if cpu is None else dataclasses.asdict(cpu)}
 
 
-def _watched_phase(service: Any, load_s: float) -> dict[str, Any]:
+def _watched_phase(service: Any, load_s: float, contacts: list[Contact]) -> dict[str, Any]:
     """One `_phase` with a health read at its start and end (the end's covers the phase, or
-    its last part when REST clients read health meanwhile)."""
+    its last part when REST clients read health meanwhile), and the record of the scripted
+    contacts that fell in it (`contact_record.stop_record`)."""
     service.handle.health()
+    t_from = robot_time(service)
     out = _phase(service, load_s)
     out["health"] = _health(service)
+    out["contacts"] = stop_record(service, contacts, t_from, robot_time(service))
     return out
 
 
-def _contended(config: Any, load_s: float) -> dict[str, Any]:
+def _contended(config: Any, load_s: float, contacts: list[Contact]) -> dict[str, Any]:
     """A service of its own beside the simulated robot and one CPU-bound process per core."""
     from crguard.supervisor.auth import generate_token
     from crguard.supervisor.simulation import SimulatedRun
 
     run = SimulatedRun(config, token=generate_token())
     run.start()
+    acker = Acker(run.service).start()
     hogs: list[subprocess.Popen[bytes]] = []
     try:
         _await_cycles(run.service)
         hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
                 for _ in range(os.cpu_count() or 1)]
         time.sleep(1.0)
-        return {**_watched_phase(run.service, load_s), "cpu_hogs": len(hogs)}
+        return {**_watched_phase(run.service, load_s, contacts), "cpu_hogs": len(hogs)}
     finally:
         for hog in hogs:
             hog.kill()
             hog.wait()
+        acker.stop()
         run.stop()
 
 
@@ -294,17 +304,19 @@ def run_load(tmp: Path, load_s: float, rest_rate: float, ws_clients: int) -> dic
     from crguard.supervisor.simulation import SimulatedRun
 
     bench = str(REPO / "benchmarks" / "bench_service.py")
+    scenario, contacts = contact_scenario(REPO, tmp, 4 * load_s + 120.0)
     overrides = [f"eventlog.path={tmp / 'events.sqlite3'}", "recording.enabled=true",
                  f"recording.path={tmp / 'load.rrd'}", "api.port=0",
-                 "loop.max_cycle_share=null"]
+                 "loop.max_cycle_share=null", f"sim.scenario={scenario}"]
     rate = load_service_config(SIM_CONFIG, overrides).service.loop.rate_hz
     overrides.append(f"loop.stats_window={int(load_s * rate * 1.2) + 100}")
     run = SimulatedRun(load_service_config(SIM_CONFIG, overrides), token=generate_token())
     run.start()
+    acker = Acker(run.service).start()
     hogs: list[subprocess.Popen[bytes]] = []
     try:
         _await_cycles(run.service)
-        idle = _watched_phase(run.service, load_s)
+        idle = _watched_phase(run.service, load_s, contacts)
         url = str(run.service.url)
         clients = [
             subprocess.Popen([sys.executable, bench, "--rest-load", url, "--rest-rate",
@@ -315,21 +327,23 @@ def run_load(tmp: Path, load_s: float, rest_rate: float, ws_clients: int) -> dic
                              stdout=subprocess.PIPE, text=True),
         ]
         time.sleep(1.0)
-        loaded = _watched_phase(run.service, load_s)
+        loaded = _watched_phase(run.service, load_s, contacts)
         rest, ws = (_last_json(c.communicate(timeout=load_s + 60.0)[0]) for c in clients)
         hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
                 for _ in range(os.cpu_count() or 1)]
         time.sleep(1.0)
-        contended = _watched_phase(run.service, load_s)
+        contended = _watched_phase(run.service, load_s, contacts)
     finally:
         for hog in hogs:
             hog.kill()
             hog.wait()
+        acker.stop()
         run.stop()
     realtime: dict[str, Any]
     try:
         realtime = _contended(load_service_config(
-            SIM_CONFIG, [*overrides, f"loop.realtime_priority={REALTIME_PRIORITY}"]), load_s)
+            SIM_CONFIG, [*overrides, f"loop.realtime_priority={REALTIME_PRIORITY}"]), load_s,
+            contacts)
     except Exception as exc:  # not permitted here: the figure is absent, with the reason
         realtime = {"skipped": f"{type(exc).__name__}: {exc}"}
     return {"rate_hz": rate, "period_us": round(1e6 / rate, 1), "phase_s": load_s,
@@ -362,6 +376,9 @@ def summarize(detail: dict[str, Any], notes: dict[str, str]) -> dict[str, Any]:
         "cycle_p99_us_cpu_contention": load["cpu_contention"]["cycle_p99_us"] if load else None,
         "cycle_p99_us_cpu_contention_realtime":
             load["cpu_contention_realtime"].get("cycle_p99_us") if load else None,
+        "contact_stops_missed": sum(
+            load[k]["contacts"].get("missed", 0) for k in LOAD_PHASES if "contacts" in load[k])
+        if load else None,
     }
     if load and "skipped" in load["cpu_contention_realtime"]:
         notes["cpu_contention_realtime"] = load["cpu_contention_realtime"]["skipped"]
