@@ -51,7 +51,8 @@ def contact_scenario(repo: Path, folder: Path, total_s: float) -> tuple[Path, li
 
 
 class Acker:
-    """Acknowledges every latching event of ``service`` once the service accepts it."""
+    """Acknowledges every latching event of ``service`` once the service accepts it: tried
+    while the snapshot shows its segment with no contact detected and no fault."""
 
     def __init__(self, service: Any, poll_s: float = 0.05) -> None:
         self.service = service
@@ -77,8 +78,13 @@ class Acker:
             for e in handle.event_log.since(since, 1000):
                 since = e.id
                 if e.latching:
-                    pending.append(e.id)
-            for event_id in list(pending):
+                    pending.append((e.id, e.segment))
+            snap = handle.snapshot()
+            busy = set() if snap is None else {
+                seg.name for seg in snap.segments if seg.detected or seg.faults}
+            for event_id, segment in list(pending):
+                if segment in busy:  # the service would refuse (and log the refusal)
+                    continue
                 try:
                     handle.ack(event_id, by="reliability")
                 except AckRefused:
@@ -87,7 +93,7 @@ class Acker:
                     pass
                 else:
                     self.acked += 1
-                pending.remove(event_id)
+                pending.remove((event_id, segment))
 
 
 def robot_time(service: Any) -> float | None:
@@ -100,8 +106,8 @@ def stop_record(service: Any, contacts: list[Contact], t_from: float | None,
                 t_to: float | None) -> dict[str, Any]:
     """The contacts wholly inside the phase's robot-time window [t_from, t_to]: how many
     stopped the robot (a STOP of the distal segment without fault names, its sample inside the
-    contact or up to ``MATCH_AFTER_END_S`` after), the delays from onset (ms), and every
-    other STOP of the window with its cause."""
+    contact or up to ``MATCH_AFTER_END_S`` after), the delays from onset (ms), and every STOP
+    of the window that no contact explains, with its cause."""
     if t_from is None or t_to is None:
         return {"contacts": 0, "note": "no robot time"}
     handle = service.handle  # this run's events only: the log file may hold earlier runs'
@@ -118,8 +124,14 @@ def stop_record(service: Any, contacts: list[Contact], t_from: float | None,
                 delays.append(1e3 * (st - c.start_s))
                 used.add(e.id)
                 break
+    def scripted(e: Any) -> bool:  # a contact's STOP, of a contact not wholly in the window
+        st = e.data["sensor_time_s"]
+        return (e.segment == "distal" and not e.data.get("faults") and any(
+            c.start_s <= st <= c.end_s + MATCH_AFTER_END_S for c in contacts))
+
     others = [f"{e.segment}: {'+'.join(e.data.get('faults') or []) or 'force'} at "
-              f"{e.data['sensor_time_s']:.2f} s" for e in stops if e.id not in used]
+              f"{e.data['sensor_time_s']:.2f} s" for e in stops
+              if e.id not in used and not scripted(e)]
     return {"contacts": len(inside), "stopped": len(delays),
             "missed": len(inside) - len(delays),
             "stop_delay_ms_p50": round(statistics.median(delays), 1) if delays else None,
