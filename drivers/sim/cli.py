@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from crguard.configs import shipped
-from crguard.configs.realtime import keep_heap
+from crguard.configs.realtime import freeze_objects, keep_heap
 from crguard.segments import load_robot
 
 from ..base import DriverError
@@ -151,6 +151,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    # As the service does: the build's heap (torch, the model, ~10^5 objects) out of the
+    # collector's sight. Unfrozen, the full collection the physics and sensor threads'
+    # allocations trigger sooner or later scans all of it and stops both threads for
+    # ~0.13 s, and the service rightly stops the robot on SENSOR_STALE.
+    freeze_objects()
     try:
         sim.start()
     except (DriverError, OSError) as exc:
