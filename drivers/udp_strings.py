@@ -37,6 +37,9 @@ class UdpStringEncoderConfig(StrictFrozen):
     receive_buffer_bytes: int = Field(default=DEFAULT_RECEIVE_BUFFER_BYTES, ge=4096)
     max_packets_per_poll: int = Field(default=256, ge=1)
     reorder_window: int = Field(default=64, ge=0, lt=2**31)
+    max_gap: int = Field(default=65_536, ge=0, lt=2**31)
+    """Most packets a forward jump of the sequence counts as lost (65 s at 1 kHz, long after
+    the stream went stale); a larger jump is counted as a sender restart (`resyncs`)."""
     resync_after_s: float = Field(default=0.05, gt=0.0)
     """Silence after which a backwards counter means a sender restart (not a late frame)."""
 
@@ -77,7 +80,8 @@ class UdpStringEncoderDriver(Driver[StringEncoderSample]):
         self._buffer = bytearray(RECEIVE_BUFFER_SIZE)
         self._view = memoryview(self._buffer)
         self._sock: socket.socket | None = None
-        self._tracker = SequenceTracker(SEQUENCE_MODULUS, self.config.reorder_window)
+        self._tracker = SequenceTracker(SEQUENCE_MODULUS, self.config.reorder_window,
+                                        self.config.max_gap)
         self._scale = tuple(s * self.config.metres_per_count for s in self.config.direction_signs)
         self._newest: tuple[int, int, tuple[int, int, int, int], int, float] | None = None
 

@@ -29,6 +29,16 @@ def test_tracker_wraps_and_classifies() -> None:
     assert t.update(5) == 0 and t.resyncs == 1  # restart far backwards
 
 
+def test_a_jump_beyond_max_gap_is_a_restart_not_lost_packets() -> None:
+    t = SequenceTracker(2**32, 64, max_gap=65_536)
+    assert t.update(10) == 0
+    assert t.update(10 + 65_537) == 65_536 and t.resyncs == 0  # an outage of that length
+    assert t.update(2**31) == 0 and t.resyncs == 1  # no outage is that long
+    assert t.update(2**31 + 3) == 2  # counting goes on from the re-adopted number
+    with pytest.raises(ValueError):
+        SequenceTracker(2**32, 64, max_gap=-1)
+
+
 @DETERMINISTIC
 @given(st.integers(0, 255), st.lists(st.integers(1, 100), max_size=50))
 def test_8bit_counter_gaps_add_up(start: int, steps: list[int]) -> None:

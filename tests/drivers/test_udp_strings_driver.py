@@ -68,6 +68,16 @@ def test_gaps_late_and_restart_are_counted(sender: socket.socket) -> None:
         assert c.received == c.accepted + c.dropped
 
 
+def test_a_jump_no_outage_explains_is_a_restart(sender: socket.socket) -> None:
+    """A forward jump of 2**31 − 1 (a sender restarted at another number, or a corrupted
+    number with a valid CRC) is one resync, not two billion lost packets."""
+    with UdpStringEncoderDriver(UdpStringEncoderConfig(bind_port=0)) as driver:
+        seqs = [5, 6, 6 + 2**31 - 1, 7 + 2**31 - 1, 10 + 2**31 - 1]
+        _deliver(driver, sender, [encode_string_packet(s, 1, (0, 0, 0, 0)) for s in seqs])
+        c = driver.counters
+        assert (c.accepted, c.sequence_gaps, c.resyncs) == (5, 2, 1)
+
+
 def test_every_malformation_is_counted_and_dropped(sender: socket.socket) -> None:
     good = encode_string_packet(1, 1, (1, 2, 3, 4))
     bad_crc = bytearray(good)
