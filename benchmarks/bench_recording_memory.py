@@ -3,11 +3,13 @@ with nothing of crguard in the process: whether the recording writer's growth
 (docs/reliability.md, the soak) is rerun-sdk's own.
 
     python benchmarks/bench_recording_memory.py [--seconds 90] [--batcher default|never]
-        [--sink file_sink|save]
+        [--sink file_sink|save] [--rotate-s S]
 
 Each block is what the service's writer sends for the reference robot at 200 Hz with
 decimation 4 (25 samples of 50 Hz): 40 scalar series and a 25-point backbone strip per
-sample, 2 blocks a second. The last line is one JSON object: `rss_mb` (samples every 10 s),
+sample, 2 blocks a second. ``--rotate-s``: every S seconds the stream is flushed and
+disconnected and a new one (the same recording id) writes the next file, as a recording split
+into parts would. The last line is one JSON object: `rss_mb` (samples every 10 s),
 `growth_mb_per_min` (least squares over them), `written_mb_per_min` (the .rrd's size).
 """
 
@@ -41,17 +43,27 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=90.0)
     ap.add_argument("--batcher", choices=("default", "never"), default="default")
     ap.add_argument("--sink", choices=("file_sink", "save"), default="file_sink")
+    ap.add_argument("--rotate-s", type=float, default=None)
     args = ap.parse_args()
     batcher = rr.ChunkBatcherConfig.NEVER() if args.batcher == "never" else None  # None: default
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "memory.rrd"
-        rec = rr.RecordingStream("crguard-recording-memory", batcher_config=batcher)
-        if args.sink == "save":
-            rec.save(str(path))
-        else:
-            rec.set_sinks(rr.FileSink(str(path)))
+        paths: list[Path] = []
+
+        def open_stream() -> rr.RecordingStream:
+            path = Path(tmp) / f"memory.{len(paths)}.rrd"
+            paths.append(path)
+            stream = rr.RecordingStream("crguard-recording-memory", recording_id="memory",
+                                        batcher_config=batcher)
+            if args.sink == "save":
+                stream.save(str(path))
+            else:
+                stream.set_sinks(rr.FileSink(str(path)))
+            return stream
+
+        rec = open_stream()
         t, blocks, start = 0.0, 0, time.monotonic()
+        rotated = start
         stamps: list[float] = []
         rss: list[float] = []
         while time.monotonic() - start < args.seconds:
@@ -69,12 +81,18 @@ def main() -> None:
                 stamps.append(time.monotonic() - start)
                 rss.append(round(rss_mb(), 2))
             time.sleep(BLOCK_PERIOD_S)
+            if args.rotate_s is not None and time.monotonic() - rotated >= args.rotate_s:
+                rec.flush(timeout_sec=10.0)
+                rec.disconnect()
+                rec = open_stream()
+                rotated = time.monotonic()
         rec.flush(timeout_sec=10.0)
-        written = path.stat().st_size / 1e6
+        written = sum(p.stat().st_size for p in paths) / 1e6
         wall = time.monotonic() - start
         rec.disconnect()
     slope = float(np.polyfit(stamps, rss, 1)[0]) * 60.0 if len(rss) >= 2 else None
     print(json.dumps({"seconds": round(wall, 1), "batcher": args.batcher, "sink": args.sink,
+                      "rotate_s": args.rotate_s, "files": len(paths),
                       "rerun_sdk": rr.__version__, "blocks": blocks, "rss_mb": rss,
                       "growth_mb_per_min": None if slope is None else round(slope, 2),
                       "written_mb_per_min": round(written / wall * 60.0, 1)}))
