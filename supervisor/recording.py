@@ -6,8 +6,10 @@ the estimator's units, cycle times µs; the `loop_time` timeline is the loop's t
 Build, then run: `Recorder(...)` starts a writer process (:mod:`.recording_writer`) that opens
 an explicit `rr.RecordingStream` (never the global one) with its sinks (an .rrd file per run by
 default; optionally a spawned or connected viewer), sends the blueprint and logs static data
-once. `log_cycle` is called by the loop every cycle; it keeps every `decimation`-th cycle by
-copying floats into a preallocated column block (:mod:`.recording_layout`), and a forwarding
+once; a long run's file is written in parts (``recording.part_s``), each by a writer process
+of its own (:mod:`.recording_process`). `log_cycle` is called by the loop every cycle; it
+keeps every `decimation`-th cycle by copying floats into a preallocated column block
+(:mod:`.recording_layout`), and a forwarding
 thread writes each full block to the writer process with one pipe write; the writer sends it
 with `send_columns`. Events go to a text log the same way (`log_events`, from the event
 writer's thread). The loop's process never calls into rerun after the build.
@@ -17,9 +19,9 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import dataclasses
 import logging
 import queue
-import socket
 import subprocess
 import sys
 import threading
@@ -27,7 +29,6 @@ import time
 import uuid
 from collections.abc import Sequence
 from datetime import datetime, timezone
-from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +56,7 @@ from crguard.supervisor.recording_layout import (
     blueprint,
     side_camera,
 )
+from crguard.supervisor.recording_process import WriterProcess, part_path
 from crguard.supervisor.recording_writer import WriterSpec
 from crguard.supervisor.settings import RecordingSettings
 from crguard.supervisor.snapshot import Frame, SnapshotLayout
@@ -99,6 +101,11 @@ def events_path_beside(recording: Path) -> Path:
 
 
 _STOP = object()
+#: a recording in parts starts the next part's writer this long before the switch, s (its
+#: start-up imports rerun: ~1-2 s on a busy 2-core machine)
+PART_LEAD_S = 5.0
+#: after a part's writer failed to start, the current part goes on this long before a retry, s
+PART_RETRY_S = 30.0
 
 
 class Recorder:
@@ -144,23 +151,16 @@ class Recorder:
         #: blocks the writer process reported written, once closed (None before)
         self.written_blocks: int | None = None
         self._closed = False
-        # The writer is `python -m crguard.supervisor.recording FD`, not a multiprocessing
-        # child: spawn would re-run the parent's main script, and fork is unsafe in a threaded
-        # process. The spec goes over the socket as the first message.
-        ours, theirs = socket.socketpair()
-        try:
-            self.process = subprocess.Popen(
-                [sys.executable, "-m", "crguard.supervisor.recording", str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
-        except OSError as exc:
-            ours.close()
-            raise RecordingError(f"cannot start the recording writer: {exc}") from exc
-        finally:
-            theirs.close()
-        self._conn = Connection(ours.detach())
-        self._conn.send(WriterSpec(settings, layout, self.path, self.recording_id, camera,
-                                    size))
-        self._await_ready(start_timeout_s)
+        self._spec = WriterSpec(settings, layout, self.path, self.recording_id, camera, size)
+        self._writer = WriterProcess(self._spec, start_timeout_s)
+        #: the recording's files, one per part (``recording.part_s``), oldest first
+        self.paths: list[Path] = [self.path] if self.path is not None else []
+        self._part_started = time.monotonic()
+        self._next: WriterProcess | None = None  # the next part's writer, started ahead
+        self._preparing: threading.Thread | None = None
+        self._prepare_after = 0.0  # monotonic time of the next try after a failed start
+        self._retiring: list[threading.Thread] = []  # finished parts' writers, finishing
+        self._written_parts = 0  # blocks the finished parts' writers reported written
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._forward, name="crguard-recorder",
                                         daemon=True)
@@ -168,21 +168,10 @@ class Recorder:
         # a process that exits without close() still ends the writer (its footer written)
         atexit.register(self.close)
 
-    def _await_ready(self, timeout_s: float) -> None:
-        reason = f"it did not report ready within {timeout_s:.0f} s"
-        try:
-            if self._conn.poll(timeout_s):
-                kind, message = self._conn.recv()
-                if kind == "ready":
-                    return
-                reason = str(message)
-        except (EOFError, OSError):
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.process.wait(5.0)
-            reason = f"it exited with code {self.process.returncode} before opening the sinks"
-        self._end_process(5.0)
-        self._conn.close()
-        raise RecordingError(f"cannot open the recording ({self.path or 'no file'}): {reason}")
+    @property
+    def process(self) -> subprocess.Popen[bytes]:
+        """The current part's writer process."""
+        return self._writer.process
 
     # -- run ---------------------------------------------------------------------------------
 
@@ -254,16 +243,18 @@ class Recorder:
         order. Python work here is a pickled tuple and one buffer write per block; the
         rerun calls (``send_columns``, Python-heavy, one per column) run in the writer process,
         so they never hold this process's GIL while the loop waits for it."""
-        conn = self._conn
         gone = False
         while True:
             item = self._queue.get()
             if item is _STOP:
                 if not gone:
                     with contextlib.suppress(OSError):
-                        conn.send(("stop", None))
+                        self._writer.conn.send(("stop", None))
                 return
             kind, arg = item
+            if kind == "block" and self._next_part():
+                gone = False  # a new part's writer: the recording goes on there
+            conn = self._writer.conn
             try:
                 if gone:
                     self.lost_messages += 1
@@ -276,13 +267,73 @@ class Recorder:
                 gone = True
                 self.lost_messages += 1
                 log.error("the recording writer process is gone (exit code %s); the rest of "
-                          "this run is not recorded", self.process.poll())
+                          "this part is not recorded", self.process.poll())
             finally:
                 if kind == "block":
                     self._blocks[arg].n = 0
                     with self._free:
                         self._busy[arg] = False
                         self._free.notify_all()
+
+    def _next_part(self) -> bool:
+        """At a block boundary, for a recording in parts: start the next part's writer
+        ``PART_LEAD_S`` ahead (on a thread: it imports rerun), and switch to it once the
+        current part is ``part_s`` old. True: switched."""
+        part_s = self.settings.part_s
+        if part_s is None or not self.paths:
+            return False
+        now = time.monotonic()
+        age = now - self._part_started
+        if self._next is None:
+            idle = self._preparing is None or not self._preparing.is_alive()
+            if age >= part_s - PART_LEAD_S and idle and now >= self._prepare_after:
+                self._preparing = threading.Thread(
+                    target=self._prepare, args=(len(self.paths) + 1,),
+                    name="crguard-recorder-part", daemon=True)
+                self._preparing.start()
+            return False
+        if age < part_s:
+            return False
+        old, self._writer, self._next = self._writer, self._next, None
+        if self._writer.path is not None:
+            self.paths.append(self._writer.path)
+        self._part_started = now
+        with contextlib.suppress(OSError):
+            old.conn.send(("stop", None))
+        retire = threading.Thread(target=self._retire, args=(old,), name="crguard-recorder-end",
+                                  daemon=True)
+        retire.start()
+        self._retiring.append(retire)
+        return True
+
+    def _prepare(self, k: int) -> None:
+        """Start part ``k``'s writer: the same recording id and blueprint, its own file; a
+        viewer this recording spawned is connected to, not spawned again."""
+        assert self.path is not None
+        settings = self.settings
+        if settings.spawn:
+            settings = settings.model_copy(update={"spawn": False, "connect": settings.connect
+                                                   or f"rerun+http://127.0.0.1:"
+                                                   f"{settings.spawn_port}/proxy"})
+        spec = dataclasses.replace(self._spec, settings=settings, path=part_path(self.path, k))
+        try:
+            writer = WriterProcess(spec, 60.0)
+        except RecordingError as exc:
+            log.error("cannot start the recording's part %d (%s); the current part goes on, "
+                      "next try in %.0f s", k, exc, PART_RETRY_S)
+            self._prepare_after = time.monotonic() + PART_RETRY_S
+            return
+        if self._closed:  # closed meanwhile: the part was never used
+            writer.finish(5.0)
+            if writer.path is not None:
+                writer.path.unlink(missing_ok=True)
+            return
+        self._next = writer
+
+    def _retire(self, writer: WriterProcess) -> None:
+        written = writer.finish(10.0, send_stop=False)
+        with self._free:
+            self._written_parts += written or 0
 
     def queued(self) -> int:
         """Blocks and event batches handed over and not yet sent to the writer process."""
@@ -321,22 +372,17 @@ class Recorder:
         self._thread.join(max(0.0, deadline - time.monotonic()))
         if self._thread.is_alive():
             log.error("the recording forwarder did not stop within %.1f s", timeout)
-        with contextlib.suppress(EOFError, OSError):  # a writer gone already: nothing to read
-            while self._conn.poll(max(0.0, deadline - time.monotonic())):
-                kind, arg = self._conn.recv()
-                if kind == "closed":
-                    self.written_blocks = int(arg)
-                    break
-        self._end_process(max(0.0, deadline - time.monotonic()))
-        self._conn.close()
-
-    def _end_process(self, timeout: float) -> None:
-        try:
-            self.process.wait(timeout)
-        except subprocess.TimeoutExpired:
-            log.error("the recording writer did not finish within %.1f s; killing it", timeout)
-            self.process.kill()
-            self.process.wait(5.0)
+        written = self._writer.finish(max(0.0, deadline - time.monotonic()), send_stop=False)
+        if self._preparing is not None:
+            self._preparing.join(max(0.0, deadline - time.monotonic()))
+        unused, self._next = self._next, None
+        if unused is not None:  # started ahead for a part that never came
+            unused.finish(5.0)
+            if unused.path is not None:
+                unused.path.unlink(missing_ok=True)
+        for retire in self._retiring:
+            retire.join(max(0.0, deadline - time.monotonic()))
+        self.written_blocks = None if written is None else written + self._written_parts
 
     def __enter__(self) -> Recorder:
         return self

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
@@ -87,6 +88,46 @@ def test_rrd_round_trip_has_entities_and_a_contact_arrow(rig: Rig, tmp_path: Pat
     assert any("distal: stop" in t for row in texts if row for t in row)
     thresholds = column(chunks["/residuals/distal/threshold0"], "Scalars:scalars")
     assert [v for v in thresholds if v] and all(v == [0.5] for v in thresholds if v)
+
+
+def test_a_long_recording_is_written_in_parts_by_a_process_each(rig: Rig, tmp_path: Path
+                                                                ) -> None:
+    """``recording.part_s``: each part is a file of its own written by a writer process of its
+    own (rerun-sdk's memory grows with a process's writing); read together, the parts hold
+    every sample exactly once, and the writers of finished parts have exited."""
+    path = tmp_path / "long.rrd"
+    recorder = Recorder(RecordingSettings(path=path, decimation=1, block_samples=10,
+                                          drop_when_behind=False, part_s=2.0), rig.layout)
+    processes = {recorder.process.pid: recorder.process}
+    rig.cycle()
+    frame = rig.buffer._frames[0]
+    n = 0
+    t0 = time.monotonic()
+    try:
+        while time.monotonic() - t0 < 7.0:  # 500 samples a second, in blocks of 10
+            for _ in range(10):
+                recorder.log_cycle(n * 1e-3, frame)
+                n += 1
+            processes.setdefault(recorder.process.pid, recorder.process)
+            time.sleep(0.02)
+    finally:
+        recorder.close()
+    print(f"{len(recorder.paths)} parts in {time.monotonic() - t0:.1f} s, {n} samples")
+    assert len(recorder.paths) >= 2, "no second part in 7 s of 2 s parts"
+    assert recorder.paths[:2] == [path, tmp_path / "long.part2.rrd"]
+    assert sorted(tmp_path.glob("*.rrd")) == sorted(recorder.paths)  # no unused part left
+    assert len(processes) == len(recorder.paths)
+    assert all(p.poll() == 0 for p in processes.values()), "a part's writer did not finish"
+    times: list[int] = []  # loop time, ns
+    for part in recorder.paths:
+        batches = read_chunks(part)["/" + rec_mod.CYCLE_US]
+        part_times = [v for b in batches if "loop_time" in b.schema.names
+                      for v in b.column("loop_time").cast(pa.int64()).to_pylist()]
+        assert part_times, f"{part.name} holds no sample"
+        assert not times or min(part_times) > max(times), "parts overlap or are out of order"
+        times += part_times
+    assert len(times) == n and len(set(times)) == n
+    assert recorder.written_blocks == n // 10 and recorder.dropped_blocks == 0
 
 
 def test_default_path_and_blueprint(rig: Rig, tmp_path: Path) -> None:
