@@ -175,11 +175,12 @@ class RecordingSettings(Strict):
         "for it (replay, tests)",
     )
     part_s: float | None = Field(
-        default=300.0, ge=2.0,
+        default=60.0, ge=2.0,
         description="wall seconds per part of a saved recording: each part is a file of its "
         "own (<name>.rrd, <name>.part2.rrd, …; one recording id: the viewer opens them "
         "together) written by a writer process of its own, which bounds the writer's memory "
-        "(rerun-sdk's grows ~6.5 MB a minute while it writes); each part's start costs a Python "
+        "(rerun-sdk's grows ~6.5 MB a minute while it writes: a minute's part keeps it within "
+        "~7 MB); each part's start costs a Python "
         "process importing rerun (~1-2 s of a core). null: one file, one process",
     )
 

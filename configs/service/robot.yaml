@@ -108,6 +108,8 @@ recording:
   directory: /var/lib/crguard/recordings
   decimation: 10
   block_samples: 50
+  part_s: 60.0                             # s per file and writer process: the writer's
+                                           # memory grows while one process writes (~6.5 MB/min)
 
 eventlog:
   path: /var/lib/crguard/events.sqlite3

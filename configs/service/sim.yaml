@@ -110,6 +110,8 @@ recording:
   directory: recordings
   decimation: 4                            # at 200 Hz: 50 Hz in the recording
   block_samples: 25
+  part_s: 60.0                             # s per file and writer process: the writer's
+                                           # memory grows while one process writes (~6.5 MB/min)
 
 eventlog:
   path: null                               # each run's own log beside its recording:
