@@ -345,14 +345,16 @@ class Recorder:
 
     def health_reason(self) -> str | None:
         """Why the recording is not being written (None: it is, or it was closed): the
-        writer process has exited before :meth:`close`."""
+        current part's writer process has exited before :meth:`close`."""
         if self._closed:
             return None
         code = self.process.poll()
         if code is None:
             return None
-        return (f"the recording writer process has exited (code {code}): the rest of this run "
-                f"is not recorded ({self.lost_messages} blocks and event batches lost so far)")
+        until = ("until the next part's writer takes over (recording.part_s)"
+                 if self.settings.part_s is not None and self.paths else "for the rest of the run")
+        return (f"the recording writer process has exited (code {code}): nothing is recorded "
+                f"{until}; {self.lost_messages} blocks and event batches lost so far")
 
     # -- lifecycle ---------------------------------------------------------------------------
 

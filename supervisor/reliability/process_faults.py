@@ -6,9 +6,9 @@ saw, with the times it took; `tests/reliability/test_process_faults.py` judges t
 
 The service runs the scenario :func:`write_scenario` writes: the reference robot holding still
 (nothing touches it unless ``contact_at_s``), so any STOP that is not the scripted contact's
-is a false one. The disk is "full" through the service process's file-size limit
-(its soft ``RLIMIT_FSIZE``, set with ``prlimit`` on that process only, at the event log files'
-current sizes): every write that would grow a file fails as on a full disk (EFBIG), while the helper
+is a false one. The disk is "full" through the service process's file-size limit (its soft
+``RLIMIT_FSIZE``, set with ``prlimit`` on that process only, at the event log files' current
+sizes): every write that would grow a file fails as on a full disk (EFBIG), while the helper
 processes (REST, recording, the simulated robot) and the service's output pipe are untouched.
 Linux only (/proc, prlimit).
 """
@@ -39,8 +39,8 @@ RECORDING_WRITER = "crguard.supervisor.recording"
 
 @dataclass
 class FaultRun:
-    """What one injected fault left: ``failures`` (empty: as expected), the figures (s, loop
-    time in s where named ``*_t``) and notes for the report."""
+    """What one injected fault left: ``failures`` (empty: as expected) and the figures (s;
+    loop time in s where named ``*_t``)."""
 
     name: str
     failures: list[str] = field(default_factory=list)
