@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import statistics
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,8 @@ import yaml
 CONTACT_FIRST_S, CONTACT_EVERY_S, CONTACT_S = 3.0, 4.0, 1.0
 #: a STOP later than this after a contact's end is not that contact's, s
 MATCH_AFTER_END_S = 0.5
+#: after a refused acknowledgement (a fault that persists), the next try of it, s
+REFUSED_RETRY_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -52,7 +55,8 @@ def contact_scenario(repo: Path, folder: Path, total_s: float) -> tuple[Path, li
 
 class Acker:
     """Acknowledges every latching event of ``service`` once the service accepts it: tried
-    while the snapshot shows its segment with no contact detected and no fault."""
+    while the snapshot shows its segment with no contact detected, and every
+    ``REFUSED_RETRY_S`` while the service refuses it for a fault that persists."""
 
     def __init__(self, service: Any, poll_s: float = 0.05) -> None:
         self.service = service
@@ -74,6 +78,7 @@ class Acker:
         from crguard.supervisor.handle import AckRefused
 
         handle, since, pending = self.service.handle, 0, []
+        next_try: dict[int, float] = {}
         while not self._stop.wait(self.poll_s):
             for e in handle.event_log.since(since, 1000):
                 since = e.id
@@ -81,14 +86,16 @@ class Acker:
                     pending.append((e.id, e.segment))
             snap = handle.snapshot()
             busy = set() if snap is None else {
-                seg.name for seg in snap.segments if seg.detected or seg.faults}
+                seg.name for seg in snap.segments if seg.detected}
+            now = time.monotonic()
             for event_id, segment in list(pending):
-                if segment in busy:  # the service would refuse (and log the refusal)
-                    continue
+                if segment in busy or now < next_try.get(event_id, 0.0):
+                    continue  # a contact still detected: the service would refuse
                 try:
                     handle.ack(event_id, by="reliability")
-                except AckRefused:
-                    continue  # the contact or fault persists: try again later
+                except AckRefused:  # a fault persists (refusal logged): again in a while
+                    next_try[event_id] = now + REFUSED_RETRY_S
+                    continue
                 except Exception:  # acknowledged already, superseded, not acknowledgeable
                     pass
                 else:
@@ -106,8 +113,10 @@ def stop_record(service: Any, contacts: list[Contact], t_from: float | None,
                 t_to: float | None) -> dict[str, Any]:
     """The contacts wholly inside the phase's robot-time window [t_from, t_to]: how many
     stopped the robot (a STOP of the distal segment without fault names, its sample inside the
-    contact or up to ``MATCH_AFTER_END_S`` after), the delays from onset (ms), and every STOP
-    of the window that no contact explains, with its cause."""
+    contact or up to ``MATCH_AFTER_END_S`` after), how many came while the segment was latched
+    already (a fault's STOP not yet released: the robot was stopped), the rest missed; the
+    delays from onset (ms), and every STOP of the window that no contact explains, with its
+    cause."""
     if t_from is None or t_to is None:
         return {"contacts": 0, "note": "no robot time"}
     handle = service.handle  # this run's events only: the log file may hold earlier runs'
@@ -115,8 +124,29 @@ def stop_record(service: Any, contacts: list[Contact], t_from: float | None,
              if e.kind.value == "stop" and e.data.get("sensor_time_s") is not None
              and t_from <= e.data["sensor_time_s"] <= t_to]
     inside = [c for c in contacts if c.start_s >= t_from and c.end_s + MATCH_AFTER_END_S <= t_to]
-    delays, used = [], set()
+    events = handle.event_log.since(handle.first_event_id - 1, 100_000)
+    # robot time − loop time, from the events that carry both (constant to within a cycle)
+    offsets = [e.data["sensor_time_s"] - e.t for e in events
+               if e.data.get("sensor_time_s") is not None]
+    offset = statistics.median(offsets) if offsets else 0.0
+
+    def latched_at(robot_t: float) -> bool:
+        """Whether the distal segment was latched (an unreleased STOP, FAULT or COMPLIANCE)."""
+        state = False
+        for e in events:
+            if e.t > robot_t - offset:
+                break
+            if e.segment == "distal" and e.kind.value in ("stop", "fault", "compliance"):
+                state = True
+            elif e.segment == "distal" and e.kind.value == "released":
+                state = False
+        return state
+
+    delays, used, already = [], set(), 0
     for c in inside:
+        if latched_at(c.start_s):  # stopped already (a fault's latch not yet released)
+            already += 1
+            continue
         for e in stops:
             st = e.data["sensor_time_s"]
             if (e.segment == "distal" and not e.data.get("faults")
@@ -132,8 +162,8 @@ def stop_record(service: Any, contacts: list[Contact], t_from: float | None,
     others = [f"{e.segment}: {'+'.join(e.data.get('faults') or []) or 'force'} at "
               f"{e.data['sensor_time_s']:.2f} s" for e in stops
               if e.id not in used and not scripted(e)]
-    return {"contacts": len(inside), "stopped": len(delays),
-            "missed": len(inside) - len(delays),
+    return {"contacts": len(inside), "stopped": len(delays), "already_stopped": already,
+            "missed": len(inside) - len(delays) - already,
             "stop_delay_ms_p50": round(statistics.median(delays), 1) if delays else None,
             "stop_delay_ms_max": round(max(delays), 1) if delays else None,
             "other_stops": others}
