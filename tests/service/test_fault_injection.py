@@ -52,8 +52,19 @@ def _kept(rig: Rig, before: list[Any]) -> None:
         assert now.get(e.id) == e, f"event {e.id} lost or changed"
 
 
-def _adds_up(c: DriverCounters) -> None:
+def _dropped_and_counted(c: DriverCounters, counted: Any, accepted_at_least: int) -> None:
+    """The injected frames or packets are all counted (``counted()`` true within 3 s), every
+    one accounted for (``received = accepted + dropped``), and the stream's own taken."""
+    assert wait(counted, 3.0), c
     assert c.received == c.accepted + c.dropped, c
+    assert c.accepted >= accepted_at_least, "the stream's own frames or packets were not taken"
+
+
+def _nothing_stopped(rig: Rig, before: list[Any]) -> None:
+    """No STOP, the loop runs on, and the log kept what it held before the fault."""
+    assert not rig.events("stop"), [e.message for e in rig.events("stop")]
+    _runs_on(rig)
+    _kept(rig, before)
 
 
 def test_can_error_frames_are_counted_and_dropped_and_the_loop_runs_on(rig_factory: Any
@@ -68,12 +79,8 @@ def test_can_error_frames_are_counted_and_dropped_and_the_loop_runs_on(rig_facto
                                  is_extended_id=False, data=bytes([0, 0x04 * (k % 2), 0, 0,
                                                                    0, 0, 0, 0])))
             time.sleep(0.01)
-    assert wait(lambda: motors.malformed >= malformed0 + 200, 3.0), motors
-    _adds_up(motors)
-    assert motors.accepted > accepted0 + 100, "the motor frames beside them were not taken"
-    assert not rig.events("stop"), [e.message for e in rig.events("stop")]
-    _runs_on(rig)
-    _kept(rig, before)
+    _dropped_and_counted(motors, lambda: motors.malformed >= malformed0 + 200, accepted0 + 100)
+    _nothing_stopped(rig, before)
 
 
 def test_a_bus_off_motor_bus_stops_on_stale_sensors_within_the_limit(rig_factory: Any
@@ -120,12 +127,8 @@ def test_duplicate_late_and_reordered_string_packets_are_dropped_and_counted(
             tx.emit((s.seq - 10) % 2**32, max(0, s.sensor_time_us - 10_000), s.counts)  # late
             tx.emit((s.seq + 3) % 2**32, s.sensor_time_us + 3_000, s.counts)  # ahead
             time.sleep(0.01)
-    assert wait(lambda: c.late >= late0 + 200, 3.0), c
-    _adds_up(c)
-    assert c.accepted > accepted0 + 300, "the stream's own packets were not taken"
-    assert not rig.events("stop"), [e.message for e in rig.events("stop")]
-    _runs_on(rig)
-    _kept(rig, before)
+    _dropped_and_counted(c, lambda: c.late >= late0 + 200, accepted0 + 300)
+    _nothing_stopped(rig, before)
 
 
 def test_a_jump_of_the_robots_clock_changes_no_state(rig_factory: Any) -> None:
@@ -140,9 +143,7 @@ def test_a_jump_of_the_robots_clock_changes_no_state(rig_factory: Any) -> None:
     _runs_on(rig)
     rig.wire.clock_offset_us = 0
     assert wait(lambda: (s := snapshot()) is not None and s.sensor_time < 3600.0, 2.0)
-    _runs_on(rig)
-    assert not rig.events("stop"), [e.message for e in rig.events("stop")]
-    _kept(rig, before)
+    _nothing_stopped(rig, before)
 
 
 @pytest.mark.parametrize("counts", [
