@@ -231,16 +231,22 @@ class JointForceDeviation(Estimator):
 
     def _inverse_dynamics(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor,
                           tau: torch.Tensor) -> torch.Tensor:
-        cfg = self.config
-        p = self.params
-        terms = self._model(q, qd, tau)
-        out = mv(terms.mass, qdd) + terms.coriolis + terms.gravity + dyn.stiffness_force(p, q)
-        out = out - tmv(p.capstan_jac, tau)
-        if cfg.include_damping:
-            out = out + p.damping.unsqueeze(-1) * qd
-        if cfg.include_friction:
-            out = out + terms.friction.generalized
-        return out
+        return inverse_dynamics(self.params, self._model(q, qd, tau), q, qd, qdd, tau,
+                                self.config.include_damping, self.config.include_friction)
+
+
+def inverse_dynamics(p: SegmentParams, terms: RigidBodyTerms, q: torch.Tensor,
+                     qd: torch.Tensor, qdd: torch.Tensor, tau: torch.Tensor,
+                     include_damping: bool, include_friction: bool) -> torch.Tensor:
+    """``M q̈ + C q̇ + G + K q (+ D q̇) (+ Q_f) − J_θᵀτ`` (…, P, n), N·m², from the model's
+    ``terms`` at the states (…, P, n) of P segments (leading sample dimensions broadcast)."""
+    out = mv(terms.mass, qdd) + terms.coriolis + terms.gravity + dyn.stiffness_force(p, q)
+    out = out - tmv(p.capstan_jac, tau)
+    if include_damping:
+        out = out + p.damping.unsqueeze(-1) * qd
+    if include_friction:
+        out = out + terms.friction.generalized
+    return out
 
 
 def gaussian_kernel(length: int, width: float, centre: float, dtype: torch.dtype,

@@ -28,7 +28,7 @@ adds the inertia error's ``f_M |m|`` (:class:`InertiaResponse`).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,7 +39,7 @@ from torch.func import jvp
 
 from crguard.segments import SegmentParams
 from crguard.segments import dynamics as dyn
-from crguard.segments.rigid_body import rigid_body_terms
+from crguard.segments.rigid_body import RigidBodyTerms, rigid_body_terms
 
 from .base import EstimatorConfigError
 from .config import ModelUncertainty, ThresholdConfig
@@ -60,12 +60,18 @@ def _mass_and_bias(params: SegmentParams, q: torch.Tensor, qd: torch.Tensor,
     J_θᵀτ`` (B, n), from one kinematics evaluation (the rigid-body form; ``derivative`` as in
     :func:`~crguard.segments.rigid_body.rigid_body_terms`: "forward" is the one that compiles)."""
     t = rigid_body_terms(params, q, qd, tau, None, include_friction, derivative)
+    return t.mass, _bias(params, t, q, qd, tau, include_friction)
+
+
+def _bias(params: SegmentParams, t: RigidBodyTerms, q: torch.Tensor, qd: torch.Tensor,
+          tau: torch.Tensor, include_friction: bool) -> torch.Tensor:
+    """``C q̇ + G + K q + D q̇ + Q_f − J_θᵀτ`` (B, n) from a rigid-body evaluation ``t``."""
     h = t.coriolis + t.gravity + dyn.stiffness_force(params, q)
     h = h + params.damping.unsqueeze(-1) * qd
     if include_friction:
         h = h + t.friction.generalized
     act = (params.capstan_jac.transpose(-1, -2) @ tau.unsqueeze(-1)).squeeze(-1)
-    return t.mass, h - act
+    return h - act
 
 
 def residual_sensitivity(params: SegmentParams, q: torch.Tensor, qd: torch.Tensor,
@@ -97,6 +103,40 @@ def residual_sensitivity(params: SegmentParams, q: torch.Tensor, qd: torch.Tenso
     mass, cols = primal[1], tangent[0]  # cols (2n·B, n): column j of every sample
     grad_x = cols.view(nx, b, n).permute(1, 2, 0)
     return torch.cat([grad_x, mass.view(nx, b, n, n)[0]], -1)
+
+
+#: relative step of :func:`residual_sensitivity_fd`: each state component moves by
+#: ``FD_STEP·(1 + |x_j|)``; central differences then err by ~1e-10 relative (rounding,
+#: ε/step) and far less by truncation (step², the terms are smooth)
+FD_STEP = 1e-6
+
+#: a rigid-body model over any number of rows: ``(q, q̇, τ) → RigidBodyTerms``
+RigidBodyFunction = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], RigidBodyTerms]
+
+
+def residual_sensitivity_fd(params: SegmentParams, model: RigidBodyFunction, q: torch.Tensor,
+                            qd: torch.Tensor, qdd: torch.Tensor, tau: torch.Tensor,
+                            include_friction: bool = True) -> torch.Tensor:
+    """``∂r/∂x`` (B, n, 3n) as :func:`residual_sensitivity`, its ``q`` and ``q̇`` blocks by
+    central differences through ``model`` (e.g. a compiled
+    :class:`~crguard.estimators.jfd.RigidBodyModel`, which has no forward-mode derivative):
+    ``1 + 4n`` rows per state in one call. ``params``: one segment (P = 1)."""
+    b, n = q.shape
+    nx = 2 * n
+    x = torch.cat([q, qd], -1)  # (B, 2n)
+    h = FD_STEP * (1.0 + x.abs())  # (B, 2n)
+    eye = torch.eye(nx, dtype=q.dtype, device=q.device)
+    shift = eye.unsqueeze(1) * h.unsqueeze(0)  # (2n, B, 2n): direction j, sample, component
+    xs = torch.cat([x.unsqueeze(0), x + shift, x - shift]).reshape(-1, nx)  # (1 + 4n)·B rows
+    reps = 1 + 2 * nx
+    tau_r = tau.repeat(reps, 1)
+    t = model(xs[:, :n], xs[:, n:], tau_r)
+    res = _bias(params, t, xs[:, :n], xs[:, n:], tau_r, include_friction)
+    res = res + (t.mass @ qdd.repeat(reps, 1).unsqueeze(-1)).squeeze(-1)
+    res = res.view(reps, b, n)
+    plus, minus = res[1:1 + nx], res[1 + nx:]
+    grad_x = ((plus - minus) / (2.0 * h.T.unsqueeze(-1))).permute(1, 2, 0)  # (B, n, 2n)
+    return torch.cat([grad_x, t.mass.view(reps, b, n, n)[0]], -1)
 
 
 @dataclass
@@ -154,10 +194,14 @@ class ThresholdDetector:
         return self._frac * x.abs() + self._floor
 
     def thresholds(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor,
-                   tau: torch.Tensor) -> torch.Tensor:
-        """``r_th`` (B, n), N·m², at states (B, n) and torques (B, 2)."""
+                   tau: torch.Tensor, model: RigidBodyFunction | None = None) -> torch.Tensor:
+        """``r_th`` (B, n), N·m², at states (B, n) and torques (B, 2); ``model``: the
+        sensitivity by central differences through it (:func:`residual_sensitivity_fd`),
+        else by forward-mode autograd over the eager model."""
         with torch.no_grad():
-            sens = residual_sensitivity(self.params, q, qd, qdd, tau, self.include_friction)
+            sens = (residual_sensitivity(self.params, q, qd, qdd, tau, self.include_friction)
+                    if model is None else residual_sensitivity_fd(
+                        self.params, model, q, qd, qdd, tau, self.include_friction))
         dx = self.state_error(q, qd, qdd)
         return (sens.abs() @ dx.unsqueeze(-1)).squeeze(-1) + self.noise
 

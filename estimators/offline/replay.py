@@ -104,7 +104,7 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
         timings["build"], timings["estimators"] = building, running
     th_cfg = ThresholdConfig.model_validate(cfg.get("thresholds", {}) or {})
     every = int(cfg.get("threshold_every", 10))
-    thr = _threshold_series(params, th_cfg, log.q, log.tau, dt, every, bar)
+    thr = _threshold_series(params, th_cfg, log.q, log.tau, dt, every, bar, compile)
     bar.close()
     clock.lap("thresholds")
     wr_cfg = WrenchConfig.model_validate(cfg.get("wrench", {}) or {})

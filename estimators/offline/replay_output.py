@@ -17,6 +17,7 @@ from tqdm import tqdm
 from crguard.segments import SegmentParams
 
 from ..config import ThresholdConfig, WrenchConfig
+from ..jfd import RigidBodyModel
 from ..thresholds import ThresholdDetector
 from ..wrench import WrenchSolver
 from . import series
@@ -31,10 +32,13 @@ EAGER_JACOBIAN_BATCH = 256
 
 
 def _threshold_series(params: SegmentParams, th_cfg: ThresholdConfig, q: torch.Tensor,
-                      tau: torch.Tensor, dt: float, every: int, bar: tqdm) -> np.ndarray:
+                      tau: torch.Tensor, dt: float, every: int, bar: tqdm,
+                      compile: bool = False) -> np.ndarray:
     """Thresholds (T, P, n) at every ``every``-th sample, held in between: at each, from the
     state ``q`` and its finite differences (zero for the first two samples) where they are
-    finite, else the last thresholds (∞ before the first)."""
+    finite, else the last thresholds (∞ before the first). ``compile``: the sensitivity by
+    central differences through the compiled rigid-body model (an AOTInductor package from
+    the service's cache, the JFD's), else forward-mode autograd over the eager model."""
     t_len, p, n = q.shape
     at = np.arange(0, t_len, every)
     qd = torch.zeros_like(q)
@@ -45,11 +49,16 @@ def _threshold_series(params: SegmentParams, th_cfg: ThresholdConfig, q: torch.T
     rows = at[ok]
     thr_at = np.full((len(at), p, n), math.inf)
     for i in range(p):
-        det = ThresholdDetector(params.select(torch.tensor([i])), th_cfg)
+        one = params.select(torch.tensor([i]))
+        det = ThresholdDetector(one, th_cfg)
+        model = None
+        if compile and len(rows):
+            model = RigidBodyModel(one, series.COMPILED_BATCH, compile=True,
+                                   with_friction=det.include_friction, backend="aot")
         for lo in range(0, len(rows), THRESHOLD_BATCH):
             k = torch.from_numpy(rows[lo:lo + THRESHOLD_BATCH])
             thr_at[np.flatnonzero(ok)[lo:lo + THRESHOLD_BATCH], i] = det.thresholds(
-                q[k, i], qd[k, i], qdd[k, i], tau[k, i]).numpy()
+                q[k, i], qd[k, i], qdd[k, i], tau[k, i], model).numpy()
             if i == p - 1:
                 bar.update(len(k) * every)
     # hold the last finite evaluation

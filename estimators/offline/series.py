@@ -17,6 +17,12 @@ So the estimates are those of the estimator run sample by sample, whatever it do
 model calls are batched. A Kalman velocity feeds the model its own estimate: such an observer
 steps sample by sample (with its compiled per-cycle call when compiled), as does any estimator
 without a batched model here.
+
+Where the estimator has a *series form* and the log is clean (every value finite, no gap in
+time: nothing the stepped estimator would restart on), steps 1 and 3 give way to it: the
+states come from the log directly, and the recursion (the GMO's plain or reset window,
+:mod:`..gmo_series`) or the FIR (the JFD, :mod:`..jfd_series`) runs along time at once, the
+same sums in another order (equal to rounding). A log with faults takes the stepped path.
 """
 
 from __future__ import annotations
@@ -32,8 +38,11 @@ from crguard.segments import SegmentParams
 from crguard.segments.evaluator import Evaluator
 
 from ..base import Estimator
+from ..config import EstimatorConfig
 from ..gmo import MomentumObserver
+from ..gmo_series import SeriesRecursion
 from ..jfd import JointForceDeviation, RigidBodyModel
+from ..jfd_series import JfdSeries
 from ..model_terms import combine_terms
 
 #: samples per window: the recorded calls and their answers of one window are held at once
@@ -165,24 +174,50 @@ class _Calls:
         self.next = 0
 
 
+class SeriesForm(Protocol):
+    """An estimator's computation over a whole series, given its model answers
+    (:class:`~..gmo_series.SeriesRecursion`, :class:`~..jfd_series.JfdSeries`)."""
+
+    def applies(self, config: Any, t: Any, *inputs: Any) -> bool: ...
+
+    def states(self, q: torch.Tensor, tau: torch.Tensor) -> list[torch.Tensor]: ...
+
+    def take(self, answer: Any, args: list[torch.Tensor]) -> tuple[np.ndarray, ...]: ...
+
+    @property
+    def run(self) -> Callable[..., tuple[np.ndarray, np.ndarray]]:
+        """The estimates (T, P, n) and their validity (T, P) from what :meth:`take` gave,
+        each array concatenated over the windows (T, P, n)."""
+
+
 class _Batched:
     """One batchable estimator kind: how to build it around a model function, and how to
-    evaluate many of its model calls per segment at once."""
+    evaluate many of its model calls per segment at once; ``series``: its recursion over a
+    whole series of answers, where it has one (:mod:`..gmo_series`), and the config that
+    decides whether it applies to a series."""
 
     def __init__(self, build: Callable[[Callable[..., Any] | None],
                                        MomentumObserver | JointForceDeviation],
-                 evaluators: list[Callable[..., Any]], batch: int) -> None:
+                 evaluators: list[Callable[..., Any]], batch: int,
+                 series: tuple[SeriesForm, EstimatorConfig] | None = None) -> None:
         self.build = build
         self.evaluators = evaluators  # per segment: (q, q̇, τ) of `batch` rows → answer
         self.batch = batch
+        self.series = series
 
     def answer(self, calls: list[tuple[torch.Tensor, ...]]) -> Any:
         """Every call's answer, fields (K, P, …): per segment, chunks of ``batch`` states."""
+        return self.answer_stacked([torch.stack([c[j] for c in calls])
+                                    for j in range(len(calls[0]))])
+
+    def answer_stacked(self, args: list[torch.Tensor]) -> Any:
+        """The answers, fields (K, P, …), to K calls whose arguments are stacked (K, P, …)."""
         per_segment = []
         for i, fn in enumerate(self.evaluators):
-            rows = [torch.stack([c[j][i] for c in calls]) for j in range(len(calls[0]))]
+            rows = [a[:, i] for a in args]
             parts = []
-            for lo in range(0, len(calls), self.batch):
+            n_calls = rows[0].shape[0]
+            for lo in range(0, n_calls, self.batch):
                 chunk = [r[lo:lo + self.batch] for r in rows]
                 n = chunk[0].shape[0]
                 if n < self.batch:  # the package's fixed batch: pad with the chunk's last row
@@ -217,7 +252,8 @@ def _gmo_batched(params: SegmentParams, config: dict[str, Any], names: Sequence[
     def build(terms: Callable[..., Any] | None) -> MomentumObserver:
         return MomentumObserver(params, cfg, segment_names=names, terms=terms)
 
-    return _Batched(build, evaluators, batch)
+    return _Batched(build, evaluators, batch,
+                    (SeriesRecursion.from_config(cfg, params.n_coords), cfg))
 
 
 def _jfd_batched(params: SegmentParams, config: dict[str, Any], names: Sequence[str],
@@ -235,7 +271,7 @@ def _jfd_batched(params: SegmentParams, config: dict[str, Any], names: Sequence[
     def build(model: Callable[..., Any] | None) -> JointForceDeviation:
         return JointForceDeviation(params, cfg, segment_names=names, model=model)
 
-    return _Batched(build, evaluators, batch)
+    return _Batched(build, evaluators, batch, (JfdSeries(params, cfg), cfg))
 
 
 def _warm_cycle(ev: Evaluator) -> None:
@@ -279,6 +315,13 @@ def run(plan_: SeriesPlan, inputs: Inputs, progress: Progress | None = None,
         assert plan_.stepped is not None
         return run_stepped(plan_.stepped, inputs, progress), 0
     b = plan_.batched
+    if b.series is not None and b.series[0].applies(b.series[1], inputs.t, inputs.q.numpy(),
+                                                    inputs.tau.numpy()):
+        out = _run_series(b, b.series[0], inputs, window)
+        if out is not None:
+            if progress is not None:
+                progress.update(len(inputs))
+            return out, 0
     own = b.build(None)  # the model as the estimator builds it, for unanswered calls
     calls = _Calls(own.model_function)
     recording, playing = b.build(calls.note), b.build(calls.play)
@@ -294,6 +337,24 @@ def run(plan_: SeriesPlan, inputs: Inputs, progress: Progress | None = None,
         misses += calls.misses
         calls.misses = 0
     return out, misses
+
+
+def _run_series(b: _Batched, form: SeriesForm, inputs: Inputs, window: int
+                ) -> Estimates | None:
+    """The estimator over the whole series in its series form: the states of every sample,
+    their model terms in batched calls per window of samples, then the form's computation
+    along time at once. None where an estimate is not finite (the stepped estimator's output
+    check then decides)."""
+    args = form.states(inputs.q, inputs.tau)
+    t_len, p = inputs.q.shape[:2]
+    parts: list[tuple[np.ndarray, ...]] = []
+    for lo, hi in _windows(t_len, window):
+        window_args = [a[lo:hi] for a in args]
+        parts.append(form.take(b.answer_stacked(window_args[:3]), window_args))
+    force, valid = form.run(*(np.concatenate(x) for x in zip(*parts, strict=True)))
+    if not np.isfinite(force).all():
+        return None
+    return Estimates(force, valid, np.zeros((t_len, p), dtype=np.int32))
 
 
 def _windows(total: int, window: int) -> Iterator[tuple[int, int]]:

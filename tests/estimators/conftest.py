@@ -8,13 +8,16 @@ re-simulates.
 
 from __future__ import annotations
 
+import csv
 import hashlib
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 
+from crguard.estimators.offline import series
 from crguard.estimators.offline.scenarios import ContactRun, ramp_torque, simulate_contact
 from crguard.segments import load_robot
 
@@ -23,6 +26,17 @@ ROBOT_FILE = ROOT / "configs" / "robots" / "reference.yaml"
 DISK4_S = 0.2133333333333333  # the 4th disk of the reference distal segment, m
 ISSUE_FORCE = (20.0, -15.0, 0.0)  # N, local disk frame (issue 3)
 ISSUE_TORQUE_RATE = (1.2, -0.8)  # N·m per s: capstan torques ramping from zero
+
+
+def logged_inputs() -> series.Inputs:
+    """`data/replay_log.csv` (the distal segment of :func:`issue_run`, 0.45–0.76 s at 1 kHz,
+    [20, −15] N at disk 4 from 0.5 s) as a replay's inputs: ``t``, ``q`` (T, 1, 6), ``τ``
+    (T, 1, 2)."""
+    with open(Path(__file__).parent / "data" / "replay_log.csv", newline="") as fh:
+        body = [[float(v) for v in row[:9]] for row in list(csv.reader(fh))[1:]]
+    a = np.asarray(body)
+    return series.Inputs(a[:, 0].copy(), torch.from_numpy(a[:, 1:7].copy()).reshape(-1, 1, 6),
+                         torch.from_numpy(a[:, 7:9].copy()).reshape(-1, 1, 2))
 
 
 def _model_hash(extra: str) -> str:

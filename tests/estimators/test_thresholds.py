@@ -8,9 +8,11 @@ import pytest
 import torch
 
 from crguard.estimators.gmo import MomentumObserver
+from crguard.estimators.jfd import RigidBodyModel
 from crguard.estimators.thresholds import (
     ThresholdDetector,
     residual_sensitivity,
+    residual_sensitivity_fd,
     steady_residual,
 )
 
@@ -39,6 +41,22 @@ def test_sensitivity_matches_finite_differences(distal, states) -> None:  # type
     assert float((sens - fd).abs().max() / sens.abs().max()) < 1e-6
     # the mass matrix block: ∂r/∂q̈ = M
     torch.testing.assert_close(sens[..., 12:], distal.mass_matrix(q), rtol=1e-10, atol=1e-12)
+
+
+def test_central_differences_through_a_model_give_the_forward_mode_sensitivity(
+        distal, states) -> None:  # type: ignore[no-untyped-def]
+    """The replay's compiled path (a rigid-body model without forward mode): its sensitivity
+    and thresholds against the forward-mode ones, at moving states of both segments' size."""
+    q, qd, qdd, tau = states
+    p = distal.params
+    model = RigidBodyModel(p, 64)  # eager, rows in any number: the compiled one's interface
+    want = residual_sensitivity(p, q, qd, qdd, tau)
+    got = residual_sensitivity_fd(p, model, q, qd, qdd, tau)
+    assert float((got - want).abs().max() / want.abs().max()) < 1e-7
+    torch.testing.assert_close(got[..., 12:], want[..., 12:], rtol=1e-12, atol=0.0)
+    det = ThresholdDetector(p)
+    torch.testing.assert_close(det.thresholds(q, qd, qdd, tau, model),
+                               det.thresholds(q, qd, qdd, tau), rtol=1e-7, atol=0.0)
 
 
 def test_threshold_bounds_a_state_error(distal, states) -> None:  # type: ignore[no-untyped-def]
