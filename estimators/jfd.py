@@ -91,6 +91,17 @@ class RigidBodyModel:
                                      options={"cpp_wrapper": True})
         self.warmup_s = 0.0
 
+    def is_cached(self) -> bool:
+        """Whether :meth:`warm_up` would load the AOTInductor package from the disk cache
+        rather than build it (minutes); False unless compiled with ``backend="aot"``."""
+        if not isinstance(self._fn, LazyCompiled):
+            return False
+        n = self.params.n_coords
+        q = torch.zeros(self.batch, n, dtype=self._s0.dtype, device=self._s0.device)
+        tau = torch.zeros(self.batch, int(self.params.capstan_jac.shape[-2]), dtype=q.dtype,
+                          device=q.device)
+        return self._fn.is_cached(q, q.clone(), tau, self._s0, self._w0)
+
     def warm_up(self) -> float:
         """Evaluate once (compiles when compiled); returns the seconds it took."""
         import time

@@ -268,6 +268,26 @@ def compile_function(fn: Callable[..., Any], examples: Sequence[torch.Tensor], n
     return compiled
 
 
+def is_cached(fn: Callable[..., Any], examples: Sequence[torch.Tensor], name: str,
+              options: dict[str, Any] | None = None, directory: Path | None = None) -> bool:
+    """Whether :func:`compile_function` would load ``fn``'s package at ``examples`` from the
+    cache by its source key (no trace, no build): its index and the package it names are
+    there. False where ``fn`` has no source key (it would be traced to find out)."""
+    if os.environ.get("CRGUARD_AOT_ALWAYS_TRACE") == "1":
+        return False
+    opts = dict(AOT_OPTIONS if options is None else options)
+    src = source_key(fn, [x.contiguous() for x in examples], opts)
+    if src is None:
+        return False
+    root = (cache_dir() if directory is None else directory) / "aoti"
+    index = root / f"{name}-src-{src}.key"
+    try:
+        key = index.read_text().split()[0]
+    except (OSError, IndexError):
+        return False
+    return (root / f"{name}-{key}.pt2").is_file()
+
+
 def _write_atomic(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".tmp", dir=path.parent)
     try:
@@ -315,3 +335,9 @@ class LazyCompiled:
         if self.compiled is None:
             self.compiled = compile_function(self.fn, args, self.name, self.options)
         return self.compiled(*args)
+
+    def is_cached(self, *examples: torch.Tensor) -> bool:
+        """Whether the first call with tensors like ``examples`` would load the package
+        from the cache without building it (True once compiled)."""
+        return self.compiled is not None or is_cached(self.fn, examples, self.name,
+                                                      self.options)

@@ -159,6 +159,8 @@ class Evaluator:
         # compiled graph (the service's path); eager callers evaluate kinematics themselves
         self.geometry = geometry and compile
         self.last_geometry: Geometry | None = None
+        #: the AOTInductor packages of a compiled evaluator, by name, with their chunk rows
+        self._lazy: dict[str, tuple[LazyCompiled, int]] = {}
         cyc: Callable[..., Any] = _cycle_tuple(params, with_friction,
                                                "autograd" if compile else "complex",
                                                self.geometry)
@@ -177,7 +179,9 @@ class Evaluator:
             def build(f: Callable[..., Any], name: str) -> Callable[..., Any]:
                 if backend == "aot":
                     chunk = spans[0][1] - spans[0][0]
-                    return _chunked(LazyCompiled(f, name, options_for_batch(chunk)), spans)
+                    lazy = LazyCompiled(f, name, options_for_batch(chunk))
+                    self._lazy[name] = (lazy, chunk)
+                    return _chunked(lazy, spans)
                 return _chunked(torch.compile(f, fullgraph=True, dynamic=False,
                                               options=_COMPILE_OPTIONS), spans)
 
@@ -204,6 +208,17 @@ class Evaluator:
             self.forward_dynamics(z, zd, tau)
         self.warmup_s = time.perf_counter() - t0
         return self.warmup_s
+
+    def cycle_is_cached(self) -> bool:
+        """Whether :meth:`warm_up`'s cycle would load its package from the disk cache rather
+        than build it (minutes); False for an eager or ``torch.compile`` evaluator."""
+        if "cycle" not in self._lazy:
+            return False
+        lazy, rows = self._lazy["cycle"]
+        p = self.params
+        z = torch.zeros(rows, p.n_coords, dtype=p.stiffness.dtype, device=p.stiffness.device)
+        tau = torch.zeros(rows, int(p.capstan_jac.shape[-2]), dtype=z.dtype, device=z.device)
+        return lazy.is_cached(z, z.clone(), tau, self._gravity[:rows])
 
     def set_gravity(self, gravity_base: torch.Tensor) -> None:
         """Gravity in each row's base frame, (batch, 3) or (3,), m/s², for calls that do not

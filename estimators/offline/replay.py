@@ -30,6 +30,7 @@ import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -43,10 +44,12 @@ from crguard.configs import read_yaml_mapping, shipped
 from crguard.segments import Robot, SegmentParams, load_robot
 from crguard.segments.aot import cache_dir
 from crguard.segments.config import ConfigError
+from crguard.segments.evaluator import Evaluator
 
 from ..base import Estimator, EstimatorConfigError
 from ..config import StateEstimatorConfig, ThresholdConfig, WrenchConfig
 from ..gmo import MomentumObserver
+from ..jfd import JointForceDeviation, RigidBodyModel
 from ..registry import resolve_estimator
 from ..state_estimation import KalmanStateEstimator
 from . import series
@@ -73,7 +76,8 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
     of a service config is accepted too. ``segments`` defaults to every segment of the robot
     with columns in the file. ``compile``: evaluate the model through compiled packages (the
     service's cache; minutes the first time), None: when the log is long enough to pay for
-    it (:data:`COMPILE_FROM_ROWS`). ``notes``, when given, receives one line per choice the
+    it (:data:`COMPILE_FROM_ROWS`) or when every package it needs is in the cache already
+    (loading them takes milliseconds). ``notes``, when given, receives one line per choice the
     replay made (the model path, where the noise on ``q`` came from); ``timings`` the wall
     seconds of its phases (``read``, ``build``: the estimators and their model packages,
     compiled or loaded, ``estimators``: their runs, ``thresholds``, ``write``).
@@ -89,19 +93,24 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
         raise EstimatorConfigError("no estimators to replay")
     _check_applies(cfg, estimators, log.have_raw)
     said = notes if notes is not None else []
-    if compile is None:
-        compile = len(t) * len(names) >= COMPILE_FROM_ROWS
-    said.append("model: compiled packages (cache: " + str(cache_dir() / "aoti") + ")"
-                if compile else "model: eager (short log; --compile to use the compiled path)")
     inputs = series.Inputs(t, log.q, log.tau)
     clock.lap("read")
+    if compile is None:
+        compile = (len(t) * len(names) >= COMPILE_FROM_ROWS
+                   or _packages_cached(estimators, cfg, params, dt, log.have_raw))
+    said.append("model: compiled packages (cache: " + str(cache_dir() / "aoti") + ")"
+                if compile else "model: eager (a short log, and its compiled packages are not "
+                "in the cache; --compile builds them, minutes once)")
+    clock.lap("choose")
     bar = tqdm(total=len(t) * (len(estimators) + 1), desc="replay", unit="sample",
                disable=not progress, leave=False, delay=2.0)
     results, building, running = _run_estimators(estimators, cfg, log, params, dt, compile,
                                                  inputs, bar, said)
     clock.lap("estimators")
-    if timings is not None:  # the estimators' phase split: models built, then run
-        timings["build"], timings["estimators"] = building, running
+    if timings is not None:  # the estimators' phase split: models built (and the path
+        # chosen: whether the packages are cached), then run
+        timings["build"] = building + timings.pop("choose")
+        timings["estimators"] = running
     th_cfg = ThresholdConfig.model_validate(cfg.get("thresholds", {}) or {})
     every = int(cfg.get("threshold_every", 10))
     thr = _threshold_series(params, th_cfg, log.q, log.tau, dt, every, bar, compile)
@@ -246,12 +255,55 @@ class _Clock:
         self.t = now
 
 
-#: samples × segments from which a replay compiles its model by default (20 s at 1 kHz of
-#: one segment). Measured on one core (docs/performance.md): the eager model costs ~1.8 ms a
-#: sample with a backward difference and ~7 ms with the Kalman filter, the compiled one
-#: 0.3–0.6 ms after 2–3 s of loading its packages from the cache, or 1–1.5 min of building
-#: each when it is not there.
+#: samples × segments from which a replay compiles its model by default even when its
+#: packages are not in the cache yet (20 s at 1 kHz of one segment); with them there, it
+#: always does. Measured on one core (docs/performance.md): the eager path costs ~2 ms a
+#: sample with a backward difference and ~6 ms with the Kalman filter, the compiled one
+#: ~0.17 ms and ~0.6 ms after milliseconds of loading its packages from the cache, or
+#: 1–1.5 min of building each when it is not there.
 COMPILE_FROM_ROWS = 20_000
+
+
+def _packages_cached(estimators: Sequence[str], cfg: Mapping[str, Any],
+                     params: SegmentParams, dt: float, have_raw: bool) -> bool:
+    """Whether every compiled package a compiled replay of ``estimators`` would build is in
+    the disk cache: per segment the batched cycle (a GMO on a backward or given velocity),
+    the stepped cycle of all segments (a GMO on the Kalman velocity) and the rigid-body model
+    (the thresholds; the JFD). False for any other estimator (its packages are not known
+    here) and for a config the estimators refuse (the replay then says why)."""
+    p = int(params.stiffness.shape[0])
+    rows = [params.select(torch.tensor([i])) for i in range(p)]
+    batch = series.COMPILED_BATCH
+    need = [partial(_rigid_body_cached, one, True) for one in rows]
+    try:
+        for name in estimators:
+            cls = resolve_estimator(name)
+            ecfg = {**(cfg.get(name, {}) or {}), "dt_s": dt}
+            if cls is MomentumObserver:
+                if have_raw:
+                    ecfg["velocity"] = {"source": "kalman", **(ecfg.get("velocity") or {})}
+                gcfg = MomentumObserver.validate_config(ecfg)
+                fr = gcfg.include_friction
+                need += ([partial(_cycle_cached, params, p, fr)]
+                         if gcfg.velocity.source == "kalman"
+                         else [partial(_cycle_cached, one, batch, fr) for one in rows])
+            elif cls is JointForceDeviation:
+                fr = JointForceDeviation.validate_config(ecfg).include_friction
+                need += [partial(_rigid_body_cached, one, fr) for one in rows]
+            else:
+                return False
+    except EstimatorConfigError:
+        return False
+    return all(check() for check in need)
+
+
+def _rigid_body_cached(params: SegmentParams, with_friction: bool) -> bool:
+    return RigidBodyModel(params, series.COMPILED_BATCH, compile=True,
+                          with_friction=with_friction, backend="aot").is_cached()
+
+
+def _cycle_cached(params: SegmentParams, batch: int, with_friction: bool) -> bool:
+    return Evaluator(params, batch, compile=True, with_friction=with_friction).cycle_is_cached()
 
 
 def _check_applies(cfg: Mapping[str, Any], estimators: Sequence[str], have_raw: bool) -> None:
@@ -358,8 +410,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     how = ap.add_mutually_exclusive_group()
     how.add_argument("--compile", dest="compile", action="store_const", const=True,
                      default=None, help="evaluate the model through compiled packages (cached "
-                     "like the service's; minutes the first time); default: for logs of "
-                     f"{COMPILE_FROM_ROWS} samples × segments or more")
+                     "like the service's; minutes the first time); default: when they are "
+                     f"in the cache, or for logs of {COMPILE_FROM_ROWS} samples × segments "
+                     "or more")
     how.add_argument("--eager", dest="compile", action="store_const", const=False,
                      help="evaluate the model eagerly (no compile)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -207,3 +207,21 @@ def test_the_compiled_path_gives_the_same_numbers(tmp_path: Path) -> None:
            notes=notes)
     assert notes[0].startswith("model: compiled packages"), notes
     assert_same_output(out, DATA / "replay_reference.csv")
+
+
+def test_a_short_log_compiles_when_its_packages_are_cached(tmp_path: Path,
+                                                           monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """By default a short log takes the compiled path when every package it needs is in the
+    cache (loading them costs milliseconds), and the eager one when any is not (building
+    them costs minutes)."""
+    out = tmp_path / "out.csv"
+    replay(DATA / "replay_log.csv", ROBOT_FILE, out, ["gmo", "jfd"], GAIN, compile=True)
+    notes: list[str] = []
+    replay(DATA / "replay_log.csv", ROBOT_FILE, out, ["gmo", "jfd"], GAIN, notes=notes)
+    assert notes[0].startswith("model: compiled packages"), notes
+    monkeypatch.setenv("CRGUARD_CACHE_DIR", str(tmp_path / "empty-cache"))
+    notes.clear()
+    replay(DATA / "replay_log.csv", ROBOT_FILE, out, ["gmo", "jfd"], GAIN, notes=notes)
+    assert notes[0].startswith("model: eager"), notes
+    assert not (tmp_path / "empty-cache").exists()  # nothing was built
+    assert_same_output(out, DATA / "replay_reference.csv")

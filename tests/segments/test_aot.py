@@ -124,10 +124,14 @@ def test_source_key_finds_the_package_without_tracing_and_follows_the_parameters
         return fn
 
     q, _ = _states(3, 6, seed=1)
+    assert not aot.is_cached(stiff(p), [q], "stiff", directory=tmp_path)
     first = compile_function(stiff(p), [q], "stiff", directory=tmp_path)
     assert first.traced and not first.from_cache
     key = aot.source_key(stiff(p), [q], aot.AOT_OPTIONS)
     assert key is not None and (tmp_path / "aoti" / f"stiff-src-{key}.key").is_file()
+    # what a replay asks before it chooses the compiled path: found without a trace
+    assert aot.is_cached(stiff(p), [q], "stiff", directory=tmp_path)
+    assert not aot.is_cached(stiff(p), [q[:2]], "stiff", directory=tmp_path)
 
     traces = []
     real = proxy_tensor.make_fx
@@ -158,6 +162,7 @@ def test_source_key_finds_the_package_without_tracing_and_follows_the_parameters
         return x @ p.stiffness[0]
 
     assert aot.source_key(with_opaque, [q], aot.AOT_OPTIONS) is None
+    assert not aot.is_cached(with_opaque, [q], "stiff", directory=tmp_path)
     monkeypatch.setenv("CRGUARD_AOT_ALWAYS_TRACE", "1")
     forced = compile_function(stiff(p), [q], "stiff", directory=tmp_path)
     assert forced.traced and forced.from_cache and forced.path == first.path
@@ -165,6 +170,7 @@ def test_source_key_finds_the_package_without_tracing_and_follows_the_parameters
     monkeypatch.delenv("CRGUARD_AOT_ALWAYS_TRACE")
     # an index that names a package that is gone: traced and compiled again, not a failure
     first.path.unlink()
+    assert not aot.is_cached(stiff(p), [q], "stiff", directory=tmp_path)
     rebuilt = compile_function(stiff(p), [q], "stiff", directory=tmp_path)
     assert rebuilt.traced and not rebuilt.from_cache and rebuilt.path == first.path
     assert torch.allclose(rebuilt(q), q @ p.stiffness[0], rtol=1e-13, atol=1e-15)
