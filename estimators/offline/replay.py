@@ -83,7 +83,7 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
     compiled or loaded, ``estimators``: their runs, ``thresholds``, ``write``).
     """
     clock = _Clock(timings)
-    cfg = _load_config(config)
+    cfg, from_service = _load_config(config)
     rb = robot if isinstance(robot, Robot) else load_robot(robot)
     log = _read_log(data_csv, rb, segments, faulted_rows)
     t, names = log.t, log.names
@@ -91,16 +91,26 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
     params = rb.stacked_params(names)
     if not estimators:
         raise EstimatorConfigError("no estimators to replay")
-    _check_applies(cfg, estimators, log.have_raw)
     said = notes if notes is not None else []
+    try:
+        _check_applies(cfg, estimators, log.have_raw)
+    except EstimatorConfigError as exc:
+        if not from_service:
+            raise
+        # a service config's Kalman filter serves the service's estimators: a replay that
+        # has no use for it leaves it out, and says so
+        cfg.pop("state_estimator")
+        said.append(f"state_estimator: not used by this replay ({exc})")
     inputs = series.Inputs(t, log.q, log.tau)
     clock.lap("read")
+    why_eager = "asked for"
     if compile is None:
         compile = (len(t) * len(names) >= COMPILE_FROM_ROWS
                    or _packages_cached(estimators, cfg, params, dt, log.have_raw))
+        why_eager = ("a short log, and its compiled packages are not in the cache; --compile "
+                     "builds them, minutes once")
     said.append("model: compiled packages (cache: " + str(cache_dir() / "aoti") + ")"
-                if compile else "model: eager (a short log, and its compiled packages are not "
-                "in the cache; --compile builds them, minutes once)")
+                if compile else f"model: eager ({why_eager})")
     clock.lap("choose")
     bar = tqdm(total=len(t) * (len(estimators) + 1), desc="replay", unit="sample",
                disable=not progress, leave=False, delay=2.0)
@@ -112,6 +122,10 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
         timings["build"] = building + timings.pop("choose")
         timings["estimators"] = running
     th_cfg = ThresholdConfig.model_validate(cfg.get("thresholds", {}) or {})
+    if th_cfg.model_uncertainty.any:
+        said.append("thresholds: from the state error (thresholds.state_error_*, "
+                    "docs/model.md §11); thresholds.model_uncertainty, the running service's "
+                    "model-error threshold, is not applied by the replay")
     every = int(cfg.get("threshold_every", 10))
     thr = _threshold_series(params, th_cfg, log.q, log.tau, dt, every, bar, compile)
     bar.close()
@@ -237,7 +251,8 @@ def _run_estimators(estimators: Sequence[str], cfg: Mapping[str, Any], log: _Log
         results[name], _ = series.run(how, inputs, bar)
         running += time.perf_counter() - t_run
         building += t_run - t_build
-        said.append(f"{name}: {how.how}")
+        path = results[name].path
+        said.append(f"{name}: {how.how}" + (f", {path}" if path else ""))
     return results, building, running
 
 
@@ -381,16 +396,18 @@ def _stepped_factory(cls: type[Estimator], params: SegmentParams, ecfg: dict[str
     return make
 
 
-def _load_config(config: Mapping[str, Any] | str | Path | None) -> dict[str, Any]:
+def _load_config(config: Mapping[str, Any] | str | Path | None) -> tuple[dict[str, Any], bool]:
+    """The estimator settings, and whether they are a service config's ``estimators:``
+    section (written for the service, of which a replay may use only a part)."""
     if config is None:
-        return {}
+        return {}, False
     if isinstance(config, Mapping):
         data = dict(config)
     else:
         data = read_yaml_mapping(config, "replay configuration")
     if "estimators" in data and isinstance(data["estimators"], Mapping):
-        data = dict(data["estimators"])
-    return data
+        return dict(data["estimators"]), True
+    return data, False
 
 
 def main(argv: Sequence[str] | None = None) -> int:

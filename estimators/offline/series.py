@@ -75,6 +75,8 @@ class Estimates:
     force: np.ndarray
     valid: np.ndarray
     code: np.ndarray
+    #: how they were computed beyond the plan ("series form": :func:`_run_series`)
+    path: str = ""
 
     @classmethod
     def empty(cls, t: int, p: int, n: int) -> Estimates:
@@ -354,7 +356,7 @@ def _run_series(b: _Batched, form: SeriesForm, inputs: Inputs, window: int
     force, valid = form.run(*(np.concatenate(x) for x in zip(*parts, strict=True)))
     if not np.isfinite(force).all():
         return None
-    return Estimates(force, valid, np.zeros((t_len, p), dtype=np.int32))
+    return Estimates(force, valid, np.zeros((t_len, p), dtype=np.int32), "series form")
 
 
 def _windows(total: int, window: int) -> Iterator[tuple[int, int]]:

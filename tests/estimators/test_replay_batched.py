@@ -53,7 +53,7 @@ def assert_same_output(got: Path, want: Path) -> None:
 
 @pytest.mark.parametrize(("log", "reference", "estimators", "config", "how"), [
     ("replay_log.csv", "replay_reference.csv", ["gmo", "jfd"], GAIN,
-     ["gmo: batched model calls", "jfd: batched model calls"]),
+     ["gmo: batched model calls, series form", "jfd: batched model calls, series form"]),
     ("replay_log_raw.csv", "replay_reference_raw.csv", ["gmo"], RAW,
      ["gmo: per-sample model calls"]),
 ])
@@ -185,6 +185,26 @@ def test_q_noise_estimate_ignores_a_smooth_signal() -> None:
     t = np.linspace(0.0, 2.0, 2001)[:, None]
     x = 0.5 * np.sin(2 * np.pi * 1.3 * t) + np.random.default_rng(1).normal(0, 1e-4, (2001, 3))
     np.testing.assert_allclose(white_noise_std(x), 1e-4, rtol=0.15)
+
+
+@pytest.mark.parametrize("log", ["replay_log.csv", "replay_log_raw.csv"])
+def test_a_service_config_replays_and_says_what_it_does_not_apply(tmp_path: Path,
+                                                                  log: str) -> None:
+    """The shipped service config replays a log of either kind. Its Kalman filter section,
+    which its backward-difference GMO does not use, is left out; its model-error thresholds
+    (the running contact stage's) are not what the replay applies. The replay says both (a
+    replay config of one's own with such a section is an error: tests above)."""
+    sim = Path(__file__).resolve().parents[2] / "configs" / "service" / "sim.yaml"
+    notes: list[str] = []
+    replay(DATA / log, ROBOT_FILE, tmp_path / "o.csv", ["gmo"], sim, compile=False,
+           notes=notes)
+    assert any("thresholds.model_uncertainty" in n and "not applied" in n for n in notes), notes
+    assert any(n.startswith("state_estimator: not used by this replay") for n in notes), notes
+    assert any(r["detected"] == "1" and r["disk"] == "4" for r in _rows(tmp_path / "o.csv"))
+    notes.clear()
+    replay(DATA / "replay_log.csv", ROBOT_FILE, tmp_path / "o.csv", ["gmo"], GAIN,
+           compile=False, notes=notes)
+    assert not any("model_uncertainty" in n for n in notes), notes
 
 
 def test_cli_says_how_it_replayed(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
