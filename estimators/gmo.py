@@ -148,9 +148,14 @@ class MomentumObserver(Estimator, TakesVelocity, ProvidesModelTerms, ReportsIner
 
     def track_inertia(self) -> None:
         if self._inertia is None:
-            filt = self.config.residual_filter
-            self._inertia = InertiaResponse(self.gain.cpu().numpy(), self.dt, self.n_segments,
-                                            filt.order, self._filter_a)
+            self._inertia = self.inertia_tracker()
+
+    def inertia_tracker(self) -> InertiaResponse:
+        """A new inertia response of this observer's rows (its gain, period and residual
+        filter), for a caller that steps it itself (a replay over a whole series)."""
+        filt = self.config.residual_filter
+        return InertiaResponse(self.gain.cpu().numpy(), self.dt, self.n_segments, filt.order,
+                               self._filter_a)
 
     def inertia_response(self) -> np.ndarray | None:
         return None if self._inertia is None else self._inertia.response

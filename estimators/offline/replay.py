@@ -54,6 +54,7 @@ from ..registry import resolve_estimator
 from ..state_estimation import KalmanStateEstimator
 from . import series
 from .replay_input import ReplayInputError, _check_values, _columns, _read_csv, load_columns
+from .replay_model_error import LoggedTerms, instances, model_error_thresholds
 from .replay_output import OUTPUT_COLUMNS, _threshold_series, _write
 from .signal_noise import white_noise_std
 
@@ -122,12 +123,20 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
         timings["build"] = building + timings.pop("choose")
         timings["estimators"] = running
     th_cfg = ThresholdConfig.model_validate(cfg.get("thresholds", {}) or {})
+    thr: np.ndarray | dict[str, np.ndarray]
     if th_cfg.model_uncertainty.any:
-        said.append("thresholds: from the state error (thresholds.state_error_*, "
-                    "docs/model.md §11); thresholds.model_uncertainty, the running service's "
-                    "model-error threshold, is not applied by the replay")
-    every = int(cfg.get("threshold_every", 10))
-    thr = _threshold_series(params, th_cfg, log.q, log.tau, dt, every, bar, compile)
+        gmo_cfg = cfg.get("gmo", {}) or {}
+        terms = LoggedTerms(params, log.q, log.tau, dt, compile,
+                            bool(gmo_cfg.get("include_friction", True)))
+        thr = model_error_thresholds(params, names, th_cfg, terms,
+                                     instances(estimators, cfg, params, names, dt), results)
+        said.append("thresholds: the running service's, from the model's error "
+                    "(thresholds.model_uncertainty) through each observer's lag, at the "
+                    "logged states")
+        bar.update(len(t))
+    else:
+        every = int(cfg.get("threshold_every", 10))
+        thr = _threshold_series(params, th_cfg, log.q, log.tau, dt, every, bar, compile)
     bar.close()
     clock.lap("thresholds")
     wr_cfg = WrenchConfig.model_validate(cfg.get("wrench", {}) or {})
@@ -282,14 +291,23 @@ COMPILE_FROM_ROWS = 20_000
 def _packages_cached(estimators: Sequence[str], cfg: Mapping[str, Any],
                      params: SegmentParams, dt: float, have_raw: bool) -> bool:
     """Whether every compiled package a compiled replay of ``estimators`` would build is in
-    the disk cache: per segment the batched cycle (a GMO on a backward or given velocity),
-    the stepped cycle of all segments (a GMO on the Kalman velocity) and the rigid-body model
-    (the thresholds; the JFD). False for any other estimator (its packages are not known
-    here) and for a config the estimators refuse (the replay then says why)."""
+    the disk cache: per segment the batched cycle (a GMO on a backward or given velocity;
+    the model-error thresholds), the stepped cycle of all segments (a GMO on the Kalman
+    velocity) and the rigid-body model (the state-error thresholds; the JFD). False for any
+    other estimator (its packages are not known here) and for a config the estimators refuse
+    (the replay then says why)."""
     p = int(params.stiffness.shape[0])
     rows = [params.select(torch.tensor([i])) for i in range(p)]
     batch = series.COMPILED_BATCH
-    need = [partial(_rigid_body_cached, one, True) for one in rows]
+    try:
+        th_cfg = ThresholdConfig.model_validate(cfg.get("thresholds", {}) or {})
+    except ValidationError:
+        return False
+    if th_cfg.model_uncertainty.any:
+        fr = bool((cfg.get("gmo", {}) or {}).get("include_friction", True))
+        need = [partial(_cycle_cached, one, batch, fr) for one in rows]
+    else:
+        need = [partial(_rigid_body_cached, one, True) for one in rows]
     try:
         for name in estimators:
             cls = resolve_estimator(name)

@@ -71,12 +71,15 @@ def _threshold_series(params: SegmentParams, th_cfg: ThresholdConfig, q: torch.T
 
 def _write(out_csv: str | Path, header: list[str], raw_rows: list[list[str]],
            carried: list[int], t: np.ndarray, names: Sequence[str],
-           results: Mapping[str, series.Estimates], thr: np.ndarray, params: SegmentParams,
+           results: Mapping[str, series.Estimates],
+           thr: np.ndarray | Mapping[str, np.ndarray], params: SegmentParams,
            th_cfg: ThresholdConfig, wr_cfg: WrenchConfig, disk_positions: Any,
            q: torch.Tensor) -> int:
-    """Detection, localization at the detected samples, and the output rows."""
-    fields = {name: _estimator_fields(est, len(t), len(names), thr, params, th_cfg, wr_cfg,
-                                      disk_positions, q)
+    """Detection, localization at the detected samples, and the output rows; ``thr``: the
+    thresholds (T, P, n) of every estimator, or of each by name."""
+    fields = {name: _estimator_fields(est, len(t), len(names),
+                                      thr[name] if isinstance(thr, Mapping) else thr, params,
+                                      th_cfg, wr_cfg, disk_positions, q)
               for name, est in results.items()}
     out_rows = 0
     with open(out_csv, "w", newline="") as fh:

@@ -188,23 +188,23 @@ def test_q_noise_estimate_ignores_a_smooth_signal() -> None:
 
 
 @pytest.mark.parametrize("log", ["replay_log.csv", "replay_log_raw.csv"])
-def test_a_service_config_replays_and_says_what_it_does_not_apply(tmp_path: Path,
-                                                                  log: str) -> None:
+def test_a_service_config_replays_with_the_services_thresholds(tmp_path: Path,
+                                                               log: str) -> None:
     """The shipped service config replays a log of either kind. Its Kalman filter section,
-    which its backward-difference GMO does not use, is left out; its model-error thresholds
-    (the running contact stage's) are not what the replay applies. The replay says both (a
-    replay config of one's own with such a section is an error: tests above)."""
+    which its backward-difference GMO does not use, is left out, and its model-error
+    thresholds (the running contact stage's) are applied. The replay says both (a replay
+    config of one's own with such a section is an error: tests above)."""
     sim = Path(__file__).resolve().parents[2] / "configs" / "service" / "sim.yaml"
     notes: list[str] = []
     replay(DATA / log, ROBOT_FILE, tmp_path / "o.csv", ["gmo"], sim, compile=False,
            notes=notes)
-    assert any("thresholds.model_uncertainty" in n and "not applied" in n for n in notes), notes
+    assert any(n.startswith("thresholds: the running service's") for n in notes), notes
     assert any(n.startswith("state_estimator: not used by this replay") for n in notes), notes
     assert any(r["detected"] == "1" and r["disk"] == "4" for r in _rows(tmp_path / "o.csv"))
     notes.clear()
     replay(DATA / "replay_log.csv", ROBOT_FILE, tmp_path / "o.csv", ["gmo"], GAIN,
            compile=False, notes=notes)
-    assert not any("model_uncertainty" in n for n in notes), notes
+    assert not any(n.startswith("thresholds:") for n in notes), notes
 
 
 def test_cli_says_how_it_replayed(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
