@@ -194,8 +194,8 @@ class SeriesForm(Protocol):
 
 class _Batched:
     """One batchable estimator kind: how to build it around a model function, and how to
-    evaluate many of its model calls per segment at once; ``series``: its recursion over a
-    whole series of answers, where it has one (:mod:`..gmo_series`), and the config that
+    evaluate many of its model calls per segment at once; ``series``: its computation over a
+    whole series of answers, where it has one (:class:`SeriesForm`), and the config that
     decides whether it applies to a series."""
 
     def __init__(self, build: Callable[[Callable[..., Any] | None],
