@@ -9,8 +9,9 @@ A constant unmodelled state error ``Δx`` moves it by ``Δr ≈ (∂r/∂x) Δx`
 ``∂r/∂x`` (P, n, 3n): its ``q̈`` block is ``M`` itself (``r`` is linear in ``q̈``), the ``q`` and
 ``q̇`` blocks come from forward-mode autograd, those 2n directions in one batched call (``C q̇``
 in the rigid-body form of :mod:`crguard.segments.rigid_body`: one complex-step direction, where
-the Lagrangian form takes n + 1). With ``|Δx| = fraction·|x| + floor`` per block, the
-per-coordinate threshold is
+the Lagrangian form takes n + 1), or by central differences through a compiled model, which
+has no forward mode (:func:`residual_sensitivity_fd`, the replay's compiled path). With
+``|Δx| = fraction·|x| + floor`` per block, the per-coordinate threshold is
 
     r_th,i = Σ_j |∂r_i/∂x_j| |Δx_j| + r_noise,i.
 
@@ -106,8 +107,9 @@ def residual_sensitivity(params: SegmentParams, q: torch.Tensor, qd: torch.Tenso
 
 
 #: relative step of :func:`residual_sensitivity_fd`: each state component moves by
-#: ``FD_STEP·(1 + |x_j|)``; central differences then err by ~1e-10 relative (rounding,
-#: ε/step) and far less by truncation (step², the terms are smooth)
+#: ``FD_STEP·(1 + |x_j|)``; at random states of the reference distal segment the central
+#: differences stay within 5e-9 of forward mode, relative to the largest entry (rounding
+#: ~ε/step; truncation ~step²: the terms are smooth)
 FD_STEP = 1e-6
 
 #: a rigid-body model over any number of rows: ``(q, q̇, τ) → RigidBodyTerms``
