@@ -75,6 +75,7 @@ class Acker:
         self._thread.join(5.0)
 
     def _run(self) -> None:
+        from crguard.supervisor.eventlog import EventLogError, UnknownEvent
         from crguard.supervisor.handle import AckRefused
 
         handle, since, pending = self.service.handle, 0, []
@@ -96,8 +97,8 @@ class Acker:
                 except AckRefused:  # a fault persists (refusal logged): again in a while
                     next_try[event_id] = now + REFUSED_RETRY_S
                     continue
-                except Exception:  # acknowledged already, superseded, not acknowledgeable
-                    pass
+                except (UnknownEvent, EventLogError):  # acknowledged already (another
+                    pass  # acknowledger, or superseded), or not acknowledgeable
                 else:
                     self.acked += 1
                 pending.remove((event_id, segment))

@@ -22,7 +22,7 @@ Units: N·m² throughout.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -60,21 +60,29 @@ class LoggedTerms:
         for i in range(p):
             ev = Evaluator(params.select(torch.tensor([i])), batch, compile=compile,
                            with_friction=with_friction)
-            for lo in range(0, t_len, batch):
-                hi = min(lo + batch, t_len)
-                args = [a[lo:hi, i] for a in (qs, qd, ts)]
-                if hi - lo < batch:  # the package's fixed batch: pad with the last row
-                    args = [torch.cat([a, a[-1:].expand(batch - (hi - lo), *a.shape[1:])])
-                            for a in args]
-                ct = ev.cycle(*args)
-                m = hi - lo
-                momentum = (ct.mass @ args[1].unsqueeze(-1)).squeeze(-1)
-                for out, x in zip(fields, (ct.stiffness.abs(), ct.gravity.abs(),
-                                           ct.friction.generalized.abs(), momentum,
-                                           ct.coriolis_t_qdot), strict=True):
-                    out[lo:hi, i] = x[:m].numpy()
+
+            def terms(q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor,
+                      ev: Evaluator = ev) -> _Terms:
+                ct = ev.cycle(q, qd, tau)
+                return _Terms(ct.stiffness.abs(), ct.gravity.abs(),
+                              ct.friction.generalized.abs(),
+                              (ct.mass @ qd.unsqueeze(-1)).squeeze(-1), ct.coriolis_t_qdot)
+
+            got = series.in_batches(terms, [qs[:, i], qd[:, i], ts[:, i]], batch)
+            for out, x in zip(fields, got, strict=True):
+                out[:, i] = x.numpy()
         self.stiffness, self.gravity, self.friction, self.momentum, self.coriolis_t_qdot = (
             fields)
+
+
+class _Terms(NamedTuple):
+    """One batch of :class:`LoggedTerms`' fields (B, n)."""
+
+    stiffness: torch.Tensor
+    gravity: torch.Tensor
+    friction: torch.Tensor
+    momentum: torch.Tensor
+    coriolis_t_qdot: torch.Tensor
 
 
 def model_error_thresholds(params: SegmentParams, names: Sequence[str],

@@ -214,20 +214,22 @@ class _Batched:
 
     def answer_stacked(self, args: list[torch.Tensor]) -> Any:
         """The answers, fields (K, P, …), to K calls whose arguments are stacked (K, P, …)."""
-        per_segment = []
-        for i, fn in enumerate(self.evaluators):
-            rows = [a[:, i] for a in args]
-            parts = []
-            n_calls = rows[0].shape[0]
-            for lo in range(0, n_calls, self.batch):
-                chunk = [r[lo:lo + self.batch] for r in rows]
-                n = chunk[0].shape[0]
-                if n < self.batch:  # the package's fixed batch: pad with the chunk's last row
-                    chunk = [torch.cat([c, c[-1:].expand(self.batch - n, *c.shape[1:])])
-                             for c in chunk]
-                parts.append(_map(_first(n), fn(*chunk)))
-            per_segment.append(_cat(parts))
-        return _stack(per_segment, 1)
+        return _stack([in_batches(fn, [a[:, i] for a in args], self.batch)
+                       for i, fn in enumerate(self.evaluators)], 1)
+
+
+def in_batches(fn: Callable[..., Any], rows: Sequence[torch.Tensor], batch: int) -> Any:
+    """``fn`` (a model function of a fixed ``batch`` of rows, e.g. a compiled package)
+    over any number K of rows (K, …): chunks of ``batch``, the last padded with its own last
+    row, the answers (a tensor or NamedTuple of tensors) concatenated and cut to K."""
+    parts = []
+    for lo in range(0, rows[0].shape[0], batch):
+        chunk = [r[lo:lo + batch] for r in rows]
+        n = chunk[0].shape[0]
+        if n < batch:  # the package's fixed batch: pad with the chunk's last row
+            chunk = [torch.cat([c, c[-1:].expand(batch - n, *c.shape[1:])]) for c in chunk]
+        parts.append(_map(_first(n), fn(*chunk)))
+    return _cat(parts)
 
 
 def _gmo_batched(params: SegmentParams, config: dict[str, Any], names: Sequence[str],
