@@ -229,7 +229,7 @@ class CanUdpRobotIO(RobotIO):
         for j, d in enumerate(self.drivers):
             a = d.age_s(now)
             out[j] = a
-            if not a <= oldest:  # NaN/inf propagate as missing
+            if not a <= oldest and oldest == oldest:  # inf, then NaN, stay: missing
                 oldest = a
         return oldest
 

@@ -77,6 +77,7 @@ ROBOT_IO_ENTRY_POINT_GROUP = "crguard.robot_io"
 
 BUILTIN_ROBOT_IO: Mapping[str, str] = {
     "can_udp": "crguard.drivers.can_udp_io:CanUdpRobotIO",
+    "playback": "crguard.drivers.playback:PlaybackRobotIO",  # a recording's raw inputs (replay)
 }
 
 #: plugins registered in this process (`register_robot_io`), over entry points and built-ins

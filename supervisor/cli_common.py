@@ -21,7 +21,8 @@ log = logging.getLogger("crguard")
 # Commands that hand their arguments to another room's tool: module, function(argv) -> int.
 DELEGATES = {
     "simrobot": ("crguard.drivers.sim.cli", "main"),
-    "replay": ("crguard.estimators.offline.replay", "main"),
+    # a service recording (.rrd) through the service's stages, a CSV log by the estimators' replay
+    "replay": ("crguard.supervisor.replay_recording", "replay_main"),
     # the estimators' studies, with the supervisor's detection suite registered beside them
     "study": ("crguard.supervisor.detection.cli", "study_main"),
     "chirp": ("crguard.supervisor.calibration.cli", "chirp_main"),

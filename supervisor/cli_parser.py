@@ -37,6 +37,8 @@ def _add_service_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=None, help="REST port (0: any free port)")
     p.add_argument("--recording", type=Path, default=None, help="the .rrd file to write")
     p.add_argument("--no-recording", action="store_true", help="write no rerun recording")
+    p.add_argument("--no-raw", action="store_true", help="leave the loop's raw inputs out of "
+                   "the recording (smaller; it cannot be replayed)")
     p.add_argument("--spawn", action="store_true", help="also spawn a rerun viewer")
     p.add_argument("--connect", default=None, metavar="URL", help="also stream to a viewer")
     p.add_argument("--duration", type=float, default=None, metavar="S",

@@ -45,6 +45,8 @@ def _service_overrides(args: argparse.Namespace) -> list[str]:
         out.append(f"loop.rate_hz={args.rate}")
     if args.no_recording:
         out.append("recording.enabled=false")
+    if args.no_raw:
+        out.append("recording.raw=false")
     if args.recording is not None:
         out += ["recording.enabled=true", "recording.save=true", f"recording.path={args.recording}"]
     if args.spawn:

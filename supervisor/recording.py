@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from crguard.supervisor.events import EventKind, LoggedEvent
+from crguard.supervisor.recording_inputs import InputTap
 from crguard.supervisor.recording_layout import (
     BACKBONE,
     CONTACT_FORCE,
@@ -125,6 +126,7 @@ class Recorder:
         recording_id: str | None = None,
         camera: Camera | None = None,
         start_timeout_s: float = 60.0,
+        inputs: InputTap | None = None,
     ) -> None:
         if not settings.enabled:
             raise RecordingError("recording is disabled in the settings; build no Recorder")
@@ -135,7 +137,10 @@ class Recorder:
         self.path: Path | None = default_path(settings) if settings.save else None
         self.recording_id = recording_id or str(uuid.uuid4())
         size = settings.block_samples
-        self._blocks = [Block(layout, size), Block(layout, size)]
+        #: the loop's raw inputs, recorded every cycle (None: not recorded)
+        self.inputs = inputs
+        raw = inputs.layout if inputs is not None else None
+        self._blocks = [Block(layout, size, raw, self.decimation) for _ in range(2)]
         self._active = 0
         #: the forwarder's message for each full block, built once (the loop allocates nothing)
         self._block_items = (("block", 0), ("block", 1))
@@ -151,7 +156,8 @@ class Recorder:
         #: blocks the writer process reported written, once closed (None before)
         self.written_blocks: int | None = None
         self._closed = False
-        self._spec = WriterSpec(settings, layout, self.path, self.recording_id, camera, size)
+        self._spec = WriterSpec(settings, layout, self.path, self.recording_id, camera, size,
+                                raw, self.decimation)
         self._writer = WriterProcess(self._spec, start_timeout_s)
         #: the recording's files, one per part (``recording.part_s``), oldest first
         self.paths: list[Path] = [self.path] if self.path is not None else []
@@ -176,7 +182,12 @@ class Recorder:
     # -- run ---------------------------------------------------------------------------------
 
     def log_cycle(self, t: float, frame: Frame) -> None:
-        """Record `frame` at loop time `t` (s) if this is a decimated cycle; never blocks."""
+        """Record `frame` at loop time `t` (s) if this is a decimated cycle, and this cycle's
+        raw inputs if they are recorded; never blocks."""
+        if self.inputs is not None:
+            raw = self._blocks[self._active]
+            self.inputs.capture(raw, frame.cycle, t)
+            raw.n_raw += 1
         c = self._count + 1
         if c < self.decimation:
             self._count = c
@@ -215,13 +226,13 @@ class Recorder:
             if self.settings.drop_when_behind:
                 # The sender is behind: drop this block rather than make the loop wait.
                 self.dropped_blocks += 1
-                self._blocks[full].n = 0
+                self._blocks[full].n = self._blocks[full].n_raw = 0
                 return
             with self._free:
                 if not self._free.wait_for(lambda: not self._busy[other], timeout=10.0):
                     log.error("recording sender stuck for 10 s; dropping a block")
                     self.dropped_blocks += 1
-                    self._blocks[full].n = 0
+                    self._blocks[full].n = self._blocks[full].n_raw = 0
                     return
         self._busy[full] = True
         self._queue.put(self._block_items[full])
@@ -259,7 +270,7 @@ class Recorder:
                 if gone:
                     self.lost_messages += 1
                 elif kind == "block":
-                    conn.send(("block", self._blocks[arg].n))
+                    conn.send(("block", (self._blocks[arg].n, self._blocks[arg].n_raw)))
                     conn.send_bytes(self._blocks[arg].buffer)
                 else:
                     conn.send(item)
@@ -270,7 +281,7 @@ class Recorder:
                           "this part is not recorded", self.process.poll())
             finally:
                 if kind == "block":
-                    self._blocks[arg].n = 0
+                    self._blocks[arg].n = self._blocks[arg].n_raw = 0
                     with self._free:
                         self._busy[arg] = False
                         self._free.notify_all()
@@ -367,7 +378,7 @@ class Recorder:
         atexit.unregister(self.close)
         deadline = time.monotonic() + timeout
         b = self._blocks[self._active]
-        if b.n and not self._busy[self._active]:
+        if (b.n or b.n_raw) and not self._busy[self._active]:
             self._busy[self._active] = True
             self._queue.put(self._block_items[self._active])
         self._queue.put(_STOP)

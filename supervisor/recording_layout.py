@@ -15,6 +15,7 @@ import numpy as np
 import numpy.typing as npt
 import rerun.blueprint as rrb
 
+from crguard.drivers.playback import LOOP_COLUMNS, InputLayout
 from crguard.supervisor.snapshot import FloatArray, SnapshotLayout
 
 TIMELINE = "loop_time"
@@ -91,8 +92,11 @@ def blueprint(layout: SnapshotLayout, camera: Camera | None = None) -> rrb.Bluep
     )
 
 
-def block_fields(layout: SnapshotLayout, n: int) -> list[tuple[str, tuple[int, ...], Any]]:
-    """(name, shape, dtype) of every column of an ``n``-sample block, in buffer order."""
+def block_fields(layout: SnapshotLayout, n: int, inputs: InputLayout | None = None,
+                 raw_rows: int = 0) -> list[tuple[str, tuple[int, ...], Any]]:
+    """(name, shape, dtype) of every column of an ``n``-sample block, in buffer order; with
+    ``inputs``, the loop's raw inputs of ``raw_rows`` cycles after them (every cycle, not
+    decimated: see crguard.drivers.playback)."""
     fields: list[tuple[str, tuple[int, ...], Any]] = [("t", (n,), np.float64),
                                                       ("cycle_us", (n,), np.float64)]
     for s in layout.segments:
@@ -104,17 +108,31 @@ def block_fields(layout: SnapshotLayout, n: int) -> list[tuple[str, tuple[int, .
                    ("residual", (n, s.n_residual), np.float64),
                    ("threshold", (n, s.n_residual), np.float64),
                    ("level", (n, 3), np.float64)]  # level, low, high
+    if inputs is not None:
+        r = raw_rows
+        fields.append(("raw_loop", (r, len(LOOP_COLUMNS) + len(inputs.sources)), np.float64))
+        for si in inputs.segments:
+            fields += [("raw_readings", (r, si.n_readings), np.float64),
+                       ("raw_torques", (r, 2), np.float64),
+                       ("raw_sensor_time", (r, 1), np.float64)]
+            if si.skin:
+                fields += [("raw_skin_contact", (r, si.n_disks), np.float64),
+                           ("raw_skin_force", (r, si.n_disks), np.float64)]
     return fields
 
 
 class Block:
     """Columns for ``size`` decimated samples of every entity, all views into one contiguous
     byte buffer: the loop's process writes it to the writer process with one pipe write, and
-    the writer receives it into a block of the same layout."""
+    the writer receives it into a block of the same layout. With ``inputs`` it also holds the
+    raw inputs of every cycle the block spans (``n_raw`` rows, up to ``size × decimation``);
+    a segment without a skin has None in the skin lists."""
 
-    def __init__(self, layout: SnapshotLayout, size: int) -> None:
+    def __init__(self, layout: SnapshotLayout, size: int, inputs: InputLayout | None = None,
+                 decimation: int = 1) -> None:
         self.n = 0
-        fields = block_fields(layout, size)
+        self.n_raw = 0
+        fields = block_fields(layout, size, inputs, size * decimation)
         self.buffer = np.zeros(sum(int(np.prod(shape)) * 8 for _, shape, _ in fields),
                                dtype=np.uint8)  # every dtype is 8 bytes: views stay aligned
         views: dict[str, list[Any]] = {}
@@ -133,3 +151,14 @@ class Block:
         self.residual: list[FloatArray] = views.get("residual", [])
         self.threshold: list[FloatArray] = views.get("threshold", [])
         self.level: list[FloatArray] = views.get("level", [])
+        self.raw_loop: FloatArray | None = views["raw_loop"][0] if inputs is not None else None
+        self.raw_readings: list[FloatArray] = views.get("raw_readings", [])
+        self.raw_torques: list[FloatArray] = views.get("raw_torques", [])
+        self.raw_sensor_time: list[FloatArray] = views.get("raw_sensor_time", [])
+        contact = iter(views.get("raw_skin_contact", []))
+        force = iter(views.get("raw_skin_force", []))
+        skin = [si.skin for si in inputs.segments] if inputs is not None else []
+        self.raw_skin_contact: list[FloatArray | None] = [next(contact) if k else None
+                                                          for k in skin]
+        self.raw_skin_force: list[FloatArray | None] = [next(force) if k else None
+                                                        for k in skin]

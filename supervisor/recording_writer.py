@@ -24,6 +24,17 @@ import numpy as np
 import rerun as rr
 
 from crguard.configs.process_env import become_helper_process
+from crguard.drivers.playback import (
+    INPUTS,
+    LAYOUT_COMPONENT,
+    LOOP_INPUTS,
+    READINGS,
+    SENSOR_TIME,
+    SKIN_CONTACT,
+    SKIN_FORCE,
+    TORQUES,
+    InputLayout,
+)
 from crguard.supervisor.recording_layout import (
     BACKBONE,
     CONTACT_COLOUR,
@@ -61,6 +72,8 @@ class WriterSpec:
     recording_id: str
     camera: Camera | None
     block_samples: int
+    inputs: InputLayout | None = None  # the loop's raw inputs' layout (None: not recorded)
+    decimation: int = 1  # cycles per decimated sample (a block's raw rows: size × this)
 
 
 class Writer:
@@ -143,6 +156,9 @@ class Writer:
                 static=True,
             )
         rec.log(CYCLE_US, rr.SeriesLines(names=["cycle compute (µs)"]), static=True)
+        if self.spec.inputs is not None:
+            layout: dict[str, Any] = {LAYOUT_COMPONENT: self.spec.inputs.to_json()}
+            rec.log(INPUTS, rr.AnyValues(**layout), static=True)
         # Not static: a static text would shadow every later event on the same entity.
         rec.set_time(TIMELINE, duration=0.0)
         rec.log(EVENTS, rr.TextLog(f"recording {self.spec.recording_id} started", level="INFO"))
@@ -153,8 +169,28 @@ class Writer:
             self.rec.set_time(TIMELINE, duration=t)
             self.rec.log(EVENTS, rr.TextLog(text, level=level))
 
-    def send(self, b: Block, n: int) -> None:
-        """Send the first ``n`` samples of ``b`` with one ``send_columns`` per entity."""
+    def send_inputs(self, b: Block, m: int) -> None:
+        """Send the first ``m`` raw-input rows of ``b`` (one per cycle), one ``send_columns``
+        per entity (crguard.drivers.playback names them)."""
+        if m == 0 or b.raw_loop is None or self.spec.inputs is None:
+            return
+        rec = self.rec
+        times = [rr.TimeColumn(TIMELINE, duration=b.raw_loop[:m, 1].copy())]
+        rec.send_columns(LOOP_INPUTS, indexes=times,
+                         columns=rr.Scalars.columns(scalars=b.raw_loop[:m].copy()))
+        for k, seg in enumerate(self.spec.inputs.segments):
+            columns = [(READINGS, b.raw_readings[k]), (TORQUES, b.raw_torques[k]),
+                       (SENSOR_TIME, b.raw_sensor_time[k]), (SKIN_CONTACT, b.raw_skin_contact[k]),
+                       (SKIN_FORCE, b.raw_skin_force[k])]
+            for path, values in columns:
+                if values is not None:
+                    rec.send_columns(path.format(segment=seg.name), indexes=times,
+                                     columns=rr.Scalars.columns(scalars=values[:m].copy()))
+
+    def send(self, b: Block, n: int, m: int = 0) -> None:
+        """Send the first ``n`` samples of ``b`` with one ``send_columns`` per entity, and its
+        first ``m`` raw-input rows."""
+        self.send_inputs(b, m)
         if n == 0:
             return
         rec = self.rec
@@ -227,7 +263,7 @@ def writer_main(fd: int) -> None:
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
     conn.send(("ready", None))
-    block = Block(spec.layout, spec.block_samples)
+    block = Block(spec.layout, spec.block_samples, spec.inputs, spec.decimation)
     blocks = 0
     try:
         while True:
@@ -242,7 +278,7 @@ def writer_main(fd: int) -> None:
                 break
             try:
                 if kind == "block":
-                    writer.send(block, arg)
+                    writer.send(block, *arg)
                     blocks += 1
                 elif kind == "events":
                     writer.log_events(arg)

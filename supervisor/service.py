@@ -17,6 +17,7 @@ Loop (`supervisor/loop.py`: deadlines `t0 + k·dt`, absolute, and the watchdog),
   poll robot I/O → newest samples → staleness → shape sensing `q` → state estimator `q̇` →
   coupling forces → estimators (batched over segments) → wrench + contact disk → thresholds →
   policy → commands out (quick stop / compliance / heartbeat) → snapshot publish → recorder
+  (decimated, and every cycle's raw inputs: `crguard replay RUN.rrd` runs on them)
 
 Two-segment robots (`estimators.coupling`, docs/model.md §12): by default one observer on the
 coupled chain ``[q_parent; q_child]`` and localization over the disks of both segments, which
@@ -27,9 +28,8 @@ is judged).
 
 Fail-safe: a stale or missing sensor, non-finite state, an implausible shape, an estimator
 exception, an overrun streak and a slack tendon all reach the policy as fault bits and latch
-STOP there. A cycle
-that ends after the next deadline is an overrun; missed deadlines are skipped and counted, never
-caught up in a burst. Units: SI; loop time `t` in s since the loop started; cycle times in µs.
+STOP there. A cycle that ends after the next deadline is an overrun; missed deadlines are
+skipped and counted, never caught up. Units: SI; loop time `t` in s; cycle times in µs.
 """
 
 from __future__ import annotations
@@ -78,12 +78,8 @@ from crguard.supervisor.policy import Policy
 from crguard.supervisor.publish import PublishStage, snapshot_layout
 from crguard.supervisor.rate_check import check_rate, time_numeric_cycle
 from crguard.supervisor.reaction import ReactionStage
-from crguard.supervisor.recording import (
-    Recorder,
-    default_path,
-    events_path_beside,
-    side_camera,
-)
+from crguard.supervisor.recording import Recorder, default_path, events_path_beside, side_camera
+from crguard.supervisor.recording_inputs import InputTap
 from crguard.supervisor.sensing_stage import SensingStage
 from crguard.supervisor.snapshot import SnapshotBuffer
 
@@ -240,6 +236,7 @@ class Service:
         self.buffer = SnapshotBuffer(layout, stats_window=cfg.loop.stats_window)
         self.handle = LocalService(self.policy, self.event_log, self.writer, self.buffer,
                                    stale_after_s=max(0.1, 20 * self.period), clock=self._clock)
+        self._ages: FloatArray = np.full(len(self.robot_io.source_names), math.inf)
         if self._rest is not None:
             # launched now, so a server process's imports and its bind overlap the rest of the
             # build: a started robot does not wait for them (start() only checks that it serves)
@@ -250,7 +247,9 @@ class Service:
             root = self.geometry.parent.index(None)  # the view frames the straight pose
             camera = side_camera(self.geometry.mount_p[root], self.geometry.mount_r[root][:, 2],
                                  sum(robot.segments[s].length for s in names))
-            self.recorder = Recorder(recording, layout, camera=camera)
+            tap = InputTap(self.z, self.tau, self._ages, self.robot_io, self.loop, self.channels,
+                           cfg.loop.rate_hz) if cfg.recording.raw else None  # every cycle's inputs
+            self.recorder = Recorder(recording, layout, camera=camera, inputs=tap)
             self._opened.append(self.recorder)
             self.writer.add_listener(self.recorder.log_events)
             self.handle.add_health_check(self.recorder.health_reason)
@@ -263,7 +262,6 @@ class Service:
         self.t = 0.0
         self.cycle = 0
         self.stage_s: FloatArray = np.zeros(len(STAGES))
-        self._ages: FloatArray = np.full(len(self.robot_io.source_names), math.inf)
         #: the snapshot frame and the events' context, from the stages' buffers
         self.publish = PublishStage(
             layout, self.buffer, self.robot_io, self.contact, self.geometry, self.q, self.qd,

@@ -168,6 +168,13 @@ class RecordingSettings(Strict):
     connect: str | None = Field(default=None, description="gRPC URL of a running viewer")
     application_id: str = "crguard"
     decimation: int = Field(default=10, ge=1, description="log every n-th loop cycle")
+    raw: bool = Field(
+        default=True,
+        description="also record the loop's raw inputs every cycle (readings, torques, skin, "
+        "sample times, source ages; ~50 floats a cycle for two segments): what `crguard replay "
+        "RUN.rrd` runs other estimator settings on. false: a smaller file that cannot be "
+        "replayed",
+    )
     block_samples: int = Field(default=50, ge=1, description="decimated samples per batched send")
     drop_when_behind: bool = Field(
         default=True,

@@ -353,6 +353,13 @@ class SnapshotBuffer:
     def published(self) -> int:
         return self._published
 
+    def newest(self) -> Frame:
+        """The newest published frame itself, not a copy: for the writer's own thread (an
+        offline replay reads it between cycles); other readers take a `Snapshot`."""
+        if self._published == 0:
+            raise SnapshotError("no frame is published yet")
+        return self._frames[(self._published - 1) % 2]
+
     @property
     def latest_t(self) -> float | None:
         """Loop time (s) of the newest published frame; None before the first publish."""
