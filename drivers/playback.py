@@ -156,16 +156,39 @@ def scalar_rows(batches: list[Any], width: int, what: str
 def read_inputs(path: str | Path) -> RecordedInputs:
     """The raw inputs of the service recording ``path`` (and its later parts); `InputsError`
     when it has none (a recording made with ``recording.raw: false`` or by an older crguard),
-    or when cycles are missing (blocks dropped while the writer was behind)."""
-    from rerun.chunk import RrdReader  # rerun loads only for a replay
+    when cycles are missing (blocks dropped while the writer was behind), or when the file is
+    corrupt. rerun's reader runs in a child process: on some corrupt files it aborts the
+    process it runs in (a Rust panic), which here is an `InputsError` naming the file."""
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+    from multiprocessing import get_context
 
     path = Path(path)
     if not path.exists():
         raise InputsError(f"{path}: no such recording")
+    with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
+        try:
+            return pool.submit(read_inputs_here, path).result()
+        except BrokenProcessPool:
+            raise InputsError(f"{path}: the recording is corrupt (rerun's reader crashed on "
+                              "it); record the run again") from None
+        except (RuntimeError, OSError) as exc:  # the reader's refusal of a damaged file
+            raise InputsError(f"{path}: cannot read the recording: {exc}") from None
+
+
+def read_inputs_here(path: Path) -> RecordedInputs:
+    """`read_inputs` in this process (a corrupt file may abort it: see there)."""
+    import warnings
+
+    from rerun.chunk import RrdReader  # rerun loads only for a replay
+
     chunks: dict[str, list[Any]] = {}
     layout_text: str | None = None
     for part in recording_parts(path):
-        for chunk in RrdReader(part).store().stream():
+        with warnings.catch_warnings():  # a file without its footer is read by a full scan
+            warnings.simplefilter("ignore")
+            reader = RrdReader(part)
+        for chunk in reader.store().stream():
             entity = chunk.entity_path.lstrip("/")
             if not entity.startswith(INPUTS):
                 continue

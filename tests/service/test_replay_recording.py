@@ -192,3 +192,25 @@ def test_a_recording_without_raw_inputs_is_refused_naming_what_is_missing(
     err = capsys.readouterr().err
     assert "robot_io.options.recording" in err and "--no-raw" in err
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_a_corrupt_recording_is_an_error_naming_the_file_never_a_crash(
+        run: Path, tmp_path: Path) -> None:
+    """rerun's reader aborts the process on some damaged files (a Rust panic): the inputs are
+    read in a child process, so each damage below is an `InputsError` or a clean read."""
+    data = run.read_bytes()
+    rng = np.random.default_rng(7)
+    outcomes: list[str] = []
+    for k in range(6):
+        damaged = bytearray(data[: len(data) * (k + 2) // 8] if k % 2 else data)
+        for i in rng.integers(0, len(damaged), size=4):
+            damaged[int(i)] = int(rng.integers(0, 256))
+        path = tmp_path / f"damaged{k}.rrd"
+        path.write_bytes(bytes(damaged))
+        try:
+            read_inputs(path)
+            outcomes.append("read")
+        except InputsError as exc:
+            assert str(path) in str(exc)
+            outcomes.append("refused")
+    assert "refused" in outcomes, outcomes
