@@ -1,4 +1,5 @@
-"""rerun recording of the service: the one place that sets rerun up (rerun-sdk 0.41, pinned).
+"""rerun recording of the service: the one place that sets rerun up for the running service
+(rerun-sdk 0.41, pinned; an offline replay's comparison file is `recording_compare`'s).
 
 Units: positions m (robot base frame), forces N (drawn at `force_scale` m per N), residuals in
 the estimator's units, cycle times µs; the `loop_time` timeline is the loop's time in s.
