@@ -157,23 +157,47 @@ def read_inputs(path: str | Path) -> RecordedInputs:
     """The raw inputs of the service recording ``path`` (and its later parts); `InputsError`
     when it has none (a recording made with ``recording.raw: false`` or by an older crguard),
     when cycles are missing (blocks dropped while the writer was behind), or when the file is
-    corrupt. rerun's reader runs in a child process: on some corrupt files it aborts the
+    corrupt. rerun's reader runs in a child interpreter: on some corrupt files it aborts the
     process it runs in (a Rust panic), which here is an `InputsError` naming the file."""
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
-    from multiprocessing import get_context
+    import pickle
+    import subprocess
+    import sys
 
     path = Path(path)
     if not path.exists():
         raise InputsError(f"{path}: no such recording")
-    with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
-        try:
-            return pool.submit(read_inputs_here, path).result()
-        except BrokenProcessPool:
-            raise InputsError(f"{path}: the recording is corrupt (rerun's reader crashed on "
-                              "it); record the run again") from None
-        except (RuntimeError, OSError) as exc:  # the reader's refusal of a damaged file
-            raise InputsError(f"{path}: cannot read the recording: {exc}") from None
+    code = "import sys; from crguard.drivers.playback import child_main; child_main()"
+    done = subprocess.run([sys.executable, "-c", code], input=str(path.resolve()).encode(),
+                          capture_output=True, check=False)
+    if done.returncode != 0 or not done.stdout:
+        why = (done.stderr.decode(errors="replace").strip().splitlines() or ["no output"])
+        at = next((k for k, line in enumerate(why) if "panicked" in line), None)
+        reason = why[at + 1] if at is not None and at + 1 < len(why) else why[-1]
+        raise InputsError(f"{path}: the recording is corrupt or unreadable (rerun's reader "
+                          f"exited with {done.returncode}: {reason[:300]}); record the run "
+                          "again")
+    kind, value = pickle.loads(done.stdout)
+    if kind == "error":
+        raise InputsError(value)
+    inputs: RecordedInputs = value
+    return inputs
+
+
+def child_main() -> None:
+    """The child interpreter of `read_inputs`: a path on stdin, ("inputs", RecordedInputs) or
+    ("error", message) pickled to stdout."""
+    import pickle
+    import sys
+
+    path = Path(sys.stdin.read().strip())
+    try:
+        out: tuple[str, Any] = ("inputs", read_inputs_here(path))
+    except InputsError as exc:
+        out = ("error", str(exc))
+    except (RuntimeError, OSError) as exc:  # the reader's refusal of a damaged file
+        out = ("error", f"{path}: cannot read the recording: {exc}")
+    sys.stdout.buffer.write(pickle.dumps(out))
+    sys.stdout.flush()
 
 
 def read_inputs_here(path: Path) -> RecordedInputs:
