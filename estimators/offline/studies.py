@@ -30,12 +30,22 @@ import numpy as np
 import torch
 
 from crguard.segments import Robot
+from crguard.segments.evaluator import Evaluator
 
 from ..gmo import MomentumObserver
-from ..jfd import JointForceDeviation, RigidBodyModel
+from ..jfd import JointForceDeviation
 from ..wrench import WrenchSolver
 from .scenarios import simulate_batch
-from .study_common import DEFAULT_ROBOT, StudyResult, _bar, _robot, _run_estimator, _write_csv
+from .study_common import (
+    DEFAULT_ROBOT,
+    StudyResult,
+    _bar,
+    _robot,
+    _run_estimator,
+    _write_csv,
+    choose_compile,
+    rigid_body_model,
+)
 from .study_uncertainty import uncertainty_study
 
 __all__ = ["DEFAULT_ROBOT", "OWN_STUDIES", "STUDY_COMMANDS", "StudyResult", "localization_study",
@@ -49,12 +59,14 @@ def noise_study(robot: Robot | str | Path | None = None, out_dir: str | Path = "
                 disk: int = 4, force_n: tuple[float, float] = (20.0, -15.0),
                 torque_rate: tuple[float, float] = (1.2, -0.8), dt: float = 1e-3,
                 gain_per_s: float = 20.0, settle_s: float = 0.25, qp_every: int = 5,
-                compile: bool = False, progress: bool = True) -> StudyResult:
+                compile: bool | None = None, progress: bool = True) -> StudyResult:
     """Table 6 protocol: a constant point force at ``disk`` from ``onset_s``, capstan torques
     ramping at ``torque_rate`` N·m/s, uniform noise of each peak-to-peak level on q (1/m).
     Variants: GMO on backward differences, GMO on the Kalman state estimator, JFD with the
     centred Gaussian (200 samples), JFD with the half Gaussian peaked at lag 0. RMSE of the
-    force over [onset + settle, end] per variant and level (mean over seeds)."""
+    force over [onset + settle, end] per variant and level (mean over seeds). The model runs
+    eagerly or, with ``compile``, through AOTInductor packages from the service's disk cache
+    (the simulation's row, the JFDs' and the GMOs' rows; None: compiled when all are cached)."""
     t0 = time.perf_counter()
     rb = _robot(robot)
     seg = rb.segments[segment]
@@ -65,16 +77,21 @@ def noise_study(robot: Robot | str | Path | None = None, out_dir: str | Path = "
     rate = torch.tensor([torque_rate], dtype=torch.float64)
     f3 = torch.tensor([[force_n[0], force_n[1], 0.0]], dtype=torch.float64)
     s_c = torch.tensor([seg.disk_positions[disk - 1]], dtype=torch.float64)
-    model = RigidBodyModel(params, 1, compile=compile)  # the simulation and both JFDs
+    levels = list(noise_levels)
+    rows_total = len(levels) * seeds
+    model, jfd_model = rigid_body_model(params, 1, True), rigid_body_model(params, rows_total, True)
+    compile = choose_compile(compile, model, jfd_model,
+                             Evaluator(params, rows_total, compile=True))
     if compile:
         model.warm_up()
+        jfd_model.warm_up()
+    else:  # one eager model serves any number of rows
+        model = jfd_model = rigid_body_model(params, 1, False)
     bar = _bar(steps, "noise: simulate", progress)
     run = simulate_batch(params, dt, steps, lambda t: rate * t,
                          lambda t: f3 * (1.0 if t >= onset_s - 1e-9 else 0.0), s_c,
                          model=model, progress=lambda k: bar.update(1))
     bar.close()
-    levels = list(noise_levels)
-    rows_total = len(levels) * seeds
     gen = torch.Generator().manual_seed(11)
     pp = torch.tensor(levels, dtype=torch.float64).repeat_interleave(seeds).view(1, -1, 1)
     t_n = len(run.t)
@@ -89,9 +106,9 @@ def noise_study(robot: Robot | str | Path | None = None, out_dir: str | Path = "
                                           "velocity": {"source": src, "kalman": kal}},
                                           batch=rows_total)
     variants["JFD centred"] = JointForceDeviation(params, common, batch=rows_total,
-                                                  model=model)
+                                                  model=jfd_model)
     variants["JFD half"] = JointForceDeviation(params, {**common, "filter": {
-        "centre_samples": 0.0}}, batch=rows_total, model=model)
+        "centre_samples": 0.0}}, batch=rows_total, model=jfd_model)
     bar = _bar(len(variants) * t_n, "noise: estimate", progress)
     est_r: dict[str, torch.Tensor] = {}
     for name, est in variants.items():
@@ -121,7 +138,8 @@ def noise_study(robot: Robot | str | Path | None = None, out_dir: str | Path = "
                          "rel_rmse": float(rmse[sl].mean() / np.linalg.norm(force_n))})
     files = [_write_csv(out / "noise_table.csv", rows)]
     files.append(_series_plot(out / "noise_series.png", t_q, f_true, series, levels, seeds))
-    return StudyResult("noise", rows, files, time.perf_counter() - t0)
+    return StudyResult("noise", rows, files, time.perf_counter() - t0,
+                       {"compiled": compile})
 
 
 def _series_plot(path: Path, t: np.ndarray, f_true: np.ndarray, series: dict[str, np.ndarray],
@@ -273,10 +291,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("study-out"))
     ap.add_argument("--segment", default="distal")
     ap.add_argument("--dt", type=float, default=1e-3, help="sample period, s")
-    ap.add_argument("--compile", action="store_true",
-                    help="compile the model (torch.compile) for the batched runs; pays "
-                    "off once torch's inductor cache holds the graph (a first compile "
-                    "takes minutes on 2 cores)")
+    how = ap.add_mutually_exclusive_group()
+    how.add_argument("--compile", dest="compile", action="store_const", const=True,
+                     default=None, help="evaluate the model through AOTInductor packages in "
+                     "the service's disk cache (built there once: minutes on 2 cores); "
+                     "default: when the study's packages are all cached")
+    how.add_argument("--eager", dest="compile", action="store_const", const=False,
+                     help="evaluate the model eagerly")
     ap.add_argument("--quick", action="store_true", help="a reduced protocol (smoke test)")
     args = ap.parse_args(argv)
     # the model's tensors are small: a second intra-op thread only contends (here, 4-5× slower
@@ -296,5 +317,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             kw.update(n_poses=2, magnitudes=[10.0], n_directions=4)
         res = localization_study(**kw)
     print(res.format_table())
-    print(f"{res.name} study: {res.elapsed_s:.1f} s; wrote " + ", ".join(map(str, res.files)))
+    path = res.extra.get("compiled")
+    said = ("" if path is None else "; model compiled (disk-cache packages)" if path
+            else "; model eager")
+    print(f"{res.name} study: {res.elapsed_s:.1f} s{said}; wrote "
+          + ", ".join(map(str, res.files)))
     return 0

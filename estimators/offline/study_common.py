@@ -16,6 +16,7 @@ from tqdm import tqdm
 from crguard.configs import shipped
 from crguard.segments import Robot, SegmentParams, load_robot
 from crguard.segments import dynamics as dyn
+from crguard.segments.evaluator import Evaluator
 from crguard.segments.tensorops import tmv
 
 from ..gmo import MomentumObserver
@@ -67,6 +68,21 @@ def _robot(robot: Robot | str | Path | None) -> Robot:
     if isinstance(robot, Robot):
         return robot
     return load_robot(DEFAULT_ROBOT if robot is None else robot)
+
+
+def rigid_body_model(params: SegmentParams, batch: int, compile: bool) -> RigidBodyModel:
+    """The studies' model of ``batch`` rows: eager, or the AOTInductor package from the disk
+    cache the service uses (built there once, minutes)."""
+    return RigidBodyModel(params, batch, compile=compile, backend="aot")
+
+
+def choose_compile(compile: bool | None, *models: RigidBodyModel | Evaluator) -> bool:
+    """``compile`` as given; None: compiled when each of ``models`` (built compiled) would
+    load its package from the disk cache, eager when one would have to be built."""
+    if compile is not None:
+        return compile
+    return all(m.cycle_is_cached() if isinstance(m, Evaluator) else m.is_cached()
+               for m in models)
 
 
 def _bar(total: int, desc: str, progress: bool) -> tqdm:

@@ -28,6 +28,8 @@ from .study_common import (
     _robot,
     _run_estimator,
     _write_csv,
+    choose_compile,
+    rigid_body_model,
 )
 
 
@@ -36,26 +38,35 @@ def uncertainty_study(robot: Robot | str | Path | None = None, out_dir: str | Pa
                       error_levels: Sequence[float] | None = None, duration_s: float = 1.0,
                       dt: float = 1e-3, seed: int = 0, gain_per_s: float = 20.0,
                       jfd_filter: dict[str, Any] | None = None, qp_every: int = 10,
-                      compile: bool = False, progress: bool = True) -> StudyResult:
+                      compile: bool | None = None, progress: bool = True) -> StudyResult:
     """Table 5 protocol: ``n_wrenches`` random tip forces f_x, f_y ∈ [−50, 50] N and capstan
     torques ∈ [−2, 2] N·m ramped from zero over ``duration_s``; constant state errors
     ``error_levels`` (fractions, default 0 … 0.2 in 10 steps) scale q, q̇ (and so q̈) seen by
     the estimators. Force RMSE per run over time (QP at the known end disk every
     ``qp_every`` samples), then mean and max over runs per estimator and level.
 
-    The simulation, the GMO and the JFD evaluate the model through one
-    :class:`~.jfd.RigidBodyModel` (eager by default; ``compile``: one graph of
-    ``n_wrenches`` rows, which pays once the inductor cache holds it). ``extra["phases_s"]``
-    gives the seconds spent compiling, simulating, in each estimator and in the QPs."""
+    The simulation (``n_wrenches`` rows) and the GMO and JFD (all conditions' rows) evaluate
+    the rigid-body model eagerly or, with ``compile``, through AOTInductor packages of those
+    batches from the service's disk cache (None: compiled when both are cached).
+    ``extra["phases_s"]`` gives the seconds spent compiling, simulating, in each estimator and
+    in the QPs; ``extra["compiled"]`` the path taken."""
     t0 = time.perf_counter()
     rb = _robot(robot)
     seg = rb.segments[segment]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     levels = np.linspace(0.0, 0.2, 10) if error_levels is None else np.asarray(error_levels)
-    run, model, phases = _simulate(seg, n_wrenches, duration_s, dt, seed, compile, progress)
     n_l, n_w = len(levels), n_wrenches
     rows_total = n_l * n_w
+    sim_model = rigid_body_model(seg.params, n_w, True)
+    est_model = rigid_body_model(seg.params, rows_total, True)
+    compiled = choose_compile(compile, sim_model, est_model)
+    if not compiled:  # one eager model serves any number of rows
+        sim_model = est_model = rigid_body_model(seg.params, n_w, False)
+    run, phases = _simulate(seg, sim_model, n_wrenches, duration_s, dt, seed, progress)
+    if compiled:
+        phases["compile"] += est_model.warm_up()
+    model = est_model
     scale = torch.as_tensor(1.0 + levels, dtype=torch.float64).repeat_interleave(n_w)
     q = run.q.repeat(1, n_l, 1) * scale.view(1, -1, 1)
     qd = run.qd.repeat(1, n_l, 1) * scale.view(1, -1, 1)
@@ -80,14 +91,13 @@ def uncertainty_study(robot: Robot | str | Path | None = None, out_dir: str | Pa
              _write_csv(out / "uncertainty_conditions.csv", per_cond)]
     files.append(_polar_plot(out / "uncertainty_polar.png", results, f_true, levels, n_w))
     return StudyResult("uncertainty", rows, files, time.perf_counter() - t0,
-                       {"conditions": rows_total, "phases_s": phases})
+                       {"conditions": rows_total, "phases_s": phases, "compiled": compiled})
 
 
-def _simulate(seg: Segment, n_wrenches: int, duration_s: float, dt: float, seed: int,
-              compile: bool, progress: bool
-              ) -> tuple[BatchRun, RigidBodyModel, dict[str, float]]:
-    """The ``n_wrenches`` runs of the protocol (forces and torques drawn from ``seed``), the
-    model they were simulated with and the seconds spent compiling and simulating."""
+def _simulate(seg: Segment, model: RigidBodyModel, n_wrenches: int, duration_s: float,
+              dt: float, seed: int, progress: bool) -> tuple[BatchRun, dict[str, float]]:
+    """The ``n_wrenches`` runs of the protocol (forces and torques drawn from ``seed``)
+    simulated with ``model``, and the seconds spent compiling (loading) it and simulating."""
     params = seg.params
     gen = torch.Generator().manual_seed(seed)
     fxy = (torch.rand(n_wrenches, 2, generator=gen, dtype=torch.float64) - 0.5) * 100.0
@@ -95,10 +105,7 @@ def _simulate(seg: Segment, n_wrenches: int, duration_s: float, dt: float, seed:
     f3 = torch.cat([fxy, torch.zeros(n_wrenches, 1, dtype=torch.float64)], 1)
     steps = int(round(duration_s / dt))
     s_c = torch.full((n_wrenches,), seg.length, dtype=torch.float64)
-    # one model for the simulation (n_wrenches runs) and both estimators (multiples of it,
-    # in chunks of n_wrenches rows): compiled, a single graph
-    model = RigidBodyModel(params, n_wrenches, compile=compile)
-    phases = {"compile": model.warm_up() if compile else 0.0}
+    phases = {"compile": model.warm_up() if model.compiled else 0.0}
     tp = time.perf_counter()
     bar = _bar(steps, "uncertainty: simulate", progress)
     run = simulate_batch(params, dt, steps, lambda t: tq * (t / duration_s),
@@ -106,7 +113,7 @@ def _simulate(seg: Segment, n_wrenches: int, duration_s: float, dt: float, seed:
                          progress=lambda k: bar.update(1))
     bar.close()
     phases["simulate"] = time.perf_counter() - tp
-    return run, model, phases
+    return run, phases
 
 
 def _estimate(seg: Segment, model: RigidBodyModel, run: BatchRun, q: torch.Tensor,

@@ -78,3 +78,28 @@ def test_simulate_batch_matches_lagrangian_rk4(distal) -> None:  # type: ignore[
     ref = simulate_rk4(p, z, z, 1e-3, 20, torque=lambda t: tq * (t / 0.02), contacts=contacts)
     assert float((run.q - ref.q).abs().max() / ref.q.abs().max()) < 1e-11
     assert float((run.qd - ref.qd).abs().max() / ref.qd.abs().max()) < 1e-10
+
+
+def test_noise_study_quick_eager(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """Table 6 on a short run: without noise every variant recovers the 25 N force; with
+    noise the Kalman GMO stays far better than the GMO on backward differences. ``--eager``
+    is the path taken and said."""
+    assert main(["noise", "--quick", "--eager", "--robot", str(ROBOT_FILE), "--out",
+                 str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "model eager" in out
+    rows = {(r["variant"], float(r["noise_pp"])): float(r["force_rmse_n"])
+            for r in csv.DictReader(open(tmp_path / "noise_table.csv"))}
+    assert all(rows[(v, 0.0)] < 1.0 for v in ("GMO backward", "GMO Kalman", "JFD centred"))
+    assert rows[("GMO Kalman", 1e-3)] < 0.2 * rows[("GMO backward", 1e-3)]
+
+
+def test_the_studies_compile_only_when_their_packages_are_cached(distal) -> None:  # type: ignore[no-untyped-def]
+    """compile=None takes the compiled path only when no package would have to be built: a
+    batch no run here has built is not cached; True and False are taken as given."""
+    from crguard.estimators.offline.study_common import choose_compile, rigid_body_model
+
+    model = rigid_body_model(distal.params, 997, True)  # an odd batch: never built
+    assert model.is_cached() is False
+    assert choose_compile(None, model) is False
+    assert choose_compile(True, model) is True and choose_compile(False, model) is False
