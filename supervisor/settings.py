@@ -171,9 +171,9 @@ class RecordingSettings(Strict):
     raw: bool = Field(
         default=True,
         description="also record the loop's raw inputs every cycle (readings, torques, skin, "
-        "sample times, source ages; ~50 floats a cycle for two segments): what `crguard replay "
-        "RUN.rrd` runs other estimator settings on. false: a smaller file that cannot be "
-        "replayed",
+        "sample times, source ages: 25 float64 a cycle for two segments without a skin, about "
+        "a tenth of the file): what `crguard replay RUN.rrd` runs other estimator settings "
+        "on. false: a smaller file that cannot be replayed",
     )
     block_samples: int = Field(default=50, ge=1, description="decimated samples per batched send")
     drop_when_behind: bool = Field(
