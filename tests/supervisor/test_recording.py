@@ -228,3 +228,84 @@ def test_the_writer_outlives_signals_and_finishes_the_file_when_the_loop_dies(
     assert not Path(f"/proc/{writer_pid}").exists(), "the orphaned writer did not exit"
     times = column(read_chunks(path)["/" + rec_mod.CYCLE_US], "loop_time")
     assert len(times) == 300  # every forwarded block, in a file rerun reads back
+
+
+class _InputsIO:
+    """The robot I/O calls the input tap makes: two sources, a skin on the second segment."""
+
+    source_names = ("strings", "motors")
+
+    def __init__(self) -> None:
+        self.k = 0
+
+    def has_skin(self, i: int) -> bool:
+        return i == 1
+
+    def sensor_time_s(self, i: int) -> float:
+        return 10.0 + self.k * 1e-3 + i
+
+    def read_skin(self, i: int, contact: np.ndarray, force_n: np.ndarray) -> None:
+        contact[...] = False
+        contact[self.k % len(contact)] = True
+        force_n[...] = 0.5 * self.k
+
+
+def test_every_cycles_raw_inputs_are_recorded_across_parts(rig: Rig, tmp_path: Path) -> None:
+    """``recording.raw``: decimated samples every 3rd cycle, the raw inputs of every cycle,
+    in parts; read back (crguard.drivers.playback) each cycle is there once with its values."""
+    from types import SimpleNamespace
+
+    from crguard.drivers.playback import read_inputs
+    from crguard.drivers.robot_io import SegmentChannels
+    from crguard.supervisor.recording_inputs import InputTap
+
+    z, tau, ages = np.zeros((2, 6)), np.zeros((2, 2)), np.zeros(2)
+    io, loop = _InputsIO(), SimpleNamespace(last_overrun=False)
+    channels = [SegmentChannels(s, 4, 6) for s in SEGMENTS]
+    tap = InputTap(z, tau, ages, io, loop, channels, 1000.0)  # type: ignore[arg-type]
+    path = tmp_path / "raw.rrd"
+    recorder = Recorder(RecordingSettings(path=path, decimation=3, block_samples=10,
+                                          drop_when_behind=False, part_s=2.0), rig.layout,
+                        inputs=tap)
+    rig.cycle()
+    frame = rig.buffer._frames[0]
+    n = 0
+    t0 = time.monotonic()
+    try:
+        while time.monotonic() - t0 < 5.0 or len(recorder.paths) < 2:
+            for _ in range(30):
+                io.k = n
+                z[:] = n + np.arange(12).reshape(2, 6)
+                tau[:] = (n * 1e-3, -n * 1e-3)
+                ages[:] = (n * 1e-4, 2e-3)
+                loop.last_overrun = n % 7 == 0
+                frame.cycle = n
+                recorder.log_cycle(n * 1e-3, frame)
+                n += 1
+            time.sleep(0.02)
+            assert time.monotonic() - t0 < 30.0, "no second part"
+        n_partial = 13  # cycles after the last full block: a partial block, sent at close
+        for _ in range(n_partial):
+            frame.cycle = n
+            io.k = n
+            z[:] = n + np.arange(12).reshape(2, 6)
+            recorder.log_cycle(n * 1e-3, frame)
+            n += 1
+    finally:
+        recorder.close()
+    assert len(recorder.paths) >= 2 and recorder.dropped_blocks == 0
+    got = read_inputs(path)
+    assert (got.cycles == np.arange(n)).all(), "every cycle once, in order, across the parts"
+    k = np.arange(n)
+    assert np.array_equal(got.t, k * 1e-3)
+    assert np.array_equal(got.readings[0], k[:, None] + np.arange(6))
+    assert np.array_equal(got.readings[1], k[:, None] + np.arange(6, 12))
+    assert np.array_equal(got.sensor_time[1], 11.0 + k * 1e-3)
+    m = n - n_partial  # the rows before the partial block had all their values set
+    assert np.array_equal(got.loop[:m, 3], (k[:m] % 7 == 0).astype(float))
+    assert np.array_equal(got.loop[:m, 2], np.maximum(k[:m] * 1e-4, 2e-3))
+    assert got.skin_contact[0] is None and got.skin_contact[1] is not None
+    assert got.skin_force[1] is not None
+    assert np.array_equal(got.skin_force[1][:, 0], 0.5 * k)
+    assert np.array_equal(got.skin_contact[1].argmax(axis=1), k % 6)
+    assert [s.skin for s in got.layout.segments] == [False, True]
