@@ -54,9 +54,17 @@ def _kept(rig: Rig, before: list[Any]) -> None:
 
 def _dropped_and_counted(c: DriverCounters, counted: Any, accepted_at_least: int) -> None:
     """The injected frames or packets are all counted (``counted()`` true within 3 s), every
-    one accounted for (``received = accepted + dropped``), and the stream's own taken."""
+    one accounted for (``received = accepted + dropped``), and the stream's own taken. The
+    loop thread counts while this thread reads (``received`` first, the outcome after it):
+    a read that falls inside its poll can see a frame received but not yet judged, so the
+    balance is read until a snapshot falls between two polls."""
     assert wait(counted, 3.0), c
-    assert c.received == c.accepted + c.dropped, c
+
+    def balanced() -> bool:
+        d = c.as_dict()
+        return d["received"] == d["accepted"] + d["dropped"]
+
+    assert wait(balanced, 2.0), c
     assert c.accepted >= accepted_at_least, "the stream's own frames or packets were not taken"
 
 
