@@ -287,7 +287,7 @@ class PlaybackRobotIO(RobotIO):
         self.options: PlaybackOptions = self.parse_options(settings)
         self.inputs: RecordedInputs | None = None
         self.row = -1  # the cycle served (-1: none yet)
-        self.commands: list[Command] = []  # what the replayed service sent, in order
+        self.commands_sent = 0  # commands the replayed service sent (they go nowhere)
         self._counters: tuple[DriverCounters, ...] = ()
 
     def open(self) -> None:
@@ -316,11 +316,6 @@ class PlaybackRobotIO(RobotIO):
         if self.inputs is None:
             raise DriverConfigError("the playback robot I/O is not open")
         return self.inputs
-
-    @property
-    def remaining(self) -> int:
-        """Recorded cycles not yet served."""
-        return len(self._loaded()) - 1 - self.row
 
     def poll(self, now: float) -> None:
         if self.row + 1 < len(self._loaded()):
@@ -364,5 +359,5 @@ class PlaybackRobotIO(RobotIO):
         force_n[...] = recorded_force[j]
 
     def send(self, command: Command) -> tuple[int, int]:
-        self.commands.append(command)
+        self.commands_sent += 1
         return 1, 0

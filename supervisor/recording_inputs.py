@@ -1,8 +1,8 @@
 """The loop's raw inputs into the recording: every cycle, what the loop read (the layout and
 its reader are crguard.drivers.playback's; a ``crguard replay RUN.rrd`` runs on them).
 
-`InputTap` is built once with views of the loop's buffers and copies them into the recorder's
-active block each cycle (no allocation): the readings (m, rad), capstan torques (N·m), the
+`InputTap` is built once with views of the loop's buffers and copies them into preallocated
+rows of the recorder's active block each cycle: the readings (m, rad), capstan torques (N·m), the
 robot's clock of each segment's shape sample (s), the skin's contact and force (N) of a
 segment with a skin, and the cycle index, loop time (s), source ages (s) and the overrun flag
 the policy saw.

@@ -24,7 +24,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -72,7 +72,6 @@ class ReplayResult:
     events_path: Path
     wall_s: float  # stepping the recorded cycles, s
     build_s: float = 0.0  # building the service (compiled packages from the cache), s
-    notes: list[str] = field(default_factory=list)
 
 
 class _ReplayClock:
@@ -115,21 +114,19 @@ def replay_recording(rrd: Path, configs: Sequence[Path], overrides: Sequence[str
                 f"configuration asks for {rate:g} Hz; the estimators' filters are discrete at "
                 f"the loop's period: --set loop.rate_hz={inputs.layout.rate_hz:g}")
         built = time.monotonic()
-        result = _step_all(service, inputs, clock, progress)
-        result.wall_s = time.monotonic() - built
-        result.build_s = built - start
+        segments = _step_all(service, inputs, clock, progress)
+        stepped = time.monotonic()
         service.writer.flush(10.0)
-        result.events = _all_events(service)
+        events = _all_events(service)
     finally:
         service.stop()
-    result.unit = loaded.service.policy.unit
-    result.events_path = events_path
-    return result
+    return ReplayResult(inputs.t.copy(), inputs.loop[:, 0].copy(), segments, events,
+                        loaded.service.policy.unit, events_path, stepped - built, built - start)
 
 
 def _step_all(service: Any, inputs: RecordedInputs, clock: _ReplayClock,
-              progress: bool) -> ReplayResult:
-    """Every recorded cycle through ``service.step``; the frames' outputs collected."""
+              progress: bool) -> list[SegmentSeries]:
+    """Every recorded cycle through ``service.step``; the frames' outputs per segment."""
     n = len(inputs)
     layout = service.layout
     segments = [SegmentSeries(s.name, np.zeros(n), np.zeros(n), np.zeros((n, 3)),
@@ -163,8 +160,7 @@ def _step_all(service: Any, inputs: RecordedInputs, clock: _ReplayClock,
     if bar is not None:
         bar.update(n - bar.n)
         bar.close()
-    return ReplayResult(inputs.t.copy(), inputs.loop[:, 0].copy(), segments, [], "",
-                        Path(), 0.0)
+    return segments
 
 
 def _all_events(service: Any) -> list[LoggedEvent]:
