@@ -23,10 +23,14 @@ import torch
 from crguard.configs import shipped
 from crguard.segments.draws import FACTORS, ModelError
 
+from .plant import SensorModel
 from .report import figures, format_table, jsonable, metrics, read_runs, write_runs_csv
 from .run import DEFAULT_SETTINGS, SETTINGS, Setting, run_suite
 from .suite import SuiteSpec, build_suite
 from .tune import GRID, candidates, choose, parse_grid
+
+#: the plant's capstan-torque readings --torque-reading offers (:class:`.plant.SensorModel`)
+TORQUE_READINGS = ("sample", "mean")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,6 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "defaults (" + ", ".join(f"{k}={getattr(ModelError(), k):g}"
                                                   for k in FACTORS)
                          + "), e.g. a calibrated robot: bending_stiffness=0.01,friction_mu=0.05")
+    ap.add_argument("--torque-reading", choices=TORQUE_READINGS, default="sample",
+                    help="what the plant's capstan-torque reading is: 'sample', the PD torque "
+                         "at the sample instant; 'mean', its mean over the loop period (a drive "
+                         "that averages its current, or the service averaging the frames of a "
+                         "faster stream)")
     ap.add_argument("--no-compile", action="store_true",
                     help="evaluate the models eagerly (small suites; no compile)")
     ap.add_argument("--no-figures", action="store_true")
@@ -169,8 +178,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         k, n = _shard(args.shard)
         scenarios = [s for s in build_suite(spec, args.seed) if s.index % n == k]
         run = run_suite(config, scenarios, args.duration, args.rate,
-                        [known[x] for x in chosen], overrides, compile=not args.no_compile,
-                        progress=not args.quiet, seed=args.seed + 1000 * k)
+                        [known[x] for x in chosen], overrides, sensors=_sensors(args),
+                        compile=not args.no_compile, progress=not args.quiet,
+                        seed=args.seed + 1000 * k)
     from crguard.supervisor.config import load_service_config
 
     settle = load_service_config(config, overrides).service.loop.settle_s
@@ -186,7 +196,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                "combined": [str(p) for p in args.combine] if args.combine else None,
                "plant_substeps": run.substeps, "compile_s": run.compile_s,
                "preroll_s": run.preroll_s,
-               "model_error": drawn,
+               "model_error": drawn, "torque_reading": args.torque_reading,
                "wall_s": (run.wall_s if args.combine else time.perf_counter() - t0),
                "by_setting": records}
     files.append(args.out / "summary.json")
@@ -195,6 +205,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("wrote " + ", ".join(str(f) for f in files))
     print(json.dumps(jsonable(summary)))
     return 0
+
+
+def _sensors(args: argparse.Namespace) -> SensorModel:
+    """The plant's sensor model of ``--torque-reading``."""
+    return SensorModel(torque_interval_mean=args.torque_reading == "mean")
 
 
 def _tune(args: argparse.Namespace, config: Path, overrides: list[str],
@@ -208,14 +223,16 @@ def _tune(args: argparse.Namespace, config: Path, overrides: list[str],
     cands = candidates(grid)
     given = Setting("shipped")
     train = run_suite(config, build_suite(spec, args.seed), args.duration, args.rate,
-                      [given, *(s for s, _ in cands)], overrides, compile=not args.no_compile,
+                      [given, *(s for s, _ in cands)], overrides, sensors=_sensors(args),
+                      compile=not args.no_compile,
                       progress=not args.quiet, seed=args.seed)
     train_records = {name: metrics(train, name, settle) for name in train.outcomes}
     choice = choose(train_records, cands)
     held_seed = args.seed + 1 if args.holdout_seed is None else args.holdout_seed
     tuned = Setting("tuned", choice.setting.overrides)
     held = run_suite(config, build_suite(spec, held_seed), args.duration, args.rate,
-                     [given, tuned], overrides, compile=not args.no_compile,
+                     [given, tuned], overrides, sensors=_sensors(args),
+                     compile=not args.no_compile,
                      progress=not args.quiet, seed=held_seed)
     held_records = {name: metrics(held, name, settle) for name in held.outcomes}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -230,6 +247,7 @@ def _tune(args: argparse.Namespace, config: Path, overrides: list[str],
                "train_seed": args.seed, "holdout_seed": held_seed, "rate_hz": held.rate_hz,
                "duration_s": held.duration_s, "grid": {k: list(v) for k, v in grid.items()},
                "model_error": dataclasses.asdict(model_error),
+               "torque_reading": args.torque_reading,
                "training": {name: {k: r[k] for k in keys} for name, r in train_records.items()},
                "as_given": held_records["shipped"],
                "wall_s": time.perf_counter() - t0}
