@@ -2,11 +2,12 @@
 
 Capstan angle `θ = s (counts − zero) · 2π / (counts_per_motor_rev · R_gh · R_gp)` and capstan
 torque `τ = s · i · k_t · η · R_gh · R_gp` (docs/robot.md "torque": current × torque constant ×
-efficiency × ratios), `s` = ±1 the axis direction. Defaults are docs/robot.md's reference values:
-Maxon DCX22L k_t 0.0192 N·m/A (reference guess), efficiency 0.75 (reference guess), GPX22HP
-gearhead 62:1 (paper), pinion–gear 2:1 (docs/robot.md), 4096 encoder counts per motor revolution
-(reference guess). Calibration replaces them. An axis with a different drive train (the elbow)
-gets its own driver instance.
+efficiency × ratios), `s` = ±1 the axis direction; a sample's current is the mean over the
+frames since the previous sample (``current_reading``). Defaults are docs/robot.md's reference
+values: Maxon DCX22L k_t 0.0192 N·m/A (reference guess), efficiency 0.75 (reference guess),
+GPX22HP gearhead 62:1 (paper), pinion–gear 2:1 (docs/robot.md), 4096 encoder counts per motor
+revolution (reference guess). Calibration replaces them. An axis with a different drive train
+(the elbow) gets its own driver instance.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 from pydantic import Field, model_validator
 from typing_extensions import Self
@@ -46,6 +48,13 @@ class CanMotorConfig(StrictFrozen):
     reorder_window: int = Field(default=16, ge=0, lt=COUNTER_MODULUS // 2)
     resync_after_s: float = Field(default=0.05, gt=0.0)
     """Silence after which a backwards counter means a sender restart (not a late frame)."""
+    current_reading: Literal["period_mean", "latest"] = "period_mean"
+    """Each sample's motor current: ``period_mean``, the mean over the frames accepted since
+    the previous sample (one loop period of a stream faster than the loop); ``latest``, the
+    newest frame's. The momentum observer integrates the torque over the period, and one
+    sample of a torque that changes within the period aliases (measured: at a 200 Hz loop
+    the instantaneous sample raised false STOPs in fast moves at the exact parameters;
+    docs/validation.md)."""
 
     @model_validator(mode="after")
     def _check_axes(self) -> Self:
@@ -75,7 +84,8 @@ class CanMotorConfig(StrictFrozen):
 
 @dataclass(frozen=True, slots=True)
 class MotorAxisState:
-    """One axis as last received."""
+    """One axis as last received; ``current_a`` and ``torque_nm`` are the sample's
+    (:attr:`CanMotorConfig.current_reading`: the period's mean by default)."""
 
     axis: int
     counter: int
@@ -128,6 +138,11 @@ class CanMotorDriver(CanDriver[MotorSample]):
             SequenceTracker(COUNTER_MODULUS, self.config.reorder_window) for _ in range(n)
         ]
         self._frames: list[tuple[MotorFrame, int, float] | None] = [None] * n
+        self._mean = self.config.current_reading == "period_mean"
+        # frames' currents accepted since the last sample, per axis (A, count)
+        self._current_sum = [0.0] * n
+        self._current_n = [0] * n
+        self._current_a = [math.nan] * n  # each axis' current of the last sample, A
 
     def _owns(self, frame_id: int) -> bool:
         return frame_id in self._slot_of_frame
@@ -138,6 +153,8 @@ class CanMotorDriver(CanDriver[MotorSample]):
         if not self._accept_sequence(self._trackers[slot], frame.counter, slot, now):
             return
         self._frames[slot] = (frame, bus_time_us, now)
+        self._current_sum[slot] += frame.current_a
+        self._current_n[slot] += 1
         self._mark_received(slot, now)
 
     def _build_sample(self, now: float) -> MotorSample:
@@ -147,6 +164,12 @@ class CanMotorDriver(CanDriver[MotorSample]):
                 states.append(None)
                 continue
             frame, bus_us, rx = entry
+            count = self._current_n[slot]
+            if count:  # news on this axis: its current of this sample
+                self._current_a[slot] = (self._current_sum[slot] / count if self._mean
+                                         else frame.current_a)
+                self._current_sum[slot], self._current_n[slot] = 0.0, 0
+            current = self._current_a[slot]
             sign = self._signs[slot]
             states.append(MotorAxisState(
                 axis=frame.axis,
@@ -155,8 +178,8 @@ class CanMotorDriver(CanDriver[MotorSample]):
                 receive_time_s=rx,
                 counts=frame.counts,
                 angle_rad=sign * (frame.counts - self._zeros[slot]) * self._rad_per_count,
-                current_a=frame.current_a,
-                torque_nm=sign * frame.current_a * self._nm_per_a,
+                current_a=current,
+                torque_nm=sign * current * self._nm_per_a,
                 status=frame.status,
             ))
         nan = math.nan

@@ -63,6 +63,31 @@ def test_motor_counts_and_current_use_the_reference_drive_train(
         assert sample.sensor_time_us > 0
 
 
+def test_a_samples_current_is_the_mean_of_the_frames_since_the_last_sample(
+    bus_config: CanBusConfig, sim: CanSimPort
+) -> None:
+    """A stream faster than the loop: the sample's current is the mean over the frames since
+    the previous sample (what the observer integrates over the period), not the newest
+    frame's; an axis without news keeps its current; ``latest`` gives the newest frame."""
+    nm_per_a = CanMotorConfig().nm_per_a
+    for reading, first, second in (("period_mean", 0.4, -1.0), ("latest", 0.6, -1.0)):
+        config = CanMotorConfig(bus=bus_config, axes=(0, 1), current_reading=reading)
+        with CanMotorDriver(config) as driver:
+            for current in (0.2, 0.4, 0.6):  # three frames of one loop period on axis 0
+                sim.emit_motor(0, 10, current)
+            sim.emit_motor(1, 10, 0.5)
+            _poll_until(driver, 4)
+            sample = driver.latest()
+            assert sample is not None
+            assert sample.current_a == pytest.approx((first, 0.5), abs=2e-3), reading
+            assert sample.torque_nm[0] == pytest.approx(first * nm_per_a, abs=5e-3)
+            sim.emit_motor(0, 11, -1.0)  # the next period: news on axis 0 only
+            _poll_until(driver, 5)
+            sample = driver.latest()
+            assert sample is not None
+            assert sample.current_a == pytest.approx((second, 0.5), abs=2e-3), reading
+
+
 def test_motor_axis_not_heard_from_is_nan_and_stale(bus_config: CanBusConfig,
                                                     sim: CanSimPort) -> None:
     with CanMotorDriver(CanMotorConfig(bus=bus_config, axes=(0, 1, 2))) as driver:
@@ -205,7 +230,8 @@ def test_a_shared_bus_gives_each_driver_what_its_own_bus_would(bus_config: CanBu
     from crguard.drivers.command_types import Heartbeat, SupervisorState
     from crguard.drivers.commands import CanCommandConfig, CanCommandOutput
 
-    motor_cfg = CanMotorConfig(bus=bus_config, axes=(0, 1))
+    # the newest frame's current: a period's mean depends on when each driver polled
+    motor_cfg = CanMotorConfig(bus=bus_config, axes=(0, 1), current_reading="latest")
     skin_cfg = CanSkinConfig(bus=bus_config, disks=(0, 1, 2))
     with CanBusHub(bus_config) as hub, \
             CanMotorDriver(motor_cfg, hub=hub) as m_shared, \
