@@ -56,11 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "defaults (" + ", ".join(f"{k}={getattr(ModelError(), k):g}"
                                                   for k in FACTORS)
                          + "), e.g. a calibrated robot: bending_stiffness=0.01,friction_mu=0.05")
-    ap.add_argument("--torque-reading", choices=TORQUE_READINGS, default="sample",
-                    help="what the plant's capstan-torque reading is: 'sample', the PD torque "
-                         "at the sample instant; 'mean', its mean over the loop period (a drive "
-                         "that averages its current, or the service averaging the frames of a "
-                         "faster stream)")
+    ap.add_argument("--torque-reading", choices=TORQUE_READINGS, default="mean",
+                    help="what the plant's capstan-torque reading is: 'mean' (default), its "
+                         "mean over the loop period, as the service's motor driver reports a "
+                         "stream faster than the loop (sensors.motors.current_reading); "
+                         "'sample', the PD torque at the sample instant")
     ap.add_argument("--no-compile", action="store_true",
                     help="evaluate the models eagerly (small suites; no compile)")
     ap.add_argument("--no-figures", action="store_true")

@@ -240,13 +240,14 @@ def test_study_detection_command_prints_the_record_as_its_last_line(tmp_path: Pa
     proc = subprocess.run(
         [sys.executable, "-m", "crguard.supervisor.cli", "study", "detection", "--no-compile",
          "--contact-free", "1", "--with-contact", "1", "--duration", "0.8", "--rate", "200",
-         "--settings", "shipped", "--out", str(tmp_path), "--quiet",
+         "--settings", "shipped", "--out", str(tmp_path), "--quiet", "--torque-reading", "sample",
          "--model-error", "bending_stiffness=0.01,friction_mu=0.05"],
         capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr
     record = json.loads(proc.stdout.strip().splitlines()[-1])
     assert record["model_error"]["bending_stiffness"] == 0.01
     assert record["model_error"]["disk_mass"] == 0.05  # the default where not given
+    assert record["torque_reading"] == "sample"
     with (tmp_path / "runs.csv").open() as f:
         rows = list(csv.DictReader(f))
     for r in rows:  # the plant's draws within the half-widths asked for
