@@ -235,8 +235,10 @@ def figures(out_dir: Path, run: SuiteRun, setting: str) -> list[Path]:
     files.append(_save(fig, out_dir / f"sensitivity_{setting}.png"))
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    dc = (out.late_contact_t - onset)[detected] * 1e3
-    ds = (out.late_stop_t - onset)[contact & np.isfinite(out.late_stop_t)] * 1e3
+    stopped = contact & np.isfinite(out.late_stop_t)
+    # masked first: a contact-free row's onset is inf (inf − inf warns)
+    dc = (out.late_contact_t[detected] - onset[detected]) * 1e3
+    ds = (out.late_stop_t[stopped] - onset[stopped]) * 1e3
     for ax, data, title in ((axes[0], dc, "onset → CONTACT"), (axes[1], ds, "onset → STOP")):
         ax.hist(data, bins=30, color="tab:blue")
         ax.set_title(f"{title}, ms ({len(data)} runs)")
