@@ -36,6 +36,10 @@ sensors:
     pinion_gear_ratio: 2.0
     torque_constant_nm_per_a: 0.0192       # DCX22L (reference value)
     efficiency: 0.75
+    current_reading: period_mean           # each cycle's current: the mean of the frames since
+                                           # the last cycle (the observer integrates the torque
+                                           # over the period; one sample of it aliases): stream
+                                           # the motor frames at the loop rate or faster
   skin:
     bus: {interface: socketcan, channel: can0, receive_filter: crguard}
     disks: [0, 1, 2, 3, 4, 5, 8, 9, 10, 11, 12, 13]

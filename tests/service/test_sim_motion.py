@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import pytest
 
 from crguard.configs import shipped
 from crguard.supervisor.eventlog import EventLog
@@ -71,10 +70,6 @@ def _attempts(tmp_path: Path, run: Callable[[Path], tuple[Any, str]],
                 raise
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "the simulated robot's linearized plant departs from the service's model at the chirp's "
-    "42° of bending: a false distal STOP at 12.3 N (high 12 N) near 6.1 s was seen in one of "
-    "three runs on 2026-12-18 (docs/known-issues.md)"))
 def test_the_chirp_without_contact_stops_nothing(tmp_path: Path) -> None:
     """No STOP and no fault while the distal capstans sweep 360° and nothing touches the
     robot. (A CONTACT report can occur: the simulated robot integrates the linearized plant,
