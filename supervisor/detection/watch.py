@@ -121,9 +121,6 @@ class ChainObserver:
                              "segments the same `estimator`")
         est_name = est_names.pop()
         cls = resolve_estimator(est_name)
-        if not cls.provides_geometry:
-            raise ValueError(f"estimator {est_name!r} does not provide the disk Jacobians of "
-                             "its model call, which the study's contact stage reads")
         chain = robot.chain()
         self.chain_rows = ChainRows(chain, names.index(cp.parent), names.index(cp.child))
         p, c = self.chain_rows.rows
@@ -136,7 +133,8 @@ class ChainObserver:
         self.estimator, self.velocity, self.standalone = build_chain_estimator(
             cls, chain, cfg.estimators, config, "+".join(names), sensing,
             sp.n_strings + sc.n_strings, self.z, batch)
-        self._kinematics = Evaluator(chain, batch)  # eager estimators' disk Jacobians
+        # disk Jacobians for estimators whose model call gives none (the JFD)
+        self._kinematics = Evaluator(chain, batch)
         if isinstance(self.estimator, TakesGravity):
             self.estimator.set_gravity(gravity_base)
         self._model_terms = (self.estimator.model_terms
@@ -201,7 +199,8 @@ class ChainObserver:
 
     def disk_jacobians(self) -> FloatArray:
         """Body Jacobians (B, D, 6, 2n) at every disk this cycle: from the estimator's own
-        model call, or (eager estimators) once per cycle at the sensed state."""
+        model call, or (an estimator without geometry: the JFD) once per cycle at the sensed
+        state."""
         if not self._jac_done:
             geo = self.estimator.geometry()
             self._jac = (geo.disk_jacobians.numpy() if geo is not None

@@ -169,6 +169,24 @@ def test_a_step_contact_on_a_perturbed_plant_stops_at_the_right_disk(small_run):
     assert f == pytest.approx(25.0, rel=0.15)
 
 
+def test_the_jfd_baseline_runs_in_the_suite_on_the_coupled_chain():
+    """The JFD's model call gives no disk Jacobians: the suite's contact stage takes them from
+    a kinematics evaluator at the sensed state, and the JFD on the coupled chain stops the
+    perturbed plant's 25 N step at the distal 4th disk (its Gaussian window shortened to
+    40 samples, 0.2 s at 200 Hz, as the paper's 200 at 1 kHz)."""
+    jfd = Setting("jfd", ("segments.proximal.estimator=jfd", "segments.distal.estimator=jfd",
+                          "estimators.jfd.compile=false",
+                          "estimators.jfd.filter.length_samples=40"))
+    run = run_suite(SIM, _scenarios(), 1.0, rate_hz=200.0, overrides=EAGER, compile=False,
+                    progress=False, settings=[jfd])
+    out = run.outcomes["jfd"]
+    assert out.early_contacts.tolist() == [0, 0] and out.early_stops.tolist() == [0, 0]
+    assert math.isinf(out.first_contact_t[0])
+    assert 0.6 < out.late_stop_t[1] < 0.6 + 0.2  # the window's centre lag is 0.1 s
+    assert out.iso_row[1] == 1 and out.iso_disk[1] == 4
+    assert float(np.hypot(*out.iso_force[1])) == pytest.approx(25.0, rel=0.1)
+
+
 def test_watcher_shortcuts_change_no_outcome(small_run):
     plain = run_suite(SIM, _scenarios(), 1.0, rate_hz=200.0, overrides=EAGER, compile=False,
                       progress=False, shortcuts=False)
