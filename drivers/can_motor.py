@@ -52,9 +52,8 @@ class CanMotorConfig(StrictFrozen):
     """Each sample's motor current: ``period_mean``, the mean over the frames accepted since
     the previous sample (one loop period of a stream faster than the loop); ``latest``, the
     newest frame's. The momentum observer integrates the torque over the period, and one
-    sample of a torque that changes within the period aliases (measured: at a 200 Hz loop
-    the instantaneous sample raised false STOPs in fast moves at the exact parameters;
-    docs/validation.md)."""
+    sample of a torque that changes within the period aliases (at a 200 Hz loop, into false
+    STOPs in fast moves; docs/validation.md, "The torque reading")."""
 
     @model_validator(mode="after")
     def _check_axes(self) -> Self:
