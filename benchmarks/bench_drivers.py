@@ -8,7 +8,8 @@ message, interleaved in one loop (``can_decode_us``), and python-can's `recv(0.0
 message, the driver is polled in a busy loop until its `latest()` shows it; loopback UDP and
 the python-can `virtual` bus (plus `udp_multicast` where it opens). Shared bus
 (``poll_motor_and_skin_udp_multicast_us``): a cycle's poll of a motor and a skin driver, each on
-its own bus against both on one CanBusHub, alternating. Each figure is the median of
+its own bus against both on one CanBusHub, alternating. A 200 Hz cycle's motor poll (20 frames)
+with each ``current_reading`` (``poll_motor_by_current_reading_us``). Each figure is the median of
 `--repeats` runs. The last line printed is one JSON object.
 
     python benchmarks/bench_drivers.py [--repeats 5] [--latency-samples 2000]
@@ -252,6 +253,33 @@ def shared_bus_poll(bus: CanBusConfig, cycles: int = 400, motor_frames: int = 4,
     return out
 
 
+def motor_reading_poll(cycles: int = 400, axes: int = 4, frames_per_axis: int = 5
+                       ) -> dict[str, float]:
+    """One loop cycle's motor poll, µs (median), for each ``current_reading``: ``axes`` ×
+    ``frames_per_axis`` frames a cycle (the simulated robot's 1 kHz stream read by a 200 Hz
+    loop), the two drivers on one `virtual` bus polled in alternating order."""
+    bus = CanBusConfig(channel=f"bench-{uuid.uuid4().hex}")
+    readings = ("period_mean", "latest")
+    times: dict[str, list[float]] = {r: [] for r in readings}
+    with CanSimPort(bus) as sim, \
+            CanMotorDriver(CanMotorConfig(bus=bus, axes=tuple(range(axes)),
+                                          current_reading="period_mean")) as mean, \
+            CanMotorDriver(CanMotorConfig(bus=bus, axes=tuple(range(axes)),
+                                          current_reading="latest")) as latest:
+        drivers = {"period_mean": mean, "latest": latest}
+        for k in range(cycles):
+            for _ in range(frames_per_axis):
+                for a in range(axes):
+                    sim.emit_motor(a, k, 0.1 * (k % 7))
+            for r in readings if k % 2 else readings[::-1]:
+                t0 = time.perf_counter()
+                drivers[r].poll()
+                times[r].append((time.perf_counter() - t0) * 1e6)
+    out = {r: statistics.median(v) for r, v in times.items()}
+    out["mean_over_latest"] = out["period_mean"] / out["latest"]
+    return out
+
+
 def _multicast_config() -> CanBusConfig | None:
     import socket
 
@@ -292,6 +320,7 @@ def main() -> None:
             "can_decode_us": can_decode_cost(args.decode_messages // 7),
             "can_recv_us": can_recv_cost(args.drain_messages),
             "driver_drain_msgs_per_s": driver_throughput(args.drain_messages),
+            "poll_motor_by_current_reading_us": motor_reading_poll(),
             "latency_udp_loopback": latency_udp(args.latency_samples),
             "latency_can_virtual": latency_can(
                 args.latency_samples, CanBusConfig(channel=f"bench-{uuid.uuid4().hex}")),
