@@ -262,6 +262,14 @@ class WrenchConfig(StrictFrozen):
     #: describe) as a larger force, so its level can stop a robot nothing touched
     #: (docs/validation.md, detection record)
     level_fit: Literal["identity", "weighted"] = "identity"
+    #: s, or None: fit the residual as it is. Where set, the contact is placed and its force
+    #: reported from the residual's change since the last contact-free cycles (the residual
+    #: this long before the first cycle over threshold, held through the contact): the bias a
+    #: robot off its model shows (``δ·Kq``, ``δ·G``) is mostly there before the contact and
+    #: cancels. The policy's level stays the fit of the residual as it is, so detection and
+    #: the stop are unchanged (docs/model.md §10). Longer than the residual's rise to its
+    #: threshold keeps the contact out of the reference; shorter keeps the pose's drift out
+    baseline_lookback_s: Annotated[float, Field(gt=0.0, le=2.0, allow_inf_nan=False)] | None = None
     #: disks (1-based) allowed as candidates; default all
     candidate_disks: tuple[Annotated[int, Field(ge=1)], ...] | None = None
     #: switch to another disk only when its fit residual is below the current one's by this
@@ -282,6 +290,13 @@ class WrenchConfig(StrictFrozen):
         if self.weighting == "model_error" and self.weights is not None:
             raise ValueError("weighting: model_error sets the fit's weights from the model "
                              "error's covariance; remove `weights` or use weighting: identity")
+        return self
+
+    @model_validator(mode="after")
+    def _baseline_level(self) -> WrenchConfig:
+        if self.baseline_lookback_s is not None and self.level_fit == "weighted":
+            raise ValueError("baseline_lookback_s: the policy's level is the fit of the residual "
+                             "as it is; set level_fit: identity or remove baseline_lookback_s")
         return self
 
     @model_validator(mode="after")

@@ -38,6 +38,7 @@ from crguard.segments.chain import ChainRows
 from crguard.segments.coupling import SegmentCoupling
 from crguard.segments.robot import Robot
 from crguard.supervisor.config import EstimatorSettings
+from crguard.supervisor.contact_baseline import ResidualBaseline
 from crguard.supervisor.policy import RatioLevel
 
 FloatArray = npt.NDArray[np.float64]
@@ -71,11 +72,14 @@ class ContactStage:
         self.solvers = [WrenchSolver(robot.segments[name].params, disks[i], self.wrench_cfg)
                         for i, name in enumerate(self.names)]
         self._fast = [_point_localizer(s) for s in self.solvers]
-        #: estimators.wrench.level_fit identity under a weighting: the unweighted fit, on
-        #: solvers of its own (their own hysteresis), gives the policy's level
+        #: estimators.wrench.level_fit identity under a weighting, or a pre-contact baseline:
+        #: the unweighted fit of the residual as it is, on solvers of its own (their own
+        #: hysteresis), gives the policy's level
         self.weighting = self.wrench_cfg.weighting
-        self.level_from_plain = (self.weighting != "identity"
-                                 and self.wrench_cfg.level_fit == "identity")
+        lookback_s = self.wrench_cfg.baseline_lookback_s
+        self.uses_baseline = lookback_s is not None
+        self.level_from_plain = self.uses_baseline or (
+            self.weighting != "identity" and self.wrench_cfg.level_fit == "identity")
         plain_cfg = self.wrench_cfg.model_copy(update={"weighting": "identity"})
         self._plain = ([WrenchSolver(robot.segments[name].params, disks[i], plain_cfg)
                         for i, name in enumerate(self.names)] if self.level_from_plain else [])
@@ -86,6 +90,12 @@ class ContactStage:
             self._order.remove(coupling.child)
             self._order.insert(0, coupling.child)
         self.chain = chain
+        #: the pre-contact residual per fitted row (the chain: one over both segments)
+        lookback = 0 if lookback_s is None else max(1, round(lookback_s / period_s))
+        self._bases = ([] if not lookback else
+                       [ResidualBaseline(2 * n, lookback)] if chain is not None else
+                       [ResidualBaseline(n, lookback) for _ in range(p)])
+        self._fit_r: FloatArray = np.zeros(2 * n if chain is not None else n)
         if chain is not None:
             self._build_chain(chain, n)
         self._jac: FloatArray = np.zeros((p, len(self.candidates), 6, n))
@@ -263,12 +273,16 @@ class ContactStage:
         present = (finite and ok and self._have_jacobians
                    and bool((np.abs(r[0]) > self._chain_thr).any()))
         if not present:
+            if self._bases:
+                self._contact_free(self._bases[0], r[0], ok, finite)
             self.chain_solver.reset()
             if self._chain_plain is not None:
                 self._chain_plain.reset()
             return
         jac = self._chain_jac[0]
         r0 = r[0]
+        if self._bases and self._bases[0].contact():  # the change since before the contact
+            r0 = np.subtract(r0, self._bases[0].value, out=self._fit_r)
         if self.weighting == "threshold":
             _threshold_weights(self.chain_solver.weights, self._chain_base_weights,
                                self._chain_noise, self._chain_thr)
@@ -306,6 +320,8 @@ class ContactStage:
     def _update_row(self, i: int, r: FloatArray, valid: bool) -> None:
         finite = bool(np.isfinite(r).all())
         if not finite or not self._have_jacobians:
+            if self._bases:
+                self._contact_free(self._bases[i], r, valid, finite)
             self.solvers[i].reset()
             if self._plain:
                 self._plain[i].reset()
@@ -318,6 +334,8 @@ class ContactStage:
         ratio = self.unit == "ratio"
         if not present:
             # Nothing over the noise floor: no QP to solve this cycle (most cycles).
+            if self._bases:
+                self._contact_free(self._bases[i], r, valid, finite)
             self.solvers[i].reset()
             if self._plain:
                 self._plain[i].reset()
@@ -328,13 +346,15 @@ class ContactStage:
         self.detected[i] = True
         jac = self._jac[i]
         fit_r = r
+        if self._bases and self._bases[i].contact():  # the change since before the contact
+            fit_r = np.subtract(r, self._bases[i].value, out=self._fit_r)
         if self.weighting == "threshold":
             _threshold_weights(self.solvers[i].weights, self._base_weights[i], self._noise,
                                self.threshold[i])
         elif self.weighting == "model_error":
             sigma = self._whiten.covariance(self._dir_k[i], self._dir_g[i], self._bound_f[i],
                                             self._bound_m[i])
-            if self._whiten.whiten(sigma, r, jac, self._white_r, self._white_jac,
+            if self._whiten.whiten(sigma, fit_r, jac, self._white_r, self._white_jac,
                                    self._design_rows):
                 fit_r, jac = self._white_r, self._white_jac
         if fast is not None:
@@ -356,6 +376,30 @@ class ContactStage:
         else:
             self.level[i] = float(math.hypot(force[0], force[1]))
 
+    def contact_free(self, residual: FloatArray, valid: npt.NDArray[np.bool_]) -> None:
+        """What :meth:`update` does with ``residual`` (P, n) on a cycle its caller knows to
+        be contact-free (finite, within every threshold) when the outputs already say "no
+        contact": only the pre-contact baselines see it (the detection study's shortcut)."""
+        if not self._bases:
+            return
+        if self.chain is not None:
+            p, c = self.chain.rows
+            n = residual.shape[1]
+            r = self._fit_r
+            r[:n], r[n:] = residual[p], residual[c]
+            self._contact_free(self._bases[0], r, bool(valid[p] and valid[c]), True)
+            return
+        for i, base in enumerate(self._bases):
+            self._contact_free(base, residual[i], bool(valid[i]), True)
+
+    @staticmethod
+    def _contact_free(base: ResidualBaseline, r: FloatArray, valid: bool, finite: bool
+                      ) -> None:
+        if not finite:
+            base.reset()
+        elif valid:
+            base.quiet(r)
+
     def _plain_level(self, solver: WrenchSolver, fast: PointLocalizer | None, r: FloatArray,
                      jac: FloatArray) -> float:
         """The force magnitude (N) of the unweighted fit at its own best disk
@@ -371,6 +415,8 @@ class ContactStage:
         """Forget the chosen disk (hysteresis state) and every output."""
         for solver in (*self.solvers, *self._plain):
             solver.reset()
+        for base in self._bases:
+            base.reset()
         if self.chain is not None:
             self.chain_solver.reset()
             if self._chain_plain is not None:

@@ -12,8 +12,9 @@ stage, the policy) share one observer: one model call per cycle for all of them.
 Two shortcuts keep the suite fast and change no result (both are checked against the plain
 calls in tests/supervisor/test_detection.py): a row whose residual stays inside the noise
 floor is not handed to its contact stage again once that stage has been cleared (its outputs
-stay "no contact", level 0 N); and a policy that is quiet (RUN, counters settled, no fault)
-is not stepped on a zero level, which would leave it as it is.
+stay "no contact", level 0 N; only a pre-contact baseline, ``estimators.wrench.
+baseline_lookback_s``, is given the residual); and a policy that is quiet (RUN, counters
+settled, no fault) is not stepped on a zero level, which would leave it as it is.
 
 What each row reports is kept in :class:`Outcome` arrays: times s on the loop clock, disks
 1…D per segment, forces N in the disk's local frame.
@@ -300,6 +301,11 @@ class Watcher:
                 l0, l1 = float(stage.level[0]), float(stage.level[1])
             else:
                 l0 = l1 = 0.0
+                if stage.uses_baseline:  # its pre-contact reference sees every cycle
+                    r = self._residual
+                    r[p], r[c] = force[b, :n], force[b, n:]
+                    self._valid2[:] = valid[b]
+                    stage.contact_free(r, self._valid2)
             f = (_F_SLACK if obs.slack[b] else 0) | (0 if finite[b] else _F_NON_FINITE)
             pol = self.policy[b]
             if f or l0 or l1 or not self.shortcuts or not _quiet(pol):

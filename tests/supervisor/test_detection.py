@@ -198,6 +198,21 @@ def test_watcher_shortcuts_change_no_outcome(small_run):
         np.testing.assert_allclose(a.iso_force, b.iso_force, rtol=1e-12, atol=1e-12)
 
 
+def test_watcher_shortcuts_keep_the_pre_contact_baseline_fed():
+    """With estimators.wrench.baseline_lookback_s the contact stage needs every contact-free
+    residual: the shortcut hands it over, and the outcome is that of every row stepped."""
+    base = [Setting("baseline", ("estimators.wrench.baseline_lookback_s=0.05",))]
+    runs = [run_suite(SIM, _scenarios(), 1.0, rate_hz=200.0, overrides=EAGER, compile=False,
+                      progress=False, settings=base, shortcuts=cut) for cut in (True, False)]
+    a, b = (r.outcomes["baseline"] for r in runs)
+    for field in ("first_contact_t", "first_stop_t", "early_contacts", "early_stops",
+                  "late_contact_t", "late_stop_t", "iso_row", "iso_disk"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+    np.testing.assert_allclose(a.iso_force, b.iso_force, rtol=1e-12, atol=1e-12)
+    assert a.iso_row[1] == 1 and a.iso_disk[1] == 4
+    assert float(np.hypot(*a.iso_force[1])) == pytest.approx(25.0, rel=0.15)
+
+
 def test_settings_that_differ_after_the_observer_share_it(small_run):
     """A second setting with other thresholds and policy levels rides on the shipped
     setting's observer (one model call per cycle for both) and reports exactly what it

@@ -1,0 +1,143 @@
+"""The contact fit on the residual's change since before the contact
+(estimators.wrench.baseline_lookback_s), on the reference robot's chain.
+
+A robot whose bending stiffness differs from its file shows ``δ K q`` in the residual before
+any contact: one unknown δ per segment and bending axis, each drawn within ±10 %. While the
+robot holds its pose that bias is the same before and during the contact; while it moves it
+drifts with ``K Δq``. The plain fit reads the bias as part of the contact; the fit of the
+change since before the contact sees only its drift.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from crguard.estimators.config import WrenchConfig
+from crguard.segments import load_robot
+from crguard.segments.chain import ChainRows
+from crguard.supervisor.config import EstimatorSettings
+from crguard.supervisor.contact import ContactStage
+from crguard.supervisor.contact_baseline import ResidualBaseline
+
+ROOT = Path(__file__).resolve().parents[2]
+FORCE_N = 15.0
+TRIALS = 120
+PERIOD_S = 1e-3
+LOOKBACK = 5  # cycles
+
+
+def test_the_reference_is_the_residual_lookback_cycles_before_the_contact() -> None:
+    base = ResidualBaseline(2, LOOKBACK)
+    assert not base.contact()  # nothing seen yet: no reference
+    for k in range(20):
+        base.quiet(np.array([k, -k], dtype=float))
+    assert base.contact() and base.held
+    np.testing.assert_array_equal(base.value, [19 - LOOKBACK, LOOKBACK - 19])
+    for _ in range(2 * LOOKBACK - 1):  # the observer's decay after the contact: still held
+        base.quiet(np.array([100.0, 100.0]))
+    assert base.held
+    base.contact()  # a contact again within 2L cycles keeps the old reference
+    np.testing.assert_array_equal(base.value, [19 - LOOKBACK, LOOKBACK - 19])
+    for k in range(2 * LOOKBACK):
+        base.quiet(np.array([200.0 + k, 0.0]))
+    assert not base.held  # 2L quiet cycles: let go; the next contact takes a fresh one
+    assert base.contact()
+    np.testing.assert_array_equal(base.value, [200.0 + 2 * LOOKBACK - 1 - LOOKBACK, 0.0])
+    base.reset()
+    assert not base.held and not base.contact()
+    with pytest.raises(ValueError, match="at least one cycle"):
+        ResidualBaseline(2, 0)
+
+
+def test_a_weighted_level_and_a_baseline_are_refused_together() -> None:
+    with pytest.raises(ValueError, match="baseline_lookback_s"):
+        WrenchConfig.model_validate({"baseline_lookback_s": 0.1, "weighting": "model_error",
+                                     "level_fit": "weighted"})
+    with pytest.raises(ValueError, match="baseline_lookback_s"):
+        WrenchConfig.model_validate({"baseline_lookback_s": 0.0})
+
+
+def _stage(lookback_s: float | None) -> tuple[ContactStage, ChainRows, list[str]]:
+    robot = load_robot(ROOT / "configs" / "robots" / "reference.yaml")
+    names = list(robot.segments)
+    rows = ChainRows(robot.chain(), names.index("proximal"), names.index("distal"))
+    est = EstimatorSettings.model_validate({
+        "thresholds": {"residual_noise": 0.1, "model_uncertainty": {"stiffness": 0.12}},
+        "wrench": {"baseline_lookback_s": lookback_s}})
+    return ContactStage(robot, names, est, "N", PERIOD_S, None, rows), rows, names
+
+
+def _isolation(lookback_s: float | None, curvature: float, drift: float, seed: int = 0
+               ) -> tuple[float, float, list[float]]:
+    """Right-disk rate among the detected trials and median error of the reported force, over
+    TRIALS random poses (modal coefficients within ±``curvature`` 1/m), disks (distal 2–6,
+    proximal 5–6), directions and stiffness errors; the pose moves by up to ±``drift`` 1/m per
+    coefficient between the contact-free cycles and the contact. Also the policy's level of
+    every trial (N): a trial whose residual stays under its threshold is not detected by
+    either fit."""
+    stage, rows, names = _stage(lookback_s)
+    k_chain = rows.chain.stiffness[0].numpy()
+    rng = np.random.default_rng(seed)
+    right, detected, errors, levels = 0, 0, [], []
+    for _ in range(TRIALS):
+        q0 = rng.uniform(-curvature, curvature, (2, 6))
+        q1 = q0 + rng.uniform(-drift, drift, (2, 6))
+        delta = np.repeat(rng.uniform(-0.1, 0.1, 4), 3)  # per segment and bending axis
+        segment = str(rng.choice(["distal", "proximal"]))
+        disk = int(rng.integers(2, 7)) if segment == "distal" else int(rng.integers(5, 7))
+        chain_disk = disk + (rows.parent_disks if segment == "distal" else 0)
+        node = int(rows.chain.disk_nodes[0, chain_disk - 1])
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        wrench = np.array([FORCE_N * np.cos(angle), FORCE_N * np.sin(angle), 0.0, 0.0, 0.0, 0.0])
+        stage.reset()
+        for q, contact in ((q0, False), (q1, True)):
+            qc = rows.to_chain(torch.tensor(q))
+            kin = rows.chain.kinematics(qc)
+            kq = k_chain @ qc[0].numpy()
+            kappa = delta * kq
+            if contact:
+                kappa = kappa + kin.jacobian[0, node].numpy().T @ wrench
+            kq_rows = rows.from_chain(torch.as_tensor(kq).unsqueeze(0)).numpy()
+            zero = np.zeros_like(kq_rows)
+            stage.set_model_terms(np.abs(kq_rows), zero, zero)
+            stage.set_jacobians(kin.jacobian.numpy(), rows.chain.disk_nodes.numpy())
+            residual = rows.from_chain(torch.as_tensor(kappa).unsqueeze(0)).numpy()
+            for _ in range(1 if contact else LOOKBACK + 3):
+                stage.update(residual, np.ones(2, dtype=bool))
+            if not contact:
+                assert not stage.detected.any()  # the bias alone stays under the threshold
+        touched = names.index(segment)
+        levels.append(float(stage.level.max()))
+        detected += bool(stage.detected.any())
+        if stage.detected[touched] and stage.disk[touched] == disk:
+            right += 1
+            reported = float(np.hypot(*stage.force_local[touched, :2]))
+            errors.append(abs(reported - FORCE_N) / FORCE_N)
+    return right / detected, float(np.median(errors)), levels
+
+
+def test_at_a_held_pose_the_change_since_before_the_contact_is_the_contact_alone() -> None:
+    """Holding still, the bias cancels exactly: every trial names its disk, force to 1e-6."""
+    rate, error, _ = _isolation(LOOKBACK * PERIOD_S, 1.0, 0.0)
+    assert rate == 1.0 and error < 1e-6
+
+
+@pytest.mark.parametrize("curvature", [1.0, 3.0])
+def test_the_change_since_before_the_contact_names_the_disk_a_stiffness_error_hides(
+        curvature: float) -> None:
+    """Measured (120 trials, seed 0, the pose moving by up to ±0.1 1/m per coefficient between
+    the reference and the contact), among the detected trials: right disk at ±1 1/m 50 %
+    plain, 99 % on the change, median force error 7.7 % → 1.3 %; at ±3 1/m 24 % and 100 %,
+    19.6 % → 1.4 %."""
+    plain, plain_err, plain_levels = _isolation(None, curvature, 0.1)
+    moved, moved_err, levels = _isolation(LOOKBACK * PERIOD_S, curvature, 0.1)
+    print(f"±{curvature} 1/m: right disk plain {plain:.2f}, on the change {moved:.2f}; "
+          f"force error {plain_err:.3f} → {moved_err:.3f}")
+    assert moved >= plain + 0.3 and moved >= 0.9
+    assert moved_err <= 0.5 * plain_err
+    # the policy's level is the plain fit's, trial for trial: detection and stop unchanged
+    np.testing.assert_allclose(levels, plain_levels, rtol=0, atol=1e-9)
