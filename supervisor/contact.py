@@ -308,9 +308,12 @@ class ContactStage:
         self.detected[row] = True
         if self.unit != "ratio":
             plain = self._chain_plain
-            self.level[row] = (float(math.hypot(fx, fy)) if plain is None else
-                               self._plain_level(plain, self._chain_plain_fast, self._chain_r[0],
-                                                 self._chain_jac[0]))
+            if plain is None:
+                self.level[row] = float(math.hypot(fx, fy))
+            else:  # on the segment the plain fit names: the policy sees the plain fit alone
+                level, plain_disk = self._plain_level(plain, self._chain_plain_fast,
+                                                      self._chain_r[0], self._chain_jac[0])
+                self.level[chain.segment_disk(plain_disk)[0]] = level
         self.disk[row] = disk
         self.s_c[row] = s_c - chain.parent_length if row == c else s_c
         self.force_local[row, 0], self.force_local[row, 1] = fx, fy  # f_z = 0 (point)
@@ -371,7 +374,7 @@ class ContactStage:
         if ratio:
             self.level[i] = self._ratio(r, self.threshold[i])
         elif self.level_from_plain:  # the policy's level from the unweighted fit
-            self.level[i] = self._plain_level(self._plain[i], self._plain_fast[i], r,
+            self.level[i], _ = self._plain_level(self._plain[i], self._plain_fast[i], r,
                                               self._jac[i])
         else:
             self.level[i] = float(math.hypot(force[0], force[1]))
@@ -401,15 +404,16 @@ class ContactStage:
             base.quiet(r)
 
     def _plain_level(self, solver: WrenchSolver, fast: PointLocalizer | None, r: FloatArray,
-                     jac: FloatArray) -> float:
-        """The force magnitude (N) of the unweighted fit at its own best disk
-        (`level_fit: identity`): the level the policy compares, on the segment the weighted
-        fit names."""
+                     jac: FloatArray) -> tuple[float, int]:
+        """The force magnitude (N) of the unweighted fit of ``r`` at its own best disk, and
+        that disk (1-based, the solver's numbering): the level the policy compares, under a
+        weighting with `level_fit: identity` or on a pre-contact baseline. The chain puts it
+        on the segment this disk is on, so the policy sees what the plain fit alone gives it."""
         if fast is not None:
             fast.localize(r, jac)
-            return float(math.hypot(fast.force[0], fast.force[1]))
+            return float(math.hypot(fast.force[0], fast.force[1])), fast.disk
         loc = solver.localize(r[None], jac[None], detect=self._detect)
-        return float(math.hypot(loc.wrench[0, 0], loc.wrench[0, 1]))
+        return float(math.hypot(loc.wrench[0, 0], loc.wrench[0, 1])), int(loc.disk[0])
 
     def reset(self) -> None:
         """Forget the chosen disk (hysteresis state) and every output."""

@@ -149,6 +149,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     overrides = list(args.overrides)
     if args.no_compile:
         overrides.append("estimators.gmo.compile=false")
+    from crguard.supervisor.config import load_service_config
+
+    settle = load_service_config(config, overrides).service.loop.settle_s
+    if not args.combine and args.duration <= settle:
+        print(f"crguard study detection: --duration {args.duration:g} s is not longer than "
+              f"loop.settle_s ({settle:g} s), before which nothing is judged; give a longer "
+              "--duration", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     if args.tune:
         if args.combine or args.shard:
@@ -181,9 +189,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                         [known[x] for x in chosen], overrides, sensors=_sensors(args),
                         compile=not args.no_compile, progress=not args.quiet,
                         seed=args.seed + 1000 * k)
-    from crguard.supervisor.config import load_service_config
-
-    settle = load_service_config(config, overrides).service.loop.settle_s
     records = {name: metrics(run, name, settle) for name in run.outcomes}
     args.out.mkdir(parents=True, exist_ok=True)
     files = [] if args.combine else [write_runs_csv(args.out / "runs.csv", run)]

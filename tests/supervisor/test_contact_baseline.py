@@ -72,13 +72,13 @@ def _stage(lookback_s: float | None) -> tuple[ContactStage, ChainRows, list[str]
 
 
 def _isolation(lookback_s: float | None, curvature: float, drift: float, seed: int = 0
-               ) -> tuple[float, float, list[float]]:
+               ) -> tuple[float, float, list[np.ndarray]]:
     """Right-disk rate among the detected trials and median error of the reported force, over
     TRIALS random poses (modal coefficients within ±``curvature`` 1/m), disks (distal 2–6,
     proximal 5–6), directions and stiffness errors; the pose moves by up to ±``drift`` 1/m per
     coefficient between the contact-free cycles and the contact. Also the policy's level of
-    every trial (N): a trial whose residual stays under its threshold is not detected by
-    either fit."""
+    every trial per segment (N): a trial whose residual stays under its threshold is not
+    detected by either fit."""
     stage, rows, names = _stage(lookback_s)
     k_chain = rows.chain.stiffness[0].numpy()
     rng = np.random.default_rng(seed)
@@ -111,7 +111,7 @@ def _isolation(lookback_s: float | None, curvature: float, drift: float, seed: i
             if not contact:
                 assert not stage.detected.any()  # the bias alone stays under the threshold
         touched = names.index(segment)
-        levels.append(float(stage.level.max()))
+        levels.append(stage.level.copy())
         detected += bool(stage.detected.any())
         if stage.detected[touched] and stage.disk[touched] == disk:
             right += 1
@@ -139,5 +139,6 @@ def test_the_change_since_before_the_contact_names_the_disk_a_stiffness_error_hi
           f"force error {plain_err:.3f} → {moved_err:.3f}")
     assert moved >= plain + 0.3 and moved >= 0.9
     assert moved_err <= 0.5 * plain_err
-    # the policy's level is the plain fit's, trial for trial: detection and stop unchanged
-    np.testing.assert_allclose(levels, plain_levels, rtol=0, atol=1e-9)
+    # the policy's level is the plain fit's, on the segment the plain fit names, trial for
+    # trial: what the policy sees, so detection and the stop, is unchanged
+    np.testing.assert_allclose(np.array(levels), np.array(plain_levels), rtol=0, atol=1e-9)

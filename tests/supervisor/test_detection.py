@@ -321,6 +321,17 @@ def test_combining_shards_drawn_with_different_model_errors_is_refused(tmp_path:
     assert "different --model-error" in capsys.readouterr().err
 
 
+def test_a_run_no_longer_than_the_settle_window_is_refused(tmp_path: Path, capsys):
+    """Nothing is judged before loop.settle_s: such a suite would report no contact-free time
+    (negative minutes), so the command refuses it before simulating."""
+    from crguard.supervisor.detection.cli import main
+
+    assert main(["--duration", "0.2", "--out", str(tmp_path), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--duration 0.2 s is not longer than loop.settle_s" in err
+    assert not any(tmp_path.iterdir())
+
+
 def test_model_uncertainty_threshold_covers_a_miscalibrated_robot_at_rest(cfg):
     """A robot 10 % stiffer and 5 % heavier than its model, at rest under gravity: the
     residual the model reads there (−β at q̇ = 0: J_θᵀτ − G − Kq) is the calibration bias. It
