@@ -158,3 +158,20 @@ def no_leaked_threads() -> Iterator[None]:
             break
         time.sleep(0.01)
     assert not leaked, f"threads left running: {leaked}"
+
+
+@pytest.fixture(scope="session")
+def draw_chain_contact():
+    """``draw(rng, rows, force_n) -> (segment, disk, chain node, wrench)``: a point contact
+    of ``force_n`` N on the coupled chain ``rows`` (a ``ChainRows``) at a detectable disk
+    (distal 2–6, proximal 5–6), in a random direction in the disk plane; the wrench (6,) in
+    the disk's local frame."""
+    def draw(rng: np.random.Generator, rows, force_n: float):
+        segment = str(rng.choice(["distal", "proximal"]))
+        disk = int(rng.integers(2, 7)) if segment == "distal" else int(rng.integers(5, 7))
+        chain_disk = disk + (rows.parent_disks if segment == "distal" else 0)
+        node = int(rows.chain.disk_nodes[0, chain_disk - 1])
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        wrench = np.array([force_n * np.cos(angle), force_n * np.sin(angle), 0.0, 0.0, 0.0, 0.0])
+        return segment, disk, node, wrench
+    return draw

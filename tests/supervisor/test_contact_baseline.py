@@ -71,7 +71,8 @@ def _stage(lookback_s: float | None) -> tuple[ContactStage, ChainRows, list[str]
     return ContactStage(robot, names, est, "N", PERIOD_S, None, rows), rows, names
 
 
-def _isolation(lookback_s: float | None, curvature: float, drift: float, seed: int = 0
+def _isolation(draw, lookback_s: float | None, curvature: float, drift: float,
+               seed: int = 0
                ) -> tuple[float, float, list[np.ndarray]]:
     """Right-disk rate among the detected trials and median error of the reported force, over
     TRIALS random poses (modal coefficients within ±``curvature`` 1/m), disks (distal 2–6,
@@ -87,12 +88,7 @@ def _isolation(lookback_s: float | None, curvature: float, drift: float, seed: i
         q0 = rng.uniform(-curvature, curvature, (2, 6))
         q1 = q0 + rng.uniform(-drift, drift, (2, 6))
         delta = np.repeat(rng.uniform(-0.1, 0.1, 4), 3)  # per segment and bending axis
-        segment = str(rng.choice(["distal", "proximal"]))
-        disk = int(rng.integers(2, 7)) if segment == "distal" else int(rng.integers(5, 7))
-        chain_disk = disk + (rows.parent_disks if segment == "distal" else 0)
-        node = int(rows.chain.disk_nodes[0, chain_disk - 1])
-        angle = rng.uniform(0.0, 2.0 * np.pi)
-        wrench = np.array([FORCE_N * np.cos(angle), FORCE_N * np.sin(angle), 0.0, 0.0, 0.0, 0.0])
+        segment, disk, node, wrench = draw(rng, rows, FORCE_N)
         stage.reset()
         for q, contact in ((q0, False), (q1, True)):
             qc = rows.to_chain(torch.tensor(q))
@@ -120,21 +116,23 @@ def _isolation(lookback_s: float | None, curvature: float, drift: float, seed: i
     return right / detected, float(np.median(errors)), levels
 
 
-def test_at_a_held_pose_the_change_since_before_the_contact_is_the_contact_alone() -> None:
+def test_at_a_held_pose_the_change_since_before_the_contact_is_the_contact_alone(
+        draw_chain_contact) -> None:
     """Holding still, the bias cancels exactly: every trial names its disk, force to 1e-6."""
-    rate, error, _ = _isolation(LOOKBACK * PERIOD_S, 1.0, 0.0)
+    rate, error, _ = _isolation(draw_chain_contact, LOOKBACK * PERIOD_S, 1.0, 0.0)
     assert rate == 1.0 and error < 1e-6
 
 
 @pytest.mark.parametrize("curvature", [1.0, 3.0])
 def test_the_change_since_before_the_contact_names_the_disk_a_stiffness_error_hides(
-        curvature: float) -> None:
+        curvature: float, draw_chain_contact) -> None:
     """Measured (120 trials, seed 0, the pose moving by up to ±0.1 1/m per coefficient between
     the reference and the contact), among the detected trials: right disk at ±1 1/m 50 %
     plain, 99 % on the change, median force error 7.7 % → 1.3 %; at ±3 1/m 24 % and 100 %,
     19.6 % → 1.4 %."""
-    plain, plain_err, plain_levels = _isolation(None, curvature, 0.1)
-    moved, moved_err, levels = _isolation(LOOKBACK * PERIOD_S, curvature, 0.1)
+    plain, plain_err, plain_levels = _isolation(draw_chain_contact, None, curvature, 0.1)
+    moved, moved_err, levels = _isolation(draw_chain_contact, LOOKBACK * PERIOD_S, curvature,
+                                          0.1)
     print(f"±{curvature} 1/m: right disk plain {plain:.2f}, on the change {moved:.2f}; "
           f"force error {plain_err:.3f} → {moved_err:.3f}")
     assert moved >= plain + 0.3 and moved >= 0.9

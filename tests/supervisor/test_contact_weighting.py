@@ -38,7 +38,8 @@ def _stage(weighting: str, stiffness: float = 0.12, level_fit: str = "identity"
     return ContactStage(robot, names, est, "N", 1e-3, None, rows), rows, names
 
 
-def _isolation(weighting: str, curvature: float, seed: int = 0, level_fit: str = "identity"
+def _isolation(draw, weighting: str, curvature: float, seed: int = 0,
+               level_fit: str = "identity"
                ) -> tuple[float, float, list[float]]:
     """Right-disk rate and median error of the reported force over TRIALS random poses (modal
     coefficients within ±``curvature`` 1/m), disks (distal 2–6, proximal 5–6: the detectable
@@ -51,12 +52,7 @@ def _isolation(weighting: str, curvature: float, seed: int = 0, level_fit: str =
     for _ in range(TRIALS):
         q = rows.to_chain(torch.tensor(rng.uniform(-curvature, curvature, (2, 6))))
         kin = rows.chain.kinematics(q)
-        segment = str(rng.choice(["distal", "proximal"]))
-        disk = int(rng.integers(2, 7)) if segment == "distal" else int(rng.integers(5, 7))
-        chain_disk = disk + (rows.parent_disks if segment == "distal" else 0)
-        node = int(rows.chain.disk_nodes[0, chain_disk - 1])
-        angle = rng.uniform(0.0, 2.0 * np.pi)
-        wrench = np.array([FORCE_N * np.cos(angle), FORCE_N * np.sin(angle), 0.0, 0.0, 0.0, 0.0])
+        segment, disk, node, wrench = draw(rng, rows, FORCE_N)
         kq = k_chain @ q[0].numpy()
         error = np.concatenate([rng.uniform(-0.1, 0.1) * kq[a:a + 3] for a in (0, 3, 6, 9)])
         kappa = kin.jacobian[0, node].numpy().T @ wrench + error
@@ -79,13 +75,14 @@ def _isolation(weighting: str, curvature: float, seed: int = 0, level_fit: str =
 
 
 @pytest.mark.parametrize("curvature", [1.0, 3.0])
-def test_model_error_weighting_names_the_disk_a_stiffness_error_hides(curvature: float) -> None:
+def test_model_error_weighting_names_the_disk_a_stiffness_error_hides(
+        curvature: float, draw_chain_contact) -> None:
     """Measured (120 trials, seed 0): right disk at ±1 1/m 44 % (identity), 64 % (threshold),
     76 % (model_error), median force error 5.7 % → 1.9 %; at ±3 1/m, where the stiffness
     error outgrows the contact, 18 %, 33 %, 56 % and 21 % → 0.7 %."""
-    plain, plain_err, _ = _isolation("identity", curvature)
-    diag, _, _ = _isolation("threshold", curvature)
-    cov, cov_err, _ = _isolation("model_error", curvature)
+    plain, plain_err, _ = _isolation(draw_chain_contact, "identity", curvature)
+    diag, _, _ = _isolation(draw_chain_contact, "threshold", curvature)
+    cov, cov_err, _ = _isolation(draw_chain_contact, "model_error", curvature)
     print(f"±{curvature} 1/m: right disk identity {plain:.2f}, threshold {diag:.2f}, "
           f"model_error {cov:.2f}; force error {plain_err:.3f} → {cov_err:.3f}")
     assert cov >= plain + 0.2 and cov >= diag + 0.1
@@ -157,11 +154,12 @@ def test_non_finite_model_terms_fall_back_to_the_plain_fit() -> None:
     np.testing.assert_allclose(stage.force_local[distal, :2], [10.0, 5.0], atol=1e-6)
 
 
-def test_the_policy_level_comes_from_the_fit_level_fit_names() -> None:
+def test_the_policy_level_comes_from_the_fit_level_fit_names(draw_chain_contact) -> None:
     """``level_fit: identity`` (the default): under a weighting the policy's level is the
     unweighted fit's force magnitude, trial for trial; ``weighted``: the weighted fit's."""
-    _, _, plain = _isolation("identity", 1.0)
-    _, _, kept = _isolation("model_error", 1.0)
-    _, _, weighted = _isolation("model_error", 1.0, level_fit="weighted")
+    _, _, plain = _isolation(draw_chain_contact, "identity", 1.0)
+    _, _, kept = _isolation(draw_chain_contact, "model_error", 1.0)
+    _, _, weighted = _isolation(draw_chain_contact, "model_error", 1.0,
+                                level_fit="weighted")
     np.testing.assert_allclose(kept, plain, rtol=0, atol=1e-9)
     assert np.abs(np.subtract(weighted, plain)).max() > 0.5  # N: the fits do differ
