@@ -66,10 +66,10 @@ def test_grid_items_replace_the_default_values_and_bad_ones_say_how() -> None:
 
 def test_tune_runs_training_and_held_out_suites(tmp_path, capsys) -> None:
     """The smallest end-to-end run (two candidates, one contact-free and one contact run of
-    0.5 s at 200 Hz, eager model): tune.json holds the pick, both seeds' records and the
-    JSON line's keys."""
+    0.6 s at 200 Hz, just past the 0.5 s settle window; eager model): tune.json holds the
+    pick, both seeds' records and the JSON line's keys."""
     rc = detection_main(["--tune", "--contact-free", "1", "--with-contact", "1",
-                         "--duration", "0.5", "--rate", "200", "--no-compile", "--no-figures",
+                         "--duration", "0.6", "--rate", "200", "--no-compile", "--no-figures",
                          "--quiet", "--seed", "3",
                          "--grid", "estimators.thresholds.model_uncertainty.inertia=0.1",
                          "--grid", "estimators.thresholds.model_uncertainty.friction=1.0",
@@ -101,7 +101,7 @@ def test_a_custom_setting_is_compared_beside_the_given_one(tmp_path, capsys) -> 
     policy only) and appears in the record; a bad one is refused with the format."""
     rc = detection_main(["--settings", "shipped", "--setting",
                          "low4:policy.default_thresholds.low=4,policy.debounce_cycles=5",
-                         "--contact-free", "1", "--with-contact", "0", "--duration", "0.5",
+                         "--contact-free", "1", "--with-contact", "0", "--duration", "0.6",
                          "--rate", "200", "--no-compile", "--no-figures", "--quiet",
                          "--out", str(tmp_path)])
     assert rc == 0
