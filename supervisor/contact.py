@@ -77,8 +77,7 @@ class ContactStage:
         #: hysteresis), gives the policy's level
         self.weighting = self.wrench_cfg.weighting
         lookback_s = self.wrench_cfg.baseline_lookback_s
-        self.uses_baseline = lookback_s is not None
-        self.level_from_plain = self.uses_baseline or (
+        self.level_from_plain = lookback_s is not None or (
             self.weighting != "identity" and self.wrench_cfg.level_fit == "identity")
         plain_cfg = self.wrench_cfg.model_copy(update={"weighting": "identity"})
         self._plain = ([WrenchSolver(robot.segments[name].params, disks[i], plain_cfg)
@@ -378,6 +377,13 @@ class ContactStage:
                                               self._jac[i])
         else:
             self.level[i] = float(math.hypot(force[0], force[1]))
+
+    @property
+    def uses_baseline(self) -> bool:
+        """Whether the contact is placed on the residual's change since before it
+        (``estimators.wrench.baseline_lookback_s``): the stage then needs every cycle's
+        residual, contact-free ones too (:meth:`contact_free`)."""
+        return bool(self._bases)
 
     def contact_free(self, residual: FloatArray, valid: npt.NDArray[np.bool_]) -> None:
         """What :meth:`update` does with ``residual`` (P, n) on a cycle its caller knows to
