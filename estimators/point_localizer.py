@@ -69,6 +69,8 @@ class PointLocalizer:
         self.runner_up = 0
         self.margin = math.nan  # (runner-up residual − chosen) / ‖r‖_W, 0 … 1
         self.residuals = self._res  # (D,) at every candidate
+        self.forces = self._lam  # (D, 2) [f_x, f_y] N at every candidate
+        self.index = -1  # the chosen disk's index into the candidates
 
     def localize(self, r: np.ndarray, jac: np.ndarray) -> None:
         """Localize ``r`` (n,) N·m² over the candidates' body Jacobians ``jac`` (D, 6, n)."""
@@ -138,6 +140,7 @@ class PointLocalizer:
             chosen = cur
         runner = second if chosen == best else best
         solver._current[0] = chosen
+        self.index = chosen
         np.multiply(r, r, out=self._r2)
         norm_r = math.sqrt(float(np.dot(self._r2, self.weights)))
         margin = (fits[runner] - fits[chosen]) / max(norm_r, 1e-300)

@@ -145,6 +145,7 @@ class ContactStage:
         self._chain_jac: FloatArray = np.zeros((1, len(cand), 6, 2 * n))
         self._chain_r: FloatArray = np.zeros((1, 2 * n))
         self._chain_thr: FloatArray = np.zeros(2 * n)
+        self._chain_force: FloatArray = np.zeros(3)  # N, local frame
 
     def _set_up_weighting(self, robot: Robot, n: int, p: int, noise: FloatArray) -> None:
         """Buffers of `estimators.wrench.weighting` (docs/model.md §10): the solvers' own
@@ -280,7 +281,8 @@ class ContactStage:
             return
         jac = self._chain_jac[0]
         r0 = r[0]
-        if self._bases and self._bases[0].contact():  # the change since before the contact
+        held = bool(self._bases) and self._bases[0].contact()
+        if held:  # the disk from the change since before the contact
             r0 = np.subtract(r0, self._bases[0].value, out=self._fit_r)
         if self.weighting == "threshold":
             _threshold_weights(self.chain_solver.weights, self._chain_base_weights,
@@ -294,28 +296,34 @@ class ContactStage:
                                          self._chain_white_jac, self._design_rows):
                 r0, jac = self._chain_white_r, self._chain_white_jac
         fast = self._chain_fast
+        force = self._chain_force
         if fast is not None:
             fast.localize(r0, jac)
-            chain_disk, s_c, fx, fy = fast.disk, fast.s_c, fast.force[0], fast.force[1]
+            chain_disk, s_c, index = fast.disk, fast.s_c, fast.index
+            force[:2], force[2] = fast.force, 0.0
             fit, margin = fast.residual, fast.margin
         else:
             loc = self.chain_solver.localize(r0[None], jac[None], detect=self._detect)
             chain_disk, s_c = int(loc.disk[0]), float(loc.s_c[0])
-            fx, fy = loc.wrench[0, 0], loc.wrench[0, 1]
+            index = int(np.flatnonzero(self.chain_solver.disk_numbers == chain_disk)[0])
+            force[:] = loc.wrench[0, :3]
             fit, margin = float(loc.residual[0]), float(loc.margin[0])
         row, disk = chain.segment_disk(chain_disk)
         self.detected[row] = True
-        if self.unit != "ratio":
-            plain = self._chain_plain
-            if plain is None:
-                self.level[row] = float(math.hypot(fx, fy))
-            else:  # on the segment the plain fit names: the policy sees the plain fit alone
-                level, plain_disk = self._plain_level(plain, self._chain_plain_fast,
-                                                      self._chain_r[0], self._chain_jac[0])
+        plain = self._chain_plain
+        if plain is not None and (held or self.unit != "ratio"):
+            # the force at the chosen disk from the residual as it is (`held`); the level
+            # on the segment the plain fit names: the policy sees the plain fit alone
+            level, plain_disk = self._plain_fit(plain, self._chain_plain_fast, self._chain_r[0],
+                                                self._chain_jac[0], index if held else None,
+                                                force)
+            if self.unit != "ratio":
                 self.level[chain.segment_disk(plain_disk)[0]] = level
+        elif self.unit != "ratio":
+            self.level[row] = float(math.hypot(force[0], force[1]))
         self.disk[row] = disk
         self.s_c[row] = s_c - chain.parent_length if row == c else s_c
-        self.force_local[row, 0], self.force_local[row, 1] = fx, fy  # f_z = 0 (point)
+        self.force_local[row] = force
         self.fit_residual[row] = fit
         self.margin[row] = margin
 
@@ -348,7 +356,8 @@ class ContactStage:
         self.detected[i] = True
         jac = self._jac[i]
         fit_r = r
-        if self._bases and self._bases[i].contact():  # the change since before the contact
+        held = bool(self._bases) and self._bases[i].contact()
+        if held:  # the disk from the change since before the contact
             fit_r = np.subtract(r, self._bases[i].value, out=self._fit_r)
         if self.weighting == "threshold":
             _threshold_weights(self.solvers[i].weights, self._base_weights[i], self._noise,
@@ -361,21 +370,26 @@ class ContactStage:
                 fit_r, jac = self._white_r, self._white_jac
         if fast is not None:
             fast.localize(fit_r, jac)
-            self.disk[i], self.s_c[i] = fast.disk, fast.s_c
+            self.disk[i], self.s_c[i], index = fast.disk, fast.s_c, fast.index
             self.force_local[i, :2], self.force_local[i, 2] = fast.force, 0.0
             self.fit_residual[i], self.margin[i] = fast.residual, fast.margin
         else:
             loc = self.solvers[i].localize(fit_r[None], jac[None], detect=self._detect)
             self.disk[i], self.s_c[i] = int(loc.disk[0]), float(loc.s_c[0])
+            index = int(np.flatnonzero(self.solvers[i].disk_numbers == self.disk[i])[0])
             self.force_local[i] = loc.wrench[0, :3]
             self.fit_residual[i], self.margin[i] = float(loc.residual[0]), float(loc.margin[0])
         force = self.force_local[i]
+        if self.level_from_plain and (held or not ratio):
+            # the force at the chosen disk from the residual as it is (`held`); the policy's
+            # level from the unweighted fit at its own disk
+            level, _ = self._plain_fit(self._plain[i], self._plain_fast[i], r, self._jac[i],
+                                       index if held else None, force)
+            if not ratio:
+                self.level[i] = level
         if ratio:
             self.level[i] = self._ratio(r, self.threshold[i])
-        elif self.level_from_plain:  # the policy's level from the unweighted fit
-            self.level[i], _ = self._plain_level(self._plain[i], self._plain_fast[i], r,
-                                              self._jac[i])
-        else:
+        elif not self.level_from_plain:
             self.level[i] = float(math.hypot(force[0], force[1]))
 
     @property
@@ -409,16 +423,26 @@ class ContactStage:
         elif valid:
             base.quiet(r)
 
-    def _plain_level(self, solver: WrenchSolver, fast: PointLocalizer | None, r: FloatArray,
-                     jac: FloatArray) -> tuple[float, int]:
-        """The force magnitude (N) of the unweighted fit of ``r`` at its own best disk, and
-        that disk (1-based, the solver's numbering): the level the policy compares, under a
-        weighting with `level_fit: identity` or on a pre-contact baseline. The chain puts it
-        on the segment this disk is on, so the policy sees what the plain fit alone gives it."""
+    def _plain_fit(self, solver: WrenchSolver, fast: PointLocalizer | None, r: FloatArray,
+                   jac: FloatArray, at: int | None, force: FloatArray) -> tuple[float, int]:
+        """The unweighted fit of the residual as it is, ``r``: the force magnitude (N) at its
+        own best disk and that disk (1-based, the solver's numbering), the level the policy
+        compares (under a weighting with `level_fit: identity`, or on a pre-contact
+        baseline); the chain puts it on the segment this disk is on. With ``at`` (a candidate
+        index) it also writes its force at that disk into ``force`` (3,), N, local frame.
+
+        On a pre-contact baseline the disk comes from the change since before the contact,
+        which a bias that was there before does not pull, and the force from the residual as
+        it is at that disk: a contact that rose more slowly than the lookback is partly in the
+        reference, and the change alone would read it short for as long as it lasts."""
         if fast is not None:
             fast.localize(r, jac)
+            if at is not None:
+                force[:2], force[2] = fast.forces[at], 0.0
             return float(math.hypot(fast.force[0], fast.force[1])), fast.disk
         loc = solver.localize(r[None], jac[None], detect=self._detect)
+        if at is not None:
+            force[:] = loc.wrenches[0, at, :3]
         return float(math.hypot(loc.wrench[0, 0], loc.wrench[0, 1])), int(loc.disk[0])
 
     def reset(self) -> None:

@@ -72,31 +72,34 @@ def _stage(lookback_s: float | None) -> tuple[ContactStage, ChainRows, list[str]
 
 
 def _isolation(draw, lookback_s: float | None, curvature: float, drift: float,
-               seed: int = 0
-               ) -> tuple[float, float, list[np.ndarray]]:
-    """Right-disk rate among the detected trials and median error of the reported force, over
-    TRIALS random poses (modal coefficients within ±``curvature`` 1/m), disks (distal 2–6,
+               seed: int = 0, lead: float = 0.0) -> dict:
+    """TRIALS random poses (modal coefficients within ±``curvature`` 1/m), disks (distal 2–6,
     proximal 5–6), directions and stiffness errors; the pose moves by up to ±``drift`` 1/m per
-    coefficient between the contact-free cycles and the contact. Also the policy's level of
-    every trial per segment (N): a trial whose residual stays under its threshold is not
-    detected by either fit."""
+    coefficient between the contact-free cycles and the contact, and a share ``lead`` of the
+    contact is already there, under the threshold, on the contact-free cycles (a contact that
+    rose more slowly than the lookback). Among the detected trials: ``rate``, the right-disk
+    share; ``error``, the median error of the reported force at the right disk; ``off_plain``,
+    the largest distance (N) between that force and the unweighted fit of the residual as it
+    is at that disk (the general QP path, ``WrenchSolver.solve_at_disk``). ``levels``: the
+    policy's level of every trial per segment (N)."""
     stage, rows, names = _stage(lookback_s)
     k_chain = rows.chain.stiffness[0].numpy()
+    plain = stage._chain_plain or stage.chain_solver
     rng = np.random.default_rng(seed)
-    right, detected, errors, levels = 0, 0, [], []
+    right, detected, errors, levels, off_plain = 0, 0, [], [], 0.0
     for _ in range(TRIALS):
         q0 = rng.uniform(-curvature, curvature, (2, 6))
         q1 = q0 + rng.uniform(-drift, drift, (2, 6))
         delta = np.repeat(rng.uniform(-0.1, 0.1, 4), 3)  # per segment and bending axis
         segment, disk, node, wrench = draw(rng, rows, FORCE_N)
         stage.reset()
+        early = False
         for q, contact in ((q0, False), (q1, True)):
             qc = rows.to_chain(torch.tensor(q))
             kin = rows.chain.kinematics(qc)
             kq = k_chain @ qc[0].numpy()
-            kappa = delta * kq
-            if contact:
-                kappa = kappa + kin.jacobian[0, node].numpy().T @ wrench
+            share = 1.0 if contact else lead
+            kappa = delta * kq + share * (kin.jacobian[0, node].numpy().T @ wrench)
             kq_rows = rows.from_chain(torch.as_tensor(kq).unsqueeze(0)).numpy()
             zero = np.zeros_like(kq_rows)
             stage.set_model_terms(np.abs(kq_rows), zero, zero)
@@ -104,23 +107,33 @@ def _isolation(draw, lookback_s: float | None, curvature: float, drift: float,
             residual = rows.from_chain(torch.as_tensor(kappa).unsqueeze(0)).numpy()
             for _ in range(1 if contact else LOOKBACK + 3):
                 stage.update(residual, np.ones(2, dtype=bool))
-            if not contact:
-                assert not stage.detected.any()  # the bias alone stays under the threshold
+            if not contact and stage.detected.any():
+                assert lead > 0.0  # the bias alone stays under the threshold
+                early = True  # the contact's lead already crossed it: not this case
+                break
+        if early:
+            continue
         touched = names.index(segment)
         levels.append(stage.level.copy())
         detected += bool(stage.detected.any())
         if stage.detected[touched] and stage.disk[touched] == disk:
             right += 1
-            reported = float(np.hypot(*stage.force_local[touched, :2]))
-            errors.append(abs(reported - FORCE_N) / FORCE_N)
-    return right / detected, float(np.median(errors)), levels
+            reported = stage.force_local[touched, :2]
+            errors.append(abs(float(np.hypot(*reported)) - FORCE_N) / FORCE_N)
+            chain_disk = disk + (rows.parent_disks if segment == "distal" else 0)
+            at = plain.solve_at_disk(stage._chain_r, stage._chain_jac, [chain_disk])
+            off_plain = max(off_plain, float(np.abs(reported - at.wrench[0, :2]).max()))
+    return {"rate": right / detected, "error": float(np.median(errors)),
+            "off_plain": off_plain, "levels": levels, "detected": detected}
 
 
-def test_at_a_held_pose_the_change_since_before_the_contact_is_the_contact_alone(
+def test_at_a_held_pose_the_change_names_every_disk_and_the_force_is_the_residual_at_it(
         draw_chain_contact) -> None:
-    """Holding still, the bias cancels exactly: every trial names its disk, force to 1e-6."""
-    rate, error, _ = _isolation(draw_chain_contact, LOOKBACK * PERIOD_S, 1.0, 0.0)
-    assert rate == 1.0 and error < 1e-6
+    """Holding still, the bias cancels from the change exactly: every trial names its disk.
+    The force is the residual's as it is at that disk (bias included), as the general QP path
+    fits it."""
+    got = _isolation(draw_chain_contact, LOOKBACK * PERIOD_S, 1.0, 0.0)
+    assert got["rate"] == 1.0 and got["off_plain"] < 1e-6
 
 
 @pytest.mark.parametrize("curvature", [1.0, 3.0])
@@ -128,15 +141,29 @@ def test_the_change_since_before_the_contact_names_the_disk_a_stiffness_error_hi
         curvature: float, draw_chain_contact) -> None:
     """Measured (120 trials, seed 0, the pose moving by up to ±0.1 1/m per coefficient between
     the reference and the contact), among the detected trials: right disk at ±1 1/m 50 %
-    plain, 99 % on the change, median force error 7.7 % → 1.3 %; at ±3 1/m 24 % and 100 %,
-    19.6 % → 1.4 %."""
-    plain, plain_err, plain_levels = _isolation(draw_chain_contact, None, curvature, 0.1)
-    moved, moved_err, levels = _isolation(draw_chain_contact, LOOKBACK * PERIOD_S, curvature,
-                                          0.1)
-    print(f"±{curvature} 1/m: right disk plain {plain:.2f}, on the change {moved:.2f}; "
-          f"force error {plain_err:.3f} → {moved_err:.3f}")
-    assert moved >= plain + 0.3 and moved >= 0.9
-    assert moved_err <= 0.5 * plain_err
+    plain, 99 % on the change; at ±3 1/m 24 % and 100 %."""
+    plain = _isolation(draw_chain_contact, None, curvature, 0.1)
+    moved = _isolation(draw_chain_contact, LOOKBACK * PERIOD_S, curvature, 0.1)
+    print(f"±{curvature} 1/m: right disk plain {plain['rate']:.2f}, on the change "
+          f"{moved['rate']:.2f}; force error at the right disk {plain['error']:.3f}, "
+          f"{moved['error']:.3f}")
+    assert moved["rate"] >= plain["rate"] + 0.3 and moved["rate"] >= 0.9
+    assert moved["off_plain"] < 1e-6  # the force: the residual as it is, at that disk
     # the policy's level is the plain fit's, on the segment the plain fit names, trial for
     # trial: what the policy sees, so detection and the stop, is unchanged
-    np.testing.assert_allclose(np.array(levels), np.array(plain_levels), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.array(moved["levels"]), np.array(plain["levels"]),
+                               rtol=0, atol=1e-9)
+
+
+def test_a_contact_already_half_there_before_it_crossed_the_threshold_is_read_whole(
+        draw_chain_contact) -> None:
+    """Half the contact is in the reference (a slow rise): the change alone would read it
+    half short for as long as it lasts. Held still, the reported force is within the
+    bias's error of the whole contact, at the disk the change names."""
+    got = _isolation(draw_chain_contact, LOOKBACK * PERIOD_S, 1.0, 0.0, lead=0.5)
+    plain = _isolation(draw_chain_contact, None, 1.0, 0.0, lead=0.5)
+    print(f"lead 0.5: {got['detected']} trials; right disk {got['rate']:.2f} (plain "
+          f"{plain['rate']:.2f}); force error {got['error']:.3f} (plain {plain['error']:.3f})")
+    assert got["detected"] >= TRIALS // 4
+    assert got["rate"] == 1.0 and got["off_plain"] < 1e-6
+    assert got["error"] < 0.25  # the change alone: 0.5
