@@ -89,6 +89,11 @@ estimators:
                                            # another shape (the simulated robot's linearized
                                            # plant) can move the disk to a neighbour
                                            # (docs/validation.md, docs/known-issues.md)
+    baseline_lookback_s: 0.05              # s: the disk from the residual's change since
+                                           # 50 ms before it crossed its threshold, so the
+                                           # bias of a robot off its file cancels; the force
+                                           # and the level (so the stop) from the residual
+                                           # as it is (docs/model.md §10, docs/validation.md)
   coupling: coupled                        # two segments: one observer on the coupled chain,
                                            # localization over both segments' disks (names the
                                            # touched one); per_segment: the paper's lumped model
