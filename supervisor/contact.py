@@ -83,6 +83,12 @@ class ContactStage:
         self._plain = ([WrenchSolver(robot.segments[name].params, disks[i], plain_cfg)
                         for i, name in enumerate(self.names)] if self.level_from_plain else [])
         self._plain_fast = [_point_localizer(s) for s in self._plain]
+        #: unweighted, the fit for the disk and the plain fit share their design: one pass
+        self._paired = self.weighting == "identity" and self.level_from_plain
+        if self._paired:
+            for fast, plain_fast in zip(self._fast, self._plain_fast, strict=True):
+                if fast is not None and plain_fast is not None:
+                    fast.pair(plain_fast)
         self.coupling = coupling
         self._order = list(range(p))
         if coupling is not None:  # the child first: its contact loads the parent
@@ -141,6 +147,8 @@ class ContactStage:
                              if self.level_from_plain else None)
         self._chain_plain_fast = (None if self._chain_plain is None
                                   else _point_localizer(self._chain_plain))
+        if self._paired and self._chain_fast is not None and self._chain_plain_fast is not None:
+            self._chain_fast.pair(self._chain_plain_fast)
         self._chain_cand = cand
         self._chain_jac: FloatArray = np.zeros((1, len(cand), 6, 2 * n))
         self._chain_r: FloatArray = np.zeros((1, 2 * n))
@@ -297,8 +305,12 @@ class ContactStage:
                 r0, jac = self._chain_white_r, self._chain_white_jac
         fast = self._chain_fast
         force = self._chain_force
+        paired = self._paired and fast is not None and self._chain_plain_fast is not None
         if fast is not None:
-            fast.localize(r0, jac)
+            if paired:  # and the plain fit of the residual as it is, in the same pass
+                fast.localize_pair(r0, self._chain_r[0], jac)
+            else:
+                fast.localize(r0, jac)
             chain_disk, s_c, index = fast.disk, fast.s_c, fast.index
             force[:2], force[2] = fast.force, 0.0
             fit, margin = fast.residual, fast.margin
@@ -316,7 +328,7 @@ class ContactStage:
             # on the segment the plain fit names: the policy sees the plain fit alone
             level, plain_disk = self._plain_fit(plain, self._chain_plain_fast, self._chain_r[0],
                                                 self._chain_jac[0], index if held else None,
-                                                force)
+                                                force, paired)
             if self.unit != "ratio":
                 self.level[chain.segment_disk(plain_disk)[0]] = level
         elif self.unit != "ratio":
@@ -368,8 +380,12 @@ class ContactStage:
             if self._whiten.whiten(sigma, fit_r, jac, self._white_r, self._white_jac,
                                    self._design_rows):
                 fit_r, jac = self._white_r, self._white_jac
+        paired = self._paired and fast is not None and self._plain_fast[i] is not None
         if fast is not None:
-            fast.localize(fit_r, jac)
+            if paired:  # and the plain fit of the residual as it is, in the same pass
+                fast.localize_pair(fit_r, r, jac)
+            else:
+                fast.localize(fit_r, jac)
             self.disk[i], self.s_c[i], index = fast.disk, fast.s_c, fast.index
             self.force_local[i, :2], self.force_local[i, 2] = fast.force, 0.0
             self.fit_residual[i], self.margin[i] = fast.residual, fast.margin
@@ -384,7 +400,7 @@ class ContactStage:
             # the force at the chosen disk from the residual as it is (`held`); the policy's
             # level from the unweighted fit at its own disk
             level, _ = self._plain_fit(self._plain[i], self._plain_fast[i], r, self._jac[i],
-                                       index if held else None, force)
+                                       index if held else None, force, paired)
             if not ratio:
                 self.level[i] = level
         if ratio:
@@ -424,19 +440,22 @@ class ContactStage:
             base.quiet(r)
 
     def _plain_fit(self, solver: WrenchSolver, fast: PointLocalizer | None, r: FloatArray,
-                   jac: FloatArray, at: int | None, force: FloatArray) -> tuple[float, int]:
+                   jac: FloatArray, at: int | None, force: FloatArray, fitted: bool = False
+                   ) -> tuple[float, int]:
         """The unweighted fit of the residual as it is, ``r``: the force magnitude (N) at its
         own best disk and that disk (1-based, the solver's numbering), the level the policy
         compares (under a weighting with `level_fit: identity`, or on a pre-contact
         baseline); the chain puts it on the segment this disk is on. With ``at`` (a candidate
         index) it also writes its force at that disk into ``force`` (3,), N, local frame.
+        ``fitted``: ``fast`` already holds this fit (:meth:`PointLocalizer.localize_pair`).
 
         On a pre-contact baseline the disk comes from the change since before the contact,
         which a bias that was there before does not pull, and the force from the residual as
         it is at that disk: a contact that rose more slowly than the lookback is partly in the
         reference, and the change alone would read it short for as long as it lasts."""
         if fast is not None:
-            fast.localize(r, jac)
+            if not fitted:
+                fast.localize(r, jac)
             if at is not None:
                 force[:2], force[2] = fast.forces[at], 0.0
             return float(math.hypot(fast.force[0], fast.force[1])), fast.disk

@@ -81,6 +81,74 @@ def test_degenerate_design_goes_to_proxsuite(robot) -> None:  # type: ignore[no-
     assert fast.solver.qp_solves == general.qp_solves >= 1
 
 
+@pytest.mark.parametrize("bound", [200.0, 15.0])
+def test_a_pair_equals_two_general_localizations(robot, bound) -> None:  # type: ignore[no-untyped-def]
+    """Two residuals on one Jacobian in one pass (``localize_pair``): a contact moving over
+    the disks, and a second contact elsewhere plus a bias; each row against ``localize`` on
+    a twin solver of its own (its own hysteresis) every call, the box edges exercised at
+    15 N; then a degenerate design (ε = 0, a disk blind to f_y) through proxsuite in both
+    rows."""
+    seg = robot.segments["distal"]
+    params = seg.params
+    cfg = {"force_bound_n": bound}
+    general = [WrenchSolver(params, seg.disk_positions, cfg) for _ in range(2)]
+    first, second = (PointLocalizer(WrenchSolver(params, seg.disk_positions, cfg))
+                     for _ in range(2))
+    first.pair(second)
+    rng = np.random.default_rng(5)
+    detect = np.ones(1, dtype=bool)
+    for _ in range(3):  # poses
+        q = torch.as_tensor(rng.uniform(-1.5, 1.5, size=(1, 6)))
+        jac = general[0].jacobians(q).numpy()
+        bias = rng.normal(scale=0.3, size=jac.shape[-1])
+        for disk, other in ((4, 2), (5, 2), (5, 6), (3, 6), (6, 1), (2, 1)):
+            r1 = _kappa(params, q, seg.disk_positions[disk - 1], rng.normal(scale=12.0, size=2))
+            r2 = bias + _kappa(params, q, seg.disk_positions[other - 1],
+                               rng.normal(scale=12.0, size=2) + 10.0)
+            first.localize_pair(r1, r2, jac[0])
+            for fast, solver, r in ((first, general[0], r1), (second, general[1], r2)):
+                _same(fast, solver.localize(r[None], jac, detect=detect))
+                assert fast.index == int(np.flatnonzero(solver.disk_numbers == fast.disk)[0])
+                np.testing.assert_allclose(fast.forces[fast.index], fast.force, rtol=0, atol=0)
+        for solver in (*general, first.solver, second.solver):
+            solver.reset()
+    assert [first.solver.box_solves, second.solver.box_solves] == [
+        g.box_solves for g in general]
+    if bound < 20.0:
+        assert first.solver.box_solves > 0 and second.solver.box_solves > 0
+    eps0 = {"regularization": 0.0}
+    general = [WrenchSolver(params, seg.disk_positions, eps0) for _ in range(2)]
+    first, second = (PointLocalizer(WrenchSolver(params, seg.disk_positions, eps0))
+                     for _ in range(2))
+    first.pair(second)
+    q = torch.full((1, 6), 0.3, dtype=torch.float64)
+    jac = general[0].jacobians(q).numpy().copy()
+    jac[0, 1, 1, :] = 0.0  # disk 2: f_y unobservable
+    r1 = _kappa(params, q, seg.disk_positions[3], [18.0, -9.0])
+    r2 = _kappa(params, q, seg.disk_positions[5], [-6.0, 11.0])
+    first.localize_pair(r1, r2, jac[0])
+    for fast, solver, r in ((first, general[0], r1), (second, general[1], r2)):
+        _same(fast, solver.localize(r[None], jac))
+        assert fast.solver.qp_solves == solver.qp_solves >= 1
+    assert (first.disk, second.disk) == (4, 6)
+
+
+def test_a_pair_needs_one_design(robot) -> None:  # type: ignore[no-untyped-def]
+    """Other weights (or candidates, regularization, force bound) cannot share the design;
+    ``localize_pair`` without ``pair`` is refused."""
+    seg = robot.segments["distal"]
+    first = PointLocalizer(WrenchSolver(seg.params, seg.disk_positions, {}))
+    weighted = WrenchSolver(seg.params, seg.disk_positions, {})
+    weighted.weights[:] = 2.0
+    with pytest.raises(ValueError, match="same candidates, weights"):
+        first.pair(PointLocalizer(weighted))
+    with pytest.raises(ValueError, match="same candidates"):
+        first.pair(PointLocalizer(WrenchSolver(seg.params, seg.disk_positions,
+                                               {"candidate_disks": (2, 3, 4)})))
+    with pytest.raises(RuntimeError, match="pair"):
+        first.localize_pair(np.zeros(6), np.zeros(6), np.zeros((6, 6, 6)))
+
+
 def test_refuses_other_contact_types(robot) -> None:  # type: ignore[no-untyped-def]
     seg = robot.segments["distal"]
     with pytest.raises(ValueError, match="point contacts only"):
