@@ -31,7 +31,6 @@ class _Buffers:
     laid out (D, 2, k) so each numpy call serves every right-hand side."""
 
     def __init__(self, d: int, n: int, k: int) -> None:
-        self.k = k
         self.rs = np.zeros((k, n))  # the residuals, one per row
         self.rs_t = self.rs.T  # (n, k) view
         self.b = np.empty((d, 2, k))  # AᵀWr
@@ -114,6 +113,11 @@ class PointLocalizer:
                              "same candidates, weights, regularization and force bound")
         self._two = _Buffers(a.n_candidates, a.n_coords, 2)
         self._partner = other
+
+    @property
+    def paired(self) -> bool:
+        """Whether :meth:`pair` named a partner (so :meth:`localize_pair` may be called)."""
+        return self._partner is not None
 
     def localize(self, r: np.ndarray, jac: np.ndarray) -> None:
         """Localize ``r`` (n,) N·m² over the candidates' body Jacobians ``jac`` (D, 6, n)."""

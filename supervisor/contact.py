@@ -84,11 +84,16 @@ class ContactStage:
                         for i, name in enumerate(self.names)] if self.level_from_plain else [])
         self._plain_fast = [_point_localizer(s) for s in self._plain]
         #: unweighted, the fit for the disk and the plain fit share their design: one pass
-        self._paired = self.weighting == "identity" and self.level_from_plain
-        if self._paired:
-            for fast, plain_fast in zip(self._fast, self._plain_fast, strict=True):
+        #: (per row; the chain's in `_build_chain`)
+        pairable = self.weighting == "identity" and self.level_from_plain
+        self._paired = [False] * p
+        if pairable:
+            for i, (fast, plain_fast) in enumerate(zip(self._fast, self._plain_fast,
+                                                       strict=True)):
                 if fast is not None and plain_fast is not None:
                     fast.pair(plain_fast)
+                    self._paired[i] = True
+        self._chain_paired = pairable  # `_build_chain` pairs the chain's localizers if so
         self.coupling = coupling
         self._order = list(range(p))
         if coupling is not None:  # the child first: its contact loads the parent
@@ -147,8 +152,10 @@ class ContactStage:
                              if self.level_from_plain else None)
         self._chain_plain_fast = (None if self._chain_plain is None
                                   else _point_localizer(self._chain_plain))
-        if self._paired and self._chain_fast is not None and self._chain_plain_fast is not None:
-            self._chain_fast.pair(self._chain_plain_fast)
+        fast, plain_fast = self._chain_fast, self._chain_plain_fast
+        if self._chain_paired and fast is not None and plain_fast is not None:
+            fast.pair(plain_fast)
+        self._chain_paired = fast is not None and fast.paired
         self._chain_cand = cand
         self._chain_jac: FloatArray = np.zeros((1, len(cand), 6, 2 * n))
         self._chain_r: FloatArray = np.zeros((1, 2 * n))
@@ -305,7 +312,7 @@ class ContactStage:
                 r0, jac = self._chain_white_r, self._chain_white_jac
         fast = self._chain_fast
         force = self._chain_force
-        paired = self._paired and fast is not None and self._chain_plain_fast is not None
+        paired = self._chain_paired
         if fast is not None:
             if paired:  # and the plain fit of the residual as it is, in the same pass
                 fast.localize_pair(r0, self._chain_r[0], jac)
@@ -380,7 +387,7 @@ class ContactStage:
             if self._whiten.whiten(sigma, fit_r, jac, self._white_r, self._white_jac,
                                    self._design_rows):
                 fit_r, jac = self._white_r, self._white_jac
-        paired = self._paired and fast is not None and self._plain_fast[i] is not None
+        paired = self._paired[i]
         if fast is not None:
             if paired:  # and the plain fit of the residual as it is, in the same pass
                 fast.localize_pair(fit_r, r, jac)
