@@ -84,7 +84,8 @@ class WireRobot:
         #: skin frames to send every cycle, wire disk id → (contact, force N); empty: none
         self.skin: dict[int, tuple[bool, float]] = {}
         self.commands: list[ReceivedCommand] = []
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the commands received
+        self._frame_lock = threading.Lock()  # one pose per frame: strings and motors together
         self._service: Service | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -115,21 +116,29 @@ class WireRobot:
     def set_pose(self, poses: list[torch.Tensor], torques: list[np.ndarray] | None = None
                  ) -> None:
         """Send these modal coefficients (one (1, n) tensor per segment) and capstan torques
-        (N·m, (2,) per segment; default zero) from now on, quantized like the hardware."""
+        (N·m, (2,) per segment; default zero) from now on, quantized like the hardware.
+        Every reading is computed first and swapped in at once, under the lock the send
+        thread holds for a frame: a robot's pose does not jump segment by segment."""
         service = self._service
         assert service is not None, "wire_to(service) first"
         cfg = CanMotorConfig()
+        strings = [list(c) for c in self.string_counts]
+        counts, currents = list(self.motor_counts), list(self.motor_current_a)
         for k, (name, q) in enumerate(zip(service.names, poses, strict=True)):
             seg = service.robot.segments[name]
             readings = seg.sensor_readings(q)[0].numpy()
             mpc = np.array([e.metres_per_count for e in seg.config.string_encoders])
-            self.string_counts[k] = [int(round(x)) for x in readings[:4] / mpc]
+            strings[k] = [int(round(x)) for x in readings[:4] / mpc]
             axes = service.config.segments[name].capstan_axes
             assert axes is not None
             for j, axis in enumerate(axes):
-                self.motor_counts[axis] = int(round(float(readings[4 + j]) / cfg.rad_per_count))
+                counts[axis] = int(round(float(readings[4 + j]) / cfg.rad_per_count))
                 tau = 0.0 if torques is None else float(torques[k][j])
-                self.motor_current_a[axis] = tau / cfg.nm_per_a
+                currents[axis] = tau / cfg.nm_per_a
+        with self._frame_lock:
+            self.string_counts[:] = strings
+            self.motor_counts[:] = counts
+            self.motor_current_a[:] = currents
 
     def start(self) -> WireRobot:
         self._thread = threading.Thread(target=self._run, name="crguard-test-wire", daemon=True)
@@ -141,17 +150,18 @@ class WireRobot:
         k = 0
         while not self._stop.is_set():
             now = time.monotonic()
-            if self.strings_on.is_set():
-                t_us = int((now - t0) * 1e6) + self.clock_offset_us
-                for emitter, counts in zip(self.string_emitters, self.string_counts,
-                                           strict=True):
-                    emitter.emit(self.seq, t_us, counts, self.fault_flags)
-                self.last_string_send = now
-            self.seq = (self.seq + 1) & 0xFFFF_FFFF
-            if self.motors_on.is_set():
-                for axis in range(4):
-                    self.transport.emit_motor(axis, self.motor_counts[axis],
-                                              self.motor_current_a[axis])
+            with self._frame_lock:
+                if self.strings_on.is_set():
+                    t_us = int((now - t0) * 1e6) + self.clock_offset_us
+                    for emitter, counts in zip(self.string_emitters, self.string_counts,
+                                               strict=True):
+                        emitter.emit(self.seq, t_us, counts, self.fault_flags)
+                    self.last_string_send = now
+                self.seq = (self.seq + 1) & 0xFFFF_FFFF
+                if self.motors_on.is_set():
+                    for axis in range(4):
+                        self.transport.emit_motor(axis, self.motor_counts[axis],
+                                                  self.motor_current_a[axis])
             for disk, (contact, force) in list(self.skin.items()):
                 self.transport.emit_skin(disk, contact, 0.0 if contact else math.inf, force)
             received = self.transport.poll_commands()
