@@ -37,6 +37,7 @@ from crguard.estimators.wrench import WrenchSolver
 from crguard.segments.chain import ChainRows
 from crguard.segments.coupling import SegmentCoupling
 from crguard.segments.robot import Robot
+from crguard.supervisor.carried_load import CarriedLoadCheck
 from crguard.supervisor.config import EstimatorSettings
 from crguard.supervisor.contact_baseline import ResidualBaseline
 from crguard.supervisor.policy import RatioLevel
@@ -99,6 +100,11 @@ class ContactStage:
         if coupling is not None:  # the child first: its contact loads the parent
             self._order.remove(coupling.child)
             self._order.insert(0, coupling.child)
+        #: per-segment observers, a point contact: whether the parent's residual is the
+        #: child's load (supervisor/carried_load.py)
+        self._carried = (CarriedLoadCheck(robot, self.names, coupling, self.wrench_cfg)
+                         if coupling is not None and chain is None
+                         and self.wrench_cfg.contact == "point" else None)
         self.chain = chain
         #: the pre-contact residual per fitted row (the chain: one over both segments)
         lookback = 0 if lookback_s is None else max(1, round(lookback_s / period_s))
@@ -221,6 +227,8 @@ class ContactStage:
             np.take(disk_jacobians[0], self._chain_cand - 1, axis=0, out=self._chain_jac[0])
         else:
             np.take(disk_jacobians, self.candidates - 1, axis=1, out=self._jac)
+            if self._carried is not None:
+                self._carried.set_parent_jacobians(disk_jacobians[self._carried.coupling.parent])
         self._have_jacobians = True
 
     def set_model_terms(self, stiffness: FloatArray, gravity: FloatArray,
@@ -260,6 +268,9 @@ class ContactStage:
             return
         coupling = self.coupling
         for i in self._order:
+            if coupling is not None and i == coupling.parent and self._carried_from_child(
+                    i, bool(valid[i])):
+                continue
             if coupling is not None and i == coupling.parent and self.detected[coupling.child]:
                 c = coupling.child
                 force = self.force_local[c]
@@ -267,6 +278,27 @@ class ContactStage:
                     force = observed_force[c]
                 self.residual[i] -= coupling.transfer(force, int(self.disk[c]))
             self._update_row(i, self.residual[i], bool(valid[i]))
+
+    def _carried_from_child(self, i: int, valid: bool) -> bool:
+        """Per-segment observers: when the parent's residual as it is, over its floor, fits
+        best as a load on one of the child's disks, the parent row reports no contact of its
+        own (level 0) and its pre-contact reference is left as it was."""
+        check = self._carried
+        if check is None:
+            return False
+        r = self.residual[i]
+        if not (valid and self._have_jacobians and bool(np.isfinite(r).all())
+                and bool((np.abs(r) > self.threshold[i]).any())):
+            check.reset()
+            return False
+        if not check.carried(r):
+            return False
+        self.solvers[i].reset()
+        if self._plain:
+            self._plain[i].reset()
+        self._none_row(i)
+        self.level[i] = 0.0
+        return True
 
     def _update_chain(self, valid: npt.NDArray[np.bool_]) -> None:
         """One localization over both segments' disks on the chain residual."""

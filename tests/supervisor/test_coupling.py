@@ -134,3 +134,73 @@ def test_coupled_chain_names_the_touched_segment(segment: str, disk: int) -> Non
     s_disk = robot.segments[segment].config.disks[disk - 1].s_m
     assert abs(stage.s_c[touched] - s_disk) < 1e-9
     assert not stage.detected[other] and stage.level[other] == 0.0 and stage.disk[other] == 0
+
+
+def _per_segment_stage(contact: dict[str, object] | None) -> tuple[object, ...]:
+    """The robot at rest (the chain's equilibrium, with ``contact`` if given), its per-segment
+    static residuals, and a per-segment contact stage at that pose."""
+    from crguard.supervisor.config import EstimatorSettings
+    from crguard.supervisor.contact import ContactStage
+
+    robot = load_robot(ROOT / "configs" / "robots" / "reference.yaml")
+    scenario = load_scenario(ROOT / "configs" / "scenarios" / "default.yaml")
+    scenario = scenario.model_validate({**scenario.model_dump(),
+                                        "contacts": [contact] if contact else []})
+    sim = SimRobot(robot, scenario, SimWiring.default_for(robot), plant="linearized")
+    theta = np.einsum("pij,pj->pi", sim._capstan_jac, sim.q0.numpy())
+    tau = sim._torque_at_rest(theta, np.arange(2))
+    names = sim.names
+    plain = robot.stacked_params(names)
+    kin = dyn.kinematics(plain, sim.q0)
+    coupling = SegmentCoupling(robot, names)
+    coupling.update_pose(kin)
+    residual = _static_residual(robot.observer_params(names), sim.q0, tau,
+                                coupling.compute(tau))
+    est = EstimatorSettings.model_validate({"thresholds": {"residual_noise": 0.01}})
+    stage = ContactStage(robot, names, est, "N", 1e-3, coupling, None)
+    stage.set_jacobians(kin.jacobian.numpy(), plain.disk_nodes.numpy())
+    return robot, names, coupling, residual, stage, kin
+
+
+@pytest.mark.parametrize("disk", [2, 4, 6])
+def test_per_segment_parent_reports_no_contact_for_the_childs_load(disk: int) -> None:
+    """Per-segment observers: a step on the child reaches the parent's residual (a force and
+    a moment at its end disk) before the child's own residual leaves its floor. Fitted on the
+    parent's disks alone that load is a parent contact of several newtons (a phantom); the
+    stage fits it as a load on the child's disks and the parent reports nothing, while the
+    child's row, still under its floor, reports nothing either."""
+    from crguard.estimators.point_localizer import PointLocalizer
+
+    force = [20.0, -15.0]
+    robot, names, coupling, residual, stage, kin = _per_segment_stage(
+        {"segment": "distal", "disk": disk, "force_n": force, "kind": "step", "start_s": 0.0})
+    p, c = coupling.parent, coupling.child  # type: ignore[attr-defined]
+    early = residual.copy()
+    early[c] = 0.0  # the child's observer still under its floor
+    own = PointLocalizer(stage.solvers[p])  # type: ignore[attr-defined]
+    own.localize(early[p], stage._jac[p])  # type: ignore[attr-defined]
+    assert float(np.hypot(*own.force)) > 5.0  # the phantom the parent's own disks would give
+    stage.update(early, np.ones(2, dtype=bool))  # type: ignore[attr-defined]
+    assert not stage.detected[p] and stage.level[p] == 0.0 and stage.disk[p] == 0  # type: ignore[attr-defined]
+    assert not stage.detected[c]  # type: ignore[attr-defined]
+    stage.update(residual, np.ones(2, dtype=bool))  # type: ignore[attr-defined]
+    assert stage.detected[c] and stage.disk[c] == disk  # type: ignore[attr-defined]
+    assert np.allclose(stage.force_local[c, :2], force, rtol=0.03)  # type: ignore[attr-defined]
+    assert not stage.detected[p] and stage.level[p] == 0.0  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("disk", [3, 6])
+def test_per_segment_parent_contact_is_still_its_own(disk: int) -> None:
+    """The same stage, a point force on the parent itself (κ = J(s)ᵀ w at its disk, the
+    child untouched): the parent's own disk fits best, so the parent reports it and its
+    force."""
+    robot, names, coupling, residual, stage, kin = _per_segment_stage(None)
+    p, c = coupling.parent, coupling.child  # type: ignore[attr-defined]
+    force = np.array([12.0, -9.0, 0.0])
+    node = int(robot.stacked_params(names).disk_nodes[p, disk - 1])  # type: ignore[attr-defined]
+    kappa = np.zeros_like(residual)
+    kappa[p] = kin.jacobian[p, node].numpy().T @ np.concatenate([force, np.zeros(3)])  # type: ignore[attr-defined]
+    stage.update(kappa, np.ones(2, dtype=bool))  # type: ignore[attr-defined]
+    assert stage.detected[p] and stage.disk[p] == disk  # type: ignore[attr-defined]
+    assert np.allclose(stage.force_local[p], force, atol=1e-3)  # type: ignore[attr-defined]
+    assert not stage.detected[c]  # type: ignore[attr-defined]
