@@ -82,7 +82,8 @@ def run(mode: str, plant: str, duration_s: float) -> dict[str, float]:
                     kin = dyn.kinematics(plain, q)
                     assert coupling is not None
                     coupling.update_pose(kin)
-                    stage.set_jacobians(kin.jacobian.numpy(), plain.disk_nodes.numpy())
+                    stage.set_jacobians(kin.jacobian.numpy(), plain.disk_nodes.numpy(),
+                                        kin.rotation.numpy(), kin.position.numpy())
             if rows is not None:
                 res = gmo.step(t, rows.to_chain(q), rows.to_chain(tau_t), rows.to_chain(qd))
                 force = rows.from_chain(res.force).numpy()

@@ -34,13 +34,13 @@ FloatArray = npt.NDArray[np.float64]
 
 
 class CarriedLoadCheck:
-    """Build once per per-segment pair; :meth:`set_parent_jacobians` with the geometry, then
+    """Build once per per-segment pair; :meth:`set_pose` with the geometry, then
     :meth:`carried` on the cycles the parent's residual is over its floor."""
 
     def __init__(self, robot: Robot, names: tuple[str, ...], coupling: SegmentCoupling,
                  wrench: WrenchConfig) -> None:
-        self.coupling = coupling
-        parent, child = names[coupling.parent], names[coupling.child]
+        self.parent, self.child = coupling.parent, coupling.child
+        parent, child = names[self.parent], names[self.child]
         own = np.array([d.s_m for d in robot.segments[parent].config.disks])
         carried = np.array([d.s_m for d in robot.segments[child].config.disks])
         self.n_own = len(own)
@@ -53,24 +53,43 @@ class CarriedLoadCheck:
         self.solver = WrenchSolver(params, np.concatenate([own, carried]), cfg)
         self._loc = PointLocalizer(self.solver)
         n = params.n_coords
-        #: rows 0…D_p−1 the parent's disk Jacobians, then per child disk the carried unit
-        #: forces' generalized forces in its first two rows (all the point fit reads)
-        self._jac: FloatArray = np.zeros((self.n_own + self.n_child, 6, n))
-        self._unit: FloatArray = np.eye(3)[:2]  # local x and y unit forces, N
+        d = self.n_child
+        #: rows 0…D_p−1 the parent's disk Jacobians, then per child disk the generalized
+        #: forces of its local x and y unit forces carried to the parent, in the first two
+        #: rows (all the point fit reads)
+        self._jac: FloatArray = np.zeros((self.n_own + d, 6, n))
+        self._carried_rows = self._jac[self.n_own:, :2, :]  # (D_c, 2, n) view
+        self._w: FloatArray = np.zeros((d, 2, 6))  # the unit forces' wrenches at the child base
+        self._tmp: FloatArray = np.zeros((d, 2))
+        self.ready = False
 
-    def set_parent_jacobians(self, disk_jacobians: FloatArray) -> None:
-        """The parent's body Jacobians at every one of its disks (D_p, 6, n)."""
-        np.copyto(self._jac[:self.n_own], disk_jacobians)
+    def set_pose(self, tip_jacobian: FloatArray, disk_rotation: FloatArray,
+                 disk_position: FloatArray, parent_disk_jacobians: FloatArray) -> None:
+        """Refresh with the geometry: the parent's end-disk body Jacobian (6, n), the child's
+        disk frames in its base frame (D_c, 3, 3) and positions (D_c, 3), m, and the
+        parent's disk body Jacobians (D_p, 6, n). A unit force ``e_j`` at child disk ``d``
+        gives the parent ``Jᵀ [R_d e_j; p_d × R_d e_j]`` (:meth:`SegmentCoupling.transfer`)."""
+        np.copyto(self._jac[:self.n_own], parent_disk_jacobians)
+        w, tmp = self._w, self._tmp
+        f = w[:, :, :3]
+        np.copyto(f, np.swapaxes(disk_rotation[:, :, :2], 1, 2))  # rows R e_x, R e_y
+        px, py, pz = (disk_position[:, k:k + 1] for k in range(3))
+        fx, fy, fz = f[:, :, 0], f[:, :, 1], f[:, :, 2]
+        for k, (a1, b1, a2, b2) in enumerate(((py, fz, pz, fy), (pz, fx, px, fz),
+                                              (px, fy, py, fx))):
+            np.multiply(a1, b1, out=w[:, :, 3 + k])  # (p × f)_k = a1 b1 − a2 b2
+            np.multiply(a2, b2, out=tmp)
+            w[:, :, 3 + k] -= tmp
+        np.matmul(w, tip_jacobian, out=self._carried_rows)
+        self.ready = True
 
     def carried(self, r: FloatArray) -> bool:
         """Whether the parent's residual ``r`` (n,) N·m² fits best as a point contact on one
-        of the child's disks (the child's pose maps as of the coupling's last refresh)."""
-        jac, d0 = self._jac, self.n_own
-        for d in range(self.n_child):
-            for j in range(2):
-                jac[d0 + d, j] = self.coupling.transfer(self._unit[j], d + 1)
-        self._loc.localize(r, jac)
-        return self._loc.index >= d0
+        of the child's disks (False before the first :meth:`set_pose`)."""
+        if not self.ready:
+            return False
+        self._loc.localize(r, self._jac)
+        return self._loc.index >= self.n_own
 
     def reset(self) -> None:
         """A cycle without a parent residual over its floor: forget the fit's hysteresis."""

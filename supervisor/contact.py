@@ -209,16 +209,28 @@ class ContactStage:
             self._chain_white_jac: FloatArray = np.zeros(self._chain_jac.shape[1:])
             self._chain_terms: FloatArray = np.zeros((4, 2 * n))
 
-    def set_jacobians(self, node_jacobians: FloatArray, disk_nodes: npt.NDArray[np.int64]
+    def set_jacobians(self, node_jacobians: FloatArray, disk_nodes: npt.NDArray[np.int64],
+                      rotation: FloatArray | None = None, position: FloatArray | None = None
                       ) -> None:
         """Body Jacobians at the candidate disks from the loop's kinematics evaluation.
 
         `node_jacobians` (P, K, 6, n) at the backbone nodes (the disks are nodes), `disk_nodes`
         (P, D) node index of each disk. The pose changes slowly against the loop rate, so the
         loop refreshes these with the geometry instead of a second kinematics call per cycle.
+        Per-segment observers also need the nodes' frames, `rotation` (P, K, 3, 3) and
+        `position` (P, K, 3) m, each in its segment's base frame: the child's disks carried to
+        the parent (supervisor/carried_load.py).
         """
         rows = np.arange(node_jacobians.shape[0])[:, None]
         self.set_disk_jacobians(node_jacobians[rows, disk_nodes])
+        check = self._carried
+        if check is not None:
+            if rotation is None or position is None:
+                raise ValueError("per-segment observers: set_jacobians needs the nodes' "
+                                 "rotation and position (the child's disks for the parent)")
+            p, c = check.parent, check.child
+            check.set_pose(node_jacobians[p, -1], rotation[c, disk_nodes[c]],
+                           position[c, disk_nodes[c]], node_jacobians[p, disk_nodes[p]])
 
     def set_disk_jacobians(self, disk_jacobians: FloatArray) -> None:
         """Body Jacobians (P, D, 6, n) at every disk, base to tip (a chain: (1, D_p + D_d, 6,
@@ -227,8 +239,6 @@ class ContactStage:
             np.take(disk_jacobians[0], self._chain_cand - 1, axis=0, out=self._chain_jac[0])
         else:
             np.take(disk_jacobians, self.candidates - 1, axis=1, out=self._jac)
-            if self._carried is not None:
-                self._carried.set_parent_jacobians(disk_jacobians[self._carried.coupling.parent])
         self._have_jacobians = True
 
     def set_model_terms(self, stiffness: FloatArray, gravity: FloatArray,

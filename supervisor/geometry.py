@@ -69,7 +69,7 @@ class GeometryStage:
             kin = dyn.kinematics(self.params, q_t)
         rot = kin.rotation.numpy()
         pos = kin.position.numpy()
-        self.contact.set_jacobians(kin.jacobian.numpy(), self.disk_nodes)
+        self.contact.set_jacobians(kin.jacobian.numpy(), self.disk_nodes, rot, pos)
         if self.coupling is not None:
             self.coupling.update_pose(kin)
         for i in range(len(self.parent)):

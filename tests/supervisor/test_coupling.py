@@ -158,7 +158,8 @@ def _per_segment_stage(contact: dict[str, object] | None) -> tuple[object, ...]:
                                 coupling.compute(tau))
     est = EstimatorSettings.model_validate({"thresholds": {"residual_noise": 0.01}})
     stage = ContactStage(robot, names, est, "N", 1e-3, coupling, None)
-    stage.set_jacobians(kin.jacobian.numpy(), plain.disk_nodes.numpy())
+    stage.set_jacobians(kin.jacobian.numpy(), plain.disk_nodes.numpy(), kin.rotation.numpy(),
+                        kin.position.numpy())
     return robot, names, coupling, residual, stage, kin
 
 
@@ -204,3 +205,38 @@ def test_per_segment_parent_contact_is_still_its_own(disk: int) -> None:
     assert stage.detected[p] and stage.disk[p] == disk  # type: ignore[attr-defined]
     assert np.allclose(stage.force_local[p], force, atol=1e-3)  # type: ignore[attr-defined]
     assert not stage.detected[c]  # type: ignore[attr-defined]
+
+
+def test_the_carried_disks_are_the_couplings_transfer_of_unit_forces() -> None:
+    """The candidates the parent's residual is fitted on at the child's disks are the
+    generalized forces `SegmentCoupling.transfer` gives for unit forces there (the wrench at
+    the parent's end disk through its body Jacobian), at a bent pose; a stage built for
+    per-segment observers refuses Jacobians without the nodes' frames."""
+    from crguard.supervisor.carried_load import CarriedLoadCheck
+    from crguard.supervisor.config import EstimatorSettings
+    from crguard.supervisor.contact import ContactStage
+
+    robot, sim, tau = _at_rest(60.0)
+    names = sim.names
+    plain = robot.stacked_params(names)  # type: ignore[attr-defined]
+    q = sim.q0 + torch.tensor(np.random.default_rng(5).uniform(-0.3, 0.3, sim.q0.shape))
+    kin = dyn.kinematics(plain, q)
+    coupling = SegmentCoupling(robot, names)  # type: ignore[arg-type]
+    coupling.update_pose(kin)
+    est = EstimatorSettings.model_validate({"thresholds": {"residual_noise": 0.01}})
+    check = CarriedLoadCheck(robot, tuple(names), coupling, est.wrench)  # type: ignore[arg-type]
+    nodes = plain.disk_nodes.numpy()
+    p, c = coupling.parent, coupling.child
+    jac = kin.jacobian.numpy()
+    check.set_pose(jac[p, -1], kin.rotation.numpy()[c, nodes[c]],
+                   kin.position.numpy()[c, nodes[c]], jac[p, nodes[p]])
+    rows = check._jac[check.n_own:, :2]
+    for d in range(check.n_child):
+        for j in range(2):
+            unit = np.eye(3)[j]
+            assert np.allclose(rows[d, j], coupling.transfer(unit, d + 1), rtol=1e-12,
+                               atol=1e-12)
+    assert np.array_equal(check._jac[:check.n_own], jac[p, nodes[p]])
+    stage = ContactStage(robot, names, est, "N", 1e-3, coupling, None)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="rotation and position"):
+        stage.set_jacobians(jac, nodes)
