@@ -270,6 +270,15 @@ class WrenchConfig(StrictFrozen):
     #: the stop are unchanged (docs/model.md §10). Longer than the residual's rise to its
     #: threshold keeps the contact out of the reference; shorter keeps the pose's drift out
     baseline_lookback_s: Annotated[float, Field(gt=0.0, le=2.0, allow_inf_nan=False)] | None = None
+    #: report the contact force with the residual's lag taken out: the fit at the chosen disk
+    #: of ``r + T ⊙ ṙ``, T per coordinate = 1/K_o plus the GMO residual filter's order × time
+    #: constant, s (a ramp's force leads the residual by T). The level the policy compares, the
+    #: detection and the disk are unchanged. GMO segments only; a Kalman velocity's own lag is
+    #: not in T
+    force_lead: bool = False
+    #: the span of ṙ's backward difference, s: longer is quieter (noise × T / span) but
+    #: takes that long after onset to see the rise
+    force_lead_window_s: Annotated[float, Field(gt=0.0, le=0.5, allow_inf_nan=False)] = 0.05
     #: disks (1-based) allowed as candidates; default all
     candidate_disks: tuple[Annotated[int, Field(ge=1)], ...] | None = None
     #: switch to another disk only when its fit residual is below the current one's by this

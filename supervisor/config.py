@@ -154,6 +154,12 @@ class ServiceConfig(Strict):
                 "state estimator on the sensors; configure estimators.state_estimator or use "
                 "source 'backward' (plain differences, noisy)"
             )
+        other = sorted(n for n, seg in self.segments.items() if seg.estimator != "gmo")
+        if est.wrench.force_lead and other:
+            raise ValueError(
+                f"estimators.wrench.force_lead takes out the GMO's lag (1/K_o and its residual "
+                f"filter); segments {other} run another estimator: set their estimator: gmo or "
+                "force_lead: false")
         # The estimators run at the loop's rate: the sections in use are validated at that
         # period (an unused one's gain need not suit this rate).
         in_use = {seg.estimator for seg in self.segments.values()} | {"state_estimator"}

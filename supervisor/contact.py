@@ -142,6 +142,7 @@ class ContactStage:
         self._ratio = RatioLevel(n)
         self._detect = np.ones(1, dtype=bool)
         self._set_up_weighting(robot, n, p, noise_vec)
+        self._set_up_lead(estimators, n, p, period_s)
 
     def _build_chain(self, chain: ChainRows, n: int) -> None:
         """The coupled chain's solver over the candidates of both segments (numbered along the
@@ -167,6 +168,69 @@ class ContactStage:
         self._chain_r: FloatArray = np.zeros((1, 2 * n))
         self._chain_thr: FloatArray = np.zeros(2 * n)
         self._chain_force: FloatArray = np.zeros(3)  # N, local frame
+
+    def _set_up_lead(self, estimators: EstimatorSettings, n: int, p: int, period_s: float
+                     ) -> None:
+        """Buffers of `estimators.wrench.force_lead`: the judged residuals of the last W + 1
+        cycles (a ring, P×n) and the lead per coordinate over the span, T / (W·dt)."""
+        cfg = self.wrench_cfg
+        width = 2 * n if self.chain is not None else n
+        gmo = estimators.gmo
+        gain = np.asarray(gmo.gain_per_s, dtype=float).reshape(-1)
+        gain = np.broadcast_to(gain, (n,)) if gain.size in (1, n) else gain[:n]
+        flt = gmo.residual_filter
+        lag = 1.0 / gain + flt.order * flt.time_constant_s  # s, per coordinate
+        self._lead_span = max(1, round(cfg.force_lead_window_s / period_s))
+        self._lead_gain: FloatArray | None = (
+            np.tile(lag, width // n) / (self._lead_span * period_s) if cfg.force_lead else None)
+        self._lead_ring: FloatArray = np.zeros((self._lead_span + 1 if cfg.force_lead else 1,
+                                                p, n))
+        self._lead_next = 0
+        self._lead_count = 0
+        self._lead_v: FloatArray = np.zeros(width)  # T ⊙ ṙ, N·m²
+        self._lead_w: FloatArray = (np.ones(width) if cfg.weights is None else
+                                    np.tile(np.asarray(cfg.weights, float), width // n))
+        self._lead_aw: FloatArray = np.zeros((2, width))
+        self._lead_h: FloatArray = np.zeros((2, 2))
+        self._lead_b: FloatArray = np.zeros(2)
+
+    def _lead(self, force: FloatArray, jac: FloatArray, rows: tuple[int, ...]) -> None:
+        """Add to ``force`` (3,) N the unweighted least-squares force of ``T ⊙ ṙ`` at the
+        chosen disk (body Jacobian ``jac`` (6, width)); ṙ from the judged residual of
+        ``rows`` (one row, or the chain's parent and child) against the ring's oldest. No
+        lead until the ring is full (the first W cycles after start or a gap)."""
+        gain = self._lead_gain
+        if gain is None or self._lead_count < len(self._lead_ring):
+            return
+        old = self._lead_ring[self._lead_next]
+        v = self._lead_v
+        n = old.shape[1]
+        for k, i in enumerate(rows):
+            np.subtract(self.residual[i], old[i], out=v[k * n:(k + 1) * n])
+        v *= gain
+        a, aw, h, b = jac[:2], self._lead_aw, self._lead_h, self._lead_b
+        np.multiply(a, self._lead_w, out=aw)
+        np.matmul(aw, a.T, out=h)
+        np.matmul(aw, v, out=b)
+        eps = float(self.wrench_cfg.regularization)
+        h00, h11, h01 = h[0, 0] + eps, h[1, 1] + eps, h[0, 1]
+        det = h00 * h11 - h01 * h01
+        if det > 0.0 and math.isfinite(det):
+            force[0] += (h11 * b[0] - h01 * b[1]) / det
+            force[1] += (h00 * b[1] - h01 * b[0]) / det
+
+    def _push_lead(self, valid: npt.NDArray[np.bool_]) -> None:
+        """This cycle's judged residuals into the ring; a non-finite or invalid one empties
+        it (ṙ across a gap is not a rate)."""
+        if self._lead_gain is None:
+            return
+        r = self.residual
+        if not (bool(valid.all()) and bool(np.isfinite(r).all())):
+            self._lead_count = 0
+            return
+        np.copyto(self._lead_ring[self._lead_next], r)
+        self._lead_next = (self._lead_next + 1) % len(self._lead_ring)
+        self._lead_count = min(self._lead_count + 1, len(self._lead_ring))
 
     def _set_up_weighting(self, robot: Robot, n: int, p: int, noise: FloatArray) -> None:
         """Buffers of `estimators.wrench.weighting` (docs/model.md §10): the solvers' own
@@ -275,7 +339,12 @@ class ContactStage:
         np.copyto(self.residual, residual)
         if self.chain is not None:
             self._update_chain(valid)
-            return
+        else:
+            self._update_rows(valid, observed_force)
+        self._push_lead(valid)
+
+    def _update_rows(self, valid: npt.NDArray[np.bool_], observed_force: FloatArray | None
+                     ) -> None:
         coupling = self.coupling
         for i in self._order:
             if coupling is not None and i == coupling.parent and self._carried_from_child(
@@ -382,6 +451,8 @@ class ContactStage:
                 self.level[chain.segment_disk(plain_disk)[0]] = level
         elif self.unit != "ratio":
             self.level[row] = float(math.hypot(force[0], force[1]))
+        if self._lead_gain is not None:
+            self._lead(force, self._chain_jac[0, index], (p, c))
         self.disk[row] = disk
         self.s_c[row] = s_c - chain.parent_length if row == c else s_c
         self.force_local[row] = force
@@ -456,18 +527,25 @@ class ContactStage:
             self.level[i] = self._ratio(r, self.threshold[i])
         elif not self.level_from_plain:
             self.level[i] = float(math.hypot(force[0], force[1]))
+        if self._lead_gain is not None:
+            self._lead(force, self._jac[i, index], (i,))
 
     @property
     def uses_baseline(self) -> bool:
-        """Whether the contact is placed on the residual's change since before it
-        (``estimators.wrench.baseline_lookback_s``): the stage then needs every cycle's
-        residual, contact-free ones too (:meth:`contact_free`)."""
-        return bool(self._bases)
+        """Whether the stage needs every cycle's residual, contact-free ones too
+        (:meth:`contact_free`): the contact placed on the residual's change since before it
+        (``estimators.wrench.baseline_lookback_s``), or the force's lead
+        (``force_lead``: ṙ over the last cycles)."""
+        return bool(self._bases) or self._lead_gain is not None
 
     def contact_free(self, residual: FloatArray, valid: npt.NDArray[np.bool_]) -> None:
         """What :meth:`update` does with ``residual`` (P, n) on a cycle its caller knows to
         be contact-free (finite, within every threshold) when the outputs already say "no
-        contact": only the pre-contact baselines see it (the detection study's shortcut)."""
+        contact": only the pre-contact baselines and the lead's ring see it (the detection
+        study's shortcut)."""
+        if self._lead_gain is not None:
+            np.copyto(self.residual, residual)
+            self._push_lead(valid)
         if not self._bases:
             return
         if self.chain is not None:

@@ -301,7 +301,7 @@ class Watcher:
                 l0, l1 = float(stage.level[0]), float(stage.level[1])
             else:
                 l0 = l1 = 0.0
-                if stage.uses_baseline:  # its pre-contact reference sees every cycle
+                if stage.uses_baseline:  # its reference and its lead see every cycle
                     r = self._residual
                     r[p], r[c] = force[b, :n], force[b, n:]
                     self._valid2[:] = valid[b]
