@@ -258,9 +258,10 @@ class EstimatorSettings(Strict):
         "localizes over the disks of both segments, naming the touched one; per_segment is the "
         "paper's: the parent's observer with the child lumped into its end disk, the child's "
         "with its base gravity from the parent's pose, a child contact removed from the "
-        "parent's residual (the lumped child is rigid: its vibration reads as a contact on the "
-        "parent); independent treats every segment as on a fixed base (bench setups only: on a "
-        "coupled robot the parent reports the child's weight as a contact)",
+        "parent's residual, and a parent residual that fits best as a load on the child's disks "
+        "read as the child's (one contact at a time across the pair); independent treats "
+        "every segment as on a fixed base (bench setups only: on a coupled robot the parent "
+        "reports the child's weight as a contact)",
     )
 
     @model_validator(mode="after")

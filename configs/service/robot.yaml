@@ -94,6 +94,9 @@ estimators:
                                            # bias of a robot off its file cancels; the force
                                            # and the level (so the stop) from the residual
                                            # as it is (docs/model.md §10, docs/validation.md)
+    force_lead: false                      # the force's lead (sim.yaml) is measured on the
+                                           # backward difference + residual filter only; the
+                                           # Kalman velocity's own lag is not in its T
   coupling: coupled                        # two segments: one observer on the coupled chain,
                                            # localization over both segments' disks (names the
                                            # touched one); per_segment: the paper's lumped model

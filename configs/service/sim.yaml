@@ -74,6 +74,10 @@ estimators:
                                            # bias of a robot off its file cancels; the force
                                            # and the level (so the stop) from the residual
                                            # as it is (docs/model.md §10, docs/validation.md)
+    force_lead: true                       # the reported force with the observer's and the
+                                           # residual filter's lag (1/K_o + 2 × 15 ms = 80 ms)
+                                           # taken out: a ramping contact is read whole, a
+                                           # step a few % less exactly (docs/model.md §10)
   coupling: coupled                        # two segments: one observer on the coupled chain,
                                            # localization over both segments' disks (names the
                                            # touched one); per_segment: the paper's lumped model

@@ -120,13 +120,14 @@ def test_coupled_chain_needs_one_estimator(rig_factory: Any) -> None:
     from crguard.supervisor.service import ServiceError
 
     with pytest.raises(ServiceError, match="same `estimator`.*estimators.coupling"):
-        rig_factory("segments.distal.estimator=jfd")
+        rig_factory("segments.distal.estimator=jfd", "estimators.wrench.force_lead=false")
 
 
 SKIN_FUSION = ("estimators.coupling=per_segment", "segments.distal.estimator=skin_fusion",
                "segments.distal.skin_disks=[0, 1, 2, 3, 4, 5]",
                "estimators.skin_fusion={gain_per_s: 10.0, compile: false, "
-               "velocity: {source: kalman}}")
+               "velocity: {source: kalman}}",
+               "estimators.wrench.force_lead=false")  # the force's lead is the GMO's alone
 
 
 @pytest.mark.xfail(strict=False, reason=(
@@ -193,7 +194,7 @@ def test_skin_fusion_needs_a_skin_and_per_segment_observers(rig_factory: Any) ->
     from crguard.supervisor.service import ServiceError
 
     with pytest.raises(ServiceError, match="reads the sensory skin: configure sensors.skin"):
-        rig_factory(*SKIN_FUSION[:2], SKIN_FUSION[3])
+        rig_factory(*SKIN_FUSION[:2], *SKIN_FUSION[3:])
     with pytest.raises(ServiceError, match="estimators.coupling: per_segment"):
         rig_factory("segments.proximal.estimator=skin_fusion", *SKIN_FUSION[1:],
                     skin_disks=(0, 1, 2, 3, 4, 5))
