@@ -154,7 +154,10 @@ class ServiceConfig(Strict):
                 "state estimator on the sensors; configure estimators.state_estimator or use "
                 "source 'backward' (plain differences, noisy)"
             )
-        other = sorted(n for n, seg in self.segments.items() if seg.estimator != "gmo")
+        # (an unregistered name is refused after validation, naming the registry)
+        registered = available_estimators()
+        other = sorted(n for n, seg in self.segments.items()
+                       if seg.estimator != "gmo" and seg.estimator in registered)
         if est.wrench.force_lead and other:
             raise ValueError(
                 f"estimators.wrench.force_lead takes out the GMO's lag (1/K_o and its residual "

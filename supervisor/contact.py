@@ -176,13 +176,15 @@ class ContactStage:
         cfg = self.wrench_cfg
         width = 2 * n if self.chain is not None else n
         gmo = estimators.gmo
+        # K_o: one value, one per segment coordinate (each segment's), or one per row coordinate
         gain = np.asarray(gmo.gain_per_s, dtype=float).reshape(-1)
-        gain = np.broadcast_to(gain, (n,)) if gain.size in (1, n) else gain[:n]
+        gain = (np.broadcast_to(gain, (width,)) if gain.size in (1, width)
+                else np.tile(gain, width // gain.size))
         flt = gmo.residual_filter
         lag = 1.0 / gain + flt.order * flt.time_constant_s  # s, per coordinate
         self._lead_span = max(1, round(cfg.force_lead_window_s / period_s))
         self._lead_gain: FloatArray | None = (
-            np.tile(lag, width // n) / (self._lead_span * period_s) if cfg.force_lead else None)
+            lag / (self._lead_span * period_s) if cfg.force_lead else None)
         self._lead_ring: FloatArray = np.zeros((self._lead_span + 1 if cfg.force_lead else 1,
                                                 p, n))
         self._lead_next = 0

@@ -31,7 +31,8 @@ FORCE = np.array([12.0, -9.0])  # N, local frame at the distal 4th disk (|f| = 1
 ONSET, RISE = 0.1, 0.3  # s
 
 
-def _stages() -> tuple[ChainRows, list[ContactStage], np.ndarray, list[str]]:
+def _stages(gain: float | tuple[float, ...] = K_O
+            ) -> tuple[ChainRows, list[ContactStage], np.ndarray, list[str]]:
     robot = load_robot(ROOT / "configs" / "robots" / "reference.yaml")
     names = list(robot.segments)
     rows = ChainRows(robot.chain(), names.index("proximal"), names.index("distal"))
@@ -41,7 +42,7 @@ def _stages() -> tuple[ChainRows, list[ContactStage], np.ndarray, list[str]]:
     stages = []
     for lead in (False, True):
         est = EstimatorSettings.model_validate({
-            "gmo": {"gain_per_s": K_O, "velocity": {"source": "backward"},
+            "gmo": {"gain_per_s": gain, "velocity": {"source": "backward"},
                     "residual_filter": {"order": ORDER, "time_constant_s": T_F}},
             "thresholds": {"residual_noise": 0.01},
             "wrench": {"force_lead": lead}})
@@ -52,10 +53,11 @@ def _stages() -> tuple[ChainRows, list[ContactStage], np.ndarray, list[str]]:
     return rows, stages, unit, names
 
 
-def _run(ramp: bool) -> dict[str, list[float]]:
+def _run(ramp: bool, gain: float | tuple[float, ...] = K_O) -> dict[str, list[float]]:
     """Both stages through the same lagged residual; per cycle after onset the true force,
-    each stage's force (distal row) and level."""
-    rows, (plain, lead), unit, names = _stages()
+    each stage's force (distal row) and level. ``gain``: the stages' K_o setting (the lagged
+    residual is always at K_O)."""
+    rows, (plain, lead), unit, names = _stages(gain)
     d = names.index("distal")
     a_o = 1.0 - math.exp(-K_O * DT)
     a_f = 1.0 - math.exp(-DT / T_F)
@@ -103,6 +105,15 @@ def test_a_ramp_is_read_without_the_lag() -> None:
     assert lead_err < 0.02, lead_err
     assert out["level_p"] == out["level_l"] and out["disk_p"] == out["disk_l"]
     assert set(out["disk_l"][50:]) == {4}
+
+
+@pytest.mark.parametrize("per_coordinate", [6, 12])
+def test_a_gain_per_coordinate_gives_the_same_lead(per_coordinate: int) -> None:
+    """K_o as one value per segment coordinate (6) or per chain coordinate (12) sets the same
+    lag on every coordinate as the single value."""
+    one = _run(ramp=True)
+    each = _run(ramp=True, gain=(K_O,) * per_coordinate)
+    assert each["lead"] == one["lead"]
 
 
 def test_a_settled_step_is_read_the_same() -> None:
