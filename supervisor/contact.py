@@ -40,6 +40,7 @@ from crguard.segments.robot import Robot
 from crguard.supervisor.carried_load import CarriedLoadCheck
 from crguard.supervisor.config import EstimatorSettings
 from crguard.supervisor.contact_baseline import ResidualBaseline
+from crguard.supervisor.force_lead import ForceLead
 from crguard.supervisor.policy import RatioLevel
 
 FloatArray = npt.NDArray[np.float64]
@@ -142,7 +143,10 @@ class ContactStage:
         self._ratio = RatioLevel(n)
         self._detect = np.ones(1, dtype=bool)
         self._set_up_weighting(robot, n, p, noise_vec)
-        self._set_up_lead(estimators, n, p, period_s)
+        #: estimators.wrench.force_lead: the reported force with the residual's lag taken out
+        self._lead = (ForceLead(self.wrench_cfg, estimators.gmo, p, n,
+                                2 * n if chain is not None else n, period_s)
+                      if self.wrench_cfg.force_lead else None)
 
     def _build_chain(self, chain: ChainRows, n: int) -> None:
         """The coupled chain's solver over the candidates of both segments (numbered along the
@@ -168,71 +172,6 @@ class ContactStage:
         self._chain_r: FloatArray = np.zeros((1, 2 * n))
         self._chain_thr: FloatArray = np.zeros(2 * n)
         self._chain_force: FloatArray = np.zeros(3)  # N, local frame
-
-    def _set_up_lead(self, estimators: EstimatorSettings, n: int, p: int, period_s: float
-                     ) -> None:
-        """Buffers of `estimators.wrench.force_lead`: the judged residuals of the last W + 1
-        cycles (a ring, P×n) and the lead per coordinate over the span, T / (W·dt)."""
-        cfg = self.wrench_cfg
-        width = 2 * n if self.chain is not None else n
-        gmo = estimators.gmo
-        # K_o: one value, one per segment coordinate (each segment's), or one per row coordinate
-        gain = np.asarray(gmo.gain_per_s, dtype=float).reshape(-1)
-        gain = (np.broadcast_to(gain, (width,)) if gain.size in (1, width)
-                else np.tile(gain, width // gain.size))
-        flt = gmo.residual_filter
-        lag = 1.0 / gain + flt.order * flt.time_constant_s  # s, per coordinate
-        self._lead_span = max(1, round(cfg.force_lead_window_s / period_s))
-        self._lead_gain: FloatArray | None = (
-            lag / (self._lead_span * period_s) if cfg.force_lead else None)
-        self._lead_ring: FloatArray = np.zeros((self._lead_span + 1 if cfg.force_lead else 1,
-                                                p, n))
-        self._lead_next = 0
-        self._lead_count = 0
-        self._lead_v: FloatArray = np.zeros(width)  # T ⊙ ṙ, N·m²
-        self._lead_w: FloatArray = (np.ones(width) if cfg.weights is None else
-                                    np.tile(np.asarray(cfg.weights, float), width // n))
-        self._lead_aw: FloatArray = np.zeros((2, width))
-        self._lead_h: FloatArray = np.zeros((2, 2))
-        self._lead_b: FloatArray = np.zeros(2)
-
-    def _lead(self, force: FloatArray, jac: FloatArray, rows: tuple[int, ...]) -> None:
-        """Add to ``force`` (3,) N the unweighted least-squares force of ``T ⊙ ṙ`` at the
-        chosen disk (body Jacobian ``jac`` (6, width)); ṙ from the judged residual of
-        ``rows`` (one row, or the chain's parent and child) against the ring's oldest. No
-        lead until the ring is full (the first W cycles after start or a gap)."""
-        gain = self._lead_gain
-        if gain is None or self._lead_count < len(self._lead_ring):
-            return
-        old = self._lead_ring[self._lead_next]
-        v = self._lead_v
-        n = old.shape[1]
-        for k, i in enumerate(rows):
-            np.subtract(self.residual[i], old[i], out=v[k * n:(k + 1) * n])
-        v *= gain
-        a, aw, h, b = jac[:2], self._lead_aw, self._lead_h, self._lead_b
-        np.multiply(a, self._lead_w, out=aw)
-        np.matmul(aw, a.T, out=h)
-        np.matmul(aw, v, out=b)
-        eps = float(self.wrench_cfg.regularization)
-        h00, h11, h01 = h[0, 0] + eps, h[1, 1] + eps, h[0, 1]
-        det = h00 * h11 - h01 * h01
-        if det > 0.0 and math.isfinite(det):
-            force[0] += (h11 * b[0] - h01 * b[1]) / det
-            force[1] += (h00 * b[1] - h01 * b[0]) / det
-
-    def _push_lead(self, valid: npt.NDArray[np.bool_]) -> None:
-        """This cycle's judged residuals into the ring; a non-finite or invalid one empties
-        it (ṙ across a gap is not a rate)."""
-        if self._lead_gain is None:
-            return
-        r = self.residual
-        if not (bool(valid.all()) and bool(np.isfinite(r).all())):
-            self._lead_count = 0
-            return
-        np.copyto(self._lead_ring[self._lead_next], r)
-        self._lead_next = (self._lead_next + 1) % len(self._lead_ring)
-        self._lead_count = min(self._lead_count + 1, len(self._lead_ring))
 
     def _set_up_weighting(self, robot: Robot, n: int, p: int, noise: FloatArray) -> None:
         """Buffers of `estimators.wrench.weighting` (docs/model.md §10): the solvers' own
@@ -343,7 +282,8 @@ class ContactStage:
             self._update_chain(valid)
         else:
             self._update_rows(valid, observed_force)
-        self._push_lead(valid)
+        if self._lead is not None:
+            self._lead.push(self.residual, valid)
 
     def _update_rows(self, valid: npt.NDArray[np.bool_], observed_force: FloatArray | None
                      ) -> None:
@@ -453,8 +393,8 @@ class ContactStage:
                 self.level[chain.segment_disk(plain_disk)[0]] = level
         elif self.unit != "ratio":
             self.level[row] = float(math.hypot(force[0], force[1]))
-        if self._lead_gain is not None:
-            self._lead(force, self._chain_jac[0, index], (p, c))
+        if self._lead is not None:
+            self._lead.add(force, self._chain_jac[0, index], self.residual, (p, c))
         self.disk[row] = disk
         self.s_c[row] = s_c - chain.parent_length if row == c else s_c
         self.force_local[row] = force
@@ -529,8 +469,8 @@ class ContactStage:
             self.level[i] = self._ratio(r, self.threshold[i])
         elif not self.level_from_plain:
             self.level[i] = float(math.hypot(force[0], force[1]))
-        if self._lead_gain is not None:
-            self._lead(force, self._jac[i, index], (i,))
+        if self._lead is not None:
+            self._lead.add(force, self._jac[i, index], self.residual, (i,))
 
     @property
     def uses_baseline(self) -> bool:
@@ -538,16 +478,16 @@ class ContactStage:
         (:meth:`contact_free`): the contact placed on the residual's change since before it
         (``estimators.wrench.baseline_lookback_s``), or the force's lead
         (``force_lead``: ṙ over the last cycles)."""
-        return bool(self._bases) or self._lead_gain is not None
+        return bool(self._bases) or self._lead is not None
 
     def contact_free(self, residual: FloatArray, valid: npt.NDArray[np.bool_]) -> None:
         """What :meth:`update` does with ``residual`` (P, n) on a cycle its caller knows to
         be contact-free (finite, within every threshold) when the outputs already say "no
         contact": only the pre-contact baselines and the lead's ring see it (the detection
         study's shortcut)."""
-        if self._lead_gain is not None:
+        if self._lead is not None:
             np.copyto(self.residual, residual)
-            self._push_lead(valid)
+            self._lead.push(residual, valid)
         if not self._bases:
             return
         if self.chain is not None:
