@@ -41,7 +41,7 @@ FORCE_N = (20.0, -15.0, 0.0)
 DISK = 4
 STRING_STD_M = 1e-4
 RAD_PER_COUNT = 2.0 * math.pi / (4096 * 124)
-FLOOR = 0.1  # N·m² per coordinate: the sim config's residual_noise
+FLOOR = 0.1  # N·m² per coordinate: one floor for every coordinate (the comparison of sources)
 REST_S = 0.1  # the rest window before the step, s (after the Kalman filter has settled)
 
 

@@ -7,6 +7,7 @@ unknown keys, so a misspelt option fails loudly instead of silently keeping a de
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Annotated, ClassVar, Literal
 
 from pydantic import Field, model_validator
@@ -222,8 +223,11 @@ class ThresholdConfig(StrictFrozen):
     state_error_fraction: tuple[NonNegFloat, NonNegFloat, NonNegFloat] = (0.05, 0.05, 0.05)
     #: absolute state-error floor for [q, q̇, q̈] (sensor noise), 1/m, 1/(m·s), 1/(m·s²)
     state_error_floor: tuple[NonNegFloat, NonNegFloat, NonNegFloat] = (1e-3, 1e-2, 1.0)
-    #: residual noise floor per coordinate, N·m² (one value or one per coordinate)
-    residual_noise: NonNegFloat | tuple[NonNegFloat, ...] = 0.05
+    #: residual noise floor per coordinate, N·m²: one value, one per coordinate, or one of
+    #: those per segment by name (segments differ: a parent carries its child, and its
+    #: first mode's residual is the noisiest; benchmarks/residual_noise.py measures each)
+    residual_noise: (NonNegFloat | tuple[NonNegFloat, ...]
+                     | dict[str, NonNegFloat | tuple[NonNegFloat, ...]]) = 0.05
     #: relative model-term errors added to the floor (the contact stage's threshold)
     model_uncertainty: ModelUncertainty = ModelUncertainty()
     #: contact declared after this many consecutive cycles over threshold (docs/robot.md: 3)
@@ -231,6 +235,31 @@ class ThresholdConfig(StrictFrozen):
     #: contact released after this many consecutive cycles under threshold; ≥ the GMO
     #: re-convergence time when a reset window is used, so its dips do not end a contact
     release: Annotated[int, Field(ge=1)] = 3
+
+    def floors(self, names: Sequence[str], n: int) -> tuple[tuple[float, ...], ...]:
+        """The residual floor of each segment of ``names`` (P rows of ``n`` values, N·m²) from
+        ``residual_noise``; refuses a segment without an entry and an entry of another
+        length, naming the setting and the fix."""
+        noise = self.residual_noise
+        where = "estimators.thresholds.residual_noise"
+        if isinstance(noise, dict):
+            missing = [s for s in names if s not in noise]
+            if missing:
+                raise ValueError(
+                    f"{where} gives floors by segment ({', '.join(noise)}) but none for "
+                    f"{', '.join(missing)}: give one entry per watched segment, or one value "
+                    "(or one per coordinate) for all")
+            per = [(noise[s], f"{where}.{s}") for s in names]
+        else:
+            per = [(noise, where)] * len(names)
+        out = []
+        for value, key in per:
+            row = (value,) * n if not isinstance(value, tuple) else value
+            if len(row) != n:
+                raise ValueError(f"{key} has {len(row)} values for {n} coordinates; give "
+                                 "one or one per coordinate")
+            out.append(tuple(float(x) for x in row))
+        return tuple(out)
 
 
 class WrenchConfig(StrictFrozen):

@@ -29,7 +29,7 @@ adds the inertia error's ``f_M |m|`` (:class:`InertiaResponse`).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -156,7 +156,9 @@ class ThresholdDetector:
 
     def __init__(self, params: SegmentParams,
                  config: ThresholdConfig | Mapping[str, Any] | None = None,
-                 include_friction: bool = True) -> None:
+                 include_friction: bool = True, names: Sequence[str] | None = None) -> None:
+        """``names``: the segments' names, P of them (needed where ``residual_noise`` gives
+        floors by segment)."""
         if config is None:
             config = ThresholdConfig()
         elif not isinstance(config, ThresholdConfig):
@@ -170,11 +172,17 @@ class ThresholdDetector:
         p, n = int(params.stiffness.shape[0]), params.n_coords
         self.n_segments, self.n_coords = p, n
         dtype, device = params.stiffness.dtype, params.stiffness.device
-        noise = config.residual_noise
-        noise_t = (noise,) * n if not isinstance(noise, tuple) else noise
-        if len(noise_t) != n:
-            raise EstimatorConfigError(f"residual_noise has {len(noise_t)} values for {n}")
-        self.noise = torch.tensor(noise_t, dtype=dtype, device=device)
+        by_segment = isinstance(config.residual_noise, dict)
+        if by_segment and (names is None or len(names) != p):
+            raise EstimatorConfigError("residual_noise gives floors by segment: this detector "
+                                       "needs the names of its segments")
+        try:
+            floors = config.floors(names if names is not None else ["all"] * p, n)
+        except ValueError as exc:
+            raise EstimatorConfigError(str(exc)) from exc
+        #: the floor per coordinate (n,), or per segment and coordinate (P, n), N·m²
+        self.noise = torch.tensor(floors if by_segment else floors[0], dtype=dtype,
+                                  device=device)
         self._frac = torch.tensor(config.state_error_fraction, dtype=dtype,
                                   device=device).repeat_interleave(n)
         self._floor = torch.tensor(config.state_error_floor, dtype=dtype,

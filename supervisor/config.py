@@ -154,6 +154,12 @@ class ServiceConfig(Strict):
                 "state estimator on the sensors; configure estimators.state_estimator or use "
                 "source 'backward' (plain differences, noisy)"
             )
+        floors = est.thresholds.residual_noise  # by segment: every watched one needs its own
+        if isinstance(floors, dict) and not set(self.segments) <= set(floors):
+            raise ValueError(
+                f"estimators.thresholds.residual_noise gives floors for segments "
+                f"{sorted(floors)}, the config watches {sorted(self.segments)}: give one entry "
+                "per watched segment, or one value (or one per coordinate) for all")
         # (an unregistered name is refused after validation, naming the registry)
         registered = available_estimators()
         other = sorted(n for n, seg in self.segments.items()

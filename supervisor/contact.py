@@ -117,14 +117,8 @@ class ContactStage:
             self._build_chain(chain, n)
         self._jac: FloatArray = np.zeros((p, len(self.candidates), 6, n))
         self._have_jacobians = False
-        noise = self.threshold_cfg.residual_noise
-        noise_vec = np.broadcast_to(np.asarray(noise, dtype=float), (n,)) if not isinstance(
-            noise, tuple) or len(noise) == n else None
-        if noise_vec is None:
-            raise ValueError(
-                f"estimators.thresholds.residual_noise has {len(noise)} values for {n} "  # type: ignore[arg-type]
-                "coordinates; give one or one per coordinate"
-            )
+        #: each row's residual floor (P, n), N·m² (estimators.thresholds.residual_noise)
+        self._noise: FloatArray = np.array(self.threshold_cfg.floors(self.names, n), dtype=float)
         # Outputs (P,…): the policy and the snapshot read these.
         self.level: FloatArray = np.zeros(p)
         self.detected = np.zeros(p, dtype=bool)
@@ -133,8 +127,7 @@ class ContactStage:
         self.force_local: FloatArray = np.zeros((p, 3))
         self.fit_residual: FloatArray = np.full(p, math.nan)
         self.margin: FloatArray = np.full(p, math.nan)
-        self.threshold: FloatArray = np.tile(noise_vec, (p, 1)).astype(float)
-        self._noise: FloatArray = np.array(noise_vec, dtype=float)
+        self.threshold: FloatArray = self._noise.copy()
         self._scratch: FloatArray = np.zeros_like(self.threshold)
         #: whether the threshold follows the model's terms (thresholds.model_uncertainty):
         #: the loop then hands them over every cycle (:meth:`set_model_terms`)
@@ -142,7 +135,7 @@ class ContactStage:
         self.residual: FloatArray = np.zeros((p, n))  # what each segment was judged on
         self._ratio = RatioLevel(n)
         self._detect = np.ones(1, dtype=bool)
-        self._set_up_weighting(robot, n, p, noise_vec)
+        self._set_up_weighting(robot, n, p)
         #: estimators.wrench.force_lead: the reported force with the residual's lag taken out
         self._lead = (ForceLead(self.wrench_cfg, estimators.gmo, p, n,
                                 2 * n if chain is not None else n, period_s)
@@ -173,14 +166,16 @@ class ContactStage:
         self._chain_thr: FloatArray = np.zeros(2 * n)
         self._chain_force: FloatArray = np.zeros(3)  # N, local frame
 
-    def _set_up_weighting(self, robot: Robot, n: int, p: int, noise: FloatArray) -> None:
+    def _set_up_weighting(self, robot: Robot, n: int, p: int) -> None:
         """Buffers of `estimators.wrench.weighting` (docs/model.md §10): the solvers' own
         weight arrays (the fast path holds the same arrays) rescaled per fit (``threshold``),
         or the model error's covariance whitening each fit (``model_error``)."""
         self._base_weights = [s.weights.copy() for s in self.solvers]
         if self.chain is not None:
             self._chain_base_weights = self.chain_solver.weights.copy()
-            self._chain_noise: FloatArray = np.concatenate([noise, noise])
+            rows = self.chain.rows
+            self._chain_noise: FloatArray = np.concatenate([self._noise[rows[0]],
+                                                            self._noise[rows[1]]])
         #: the signed, lagged model terms the covariance is built from (set_model_directions)
         self.uses_model_directions = self.weighting == "model_error"
         if not self.uses_model_directions:
@@ -199,7 +194,8 @@ class ContactStage:
         #: the Jacobian rows the contact type's design reads (a point contact: f_x, f_y)
         self._design_rows = 2 if self.wrench_cfg.contact == "point" else 6
         fractions = (mu.stiffness, mu.gravity, mu.friction, mu.inertia)
-        self._whiten = ModelErrorWhitening(noise, axes, [np.arange(n)], *fractions)
+        self._whiten = [ModelErrorWhitening(self._noise[i], axes, [np.arange(n)], *fractions)
+                        for i in range(p)]
         self._dir_k: FloatArray = np.zeros((p, n))  # signed lagged K q per row, N·m²
         self._dir_g: FloatArray = np.zeros((p, n))  # signed lagged G per row, N·m²
         self._bound_f: FloatArray = np.zeros((p, n))  # lagged |Q_f| per row, N·m²
@@ -434,13 +430,14 @@ class ContactStage:
         if held:  # the disk from the change since before the contact
             fit_r = np.subtract(r, self._bases[i].value, out=self._fit_r)
         if self.weighting == "threshold":
-            _threshold_weights(self.solvers[i].weights, self._base_weights[i], self._noise,
+            _threshold_weights(self.solvers[i].weights, self._base_weights[i], self._noise[i],
                                self.threshold[i])
         elif self.weighting == "model_error":
-            sigma = self._whiten.covariance(self._dir_k[i], self._dir_g[i], self._bound_f[i],
-                                            self._bound_m[i])
-            if self._whiten.whiten(sigma, fit_r, jac, self._white_r, self._white_jac,
-                                   self._design_rows):
+            whiten = self._whiten[i]
+            sigma = whiten.covariance(self._dir_k[i], self._dir_g[i], self._bound_f[i],
+                                      self._bound_m[i])
+            if whiten.whiten(sigma, fit_r, jac, self._white_r, self._white_jac,
+                             self._design_rows):
                 fit_r, jac = self._white_r, self._white_jac
         paired = self._paired[i]
         if fast is not None:

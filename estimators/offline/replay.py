@@ -136,7 +136,8 @@ def replay(data_csv: str | Path, robot: Robot | str | Path, out_csv: str | Path,
         bar.update(len(t))
     else:
         every = int(cfg.get("threshold_every", 10))
-        thr = _threshold_series(params, th_cfg, log.q, log.tau, dt, every, bar, compile)
+        thr = _threshold_series(params, th_cfg, log.q, log.tau, dt, every, bar, compile,
+                                names)
     bar.close()
     clock.lap("thresholds")
     wr_cfg = WrenchConfig.model_validate(cfg.get("wrench", {}) or {})

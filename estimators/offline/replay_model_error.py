@@ -31,7 +31,7 @@ import torch
 from crguard.segments import SegmentParams
 from crguard.segments.evaluator import Evaluator
 
-from ..base import Estimator
+from ..base import Estimator, EstimatorConfigError
 from ..capabilities import LagsResidual, ProvidesModelTerms
 from ..config import ThresholdConfig
 from ..gmo import MomentumObserver
@@ -94,7 +94,7 @@ def model_error_thresholds(params: SegmentParams, names: Sequence[str],
     it); ``results``: its estimates (whose validity marks the samples the observer counted
     as started)."""
     n = params.n_coords
-    noise = np.broadcast_to(np.asarray(th_cfg.residual_noise, dtype=float), (n,))
+    noise = np.array(_floors(th_cfg, names, n))  # (P, n) N·m²
     unc = th_cfg.model_uncertainty
     out: dict[str, FloatArray] = {}
     for name, est in estimators.items():
@@ -111,6 +111,15 @@ def model_error_thresholds(params: SegmentParams, names: Sequence[str],
         k, g, f = parts
         out[name] = model_error_threshold(noise, unc, k, g, f, inertia=inertia)
     return out
+
+
+def _floors(th_cfg: ThresholdConfig, names: Sequence[str], n: int
+            ) -> tuple[tuple[float, ...], ...]:
+    """Each segment's residual floor, or the config's refusal as the estimators' error."""
+    try:
+        return th_cfg.floors(names, n)
+    except ValueError as exc:
+        raise EstimatorConfigError(str(exc)) from exc
 
 
 def _lagged(est: LagsResidual, x: FloatArray) -> FloatArray:

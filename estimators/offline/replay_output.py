@@ -33,12 +33,13 @@ EAGER_JACOBIAN_BATCH = 256
 
 def _threshold_series(params: SegmentParams, th_cfg: ThresholdConfig, q: torch.Tensor,
                       tau: torch.Tensor, dt: float, every: int, bar: tqdm,
-                      compile: bool = False) -> np.ndarray:
+                      compile: bool = False, names: Sequence[str] | None = None) -> np.ndarray:
     """Thresholds (T, P, n) at every ``every``-th sample, held in between: at each, from the
     state ``q`` and its finite differences (zero for the first two samples) where they are
     finite, else the last thresholds (∞ before the first). ``compile``: the sensitivity by
     central differences through the compiled rigid-body model (an AOTInductor package from
-    the service's cache, the JFD's), else forward-mode autograd over the eager model."""
+    the service's cache, the JFD's), else forward-mode autograd over the eager model.
+    ``names``: the segments' names (floors given by segment)."""
     t_len, p, n = q.shape
     at = np.arange(0, t_len, every)
     qd = torch.zeros_like(q)
@@ -50,7 +51,7 @@ def _threshold_series(params: SegmentParams, th_cfg: ThresholdConfig, q: torch.T
     thr_at = np.full((len(at), p, n), math.inf)
     for i in range(p):
         one = params.select(torch.tensor([i]))
-        det = ThresholdDetector(one, th_cfg)
+        det = ThresholdDetector(one, th_cfg, names=None if names is None else [names[i]])
         model = None
         if compile and len(rows):
             model = RigidBodyModel(one, series.COMPILED_BATCH, compile=True,
@@ -79,7 +80,7 @@ def _write(out_csv: str | Path, header: list[str], raw_rows: list[list[str]],
     thresholds (T, P, n) of every estimator, or of each by name."""
     fields = {name: _estimator_fields(est, len(t), len(names),
                                       thr[name] if isinstance(thr, Mapping) else thr, params,
-                                      th_cfg, wr_cfg, disk_positions, q)
+                                      th_cfg, wr_cfg, disk_positions, q, names)
               for name, est in results.items()}
     out_rows = 0
     with open(out_csv, "w", newline="") as fh:
@@ -101,11 +102,12 @@ def _write(out_csv: str | Path, header: list[str], raw_rows: list[list[str]],
 
 def _estimator_fields(est: series.Estimates, t_len: int, p: int, thr: np.ndarray,
                       params: SegmentParams, th_cfg: ThresholdConfig, wr_cfg: WrenchConfig,
-                      disk_positions: Any, q: torch.Tensor) -> list[list[str]]:
+                      disk_positions: Any, q: torch.Tensor,
+                      names: Sequence[str]) -> list[list[str]]:
     """One estimator's output cells from ``disk`` to ``fit_residual``, one list per sample and
     segment (sample-major): its detection against ``thr`` and the localization at the samples
     where a segment detected."""
-    detector = ThresholdDetector(params, th_cfg)
+    detector = ThresholdDetector(params, th_cfg, names=names)
     detected, margin = detector.update_series(est.force, thr, est.valid)
     solver = WrenchSolver(params, disk_positions, wr_cfg)
     hits = np.flatnonzero(detected.any(-1))

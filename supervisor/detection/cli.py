@@ -120,6 +120,23 @@ def _shard(text: str | None) -> tuple[int, int]:
     return k, n
 
 
+def _split_top_level(text: str) -> list[str]:
+    """``text`` split at the commas outside brackets and braces: a setting's value may be a
+    YAML list or mapping (``residual_noise={proximal: [0.1, 0.04], distal: 0.03}``)."""
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        if ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            parts.append(text[start:i])
+            start = i + 1
+    parts.append(text[start:])
+    return parts
+
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(1)  # small tensors: a second intra-op thread only contends
@@ -127,7 +144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     chosen = [x.strip() for x in args.settings.split(",") if x.strip()]
     for item in args.custom:
         name, sep, text = item.partition(":")
-        pairs = [x.strip() for x in text.split(",") if x.strip()]
+        pairs = [x.strip() for x in _split_top_level(text) if x.strip()]
         if not sep or not name.strip() or not pairs or any("=" not in x for x in pairs) \
                 or name.strip() in known:
             print(f"crguard study detection: --setting {item!r}: give NAME:KEY=VALUE,… with a "
