@@ -92,11 +92,16 @@ estimators:
                                            # unit's ±5 % while the robot accelerates
                                            # (docs/model.md §11; the record:
                                            # docs/validation.md)
-    residual_noise: 0.1                    # N·m² per coordinate, the floor a contact must
-                                           # leave: above the residual's noise at rest in
-                                           # this simulation with either velocity source
-                                           # (docs/validation.md, "First detections beside
-                                           # the simulated robot", has the figures)
+    residual_noise:                        # N·m² per coordinate [x modes 1-3, y modes 1-3],
+      proximal: [0.1, 0.08, 0.1, 0.1, 0.07, 0.1]     # the floor a contact must leave, per
+      distal: [0.07, 0.03, 0.05, 0.07, 0.03, 0.05]   # segment, from its contact-free
+                                           # residual on the training seed: where lowered,
+                                           # that residual stays within 64 % of floor plus
+                                           # model-error bound at 1 kHz and 200 Hz
+                                           # (benchmarks/residual_noise.py). The proximal
+                                           # first mode carries the distal segment and is the
+                                           # noisiest (docs/validation.md, "Residual floors
+                                           # per segment")
 
 policy:
   unit: N                                  # thresholds on the estimated contact force

@@ -339,6 +339,7 @@ def test_model_uncertainty_threshold_covers_a_miscalibrated_robot_at_rest(cfg):
     fractions of the error."""
     from crguard.estimators.config import ModelUncertainty
     from crguard.estimators.thresholds import model_error_threshold
+    from crguard.supervisor.config import load_service_config
 
     robot = Robot(cfg)
     off = {**EXACT, "bending_stiffness": 1.10, "disk_mass": 1.05, "actuation_unit_mass": 1.05}
@@ -348,8 +349,9 @@ def test_model_uncertainty_threshold_covers_a_miscalibrated_robot_at_rest(cfg):
     q, tau = plant.q.clone(), torch.from_numpy(plant.tau.copy())
     c = Evaluator(robot.chain(), 1).cycle(q, torch.zeros_like(q), tau)
     bias = -(c.actuation - c.gravity - c.stiffness)[0].numpy()
-    floor = np.full(12, 0.1)  # configs/service/sim.yaml: estimators.thresholds.residual_noise
-    assert np.abs(bias).max() > 0.1
+    th = load_service_config(SIM).service.estimators.thresholds
+    floor = np.concatenate(th.floors(["proximal", "distal"], 6))  # the chain's order
+    assert (np.abs(bias) > floor).any()
     thr = model_error_threshold(floor, ModelUncertainty(stiffness=0.11, gravity=0.06),
                                 c.stiffness[0].numpy(), c.gravity[0].numpy(),
                                 np.zeros(12))
