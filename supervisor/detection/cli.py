@@ -136,7 +136,6 @@ def _split_top_level(text: str) -> list[str]:
     return parts
 
 
-
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(1)  # small tensors: a second intra-op thread only contends
