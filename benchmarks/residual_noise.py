@@ -35,8 +35,9 @@ from crguard.segments.draws import draw_chains
 from crguard.segments.robot import Robot
 from crguard.supervisor.config import load_service_config
 from crguard.supervisor.detection.plant import ChainPlant, SensorModel, gravity_for
-from crguard.supervisor.detection.run import Setting, _raw_sensors, _SuiteLoop, _watchers
-from crguard.supervisor.detection.suite import SuiteSpec, build_suite, capstan_reference
+from crguard.supervisor.detection.run import Setting, _SuiteLoop, _watchers
+from crguard.supervisor.detection.suite import SuiteSpec, build_suite
+from crguard.supervisor.detection.watch import ChainObserver
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "configs" / "service" / "sim.yaml"
@@ -67,30 +68,22 @@ def record(rate_hz: float, seed: int, runs: int, duration_s: float
                                     len(scenarios), gravity, onset, True)
     loop = _SuiteLoop(plant, scenarios, names, service_robot, rate_hz)
     loop.start(observers.values())
-    obs, watch = next(iter(observers.values())), watchers[0]
-    n = obs.n
+    watch = watchers[0]
+    n = watch.n
     steps = int(round(duration_s * rate_hz))
     settle = int(np.ceil(loaded.service.loop.settle_s * rate_hz))
     mag = np.zeros((steps, len(scenarios), 2 * n), np.float32)
     terms = np.zeros_like(mag)
-    q = torch.zeros(len(scenarios), 2 * n, dtype=torch.float64)
-    qn = q.numpy()
     zero_floor = np.zeros(2 * n)
-    for k in range(steps):
-        t = k / rate_hz
-        ref, rate = capstan_reference(scenarios, t)
-        loop.kappa.zero_()
-        plant.step(ref, rate, loop.kappa)
-        readings, tau = plant.sense()
-        for i in range(2):
-            qn[:, i * n:(i + 1) * n] = readings[:, i] @ loop.pinv[i].T
-        _raw_sensors(obs.z.numpy(), readings, loop.ns)
-        obs.step(t, q, torch.from_numpy(tau))
+
+    def observed(k: int, obs: ChainObserver) -> None:
         mag[k] = np.abs(obs.force)
         assert obs.stiffness is not None and obs.gravity is not None
         assert obs.friction is not None
         terms[k] = model_error_threshold(zero_floor, watch._uncertainty, obs.stiffness,
                                          obs.gravity, obs.friction, inertia=obs.inertia)
+
+    loop.run(observers.values(), [], steps, False, observed)  # contact-free: no judging
     exact = np.array([s.factors == scenarios[0].factors for s in scenarios])
     p, c = watch.chain_rows.rows
     return mag[settle:], terms[settle:], exact, [names[p], names[c]], n, watch.floor.copy()

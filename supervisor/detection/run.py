@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -198,8 +198,10 @@ class _SuiteLoop:
         return t_preroll - t_compile, time.perf_counter() - t_preroll
 
     def run(self, observers: Iterable[ChainObserver], watchers: list[Watcher], steps: int,
-            progress: bool) -> None:
-        """Step the loop ``steps`` cycles; each observer's watchers judge every cycle."""
+            progress: bool, observed: Callable[[int, ChainObserver], None] | None = None
+            ) -> None:
+        """Step the loop ``steps`` cycles; each observer's watchers judge every cycle, after
+        ``observed(k, observer)`` where given (a measurement of the observers' outputs)."""
         plant, scenarios, pinv, n, ns = self.plant, self.scenarios, self.pinv, self.n, self.ns
         shared = [(obs, [w for w in watchers if w.observer is obs]) for obs in observers]
         q = torch.zeros(len(scenarios), 2 * n, dtype=torch.float64)
@@ -219,6 +221,8 @@ class _SuiteLoop:
             for obs, judges in shared:
                 _raw_sensors(obs.z.numpy(), readings, ns)
                 obs.step(t, q, tau_t)
+                if observed is not None:
+                    observed(k, obs)
                 for w in judges:
                     w.judge(t)
             bar.update()
