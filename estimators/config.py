@@ -305,6 +305,13 @@ class WrenchConfig(StrictFrozen):
     #: detection and the disk are unchanged. GMO segments only; a Kalman velocity's own lag is
     #: not in T
     force_lead: bool = False
+    #: the level the policy compares with its STOP threshold (unit N) is read with the lead:
+    #: the larger of the level and the reported (led) force at the chosen disk; the CONTACT
+    #: side keeps the level. A step reaches the STOP threshold about when its lagging
+    #: residual reaches the CONTACT one; the lead's overshoot on a step (up to ~40 % in its
+    #: first 0.1 s) can stop a contact somewhat under the STOP threshold. Needs
+    #: ``force_lead``
+    level_lead: bool = False
     #: the span of ṙ's backward difference, s: longer is quieter (noise × T / span) but
     #: takes that long after onset to see the rise
     force_lead_window_s: Annotated[float, Field(gt=0.0, le=0.5, allow_inf_nan=False)] = 0.05
@@ -335,6 +342,13 @@ class WrenchConfig(StrictFrozen):
         if self.baseline_lookback_s is not None and self.level_fit == "weighted":
             raise ValueError("baseline_lookback_s: the policy's level is the fit of the residual "
                              "as it is; set level_fit: identity or remove baseline_lookback_s")
+        return self
+
+    @model_validator(mode="after")
+    def _lead_for_level(self) -> WrenchConfig:
+        if self.level_lead and not self.force_lead:
+            raise ValueError("level_lead reads the STOP level with the force's lead; set "
+                             "force_lead: true or level_lead: false")
         return self
 
     @model_validator(mode="after")

@@ -168,7 +168,10 @@ class ServiceConfig(Strict):
             raise ValueError(
                 f"estimators.wrench.force_lead takes out the GMO's lag (1/K_o and its residual "
                 f"filter); segments {other} run another estimator: set their estimator: gmo or "
-                "force_lead: false")
+                "force_lead: false (with level_lead: false)")
+        if est.wrench.level_lead and self.policy.unit == "ratio":
+            raise ValueError("estimators.wrench.level_lead reads a force level (N); policy.unit "
+                             "is 'ratio': set policy.unit: N or level_lead: false")
         # The estimators run at the loop's rate: the sections in use are validated at that
         # period (an unused one's gain need not suit this rate).
         in_use = {seg.estimator for seg in self.segments.values()} | {"state_estimator"}

@@ -140,6 +140,12 @@ class ContactStage:
         self._lead = (ForceLead(self.wrench_cfg, estimators.gmo, p, n,
                                 2 * n if chain is not None else n, period_s)
                       if self.wrench_cfg.force_lead else None)
+        #: estimators.wrench.level_lead (unit N): the level the policy compares with its STOP
+        #: threshold, the larger of `level` and the led force's magnitude (P,), N; None
+        #: without it (the policy compares `level`)
+        lead_level = self._lead is not None and self.wrench_cfg.level_lead and unit != "ratio"
+        self.stop_level: FloatArray | None = np.zeros(p) if lead_level else None
+        self._led: FloatArray = np.zeros(p)  # this cycle's led force magnitude per row, N
 
     def _build_chain(self, chain: ChainRows, n: int) -> None:
         """The coupled chain's solver over the candidates of both segments (numbered along the
@@ -274,12 +280,15 @@ class ContactStage:
         sensor, such as the skin, reports more than the parent's lagging observer holds yet);
         elsewhere the child's fitted force is used."""
         np.copyto(self.residual, residual)
+        self._led[:] = 0.0
         if self.chain is not None:
             self._update_chain(valid)
         else:
             self._update_rows(valid, observed_force)
         if self._lead is not None:
             self._lead.push(self.residual, valid)
+        if self.stop_level is not None:  # NaN where the level is (a fault)
+            np.maximum(self.level, self._led, out=self.stop_level)
 
     def _update_rows(self, valid: npt.NDArray[np.bool_], observed_force: FloatArray | None
                      ) -> None:
@@ -391,6 +400,8 @@ class ContactStage:
             self.level[row] = float(math.hypot(force[0], force[1]))
         if self._lead is not None:
             self._lead.add(force, self._chain_jac[0, index], self.residual, (p, c))
+            if self.stop_level is not None:
+                self._led[row] = math.hypot(force[0], force[1])
         self.disk[row] = disk
         self.s_c[row] = s_c - chain.parent_length if row == c else s_c
         self.force_local[row] = force
@@ -468,6 +479,8 @@ class ContactStage:
             self.level[i] = float(math.hypot(force[0], force[1]))
         if self._lead is not None:
             self._lead.add(force, self._jac[i, index], self.residual, (i,))
+            if self.stop_level is not None:
+                self._led[i] = math.hypot(force[0], force[1])
 
     @property
     def uses_baseline(self) -> bool:
@@ -542,6 +555,8 @@ class ContactStage:
                 self._chain_plain.reset()
         self._none(np.ones(len(self.names), dtype=bool))
         self.level[:] = 0.0
+        if self.stop_level is not None:
+            self.stop_level[:] = 0.0
 
     def _none(self, mask: npt.NDArray[np.bool_]) -> None:
         for i in np.flatnonzero(mask):

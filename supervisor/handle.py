@@ -22,7 +22,7 @@ from typing import Any, Literal, Protocol
 
 from crguard.supervisor.eventlog import EventLog, EventLogError, EventWriter, NotAcknowledgeable
 from crguard.supervisor.events import Event, EventKind, LoggedEvent, SegmentState, fault_names
-from crguard.supervisor.policy import AckResult, Policy
+from crguard.supervisor.policy import AckResult, Policy, StopLevels
 from crguard.supervisor.settings import ApiSettings, Reaction, Thresholds, threshold_over_max
 from crguard.supervisor.snapshot import Frame, Snapshot, SnapshotBuffer
 from crguard.supervisor.thread_cpu import ThreadCpu, ThreadCpuWatch
@@ -218,14 +218,16 @@ class LocalService(ServiceHandle):
         sensor_age_s: float = 0.0,
         overrun: bool = False,
         context: Sequence[Mapping[str, Any]] | None = None,
+        stop_levels: Sequence[float] | StopLevels | None = None,
     ) -> int:
         """Run the policy for one cycle, queue its events, write its outputs into `frame`.
 
         Writes state, level, thresholds, faults and latch id per segment; the loop writes the
-        estimator's outputs (detected, disk, s_c, wrench, residual) itself.
+        estimator's outputs (detected, disk, s_c, wrench, residual) itself. `stop_levels`:
+        the levels compared with the high thresholds where they differ (Policy.step).
         """
         policy = self.policy
-        changed = policy.step(levels, faults, sensor_age_s, overrun)
+        changed = policy.step(levels, faults, sensor_age_s, overrun, stop_levels)
         if changed:
             for event in policy.events(t, context):
                 self.writer.submit(event)

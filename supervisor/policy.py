@@ -36,6 +36,9 @@ import numpy.typing as npt
 from crguard.supervisor.events import Event, EventKind, Fault, SegmentState, fault_names
 from crguard.supervisor.settings import PolicySettings, Reaction, Thresholds
 
+#: the levels compared with the high thresholds, one per segment (ContactStage.stop_level)
+StopLevels = npt.NDArray[np.float64]
+
 _RUN = int(SegmentState.RUN)
 _CONTACT = int(SegmentState.CONTACT)
 _STOP = int(SegmentState.STOP)
@@ -115,6 +118,7 @@ class SegmentPolicy:
         "state",
         "contact",
         "level",
+        "stop_level",
         "active_faults",
         "latched_faults",
         "latch_id",
@@ -157,6 +161,7 @@ class SegmentPolicy:
         self.state = _RUN
         self.contact = False
         self.level = 0.0
+        self.stop_level = 0.0
         self.active_faults = 0
         self.latched_faults = 0
         self.latch_id = 0
@@ -180,12 +185,15 @@ class SegmentPolicy:
         """True when a latch may be released: no contact and no fault for release_cycles."""
         return (not self.contact) and self.fault_clear_count >= self.release_cycles
 
-    def step(self, level: float, faults: int = 0, sensor_age_s: float = 0.0) -> int:
+    def step(self, level: float, faults: int = 0, sensor_age_s: float = 0.0,
+             stop_level: float | None = None) -> int:
         """Advance one cycle; return the Transition code (int, 0 for none).
 
         `level`: estimated force level in the thresholds' unit; `faults`: Fault bits raised by
         the caller (estimator exception, slack tendon, non-finite state, ...); `sensor_age_s`:
-        age of the newest sensor sample, NaN or inf when there is none.
+        age of the newest sensor sample, NaN or inf when there is none; `stop_level`: the
+        level compared with `high` where it differs from `level` (the contact stage's
+        `estimators.wrench.level_lead`), `level` when None or not finite.
         """
         f = int(faults)
         if not math.isfinite(sensor_age_s):
@@ -194,19 +202,22 @@ class SegmentPolicy:
             f |= _STALE
         if math.isfinite(level):
             self.level = level
+            s = level if stop_level is None or not math.isfinite(stop_level) else stop_level
+            self.stop_level = s
             # Counters saturate at the count that matters, so they stay small cached ints.
             k = self.debounce_cycles
             m = self.release_cycles
             c = self.low_count
             self.low_count = (c + 1 if c < k else k) if level >= self.low else 0
             c = self.high_count
-            self.high_count = (c + 1 if c < k else k) if level >= self.high else 0
+            self.high_count = (c + 1 if c < k else k) if s >= self.high else 0
             c = self.release_count
             self.release_count = (c + 1 if c < m else m) if level < self.release_level else 0
         else:
             # An unknown level is neither over a threshold nor clear of one.
             f |= _NON_FINITE
             self.level = math.nan
+            self.stop_level = math.nan
             self.low_count = 0
             self.high_count = 0
             self.release_count = 0
@@ -352,16 +363,19 @@ class Policy:
         faults: Sequence[int] | None = None,
         sensor_age_s: float = 0.0,
         overrun: bool = False,
+        stop_levels: Sequence[float] | StopLevels | None = None,
     ) -> int:
         """Advance every segment one cycle; return how many segments changed.
 
         `levels[i]`, `faults[i]`: segment i's force level and Fault bits; `sensor_age_s` applies
-        to all segments; `overrun`: whether the previous cycle missed its deadline.
+        to all segments; `overrun`: whether the previous cycle missed its deadline;
+        `stop_levels[i]`: where given, segment i's level compared with its high threshold.
         The per-segment transitions of this step are in `self.transitions`.
         """
         n = len(self.segments)
-        if len(levels) != n or (faults is not None and len(faults) != n):
-            raise PolicyError(f"expected {n} levels/faults, got {len(levels)}")
+        if len(levels) != n or (faults is not None and len(faults) != n) or (
+                stop_levels is not None and len(stop_levels) != n):
+            raise PolicyError(f"expected {n} levels/faults/stop levels, got {len(levels)}")
         c = self.overrun_count
         self.overrun_count = (c + 1 if c < self.overrun_streak_limit else c) if overrun else 0
         shared = _OVERRUN if self.overrun_count >= self.overrun_streak_limit else 0
@@ -370,7 +384,8 @@ class Policy:
         with self._lock:
             for i in range(n):
                 f = shared if faults is None else faults[i] | shared
-                code = self.segments[i].step(levels[i], f, sensor_age_s)
+                code = self.segments[i].step(levels[i], f, sensor_age_s,
+                                             None if stop_levels is None else stop_levels[i])
                 tr[i] = code
                 if code:
                     changed += 1
@@ -393,6 +408,8 @@ class Policy:
                     "high": seg.high,
                     "unit": self.settings.unit,
                 }
+                if math.isfinite(seg.stop_level) and seg.stop_level != seg.level:
+                    data["stop_level"] = seg.stop_level  # what `high` was compared with
                 if context is not None:
                     data.update(context[i])
                 kind = _TRANSITION_KIND[code]
@@ -481,4 +498,6 @@ def _describe(kind: EventKind, seg: SegmentPolicy, faults: int, unit: str) -> st
         return f"{seg.name}: contact, level {level} ≥ low {seg.low:.3g}"
     if kind is EventKind.CONTACT_RELEASED:
         return f"{seg.name}: contact released, level {level}"
+    if math.isfinite(seg.stop_level) and seg.stop_level != seg.level:
+        level = f"{seg.stop_level:.3g} {unit} (with the force's lead)"
     return f"{seg.name}: {kind.value}, level {level} ≥ high {seg.high:.3g}"

@@ -462,7 +462,7 @@ class Service:
         frame = self.buffer.begin()
         handle = self.handle
         changed = handle.step_policy(frame, t, levels, faults, age, loop.last_overrun,
-                                     self._context)
+                                     self._context, self.contact.stop_level)
         # 9. commands out.
         self.reaction.step(now, changed, handle.hold)
         # 10. snapshot.

@@ -299,8 +299,10 @@ class Watcher:
                 stage.update(r, self._valid2)
                 self._cleared[b] = not present[b] and finite[b] and self.unit == "N"
                 l0, l1 = float(stage.level[0]), float(stage.level[1])
+                stop = stage.stop_level
             else:
                 l0 = l1 = 0.0
+                stop = None
                 if stage.uses_baseline:  # its reference and its lead see every cycle
                     r = self._residual
                     r[p], r[c] = force[b, :n], force[b, n:]
@@ -309,7 +311,7 @@ class Watcher:
             f = (_F_SLACK if obs.slack[b] else 0) | (0 if finite[b] else _F_NON_FINITE)
             pol = self.policy[b]
             if f or l0 or l1 or not self.shortcuts or not _quiet(pol):
-                pol.step([l0, l1], [f, f])
+                pol.step([l0, l1], [f, f], stop_levels=stop)
                 self._record(b, t, pol)
             if iso_now[b]:
                 self._iso_pending[b] = False

@@ -120,14 +120,16 @@ def test_coupled_chain_needs_one_estimator(rig_factory: Any) -> None:
     from crguard.supervisor.service import ServiceError
 
     with pytest.raises(ServiceError, match="same `estimator`.*estimators.coupling"):
-        rig_factory("segments.distal.estimator=jfd", "estimators.wrench.force_lead=false")
+        rig_factory("segments.distal.estimator=jfd", "estimators.wrench.force_lead=false",
+                    "estimators.wrench.level_lead=false")
 
 
 SKIN_FUSION = ("estimators.coupling=per_segment", "segments.distal.estimator=skin_fusion",
                "segments.distal.skin_disks=[0, 1, 2, 3, 4, 5]",
                "estimators.skin_fusion={gain_per_s: 10.0, compile: false, "
                "velocity: {source: kalman}}",
-               "estimators.wrench.force_lead=false")  # the force's lead is the GMO's alone
+               "estimators.wrench.force_lead=false",  # the force's lead is the GMO's alone
+               "estimators.wrench.level_lead=false")
 
 
 @pytest.mark.xfail(strict=False, reason=(

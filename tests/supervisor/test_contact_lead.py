@@ -31,7 +31,10 @@ FORCE = np.array([12.0, -9.0])  # N, local frame at the distal 4th disk (|f| = 1
 ONSET, RISE = 0.1, 0.3  # s
 
 
-def _stages(gain: float | tuple[float, ...] = K_O
+PLAIN_AND_LEAD = ({"force_lead": False}, {"force_lead": True})
+
+
+def _stages(gain: float | tuple[float, ...] = K_O, wrenches: tuple[dict, ...] = PLAIN_AND_LEAD
             ) -> tuple[ChainRows, list[ContactStage], np.ndarray, list[str]]:
     robot = load_robot(ROOT / "configs" / "robots" / "reference.yaml")
     names = list(robot.segments)
@@ -40,12 +43,12 @@ def _stages(gain: float | tuple[float, ...] = K_O
     kin = rows.chain.kinematics(q)
     node = int(rows.chain.disk_nodes[0, rows.parent_disks + 3])
     stages = []
-    for lead in (False, True):
+    for wrench in wrenches:
         est = EstimatorSettings.model_validate({
             "gmo": {"gain_per_s": gain, "velocity": {"source": "backward"},
                     "residual_filter": {"order": ORDER, "time_constant_s": T_F}},
             "thresholds": {"residual_noise": 0.01},
-            "wrench": {"force_lead": lead}})
+            "wrench": wrench})
         stage = ContactStage(robot, names, est, "N", DT, None, rows)
         stage.set_jacobians(kin.jacobian.numpy(), rows.chain.disk_nodes.numpy())
         stages.append(stage)
@@ -53,18 +56,21 @@ def _stages(gain: float | tuple[float, ...] = K_O
     return rows, stages, unit, names
 
 
-def _run(ramp: bool, gain: float | tuple[float, ...] = K_O) -> dict[str, list[float]]:
-    """Both stages through the same lagged residual; per cycle after onset the true force,
-    each stage's force (distal row) and level. ``gain``: the stages' K_o setting (the lagged
-    residual is always at K_O)."""
-    rows, (plain, lead), unit, names = _stages(gain)
+def _run(ramp: bool, gain: float | tuple[float, ...] = K_O,
+         wrenches: tuple[dict, ...] = PLAIN_AND_LEAD) -> dict[str, list[float]]:
+    """Both stages (``wrenches``: the first's settings, "plain", and the second's, "lead")
+    through the same lagged residual; per cycle after onset the true force, each stage's
+    force (distal row) and level. ``gain``: the stages' K_o setting (the lagged residual is
+    always at K_O)."""
+    rows, (plain, lead), unit, names = _stages(gain, wrenches)
     d = names.index("distal")
     a_o = 1.0 - math.exp(-K_O * DT)
     a_f = 1.0 - math.exp(-DT / T_F)
     r = np.zeros(unit.shape[0])
     sections = [np.zeros_like(r) for _ in range(ORDER)]
     out: dict[str, list[float]] = {k: [] for k in ("t", "true", "plain", "lead", "level_p",
-                                                   "level_l", "disk_p", "disk_l")}
+                                                   "level_l", "stop_p", "stop_l", "disk_p",
+                                                   "disk_l")}
     valid = np.ones(2, dtype=bool)
     for k in range(int(0.8 / DT)):
         t = k * DT
@@ -84,6 +90,9 @@ def _run(ramp: bool, gain: float | tuple[float, ...] = K_O) -> dict[str, list[fl
             out["lead"].append(float(np.hypot(*lead.force_local[d, :2])))
             out["level_p"].append(float(plain.level[d]))
             out["level_l"].append(float(lead.level[d]))
+            for key, stage in (("stop_p", plain), ("stop_l", lead)):
+                stop = stage.level if stage.stop_level is None else stage.stop_level
+                out[key].append(float(stop[d]))
             out["disk_p"].append(int(plain.disk[d]))
             out["disk_l"].append(int(lead.disk[d]))
     return out
@@ -129,6 +138,79 @@ def test_a_settled_step_is_read_the_same() -> None:
         np.abs(np.array(out["plain"][early]) - true))
     assert max(out["lead"]) < 1.4 * true
     assert out["level_p"] == out["level_l"]
+
+
+LEVEL_LEAD = ({"force_lead": True}, {"force_lead": True, "level_lead": True})
+
+
+def _first(values: list[float], level: float) -> float:
+    """s after onset at which ``values`` (one per cycle) first reach ``level``."""
+    return float(np.argmax(np.array(values) >= level)) * DT if max(values) >= level else math.inf
+
+
+def test_the_stop_level_with_the_lead_reaches_the_stop_threshold_sooner() -> None:
+    """level_lead, a 15 N step: the STOP level reaches 12 N (80 %) within 10 ms of the time
+    the lagging level reaches 4 N (the CONTACT level) and at least 25 ms before the lagging
+    level reaches 12 N; it is never below the lagging level, never above 1.4 × the force, and
+    settled (0.5 s) the two are the same. The level (the CONTACT side), the reported force
+    and the disk are unchanged."""
+    out = _run(ramp=False, wrenches=LEVEL_LEAD)
+    true = float(np.hypot(*FORCE))
+    lagging, led = np.array(out["stop_p"]), np.array(out["stop_l"])
+    assert out["stop_p"] == out["level_p"]  # without level_lead: the level itself
+    assert (led >= lagging - 1e-12).all()
+    assert led.max() < 1.4 * true
+    t_contact, t_stop = _first(out["level_p"], 4.0), _first(out["level_p"], 12.0)
+    t_led = _first(out["stop_l"], 12.0)
+    assert t_led <= t_contact + 0.010, (t_led, t_contact)
+    assert t_led <= t_stop - 0.025, (t_led, t_stop)
+    assert abs(_at(out, 0.5, "stop_l") - _at(out, 0.5, "stop_p")) < 1e-3 * true
+    assert out["level_l"] == out["level_p"]
+    assert out["lead"] == out["plain"] and out["disk_l"] == out["disk_p"]
+
+
+def test_the_stop_level_with_the_lead_reads_a_ramp_whole() -> None:
+    """level_lead, 0.25 s into a 0.3 s ramp: the STOP level is the force within 2 % (the
+    lagging level reads it 32 % short)."""
+    out = _run(ramp=True, wrenches=LEVEL_LEAD)
+    true = _at(out, 0.25, "true")
+    assert abs(_at(out, 0.25, "stop_l") - true) < 0.02 * true
+    assert _at(out, 0.25, "stop_p") < 0.75 * true
+
+
+def test_the_policy_stops_on_the_stop_level_and_reports_it() -> None:
+    """A stop level over `high` while the level is under it: STOP after the debounce, the
+    event data and message carry the level that was compared; the CONTACT side follows the
+    level alone."""
+    from crguard.supervisor.events import EventKind, SegmentState
+    from crguard.supervisor.policy import Policy
+    from crguard.supervisor.settings import PolicySettings
+
+    policy = Policy(PolicySettings(default_thresholds={"low": 4.0, "high": 12.0},
+                                   debounce_cycles=3), ["distal"])
+    states = []
+    for _ in range(3):
+        policy.step([3.0], stop_levels=[13.0])
+        states.append(policy.segments[0].state)
+    assert states == [SegmentState.RUN, SegmentState.RUN, SegmentState.STOP]
+    events = policy.events(0.0)
+    stop = [e for e in events if e.kind == EventKind.STOP]
+    assert stop and stop[0].data["stop_level"] == 13.0 and stop[0].data["level"] == 3.0
+    assert "13 N (with the force's lead) ≥ high 12" in stop[0].message
+    assert not policy.segments[0].contact  # 3 N < low: no contact onset from the stop level
+
+
+def test_the_level_lead_needs_the_force_lead_and_a_force_level() -> None:
+    """level_lead without force_lead, or with the policy's ratio unit, is refused naming the
+    fix."""
+    sim = ROOT / "configs" / "service" / "sim.yaml"
+    with pytest.raises(ConfigError, match="level_lead.*force_lead: true"):
+        load_service_config(sim, ["estimators.wrench.force_lead=false",
+                                  "estimators.wrench.level_lead=true"])
+    with pytest.raises(ConfigError, match="level_lead.*policy.unit: N"):
+        load_service_config(sim, ["estimators.wrench.level_lead=true", "policy.unit=ratio",
+                                  "policy.default_thresholds.low=0.5",
+                                  "policy.default_thresholds.high=2.0"])
 
 
 def test_the_lead_is_refused_for_other_estimators() -> None:

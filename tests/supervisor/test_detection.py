@@ -176,6 +176,7 @@ def test_the_jfd_baseline_runs_in_the_suite_on_the_coupled_chain():
     40 samples, 0.2 s at 200 Hz, as the paper's 200 at 1 kHz)."""
     jfd = Setting("jfd", ("segments.proximal.estimator=jfd", "segments.distal.estimator=jfd",
                           "estimators.jfd.compile=false", "estimators.wrench.force_lead=false",
+                          "estimators.wrench.level_lead=false",
                           "estimators.jfd.filter.length_samples=40"))
     run = run_suite(SIM, _scenarios(), 1.0, rate_hz=200.0, overrides=EAGER, compile=False,
                     progress=False, settings=[jfd])
