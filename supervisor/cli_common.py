@@ -27,6 +27,7 @@ DELEGATES = {
     "study": ("crguard.supervisor.detection.cli", "study_main"),
     "chirp": ("crguard.supervisor.calibration.cli", "chirp_main"),
     "calibrate": ("crguard.supervisor.calibration.cli", "calibrate_main"),
+    "floors": ("crguard.supervisor.floors", "main"),
 }
 
 

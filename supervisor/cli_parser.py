@@ -112,7 +112,9 @@ def _add_delegated_commands(sub: _Commands) -> None:
     for name, text in (("chirp", "the calibration chirp as a trajectory CSV, a scenario, or "
                                  "recorded on the simulated plant (see crguard chirp -h)"),
                        ("calibrate", "fit stiffness and friction to a recorded chirp; writes "
-                                     "a config overlay (see crguard calibrate -h)")):
+                                     "a config overlay (see crguard calibrate -h)"),
+                       ("floors", "residual floors from contact-free service recordings; "
+                                  "writes a config overlay (see crguard floors -h)")):
         p = sub.add_parser(name, add_help=False, help=text)
         p.add_argument("args", nargs=argparse.REMAINDER)
         p.set_defaults(func=delegate(*DELEGATES[name]))
