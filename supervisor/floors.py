@@ -14,7 +14,10 @@ rounded up to ``--step`` and never below it. The cycles of the loop's settle tim
 (``loop.settle_s``) are left out, as the service leaves them out of detection.
 
 The recordings must be of the robot moving as it will in use (the calibration chirp, point to
-point moves at speed, both segments, the base as mounted), with its raw inputs (not
+point moves at speed, both segments, the base as mounted) and holding still at a few poses
+(where the model-error terms are smallest and the floor alone holds the noise; a coordinate
+whose model-error terms held it on every cycle gets the step, and a note says so), with its
+raw inputs (not
 ``--no-raw``), at the loop rate the floors are for (200 Hz reads 1.3–2× louder than 1 kHz on
 the simulated robot), and with nothing touching it: a contact in a recording raises the floors
 by its size. The CONTACT and STOP events the replay reports at the config's own floors are
@@ -185,6 +188,12 @@ def measure_floors(recordings: Sequence[Path], configs: Sequence[Path],
                                       np.concatenate(ratios[name]).max(0), need,
                                       rounded_floors(need, step)))
     notes = []
+    for seg in segments:
+        held = np.flatnonzero(seg.required <= 0.0)
+        if len(held):
+            notes.append(f"{seg.name}: the model-error terms alone held coordinates "
+                         f"{held.tolist()} on every cycle, so their floor is the step "
+                         f"({step:g} N·m²): record the robot holding still as well")
     if contacts or stops:
         notes.append(f"at the configuration's floors the replays report {contacts} CONTACT "
                      f"and {stops} STOP events: if something touched the robot in a "
