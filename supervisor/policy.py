@@ -7,7 +7,10 @@ thresholds are set in that unit) plus fault flags.
 - level ≥ low for `debounce_cycles` consecutive cycles: contact detected, state CONTACT
   (reported, motion continues);
 - level ≥ high for `debounce_cycles` consecutive cycles: STOP or COMPLIANCE (the configured
-  reaction), latched;
+  reaction), latched (the level compared with high may be another, the stop level: the contact
+  stage's `estimators.wrench.level_lead`); a contact whose onset was not reported before its
+  latch (it crossed both in one cycle, or only the stop level crossed) is reported with it, as
+  a CONTACT_ONSET event just before the latch's;
 - contact released after `release_cycles` consecutive cycles below low · hysteresis_factor;
 - any fault (stale/missing sensor, non-finite state, estimator exception, overrun streak, slack
   tendon) goes to STOP at once, without debounce, latched; a fault while in COMPLIANCE upgrades
@@ -122,6 +125,7 @@ class SegmentPolicy:
         "active_faults",
         "latched_faults",
         "latch_id",
+        "onset_at_latch",
         "low_count",
         "high_count",
         "release_count",
@@ -165,6 +169,7 @@ class SegmentPolicy:
         self.active_faults = 0
         self.latched_faults = 0
         self.latch_id = 0
+        self.onset_at_latch = False
         self.low_count = 0
         self.high_count = 0
         self.release_count = 0
@@ -253,6 +258,12 @@ class SegmentPolicy:
         if self.high_count >= self.debounce_cycles:
             self.latch_id = self._latches.next()
             self.latched_faults = 0
+            # A force latch is a contact: one not reported yet (state RUN) is reported with
+            # the latch (Policy.events), and its release counts from here.
+            self.onset_at_latch = state == _RUN
+            if not self.contact:
+                self.contact = True
+                self.release_count = 0
             if self.reaction == "compliance":
                 self.state = _COMPLIANCE
                 return _T_COMPLIANCE
@@ -416,6 +427,11 @@ class Policy:
                 faults = seg.latched_faults if code in (_T_STOP, _T_FAULT) else 0
                 if faults:
                     data["faults"] = fault_names(faults)
+                elif code in (_T_STOP, _T_COMPLIANCE) and seg.onset_at_latch:
+                    out.append(Event(kind=EventKind.CONTACT_ONSET, t=t, segment=seg.name,
+                                     state=SegmentState.CONTACT, faults=0, latch_id=0,
+                                     message=f"{seg.name}: contact, reported with its "
+                                             f"{kind.value}", data=dict(data)))
                 out.append(
                     Event(
                         kind=kind,

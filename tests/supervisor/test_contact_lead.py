@@ -179,9 +179,9 @@ def test_the_stop_level_with_the_lead_reads_a_ramp_whole() -> None:
 
 
 def test_the_policy_stops_on_the_stop_level_and_reports_it() -> None:
-    """A stop level over `high` while the level is under it: STOP after the debounce, the
-    event data and message carry the level that was compared; the CONTACT side follows the
-    level alone."""
+    """A stop level over `high` while the level is under `low`: STOP after the debounce; the
+    event data and message carry the level that was compared, and the contact, which the
+    level alone did not report, is reported with the STOP."""
     from crguard.supervisor.events import EventKind, SegmentState
     from crguard.supervisor.policy import Policy
     from crguard.supervisor.settings import PolicySettings
@@ -193,11 +193,14 @@ def test_the_policy_stops_on_the_stop_level_and_reports_it() -> None:
         policy.step([3.0], stop_levels=[13.0])
         states.append(policy.segments[0].state)
     assert states == [SegmentState.RUN, SegmentState.RUN, SegmentState.STOP]
-    events = policy.events(0.0)
-    stop = [e for e in events if e.kind == EventKind.STOP]
-    assert stop and stop[0].data["stop_level"] == 13.0 and stop[0].data["level"] == 3.0
-    assert "13 N (with the force's lead) ≥ high 12" in stop[0].message
-    assert not policy.segments[0].contact  # 3 N < low: no contact onset from the stop level
+    onset, stop = policy.events(0.0)
+    assert (onset.kind, stop.kind) == (EventKind.CONTACT_ONSET, EventKind.STOP)
+    assert stop.data["stop_level"] == 13.0 and stop.data["level"] == 3.0
+    assert "13 N (with the force's lead) ≥ high 12" in stop.message
+    assert onset.message == "distal: contact, reported with its stop"
+    # the latch is a contact: released only after release_cycles below the release level
+    seg = policy.segments[0]
+    assert seg.contact and seg.release_count == 0
 
 
 def test_the_level_lead_needs_the_force_lead_and_a_force_level() -> None:

@@ -163,7 +163,10 @@ def test_policy_events_carry_context_and_latch_ids() -> None:
         ("proximal", "distal"),
     )
     assert pol.step([0.0, 20.0]) == 1
-    (ev,) = pol.events(1.0, [{}, {"disk": 4}])
+    # over both thresholds in one cycle: the contact's onset is reported with its STOP
+    onset, ev = pol.events(1.0, [{}, {"disk": 4}])
+    assert onset.kind is EventKind.CONTACT_ONSET and onset.segment == "distal"
+    assert onset.data["disk"] == 4 and onset.latch_id == 0 and onset.t == 1.0
     assert ev.kind is EventKind.STOP and ev.segment == "distal" and ev.t == 1.0
     assert ev.data["disk"] == 4 and ev.data["level"] == 20.0 and ev.data["high"] == HIGH
     assert ev.latch_id == pol.latched()["distal"]
