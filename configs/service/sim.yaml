@@ -78,11 +78,13 @@ estimators:
                                            # residual filter's lag (1/K_o + 2 × 15 ms = 80 ms)
                                            # taken out: a ramping contact is read whole, a
                                            # step a few % less exactly (docs/model.md §10)
-    level_lead: true                       # the STOP threshold compared with the led force
-                                           # too (the CONTACT one with the level): a step
-                                           # stops ~20 ms sooner; the lead's overshoot stops
-                                           # more contacts of 8-12 N (docs/validation.md,
-                                           # "The STOP level with the force's lead")
+    level_lead: false                      # true: the STOP threshold compared with the led
+                                           # force too: a step stops ~20 ms sooner on the
+                                           # held-out suite, but the running simulated
+                                           # robot's chirp stopped falsely with it (the led
+                                           # force amplifies its linearized plant's model
+                                           # error; docs/validation.md, "The STOP level with
+                                           # the force's lead")
   coupling: coupled                        # two segments: one observer on the coupled chain,
                                            # localization over both segments' disks (names the
                                            # touched one); per_segment: the paper's lumped model
