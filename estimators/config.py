@@ -368,4 +368,9 @@ class SkinFusionConfig(GmoConfig):
     residual_force_std_n: PositiveFloat = 3.0
     #: residual force magnitude above which the residual alone says "contact", N
     residual_contact_n: PositiveFloat = 5.0
+    #: how long the residual must say "contact" with no disk feeling it before the diagnostic
+    #: reads ``residual_without_skin``, s: the strings (UDP) and the skin (CAN) frames of one
+    #: press reach the loop in different cycles, so one skin frame period plus its latency
+    #: (100 Hz skin: 10 ms + a few ms of bus) is not a disagreement
+    residual_without_skin_hold_s: NonNegFloat = 0.02
     wrench: WrenchConfig = WrenchConfig()

@@ -14,7 +14,8 @@ passes through unchanged. Disagreement is a diagnostic per segment:
 - ``SKIN_WITHOUT_RESIDUAL``: the skin feels contact but the residual force is below the
   contact level — a light touch, or a skin fault;
 - ``RESIDUAL_WITHOUT_SKIN``: the residual says contact but no disk feels it — contact on an
-  uncovered area, or model error.
+  uncovered area, or model error — for at least ``residual_without_skin_hold_s``: the skin's
+  frame of a press can reach the loop a cycle or two after the strings' one.
 """
 
 from __future__ import annotations
@@ -81,6 +82,9 @@ class SkinFusion(Estimator, TakesVelocity, ReadsSkin, Diagnoses, ReportsResidual
         #: lags the same way, sees of this contact through the coupling
         self.residual_force_local = np.zeros((p, 3))
         self.residual_force_n = np.zeros(p)
+        #: sample time since which the residual has said contact with no skin contact, s
+        #: (NaN: not now)
+        self._residual_alone_since = np.full(p, np.nan)
         self._w_r = 1.0 / cfg.residual_force_std_n**2
         self._w_s = 1.0 / cfg.skin_force_std_n**2
 
@@ -94,6 +98,7 @@ class SkinFusion(Estimator, TakesVelocity, ReadsSkin, Diagnoses, ReportsResidual
 
     def _restart(self, mask: torch.Tensor) -> None:
         self.gmo.reset(mask)
+        self._residual_alone_since[mask.cpu().numpy()] = np.nan
 
     def _update(self, t: float, q: torch.Tensor, tau: torch.Tensor, qd: torch.Tensor | None,
                 ok: torch.Tensor) -> float:
@@ -140,7 +145,12 @@ class SkinFusion(Estimator, TakesVelocity, ReadsSkin, Diagnoses, ReportsResidual
             self._force.copy_(torch.where(sel, kappa, r))
         diagnostic = np.full_like(self.diagnostic, AGREE)
         diagnostic[skin_any & ~resid_contact] = SKIN_WITHOUT_RESIDUAL
-        diagnostic[resid_contact & ~skin_any] = RESIDUAL_WITHOUT_SKIN
+        alone = resid_contact & ~skin_any
+        since = self._residual_alone_since
+        since[~alone] = np.nan
+        since[alone & np.isnan(since)] = t
+        held = alone & (t - since >= self.config.residual_without_skin_hold_s - 1e-9)
+        diagnostic[held] = RESIDUAL_WITHOUT_SKIN
         np.copyto(self.residual_force_n, residual_force_n)
         np.copyto(self.force_local, force_local)
         np.copyto(self.residual_force_local, residual_force_local)

@@ -99,3 +99,44 @@ def test_residual_without_skin_fires(seg, run):
         seen.append(int(fusion.diagnostic[0]))
     assert seen[int(ONSET / DT) - 5] == AGREE  # before the contact: quiet
     assert seen[-1] == RESIDUAL_WITHOUT_SKIN
+
+
+@pytest.mark.parametrize("hold_s", [0.0, 0.02])
+def test_residual_without_skin_waits_for_its_hold(seg, run, hold_s):
+    """The diagnostic reads residual_without_skin once the residual has said contact, with no
+    skin contact, for ``residual_without_skin_hold_s``: from the first sample at 0 s, one
+    hold later otherwise."""
+    fusion = SkinFusion(seg.params, _config(residual_without_skin_hold_s=hold_s),
+                        segment_names=["distal"])
+    first_contact = first_diagnostic = None
+    for k, t in enumerate(run.t):
+        fusion.set_skin(np.zeros((1, 6), dtype=bool), np.zeros((1, 6)))
+        fusion.step(float(t), run.q[k], run.tau[k], run.qd[k])
+        if first_contact is None and fusion.residual_force_n[0] > 5.0:
+            first_contact = float(t)
+        if first_diagnostic is None and fusion.diagnostic[0] == RESIDUAL_WITHOUT_SKIN:
+            first_diagnostic = float(t)
+    assert first_contact is not None and first_diagnostic is not None
+    assert first_diagnostic - first_contact == pytest.approx(hold_s, abs=1e-9)
+
+
+def test_a_skin_frame_behind_the_strings_is_no_disagreement(seg, run):
+    """The skin's frame of the press reaches the loop 10 ms (5 samples) after the residual
+    says contact (the strings' frame came first): within the hold, so the diagnostic never
+    reads residual_without_skin and ends at agree."""
+    fusion = SkinFusion(seg.params, _config(), segment_names=["distal"])
+    crossed_at = None
+    seen = []
+    for k, t in enumerate(run.t):
+        flags = np.zeros((1, 6), dtype=bool)
+        force = np.zeros((1, 6))
+        if crossed_at is not None and k >= crossed_at + 5:
+            flags[0, 3], force[0, 3] = True, 25.0
+        fusion.set_skin(flags, force)
+        fusion.step(float(t), run.q[k], run.tau[k], run.qd[k])
+        if crossed_at is None and fusion.residual_force_n[0] > 5.0:
+            crossed_at = k
+        seen.append(int(fusion.diagnostic[0]))
+    assert crossed_at is not None
+    assert RESIDUAL_WITHOUT_SKIN not in seen
+    assert seen[-1] == AGREE and fusion.disk[0] == 4

@@ -132,9 +132,6 @@ SKIN_FUSION = ("estimators.coupling=per_segment", "segments.distal.estimator=ski
                "estimators.wrench.level_lead=false")
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "timing-dependent: the diagnostic at the STOP instant depends on whether the strings' "
-    "(UDP) or the skin's (CAN) frame of a press arrives first (docs/known-issues.md)"))
 @pytest.mark.parametrize("residual", ["agrees", "absent"])
 def test_skin_fusion_runs_in_the_loop(rig_factory: Any, residual: str) -> None:
     """`estimator: skin_fusion` on the distal segment reads the skin frames on the CAN bus
