@@ -146,6 +146,9 @@ class ContactStage:
         lead_level = self._lead is not None and self.wrench_cfg.level_lead and unit != "ratio"
         self.stop_level: FloatArray | None = np.zeros(p) if lead_level else None
         self._led: FloatArray = np.zeros(p)  # this cycle's led force magnitude per row, N
+        #: estimators.wrench.level_lead_cap (None: uncapped) and the capped led force (P,), N
+        self._lead_cap = self.wrench_cfg.level_lead_cap
+        self._led_capped: FloatArray = np.zeros(p)
 
     def _build_chain(self, chain: ChainRows, n: int) -> None:
         """The coupled chain's solver over the candidates of both segments (numbered along the
@@ -288,7 +291,12 @@ class ContactStage:
         if self._lead is not None:
             self._lead.push(self.residual, valid)
         if self.stop_level is not None:  # NaN where the level is (a fault)
-            np.maximum(self.level, self._led, out=self.stop_level)
+            led = self._led
+            if self._lead_cap is not None:
+                np.multiply(self.level, self._lead_cap, out=self._led_capped)
+                np.minimum(led, self._led_capped, out=self._led_capped)
+                led = self._led_capped
+            np.maximum(self.level, led, out=self.stop_level)
 
     def _update_rows(self, valid: npt.NDArray[np.bool_], observed_force: FloatArray | None
                      ) -> None:

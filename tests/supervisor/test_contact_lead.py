@@ -178,6 +178,37 @@ def test_the_stop_level_with_the_lead_reads_a_ramp_whole() -> None:
     assert _at(out, 0.25, "stop_p") < 0.75 * true
 
 
+CAPPED = ({"force_lead": True, "level_lead": True},
+          {"force_lead": True, "level_lead": True, "level_lead_cap": 1.5})
+
+
+def test_the_capped_lead_counts_at_most_its_multiple_of_the_level() -> None:
+    """level_lead_cap 1.5, the same 15 N step: the STOP level is max(level, min(|f_led|,
+    1.5 · level)) every cycle, so it reaches 12 N when the level reaches 8 N: later than the
+    uncapped lead, sooner than the level alone; settled the three agree."""
+    out = _run(ramp=False, wrenches=CAPPED)
+    level, led = np.array(out["level_p"]), np.array(out["stop_p"])
+    capped = np.array(out["stop_l"])
+    assert np.allclose(capped, np.maximum(level, np.minimum(led, 1.5 * level)), atol=1e-12)
+    assert (capped <= 1.5 * level + 1e-12).all()
+    t_uncapped, t_capped = _first(out["stop_p"], 12.0), _first(out["stop_l"], 12.0)
+    t_level_8, t_level_12 = _first(out["level_p"], 8.0), _first(out["level_p"], 12.0)
+    assert t_uncapped < t_capped <= t_level_8 + DT, (t_uncapped, t_capped, t_level_8)
+    assert t_capped <= t_level_12 - 0.015, (t_capped, t_level_12)
+    true = float(np.hypot(*FORCE))
+    assert abs(_at(out, 0.5, "stop_l") - _at(out, 0.5, "level_p")) < 1e-3 * true
+
+
+def test_the_cap_needs_the_level_lead() -> None:
+    sim = ROOT / "configs" / "service" / "sim.yaml"
+    with pytest.raises(ConfigError, match="level_lead_cap.*level_lead: true"):
+        load_service_config(sim, ["estimators.wrench.level_lead=false",
+                                  "estimators.wrench.level_lead_cap=1.5"])
+    with pytest.raises(ConfigError, match="level_lead_cap"):
+        load_service_config(sim, ["estimators.wrench.level_lead=true",
+                                  "estimators.wrench.level_lead_cap=0.5"])
+
+
 def test_the_policy_stops_on_the_stop_level_and_reports_it() -> None:
     """A stop level over `high` while the level is under `low`: STOP after the debounce; the
     event data and message carry the level that was compared, and the contact, which the
