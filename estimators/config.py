@@ -312,11 +312,12 @@ class WrenchConfig(StrictFrozen):
     #: first 0.1 s) can stop a contact somewhat under the STOP threshold. Needs
     #: ``force_lead``
     level_lead: bool = False
-    #: with ``level_lead``: the led force counts at most this multiple of the level, i.e. the
-    #: STOP level is ``max(level, min(|f_led|, cap · level))`` (dimensionless, ≥ 1). A step's
-    #: level at cap⁻¹ of the STOP threshold stops it; a residual that drifts with the pose
-    #: (model error in motion, led by ×1.6) needs its level at that fraction too, not just
-    #: its change. None: uncapped
+    #: with ``level_lead`` (inert without it, like the window): the led force counts at most
+    #: this multiple of the level, i.e. the STOP level is ``max(level, min(|f_led|, cap ·
+    #: level))`` (dimensionless, ≥ 1). A step's level at cap⁻¹ of the STOP threshold stops
+    #: it; a residual that drifts with the pose (model error in motion, led by ×1.6) needs
+    #: its level at that fraction too, not just its change; a segment whose level is 0 gets
+    #: no lead. None: uncapped
     level_lead_cap: Annotated[float, Field(ge=1.0, allow_inf_nan=False)] | None = None
     #: the span of ṙ's backward difference, s: longer is quieter (noise × T / span) but
     #: takes that long after onset to see the rise
@@ -355,9 +356,6 @@ class WrenchConfig(StrictFrozen):
         if self.level_lead and not self.force_lead:
             raise ValueError("level_lead reads the STOP level with the force's lead; set "
                              "force_lead: true or level_lead: false")
-        if self.level_lead_cap is not None and not self.level_lead:
-            raise ValueError("level_lead_cap caps the led force of the STOP level; set "
-                             "level_lead: true or level_lead_cap: null")
         return self
 
     @model_validator(mode="after")

@@ -11,10 +11,10 @@ the service would have done on the same inputs. Not replayed: operator actions d
 (acknowledgements, threshold or mode changes) and stalls the watchdog caught.
 
 Writes a CSV (one row per cycle: per segment the policy state, contact disk, force level and
-thresholds, force vector, residual and its threshold), the replay's own event log beside it,
-and with ``--recording OUT.rrd`` a rerun recording holding the original run and the replay's
-estimates under ``replay/`` (crguard.supervisor.recording_compare). The last line printed is
-one JSON object.
+thresholds, the STOP level compared with the high one, force vector, residual and its
+threshold), the replay's own event log beside it, and with ``--recording OUT.rrd`` a rerun
+recording holding the original run and the replay's estimates under ``replay/``
+(crguard.supervisor.recording_compare). The last line printed is one JSON object.
 """
 
 from __future__ import annotations
@@ -55,6 +55,7 @@ class SegmentSeries:
     state: FloatArray  # SegmentState value
     disk: FloatArray  # contact disk 1…n, 0: none
     level: FloatArray  # (N, 3) the policy's force level, low and high thresholds
+    stop_level: FloatArray  # (N,) what the high threshold was compared with (policy unit)
     force: FloatArray  # (N, 3) estimated contact force, the segment's frame (policy unit)
     residual: FloatArray  # (N, n_residual)
     threshold: FloatArray  # (N, n_residual)
@@ -129,7 +130,7 @@ def _step_all(service: Any, inputs: RecordedInputs, clock: _ReplayClock,
     """Every recorded cycle through ``service.step``; the frames' outputs per segment."""
     n = len(inputs)
     layout = service.layout
-    segments = [SegmentSeries(s.name, np.zeros(n), np.zeros(n), np.zeros((n, 3)),
+    segments = [SegmentSeries(s.name, np.zeros(n), np.zeros(n), np.zeros((n, 3)), np.zeros(n),
                               np.zeros((n, 3)), np.zeros((n, s.n_residual)),
                               np.zeros((n, s.n_residual))) for s in layout.segments]
     bar = None
@@ -140,6 +141,7 @@ def _step_all(service: Any, inputs: RecordedInputs, clock: _ReplayClock,
     service.writer.start()
     service.handle.loop_started(0.0)
     loop = service.loop
+    policies = service.handle.policy.segments
     for k in range(n):
         row = inputs.loop[k]
         t = float(row[1])
@@ -148,10 +150,11 @@ def _step_all(service: Any, inputs: RecordedInputs, clock: _ReplayClock,
         loop.last_overrun = bool(row[3] > 0.5)
         service.step(t, t)
         frame = service.buffer.newest()
-        for out, s in zip(segments, frame.segments, strict=True):
+        for out, s, pol in zip(segments, frame.segments, policies, strict=True):
             out.state[k] = s.state
             out.disk[k] = s.disk
             out.level[k] = (s.level, s.low, s.high)
+            out.stop_level[k] = pol.stop_level
             out.force[k] = s.wrench[:3]
             out.residual[k] = s.residual
             out.threshold[k] = s.residual_threshold
@@ -177,11 +180,11 @@ def write_csv(path: Path, result: ReplayResult) -> None:
     for s in result.segments:
         p = s.name
         names += [f"{p}_state", f"{p}_disk", f"{p}_level", f"{p}_low", f"{p}_high",
-                  f"{p}_fx", f"{p}_fy", f"{p}_fz"]
+                  f"{p}_stop_level", f"{p}_fx", f"{p}_fy", f"{p}_fz"]
         names += [f"{p}_r{i}" for i in range(s.residual.shape[1])]
         names += [f"{p}_threshold{i}" for i in range(s.threshold.shape[1])]
-        columns += [s.state[:, None], s.disk[:, None], s.level, s.force, s.residual,
-                    s.threshold]
+        columns += [s.state[:, None], s.disk[:, None], s.level, s.stop_level[:, None], s.force,
+                    s.residual, s.threshold]
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savetxt(path, np.hstack(columns), delimiter=",", header=",".join(names), comments="",
                fmt="%.17g")

@@ -78,13 +78,17 @@ estimators:
                                            # residual filter's lag (1/K_o + 2 × 15 ms = 80 ms)
                                            # taken out: a ramping contact is read whole, a
                                            # step a few % less exactly (docs/model.md §10)
-    level_lead: false                      # true: the STOP threshold compared with the led
-                                           # force too: a step stops ~20 ms sooner on the
-                                           # held-out suite, but the running simulated
-                                           # robot's chirp stopped falsely with it (the led
-                                           # force amplifies its linearized plant's model
-                                           # error; docs/validation.md, "The STOP level with
-                                           # the force's lead")
+    level_lead: true                       # the STOP threshold compared with the led force
+                                           # too, capped below: a ≥ 25 N step stops at
+                                           # 49 ms (p50, 1 kHz; 58 ms without) on the
+                                           # held-out suite, detection and false alarms
+                                           # unchanged (docs/validation.md, "The STOP level
+                                           # with the force's lead")
+    level_lead_cap: 1.3                    # the led force counts at most 1.3 × the level
+                                           # (dimensionless): model error that drifts with
+                                           # the pose stops only with its level at 9.2 N
+                                           # (12 N / 1.3), not by its change; a segment whose
+                                           # level is 0 gets no lead (docs/model.md §10)
   coupling: coupled                        # two segments: one observer on the coupled chain,
                                            # localization over both segments' disks (names the
                                            # touched one); per_segment: the paper's lumped model

@@ -21,6 +21,7 @@ import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 
+from crguard.configs import shipped
 from crguard.drivers.playback import (
     INPUTS,
     LAYOUT_COMPONENT,
@@ -30,6 +31,7 @@ from crguard.drivers.playback import (
     SegmentInputs,
     read_inputs,
 )
+from crguard.supervisor.config import load_service_config
 from crguard.supervisor.eventlog import EventLog
 from crguard.supervisor.events import EventKind
 from crguard.supervisor.recording_compare import recorded_scalars
@@ -98,6 +100,9 @@ def test_a_replay_at_the_recorded_settings_gives_the_recorded_estimates(
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     rep = _csv(out)
     assert summary["cycles"] == len(rep) == len(read_inputs(run))
+    wrench = load_service_config(shipped("service", "sim.yaml")).service.estimators.wrench
+    assert wrench.level_lead and wrench.level_lead_cap is not None
+    cap = wrench.level_lead_cap
     worst = 0.0
     for seg in SEGMENTS:
         for i in range(N_RESIDUAL):
@@ -107,6 +112,15 @@ def test_a_replay_at_the_recorded_settings_gives_the_recorded_estimates(
                 worst = max(worst, float(np.max(np.abs(recorded - replayed))))
         recorded, replayed = _at_recorded(rep, run, f"force/{seg}/level", f"{seg}_level")
         worst = max(worst, float(np.max(np.abs(recorded - replayed))))
+        # sim.yaml's STOP level: the led force, at least the level, at most the cap × the
+        # level (estimators.wrench.level_lead_cap)
+        level, stop = rep[f"{seg}_level"], rep[f"{seg}_stop_level"]
+        judged = np.isfinite(level)
+        assert judged.any()
+        assert (stop[judged] >= level[judged]).all()
+        assert (stop[judged] <= cap * level[judged] + 1e-12).all()
+        if seg == "distal":  # the contact: the lead counted
+            assert (stop[judged] > level[judged] + 0.1).any()
     assert worst <= 1e-9, worst
     # the same policy events at the same loop times
     with EventLog(run.with_name("run.events.sqlite3")) as log:

@@ -199,11 +199,17 @@ def test_the_capped_lead_counts_at_most_its_multiple_of_the_level() -> None:
     assert abs(_at(out, 0.5, "stop_l") - _at(out, 0.5, "level_p")) < 1e-3 * true
 
 
-def test_the_cap_needs_the_level_lead() -> None:
+def test_the_cap_is_inert_without_the_level_lead_and_at_least_one() -> None:
+    """level_lead_cap without level_lead changes nothing (the STOP level is the level, as
+    force_lead_window_s without force_lead); a cap under 1 is refused naming the field."""
+    out = _run(ramp=False, wrenches=({"force_lead": True, "level_lead_cap": 1.5},
+                                     {"force_lead": True}))
+    assert out["stop_p"] == out["level_p"] and out["stop_l"] == out["level_l"]
+    assert out["level_p"] == out["level_l"]
     sim = ROOT / "configs" / "service" / "sim.yaml"
-    with pytest.raises(ConfigError, match="level_lead_cap.*level_lead: true"):
-        load_service_config(sim, ["estimators.wrench.level_lead=false",
-                                  "estimators.wrench.level_lead_cap=1.5"])
+    loaded = load_service_config(sim, ["estimators.wrench.level_lead=false",
+                                       "estimators.wrench.level_lead_cap=1.5"])
+    assert loaded.service.estimators.wrench.level_lead_cap == 1.5
     with pytest.raises(ConfigError, match="level_lead_cap"):
         load_service_config(sim, ["estimators.wrench.level_lead=true",
                                   "estimators.wrench.level_lead_cap=0.5"])
